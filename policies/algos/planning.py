@@ -15,13 +15,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
-from policies.algos.buffer import ReplayBuffer
 from policies.envs.fk_env import model_step
 from policies.task import ReachTask
+
+if TYPE_CHECKING:  # the buffer holds torch tensors; the run configuration must load without torch
+    from policies.algos.buffer import ReplayBuffer
 
 
 @dataclass(frozen=True)

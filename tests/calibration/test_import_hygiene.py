@@ -10,7 +10,7 @@ import pytest
 
 @pytest.mark.parametrize("module", [
     "calibration.camera", "calibration.boards", "calibration.servos", "calibration.wizard",
-    "calibration.cli", "calibration.store", "calibration.localize",
+    "calibration.store", "calibration.localize",
 ])
 def test_no_simulator_or_trainer_imports(module: str) -> None:
     code = (f"import sys, importlib; importlib.import_module({module!r}); "

@@ -22,52 +22,8 @@ import signal
 import sys
 from typing import Any
 
-from hil.cli import CliError
-
-PROTOCOL_CHOICES = ("feetech", "scs", "lx", "dynamixel")
-
-
-def parse_ids(text: str) -> list[int]:
-    """``"1-4,7"`` -> ``[1, 2, 3, 4, 7]``."""
-    out: list[int] = []
-    try:
-        for part in text.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if "-" in part:
-                lo, hi = (int(v) for v in part.split("-", 1))
-                out.extend(range(lo, hi + 1))
-            else:
-                out.append(int(part))
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"bad id list {text!r} (expected e.g. 1-4,7)") from err
-    if any(not 0 <= i <= 253 for i in out):
-        raise argparse.ArgumentTypeError(f"ids must be 0..253, got {text!r}")
-    return out
-
-
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(v) for v in text.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"bad number list {text!r}") from err
-
-
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"bad integer list {text!r}") from err
-
-
-def _bus_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--port", required=True, help="device path or pyserial URL")
-    p.add_argument("--protocol", required=True, choices=PROTOCOL_CHOICES)
-    p.add_argument("--robot", default=None,
-                   help="robot model name or file (default: arm4, arm7 for dynamixel)")
-    p.add_argument("--baud", type=int, default=None,
-                   help="baud rate (default 1000000; 115200 for lx)")
+from hil.bus.profiles import PROTOCOLS, default_baud
+from hil.cli import CliError, add_bus_options, float_list, int_list, parse_ids
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -75,10 +31,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     verbs = bus.add_subparsers(title="bus commands", metavar="VERB", dest="bus_command")
 
     scan = verbs.add_parser("scan", help="ping ids (at one or several baud rates)")
-    _bus_args(scan)
+    add_bus_options(scan)
     scan.add_argument("--ids", type=parse_ids, default=list(range(0, 253)),
                       help="ids to ping, e.g. 1-20 (default 0-252)")
-    scan.add_argument("--bauds", type=_ints, default=None,
+    scan.add_argument("--bauds", type=int_list, default=None,
                       help="comma-separated baud rates to try (default: --baud)")
     scan.add_argument("--set-latency", action="store_true",
                       help="set the FTDI adapter's latency timer to 1 ms (Linux sysfs)")
@@ -86,18 +42,18 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     scan.set_defaults(func=cmd_scan)
 
     read = verbs.add_parser("read", help="positions (ticks, rad), voltage, temperature")
-    _bus_args(read)
+    add_bus_options(read)
     read.add_argument("--ids", type=parse_ids, default=None,
                       help="servo ids (default: the robot's)")
     read.add_argument("--json", action="store_true")
     read.set_defaults(func=cmd_read)
 
     write = verbs.add_parser("write", help="write a register or joint goals (needs --yes)")
-    _bus_args(write)
+    add_bus_options(write)
     write.add_argument("--id", type=int, help="servo id for --register")
     write.add_argument("--register", help="control-table register name, e.g. GOAL_POSITION")
     write.add_argument("--value", type=int, help="register value (raw units)")
-    write.add_argument("--joints", type=_floats, help="joint goals in rad, robot joint order")
+    write.add_argument("--joints", type=float_list, help="joint goals in rad, robot joint order")
     write.add_argument("--move-time", type=float, default=None, help="seconds for the move")
     write.add_argument("--torque", choices=("on", "off"), help="torque on/off for all servos")
     write.add_argument("--yes", action="store_true", help="confirm: this moves the servos")
@@ -108,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     serve = mverbs.add_parser(
         "serve", help="run the mock robot and serve it on a pty (prints the device path)")
     serve.add_argument("--robot", default="arm4")
-    serve.add_argument("--protocol", default="feetech", choices=PROTOCOL_CHOICES)
+    serve.add_argument("--protocol", default="feetech", choices=PROTOCOLS)
     serve.add_argument("--baud", type=int, default=None,
                        help="baud rate the servos listen at (default 1000000; 115200 for lx)")
     serve.add_argument("--seed", type=int, default=0, help="seed of the fault generator")
@@ -128,7 +84,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                         help="seconds after start when --stall servos freeze")
     faults.add_argument("--encoder-noise", type=float, default=0.0,
                         help="position noise, ticks (standard deviation)")
-    faults.add_argument("--zero-offset", type=_ints, default=[],
+    faults.add_argument("--zero-offset", type=int_list, default=[],
                         help="per-joint zero error in ticks, e.g. 12,-8,0,5")
     faults.add_argument("--zero-offset-max", type=int, default=0,
                         help="random per-joint zero error up to this many ticks")
@@ -150,10 +106,6 @@ def _help(parser: argparse.ArgumentParser) -> int:
 
 
 # -- bus verbs ----------------------------------------------------------------------------
-def _default_baud(protocol: str) -> int:
-    return 115_200 if protocol == "lx" else 1_000_000
-
-
 def _open(args: argparse.Namespace) -> Any:
     from hil.bus import BusConfig, open_bus
     from hil.errors import ServoBusError
@@ -164,7 +116,7 @@ def _open(args: argparse.Namespace) -> Any:
         model = load_robot(robot)
     except RobotModelError as err:
         raise CliError(str(err)) from err
-    baud = args.baud or _default_baud(args.protocol)
+    baud = args.baud or default_baud(args.protocol)
     try:
         return open_bus(args.port, args.protocol, model, config=BusConfig(baudrate=baud))
     except (ServoBusError, ValueError) as err:
@@ -276,7 +228,7 @@ def cmd_mock_serve(args: argparse.Namespace) -> int:
             zero_offset=tuple(args.zero_offset), zero_offset_max=args.zero_offset_max,
             sag=args.sag, deadband=args.deadband, echo=args.echo)
         mock = MockRobot(args.robot, args.protocol, faults=faults, seed=args.seed,
-                         realtime=True, baud=args.baud or _default_baud(args.protocol),
+                         realtime=True, baud=args.baud or default_baud(args.protocol),
                          timing=not args.no_timing, torque_on=not args.torque_off)
     except (ValueError, RobotModelError, NotImplementedError) as err:
         raise CliError(str(err)) from err

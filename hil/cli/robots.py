@@ -8,10 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from hil.cli import CliError
+from hil.cli import CliError, float_list, robot_arg
 from policies.kinematics import (
     RobotModel,
-    RobotModelError,
     Workspace,
     builtin_robots,
     fk,
@@ -19,22 +18,6 @@ from policies.kinematics import (
     load_robot,
     pose_from_transform,
 )
-
-
-def robot_arg(value: str) -> RobotModel:
-    """argparse type for ``--robot``: a built-in name or a robot YAML path."""
-    try:
-        return load_robot(value)
-    except RobotModelError as err:
-        raise argparse.ArgumentTypeError(str(err)) from err
-
-
-def float_list(value: str) -> list[float]:
-    """argparse type for comma-separated numbers: ``0.1,0.2,-0.3``."""
-    try:
-        return [float(v) for v in value.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {value!r}") from err
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

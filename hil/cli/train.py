@@ -9,10 +9,8 @@ import argparse
 import json
 from pathlib import Path
 
-from hil.cli import CliError
-from policies.robots_cli import robot_arg
-
-ALGOS = ("ddpg", "td3", "sac", "fk-ddpg", "fk-td3", "fk-sac", "fkg-ddpg", "fkg-td3", "fkg-sac")
+from hil.cli import CliError, robot_arg
+from policies.algos.config import ALGOS
 
 
 def register(sub: argparse._SubParsersAction) -> None:

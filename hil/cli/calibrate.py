@@ -15,8 +15,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from hil.cli import CliError
-from policies.robots_cli import float_list, robot_arg
+from hil.cli import CliError, float_list, robot_arg
 
 MAX_MISSED_FRAMES = 100
 

@@ -1,0 +1,280 @@
+"""``fkdrl demo``: the mock arm, its virtual camera and the shipped policy, end to end.
+
+The demo hosts the mock robot in this process and so imports pybullet, never torch; it runs
+the episodes through the same runner as ``fkdrl run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from hil.cli import EXIT_SAFE_STOP, CliError, robot_arg
+from hil.cli.run import (
+    _add_loop_options,
+    _configs,
+    _default_out,
+    _draw_detection,
+    _json_ready,
+    _load_policy,
+    _make_locator,
+    _run_metadata,
+    _setup_logging,
+    print_summary,
+)
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    demo = subparsers.add_parser(
+        "demo", help="the mock arm, its virtual camera and the shipped policy, end to end",
+        description="Starts the mock robot and its virtual camera in this process, loads the "
+                    "shipped policy, calibrates the virtual camera (or uses --calibration), "
+                    "places blocks at random and runs the episodes through the same runner as "
+                    "fkdrl run. Prints success rate, steps, final errors by FK and by the "
+                    "simulator's true tool pose, loop timing and faults; writes the recording "
+                    "and a contact sheet.")
+    demo.add_argument("--robot", type=robot_arg, default=None, help="robot (default arm4)")
+    demo.add_argument("--policy", type=Path, help="policy (default: the shipped one)")
+    demo.add_argument("--calibration", type=Path, help="calibration file (default: calibrate "
+                                                       "the virtual camera now)")
+    demo.add_argument("--protocol", default="feetech", choices=("feetech", "scs", "dynamixel"))
+    demo.add_argument("--seed", type=int, default=0, help="seed of the block placements")
+    demo.add_argument("--faults", default="", metavar="OPTS",
+                      help="mock fault options, e.g. 'drop=0.02,corrupt=0.05'")
+    _add_loop_options(demo, 100.0)
+    demo.set_defaults(func=cmd_demo, episodes=10)
+
+
+# -- fkdrl demo -------------------------------------------------------------------------------
+
+# Where the arm waits while the camera looks for the block: folded upright, out of the view of
+# the mock world's default camera (which looks at the workspace from the -y side).
+DEMO_OBSERVE_POSES: dict[str, tuple[float, ...]] = {
+    "arm4": (0.0, math.pi / 2, 0.0, 0.0),
+    "arm7": (0.0,) * 7,
+}
+
+
+def _parse_faults(text: str) -> dict[str, str]:
+    """``"drop=0.02,corrupt=0.05,zero_offset=10,0,-5,0"`` -> options (a bare value after a
+    comma continues the previous option's list)."""
+    out: dict[str, str] = {}
+    last: str | None = None
+    for token in (t.strip() for t in text.split(",")):
+        if not token:
+            continue
+        if "=" in token:
+            last, value = token.split("=", 1)
+            out[last.strip()] = value.strip()
+        elif last is not None:
+            out[last] += "," + token
+        else:
+            raise CliError(f"--faults: expected NAME=VALUE, got {token!r}")
+    return out
+
+
+def _shipped_calibration(robot: str) -> Path | None:
+    from importlib import resources
+
+    for name in (f"{robot}.json", f"{robot}-mock.json", f"mock_{robot}.json"):
+        p = Path(str(resources.files("calibration") / "shipped" / name))
+        if p.is_file():
+            return p
+    return None
+
+
+def _demo_servo_map(calib: Any, model: Any, note: Any) -> Any:
+    """The calibration's servo map, if it fits the demo's mock (servos mounted as the robot
+    file says: same directions, zeros within 50 ticks); else the robot file's, with a note. A
+    calibration made on a mock with deliberate servo faults (``wizard --mock`` without
+    ``--mock-nominal-servos``) describes another arm."""
+    cal_map = getattr(calib, "servo_map", None)
+    if not cal_map:
+        return None
+    fits = all(c.direction == s.direction and abs(c.zero_ticks - s.zero_ticks) <= 50
+               for c, s in zip(cal_map, model.servos, strict=True))
+    if not fits:
+        note("note: the calibration's servo map is not this mock's (made with servo faults?); "
+             "using the robot file's servo map")
+        return None
+    return cal_map
+
+
+def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
+    """The demo end to end; returns the summary and the exit status."""
+    import numpy as np
+
+    from calibration.store import CalibrationFileError, load_calibration
+    from calibration.wizard import MockEnv, WizardOptions, run_wizard
+    from hil.bus import open_bus
+    from hil.camera import CallableSource, ThreadedCamera
+    from hil.mock import FaultConfig, MockRobot
+    from hil.recorder import contact_sheet
+    from hil.runner import PolicyRunner, run_session, stop_on_signals, summarize
+    from hil.sim.camera import default_virtual_camera
+    from policies.kinematics import load_robot
+    from policies.onnx_policy import shipped_policy_path
+    from policies.targets import sample_blocks
+    from policies.task import ReachTask
+
+    model = args.robot or load_robot("arm4")
+    policy_path = args.policy or shipped_policy_path(model.name)
+    if not Path(policy_path).is_file():
+        raise CliError(f"no policy at {policy_path}: the shipped {model.name} policy is "
+                       "missing from this installation; pass --policy FILE (an fkdrl export)")
+    policy = _load_policy(Path(policy_path), model)
+    out = args.out or _default_out("demo")
+    out.mkdir(parents=True, exist_ok=True)
+
+    def note(text: str) -> None:
+        print(text, file=sys.stderr, flush=True)
+
+    # Calibration: given, shipped, or made now by the wizard on a mock of this world (servos
+    # mounted as the robot file says, the mock world's default camera).
+    if args.calibration is not None:
+        cal_path, cal_source = Path(args.calibration), "given"
+    elif (shipped := _shipped_calibration(model.name)) is not None:
+        cal_path, cal_source = shipped, "shipped"
+    else:
+        cal_path, cal_source = out / "calibration.json", "wizard"
+        note("calibrating (fkdrl calibrate wizard --mock --mock-nominal-servos: servos, "
+             "intrinsics, extrinsics, check) ...")
+        t0 = time.monotonic()
+        env: Any = MockEnv(model, args.protocol, seed=0, print_fn=lambda _t: None,
+                      servo_faults=False)
+        try:
+            run_wizard(model, cal_path, env, WizardOptions(fresh=True))
+        finally:
+            env.close()
+        note(f"  calibrated in {time.monotonic() - t0:.0f} s -> {cal_path}")
+    try:
+        calib = load_calibration(cal_path, model)
+        calib.require_camera()
+    except CalibrationFileError as err:
+        raise CliError(f"calibration refused: {err}") from err
+    servo_map = _demo_servo_map(calib, model, note)
+
+    cfg, safety = _configs(args)
+    observe = DEMO_OBSERVE_POSES.get(model.name)
+    from dataclasses import replace
+
+    cfg = replace(cfg, observe_pose=observe, max_frame_age=2.0)
+    try:
+        faults = FaultConfig.from_options(_parse_faults(args.faults))
+    except ValueError as err:
+        raise CliError(f"--faults: {err}") from err
+    task = ReachTask(model, policy.task_config)
+    mock = MockRobot(model, args.protocol, faults=faults, seed=args.seed, realtime=True)
+    vcam = default_virtual_camera(mock.world, lock=mock.world_lock)
+    camera = ThreadedCamera(CallableSource(vcam.render), max_age=cfg.max_frame_age,
+                            triggered=True, name="virtual camera").start()
+    bus = open_bus(mock.url, args.protocol, model, servo_map=servo_map)
+    from hil.recorder import RunRecorder
+
+    recorder = RunRecorder(out / "recording", model.n_joints, _run_metadata(
+        model, policy, cal_path, cfg, safety,
+        {"verb": "demo", "protocol": args.protocol, "seed": args.seed,
+         "faults": faults.as_dict(), "calibration_source": cal_source}))
+    runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety, recorder=recorder,
+                          camera=camera, locator=_make_locator(calib, model), task=task)
+    rng = np.random.default_rng(args.seed)
+    blocks: dict[int, tuple[float, float, float]] = {}
+    tiles: list[Any] = []
+    labels: list[str] = []
+
+    def place(i: int) -> None:
+        xy, yaw = sample_blocks(model, rng)
+        blocks[i] = (float(xy[0]), float(xy[1]), float(yaw))
+        with mock.world_lock:
+            mock.world.place_block(*blocks[i])
+
+    def after(result: Any) -> None:
+        with mock.world_lock:
+            true_pose = mock.world.tool_pose()
+        pos, rot = task.errors(true_pose, np.array(result.target))
+        bx, by, _ = blocks[result.index]
+        det = result.detection or {}
+        loc_err = (float(np.hypot(det["xy"][0] - bx, det["xy"][1] - by))
+                   if det.get("xy") else math.nan)
+        result.extra.update(true_pos_error=float(pos), true_rot_error=float(rot),
+                            true_tool_pose=true_pose.tolist(), block_true=list(blocks[result.index]),
+                            localization_error_m=loc_err)
+        verdict = f"success in {result.steps} steps" if result.success else \
+            f"{result.status} after {result.steps} steps"
+        note(f"episode {result.index}: {verdict}; final error FK {result.pos_error * 1e3:.1f} mm, "
+             f"simulator {pos * 1e3:.1f} mm; block located {loc_err * 1e3:.1f} mm from truth")
+        if runner.last_frame is not None:
+            tiles.append(_draw_detection(runner.last_frame.image, runner.last_detection, ""))
+            labels.append(f"ep {result.index}: block found")
+        try:
+            final = camera.wait_for_frame(after=time.monotonic(), timeout=10.0)
+            tiles.append(final.image)
+            labels.append(f"ep {result.index}: {'success' if result.success else 'fail'} "
+                          f"{result.steps} st, {pos * 1e3:.1f} mm")
+        except Exception as err:  # the picture is a by-product; never lose the run over it
+            note(f"  (no final frame: {err})")
+
+    stop_event = threading.Event()
+    runner.stop_event = stop_event
+    code = 0
+    try:
+        with stop_on_signals(stop_event):
+            runner.connect()
+            runner.enable()
+            outcome = run_session(runner, args.episodes, before_episode=place,
+                                  after_episode=after, return_home=not args.no_home,
+                                  skip_refused=True)
+        if outcome.stop is not None:
+            code = EXIT_SAFE_STOP
+        summary = summarize(outcome.results, runner, outcome.refused)
+    finally:
+        camera.stop()
+        bus.close()
+        mock.close()
+
+    def stats(key: str) -> dict[str, float | None]:
+        raw = [r.extra.get(key) for r in outcome.results]
+        vals = [float(v) for v in raw if v is not None and math.isfinite(v)]
+        return {"mean": float(np.mean(vals)) if vals else None,
+                "median": float(np.median(vals)) if vals else None}
+
+    summary.update({
+        "robot": model.name, "policy": str(policy_path), "calibration": str(cal_path),
+        "calibration_source": cal_source,
+        "final_pos_error_true_m": stats("true_pos_error"),
+        "final_rot_error_true_rad": stats("true_rot_error"),
+        "localization_error_m": stats("localization_error_m"),
+        "recording": str(out / "recording"),
+        "per_episode": [{"index": r.index, "status": r.status, "steps": r.steps,
+                         "pos_error_fk_m": r.pos_error, "rot_error_fk_rad": r.rot_error,
+                         "pos_error_true_m": r.extra.get("true_pos_error"),
+                         "localization_error_m": r.extra.get("localization_error_m")}
+                        for r in outcome.results],
+    })
+    if tiles:
+        import cv2
+
+        sheet_path = out / "contact_sheet.png"
+        cv2.imwrite(str(sheet_path), contact_sheet(tiles, labels, columns=4))
+        summary["picture"] = str(sheet_path)
+    recorder.finish(summary)
+    with open(out / "summary.json", "w", encoding="utf-8") as f:
+        json.dump(_json_ready(summary), f, indent=2)
+    return summary, code
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    _setup_logging(args.verbose)
+    summary, code = run_demo(args)
+    if args.json:
+        print(json.dumps(_json_ready(summary), indent=2))
+    else:
+        print_summary(summary, f"fkdrl demo: {summary['robot']} on the mock robot, policy "
+                               f"{summary['policy']}, calibration {summary['calibration_source']}")
+    return code

@@ -1,0 +1,344 @@
+"""``fkdrl run``: an exported policy on an arm, and the pieces the runner verbs share (loop
+options, policy and calibration loading, run metadata, the printed summary).
+
+``fkdrl run`` imports neither torch nor pybullet (it may talk to ``fkdrl mock serve`` in
+another process). Heavy imports stay inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from hil.cli import EXIT_SAFE_STOP, CliError, add_bus_options, float_list, floats, robot_arg
+
+
+def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
+    p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
+    p.add_argument("--rate", type=float, default=rate, help=f"servo loop rate, Hz (default {rate:g})")
+    p.add_argument("--max-steps", type=int, help="MDP steps per episode (default: the policy's T1)")
+    p.add_argument("--safe-stop", choices=("hold", "torque_off"), default="hold",
+                   help="what a safe stop does (default hold: keep torque, hold the measured pose)")
+    p.add_argument("--max-bus-failures", type=int, default=5,
+                   help="consecutive failed bus calls before a safe stop (default 5)")
+    p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
+    p.add_argument("--out", type=Path, help="recording directory (default runs/<verb>-<time>)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("-v", "--verbose", action="store_true", help="log each fault and stop")
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    run = subparsers.add_parser(
+        "run", help="run an exported policy on an arm (safe by default)",
+        description="Connects read-only, refuses a pose outside the limits, enables torque "
+                    "holding the measured pose, then runs reach episodes: the block located "
+                    "by the camera (or --target), the policy stepped at the servo loop rate "
+                    "through the safety filter. Every episode is recorded (Parquet + "
+                    "run.json). Exit status 3 after a safe stop.")
+    run.add_argument("--robot", type=robot_arg, required=True, help="built-in robot or robot YAML")
+    add_bus_options(run, robot=False)
+    run.add_argument("--policy", type=Path, required=True, help="exported .onnx policy")
+    run.add_argument("--calibration", type=Path,
+                     help="calibration file (servo map; camera for block localization)")
+    run.add_argument("--camera", help="camera: device index, image/folder/video path, or "
+                                      "'mock' (only with an in-process simservo:// port)")
+    run.add_argument("--target", type=floats(6), metavar="X,Y,Z,HEADING,PITCH,ROLL",
+                     help="fixed target pose in the base frame (m, rad) instead of the camera")
+    run.add_argument("--block", type=floats(3), metavar="X,Y,YAW",
+                     help="a block pose (m, rad) turned into the target by the robot's rule")
+    run.add_argument("--observe-pose", type=float_list, metavar="Q1,...,QN",
+                     help="joint angles (rad) to move to while the camera looks for the block, "
+                          "so the arm does not hide it (then home, where episodes start)")
+    run.add_argument("--torque-off-at-end", action="store_true",
+                     help="turn torque off when the run ends (the arm goes limp)")
+    _add_loop_options(run, 100.0)
+    run.set_defaults(func=cmd_run)
+
+
+# -- shared pieces ----------------------------------------------------------------------------
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def _default_out(verb: str) -> Path:
+    return Path("runs") / f"{verb}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _load_policy(path: Path, model: Any) -> Any:
+    from policies.onnx_policy import OnnxPolicy, PolicyLoadError
+
+    try:
+        return OnnxPolicy.load(path, model)
+    except PolicyLoadError as err:
+        raise CliError(f"policy refused: {err}") from err
+
+
+def _run_metadata(model: Any, policy: Any, calibration: Path | None, config: Any,
+                  safety: Any, extra: dict[str, Any]) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    from hil.recorder import sha256_file
+
+    meta: dict[str, Any] = {
+        "robot": {"name": model.name, "sha256": model.sha256, "source": model.source,
+                  "joints": list(model.joint_names)},
+        "policy": {"path": str(policy.path), "sha256": sha256_file(policy.path),
+                   "metadata": policy.metadata.to_props()},
+        "calibration": None if calibration is None else
+        {"path": str(calibration), "sha256": sha256_file(calibration)},
+        "runner": asdict(config), "safety": asdict(safety), "argv": sys.argv[1:],
+    }
+    meta.update(extra)
+    return meta
+
+
+def _fmt(v: Any, scale: float = 1.0, digits: int = 1) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v * scale:.{digits}f}"
+
+
+def print_summary(summary: dict[str, Any], title: str) -> None:
+    """Human-readable run summary (the same figures as ``--json``)."""
+    print(title)
+    print(f"  episodes       {summary['episodes']} run, {summary['successes']} succeeded: "
+          f"success rate {summary['success_rate'] * 100:.0f}%")
+    print(f"  mean steps     {_fmt(summary['mean_steps'], 1, 2)} "
+          f"(successful episodes: {_fmt(summary['mean_steps_success'], 1, 2)})")
+    pe = summary["final_pos_error_fk_m"]
+    re_ = summary["final_rot_error_fk_rad"]
+    print(f"  final error FK position mean {_fmt(pe['mean'], 1e3)} mm, median "
+          f"{_fmt(pe['median'], 1e3)} mm; orientation mean {_fmt(re_['mean'], 180 / math.pi)} deg")
+    if "final_pos_error_true_m" in summary:
+        pt = summary["final_pos_error_true_m"]
+        rt = summary["final_rot_error_true_rad"]
+        print(f"  final error simulator (true tool pose) position mean {_fmt(pt['mean'], 1e3)} "
+              f"mm, median {_fmt(pt['median'], 1e3)} mm; orientation mean "
+              f"{_fmt(rt['mean'], 180 / math.pi)} deg")
+    loop = summary["loop"]
+    ph = loop.get("phases_s", {})
+    phase_txt = ", ".join(f"{k} {_fmt(v['median'], 1e3, 2)}" for k, v in ph.items())
+    print(f"  loop           requested {loop['requested_hz']:.0f} Hz, achieved "
+          f"{_fmt(loop['achieved_hz'], 1, 1)} Hz over {loop['ticks']} ticks, jitter p50 "
+          f"{_fmt(loop['jitter_p50_s'], 1e3, 2)} ms p99 {_fmt(loop['jitter_p99_s'], 1e3, 2)} ms, "
+          f"overruns {loop['overruns']}")
+    print(f"  phase medians  (ms) {phase_txt}")
+    faults = summary.get("faults") or {}
+    bus = summary.get("bus") or {}
+    bus_err = {k: v for k, v in bus.items() if v and k not in ("transactions",)}
+    print(f"  faults         runner: {faults or 'none'}; bus: {bus.get('transactions', 0)} "
+          f"transactions, {bus_err or 'no errors'}")
+    for s in summary.get("safe_stops", []):
+        print(f"  SAFE STOP      {s['cause']} -> {s['action']}")
+    for r in summary.get("refused", []):
+        print(f"  refused        episode {r['index']}: {r['reason']}")
+    if summary.get("recording"):
+        print(f"  recording      {summary['recording']}")
+    if summary.get("picture"):
+        print(f"  picture        {summary['picture']}")
+
+
+def _configs(args: argparse.Namespace) -> tuple[Any, Any]:
+    from hil.runner import RunnerConfig
+    from hil.safety import SafetyConfig
+
+    try:
+        cfg = RunnerConfig(rate_hz=args.rate, max_steps=args.max_steps, safe_stop=args.safe_stop,
+                           max_bus_failures=args.max_bus_failures)
+    except ValueError as err:
+        raise CliError(str(err)) from err
+    return cfg, SafetyConfig()
+
+
+def _draw_detection(image: Any, det: dict[str, Any] | None, label: str) -> Any:
+    import cv2
+
+    img = image.copy()
+    if det:
+        uv = det.get("pixel") or det.get("center_px") or det.get("uv")
+        if uv is None and "u" in det and "v" in det:
+            uv = (det["u"], det["v"])
+        if uv is not None:
+            u, v = (round(float(c)) for c in uv[:2])
+            cv2.drawMarker(img, (u, v), (0, 255, 0), cv2.MARKER_CROSS, 24, 2)
+            cv2.circle(img, (u, v), 14, (0, 255, 0), 1)
+        xy = det.get("xy") or [det.get("x", float("nan")), det.get("y", float("nan"))]
+        txt = f"block x {float(xy[0]):.3f} m, y {float(xy[1]):.3f} m"
+        cv2.putText(img, txt, (6, img.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    (0, 255, 0), 1, cv2.LINE_AA)
+    del label
+    return img
+
+
+# -- fkdrl run --------------------------------------------------------------------------------
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    _setup_logging(args.verbose)
+    import numpy as np
+
+    from hil.bus import BusConfig, default_baud, open_bus
+    from hil.errors import ServoBusError
+    from hil.recorder import RunRecorder
+    from hil.runner import (
+        PolicyRunner,
+        RunnerError,
+        TargetRefused,
+        run_session,
+        stop_on_signals,
+        summarize,
+    )
+    from hil.safety import SafetyError
+    from policies.targets import target_pose_for_block
+
+    model = args.robot
+    policy = _load_policy(args.policy, model)
+    cfg, safety = _configs(args)
+    if args.observe_pose is not None:
+        from dataclasses import replace
+
+        if len(args.observe_pose) != model.n_joints:
+            raise CliError(f"--observe-pose needs {model.n_joints} joint angles for "
+                           f"{model.name}, got {len(args.observe_pose)}")
+        cfg = replace(cfg, observe_pose=tuple(args.observe_pose))
+    servo_map = None
+    calib = None
+    if args.calibration is not None:
+        calib = _load_calibration(args.calibration, model)
+        servo_map = getattr(calib, "servo_map", None)
+    target = None
+    if args.target is not None:
+        target = np.array(args.target)
+    elif args.block is not None:
+        target = target_pose_for_block(model, np.array(args.block[:2]), args.block[2])
+    out = args.out or _default_out("run")
+    try:
+        bus = open_bus(args.port, args.protocol, model, servo_map=servo_map,
+                       config=BusConfig(baudrate=args.baud or default_baud(args.protocol)))
+    except (ServoBusError, ValueError) as err:
+        raise CliError(f"cannot open {args.port!r}: {err}") from err
+    camera = locator = None
+    try:
+        if target is None:
+            if args.camera is None:
+                raise CliError("give --target, --block, or --camera (with --calibration) to "
+                               "locate the block")
+            if calib is None:
+                raise CliError("--camera needs --calibration (camera intrinsics and "
+                               "extrinsics)")
+            camera = _open_camera(args.camera, bus, cfg.max_frame_age)
+            locator = _make_locator(calib, model)
+    except BaseException:
+        bus.close()
+        raise
+    stop_event = threading.Event()
+    try:
+        recorder = RunRecorder(out, model.n_joints, _run_metadata(
+            model, policy, args.calibration, cfg, safety,
+            {"port": args.port, "protocol": args.protocol, "verb": "run"}))
+        # The transport's clock: wall time on a real port, simulated time on a lock-stepped
+        # simservo:// mock (whose world only moves while the host waits on it).
+        runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
+                              recorder=recorder, camera=camera, locator=locator,
+                              clock=bus.transport.clock, sleep=bus.transport.sleep,
+                              stop_event=stop_event)
+        with stop_on_signals(stop_event):
+            try:
+                runner.connect()
+                runner.enable()
+            except (SafetyError, RunnerError) as err:
+                raise CliError(f"not enabling torque: {err}") from err
+            tiles: list[Any] = []
+            labels: list[str] = []
+
+            def keep_view(result: Any) -> None:  # the located block, for the contact sheet
+                if camera is not None and runner.last_frame is not None:
+                    tiles.append(_draw_detection(runner.last_frame.image,
+                                                 runner.last_detection, ""))
+                    labels.append(f"ep {result.index}: "
+                                  f"{'success' if result.success else result.status}, "
+                                  f"{result.steps} steps")
+
+            try:
+                outcome = run_session(runner, args.episodes, target=target,
+                                      after_episode=keep_view, return_home=not args.no_home)
+            except TargetRefused as err:
+                raise CliError(f"target refused: {err}") from err
+        summary = summarize(outcome.results, runner, outcome.refused)
+        summary["recording"] = str(out)
+        if tiles:
+            import cv2
+
+            from hil.recorder import contact_sheet
+
+            sheet = out / "contact_sheet.png"
+            cv2.imwrite(str(sheet), contact_sheet(tiles, labels, columns=4))
+            summary["picture"] = str(sheet)
+        recorder.finish(summary)
+        runner.close(torque_off=args.torque_off_at_end)
+    finally:
+        if camera is not None:
+            camera.stop()
+        bus.close()
+    if args.json:
+        print(json.dumps(_json_ready(summary), indent=2))
+    else:
+        print_summary(summary, f"fkdrl run: {model.name}, policy {args.policy}")
+    return EXIT_SAFE_STOP if outcome.stop is not None else 0
+
+
+def _open_camera(spec: str, bus: Any, max_age: float) -> Any:
+    """The ``--camera`` source in its thread; ``mock`` renders the world of an in-process
+    ``simservo://`` mock robot with the mock world's default camera."""
+    from hil.camera import CallableSource, CameraError, ThreadedCamera, open_source
+
+    if spec == "mock":
+        robot = getattr(getattr(bus.transport, "port", None), "robot", None)
+        if robot is None or not hasattr(robot, "world"):
+            raise CliError("--camera mock needs the mock robot in this process: a "
+                           "simservo:// port (or use fkdrl demo)")
+        from hil.sim.camera import default_virtual_camera
+
+        vcam = default_virtual_camera(robot.world, lock=robot.world_lock)
+        return ThreadedCamera(CallableSource(vcam.render), max_age=max(max_age, 2.0),
+                              triggered=True, name="virtual camera").start()
+    try:
+        return ThreadedCamera(open_source(spec), fps=15.0, max_age=max_age).start()
+    except CameraError as err:
+        raise CliError(str(err)) from err
+
+
+def _json_ready(obj: Any) -> Any:
+    from hil.recorder import _clean
+
+    return _clean(obj)
+
+
+def _load_calibration(path: Path, model: Any) -> Any:
+    try:
+        from calibration.store import load_calibration
+    except ImportError as err:  # pragma: no cover - the calibration package is part of us
+        raise CliError(f"calibration support unavailable: {err}") from err
+    try:
+        return load_calibration(path, model)
+    except (ValueError, OSError) as err:
+        raise CliError(f"calibration refused: {err}") from err
+
+
+def _make_locator(calib: Any, model: Any) -> Any:
+    from calibration.localize import locate_block
+
+    def locate(image: Any) -> Any:
+        return locate_block(image, calib, model)
+
+    return locate
