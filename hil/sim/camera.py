@@ -13,7 +13,7 @@ Pixel conventions (checked by ``tests/calibration/test_virtual_camera.py``)
   bias below 0.05 px, see the tests).
 * The camera frame is OpenCV's (``x`` right, ``y`` down, ``z`` forward); OpenGL's eye frame is
   ``diag(1, -1, -1)`` of it, which the view matrix applies.
-* The world frame of :class:`~hil.sim.world.SimWorld` is the robot base frame raised by
+* The world frame of :class:`~policies.world.SimWorld` is the robot base frame raised by
   ``model.table_height``; ``T_base_cam`` is given in the base frame.
 * Lens distortion (OpenCV's model) is applied to the rendered pinhole image by remapping:
   output pixel ``p`` takes the ideal image at ``undistort(p)``. The ideal image is rendered with
@@ -39,8 +39,8 @@ import pybullet as pb
 
 from calibration.boards import BoardSpec, face_up_board_pose
 from calibration.camera import CameraIntrinsics, FloatArray, invert_transform, look_at
-from hil.sim.world import SimWorld
 from policies.kinematics import RobotModel
+from policies.world import SimWorld
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 PAPER_THICKNESS = 2e-4

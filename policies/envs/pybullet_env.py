@@ -1,7 +1,7 @@
 """The PyBullet reach environment (the paper's 3-D simulation): the mock robot's physics.
 
 Each step commands the action's joint targets to the position-controlled joints of
-:class:`hil.sim.world.SimWorld` (speed and torque limits, gravity) and simulates until the
+:class:`policies.world.SimWorld` (speed and torque limits, gravity) and simulates until the
 joints settle by the criterion of :class:`policies.task.StepSemantics` (the same one a runner
 on real servos waits for). The next observation is built from the *measured* joint angles,
 never from the commanded ones. With ``place_block`` the target block sits on the table at the
@@ -21,11 +21,11 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
-from hil.sim.world import SimWorld, WorldConfig
 from policies.envs.spaces import action_space, observation_space
 from policies.kinematics import FloatArray, RobotModel
 from policies.targets import sample_blocks, target_pose_for_block
 from policies.task import ReachTask, StepSemantics, TaskConfig
+from policies.world import SimWorld, WorldConfig
 
 
 class PyBulletReachEnv(gym.Env):

@@ -25,7 +25,7 @@ def render_views(model: RobotModel, board: BoardSpec, dist: tuple[float, ...] | 
                  count: int, seed: int) -> tuple[list[np.ndarray], CameraIntrinsics]:
     """Images of ``board`` held in front of a camera with ``TRUE_K`` (and ``dist``)."""
     from hil.sim.camera import SimBoard, VirtualCamera, default_camera_pose, random_board_poses
-    from hil.sim.world import SimWorld
+    from policies.world import SimWorld
 
     with SimWorld(model) as world:
         world.reset_joints([2.5, 0.5, 0.0, 0.0])  # arm turned away

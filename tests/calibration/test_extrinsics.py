@@ -29,7 +29,7 @@ from hil.sim.camera import (
     table_board_pose,
     tool_board_mount,
 )
-from hil.sim.world import SimWorld
+from policies.world import SimWorld
 
 
 def _rot_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:

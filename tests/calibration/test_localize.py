@@ -16,7 +16,7 @@ from policies.targets import fold_quarter_turn, sample_blocks, target_pose_for_b
 pb = pytest.importorskip("pybullet")
 
 from hil.sim.camera import default_virtual_camera  # noqa: E402
-from hil.sim.world import SimWorld  # noqa: E402
+from policies.world import SimWorld  # noqa: E402
 
 
 @pytest.fixture(scope="module")

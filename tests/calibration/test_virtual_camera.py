@@ -21,7 +21,7 @@ from hil.sim.camera import (
     projection_matrix,
     table_board_pose,
 )
-from hil.sim.world import SimWorld
+from policies.world import SimWorld
 
 BOARD = BoardSpec("chessboard", 9, 6, 0.02)
 K = CameraIntrinsics(600.0, 590.0, 330.0, 230.0, 640, 480)

@@ -142,7 +142,7 @@ def test_cli_intrinsics_on_real_photographs(tmp_path: Path,
 def _render_table(cal: Calibration, model: RobotModel, bump: np.ndarray | None = None,
                   block: tuple[float, float, float] | None = None) -> np.ndarray:
     from hil.sim.camera import PAPER_THICKNESS, SimBoard, default_virtual_camera
-    from hil.sim.world import SimWorld
+    from policies.world import SimWorld
 
     with SimWorld(model) as world:
         world.reset_joints([2.5, 0.5, 0.0, 0.0])

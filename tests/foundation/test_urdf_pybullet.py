@@ -8,7 +8,7 @@ import pytest
 from policies.kinematics import euler_from_matrix, fk, load_robot, rotation_angle_between
 
 pytest.importorskip("pybullet")
-from hil.sim.world import SimWorld
+from policies.world import SimWorld
 
 
 @pytest.mark.parametrize("name", ["arm4", "arm7"])
