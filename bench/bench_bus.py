@@ -28,7 +28,7 @@ import time
 
 from hil.bus import BusConfig, ServoBus, open_bus
 from hil.mock import MockRobot
-from policies.kinematics import load_robot
+from policies.robot import load_robot
 
 BAUD = 1_000_000
 BITS_PER_BYTE = 10

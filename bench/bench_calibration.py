@@ -25,7 +25,7 @@ from calibration.intrinsics import calibrate_intrinsics, detect_board
 from calibration.localize import locate_block
 from calibration.store import load_shipped_calibration
 from hil.sim.camera import SimBoard, default_virtual_camera, random_board_poses, table_board_pose
-from policies.kinematics import load_robot
+from policies.robot import load_robot
 from policies.world import SimWorld
 
 

@@ -12,7 +12,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from policies.kinematics import fk, load_robot
+from policies.kinematics import fk
+from policies.robot import load_robot
 
 
 def _median_seconds(fn: Callable[[], object], repeats: int, inner: int) -> tuple[float, float]:

@@ -31,8 +31,8 @@ from hil.bus import BusConfig, open_bus
 from hil.mock import MockRobot
 from hil.recorder import RunRecorder
 from hil.runner import PolicyRunner, RunnerConfig
-from policies.kinematics import load_robot
 from policies.onnx_policy import OnnxPolicy, shipped_policy_path
+from policies.robot import load_robot
 from policies.targets import sample_blocks, target_pose_for_block
 
 BAUD = 1_000_000

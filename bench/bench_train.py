@@ -28,7 +28,7 @@ from pathlib import Path
 
 from policies.algos.config import ALGOS, build_config
 from policies.algos.trainer import Trainer
-from policies.kinematics import load_robot
+from policies.robot import load_robot
 
 
 def _trainer(robot: str, algo: str, batch: int, preset: str, tmp: Path) -> Trainer:

@@ -30,7 +30,8 @@ from calibration.boards import BoardSpec
 from calibration.camera import CameraIntrinsics, FloatArray, project_points
 from calibration.extrinsics import ExtrinsicsError, ExtrinsicsResult, extrinsics_from_hand_eye
 from calibration.intrinsics import BoardView, detect_board
-from policies.kinematics import RobotModel, fk
+from policies.kinematics import fk
+from policies.robot import RobotModel
 
 MIN_CORNERS = 6
 """Corners a view needs to count: fewer give a poorly conditioned board pose."""

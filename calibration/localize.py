@@ -46,7 +46,7 @@ from calibration.camera import (
     pixels_to_plane,
     project_points,
 )
-from policies.kinematics import RobotModel
+from policies.robot import RobotModel
 from policies.targets import fold_quarter_turn, target_pose_for_block
 
 

@@ -31,7 +31,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from policies.kinematics import RobotModel, ServoSpec
+from policies.robot import RobotModel, ServoSpec
 
 TAU = 2.0 * math.pi
 MIN_DIRECTION_TICKS_FRACTION = 5.0 / 360.0

@@ -43,7 +43,7 @@ import numpy as np
 
 from calibration.boards import BoardSpec
 from calibration.camera import CameraIntrinsics, FloatArray
-from policies.kinematics import RobotModel, ServoSpec
+from policies.robot import RobotModel, ServoSpec
 
 CALIBRATION_FORMAT = "fkdrl-calibration"
 CALIBRATION_VERSION = 1

@@ -46,7 +46,7 @@ from calibration.store import (
     load_calibration,
     save_calibration,
 )
-from policies.kinematics import RobotModel, ServoSpec
+from policies.robot import RobotModel, ServoSpec
 
 
 class WizardError(RuntimeError):

@@ -22,7 +22,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import numpy.typing as npt
 
-from policies.kinematics import FloatArray, RobotModel, ServoSpec
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel, ServoSpec
 
 IntArray = npt.NDArray[np.int64]
 

@@ -52,8 +52,9 @@ from hil.errors import PortClosedError, ServoBusError, ServoStatusError
 from hil.recorder import STATUS_COMPLETE, STATUS_STOPPED, RunRecorder
 from hil.safety import Flag, SafetyConfig, SafetyFilter, check_measured_pose
 from hil.timing import Clock, PhaseTimer, RateScheduler, Sleep
-from policies.kinematics import FloatArray, RobotModel
-from policies.reach import solve_ik
+from policies.ik import solve_ik
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel
 from policies.targets import target_pose_for_block
 from policies.task import ReachTask, StepSemantics
 

@@ -26,7 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from policies.kinematics import FloatArray, RobotModel, frame_positions
+from policies.kinematics import FloatArray, frame_positions
+from policies.robot import RobotModel
 
 
 class SafetyError(Exception):

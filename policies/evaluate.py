@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from policies.kinematics import FloatArray, RobotModel, RobotModelError, load_robot
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel, RobotModelError, load_robot
 from policies.targets import sample_blocks, target_pose_for_block
 from policies.task import ReachTask, StepSemantics
 

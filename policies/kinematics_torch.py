@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from policies.kinematics import DEFAULT_ROT_WEIGHT, RobotModel
+from policies.kinematics import DEFAULT_ROT_WEIGHT
+from policies.robot import RobotModel
 
 
 class TorchFK(torch.nn.Module):

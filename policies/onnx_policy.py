@@ -58,7 +58,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from policies.kinematics import FloatArray, RobotModel
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel
 from policies.task import StepSemantics, TaskConfig, TaskConfigError
 
 POLICY_FORMAT = "fkdrl-policy/1"

@@ -16,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from policies.kinematics import FloatArray, RobotModel
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel
 
 
 def fold_quarter_turn(yaw: npt.ArrayLike) -> FloatArray:

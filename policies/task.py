@@ -42,13 +42,13 @@ import numpy.typing as npt
 from policies.kinematics import (
     DEFAULT_ROT_WEIGHT,
     FloatArray,
-    RobotModel,
     fk,
     pose_distance,
     pose_distance_raw_euler,
     pose_errors,
     pose_from_transform,
 )
+from policies.robot import RobotModel
 from policies.targets import sample_blocks, target_pose_for_block
 
 POSE_FIELDS = ("x", "y", "z", "heading", "pitch", "roll")

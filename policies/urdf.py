@@ -14,7 +14,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from policies.kinematics import DHRow, FloatArray, RobotModel, euler_from_matrix
+from policies.kinematics import FloatArray, euler_from_matrix
+from policies.robot import DHRow, RobotModel
 
 
 def _row_transform(row: DHRow) -> FloatArray:

@@ -21,7 +21,8 @@ import numpy as np
 import numpy.typing as npt
 import pybullet as pb
 
-from policies.kinematics import FloatArray, RobotModel, euler_from_matrix
+from policies.kinematics import FloatArray, euler_from_matrix
+from policies.robot import RobotModel
 from policies.urdf import urdf_from_model
 
 

@@ -10,9 +10,10 @@ import pytest
 # Modules a robot computer runs: protocol, bus, calibration, kinematics, ONNX runner.
 ON_ROBOT_MODULES = [
     "firmware_protocol",
+    "policies.robot",
     "policies.kinematics",
     "policies.targets",
-    "policies.reach",
+    "policies.ik",
     "policies.task",
     "policies.onnx_policy",
     "hil.cli",

@@ -32,7 +32,7 @@ from hil.bus.config import BusConfig, BusStats
 from hil.bus.core import ScanHit, ServoBus, ServoHealth
 from hil.bus.profiles import PROTOCOLS, FamilyProfile, default_baud, profile_for
 from hil.transport import Transport, open_transport, read_latency_timer
-from policies.kinematics import RobotModel, ServoSpec
+from policies.robot import RobotModel, ServoSpec
 
 __all__ = [
     "PROTOCOLS",

@@ -36,7 +36,8 @@ from hil.errors import (
 )
 from hil.joint_map import IntArray
 from hil.transport import Transport
-from policies.kinematics import FloatArray, RobotModel, ServoSpec
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel, ServoSpec
 
 Reply = Status | LxReply
 REPLY_TYPES = (Status, LxReply)

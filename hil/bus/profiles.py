@@ -14,7 +14,7 @@ from typing import Any
 
 from firmware_protocol.tables import ControlTable
 from hil.joint_map import JointMap, merge_servo_map
-from policies.kinematics import RobotModel, ServoSpec
+from policies.robot import RobotModel, ServoSpec
 
 PROTOCOLS = ("feetech", "scs", "dynamixel", "lx")
 """Protocol names accepted by :func:`hil.bus.open_bus` and the mock."""

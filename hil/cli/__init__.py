@@ -43,7 +43,7 @@ class CliError(Exception):
 
 def robot_arg(value: str) -> Any:
     """argparse type for ``--robot``: a built-in name or a robot YAML path."""
-    from policies.kinematics import RobotModelError, load_robot
+    from policies.robot import RobotModelError, load_robot
 
     try:
         return load_robot(value)

@@ -109,7 +109,7 @@ def _help(parser: argparse.ArgumentParser) -> int:
 def _open(args: argparse.Namespace) -> Any:
     from hil.bus import BusConfig, open_bus
     from hil.errors import ServoBusError
-    from policies.kinematics import RobotModelError, load_robot
+    from policies.robot import RobotModelError, load_robot
 
     robot = args.robot or ("arm7" if args.protocol == "dynamixel" else "arm4")
     try:
@@ -218,7 +218,7 @@ def cmd_mock_serve(args: argparse.Namespace) -> int:
     from hil.mock.faults import FaultConfig
     from hil.mock.pty_server import PtyServer
     from hil.mock.robot import MockRobot
-    from policies.kinematics import RobotModelError
+    from policies.robot import RobotModelError
 
     try:
         faults = FaultConfig(

@@ -118,8 +118,8 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     from hil.recorder import contact_sheet
     from hil.runner import PolicyRunner, run_session, stop_on_signals, summarize
     from hil.sim.camera import default_virtual_camera
-    from policies.kinematics import load_robot
     from policies.onnx_policy import shipped_policy_path
+    from policies.robot import load_robot
     from policies.targets import sample_blocks
     from policies.task import ReachTask
 

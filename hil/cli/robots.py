@@ -9,15 +9,8 @@ from typing import Any
 import numpy as np
 
 from hil.cli import CliError, float_list, robot_arg
-from policies.kinematics import (
-    RobotModel,
-    Workspace,
-    builtin_robots,
-    fk,
-    in_limits,
-    load_robot,
-    pose_from_transform,
-)
+from policies.kinematics import fk, in_limits, pose_from_transform
+from policies.robot import RobotModel, Workspace, builtin_robots, load_robot
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -70,7 +63,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from policies.reach import check_workspace
+    from policies.ik import check_workspace
 
     model: RobotModel = args.robot
     ws = model.workspace

@@ -39,7 +39,8 @@ from hil.mock.chain import MockServo, ServoChain
 from hil.mock.faults import FaultConfig
 from hil.mock.lx_chain import LxChain, LxServo
 from hil.mock.registers import factory_registers
-from policies.kinematics import FloatArray, RobotModel, ServoSpec, load_robot
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel, ServoSpec, load_robot
 from policies.world import SimWorld, WorldConfig
 
 _REGISTRY: weakref.WeakValueDictionary[str, MockRobot] = weakref.WeakValueDictionary()

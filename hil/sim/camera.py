@@ -39,7 +39,7 @@ import pybullet as pb
 
 from calibration.boards import BoardSpec, face_up_board_pose
 from calibration.camera import CameraIntrinsics, FloatArray, invert_transform, look_at
-from policies.kinematics import RobotModel
+from policies.robot import RobotModel
 from policies.world import SimWorld
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from policies.algos.planning import PlanningConfig
-from policies.kinematics import RobotModel
+from policies.robot import RobotModel
 from policies.task import StepSemantics, TaskConfig, TaskConfigError
 
 ALGOS = ("ddpg", "td3", "sac", "fk-ddpg", "fk-td3", "fk-sac", "fkg-ddpg", "fkg-td3", "fkg-sac")

@@ -17,7 +17,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from policies.envs.spaces import action_space, observation_space
-from policies.kinematics import FloatArray, RobotModel
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel
 from policies.task import ReachTask, TaskConfig
 
 

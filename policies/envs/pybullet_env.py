@@ -22,7 +22,8 @@ import numpy as np
 import numpy.typing as npt
 
 from policies.envs.spaces import action_space, observation_space
-from policies.kinematics import FloatArray, RobotModel
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel
 from policies.targets import sample_blocks, target_pose_for_block
 from policies.task import ReachTask, StepSemantics, TaskConfig
 from policies.world import SimWorld, WorldConfig

@@ -9,7 +9,7 @@ import pytest
 
 from calibration.boards import BoardSpec, default_intrinsics_board
 from calibration.camera import CameraIntrinsics
-from policies.kinematics import RobotModel, load_robot
+from policies.robot import RobotModel, load_robot
 
 TRUE_K = CameraIntrinsics(600.0, 602.0, 322.0, 236.0, 640, 480)
 TRUE_DIST = (-0.22, 0.07, 0.0012, -0.0008, 0.0)

@@ -15,7 +15,8 @@ from calibration.extrinsics import (
     extrinsics_from_table_boards,
 )
 from calibration.intrinsics import BoardView, detect_board
-from policies.kinematics import RobotModel, fk
+from policies.kinematics import fk
+from policies.robot import RobotModel
 
 pytest.importorskip("pybullet")
 

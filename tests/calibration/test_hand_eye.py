@@ -22,7 +22,7 @@ from calibration.store import (
     shipped_calibration_path,
 )
 from hil.cli import main
-from policies.kinematics import RobotModel
+from policies.robot import RobotModel
 
 pytest.importorskip("pybullet")
 

@@ -18,7 +18,7 @@ from calibration.intrinsics import (
     list_images,
     outlier_threshold,
 )
-from policies.kinematics import RobotModel
+from policies.robot import RobotModel
 
 from .conftest import REAL_PHOTOS, TRUE_DIST, TRUE_K, render_views
 

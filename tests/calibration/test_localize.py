@@ -10,7 +10,7 @@ import pytest
 
 from calibration.localize import RED, BlockDetection, HsvRange, locate_block
 from calibration.store import load_calibration
-from policies.kinematics import RobotModel
+from policies.robot import RobotModel
 from policies.targets import fold_quarter_turn, sample_blocks, target_pose_for_block
 
 pb = pytest.importorskip("pybullet")

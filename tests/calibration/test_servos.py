@@ -15,7 +15,7 @@ from calibration.servos import (
     reference_pose,
     unwrap_ticks,
 )
-from policies.kinematics import RobotModel, ServoSpec
+from policies.robot import RobotModel, ServoSpec
 
 TPR = 4096
 NOMINAL = ServoSpec("elbow", 3, "feetech", "sts3215", TPR, 1, 2048)

@@ -26,7 +26,7 @@ from calibration.store import (
     save_calibration,
     save_intrinsics,
 )
-from policies.kinematics import RobotModel, ServoSpec, load_robot
+from policies.robot import RobotModel, ServoSpec, load_robot
 
 
 def _full(model: RobotModel) -> Calibration:

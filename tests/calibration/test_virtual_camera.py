@@ -9,7 +9,7 @@ import pytest
 from calibration.boards import BoardSpec
 from calibration.camera import CameraIntrinsics, project_points
 from calibration.intrinsics import detect_chessboard
-from policies.kinematics import RobotModel
+from policies.robot import RobotModel
 
 pytest.importorskip("pybullet")
 

@@ -12,7 +12,7 @@ import pytest
 from calibration.store import Calibration, load_calibration, load_intrinsics
 from calibration.wizard import MockEnv, WizardError, WizardOptions, run_wizard
 from hil.cli import main
-from policies.kinematics import RobotModel
+from policies.robot import RobotModel
 
 from .conftest import REAL_PHOTOS
 
@@ -87,7 +87,7 @@ def test_skip_resume_and_redo(tmp_path: Path, arm4: RobotModel) -> None:
 
 def test_wizard_refuses_a_file_for_another_robot(tmp_path: Path, arm4: RobotModel) -> None:
     from calibration.store import save_calibration
-    from policies.kinematics import load_robot
+    from policies.robot import load_robot
 
     out = save_calibration(tmp_path / "c.json", Calibration.empty(load_robot("arm7")))
     env = MockEnv(arm4, print_fn=lambda s: None)

@@ -11,7 +11,6 @@ from policies.kinematics import (
     euler_from_matrix,
     fk,
     frame_positions,
-    load_robot,
     matrix_from_euler,
     pose_distance,
     pose_distance_raw_euler,
@@ -19,6 +18,7 @@ from policies.kinematics import (
     pose_from_transform,
     transform_from_pose,
 )
+from policies.robot import load_robot
 
 ARM7 = load_robot("arm7")
 ARM4 = load_robot("arm4")

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policies.kinematics import fk, load_robot, pose_distance, pose_from_transform
+from policies.kinematics import fk, pose_distance, pose_from_transform
+from policies.robot import load_robot
 
 torch = pytest.importorskip("torch")
 from policies.kinematics_torch import TorchFK, pose_distance_to_transform  # noqa: E402

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from policies.kinematics import RobotModelError, builtin_robots, load_robot, robot_from_dict
+from policies.robot import RobotModelError, builtin_robots, load_robot, robot_from_dict
 from policies.targets import target_pose_for_block
 
 

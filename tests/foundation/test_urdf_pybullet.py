@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policies.kinematics import euler_from_matrix, fk, load_robot, rotation_angle_between
+from policies.kinematics import euler_from_matrix, fk, rotation_angle_between
+from policies.robot import load_robot
 
 pytest.importorskip("pybullet")
 from policies.world import SimWorld

@@ -18,7 +18,7 @@ import pytest
 from hil.bus import PROTOCOLS, BusConfig, ServoBus, open_bus
 from hil.errors import PortClosedError, ServoBusError
 from hil.mock import MockRobot
-from policies.kinematics import RobotModel, load_robot
+from policies.robot import RobotModel, load_robot
 
 ROBOT_FOR = {"feetech": "arm4", "scs": "arm4", "dynamixel": "arm7", "lx": "arm4"}
 

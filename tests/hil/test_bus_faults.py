@@ -18,7 +18,7 @@ from hil.errors import (
     ServoStatusError,
 )
 from hil.mock import FaultConfig, MockRobot
-from policies.kinematics import load_robot
+from policies.robot import load_robot
 
 ARM4 = load_robot("arm4")
 TICK = 2 * np.pi / 4096

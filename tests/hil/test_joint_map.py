@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from hil.bus import BusConfig
 from hil.joint_map import JointMap, merge_servo_map
-from policies.kinematics import ServoSpec, load_robot
+from policies.robot import ServoSpec, load_robot
 
 ARM4 = load_robot("arm4")
 

@@ -10,7 +10,7 @@ import pytest
 from firmware_protocol.feetech import FEETECH_STS
 from hil.bus import BusConfig, open_bus
 from hil.mock import FaultConfig, MockRobot
-from policies.kinematics import load_robot
+from policies.robot import load_robot
 
 ARM4 = load_robot("arm4")
 TICK = 2 * np.pi / 4096

@@ -211,7 +211,7 @@ def test_dynamixel_sdk_sync_write_and_sync_read(dxl: tuple[object, object]) -> N
 def test_our_bus_reads_the_served_pty(feetech_server: MockServer) -> None:
     """The bus opens the pty the way the runner's separate process would."""
     from hil.bus import open_bus
-    from policies.kinematics import load_robot
+    from policies.robot import load_robot
 
     with open_bus(feetech_server.path, "feetech", load_robot("arm4")) as bus:
         assert [h.servo_id for h in bus.scan(range(0, 8))] == [1, 2, 3, 4]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from policies.kinematics import RobotModel, load_robot
+from policies.robot import RobotModel, load_robot
 
 TINY = {
     "format": "fkdrl-robot/1",

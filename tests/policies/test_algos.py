@@ -13,7 +13,7 @@ from policies.algos.config import ConfigError, build_config
 from policies.algos.planning import FKPlanner, PlanningConfig
 from policies.algos.trainer import Trainer
 from policies.evaluate import eval_episodes, rollout_fk
-from policies.kinematics import RobotModel, load_robot
+from policies.robot import RobotModel, load_robot
 from policies.task import ReachTask, TaskConfig
 
 # A tiny reach task: 2 joints, targets of random joint configurations, 5 cm tolerance,

@@ -7,8 +7,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from policies.envs import FKReachEnv, FKReachVecEnv, model_step
-from policies.kinematics import load_robot
-from policies.reach import solve_ik
+from policies.ik import solve_ik
+from policies.robot import load_robot
 from policies.task import ReachTask, TaskConfig
 
 ROBOTS = ["arm4", "arm7"]

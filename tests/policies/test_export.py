@@ -12,8 +12,8 @@ import torch
 
 from policies.algos.networks import Actor, GaussianActor, PolicyGraph
 from policies.export import export_policy, parity_observations
-from policies.kinematics import load_robot
 from policies.onnx_policy import OnnxPolicy, PolicyLoadError
+from policies.robot import load_robot
 from policies.task import ReachTask, StepSemantics
 
 

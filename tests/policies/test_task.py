@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from policies.kinematics import load_robot, pose_distance_raw_euler
+from policies.kinematics import pose_distance_raw_euler
+from policies.robot import load_robot
 from policies.task import ReachTask, StepSemantics, TaskConfig, TaskConfigError
 
 

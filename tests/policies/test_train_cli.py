@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from hil.cli import main
-from policies.kinematics import load_robot
 from policies.onnx_policy import OnnxPolicy, shipped_policy_path
+from policies.robot import load_robot
 
 FAST_TINY = ["--set", "task.targets=joints", "--set", "task.eps=0.05", "--set", "task.max_steps=4",
              "--set", "num_envs=8", "--set", "batch_size=64", "--set", "learning_starts=256",

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policies.kinematics import RobotModel
 from policies.onnx_policy import PolicyMetadata
+from policies.robot import RobotModel
 from policies.task import ReachTask, StepSemantics, TaskConfig
 
 FIXTURE_ALGORITHM = "test-fixture-constant"

@@ -81,7 +81,7 @@ def test_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_run_needs_a_target_source(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                    constant_policy) -> None:  # type: ignore[no-untyped-def]
-    from policies.kinematics import load_robot
+    from policies.robot import load_robot
 
     arm4 = load_robot("arm4")
     policy = constant_policy(arm4, arm4.home_q)

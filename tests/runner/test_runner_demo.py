@@ -18,8 +18,8 @@ import cv2
 import pytest
 
 from hil.recorder import STATUS_COMPLETE, load_run
-from policies.kinematics import load_robot
 from policies.onnx_policy import shipped_policy_path
+from policies.robot import load_robot
 
 ARM4 = load_robot("arm4")
 SHIPPED = shipped_policy_path("arm4")

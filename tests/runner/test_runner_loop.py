@@ -27,9 +27,9 @@ from hil.runner import (
     summarize,
 )
 from hil.safety import SafetyError
-from policies.kinematics import load_robot
+from policies.ik import solve_ik
 from policies.onnx_policy import OnnxPolicy, PolicyLoadError
-from policies.reach import solve_ik
+from policies.robot import load_robot
 from policies.targets import target_pose_for_block
 from policies.task import ReachTask
 

@@ -21,8 +21,8 @@ import pytest
 from mock_serve import MockServer
 
 from hil.recorder import STATUS_COMPLETE, STATUS_STOPPED, load_run
-from policies.kinematics import load_robot
-from policies.reach import solve_ik
+from policies.ik import solve_ik
+from policies.robot import load_robot
 from policies.targets import target_pose_for_block
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),

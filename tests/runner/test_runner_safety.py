@@ -15,8 +15,9 @@ from hil.safety import (
     check_measured_pose,
     default_workspace_margin,
 )
-from policies.kinematics import frame_positions, load_robot
-from policies.reach import solve_ik
+from policies.ik import solve_ik
+from policies.kinematics import frame_positions
+from policies.robot import load_robot
 from policies.targets import target_pose_for_block
 
 MODELS = {name: load_robot(name) for name in ("arm4", "arm7")}

@@ -17,8 +17,6 @@ import numpy.typing as npt
 from policies.kinematics import (
     DEFAULT_ROT_WEIGHT,
     FloatArray,
-    RobotModel,
-    Workspace,
     fk,
     frame_positions,
     matrix_from_euler,
@@ -26,6 +24,7 @@ from policies.kinematics import (
     pose_from_transform,
     rotation_vector_from_matrix,
 )
+from policies.robot import RobotModel, Workspace
 from policies.targets import target_pose_for_block
 
 

@@ -4,15 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.kinematics import (
-    Workspace,
-    fk,
-    in_limits,
-    load_robot,
-    pose_errors,
-    pose_from_transform,
-)
-from policies.reach import check_workspace, solve_ik
+from policies.ik import check_workspace, solve_ik
+from policies.kinematics import fk, in_limits, pose_errors, pose_from_transform
+from policies.robot import Workspace, load_robot
 
 
 def test_ik_recovers_reachable_poses() -> None:

@@ -1,0 +1,403 @@
+"""The robot file: data classes of a robot model, its YAML loader and the validation that
+names the bad field (``dh[2].a``, ``servos.wrist.direction``).
+
+A robot file (``policies/robots/*.yaml``, format ``fkdrl-robot/1``) holds the modified (Craig)
+D-H table, the tool row, joint limits and speeds, the home pose, the table height, the
+workspace, the target-pose rule, link geometry and the servo map. Angles may be written in
+degrees and lengths in millimetres (``units``); they are converted once, here, to radians and
+metres. The math on a model is :mod:`policies.kinematics`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+
+FloatArray = npt.NDArray[np.float64]
+
+ROBOT_FORMAT = "fkdrl-robot/1"
+
+
+class RobotModelError(ValueError):
+    """A robot description is malformed; the message names the offending field."""
+
+
+@dataclass(frozen=True)
+class DHRow:
+    """One modified D-H row: ``alpha`` (rad) and ``a`` (m) of the previous frame, ``d`` (m), and
+    a constant ``theta`` offset (rad) added to the joint angle."""
+
+    alpha: float
+    a: float
+    d: float
+    theta: float = 0.0
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """Limits of one revolute joint: radians, rad/s and N m."""
+
+    name: str
+    lower: float
+    upper: float
+    max_speed: float
+    max_effort: float
+
+
+@dataclass(frozen=True)
+class ServoSpec:
+    """Where a joint's servo sits on the bus and how its ticks map to the joint angle.
+
+    ``joint_angle = direction * (ticks - zero_ticks) * 2 pi / ticks_per_rev``.
+    """
+
+    joint: str
+    id: int
+    family: str
+    model: str
+    ticks_per_rev: int
+    direction: int
+    zero_ticks: int
+
+
+@dataclass(frozen=True)
+class TargetRule:
+    """How a block pose on the table becomes the target tool pose handed to a policy.
+
+    ``top_down``: tool z axis pointing at the table, heading along the block's yaw.
+    ``toward_block``: heading ``atan2(y, x)``, pitch interpolated from ``pitch_table``
+    (radial distance in m -> pitch in rad), and the fixed ``roll`` (rad) that the arm's
+    geometry imposes (for arm4, whose pitch joints are parallel, 90 degrees).
+    The tool tip is placed ``tip_height`` metres above the table.
+    """
+
+    rule: Literal["top_down", "toward_block"]
+    tip_height: float
+    pitch_table: tuple[tuple[float, float], ...] = ()
+    roll: float = 0.0
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Axis-aligned rectangle on the table, in the base frame (metres)."""
+
+    x: tuple[float, float]
+    y: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Simple link shapes used for the generated URDF (metres, kg/m^3, kg)."""
+
+    link_radius: float
+    density: float
+    servo_mass: float
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """A robot description: kinematics, limits, workspace, target rule and servo map."""
+
+    name: str
+    description: str
+    dh: tuple[DHRow, ...]
+    tool: DHRow
+    joints: tuple[JointSpec, ...]
+    home: tuple[float, ...]
+    table_height: float
+    workspace: Workspace
+    block_size: float
+    target: TargetRule
+    geometry: Geometry
+    servos: tuple[ServoSpec, ...]
+    source: str
+    sha256: str
+    _alpha: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
+    _a: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
+    _d: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
+    _theta: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        rows = (*self.dh, self.tool)
+        object.__setattr__(self, "_alpha", np.array([r.alpha for r in rows], dtype=np.float64))
+        object.__setattr__(self, "_a", np.array([r.a for r in rows], dtype=np.float64))
+        object.__setattr__(self, "_d", np.array([r.d for r in rows], dtype=np.float64))
+        object.__setattr__(self, "_theta", np.array([r.theta for r in rows], dtype=np.float64))
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.dh)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+    @property
+    def lower(self) -> FloatArray:
+        """Lower joint limits, shape ``(n,)``, radians."""
+        return np.array([j.lower for j in self.joints], dtype=np.float64)
+
+    @property
+    def upper(self) -> FloatArray:
+        """Upper joint limits, shape ``(n,)``, radians."""
+        return np.array([j.upper for j in self.joints], dtype=np.float64)
+
+    @property
+    def max_speed(self) -> FloatArray:
+        """Joint speed limits, shape ``(n,)``, rad/s."""
+        return np.array([j.max_speed for j in self.joints], dtype=np.float64)
+
+    @property
+    def home_q(self) -> FloatArray:
+        """Home pose, shape ``(n,)``, radians."""
+        return np.array(self.home, dtype=np.float64)
+
+    def dh_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(alpha, a, d, theta_offset)`` of the n joint rows plus the tool row, each ``(n+1,)``."""
+        return self._alpha.copy(), self._a.copy(), self._d.copy(), self._theta.copy()
+
+
+# --------------------------------------------------------------------------------------------
+# Loading and validation
+# --------------------------------------------------------------------------------------------
+
+_TOP_KEYS = {
+    "format", "name", "description", "units", "dh", "tool", "joints", "home", "table_height",
+    "workspace", "block", "target", "geometry", "servos",
+}
+_REQUIRED_TOP = {"format", "name", "units", "dh", "tool", "joints", "home", "workspace"}
+_ANGLE_UNITS = {"deg": math.pi / 180.0, "rad": 1.0}
+_LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
+
+
+def builtin_robots() -> list[str]:
+    """Names of the robot files shipped in ``policies/robots``."""
+    folder = resources.files("policies") / "robots"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def load_robot(name_or_path: str | Path) -> RobotModel:
+    """Load a built-in robot by name (``"arm4"``) or a robot YAML file by path.
+
+    Raises :class:`RobotModelError` naming the bad field for any malformed description.
+    """
+    text: str
+    source: str
+    candidate = Path(name_or_path)
+    if str(name_or_path) in builtin_robots():
+        res = resources.files("policies") / "robots" / f"{name_or_path}.yaml"
+        text = res.read_text(encoding="utf-8")
+        source = f"builtin:{name_or_path}"
+    elif candidate.suffix in (".yaml", ".yml") or candidate.exists():
+        if not candidate.is_file():
+            raise RobotModelError(f"robot file {str(candidate)!r} does not exist")
+        text = candidate.read_text(encoding="utf-8")
+        source = str(candidate.resolve())
+    else:
+        raise RobotModelError(
+            f"unknown robot {str(name_or_path)!r}: expected one of {builtin_robots()} "
+            "or a path to a robot .yaml file"
+        )
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise RobotModelError(f"{source}: not valid YAML: {err}") from err
+    return robot_from_dict(data, source=source, sha256=hashlib.sha256(text.encode()).hexdigest())
+
+
+def _field(data: Mapping[str, Any], key: str, where: str) -> Any:
+    if key not in data:
+        raise RobotModelError(f"{where}: missing field '{key}'")
+    return data[key]
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise RobotModelError(f"{where}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise RobotModelError(f"{where}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _check_keys(data: Any, allowed: set[str], required: set[str], where: str) -> Mapping[str, Any]:
+    if not isinstance(data, Mapping):
+        raise RobotModelError(f"{where}: expected a mapping, got {type(data).__name__}")
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise RobotModelError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    missing = sorted(required - set(data))
+    if missing:
+        raise RobotModelError(f"{where}: missing field(s) {missing}")
+    return data
+
+
+def _dh_row(data: Any, where: str, deg: float, m: float, with_theta: bool) -> DHRow:
+    keys = {"alpha", "a", "d", "theta"}
+    row = _check_keys(data, keys, {"alpha", "a", "d"} | ({"theta"} if with_theta else set()), where)
+    return DHRow(
+        alpha=_number(row["alpha"], f"{where}.alpha") * deg,
+        a=_number(row["a"], f"{where}.a") * m,
+        d=_number(row["d"], f"{where}.d") * m,
+        theta=_number(row.get("theta", 0.0), f"{where}.theta") * deg,
+    )
+
+
+def _pair(value: Any, where: str, scale: float = 1.0) -> tuple[float, float]:
+    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) != 2:
+        raise RobotModelError(f"{where}: expected [min, max], got {value!r}")
+    lo, hi = (_number(v, f"{where}[{i}]") * scale for i, v in enumerate(value))
+    if lo > hi:
+        raise RobotModelError(f"{where}: min {lo:g} > max {hi:g}")
+    return lo, hi
+
+
+def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "") -> RobotModel:
+    """Validate a parsed robot description and build the :class:`RobotModel` (SI units)."""
+    top = _check_keys(data, _TOP_KEYS, _REQUIRED_TOP, source)
+    if top["format"] != ROBOT_FORMAT:
+        raise RobotModelError(
+            f"{source}: format is {top['format']!r}, this version reads {ROBOT_FORMAT!r}"
+        )
+    name = top["name"]
+    if not isinstance(name, str) or not name:
+        raise RobotModelError(f"{source}: 'name' must be a non-empty string")
+    units = _check_keys(top["units"], {"angle", "length"}, {"angle", "length"}, f"{source}: units")
+    if units["angle"] not in _ANGLE_UNITS:
+        raise RobotModelError(
+            f"{source}: units.angle is {units['angle']!r}; use one of {sorted(_ANGLE_UNITS)}"
+        )
+    if units["length"] not in _LENGTH_UNITS:
+        raise RobotModelError(
+            f"{source}: units.length is {units['length']!r}; use one of {sorted(_LENGTH_UNITS)}"
+        )
+    deg = _ANGLE_UNITS[units["angle"]]
+    m = _LENGTH_UNITS[units["length"]]
+
+    dh_data = top["dh"]
+    if not isinstance(dh_data, list) or not dh_data:
+        raise RobotModelError(f"{source}: 'dh' must be a non-empty list of rows")
+    dh = tuple(_dh_row(r, f"{source}: dh[{i}]", deg, m, False) for i, r in enumerate(dh_data))
+    tool = _dh_row(top["tool"], f"{source}: tool", deg, m, True)
+    n = len(dh)
+
+    joints_data = top["joints"]
+    if not isinstance(joints_data, list):
+        raise RobotModelError(f"{source}: 'joints' must be a list")
+    if len(joints_data) != n:
+        raise RobotModelError(
+            f"{source}: 'joints' has {len(joints_data)} entries but 'dh' has {n} rows"
+        )
+    joints = []
+    for i, j in enumerate(joints_data):
+        where = f"{source}: joints[{i}]"
+        jd = _check_keys(j, {"name", "lower", "upper", "max_speed", "max_effort"},
+                         {"name", "lower", "upper", "max_speed", "max_effort"}, where)
+        lo, hi = _pair([jd["lower"], jd["upper"]], f"{where}.lower/upper", deg)
+        speed = _number(jd["max_speed"], f"{where}.max_speed") * deg
+        effort = _number(jd["max_effort"], f"{where}.max_effort")
+        if speed <= 0 or effort <= 0:
+            raise RobotModelError(f"{where}: max_speed and max_effort must be positive")
+        joints.append(JointSpec(str(jd["name"]), lo, hi, speed, effort))
+    names = [j.name for j in joints]
+    if len(set(names)) != n:
+        raise RobotModelError(f"{source}: joint names must be unique, got {names}")
+
+    home_data = top["home"]
+    if not isinstance(home_data, list) or len(home_data) != n:
+        raise RobotModelError(f"{source}: 'home' must list {n} joint angles")
+    home = tuple(_number(v, f"{source}: home[{i}]") * deg for i, v in enumerate(home_data))
+    for i, (q, jnt) in enumerate(zip(home, joints, strict=True)):
+        if not jnt.lower <= q <= jnt.upper:
+            raise RobotModelError(f"{source}: home[{i}] = {q:.4f} rad is outside joint '{jnt.name}' limits")
+
+    ws = _check_keys(top["workspace"], {"x", "y"}, {"x", "y"}, f"{source}: workspace")
+    workspace = Workspace(_pair(ws["x"], f"{source}: workspace.x", m),
+                          _pair(ws["y"], f"{source}: workspace.y", m))
+    table_height = _number(top.get("table_height", 0.0), f"{source}: table_height") * m
+    block = _check_keys(top.get("block", {"size": 0.03}), {"size"}, {"size"}, f"{source}: block")
+    block_size = _number(block["size"], f"{source}: block.size") * m
+    if block_size <= 0:
+        raise RobotModelError(f"{source}: block.size must be positive")
+
+    target = _target_rule(top.get("target", {"rule": "top_down", "tip_height": block_size}),
+                          f"{source}: target", deg, m)
+    geo = _check_keys(top.get("geometry", {"link_radius": 0.02, "density": 1200, "servo_mass": 0.1}),
+                      {"link_radius", "density", "servo_mass"},
+                      {"link_radius", "density", "servo_mass"}, f"{source}: geometry")
+    geometry = Geometry(_number(geo["link_radius"], f"{source}: geometry.link_radius") * m,
+                        _number(geo["density"], f"{source}: geometry.density"),
+                        _number(geo["servo_mass"], f"{source}: geometry.servo_mass"))
+    servos = _servo_map(top.get("servos", {}), names, f"{source}: servos")
+    return RobotModel(
+        name=name, description=str(top.get("description", "")), dh=dh, tool=tool,
+        joints=tuple(joints), home=home, table_height=table_height, workspace=workspace,
+        block_size=block_size, target=target, geometry=geometry, servos=servos,
+        source=source, sha256=sha256,
+    )
+
+
+def _target_rule(data: Any, where: str, deg: float, m: float) -> TargetRule:
+    td = _check_keys(data, {"rule", "tip_height", "pitch_table", "roll"}, {"rule", "tip_height"},
+                     where)
+    rule = td["rule"]
+    if rule not in ("top_down", "toward_block"):
+        raise RobotModelError(f"{where}.rule is {rule!r}; use 'top_down' or 'toward_block'")
+    table: list[tuple[float, float]] = []
+    if rule == "toward_block":
+        raw = td.get("pitch_table")
+        if not isinstance(raw, list) or len(raw) < 1:
+            raise RobotModelError(f"{where}.pitch_table: 'toward_block' needs [[r, pitch], ...]")
+        for i, entry in enumerate(raw):
+            if not isinstance(entry, list) or len(entry) != 2:
+                raise RobotModelError(f"{where}.pitch_table[{i}]: expected [radius, pitch]")
+            r = _number(entry[0], f"{where}.pitch_table[{i}][0]") * m
+            p = _number(entry[1], f"{where}.pitch_table[{i}][1]") * deg
+            table.append((r, p))
+        radii = [r for r, _ in table]
+        if radii != sorted(radii):
+            raise RobotModelError(f"{where}.pitch_table: radii must increase")
+    return TargetRule(rule, _number(td["tip_height"], f"{where}.tip_height") * m, tuple(table),
+                      _number(td.get("roll", 0.0), f"{where}.roll") * deg)
+
+
+def _servo_map(data: Any, names: list[str], where: str) -> tuple[ServoSpec, ...]:
+    sd = _check_keys(data, {"family", "model", "ticks_per_rev", "map"}, set(), where)
+    family = str(sd.get("family", "feetech"))
+    model = str(sd.get("model", "sts3215"))
+    tpr = sd.get("ticks_per_rev", 4096)
+    if not isinstance(tpr, int) or tpr <= 0:
+        raise RobotModelError(f"{where}.ticks_per_rev must be a positive integer, got {tpr!r}")
+    entries = sd.get("map")
+    if entries is None:
+        entries = [{"joint": nm, "id": i + 1} for i, nm in enumerate(names)]
+    if not isinstance(entries, list) or len(entries) != len(names):
+        raise RobotModelError(f"{where}.map must have one entry per joint ({len(names)})")
+    out = []
+    for i, e in enumerate(entries):
+        w = f"{where}.map[{i}]"
+        ed = _check_keys(e, {"joint", "id", "direction", "zero_ticks"}, {"joint", "id"}, w)
+        if ed["joint"] != names[i]:
+            raise RobotModelError(f"{w}.joint is {ed['joint']!r}; expected {names[i]!r} (joint order)")
+        sid = ed["id"]
+        if not isinstance(sid, int) or not 0 <= sid <= 252:
+            raise RobotModelError(f"{w}.id must be an integer 0..252, got {sid!r}")
+        direction = ed.get("direction", 1)
+        if direction not in (1, -1):
+            raise RobotModelError(f"{w}.direction must be 1 or -1, got {direction!r}")
+        zero = ed.get("zero_ticks", tpr // 2)
+        if not isinstance(zero, int) or not 0 <= zero < tpr:
+            raise RobotModelError(f"{w}.zero_ticks must be an integer in [0, {tpr}), got {zero!r}")
+        out.append(ServoSpec(names[i], sid, family, model, tpr, direction, zero))
+    ids = [s.id for s in out]
+    if len(set(ids)) != len(ids):
+        raise RobotModelError(f"{where}: servo ids must be unique, got {ids}")
+    return tuple(out)
