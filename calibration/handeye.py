@@ -8,8 +8,8 @@ the base frame and the board's mount on the tool.
 
 Samples come from a folder of images with a joints file (:func:`samples_from_folder`, format
 in :func:`read_joints_file`), from a person moving the limp arm
-(:meth:`calibration.wizard.HardwareEnv.hand_eye_samples`) or from the mock world
-(:meth:`calibration.wizard.MockEnv.hand_eye_samples`).
+(:meth:`hil.wizard_hardware.HardwareEnv.hand_eye_samples`) or from the mock world
+(:meth:`hil.sim.wizard_mock.MockEnv.hand_eye_samples`).
 """
 
 from __future__ import annotations

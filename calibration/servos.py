@@ -146,7 +146,7 @@ def calibrate_joint(nominal: ServoSpec, lower: float, upper: float, q_ref: float
 
 class Operator(Protocol):
     """Who moves the arm: a person at a terminal (:class:`TerminalOperator`), or the mock
-    world (:class:`calibration.wizard.MockOperator`). Each method returns when the motion
+    world (:class:`hil.sim.wizard_mock.MockOperator`). Each method returns when the motion
     is done; ``sample`` reads and records the ticks once, and is called as often as the
     motion needs (at least every few degrees)."""
 

@@ -458,13 +458,13 @@ def cmd_hand_eye(args: argparse.Namespace) -> int:
             samples = samples_from_folder(paths, args.joints, model)
             max_views = None
         elif args.mock:
-            from calibration.wizard import MockEnv
+            from hil.sim.wizard_mock import MockEnv
 
             env = MockEnv(model, protocol, seed=args.seed, print_fn=say, servo_faults=False)
             samples = env.hand_eye_samples(model, board, None)
             max_views = args.poses
         else:
-            from calibration.wizard import HardwareEnv
+            from hil.wizard_hardware import HardwareEnv
 
             if cal.servo_map is None:
                 print(f"warning: {args.out} has no servo calibration; the joints are read "
@@ -625,8 +625,10 @@ def cmd_board(args: argparse.Namespace) -> int:
 
 def cmd_wizard(args: argparse.Namespace) -> int:
     from calibration.boards import default_table_board, default_tool_board
-    from calibration.wizard import HardwareEnv, MockEnv, WizardError, WizardOptions, run_wizard
+    from calibration.wizard import WizardError, WizardOptions, run_wizard
     from hil.errors import ServoBusError
+    from hil.sim.wizard_mock import MockEnv
+    from hil.wizard_hardware import HardwareEnv
 
     model = args.robot
     out = args.out or Path(f"calibration-{model.name}.json")

@@ -111,13 +111,14 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     import numpy as np
 
     from calibration.store import CalibrationFileError, load_calibration
-    from calibration.wizard import MockEnv, WizardOptions, run_wizard
+    from calibration.wizard import WizardOptions, run_wizard
     from hil.bus import open_bus
     from hil.camera import CallableSource, ThreadedCamera
     from hil.mock import FaultConfig, MockRobot
     from hil.recorder import contact_sheet
     from hil.runner import PolicyRunner, run_session, stop_on_signals, summarize
     from hil.sim.camera import default_virtual_camera
+    from hil.sim.wizard_mock import MockEnv
     from policies.onnx_policy import shipped_policy_path
     from policies.robot import load_robot
     from policies.targets import sample_blocks

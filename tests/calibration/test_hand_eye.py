@@ -41,7 +41,7 @@ def pose_folder(tmp_path_factory: pytest.TempPathFactory, arm4: RobotModel
                 ) -> tuple[Path, np.ndarray]:
     """Eight images of the board carried by the mock arm, and their joint readings. In some
     the arm hides part of the board, as it would for a person: those must be skipped."""
-    from calibration.wizard import MockEnv
+    from hil.sim.wizard_mock import MockEnv
 
     folder = tmp_path_factory.mktemp("hand-eye")
     env = MockEnv(arm4, seed=3, print_fn=lambda s: None, servo_faults=False)
@@ -194,7 +194,7 @@ def test_joints_file_errors_name_the_row(tmp_path: Path, arm4: RobotModel) -> No
 def test_rotations_about_one_axis_do_not_determine_the_camera(arm4: RobotModel) -> None:
     from calibration.extrinsics import ExtrinsicsError
     from calibration.handeye import HandEyeSample, calibrate_hand_eye
-    from calibration.wizard import MockEnv
+    from hil.sim.wizard_mock import MockEnv
 
     env = MockEnv(arm4, seed=3, print_fn=lambda s: None, servo_faults=False)
     try:

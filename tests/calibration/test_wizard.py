@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from calibration.store import Calibration, load_calibration, load_intrinsics
-from calibration.wizard import MockEnv, WizardError, WizardOptions, run_wizard
+from calibration.wizard import WizardError, WizardOptions, run_wizard
 from hil.cli import main
+from hil.sim.wizard_mock import MockEnv
 from policies.robot import RobotModel
 
 from .conftest import REAL_PHOTOS
