@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from policies.kinematics import FloatArray
-from policies.robot import RobotModel, RobotModelError, load_robot
+from policies.robot import RobotModel
 from policies.targets import sample_blocks, target_pose_for_block
 from policies.task import ReachTask, StepSemantics
 
@@ -157,12 +157,9 @@ def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: i
 def evaluate_run(run_dir: Path, episodes: int, env: str, seed: int,
                  block_collision: bool = False) -> dict[str, Any]:
     """Evaluate the best actor of a training run (``actor.pt``)."""
-    from policies.algos.trainer import TrainError, load_policy
+    from policies.algos.run_dir import load_policy
 
-    try:
-        cfg, task, policy = load_policy(run_dir)
-    except TrainError as err:
-        raise EvalError(str(err)) from err
+    cfg, task, policy = load_policy(run_dir)
     rep = evaluate(task, policy, episodes, env, seed, cfg.step, block_collision)
     rep.update(run=str(run_dir), algorithm=cfg.algo)
     return rep
@@ -200,18 +197,6 @@ def format_report(rep: dict[str, Any]) -> str:
                                  if sts else "n/a"),
     ]
     return "\n".join(lines)
-
-
-def load_run_robot(run_dir: Path, cfg_robot: str, sha256: str) -> RobotModel:
-    """Load the robot a run was trained for and check its description is unchanged."""
-    try:
-        model = load_robot(cfg_robot)
-    except RobotModelError as err:
-        raise EvalError(f"{run_dir}: cannot load robot {cfg_robot!r}: {err}") from err
-    if model.sha256 != sha256:
-        raise EvalError(f"{run_dir}: robot file {cfg_robot!r} changed since training "
-                        f"(sha256 {model.sha256[:12]}... != {sha256[:12]}...)")
-    return model
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

@@ -112,16 +112,12 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
 
 def export_run(run_dir: Path, out: Path, parity_samples: int = 10_000) -> dict[str, Any]:
     """Export the best actor of ``run_dir`` (``actor.pt``) to ``out``."""
-    from policies.algos.trainer import TrainError, load_actor, read_config, run_id, versions
-    from policies.evaluate import EvalError, load_run_robot
+    from policies.algos.run_dir import load_actor, load_run_robot, read_config, run_id
+    from policies.algos.trainer import versions
 
-    try:
-        cfg = read_config(Path(run_dir))
-        model = load_run_robot(Path(run_dir), cfg.robot, cfg.robot_sha256)
-        task = ReachTask(model, cfg.task)
-        actor = load_actor(Path(run_dir), cfg, task)
-    except (TrainError, EvalError) as err:
-        raise ExportError(str(err)) from err
+    cfg = read_config(Path(run_dir))
+    task = ReachTask(load_run_robot(Path(run_dir), cfg), cfg.task)
+    actor = load_actor(Path(run_dir), cfg, task)
     return export_policy(actor, task, out, algorithm=cfg.algo, run_id=run_id(Path(run_dir)),
                          env=cfg.env, step=cfg.step, versions=versions(),
                          parity_samples=parity_samples)

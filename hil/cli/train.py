@@ -72,6 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from policies.algos.config import ConfigError, build_config
+    from policies.algos.run_dir import RunDirError
     from policies.algos.trainer import TrainError, train
 
     if args.resume:
@@ -90,13 +91,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         summary = train(cfg, args.out, steps=args.steps, episodes=args.episodes,
                         minutes=args.minutes, resume=args.resume, progress=not args.no_progress)
-    except TrainError as err:
+    except (TrainError, RunDirError) as err:
         raise CliError(str(err)) from err
     print(json.dumps(summary, indent=2))
     return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from policies.algos.run_dir import RunDirError
     from policies.evaluate import EvalError, evaluate_onnx, evaluate_run, format_report
 
     try:
@@ -109,18 +111,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
             report = evaluate_onnx(args.policy, args.robot, episodes=args.episodes,
                                    env=args.env, seed=args.seed,
                                    block_collision=args.block_collision)
-    except EvalError as err:
+    except (EvalError, RunDirError) as err:
         raise CliError(str(err)) from err
     print(json.dumps(report, indent=2) if args.json else format_report(report))
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    from policies.algos.run_dir import RunDirError
     from policies.export import ExportError, export_run
 
     try:
         info = export_run(args.run, args.out, parity_samples=args.parity_samples)
-    except ExportError as err:
+    except (ExportError, RunDirError) as err:
         raise CliError(str(err)) from err
     print(f"wrote {args.out} ({info['bytes']} bytes); parity max |diff| = "
           f"{info['parity_max_abs_diff']:.2e} rad over {info['parity_samples']} observations")

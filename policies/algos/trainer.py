@@ -24,7 +24,6 @@ import platform
 import sys
 import time
 from collections import deque
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,10 +32,16 @@ import torch
 
 from policies.algos.buffer import ReplayBuffer
 from policies.algos.config import TrainConfig, dumps
-from policies.algos.networks import Actor, GaussianActor
 from policies.algos.planning import FKPlanner
-from policies.algos.rules import RULES, SACRule
-from policies.kinematics import FloatArray
+from policies.algos.rules import SACRule
+from policies.algos.run_dir import (
+    actor_policy,
+    load_rule_state,
+    load_run_robot,
+    load_weights,
+    make_rule,
+    read_config,
+)
 from policies.task import ReachTask
 
 METRICS = ("time_s", "env_steps", "episodes", "updates", "model_steps", "train_success",
@@ -94,66 +99,6 @@ def make_env(cfg: TrainConfig, task: ReachTask) -> Any:
     from policies.envs.pybullet_env import PyBulletReachEnv
 
     return _SingleAsBatch(PyBulletReachEnv(task.model, task.config, step=cfg.step))
-
-
-def make_rule(cfg: TrainConfig, task: ReachTask) -> Any:
-    cls = RULES[cfg.rule]
-    return cls(task, hidden=cfg.hidden, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
-               gamma=cfg.gamma, tau=cfg.tau, explore_noise=cfg.explore_noise,
-               fk_weight=cfg.fk_weight, policy_delay=cfg.policy_delay,
-               target_noise=cfg.target_noise, target_noise_clip=cfg.target_noise_clip,
-               init_alpha=cfg.init_alpha, joint_reg=cfg.joint_reg, table_reg=cfg.table_reg)
-
-
-def actor_policy(actor: torch.nn.Module, task: ReachTask) -> Callable[[FloatArray], FloatArray]:
-    """Batched ``obs (B, n+12) -> joint targets (B, n) rad`` from a torch actor."""
-
-    def policy(obs: FloatArray) -> FloatArray:
-        with torch.no_grad():
-            a = actor(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
-        return task.joints_from_action(a)
-
-    return policy
-
-
-def read_config(run_dir: Path) -> TrainConfig:
-    path = run_dir / "config.json"
-    if not path.is_file():
-        raise TrainError(f"{run_dir} is not a run directory (no config.json)")
-    data = json.loads(path.read_text(encoding="utf-8"))
-    data.pop("versions", None)
-    data.pop("run_id", None)
-    return TrainConfig.from_dict(data)
-
-
-def run_id(run_dir: Path) -> str:
-    """The id recorded when the run was created (directory name plus a timestamp)."""
-    data = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
-    return str(data.get("run_id", run_dir.name))
-
-
-def load_policy(run_dir: Path) -> tuple[TrainConfig, ReachTask, Any]:
-    """``(config, task, policy_fn)`` of a run's best actor (``actor.pt``)."""
-    from policies.evaluate import EvalError, load_run_robot
-
-    cfg = read_config(run_dir)
-    try:
-        model = load_run_robot(run_dir, cfg.robot, cfg.robot_sha256)
-    except EvalError as err:
-        raise TrainError(str(err)) from err
-    task = ReachTask(model, cfg.task)
-    actor = load_actor(run_dir, cfg, task)
-    return cfg, task, actor_policy(actor, task)
-
-
-def load_actor(run_dir: Path, cfg: TrainConfig, task: ReachTask) -> torch.nn.Module:
-    path = run_dir / "actor.pt"
-    if not path.is_file():
-        raise TrainError(f"{run_dir} has no actor.pt (no evaluation finished yet?)")
-    actor: torch.nn.Module = (GaussianActor if cfg.rule == "sac" else Actor)(task, cfg.hidden)
-    actor.load_state_dict(torch.load(path, weights_only=True))
-    actor.eval()
-    return actor
 
 
 class Trainer:
@@ -228,11 +173,9 @@ class Trainer:
         (self.dir / "state.json").write_text(json.dumps(meta), encoding="utf-8")
 
     def _load(self) -> None:
-        state = torch.load(self.dir / "checkpoint.pt", weights_only=True)
-        for k, m in self.rule.modules().items():
-            m.load_state_dict(state[k])
-        if isinstance(self.rule, SACRule):
-            self.rule.load_extra_state(state["extra"])
+        path = self.dir / "checkpoint.pt"
+        state = load_weights(path)
+        load_rule_state(self.rule, state, path)
         torch.set_rng_state(state["torch_rng"])
         self.buffer.load(self.dir / "buffer.npz")
         meta = json.loads((self.dir / "state.json").read_text(encoding="utf-8"))
@@ -373,8 +316,6 @@ def train(cfg: TrainConfig, run_dir: Path, *, steps: int | None = None,
           episodes: int | None = None, minutes: float | None = None, resume: bool = False,
           progress: bool = True) -> dict[str, Any]:
     """Train (or resume) the run in ``run_dir`` within the given budget; returns a summary."""
-    from policies.evaluate import EvalError, load_run_robot
-
     run_dir = Path(run_dir)
     if resume:
         saved = read_config(run_dir)
@@ -385,10 +326,7 @@ def train(cfg: TrainConfig, run_dir: Path, *, steps: int | None = None,
         if not (run_dir / "checkpoint.pt").is_file():
             raise TrainError(f"--resume: {run_dir} has no checkpoint.pt")
     run_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        model = load_run_robot(run_dir, cfg.robot, cfg.robot_sha256)
-    except EvalError as err:
-        raise TrainError(str(err)) from err
+    model = load_run_robot(run_dir, cfg)
     if not resume:
         data = cfg.to_dict()
         data["versions"] = versions()
@@ -404,4 +342,4 @@ def train(cfg: TrainConfig, run_dir: Path, *, steps: int | None = None,
         trainer.env.close()
 
 
-__all__ = ["TrainError", "Trainer", "dumps", "load_policy", "train"]
+__all__ = ["TrainError", "Trainer", "dumps", "train"]
