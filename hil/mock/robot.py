@@ -25,6 +25,7 @@ import time
 import weakref
 from collections import deque
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -54,6 +55,24 @@ SUPPLY_VOLTAGE_V = {"feetech": 7.4, "scs": 7.4, "dynamixel": 12.0, "lx": 7.4}
 AMBIENT_C = 30.0
 
 
+@dataclass(frozen=True)
+class Answer:
+    """One reply frame a mock servo sent, kept for tests that check what the host made of it.
+
+    ``request_no``: the request it answers (:attr:`MockRobot.requests` once that request was
+    counted: 1 for the first); ``request``: that request, decoded; ``frame``: the reply as
+    the servo encoded it, before any wire fault; ``faults``: the wire faults that hit it
+    (``"dropped"``, ``"corrupted"``, ``"garbage"``, ``"delayed"``; empty when it went out
+    intact).
+    """
+
+    request_no: int
+    request: Any
+    servo_id: int
+    frame: bytes
+    faults: tuple[str, ...] = ()
+
+
 def attached(key: str) -> MockRobot:
     """The live :class:`MockRobot` registered under ``key`` (the host of its :attr:`url`)."""
     robot = _REGISTRY.get(key)
@@ -78,13 +97,16 @@ class MockRobot:
             ``zero_offset`` is added on top of it.
         torque_on: servos start with torque enabled, holding the home pose.
         world_config: physics settings of the :class:`SimWorld`.
+        record_answers: keep every reply frame the servos send in :attr:`answers`
+            (ground truth for tests; the reader clears the list as it goes).
     """
 
     def __init__(self, model: RobotModel | str, protocol: str = "feetech", *,
                  faults: FaultConfig | None = None, seed: int = 0, realtime: bool = True,
                  baud: int | None = None, timing: bool = True,
                  servo_map: Sequence[ServoSpec] | None = None, torque_on: bool = True,
-                 world_config: WorldConfig | None = None) -> None:
+                 world_config: WorldConfig | None = None,
+                 record_answers: bool = False) -> None:
         self.model = load_robot(model) if isinstance(model, str) else model
         self.protocol_name = protocol
         self.profile: FamilyProfile = profile_for(protocol)
@@ -148,6 +170,9 @@ class MockRobot:
         self.replies = 0
         self.injected = {"dropped": 0, "corrupted": 0, "garbage": 0, "delayed": 0}
         """How many reply frames each wire fault has hit so far."""
+        self.record_answers = record_answers
+        self.answers: list[Answer] = []
+        """Every reply sent since the list was last cleared (with ``record_answers``)."""
 
         home_ticks = self.true_map.ticks_from_radians(self.model.home_q)
         self.chain.power_up(home_ticks, torque_on, SUPPLY_VOLTAGE_V[protocol], AMBIENT_C)
@@ -371,39 +396,45 @@ class MockRobot:
             t += self._byte_time(len(frame))
             self._line_free = t
             if f.wire_faults:
-                out = self._inject(frame)
-                if out is None:
-                    continue
-                frame_bytes, extra_delay = out
+                frame_bytes, extra_delay, hit = self._inject(frame)
             else:
-                frame_bytes, extra_delay = bytearray(frame), 0.0
+                frame_bytes, extra_delay, hit = bytearray(frame), 0.0, ()
+            if self.record_answers:
+                self.answers.append(Answer(self.requests, request, servo.servo_id, bytes(frame),
+                                           hit))
+            if frame_bytes is None:
+                continue
             self.replies += 1
             self._rx.append((t + extra_delay, frame_bytes))
         # A delayed reply arrives after the ones sent behind it.
         if f.delay:
             self._rx = deque(sorted(self._rx, key=lambda item: item[0]))
 
-    def _inject(self, frame: bytes) -> tuple[bytearray, float] | None:
-        """Apply the wire faults to one reply frame; ``None`` when it is dropped."""
+    def _inject(self, frame: bytes) -> tuple[bytearray | None, float, tuple[str, ...]]:
+        """Apply the wire faults to one reply frame: the bytes that go on the line (``None``
+        when it is dropped), its extra delay (s) and the names of the faults that hit it."""
         f = self.faults
         u = self.rng.random(4)
         if u[0] < f.drop:
             self.injected["dropped"] += 1
-            return None
+            return None, 0.0, ("dropped",)
         out = bytearray(frame)
+        hit: list[str] = []
         if u[1] < f.corrupt:
             k = int(self.rng.integers(len(out)))
             out[k] ^= int(self.rng.integers(1, 256))
-            self.injected["corrupted"] += 1
+            hit.append("corrupted")
         if u[2] < f.garbage:
             junk = self.rng.integers(0, 256, int(self.rng.integers(1, 9)), dtype=np.uint8)
             out[:0] = bytes(junk)
-            self.injected["garbage"] += 1
+            hit.append("garbage")
         delay = 0.0
         if u[3] < f.delay:
             delay = f.delay_s
-            self.injected["delayed"] += 1
-        return out, delay
+            hit.append("delayed")
+        for name in hit:
+            self.injected[name] += 1
+        return out, delay, tuple(hit)
 
     def host_read(self, size: int, timeout_s: float) -> bytes:
         """Up to ``size`` bytes for the host: as soon as that many arrived, or what arrived

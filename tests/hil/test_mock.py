@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections import Counter
 
 import numpy as np
 import pytest
 
 from firmware_protocol.feetech import FEETECH_STS
+from firmware_protocol.packets import SyncRead
 from hil.bus import BusConfig, open_bus
+from hil.errors import ServoBusError
 from hil.mock import FaultConfig, MockRobot
 from policies.robot import load_robot
 
@@ -200,3 +204,30 @@ def test_fault_config_validates_and_parses() -> None:
     assert f.missing == (2, 3) and f.zero_offset == (1, 2, 3, 4) and f.echo
     with pytest.raises(ValueError, match="zero_offset needs one value per joint"):
         MockRobot(ARM4, faults=FaultConfig(zero_offset=(1, 2)), realtime=False)
+
+
+def test_recorded_answers_name_their_request_and_faults() -> None:
+    faults = FaultConfig(drop=0.3, corrupt=0.3)
+    with MockRobot(ARM4, "feetech", faults=faults, seed=2, realtime=False,
+                   record_answers=True) as mock, \
+            open_bus(mock.url, "feetech", ARM4, config=BusConfig(retries=0)) as bus:
+        with contextlib.suppress(ServoBusError):
+            bus.read_ticks()
+        first = list(mock.answers)
+        assert [a.servo_id for a in first] == list(mock.ids)
+        assert all(a.request_no == 1 and isinstance(a.request, SyncRead) for a in first)
+        # The frames are the servos' own, before the wire faults hit them.
+        assert all(FEETECH_STS.decode_status(a.frame).servo_id == a.servo_id for a in first)
+        mock.answers.clear()
+        before = Counter(mock.injected)
+        for _ in range(20):
+            with contextlib.suppress(ServoBusError):
+                bus.read_ticks()
+        hit = Counter(name for a in mock.answers for name in a.faults)
+        assert hit == Counter(mock.injected) - before
+        assert hit["dropped"] > 0 and hit["corrupted"] > 0
+        assert len(mock.answers) == 4 * (mock.requests - 1)
+    with MockRobot(ARM4, "feetech", realtime=False) as mock, \
+            open_bus(mock.url, "feetech", ARM4) as bus:
+        bus.read_ticks()
+        assert mock.answers == []  # recording is off by default
