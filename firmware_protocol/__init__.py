@@ -37,6 +37,9 @@ Host side (the bus)
     ``p.expected_replies(request_or_frame) -> ReplySpec``: the reply frames to wait for,
     in order, with their lengths in bytes (``total_length``), or ``open_ended`` for a
     broadcast ping; the half-duplex echo is not included (add ``len(request)``).
+    Each :class:`~.interface.ExpectedFrame` also says how many parameter bytes (and, on
+    LX, which command) its reply carries: ``frame.accepts(reply)`` tells the reply to this
+    request from a late reply to another one before its bytes are decoded.
     ``p.parser("host", on_error="raise"|"count")`` makes an incremental parser whose
     ``feed(chunk) -> list[packet]`` yields :class:`~.packets.Status` replies (LX:
     :class:`~.lx.LxReply`) and :class:`~.packets.Echo` for frames announced with
@@ -71,8 +74,9 @@ Parsers (:mod:`.framing`)
     frame the parser resynchronizes on the next header. ``on_error="raise"`` raises the
     typed error of the first broken frame and keeps everything else for the next
     ``feed`` (``feed(b"")`` continues); ``on_error="count"`` only counts, in
-    ``parser.stats`` (:class:`~.framing.ParserStats`). Random bytes raise nothing but
-    :class:`~.errors.ProtocolError` subclasses.
+    ``parser.stats`` (:class:`~.framing.ParserStats`), and ``parser.broken`` keeps the
+    ``(servo id, size)`` of the latest frames that failed their checksum. Random bytes
+    raise nothing but :class:`~.errors.ProtocolError` subclasses.
 
 Shared pieces
     Feetech and LX frames differ only in their header and in what LEN counts:
@@ -96,6 +100,7 @@ from typing import Any
 from firmware_protocol.dynamixel import DYNAMIXEL, DynamixelError, DynamixelProtocol
 from firmware_protocol.errors import (
     ChecksumError,
+    DecodeError,
     EncodeError,
     FrameError,
     LengthError,
@@ -160,6 +165,7 @@ __all__ = [
     "BulkWrite",
     "ChecksumError",
     "Clear",
+    "DecodeError",
     "DynamixelError",
     "DynamixelProtocol",
     "Echo",

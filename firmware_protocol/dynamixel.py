@@ -350,6 +350,7 @@ class DynamixelParser(FrameParser[Status | Request]):
 
     header = HEADER
     default_max_length = DEFAULT_MAX_LENGTH
+    id_offset = len(HEADER)  # the id follows the four header bytes
 
     def _frame_end(self, buf: bytearray, start: int) -> int:
         if len(buf) < start + 7:

@@ -11,7 +11,8 @@ Everything in ``firmware_protocol`` that rejects bytes or arguments raises a sub
     │   ├── ChecksumError          checksum / CRC does not match
     │   └── LengthError            length field is impossible
     ├── MalformedPacketError       frame is intact but its payload does not fit its instruction
-    │   └── UnknownInstructionError
+    │   ├── UnknownInstructionError
+    │   └── DecodeError            bytes are not the size of the value asked for
     ├── EncodeError                arguments cannot be encoded (id, address or value out of range)
     └── UnsupportedOperationError  the family has no such operation (LX has no register reads)
 """
@@ -52,6 +53,11 @@ class MalformedPacketError(ProtocolError):
 
 class UnknownInstructionError(MalformedPacketError):
     """The instruction (or LX command) byte is not one this family defines."""
+
+
+class DecodeError(MalformedPacketError, ValueError):
+    """Bytes do not have the size of the value asked for (a register read back with the
+    wrong number of bytes: a reply to some other read)."""
 
 
 class EncodeError(ProtocolError, ValueError):

@@ -51,6 +51,8 @@ NEED_MORE = -1
 """``_frame_end`` result: the frame is not complete yet."""
 NOT_A_FRAME = -2
 """``_frame_end`` result: the header bytes at this position cannot start a frame."""
+BROKEN_KEPT = 64
+"""How many of the latest broken frames a parser remembers (:attr:`FrameParser.broken`)."""
 
 
 @dataclass(slots=True)
@@ -71,12 +73,14 @@ class ParserStats:
 
 
 class FrameParser(Generic[P]):
-    """Base of the per-family parsers; subclasses set ``header`` and
+    """Base of the per-family parsers; subclasses set ``header``, ``id_offset`` and
     ``default_max_length`` (the bound on the length field unless ``max_length`` is given)
     and supply the three hooks below."""
 
     header: bytes = b""
     default_max_length: ClassVar[int]
+    id_offset: ClassVar[int] = -1
+    """Where the servo id sits, counted from a frame's first header byte (-1: nowhere)."""
 
     def __init__(
         self, role: Role = "host", *, on_error: OnError = "raise", max_length: int | None = None
@@ -92,6 +96,11 @@ class FrameParser(Generic[P]):
         self._buf = bytearray()
         self._pending: list[P | Echo] = []
         self._echoes: deque[bytes] = deque()
+        self.broken: deque[tuple[int, int]] = deque(maxlen=BROKEN_KEPT)
+        """``(servo id, frame bytes)`` of the latest frames that failed their checksum, with
+        the id as the frame says it: a host that asked that servo for a frame of that size
+        learns its reply came, broken, rather than not at all (the id byte may itself be
+        the broken one, so this is evidence, not proof)."""
 
     # -- hooks -----------------------------------------------------------------------
     def _frame_end(self, buf: bytearray, start: int) -> int:
@@ -120,10 +129,12 @@ class FrameParser(Generic[P]):
         self._echoes.clear()
 
     def reset(self) -> None:
-        """Forget buffered bytes, pending packets, announced echoes and the statistics."""
+        """Forget buffered bytes, pending packets, announced echoes, broken frames and the
+        statistics."""
         self._buf.clear()
         self._pending.clear()
         self._echoes.clear()
+        self.broken.clear()
         self.stats = ParserStats()
 
     @property
@@ -168,6 +179,8 @@ class FrameParser(Generic[P]):
                     pos = start + 1
                     if isinstance(err, ChecksumError):
                         stats.checksum_errors += 1
+                        if self.id_offset >= 0:
+                            self.broken.append((buf[start + self.id_offset], end - start))
                     else:
                         stats.length_errors += 1
                     if self.on_error == "raise":

@@ -28,13 +28,41 @@ from firmware_protocol.units import Endian, pack_uint, unpack_uint
 ReqT = TypeVar("ReqT")
 
 
+class ReplyPacket(Protocol):
+    """What every family's decoded reply has (:class:`~firmware_protocol.packets.Status`,
+    :class:`~firmware_protocol.lx.LxReply`)."""
+
+    @property
+    def servo_id(self) -> int: ...
+
+    @property
+    def params(self) -> bytes: ...
+
+
 @dataclass(frozen=True, slots=True)
 class ExpectedFrame:
-    """One reply frame a request should draw: from ``servo_id``, ``length`` bytes long
-    (before Dynamixel byte stuffing, which can only make it longer)."""
+    """One reply frame a request should draw: from ``servo_id`` (any servo where that is the
+    broadcast id: an open-ended request), ``length`` bytes long (before Dynamixel byte
+    stuffing, which can only make it longer), carrying ``params`` parameter bytes (the read
+    data, or a Dynamixel ping's model and firmware; the status error byte is not counted)
+    and, where a family's replies name the command they answer (LX), the command ``code``.
+    """
 
     servo_id: int
     length: int
+    params: int = 0
+    code: int | None = None
+
+    def accepts(self, reply: ReplyPacket) -> bool:
+        """Whether ``reply`` (decoded) is this frame: from this servo, with as many parameter
+        bytes and, where replies name one, the same command. One that is not answers some
+        other request (a late reply to an earlier one, or traffic of another host), and its
+        bytes must not be decoded as this request's data."""
+        if self.servo_id != BROADCAST_ID and reply.servo_id != self.servo_id:
+            return False
+        if len(reply.params) != self.params:
+            return False
+        return self.code is None or getattr(reply, "command", None) == self.code
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,13 +71,16 @@ class ReplySpec:
 
     Assumes the servos answer every instruction (Feetech status return level 1, Dynamixel
     level 2, the factory defaults). ``open_ended`` is set for a broadcast ping: any number
-    of ``open_length``-byte replies from servos whose ids are not known in advance, so the
-    bus collects until its timeout. The echo of a half-duplex adapter is not included.
+    of ``open_length``-byte replies (``open_params`` parameter bytes, command ``open_code``
+    where replies name one) from servos whose ids are not known in advance, so the bus
+    collects until its timeout. The echo of a half-duplex adapter is not included.
     """
 
     frames: tuple[ExpectedFrame, ...] = ()
     open_ended: bool = False
     open_length: int = 0
+    open_params: int = 0
+    open_code: int | None = None
 
     @property
     def total_length(self) -> int:
@@ -59,6 +90,11 @@ class ReplySpec:
     @property
     def expects_reply(self) -> bool:
         return bool(self.frames) or self.open_ended
+
+    @property
+    def open_frame(self) -> ExpectedFrame:
+        """Each reply of an open-ended request, from any servo."""
+        return ExpectedFrame(BROADCAST_ID, self.open_length, self.open_params, self.open_code)
 
 
 NO_REPLY = ReplySpec()
@@ -190,17 +226,19 @@ class RegisterProtocol:
         req = self._as_request(request)
         one = self.status_overhead
         if isinstance(req, SyncRead):
-            return ReplySpec(tuple(ExpectedFrame(i, one + req.length) for i in req.servo_ids))
+            n = req.length
+            return ReplySpec(tuple(ExpectedFrame(i, one + n, n) for i in req.servo_ids))
         if isinstance(req, BulkRead):
-            return ReplySpec(tuple(ExpectedFrame(i, one + n) for i, _, n in req.items))
+            return ReplySpec(tuple(ExpectedFrame(i, one + n, n) for i, _, n in req.items))
+        ping = self._ping_reply_params
         if isinstance(req, SyncWrite) or req.servo_id == BROADCAST_ID:
             if isinstance(req, Ping):
-                return ReplySpec(open_ended=True, open_length=one + self._ping_reply_params)
+                return ReplySpec(open_ended=True, open_length=one + ping, open_params=ping)
             return ReplySpec()
         if isinstance(req, Ping):
-            return ReplySpec((ExpectedFrame(req.servo_id, one + self._ping_reply_params),))
+            return ReplySpec((ExpectedFrame(req.servo_id, one + ping, ping),))
         if isinstance(req, Read):
-            return ReplySpec((ExpectedFrame(req.servo_id, one + req.length),))
+            return ReplySpec((ExpectedFrame(req.servo_id, one + req.length, req.length),))
         return ReplySpec((ExpectedFrame(req.servo_id, one),))
 
     _ping_reply_params: int = 0

@@ -159,8 +159,9 @@ class LxRequest:
     params: bytes = b""
 
     def values(self) -> tuple[int, ...]:
-        """The request's values, named by ``COMMANDS[command].fields``."""
-        return struct.unpack(COMMANDS[self.command].request, self.params)
+        """The request's values, named by ``COMMANDS[command].fields``; raises
+        :class:`MalformedPacketError` when ``params`` is not the command's size."""
+        return _unpack(COMMANDS[self.command].request, self.params, self.command, "request")
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,10 +173,24 @@ class LxReply:
     params: bytes
 
     def values(self) -> tuple[int, ...]:
-        """The reply's values, named by ``COMMANDS[command].fields``."""
+        """The reply's values, named by ``COMMANDS[command].fields``; raises
+        :class:`MalformedPacketError` when ``params`` is not the reply's size (or the command
+        draws no reply)."""
         fmt = COMMANDS[self.command].reply
-        assert fmt is not None
-        return struct.unpack(fmt, self.params)
+        if fmt is None:
+            raise MalformedPacketError(f"{self.command.name} is a write command and has no reply")
+        return _unpack(fmt, self.params, self.command, "reply")
+
+
+def _unpack(fmt: str, params: bytes, cmd: LxCommand, what: str) -> tuple[int, ...]:
+    # Parsed packets always fit (the parser checks the size by command); a packet built by
+    # hand, or a reply taken for another command's, may not.
+    if len(params) != struct.calcsize(fmt):
+        raise MalformedPacketError(
+            f"{cmd.name} {what} has {len(params)} parameter bytes, expected {struct.calcsize(fmt)}"
+        )
+    values: tuple[int, ...] = struct.unpack(fmt, params)
+    return values
 
 
 def _pack(fmt: str, values: Sequence[int], cmd: LxCommand) -> bytes:
@@ -342,10 +357,12 @@ class LxProtocol:
         fmt = COMMANDS[req.command].reply
         if fmt is None:
             return NO_REPLY
-        length = FRAME_OVERHEAD + struct.calcsize(fmt)
+        size = struct.calcsize(fmt)
+        length = FRAME_OVERHEAD + size
         if req.servo_id == BROADCAST_ID:
-            return ReplySpec(open_ended=True, open_length=length)
-        return ReplySpec((ExpectedFrame(req.servo_id, length),))
+            return ReplySpec(open_ended=True, open_length=length, open_params=size,
+                             open_code=req.command)
+        return ReplySpec((ExpectedFrame(req.servo_id, length, size, req.command),))
 
     def encode_reply(
         self, request: LxRequest | bytes, servo_id: int, params: bytes = b"", error: int = 0

@@ -106,6 +106,7 @@ class SumFrameParser(FrameParser[P]):
     decode the frames in ``_decode``."""
 
     layout: ClassVar[SumFrame]
+    id_offset: ClassVar[int] = _ID_AT
     _min_length: ClassVar[int]
     _uncounted: ClassVar[int]
 

@@ -12,7 +12,7 @@ import enum
 from dataclasses import dataclass
 from typing import Literal
 
-from firmware_protocol.errors import EncodeError
+from firmware_protocol.errors import DecodeError, EncodeError
 from firmware_protocol.units import (
     Endian,
     decode_sign_magnitude,
@@ -75,9 +75,10 @@ class Register:
             ) from err
 
     def decode(self, data: bytes, endian: Endian) -> int:
-        """The value held by this register's bytes."""
+        """The value held by this register's bytes; :class:`DecodeError` when ``data`` is not
+        exactly the register's size (a reply to some other read)."""
         if len(data) != self.size:
-            raise EncodeError(f"register at {self.address} has {self.size} bytes, got {len(data)}")
+            raise DecodeError(f"register at {self.address} has {self.size} bytes, got {len(data)}")
         raw = unpack_uint(data, endian)
         if self.signed == "sign_magnitude":
             assert self.sign_bit is not None

@@ -7,6 +7,7 @@ import pytest
 from firmware_protocol import feetech
 from firmware_protocol.errors import (
     ChecksumError,
+    DecodeError,
     EncodeError,
     LengthError,
     MalformedPacketError,
@@ -252,3 +253,12 @@ def test_scs_table_is_big_endian() -> None:
     # Manual 1.0: potentiometer (SCS) servos send the high byte first.
     assert Scs.GOAL_POSITION.register.encode(512, "big") == b"\x02\x00"
     assert Scs.PRESENT_LOAD.register.decode(b"\x04\x64", "big") == -100
+
+
+def test_register_bytes_of_the_wrong_size_are_a_decode_error() -> None:
+    position = Sts3215.PRESENT_POSITION.register
+    assert position.decode(b"\x00\x08", "little") == 2048
+    # A health read's 8 bytes are no position: typed, never a bare ValueError of the encoder.
+    with pytest.raises(DecodeError, match="register at 56 has 2 bytes, got 8") as info:
+        position.decode(bytes(8), "little")
+    assert isinstance(info.value, MalformedPacketError)

@@ -181,3 +181,12 @@ def test_faults_and_table() -> None:
                 assert entry.entry.field in lx.COMMANDS[cmd].fields, entry
     assert Lx16a.PRESENT_POSITION.entry.read is C.POS_READ
     assert Lx16a.BAUD_RATE.entry.read is None and lx.BAUD_RATE == 115_200
+
+
+def test_values_of_the_wrong_size_are_a_malformed_packet() -> None:
+    with pytest.raises(MalformedPacketError, match="POS_READ reply has 1 parameter bytes, expected 2"):
+        LxReply(1, C.POS_READ, b"\x01").values()
+    with pytest.raises(MalformedPacketError, match="no reply"):
+        LxReply(1, C.MOVE_START, b"").values()
+    with pytest.raises(MalformedPacketError, match="MOVE_TIME_WRITE request has 1"):
+        LxRequest(1, C.MOVE_TIME_WRITE, b"\x00").values()
