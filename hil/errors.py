@@ -10,6 +10,7 @@ the byte protocol (:mod:`firmware_protocol.errors`) and of pyserial are wrapped 
     ├── BusTimeoutError            a reply did not arrive (in full) before its deadline
     │   └── MissingServoError      one servo never answers, even after the retries
     ├── ChecksumError              replies kept failing their checksum / CRC
+    ├── MalformedReplyError        replies were intact but did not fit the request
     ├── WrongIdError               a reply came from a servo that was not asked
     ├── ServoStatusError           a servo answered with error flags set
     ├── PortClosedError            the port is closed (or was closed under a running loop)
@@ -44,6 +45,16 @@ class MissingServoError(BusTimeoutError):
 
 class ChecksumError(ServoBusError):
     """Replies kept failing their checksum (Feetech, LX) or CRC (Dynamixel) after the retries."""
+
+
+class MalformedReplyError(ServoBusError):
+    """Replies from ``servo_ids`` came intact (checksum good) but did not fit the request:
+    the wrong number of data bytes, or (LX) an answer to another command, after the
+    retries; or reply bytes that could not be decoded as the value asked for."""
+
+    def __init__(self, message: str, servo_ids: tuple[int, ...] = ()) -> None:
+        super().__init__(message)
+        self.servo_ids = servo_ids
 
 
 class WrongIdError(ServoBusError):

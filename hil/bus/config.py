@@ -10,6 +10,14 @@ delay each servo waits before answering (Feetech/Dynamixel register "return dela
 2 us per unit; the Dynamixel X factory value 250 means 500 us). ``margin_s`` covers the host
 side: OS scheduling and the USB adapter's latency (an FTDI adapter holds received bytes for
 up to its latency timer, 16 ms by default; set it to 1 ms, see :mod:`hil.transport`).
+
+Late replies: the protocols carry no sequence number, so a reply that comes after its
+deadline looks exactly like the answer to the next request of the same shape (same servo,
+same size, same LX command). The bus remembers each reply it stopped waiting for, for
+``late_reply_s`` past the deadline, and before it sends a request such a reply could pass
+for, it reads and drops input until that reply has come or its time is up. Replies of
+another shape are told apart by their size and command and dropped. A reply later than
+``late_reply_s`` past its deadline is beyond what the bus can recognise.
 """
 
 from __future__ import annotations
@@ -36,6 +44,11 @@ class BusConfig:
         backoff_factor: growth of the backoff.
         call_budget_s: upper bound on the time one call may spend over all its attempts.
         scan_timeout_s: how long a scan waits for each ping (and a broadcast ping collects).
+        late_reply_s: how long past its deadline a reply the bus gave up on may still
+            arrive (see the module docstring); a request it could be taken for waits for
+            it, up to this long. The default is three times an FTDI adapter's default
+            latency timer (16 ms), the usual reason for a reply to reach the host late;
+            it must be shorter than ``call_budget_s``.
         echo: the adapter is single-wire half duplex and hears its own requests.
         replies_to_writes: the servos' status return level makes them answer writes
             (Feetech level 1, Dynamixel level 2: the factory settings).
@@ -52,6 +65,7 @@ class BusConfig:
     backoff_factor: float = 2.0
     call_budget_s: float = 0.25
     scan_timeout_s: float = 0.015
+    late_reply_s: float = 0.05
     echo: bool = False
     replies_to_writes: bool = True
     status_errors: Literal["raise", "count"] = "raise"
@@ -64,7 +78,8 @@ class BusConfig:
             raise bad("baudrate", "must be a positive integer")
         if self.bits_per_byte not in (10, 11, 12):
             raise bad("bits_per_byte", "must be 10 (8N1), 11 or 12")
-        for name in ("return_delay_s", "margin_s", "backoff_s", "call_budget_s", "scan_timeout_s"):
+        for name in ("return_delay_s", "margin_s", "backoff_s", "call_budget_s", "scan_timeout_s",
+                     "late_reply_s"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
                 raise bad(name, "must be a finite number >= 0")
@@ -74,6 +89,8 @@ class BusConfig:
             raise bad("backoff_factor", "must be >= 1")
         if self.status_errors not in ("raise", "count"):
             raise bad("status_errors", "must be 'raise' or 'count'")
+        if self.late_reply_s >= self.call_budget_s:
+            raise bad("late_reply_s", f"must be shorter than call_budget_s ({self.call_budget_s})")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> BusConfig:
@@ -110,10 +127,14 @@ class BusStats:
 
     ``transactions``: requests sent (retries included); ``timeouts``: attempts that ended
     with replies missing; ``checksum_errors``/``length_errors``/``malformed``: broken reply
-    frames; ``wrong_ids``: replies from servos that were not asked; ``echoes``: own
-    requests heard back; ``garbage_bytes``: bytes that could not start a frame;
-    ``retries``: attempts after the first; ``status_errors``: replies with error flags;
-    ``failures``: calls that raised after exhausting their retries.
+    frames; ``wrong_ids``: replies from servos that were not asked; ``late_frames``:
+    intact replies to requests the bus had given up on, recognised and dropped;
+    ``mismatched``: intact replies from an asked servo that fit neither the request nor a
+    late reply (wrong size or command), dropped; ``drains``: times the bus waited for late
+    replies before a request they could have passed for; ``echoes``: own requests heard
+    back; ``garbage_bytes``: bytes that could not start a frame; ``retries``: attempts
+    after the first; ``status_errors``: replies with error flags; ``failures``: calls that
+    raised after exhausting their retries.
     """
 
     transactions: int = 0
@@ -122,6 +143,9 @@ class BusStats:
     length_errors: int = 0
     malformed: int = 0
     wrong_ids: int = 0
+    late_frames: int = 0
+    mismatched: int = 0
+    drains: int = 0
     echoes: int = 0
     garbage_bytes: int = 0
     retries: int = 0
@@ -137,6 +161,6 @@ class BusStats:
 
     @property
     def errors(self) -> int:
-        """Every counted fault (timeouts and broken or foreign frames)."""
+        """Every counted fault (timeouts and broken, foreign, late or mismatched frames)."""
         return (self.timeouts + self.checksum_errors + self.length_errors + self.malformed
-                + self.wrong_ids)
+                + self.wrong_ids + self.late_frames + self.mismatched)

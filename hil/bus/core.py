@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from firmware_protocol.interface import ReplySpec
+from firmware_protocol.errors import ProtocolError
+from firmware_protocol.interface import ExpectedFrame, ReplySpec
 from firmware_protocol.lx import LxReply
 from firmware_protocol.packets import BROADCAST_ID, Echo, Status
 from firmware_protocol.tables import ControlTable
@@ -30,6 +31,7 @@ from hil.bus.profiles import FamilyProfile, joint_map_for
 from hil.errors import (
     BusTimeoutError,
     ChecksumError,
+    MalformedReplyError,
     MissingServoError,
     PortClosedError,
     ServoStatusError,
@@ -45,6 +47,40 @@ REPLY_TYPES = (Status, LxReply)
 
 _CACHE_LIMIT = 256
 """Entries kept in a bus's request-frame and reply-spec caches before they start over."""
+
+
+@dataclass(eq=False)
+class _Owed:
+    """A reply the bus stopped waiting for in call number ``call``: it may still arrive,
+    until ``expires`` (transport clock, s), and must not be taken for a newer one."""
+
+    frame: ExpectedFrame
+    expires: float
+    call: int
+
+
+@dataclass
+class _Attempt:
+    """What one attempt heard: the replies that fit, by id; the broken frames; whether a
+    frame was cut off at the deadline; the asked servos whose intact replies did not fit."""
+
+    got: dict[int, Reply]
+    broken: int
+    incomplete: bool
+    mismatched: set[int]
+
+
+def _could_pass_for(owed: ExpectedFrame, wanted: ExpectedFrame) -> bool:
+    """Whether a late ``owed`` reply would be taken for the ``wanted`` one (same shape)."""
+    if wanted.servo_id == BROADCAST_ID:  # an open-ended request takes any servo's
+        return owed.params == wanted.params and owed.code == wanted.code
+    return owed == wanted
+
+
+def _decoded(what: str, servo_ids: Sequence[int], err: Exception) -> MalformedReplyError:
+    ids = ", ".join(str(i) for i in servo_ids)
+    return MalformedReplyError(f"{what}: reply from servo(s) {ids} cannot be decoded: {err}",
+                               tuple(servo_ids))
 
 
 @dataclass(frozen=True)
@@ -83,6 +119,15 @@ class ServoBus:
 
     Thread safety: one transaction at a time (an internal lock); :meth:`close` may be
     called from another thread and makes a running call raise :class:`PortClosedError`.
+
+    Replies: a value a call returns is one its servo sent in answer to that call's request
+    (the first attempt or a retry). Before each request the bus drops the input that came
+    since the last one; a reply of the wrong size or command (LX) is never decoded; a
+    reply the bus gave up on is remembered for ``late_reply_s`` past its deadline, and a
+    request it could pass for waits until it came or its time is up
+    (:class:`~hil.bus.config.BusConfig`). Dropped frames are counted in :attr:`stats`;
+    a call whose replies keep failing raises a :class:`~hil.errors.ServoBusError` after
+    its retries, and nothing else leaves the bus for a fault on the wire.
     """
 
     def __init__(self, transport: Transport, profile: FamilyProfile, model: RobotModel,
@@ -100,6 +145,10 @@ class ServoBus:
         self._lock = threading.RLock()
         self._last_ticks: IntArray | None = None
         self._closed = False
+        # Replies given up on that may still arrive, and the number of the call in progress
+        # (a late reply to an earlier attempt of the same call answers the same request).
+        self._owed: list[_Owed] = []
+        self._call = 0
         # A control loop repeats the same few requests: the frame of a sync read with fixed
         # ids and addresses, and the replies a frame draws, are computed once.
         self._frames: dict[tuple[int, int, tuple[int, ...]], bytes] = {}
@@ -148,16 +197,66 @@ class ServoBus:
         self._parser.reset()
         return broken
 
-    def _attempt(self, frame: bytes, want: Sequence[int], open_ended: bool,
-                 reply_bytes: int, timeout_s: float,
-                 count_timeout: bool = True) -> tuple[dict[int, Reply], int, bool]:
-        """Send ``frame`` once and collect replies from ``want`` (or anyone, open-ended).
+    def _settle_late(self, packet: Reply) -> bool:
+        """If ``packet`` is a reply the bus gave up on, forget it and return ``True``."""
+        match = None
+        for owed in self._owed:
+            if owed.frame.accepts(packet) and (match is None or owed.expires < match.expires):
+                match = owed
+        if match is None:
+            return False
+        self._owed.remove(match)
+        self.stats.late_frames += 1
+        return True
 
-        Returns the statuses by id, the broken frames seen and whether bytes of an
-        incomplete frame were left when the deadline passed.
+    def _drain(self, want: Sequence[ExpectedFrame]) -> None:
+        """Before a request that draws ``want``: wait for the late replies of earlier calls
+        that could pass for one of those, reading and dropping input until each has come or
+        its time (``late_reply_s`` past its deadline) is up."""
+        if not self._owed:
+            return
+        t = self.transport
+        now = t.clock()
+        self._owed = owed = [o for o in self._owed if o.expires > now]
+        waiting = [o for o in owed if o.call != self._call
+                   and any(_could_pass_for(o.frame, f) for f in want)]
+        if not waiting:
+            return
+        self.stats.drains += 1
+        parser = self._parser
+        self._flush_parser_stats()
+        while waiting:
+            left = max(o.expires for o in waiting) - t.clock()
+            if left <= 0:
+                break
+            # Read until the replies waited for would be complete: a lock-stepped or real
+            # port returns as soon as that many bytes came, so the wait ends when they do.
+            need = sum(o.frame.length for o in waiting) - parser.buffered
+            chunk = t.read(max(1, need), left)
+            if not chunk:
+                break
+            for packet in parser.feed(chunk):
+                # Nothing is asked now: every reply on the line is a late one.
+                if isinstance(packet, REPLY_TYPES) and not self._settle_late(packet):
+                    self.stats.late_frames += 1
+            now = t.clock()
+            waiting = [o for o in waiting if o in self._owed and o.expires > now]
+        self._flush_parser_stats()
+
+    def _attempt(self, frame: bytes, want: Sequence[ExpectedFrame], timeout_s: float, *,
+                 open_frame: ExpectedFrame | None = None,
+                 count_timeout: bool = True) -> _Attempt:
+        """Send ``frame`` once and collect the replies ``want`` (or, with ``open_frame``,
+        any number of replies of that shape until the timeout).
+
+        Only a reply that fits its expected frame (servo, size, LX command) is taken; one
+        that does not is a late reply to an earlier request (dropped and counted), or
+        mismatched. Replies still missing at the deadline are remembered as owed.
         """
         t = self.transport
         self._flush_parser_stats()
+        # Drop what came in since the last request: nothing on the line before this request
+        # can be its answer.
         t.reset_input_buffer()
         echo_len = 0
         if self.config.echo:
@@ -166,10 +265,15 @@ class ServoBus:
         t.write(frame)
         self.stats.transactions += 1
         got: dict[int, Reply] = {}
-        pending = set(want)
+        expect = {f.servo_id: f for f in want}
+        pending = set(expect)
+        mismatched: set[int] = set()
+        open_ended = open_frame is not None
+        reply_bytes = sum(f.length for f in want)
         expected = reply_bytes + echo_len
         deadline = t.clock() + timeout_s
         per_frame = reply_bytes // max(1, len(want)) if want else 0
+        stats = self.stats
         while open_ended or pending:
             left = deadline - t.clock()
             if left <= 0:
@@ -185,21 +289,50 @@ class ServoBus:
                 if not isinstance(packet, REPLY_TYPES):
                     # A request frame (LX frames say what they are): someone else's traffic,
                     # or an echo we were not told about.
-                    self.stats.wrong_ids += 1
+                    stats.wrong_ids += 1
                     continue
-                if open_ended:
-                    got.setdefault(packet.servo_id, packet)
-                elif packet.servo_id in pending:
-                    got[packet.servo_id] = packet
-                    pending.discard(packet.servo_id)
+                sid = packet.servo_id
+                if open_frame is not None:
+                    if open_frame.accepts(packet):
+                        got.setdefault(sid, packet)
+                    elif not self._settle_late(packet):
+                        stats.mismatched += 1
+                    continue
+                exp = expect.get(sid) if sid in pending else None
+                if exp is not None and exp.accepts(packet):
+                    got[sid] = packet
+                    pending.discard(sid)
+                elif self._settle_late(packet):
+                    pass
+                elif exp is not None:
+                    # Intact, from a servo asked, but not what was asked: never decoded.
+                    stats.mismatched += 1
+                    mismatched.add(sid)
                 else:
-                    self.stats.wrong_ids += 1
+                    stats.wrong_ids += 1
             expected = per_frame * len(pending) + echo_len
         incomplete = self._parser.buffered > 0
+        # A reply that came broken has come: it is not owed, and no drain waits for it (the
+        # commonest fault costs a retry, not late_reply_s). Trusting the id byte of a broken
+        # frame is wrong only when that frame was itself a late one of this call and the
+        # servo's new reply is late too: two faults on one servo within one call.
+        came_broken = {sid for sid, n in self._parser.broken
+                       if sid in pending and n == expect[sid].length}
         broken = self._flush_parser_stats()
-        if pending and count_timeout:
-            self.stats.timeouts += 1
-        return got, broken, incomplete
+        expires = deadline + self.config.late_reply_s
+        if pending:
+            if count_timeout:
+                stats.timeouts += 1
+            for sid in pending - came_broken:
+                self._owed.append(_Owed(expect[sid], expires, self._call))
+        if got and self._owed:
+            # A reply taken here may have been the one an earlier attempt of this call gave
+            # up on; then this attempt's is still on its way, and owed as long.
+            for owed in self._owed:
+                if owed.call == self._call and expect.get(owed.frame.servo_id) == owed.frame \
+                        and owed.frame.servo_id in got:
+                    owed.expires = max(owed.expires, expires)
+        return _Attempt(got, broken, incomplete, mismatched & pending)
 
     def _transact(self, build: Callable[[tuple[int, ...]], bytes], ids: Sequence[int],
                   what: str, *, check_status: bool = True,
@@ -207,13 +340,16 @@ class ServoBus:
         """Run one logical transaction with the configured retries.
 
         ``build(ids)`` encodes the request for the servos still to be heard from (a sync
-        read is re-sent for the missing ids only). Returns statuses by id.
+        read is re-sent for the missing ids only). Returns statuses by id, each the servo's
+        answer to this call's request (its first attempt or a retry): late replies to
+        earlier calls are waited out or told apart (see :meth:`_drain`, :meth:`_attempt`).
         """
         cfg = self.config
         with self._lock:
             self._check_open()
             t = self.transport
             start = t.clock()
+            self._call += 1
             remaining = tuple(ids)
             results: dict[int, Reply] = {}
             attempt = 0
@@ -224,15 +360,14 @@ class ServoBus:
                     return {}
                 spec = self._reply_spec(frame)
                 if spec.open_ended:
-                    timeout = cfg.scan_timeout_s
-                    got, broken, incomplete = self._attempt(frame, (), True, 0, timeout)
-                    return got
-                want = tuple(f.servo_id for f in spec.frames)
-                timeout = cfg.reply_timeout_s(len(frame), spec.total_length, len(want),
+                    self._drain((spec.open_frame,))
+                    out = self._attempt(frame, (), cfg.scan_timeout_s, open_frame=spec.open_frame)
+                    return out.got
+                timeout = cfg.reply_timeout_s(len(frame), spec.total_length, len(spec.frames),
                                               t.baudrate)
-                got, broken, incomplete = self._attempt(frame, want, False,
-                                                        spec.total_length, timeout)
-                results.update(got)
+                self._drain(spec.frames)
+                out = self._attempt(frame, spec.frames, timeout)
+                results.update(out.got)
                 remaining = tuple(i for i in remaining if i not in results)
                 if not remaining:
                     break
@@ -240,7 +375,7 @@ class ServoBus:
                 wait = cfg.backoff_before(attempt)
                 if attempt > cfg.retries or t.clock() - start + wait > cfg.call_budget_s:
                     self.stats.failures += 1
-                    raise self._failure(what, remaining, attempt, broken, incomplete)
+                    raise self._failure(what, remaining, attempt, out)
                 self.stats.retries += 1
                 t.sleep(wait)
             if self._closed:
@@ -282,10 +417,15 @@ class ServoBus:
                 self._parser.feed(chunk)
             self._flush_parser_stats()
 
-    def _failure(self, what: str, missing: tuple[int, ...], attempts: int, broken: int,
-                 incomplete: bool) -> Exception:
+    def _failure(self, what: str, missing: tuple[int, ...], attempts: int,
+                 last: _Attempt) -> Exception:
         ids = ", ".join(str(i) for i in missing)
         tries = f"after {attempts} attempt(s)"
+        broken, incomplete = last.broken, last.incomplete
+        if last.mismatched:
+            odd = ", ".join(str(i) for i in sorted(last.mismatched))
+            return MalformedReplyError(f"{what}: replies from servo(s) {odd} did not fit the "
+                                       f"request (wrong size or command) {tries}", missing)
         if broken:
             return ChecksumError(f"{what}: replies from servo(s) {ids} kept arriving broken "
                                  f"({broken} bad frame(s) in the last attempt) {tries}")
@@ -353,8 +493,12 @@ class ServoBus:
 
     def read_register(self, servo_id: int, reg: ControlTable) -> int:
         """Value of register ``reg`` (an enum member of the family's control table)."""
-        status = self._read_block([servo_id], reg.address, reg.size, f"read {reg.name}")
-        return self.profile.decode(reg, status[servo_id].params)
+        what = f"read {reg.name}"
+        status = self._read_block([servo_id], reg.address, reg.size, what)
+        try:
+            return self.profile.decode(reg, status[servo_id].params)
+        except ProtocolError as err:
+            raise _decoded(what, [servo_id], err) from err
 
     def write_register(self, servo_id: int, reg: ControlTable, value: int) -> None:
         """Write ``value`` to register ``reg`` of one servo (or :data:`BROADCAST_ID`)."""
@@ -369,8 +513,12 @@ class ServoBus:
     def sync_read_register(self, reg: ControlTable, ids: Sequence[int] | None = None) -> dict[int, int]:
         """``reg`` of every servo (default: the robot's), one sync read; values by id."""
         ids = list(self.ids if ids is None else ids)
-        res = self._read_block(ids, reg.address, reg.size, f"sync read {reg.name}")
-        return {i: self.profile.decode(reg, res[i].params) for i in ids}
+        what = f"sync read {reg.name}"
+        res = self._read_block(ids, reg.address, reg.size, what)
+        try:
+            return {i: self.profile.decode(reg, res[i].params) for i in ids}
+        except ProtocolError as err:
+            raise _decoded(what, ids, err) from err
 
     def sync_write_register(self, reg: ControlTable, values: Mapping[int, int]) -> None:
         """Write ``values`` (id -> value) to ``reg`` in one sync write."""
@@ -408,16 +556,21 @@ class ServoBus:
         proto = self.protocol
         with self._lock:
             self._check_open()
+            self._call += 1
             frame = proto.ping(servo_id)
             spec = proto.expected_replies(frame)
+            open_frame = spec.open_frame if spec.open_ended else None
+            want = spec.frames if open_frame is None else (open_frame,)
             timeout = max(self.config.scan_timeout_s,
                           self.config.reply_timeout_s(len(frame), spec.total_length, 1,
                                                       self.transport.baudrate))
             for _ in range(1 + (self.config.retries if retries else 0)):
+                self._drain(want)
                 # An unanswered ping is an answer (nobody there), not a bus fault.
-                got, _, _ = self._attempt(frame, (servo_id,), False, spec.total_length, timeout,
-                                          count_timeout=False)
-                if servo_id in got:
+                out = self._attempt(frame, spec.frames, timeout, open_frame=open_frame,
+                                    count_timeout=False)
+                answered = bool(out.got) if open_frame is not None else servo_id in out.got
+                if answered:
                     return True
             return False
 
@@ -441,6 +594,8 @@ class ServoBus:
         return hits
 
     def _set_baudrate(self, baud: int) -> None:
+        # Replies owed at the old rate reach the port at the new one as noise, never intact.
+        self._owed.clear()
         setter = getattr(self.transport, "set_baudrate", None)
         if setter is None:
             if baud != self.transport.baudrate:
@@ -461,7 +616,10 @@ class ServoBus:
         ids = self.ids
         res = self._read_block(ids, reg.address, reg.size, "read positions")
         decode, endian = reg.register.decode, self.profile.endian
-        ticks = np.array([decode(bytes(res[i].params), endian) for i in ids], dtype=np.int64)
+        try:
+            ticks = np.array([decode(bytes(res[i].params), endian) for i in ids], dtype=np.int64)
+        except ProtocolError as err:  # the replies were checked for size: never expected
+            raise _decoded("read positions", ids, err) from err
         self._last_ticks = ticks
         return ticks
 
@@ -535,13 +693,16 @@ class ServoBus:
                 off = reg.address - start
                 return p.decode(reg, data[off:off + reg.size])
 
-            out[sid] = ServoHealth(
-                servo_id=sid,
-                voltage_v=value(p.present_voltage) * p.voltage_unit_v,
-                temperature_c=float(value(p.present_temperature)),
-                load=value(p.present_load) / p.load_full_scale,
-                position_ticks=value(p.present_position),
-                speed_rad_s=value(p.present_speed) * p.speed_unit_rad_s,
-                error=getattr(res[sid], "error", 0),
-            )
+            try:
+                out[sid] = ServoHealth(
+                    servo_id=sid,
+                    voltage_v=value(p.present_voltage) * p.voltage_unit_v,
+                    temperature_c=float(value(p.present_temperature)),
+                    load=value(p.present_load) / p.load_full_scale,
+                    position_ticks=value(p.present_position),
+                    speed_rad_s=value(p.present_speed) * p.speed_unit_rad_s,
+                    error=getattr(res[sid], "error", 0),
+                )
+            except ProtocolError as err:
+                raise _decoded("read health", [sid], err) from err
         return out

@@ -20,10 +20,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from firmware_protocol.errors import ProtocolError
 from firmware_protocol.lx import COMMANDS, LxCommand, LxFault, LxReply
 from firmware_protocol.packets import BROADCAST_ID
 from hil.bus.core import ServoBus, ServoHealth
-from hil.errors import UnsupportedOperationError
+from hil.errors import MalformedReplyError, UnsupportedOperationError
 from hil.joint_map import IntArray
 
 MAX_MOVE_TIME_MS = 30_000
@@ -42,8 +43,12 @@ class LxServoBus(ServoBus):
         res = self._transact(lambda _r: proto.command(servo_id, cmd, *values), [servo_id],
                              cmd.name)
         reply = res[servo_id]
-        assert isinstance(reply, LxReply)
-        return reply.values()
+        assert isinstance(reply, LxReply)  # the LX parser yields nothing else
+        try:
+            return reply.values()
+        except ProtocolError as err:  # the reply was checked for command and size
+            raise MalformedReplyError(f"{cmd.name}: reply from servo {servo_id} cannot be "
+                                      f"decoded: {err}", (servo_id,)) from err
 
     # -- the command map as registers ---------------------------------------------------
     def read_register(self, servo_id: int, reg: Any) -> int:

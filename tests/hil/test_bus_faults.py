@@ -1,5 +1,6 @@
 """The bus under the mock's injected wire faults: errors are counted and retried, failures
-are typed and name the servo, and nothing else escapes."""
+are typed and name the servo, late replies are never taken for new ones, and nothing else
+escapes."""
 
 from __future__ import annotations
 
@@ -8,9 +9,12 @@ import threading
 import numpy as np
 import pytest
 
-from firmware_protocol.feetech import FeetechError
+from firmware_protocol.feetech import FEETECH_STS, FeetechError
+from firmware_protocol.feetech_tables import Sts3215
+from firmware_protocol.lx_tables import Lx16a
 from hil.bus import BusConfig, open_bus
 from hil.errors import (
+    MalformedReplyError,
     MissingServoError,
     PortClosedError,
     PortOpenError,
@@ -184,3 +188,76 @@ def test_robot_closed_under_an_attached_port_is_port_closed() -> None:
     with pytest.raises(PortClosedError):
         bus.read_joint_positions()
     bus.close()
+
+
+def _late_by(mock: MockRobot, seconds: float) -> None:
+    """Let time pass until ``seconds`` before the next byte queued for the host is due."""
+    due = mock.next_arrival()
+    assert due is not None, "nothing is on its way"
+    mock.sleep(due - mock.clock() - seconds)
+
+
+def test_a_reply_given_up_on_is_waited_out_not_taken_for_the_next() -> None:
+    with MockRobot(ARM4, "feetech", realtime=False) as mock, \
+            open_bus(mock.url, "feetech", ARM4, config=BusConfig(retries=0)) as bus:
+        mock.faults = FaultConfig(delay=1.0, delay_s=0.03)  # every reply long after its deadline
+        with pytest.raises(MissingServoError):
+            bus.read_ticks()
+        # From now on the servos' answers are lost: all the next read could hear are the
+        # four late replies to the first, due 2 ms after it starts.
+        mock.faults = FaultConfig(drop=1.0)
+        _late_by(mock, 0.002)
+        with pytest.raises(MissingServoError):
+            bus.read_ticks()
+        assert bus.stats.drains == 1 and bus.stats.late_frames == 4
+        assert bus.stats.failures == 2
+
+
+def test_a_late_reply_of_another_size_is_dropped_not_decoded() -> None:
+    with MockRobot(ARM4, "feetech", realtime=False, record_answers=True) as mock, \
+            open_bus(mock.url, "feetech", ARM4, config=BusConfig(retries=0)) as bus:
+        mock.faults = FaultConfig(delay=1.0, delay_s=0.03)
+        with pytest.raises(MissingServoError):
+            bus.read_health()
+        # The position read's own replies come 5 ms late (in time), the health replies of
+        # 8 data bytes 2 ms after it started: in the middle of it.
+        mock.faults = FaultConfig(delay=1.0, delay_s=0.005)
+        _late_by(mock, 0.002)
+        mock.answers.clear()
+        ticks = bus.read_ticks()
+        answered = [FEETECH_STS.decode_status(a.frame).params for a in mock.answers]
+        assert ticks.tolist() == [int.from_bytes(p, "little") for p in answered]
+        assert bus.stats.late_frames == 4 and bus.stats.drains == 0  # no shape to confuse
+        assert bus.stats.timeouts == 1  # the health read only
+
+
+def test_lx_tells_late_replies_apart_by_their_command() -> None:
+    with MockRobot(ARM4, "lx", realtime=False, record_answers=True) as mock, \
+            open_bus(mock.url, "lx", ARM4, config=BusConfig(baudrate=115_200, retries=0)) as bus:
+        mock.faults = FaultConfig(delay=1.0, delay_s=0.03)
+        with pytest.raises(MissingServoError):
+            bus.read_register(1, Lx16a.VOLTAGE)
+        # A VIN_READ reply (7400 mV) is two bytes, like a position: only its command differs.
+        mock.faults = FaultConfig(delay=1.0, delay_s=0.005)
+        _late_by(mock, 0.002)
+        mock.answers.clear()
+        position = bus.read_register(1, Lx16a.PRESENT_POSITION)
+        (answer,) = mock.answers
+        assert position == int.from_bytes(answer.frame[5:7], "little", signed=True) != 7400
+        assert bus.stats.late_frames == 1
+
+
+def test_an_intact_reply_of_the_wrong_size_is_a_malformed_reply_error() -> None:
+    # loop:// hands every request back. A Feetech host reads the frame of READ(servo 1,
+    # address, 1 byte) as a status from servo 1 carrying two bytes (address and length):
+    # intact, from the servo asked, and not the size asked for. It is never decoded.
+    with open_bus("loop://", "feetech", ARM4, config=BusConfig(retries=2)) as bus:
+        with pytest.raises(MalformedReplyError, match=r"servo\(s\) 1 did not fit") as info:
+            bus.read_register(1, Sts3215.PRESENT_TEMPERATURE)
+        assert info.value.servo_ids == (1,)
+        assert bus.stats.mismatched == 3 and bus.stats.retries == 2 and bus.stats.failures == 1
+
+
+def test_late_reply_time_must_fit_the_call_budget() -> None:
+    with pytest.raises(ValueError, match="late_reply_s must be shorter than call_budget_s"):
+        BusConfig(late_reply_s=0.3, call_budget_s=0.25)
