@@ -15,6 +15,7 @@ the byte protocol (:mod:`firmware_protocol.errors`) and of pyserial are wrapped 
     ├── ServoStatusError           a servo answered with error flags set
     ├── PortClosedError            the port is closed (or was closed under a running loop)
     ├── PortOpenError              the port could not be opened
+    │   └── PortBusyError          another process (or bus) holds the port
     └── UnsupportedOperationError  the protocol family has no such operation
 """
 
@@ -83,6 +84,16 @@ class PortClosedError(ServoBusError):
 
 class PortOpenError(ServoBusError):
     """The port could not be opened (no such device, busy, permission, bad URL)."""
+
+
+class PortBusyError(PortOpenError):
+    """Someone else has ``port`` open: another process, or another bus in this one (the bus
+    opens its ports exclusively, see :func:`hil.transport.open_transport`)."""
+
+    def __init__(self, port: str) -> None:
+        super().__init__(f"port {port} is busy: another program (or another bus in this one) "
+                         "has it open")
+        self.port = port
 
 
 class UnsupportedOperationError(ServoBusError):

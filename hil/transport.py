@@ -23,7 +23,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import serial
 
-from hil.errors import PortClosedError, PortOpenError, ServoBusError
+from hil.errors import PortBusyError, PortClosedError, PortOpenError, ServoBusError
 
 MOCK_HANDLER_PACKAGE = "hil.mock"
 """Package holding ``protocol_simservo``: pyserial's URL handler for ``simservo://``."""
@@ -46,6 +46,10 @@ _PORT_ERRORS = (serial.SerialException, OSError, ValueError, TypeError, Attribut
 
 _GONE_ERRNOS = {errno.EIO, errno.ENXIO, errno.ENODEV, errno.EBADF}
 """errno values meaning the device went away (USB adapter unplugged, pty server ended)."""
+
+_BUSY_ERRNOS = {errno.EBUSY, errno.EWOULDBLOCK, errno.EAGAIN}
+"""errno values of an open that fails because someone else has the port: ``EBUSY`` from
+the kernel (a tty in exclusive mode, TIOCEXCL), ``EWOULDBLOCK`` from pyserial's ``flock``."""
 
 
 @runtime_checkable
@@ -200,15 +204,27 @@ class SerialTransport:
 
 def open_transport(url: str, baudrate: int = DEFAULT_BAUDRATE, **kwargs: Any) -> SerialTransport:
     """Open ``url`` (a device path or any pyserial URL, ``simservo://`` included) as 8N1 at
-    ``baudrate``; extra keyword arguments go to :func:`serial.serial_for_url`.
+    ``baudrate``, exclusively; extra keyword arguments go to :func:`serial.serial_for_url`.
 
-    Raises :class:`PortOpenError` naming the port when it cannot be opened.
+    Exclusive: two processes writing requests to one bus would each read the other's
+    replies, so a device is locked while open (pyserial's ``exclusive=True``: an advisory
+    ``flock`` on POSIX, held until the port is closed; Windows opens COM ports exclusively
+    anyway). A second open of a locked port, from this process or another, fails at once.
+    The lock binds programs that ask for it (this one, pyserial with ``exclusive=True``);
+    the vendors' SDKs do not. URL handlers (``loop://``, ``socket://``, ``simservo://``)
+    take the option and ignore it: an in-process mock is not shared with other processes.
+
+    Raises :class:`PortBusyError` naming the port when another holder has it,
+    :class:`PortOpenError` naming the port when it cannot be opened for another reason.
     """
     register_url_handlers()
+    kwargs.setdefault("exclusive", True)
     try:
         port = serial.serial_for_url(url, baudrate=baudrate, timeout=0.0, write_timeout=1.0,
                                      **kwargs)
     except (serial.SerialException, OSError, ValueError) as err:
+        if getattr(err, "errno", None) in _BUSY_ERRNOS:
+            raise PortBusyError(url) from err
         raise PortOpenError(f"cannot open {url!r}: {err}") from err
     return SerialTransport(port)
 
