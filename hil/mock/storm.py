@@ -37,7 +37,8 @@ from hil.bus.profiles import default_baud
 from hil.errors import ServoBusError
 from hil.mock.faults import FaultConfig
 from hil.mock.robot import Answer, MockRobot
-from policies.kinematics import FloatArray, RobotModel, load_robot
+from policies.kinematics import FloatArray
+from policies.robot import RobotModel, load_robot
 
 STORM_FAULTS = FaultConfig(drop=0.02, corrupt=0.05, garbage=0.02, delay=0.01, delay_s=0.05,
                            encoder_noise=1.0)

@@ -13,7 +13,7 @@ from firmware_protocol.feetech import FEETECH_STS
 from hil.bus import open_bus
 from hil.errors import PortBusyError, ServoBusError
 from hil.transport import TIMEOUT_STEP_S, open_transport
-from policies.kinematics import load_robot
+from policies.robot import load_robot
 
 
 def test_nearby_timeouts_reuse_the_port_timeout() -> None:
