@@ -66,7 +66,7 @@ Packets
     (``Ping``, ``Read``, ``Write``, ``RegWrite``, ``Action``, ``FactoryReset``, ``Reset``,
     ``Reboot``, ``Clear``, ``SyncRead``, ``SyncWrite``, ``BulkRead``, ``BulkWrite``) and the
     reply is ``Status(servo_id, error, params)`` with ``error`` an ``IntFlag``
-    (:class:`~.feetech.FeetechError`; :class:`~.dynamixel.DynamixelError` with its
+    (:class:`~.feetech.FeetechStatus`; :class:`~.dynamixel.DynamixelStatus` with its
     :func:`~.dynamixel.error_number`). LX uses :class:`~.lx.LxRequest` / :class:`~.lx.LxReply`.
 
 Parsers (:mod:`.framing`)
@@ -97,7 +97,7 @@ from collections.abc import Mapping
 from types import MappingProxyType
 from typing import Any
 
-from firmware_protocol.dynamixel import DYNAMIXEL, DynamixelError, DynamixelProtocol
+from firmware_protocol.dynamixel import DYNAMIXEL, DynamixelProtocol, DynamixelStatus
 from firmware_protocol.errors import (
     ChecksumError,
     DecodeError,
@@ -109,7 +109,7 @@ from firmware_protocol.errors import (
     UnknownInstructionError,
     UnsupportedOperationError,
 )
-from firmware_protocol.feetech import FEETECH_SCS, FEETECH_STS, FeetechError, FeetechProtocol
+from firmware_protocol.feetech import FEETECH_SCS, FEETECH_STS, FeetechProtocol, FeetechStatus
 from firmware_protocol.framing import FrameParser, OnError, ParserStats, Role
 from firmware_protocol.interface import ExpectedFrame, ReplySpec, ServoProtocol
 from firmware_protocol.lx import LX, LxCommand, LxProtocol, LxReply, LxRequest
@@ -166,14 +166,14 @@ __all__ = [
     "ChecksumError",
     "Clear",
     "DecodeError",
-    "DynamixelError",
     "DynamixelProtocol",
+    "DynamixelStatus",
     "Echo",
     "EncodeError",
     "ExpectedFrame",
     "FactoryReset",
-    "FeetechError",
     "FeetechProtocol",
+    "FeetechStatus",
     "FrameError",
     "FrameParser",
     "LengthError",

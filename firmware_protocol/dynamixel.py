@@ -83,7 +83,7 @@ class DynamixelInstruction(enum.IntEnum):
     BULK_WRITE = 0x93
 
 
-class DynamixelError(enum.IntFlag):
+class DynamixelStatus(enum.IntFlag):
     """Status error byte: ``ALERT`` (bit 7) plus an error number in bits 0..6."""
 
     ALERT = 0x80
@@ -103,7 +103,7 @@ class DynamixelErrorNumber(enum.IntEnum):
 
 
 ERROR_NUMBER_MASK = 0x7F
-_ERROR_FLAGS = tuple(DynamixelError(byte) for byte in range(256))
+_ERROR_FLAGS = tuple(DynamixelStatus(byte) for byte in range(256))
 """Every error byte's flags, made once: building an ``IntFlag`` costs more than a frame."""
 
 
@@ -415,7 +415,7 @@ class DynamixelProtocol(RegisterProtocol):
 
     _status_frame = staticmethod(_status_frame)
 
-    def error_flags(self, error: int) -> DynamixelError:
+    def error_flags(self, error: int) -> DynamixelStatus:
         if not 0 <= error <= 0xFF:
             raise EncodeError(f"error byte must be 0..255, got {error}")
         return _ERROR_FLAGS[error]
@@ -438,11 +438,11 @@ __all__ = [
     "CRC_TABLE",
     "DYNAMIXEL",
     "HEADER",
-    "DynamixelError",
     "DynamixelErrorNumber",
     "DynamixelInstruction",
     "DynamixelParser",
     "DynamixelProtocol",
+    "DynamixelStatus",
     "Echo",
     "crc16",
     "decode_request",

@@ -60,7 +60,7 @@ class FeetechInstruction(enum.IntEnum):
     SYNC_WRITE = 0x83
 
 
-class FeetechError(enum.IntFlag):
+class FeetechStatus(enum.IntFlag):
     """Status error byte, bit by bit (Feetech SDK ``ERRBIT_*``; 0 means no error).
 
     Bits the SDK does not name (4, 6, 7) are kept as raw bits of the value.
@@ -73,8 +73,8 @@ class FeetechError(enum.IntFlag):
     OVERLOAD = 0x20
 
 
-NO_ERROR = FeetechError(0)
-_ERROR_FLAGS = tuple(FeetechError(byte) for byte in range(256))
+NO_ERROR = FeetechStatus(0)
+_ERROR_FLAGS = tuple(FeetechStatus(byte) for byte in range(256))
 """Every error byte's flags, made once: building an ``IntFlag`` costs more than a frame."""
 
 FRAME = SumFrame("Feetech", HEADER, MIN_LENGTH, 4, "instruction/error")
@@ -197,7 +197,7 @@ class FeetechProtocol(RegisterProtocol):
     decode_status = staticmethod(decode_status)
     _status_frame = staticmethod(FRAME.encode)  # the error byte stands where requests carry INST
 
-    def error_flags(self, error: int) -> FeetechError:
+    def error_flags(self, error: int) -> FeetechStatus:
         return _ERROR_FLAGS[_byte("error", error)]
 
     def parser(self, role: Role = "host", *, on_error: OnError = "raise") -> FeetechParser:
@@ -214,10 +214,10 @@ __all__ = [
     "FEETECH_STS",
     "HEADER",
     "Echo",
-    "FeetechError",
     "FeetechInstruction",
     "FeetechParser",
     "FeetechProtocol",
+    "FeetechStatus",
     "checksum",
     "decode_request",
     "decode_status",

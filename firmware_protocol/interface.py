@@ -250,7 +250,7 @@ class RegisterProtocol:
 
         ``params``: the returned bytes (the read data; for a Dynamixel ping the model
         number and firmware version). ``error``: the status error byte, for example a
-        ``FeetechError`` or ``DynamixelError`` value.
+        ``FeetechStatus`` or ``DynamixelStatus`` value.
         """
         del request  # the register families' replies do not depend on the request
         return self._status_frame(servo_id, error, bytes(params))

@@ -165,8 +165,8 @@ Request = (
 @dataclass(frozen=True, slots=True)
 class Status:
     """A status (reply) packet: ``error`` decoded into the family's ``IntFlag``
-    (:class:`~firmware_protocol.feetech.FeetechError` or
-    :class:`~firmware_protocol.dynamixel.DynamixelError`), ``params`` the returned bytes."""
+    (:class:`~firmware_protocol.feetech.FeetechStatus` or
+    :class:`~firmware_protocol.dynamixel.DynamixelStatus`), ``params`` the returned bytes."""
 
     servo_id: int
     error: enum.IntFlag

@@ -69,7 +69,7 @@ class WrongIdError(ServoBusError):
 
 class ServoStatusError(ServoBusError):
     """Servo ``servo_id`` answered with error flags set; ``flags`` is the family's ``IntFlag``
-    (:class:`firmware_protocol.feetech.FeetechError`, ...), decoded into names in the message."""
+    (:class:`firmware_protocol.feetech.FeetechStatus`, ...), decoded into names in the message."""
 
     def __init__(self, servo_id: int, flags: enum.IntFlag | int) -> None:
         names = _flag_names(flags)

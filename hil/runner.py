@@ -47,6 +47,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from hil.bus.profiles import hazard_names
 from hil.camera import CameraError, Frame, StaleFrameError, ThreadedCamera
 from hil.errors import PortClosedError, ServoBusError, ServoStatusError
 from hil.recorder import STATUS_COMPLETE, STATUS_STOPPED, RunRecorder
@@ -59,10 +60,6 @@ from policies.targets import target_pose_for_block
 from policies.task import ReachTask, StepSemantics
 
 log = logging.getLogger("hil.runner")
-
-# Status flag names that mean the hardware is in danger (Feetech ERRBIT_*, Dynamixel
-# "hardware error" alert): stop, do not retry.
-HAZARD_FLAGS = ("VOLTAGE", "OVERHEAT", "OVERCURRENT", "OVERLOAD", "ALERT")
 
 
 class RunnerError(Exception):
@@ -211,13 +208,8 @@ def stop_on_signals(event: threading.Event,
 
 
 def _hazard(flags: Any) -> str | None:
-    """Names of hazard bits set in a status flag value, or ``None``."""
-    if not flags:
-        return None
-    names = [m.name for m in type(flags) if m.name and m.value and m in flags] \
-        if hasattr(type(flags), "__members__") else []
-    bad = [n for n in names if n in HAZARD_FLAGS]
-    return ", ".join(bad) if bad else None
+    """Names of the hazard bits (the family's, from the servo registry) set in ``flags``."""
+    return hazard_names(flags)
 
 
 def detection_dict(det: Any) -> dict[str, Any]:

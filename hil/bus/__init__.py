@@ -53,12 +53,10 @@ def bus_for_transport(transport: Transport, protocol: str, model: RobotModel,
                       servo_map: Sequence[ServoSpec] | None = None,
                       config: BusConfig | None = None) -> ServoBus:
     """A :class:`ServoBus` of family ``protocol`` over an already open ``transport``."""
-    profile = profile_for(protocol)
-    cls = ServoBus
-    if protocol == "lx":
-        from hil.bus.lx import LxServoBus
+    from hil.bus.lx import LxServoBus
 
-        cls = LxServoBus
+    profile = profile_for(protocol)
+    cls = {"register": ServoBus, "command": LxServoBus}[profile.bus_kind]
     return cls(transport, profile, model, servo_map, config)
 
 
@@ -70,7 +68,7 @@ def open_bus(url: str, protocol: str, model: RobotModel,
 
     ``servo_map`` overrides the robot's default servo map by joint name (the servo
     calibration's output). ``config`` defaults to ``BusConfig()`` at the family's usual
-    baud rate (1 Mbaud; LX 115200).
+    baud rate (``FamilyProfile.default_baud``: 1 Mbaud; LX 115200).
     Raises ``ValueError`` for an unknown protocol, :class:`hil.errors.PortOpenError`
     when the port cannot be opened.
     """

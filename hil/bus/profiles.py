@@ -1,5 +1,11 @@
-"""Per-family facts the bus and the mock servo share: which protocol object, which control
-table, and which of its registers play each role (present position, goal, torque, ...).
+"""The servo families: one registry entry each, with the facts the bus, the mock servo, the
+runner and the command line share: which protocol object, which control table, which of its
+registers play each role (present position, goal, torque, ...), how the bus talks to it
+(registers or commands), its factory baud rate, its nominal supply and the status bits that
+mean a hazard.
+
+A new family is its protocol module and table in :mod:`firmware_protocol` plus one builder
+here, listed in :data:`_BUILDERS`.
 
 Register addresses, sizes and signed encodings come from :mod:`firmware_protocol`'s control
 tables; this module only names roles and the units the bus converts at its boundary.
@@ -61,6 +67,17 @@ class FamilyProfile:
     return_delay_unit_s: float
     baud_codes: tuple[tuple[int, int], ...]
     """``(baud, register value)`` pairs of the baud-rate register."""
+    default_baud: int
+    """Line rate (bit/s) an arm's servos of this family are set to (1 Mbaud for the register
+    families, as the mock and the shipped robot files assume; LX is fixed at 115200)."""
+    supply_v: float
+    """Nominal supply (V) of the family's arms; the mock powers its servos with it."""
+    hazard: Any
+    """The status bits (the family's ``IntFlag``) that stop the runner: over-temperature,
+    supply out of range, overload; not the bits that only report a refused command."""
+    bus_kind: str = "register"
+    """``register``: sync read/write of control-table registers (one :class:`ServoBus`);
+    ``command``: one command per value, no sync (the LX bus and its mock chain)."""
     hardware_error: ControlTable | None = None
     ping_params: bool = False
     """Ping replies carry model number and firmware version (Dynamixel 2.0)."""
@@ -97,7 +114,7 @@ class FamilyProfile:
 
 
 def _feetech(name: str) -> FamilyProfile:
-    from firmware_protocol.feetech import FEETECH_STS
+    from firmware_protocol.feetech import FEETECH_STS, FeetechStatus
     from firmware_protocol.feetech_tables import Sts3215 as T
 
     # STS speed registers count encoder steps per second (manual: "50 steps/s = 0.732 rpm").
@@ -113,6 +130,9 @@ def _feetech(name: str) -> FamilyProfile:
         moving=T.MOVING, speed_unit_rad_s=2 * math.pi / 4096, voltage_unit_v=0.1,
         load_full_scale=1000, return_delay_unit_s=2e-6,
         baud_codes=((1_000_000, 0), (500_000, 1), (250_000, 2), (128_000, 3), (115_200, 4)),
+        default_baud=1_000_000, supply_v=7.4,
+        hazard=(FeetechStatus.VOLTAGE | FeetechStatus.OVERHEAT | FeetechStatus.OVERCURRENT
+                | FeetechStatus.OVERLOAD),
     )
 
 
@@ -122,7 +142,7 @@ SCS0009_SPAN_DEG = 300.0
 
 
 def _scs(name: str) -> FamilyProfile:
-    from firmware_protocol.feetech import FEETECH_SCS
+    from firmware_protocol.feetech import FEETECH_SCS, FeetechStatus
     from firmware_protocol.feetech_tables import SCS_POSITION_STEPS
     from firmware_protocol.feetech_tables import Scs as T
 
@@ -147,11 +167,14 @@ def _scs(name: str) -> FamilyProfile:
         moving=T.MOVING, speed_unit_rad_s=2 * math.pi / ticks_per_rev, voltage_unit_v=0.1,
         load_full_scale=1000, return_delay_unit_s=2e-6,
         baud_codes=((1_000_000, 0), (500_000, 1), (250_000, 2), (128_000, 3), (115_200, 4)),
+        default_baud=1_000_000, supply_v=7.4,
+        hazard=(FeetechStatus.VOLTAGE | FeetechStatus.OVERHEAT | FeetechStatus.OVERCURRENT
+                | FeetechStatus.OVERLOAD),
     )
 
 
 def _dynamixel(name: str) -> FamilyProfile:
-    from firmware_protocol.dynamixel import DYNAMIXEL
+    from firmware_protocol.dynamixel import DYNAMIXEL, DynamixelStatus
     from firmware_protocol.dynamixel_tables import Xl430 as T
 
     # X series velocities count 0.229 rev/min (e-Manual, "Profile Velocity (112)"); the
@@ -171,11 +194,14 @@ def _dynamixel(name: str) -> FamilyProfile:
         baud_codes=((9600, 0), (57_600, 1), (115_200, 2), (1_000_000, 3), (2_000_000, 4),
                     (3_000_000, 5), (4_000_000, 6)),
         hardware_error=T.HARDWARE_ERROR_STATUS, ping_params=True,
+        # ALERT: a hardware error (overheat, input voltage, overload...) latched in the
+        # Hardware Error Status register, which the bus reads when it is set.
+        default_baud=1_000_000, supply_v=12.0, hazard=DynamixelStatus.ALERT,
     )
 
 
 def _lx(name: str) -> FamilyProfile:
-    from firmware_protocol.lx import LX, POSITION_MAX
+    from firmware_protocol.lx import BAUD_RATE, LX, POSITION_MAX, LxFault
     from firmware_protocol.lx_tables import Lx16a as T
 
     # LX servos have commands, not registers; the roles name entries of the command map.
@@ -189,7 +215,9 @@ def _lx(name: str) -> FamilyProfile:
         present_load=T.PRESENT_LOAD, present_voltage=T.VOLTAGE,
         present_temperature=T.TEMPERATURE, model_number_reg=None, moving=T.MOVING,
         speed_unit_rad_s=0.0, voltage_unit_v=0.001, load_full_scale=1,
-        return_delay_unit_s=0.0, baud_codes=((115_200, 0),),
+        return_delay_unit_s=0.0, baud_codes=((BAUD_RATE, 0),),
+        default_baud=BAUD_RATE, supply_v=7.4, bus_kind="command",
+        hazard=LxFault.OVER_TEMPERATURE | LxFault.OVER_VOLTAGE | LxFault.LOCKED_ROTOR,
     )
 
 
@@ -198,8 +226,21 @@ _CACHE: dict[str, FamilyProfile] = {}
 
 
 def default_baud(protocol: str) -> int:
-    """Factory-configured line rate of an arm's servos: 1 Mbaud, except LX (fixed 115200)."""
-    return 115_200 if protocol == "lx" else 1_000_000
+    """The line rate an arm's servos of family ``protocol`` listen at by default (bit/s)."""
+    return profile_for(protocol).default_baud
+
+
+def hazard_names(flags: Any) -> str | None:
+    """The hazard bits set in a status flag value of any family (``"OVERHEAT, OVERLOAD"``),
+    or ``None`` when there are none (or the value is no family's status type)."""
+    if not flags:
+        return None
+    for protocol in PROTOCOLS:
+        hazard = profile_for(protocol).hazard
+        if type(hazard) is type(flags):
+            bad = [m.name for m in type(flags) if m.value and m in (flags & hazard)]
+            return ", ".join(n for n in bad if n) or None
+    return None
 
 
 def adapt_servo_map(servos: tuple[ServoSpec, ...], profile: FamilyProfile,

@@ -51,7 +51,6 @@ BITS_PER_BYTE = 10
 SPIN_S = 0.0002
 """A realtime read spins (rather than sleeps) through the last this many seconds before
 its bytes are due: a timed sleep would overshoot them by the OS timer slack."""
-SUPPLY_VOLTAGE_V = {"feetech": 7.4, "scs": 7.4, "dynamixel": 12.0, "lx": 7.4}
 AMBIENT_C = 30.0
 
 
@@ -136,7 +135,7 @@ class MockRobot:
         present_specs = [(j, spec) for j, spec in enumerate(true_specs)
                          if spec.id not in self.faults.missing]
         self.chain: ServoChain | LxChain
-        if protocol == "lx":
+        if self.profile.bus_kind == "command":
             self.chain = LxChain(self, [LxServo(j, spec.id) for j, spec in present_specs])
         else:
             servos = [MockServo(j, factory_registers(self.profile, spec.id, self.baud))
@@ -152,14 +151,14 @@ class MockRobot:
         self._tau = np.zeros(n)
         self._motors_dirty = False
         speed_reg = self.profile.present_speed
-        self._speed_top = (1 << (8 * speed_reg.size - 1)) - 1 if protocol != "lx" else 0
+        self._speed_top = (1 << (8 * speed_reg.size - 1)) - 1 if self.profile.bus_kind == "register" else 0
         # What each read refreshes, bound once (the register families only).
         self._directions = [s.direction for s in true_specs]
         self._max_effort = [j.max_effort for j in self.model.joints]
         p = self.profile
         self._present_regs = tuple(
             reg.register for reg in (p.present_position, p.present_speed, p.present_load,
-                                     p.present_temperature, p.moving)) if protocol != "lx" else ()
+                                     p.present_temperature, p.moving)) if p.bus_kind == "register" else ()
 
         # The line: bytes on their way to the host, as (arrival time, bytes).
         self._rx: deque[tuple[float, bytearray]] = deque()
@@ -175,7 +174,7 @@ class MockRobot:
         """Every reply sent since the list was last cleared (with ``record_answers``)."""
 
         home_ticks = self.true_map.ticks_from_radians(self.model.home_q)
-        self.chain.power_up(home_ticks, torque_on, SUPPLY_VOLTAGE_V[protocol], AMBIENT_C)
+        self.chain.power_up(home_ticks, torque_on, self.profile.supply_v, AMBIENT_C)
         with self.world_lock:
             self._apply_motors()
 
@@ -545,7 +544,7 @@ class MockRobot:
 
     def set_servo_error(self, servo_id: int, error: int) -> None:
         """Make servo ``servo_id`` answer with status error byte ``error`` (the family's
-        flags, e.g. ``FeetechError.OVERLOAD``) until set back to 0."""
+        flags, e.g. ``FeetechStatus.OVERLOAD``) until set back to 0."""
         with self._line:
             servo = self.chain.by_id(servo_id)
             if servo is None:

@@ -106,7 +106,7 @@ class _Truth:
     def __init__(self, bus: ServoBus) -> None:
         p = bus.profile
         self.profile = p
-        self.lx = p.family == "lx"
+        self.lx = p.bus_kind == "command"
         self._parser = p.protocol.parser("host", on_error="count")
         self._roles = {"position": p.present_position, "speed": p.present_speed,
                        "load": p.present_load, "voltage": p.present_voltage,
@@ -225,7 +225,7 @@ def _call(bus: ServoBus, op: str, sid: int, reg: Any, goal: FloatArray) -> list[
             out.append((i, "position", h.position_ticks, True))
             out.append((i, "voltage", h.voltage_v, False))
             out.append((i, "temperature", h.temperature_c, False))
-            if p.family != "lx":
+            if p.bus_kind == "register":
                 out.append((i, "load", h.load, False))
                 out.append((i, "speed", h.speed_rad_s, False))
         return out

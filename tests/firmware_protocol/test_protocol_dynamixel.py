@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 from firmware_protocol import dynamixel
 from firmware_protocol.dynamixel import (
     DYNAMIXEL,
-    DynamixelError,
     DynamixelErrorNumber,
     DynamixelParser,
+    DynamixelStatus,
     crc16,
     error_number,
 )
@@ -41,7 +41,7 @@ from firmware_protocol.tables import check_table
 # https://emanual.robotis.com/docs/en/dxl/protocol2/ , section "Instruction Details": the
 # example instruction packet and status packet(s) of each instruction (XM430-W210 servos).
 # The two CRC bytes of each example are the e-Manual's CRC examples.
-OK = DynamixelError(0)
+OK = DynamixelStatus(0)
 
 REQUEST_VECTORS = [
     pytest.param(Ping(1), "FF FF FD 00 01 03 00 01 19 4E", id="ping-example1-id1"),
@@ -217,8 +217,8 @@ def test_stuffing_round_trip_and_sdk(body: bytes) -> None:
 
 
 def test_error_byte() -> None:
-    status = dynamixel.decode_status(dynamixel.encode_status(Status(1, DynamixelError(0x84))))
-    assert DynamixelError.ALERT in status.error
+    status = dynamixel.decode_status(dynamixel.encode_status(Status(1, DynamixelStatus(0x84))))
+    assert DynamixelStatus.ALERT in status.error
     assert error_number(status.error) is DynamixelErrorNumber.DATA_RANGE_ERROR
     assert error_number(0x00) is DynamixelErrorNumber.NONE
     assert error_number(0x7E) == 0x7E

@@ -16,8 +16,8 @@ from firmware_protocol.errors import (
 from firmware_protocol.feetech import (
     FEETECH_SCS,
     FEETECH_STS,
-    FeetechError,
     FeetechParser,
+    FeetechStatus,
 )
 from firmware_protocol.feetech_tables import Scs, Sts3215
 from firmware_protocol.packets import (
@@ -71,17 +71,17 @@ REQUEST_VECTORS = [
 ]
 
 STATUS_VECTORS = [
-    pytest.param(Status(1, FeetechError(0)), "FF FF 01 02 00 FC", id="1.3.1-ping-reply"),
+    pytest.param(Status(1, FeetechStatus(0)), "FF FF 01 02 00 FC", id="1.3.1-ping-reply"),
     pytest.param(
-        Status(1, FeetechError(0), b"\x18\x05"), "FF FF 01 04 00 18 05 DD", id="1.3.2-read-reply"
+        Status(1, FeetechStatus(0), b"\x18\x05"), "FF FF 01 04 00 18 05 DD", id="1.3.2-read-reply"
     ),
     pytest.param(
-        Status(1, FeetechError(0), bytes.fromhex("00 08 00 00 00 00 79 1E")),
+        Status(1, FeetechStatus(0), bytes.fromhex("00 08 00 00 00 00 79 1E")),
         "FF FF 01 0A 00 00 08 00 00 00 00 79 1E 55",
         id="1.3.7-sync-read-reply-id1",
     ),
     pytest.param(
-        Status(2, FeetechError(0), bytes.fromhex("FF 07 00 00 00 00 77 23")),
+        Status(2, FeetechStatus(0), bytes.fromhex("FF 07 00 00 00 00 77 23")),
         "FF FF 02 0A 00 FF 07 00 00 00 00 77 23 53",
         id="1.3.7-sync-read-reply-id2",
     ),
@@ -134,8 +134,8 @@ def test_reset_0x0a_and_unknown_instruction() -> None:
 
 def test_error_flags_decode() -> None:
     status = feetech.decode_status(feetech.encode_frame(1, 0x25))
-    assert status.error == FeetechError.VOLTAGE | FeetechError.OVERHEAT | FeetechError.OVERLOAD
-    assert FeetechError.OVERCURRENT not in status.error
+    assert status.error == FeetechStatus.VOLTAGE | FeetechStatus.OVERHEAT | FeetechStatus.OVERLOAD
+    assert FeetechStatus.OVERCURRENT not in status.error
     # An unnamed bit survives decoding as a raw bit.
     assert int(feetech.decode_status(feetech.encode_frame(1, 0x10)).error) == 0x10
 
@@ -184,7 +184,7 @@ def test_parser_echo_then_reply_on_half_duplex() -> None:
     parser.expect_echo(request)
     wire = request + bytes.fromhex("FF FF 01 02 00 FC")
     assert parser.feed(wire[:3]) == []
-    assert parser.feed(wire[3:]) == [Echo(request), Status(1, FeetechError(0))]
+    assert parser.feed(wire[3:]) == [Echo(request), Status(1, FeetechStatus(0))]
     assert parser.stats.echoes == 1
     assert parser.stats.frames == 1
 
@@ -212,7 +212,7 @@ def test_parser_raise_mode_loses_nothing() -> None:
 def test_parser_longer_preamble() -> None:
     # FF FF FF 01 ...: 0xFF is not an id, the first FF is preamble.
     assert FeetechParser("host").feed(bytes.fromhex("FF FF FF 01 02 00 FC")) == [
-        Status(1, FeetechError(0))
+        Status(1, FeetechStatus(0))
     ]
 
 

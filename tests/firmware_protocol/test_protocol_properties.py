@@ -14,9 +14,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware_protocol import dynamixel, feetech, lx
-from firmware_protocol.dynamixel import DYNAMIXEL, DynamixelError
+from firmware_protocol.dynamixel import DYNAMIXEL, DynamixelStatus
 from firmware_protocol.errors import ProtocolError
-from firmware_protocol.feetech import FEETECH_STS, FeetechError
+from firmware_protocol.feetech import FEETECH_STS, FeetechStatus
 from firmware_protocol.framing import FrameParser
 from firmware_protocol.lx import LX, LxCommand, LxReply, LxRequest
 from firmware_protocol.packets import (
@@ -82,7 +82,7 @@ FEETECH_REQUESTS = st.one_of(
     ),
     st.integers(1, 8).flatmap(_fe_sync_write),
 )
-FEETECH_REPLIES = st.builds(Status, fe_any_id, byte.map(FeetechError), st.binary(max_size=32))
+FEETECH_REPLIES = st.builds(Status, fe_any_id, byte.map(FeetechStatus), st.binary(max_size=32))
 
 # -- Dynamixel ---------------------------------------------------------------------------
 dx_id = st.integers(0, dynamixel.MAX_SERVO_ID)
@@ -122,7 +122,7 @@ DYNAMIXEL_REQUESTS = st.one_of(
         BulkWrite, st.lists(st.tuples(dx_id, u16, stuffy(1, 8)), min_size=1, max_size=6).map(tuple)
     ),
 )
-DYNAMIXEL_REPLIES = st.builds(Status, dx_any_id, stuffy_byte.map(DynamixelError), stuffy())
+DYNAMIXEL_REPLIES = st.builds(Status, dx_any_id, stuffy_byte.map(DynamixelStatus), stuffy())
 
 # -- LX ----------------------------------------------------------------------------------
 lx_id = st.integers(0, 0xFE)

@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 
-from firmware_protocol.feetech import FEETECH_STS, FeetechError
+from firmware_protocol.feetech import FEETECH_STS, FeetechStatus
 from firmware_protocol.feetech_tables import Sts3215
 from firmware_protocol.lx_tables import Lx16a
 from hil.bus import BusConfig, open_bus
@@ -129,14 +129,14 @@ def test_owned_mock_closes_with_its_port() -> None:
 
 def test_status_error_flags_raise_or_count() -> None:
     with MockRobot(ARM4, "feetech", realtime=False) as mock:
-        mock.set_servo_error(2, FeetechError.OVERLOAD | FeetechError.OVERHEAT)
+        mock.set_servo_error(2, FeetechStatus.OVERLOAD | FeetechStatus.OVERHEAT)
         with open_bus(mock.url, "feetech", ARM4) as bus:
             with pytest.raises(ServoStatusError, match=r"servo 2 .*OVERHEAT.*OVERLOAD") as info:
                 bus.read_joint_positions()
             assert info.value.servo_id == 2
-            assert FeetechError.OVERLOAD in info.value.flags
+            assert FeetechStatus.OVERLOAD in info.value.flags
             health = bus.read_health()  # reports, never raises
-            assert FeetechError.OVERLOAD in health[2].error
+            assert FeetechStatus.OVERLOAD in health[2].error
             assert int(health[1].error) == 0
         with open_bus(mock.url, "feetech", ARM4, config=BusConfig(status_errors="count")) as bus:
             assert bus.read_joint_positions().shape == (4,)

@@ -232,7 +232,7 @@ def test_realtime_loop_timing(policy: OnnxPolicy) -> None:
 
 def test_servo_overheat_flag_is_a_safe_stop(mock: MockRobot, policy: OnnxPolicy,
                                             tmp_path: Path) -> None:
-    from firmware_protocol.feetech import FeetechError
+    from firmware_protocol.feetech import FeetechStatus
 
     runner = _runner(mock, policy, tmp_path / "run", safe_stop="torque_off")
     runner.connect()
@@ -240,7 +240,7 @@ def test_servo_overheat_flag_is_a_safe_stop(mock: MockRobot, policy: OnnxPolicy,
 
     def overheat(i: int) -> None:
         if i == 1:
-            mock.set_servo_error(3, int(FeetechError.OVERHEAT))
+            mock.set_servo_error(3, int(FeetechStatus.OVERHEAT))
 
     out = run_session(runner, 2, target=GOAL, before_episode=overheat)
     assert out.stop is not None and "servo 3 reports OVERHEAT" in out.stop.cause
