@@ -11,7 +11,6 @@ the byte protocol (:mod:`firmware_protocol.errors`) and of pyserial are wrapped 
     │   └── MissingServoError      one servo never answers, even after the retries
     ├── ChecksumError              replies kept failing their checksum / CRC
     ├── MalformedReplyError        replies were intact but did not fit the request
-    ├── WrongIdError               a reply came from a servo that was not asked
     ├── ServoStatusError           a servo answered with error flags set
     ├── PortClosedError            the port is closed (or was closed under a running loop)
     ├── PortOpenError              the port could not be opened
@@ -56,15 +55,6 @@ class MalformedReplyError(ServoBusError):
     def __init__(self, message: str, servo_ids: tuple[int, ...] = ()) -> None:
         super().__init__(message)
         self.servo_ids = servo_ids
-
-
-class WrongIdError(ServoBusError):
-    """A reply came from ``got`` while ``expected`` was asked (an id conflict on the bus)."""
-
-    def __init__(self, expected: int, got: int) -> None:
-        super().__init__(f"asked servo {expected}, reply came from servo {got}")
-        self.expected = expected
-        self.got = got
 
 
 class ServoStatusError(ServoBusError):
