@@ -6,6 +6,11 @@ D-H table, the tool row, joint limits and speeds, the home pose, the table heigh
 workspace, the target-pose rule, link geometry and the servo map. Angles may be written in
 degrees and lengths in millimetres (``units``); they are converted once, here, to radians and
 metres. The math on a model is :mod:`policies.kinematics`.
+
+A robot file written by a calibration (``calibration.kinematics_id``) is a full robot file with the
+source robot's name plus a ``derived_from`` entry: the source robot and the sha256 of its text
+(required), and informational provenance (``by``, ``data``, ``samples``, ``date``,
+``residual_mm``). Its own :attr:`RobotModel.sha256` is, as for every file, the hash of its text.
 """
 
 from __future__ import annotations
@@ -104,6 +109,16 @@ class Geometry:
 
 
 @dataclass(frozen=True)
+class DerivedFrom:
+    """The robot a derived robot file (e.g. a kinematically calibrated copy) was made from: its
+    ``robot`` name and the ``sha256`` of its file text. The file's other provenance entries are
+    informational and not kept here."""
+
+    robot: str
+    sha256: str
+
+
+@dataclass(frozen=True)
 class RobotModel:
     """A robot description: kinematics, limits, workspace, target rule and servo map."""
 
@@ -121,6 +136,7 @@ class RobotModel:
     servos: tuple[ServoSpec, ...]
     source: str
     sha256: str
+    derived_from: DerivedFrom | None = None
     _alpha: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _a: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _d: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
@@ -172,7 +188,7 @@ class RobotModel:
 
 _TOP_KEYS = {
     "format", "name", "description", "units", "dh", "tool", "joints", "home", "table_height",
-    "workspace", "block", "target", "geometry", "servos",
+    "workspace", "block", "target", "geometry", "servos", "derived_from",
 }
 _REQUIRED_TOP = {"format", "name", "units", "dh", "tool", "joints", "home", "workspace"}
 _ANGLE_UNITS = {"deg": math.pi / 180.0, "rad": 1.0}
@@ -337,12 +353,36 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "") -> R
                         _number(geo["density"], f"{source}: geometry.density"),
                         _number(geo["servo_mass"], f"{source}: geometry.servo_mass"))
     servos = _servo_map(top.get("servos", {}), names, f"{source}: servos")
+    derived = (_derived_from(top["derived_from"], f"{source}: derived_from")
+               if "derived_from" in top else None)
     return RobotModel(
         name=name, description=str(top.get("description", "")), dh=dh, tool=tool,
         joints=tuple(joints), home=home, table_height=table_height, workspace=workspace,
         block_size=block_size, target=target, geometry=geometry, servos=servos,
-        source=source, sha256=sha256,
+        source=source, sha256=sha256, derived_from=derived,
     )
+
+
+_SHA256_HEX = frozenset("0123456789abcdef")
+
+
+def _derived_from(data: Any, where: str) -> DerivedFrom:
+    dd = _check_keys(data, {"robot", "sha256", "by", "data", "samples", "date", "residual_mm"},
+                     {"robot", "sha256"}, where)
+    robot, digest = dd["robot"], dd["sha256"]
+    if not isinstance(robot, str) or not robot:
+        raise RobotModelError(f"{where}.robot must be a non-empty string, got {robot!r}")
+    if not isinstance(digest, str) or len(digest) != 64 or not set(digest) <= _SHA256_HEX:
+        raise RobotModelError(f"{where}.sha256 must be 64 lowercase hex digits, got {digest!r}")
+    for key in ("by", "data", "date"):
+        if key in dd and not isinstance(dd[key], str):
+            raise RobotModelError(f"{where}.{key} must be a string, got {dd[key]!r}")
+    samples = dd.get("samples", 1)
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise RobotModelError(f"{where}.samples must be a positive integer, got {samples!r}")
+    if "residual_mm" in dd and not isinstance(dd["residual_mm"], Mapping):
+        raise RobotModelError(f"{where}.residual_mm must be a mapping, got {dd['residual_mm']!r}")
+    return DerivedFrom(robot, digest)
 
 
 def _target_rule(data: Any, where: str, deg: float, m: float) -> TargetRule:

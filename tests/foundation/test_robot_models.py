@@ -60,11 +60,32 @@ def _mutated(edit: Any) -> dict[str, Any]:
         pytest.param(lambda d: d["dh"][0].update(d="0.04"), r"dh\[0\]\.d: expected a number", id="string-number"),
         pytest.param(lambda d: d["servos"].update(map=[{"joint": "base_yaw", "id": 1}]),
                      r"servos\.map must have one entry per joint", id="servo-map-short"),
+        pytest.param(lambda d: d.update(derived_from={"robot": "arm4", "sha256": "abc"}),
+                     r"derived_from\.sha256 must be 64 lowercase hex", id="derived-short-sha"),
+        pytest.param(lambda d: d.update(derived_from={"sha256": "0" * 64}),
+                     r"derived_from: missing field\(s\) \['robot'\]", id="derived-no-robot"),
+        pytest.param(lambda d: d.update(derived_from={"robot": "arm4", "sha256": "0" * 64,
+                                                      "samples": 0}),
+                     r"derived_from\.samples must be a positive integer", id="derived-samples"),
+        pytest.param(lambda d: d.update(derived_from={"robot": "arm4", "sha256": "0" * 64,
+                                                      "when": "today"}),
+                     r"derived_from: unknown key\(s\) \['when'\]", id="derived-unknown-key"),
     ],
 )
 def test_validation_names_the_bad_field(edit: Any, message: str) -> None:
     with pytest.raises(RobotModelError, match=message):
         robot_from_dict(_mutated(edit), source="arm4.yaml")
+
+
+def test_derived_from_is_kept() -> None:
+    data = _arm4_dict()
+    data["derived_from"] = {"robot": "arm4", "sha256": "ab" * 32, "by": "kinematic identification",
+                            "samples": 300, "date": "2025-06-01",
+                            "residual_mm": {"before": {"median": 9.0}}}
+    model = robot_from_dict(data, source="arm4-corrected.yaml")
+    assert model.derived_from is not None
+    assert (model.derived_from.robot, model.derived_from.sha256) == ("arm4", "ab" * 32)
+    assert load_robot("arm4").derived_from is None
 
 
 def test_unknown_name_and_missing_file(tmp_path: Path) -> None:
