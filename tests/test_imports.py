@@ -41,6 +41,7 @@ ON_ROBOT_MODULES = [
     "calibration.intrinsics",
     "calibration.extrinsics",
     "calibration.handeye",
+    "calibration.kinematics_id",
     "calibration.wizard",
 ]
 
