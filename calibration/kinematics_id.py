@@ -118,7 +118,7 @@ _ZERO_COLUMN = 1e-9
 """A column this small, relative to the largest, does not move the tool at all."""
 _DEPENDENT = 1e-6
 """A unit column whose part orthogonal to the kept ones is this small is a combination of them
-(exact dependencies leave ~1e-15; genuinely independent parameters of both arms leave > 1e-2)."""
+(exact dependencies leave < 1e-14; the independent candidates of both arms leave > 0.29)."""
 
 MAX_CONDITION = 1e4
 """Largest condition number of the column-normalised weighted Jacobian (at the nominal model)
@@ -133,7 +133,8 @@ well determined is not identified, and the fit is refused naming it. Both arms r
 and 0.2 mm with 300 samples spread over their ranges and 1 mm marker noise."""
 MIN_SAMPLES_PER_PARAMETER = 3
 """Samples needed per estimated parameter, so the residual variance (and with it every
-reported uncertainty) rests on at least twice as many equations as unknowns."""
+reported uncertainty) rests on many more equations than unknowns (9 per parameter with
+positions only)."""
 NARROW_SPAN = math.radians(20.0)
 """A joint whose recorded range is below this (or a quarter of its limits) is named in the
 hints of a refused fit."""
@@ -348,7 +349,8 @@ def _tool_jacobian(model: RobotModel, T_obs_base: FloatArray, params: Sequence[_
 
 @dataclass(frozen=True)
 class _Data:
-    """Validated observations: weights per residual row already applied by ``_residuals``."""
+    """Validated observations (zero-weight samples removed); ``_residuals`` applies the
+    weights and sigmas."""
 
     q: FloatArray  # (N, n) rad
     p: FloatArray  # (N, 3) m, observation frame
@@ -857,6 +859,7 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
     cost = float(r @ r)
     lam = 1e-6
     iterations = 0
+    converged = False
     while iterations < MAX_ITERATIONS:
         iterations += 1
         Jn, norms = _normalised(J)
@@ -875,19 +878,25 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
                 accepted = True
                 break
             lam *= 10.0
-        if not accepted:
+        if not accepted:  # no step lowers the cost, however short: a minimum
+            converged = True
             break
         gain = cost - cost_new
         x, T_b, current, r, J, cost = trial_x, trial_T, trial_model, r_new, J_new, cost_new
         lam = max(lam / 10.0, 1e-12)
         if gain <= 1e-12 * max(cost, 1e-300) or np.max(np.abs(step * norms)) < 1e-10:
+            converged = True
             break
+    if not converged:
+        raise IdentificationError(
+            f"the fit of robot {model.name!r} did not converge in {MAX_ITERATIONS} iterations "
+            f"(cost {cost:.6g}): the observations may hold outliers or belong to another robot")
 
     m, P = J.shape
     dof = m - P
     sigma0 = math.sqrt(cost / dof)
     cond, s, Vt = _condition(J)
-    Jn, norms = _normalised(J)
+    _, norms = _normalised(J)
     # (J^T J)^-1 through the SVD of the normalised Jacobian, scaled back to parameter units.
     inv_n = (Vt.T / s**2) @ Vt
     covariance = sigma0**2 * inv_n / np.outer(norms, norms)
