@@ -50,9 +50,10 @@ import numpy.typing as npt
 from hil.bus.profiles import hazard_names
 from hil.camera import CameraError, Frame, StaleFrameError, ThreadedCamera
 from hil.errors import PortClosedError, ServoBusError, ServoStatusError
-from hil.recorder import STATUS_COMPLETE, STATUS_STOPPED, RunRecorder
+from hil.recorder import RunRecorder
 from hil.safety import Flag, SafetyConfig, SafetyFilter, check_measured_pose
 from hil.timing import Clock, PhaseTimer, RateScheduler, Sleep
+from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED
 from policies.ik import solve_ik
 from policies.kinematics import FloatArray
 from policies.robot import RobotModel

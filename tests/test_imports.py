@@ -20,6 +20,7 @@ ON_ROBOT_MODULES = [
     "policies.ik",
     "policies.task",
     "policies.onnx_policy",
+    "policies.episodes",
     "hil.cli",
     "hil.errors",
     "hil.transport",

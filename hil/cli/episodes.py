@@ -1,9 +1,18 @@
-"""``fkdrl episodes ls|show``: read recorded runs back, summarised or step by step."""
+"""``fkdrl episodes ls|show``: read recorded runs back, summarised or step by step.
+
+A damaged recording is read as far as it can be (:func:`policies.episodes.load_run`): each
+damaged file is named on one ``fkdrl: warning:`` line on stderr and the rest is shown (exit
+status 0); when nothing can be read the verb fails with one ``fkdrl: error:`` line (status 2).
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
+import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +38,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def _load(dir_: Path) -> Any:
-    from hil.recorder import RecordingError, load_run
+    from policies.episodes import RecordingError, load_run
 
     try:
         return load_run(dir_)
@@ -37,92 +46,179 @@ def _load(dir_: Path) -> Any:
         raise CliError(str(err)) from err
 
 
+def _warn(damage: Iterable[Any]) -> None:
+    for d in damage:
+        print(f"fkdrl: warning: {d}", file=sys.stderr)
+
+
+def _is_run(d: Path) -> bool:
+    from policies.episodes import PARTIAL_SUFFIX, RUN_FILE
+
+    return (d / RUN_FILE).is_file() or any(d.glob("episode_*.parquet")) or \
+        any(d.glob(f"episode_*{PARTIAL_SUFFIX}"))
+
+
+def _name(meta: dict[str, Any], key: str, field: str) -> str | None:
+    value = (meta.get(key) or {}).get(field)
+    return value if isinstance(value, str) else None
+
+
 def _episode_line(e: Any) -> dict[str, Any]:
-    s = e.meta.get("summary", {}) or {}
+    s = e.meta.get("summary") or {}
+    pos = s.get("pos_error")
     return {"index": e.index, "status": e.status, "partial": e.partial, "rows": e.rows,
             "steps": s.get("steps"), "success": s.get("success"),
-            "pos_error_mm": None if s.get("pos_error") is None else s["pos_error"] * 1e3,
-            "cause": e.meta.get("cause"), "file": e.path.name}
+            "pos_error_mm": None if pos is None else pos * 1e3,
+            "cause": e.meta.get("cause"), "file": e.path.name, "readable": e.readable,
+            "damage": [str(d) for d in e.damage]}
+
+
+def _ls_runs(d: Path, args: argparse.Namespace) -> int:
+    runs = sorted(p for p in d.iterdir() if p.is_dir() and _is_run(p))
+    if not runs:
+        raise CliError(f"{str(d)!r} holds no recording (no run.json in it or below it)")
+    rows = []
+    for r in runs:
+        try:
+            rec = _load(r)
+        except CliError as err:
+            print(f"fkdrl: warning: {err}", file=sys.stderr)
+            rows.append({"run": r.name, "robot": None, "episodes": 0, "successes": 0,
+                         "partial": 0, "damaged": 0, "finished": None, "readable": False})
+            continue
+        _warn(rec.all_damage())
+        rows.append({"run": r.name, "robot": _name(rec.meta, "robot", "name"),
+                     "episodes": len(rec.episodes),
+                     "successes": sum(1 for e in rec.episodes
+                                      if (e.meta.get("summary") or {}).get("success") is True),
+                     "partial": sum(1 for e in rec.episodes if e.partial),
+                     "damaged": sum(1 for e in rec.episodes if e.damaged) + bool(rec.damage),
+                     "finished": rec.meta.get("finished"), "readable": True})
+    if not any(row["readable"] for row in rows):
+        raise CliError(f"no readable recording in {str(d)!r} ({len(rows)} damaged)")
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(f"{'run':32s} {'robot':6s} {'episodes':>8s} {'success':>8s} {'partial':>8s} "
+          f"{'damaged':>8s}")
+    for row in rows:
+        if not row["readable"]:
+            print(f"{row['run']:32s} unreadable")
+            continue
+        print(f"{row['run']:32s} {row['robot'] or '-':6s} {row['episodes']:8d} "
+              f"{row['successes']:8d} {row['partial']:8d} {row['damaged']:8d}")
+    return 0
 
 
 def cmd_episodes_ls(args: argparse.Namespace) -> int:
     d: Path = args.dir
-    if not (d / "run.json").is_file() and d.is_dir():
-        runs = sorted(p for p in d.iterdir() if (p / "run.json").is_file())
-        if not runs:
-            raise CliError(f"{str(d)!r} holds no recording (no run.json in it or below it)")
-        rows = []
-        for r in runs:
-            rec = _load(r)
-            n = len(rec.episodes)
-            ok = sum(1 for e in rec.episodes if (e.meta.get("summary") or {}).get("success"))
-            partial = sum(1 for e in rec.episodes if e.partial)
-            rows.append({"run": r.name, "robot": rec.meta.get("robot", {}).get("name"),
-                         "episodes": n, "successes": ok, "partial": partial,
-                         "finished": rec.meta.get("finished")})
-        if args.json:
-            print(json.dumps(rows, indent=2))
-        else:
-            print(f"{'run':32s} {'robot':6s} {'episodes':>8s} {'success':>8s} {'partial':>8s}")
-            for row in rows:
-                print(f"{row['run']:32s} {row['robot'] or '-':6s} {row['episodes']:8d} "
-                      f"{row['successes']:8d} {row['partial']:8d}")
-        return 0
+    if d.is_dir() and not _is_run(d):
+        return _ls_runs(d, args)
     rec = _load(d)
+    _warn(rec.all_damage())
     lines = [_episode_line(e) for e in rec.episodes]
     if args.json:
-        print(json.dumps(_json_ready({"run": str(d), "episodes": lines}), indent=2))
+        print(json.dumps(_json_ready({"run": str(d), "episodes": lines,
+                                      "damage": [str(x) for x in rec.damage]}), indent=2))
         return 0
-    robot = rec.meta.get("robot", {}).get("name")
-    pol = (rec.meta.get("policy") or {}).get("path")
+    robot = _name(rec.meta, "robot", "name")
+    pol = _name(rec.meta, "policy", "path")
     print(f"{d}: robot {robot}, policy {pol}, {len(lines)} episodes"
           f"{'' if rec.meta.get('finished') else ' (run not finished)'}")
-    print(f"{'ep':>4s} {'status':12s} {'steps':>5s} {'success':>7s} {'err mm':>7s} {'rows':>6s}  cause")
+    print(f"{'ep':>4s} {'status':14s} {'steps':>5s} {'success':>7s} {'err mm':>7s} "
+          f"{'rows':>6s}  cause")
     for ln in lines:
         succ = "-" if ln["success"] is None else ("yes" if ln["success"] else "no")
-        status = ln["status"] + (" *" if ln["partial"] else "")
-        print(f"{ln['index']:4d} {status:12s} {ln['steps'] if ln['steps'] is not None else '-':>5} "
-              f"{succ:>7s} {_fmt(ln['pos_error_mm'], 1, 1):>7s} {ln['rows']:6d}  "
+        status = ln["status"] + (" *" if ln["partial"] else "") + (" !" if ln["damage"] else "")
+        rows = str(ln["rows"]) if ln["readable"] else "-"
+        print(f"{ln['index']:4d} {status:14s} {ln['steps'] if ln['steps'] is not None else '-':>5} "
+              f"{succ:>7s} {_fmt(ln['pos_error_mm'], 1, 1):>7s} {rows:>6s}  "
               f"{ln['cause'] or ''}")
     if any(ln["partial"] for ln in lines):
         print("  * partial: cut short by a safe stop (stopped) or a crash (interrupted)")
+    if any(ln["damage"] for ln in lines):
+        print("  ! damaged file: what could be read is shown (see the warnings)")
     return 0
+
+
+def _show_run(rec: Any, args: argparse.Namespace) -> int:
+    from policies.episodes import RUN_FILE, Damage
+
+    _warn(rec.all_damage())
+    out = {k: rec.meta.get(k) for k in ("robot", "policy", "calibration", "versions",
+                                        "summary", "finished", "runner", "safety")}
+    out["episodes"] = [_episode_line(e) for e in rec.episodes]
+    out["damage"] = [str(x) for x in rec.damage]
+    if args.json:
+        print(json.dumps(_json_ready(out), indent=2))
+        return 0
+    print(f"run {args.dir}")
+    print(f"  robot        {out['robot']}")
+    pol = out["policy"] or {}
+    print(f"  policy       {pol.get('path')} sha256 {str(pol.get('sha256'))[:16]}...")
+    cal = out["calibration"] or {}
+    print(f"  calibration  {cal.get('path', '-')}")
+    print(f"  versions     {out['versions']}")
+    if out["summary"]:
+        # The summary is free-form JSON: render it aside, so a damaged one shows nothing
+        # half-printed and is named in one warning.
+        buf = io.StringIO()
+        try:
+            with contextlib.redirect_stdout(buf):
+                print_summary(out["summary"], "  summary:")
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+            _warn([Damage(rec.directory / RUN_FILE,
+                          (f"the run summary cannot be shown ({type(err).__name__}: {err})",))])
+        else:
+            print(buf.getvalue(), end="")
+    else:
+        print("  summary      none (the run did not finish)")
+    return 0
+
+
+def _pose(v: Any) -> Any:
+    try:
+        return [round(float(x), 4) for x in v]
+    except (TypeError, ValueError):
+        return v
+
+
+def _int(v: Any, width: int) -> str:
+    return f"{v:{width}d}" if isinstance(v, int) else f"{'-':>{width}s}"
 
 
 def cmd_episodes_show(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from policies.episodes import STATUS_INTERRUPTED, STATUS_STOPPED, RecordingError, Tick
+
     rec = _load(args.dir)
     if args.episode is None:
-        out = {k: rec.meta.get(k) for k in ("robot", "policy", "calibration", "versions",
-                                            "summary", "finished", "runner", "safety")}
-        out["episodes"] = [_episode_line(e) for e in rec.episodes]
-        if args.json:
-            print(json.dumps(_json_ready(out), indent=2))
-            return 0
-        print(f"run {args.dir}")
-        print(f"  robot        {out['robot']}")
-        pol = out["policy"] or {}
-        print(f"  policy       {pol.get('path')} sha256 {str(pol.get('sha256'))[:16]}...")
-        cal = out["calibration"] or {}
-        print(f"  calibration  {cal.get('path', '-')}")
-        print(f"  versions     {out['versions']}")
-        if out["summary"]:
-            print_summary(out["summary"], "  summary:")
-        return 0
+        return _show_run(rec, args)
     match = [e for e in rec.episodes if e.index == args.episode]
     if not match:
         raise CliError(f"no episode {args.episode} in {str(args.dir)!r} "
                        f"(have {[e.index for e in rec.episodes]})")
     ep = match[0]
-    table = ep.table()
-    cols = table.to_pydict()
+    damage = [str(x) for x in rec.damage + ep.damage]
+    try:
+        table = ep.table()
+    except RecordingError as err:
+        if not ep.meta:  # neither the file nor run.json says anything about it
+            raise CliError(str(err)) from err
+        table = None
+        if ep.readable:  # the footer was fine, the rows are not
+            damage.append(str(err))
+    _warn(damage)
+    n = 0 if table is None else table.num_rows
+    cols = {c: (table.column(c).to_pylist() if table is not None and c in table.column_names
+                else [None] * n) for c in Tick.COLUMNS}
     steps = [i for i, s in enumerate(cols["step_end"]) if s]
     step_rows = [{"step": cols["step"][i], "tick": cols["tick"][i], "d": cols["d"][i],
                   "reward": cols["reward"][i], "success": cols["success"][i],
                   "q": cols["q"][i]} for i in steps]
     phases = {}
-    for name in table.column_names:
+    for name in Tick.COLUMNS:
         if name.startswith("t_"):
             vals = np.array([v for v in cols[name] if v is not None], dtype=float)
             vals = vals[np.isfinite(vals)]
@@ -131,24 +227,38 @@ def cmd_episodes_show(args: argparse.Namespace) -> int:
                                     "p99_ms": float(np.percentile(vals, 99) * 1e3)}
     faults = [(cols["tick"][i], f) for i, f in enumerate(cols["fault"]) if f]
     out = {"index": ep.index, "status": ep.status, "partial": ep.partial,
-           "meta": ep.meta, "rows": table.num_rows, "steps": step_rows, "phases": phases,
-           "faults": [{"tick": t, "fault": f} for t, f in faults]}
+           "meta": ep.meta, "rows": n if table is not None else None, "steps": step_rows,
+           "phases": phases, "faults": [{"tick": t, "fault": f} for t, f in faults],
+           "damage": damage}
     if args.json:
         print(json.dumps(_json_ready(out), indent=2))
         return 0
+    ticks = f"{n} ticks" if table is not None else "rows unreadable"
     print(f"episode {ep.index} of {args.dir}: {ep.status}{' (partial)' if ep.partial else ''}, "
-          f"{table.num_rows} ticks")
+          f"{ticks}")
     if ep.meta.get("cause"):
         print(f"  cause   {ep.meta['cause']}")
-    print(f"  target  {np.round(ep.meta.get('target', []), 4).tolist()}")
+    target = ep.meta.get("target") or (ep.meta.get("summary") or {}).get("target")
+    print(f"  target  {_pose(target) if target is not None else '-'}")
     if ep.meta.get("detection"):
         print(f"  block   {ep.meta['detection']}")
-    print(f"  {'step':>4s} {'tick':>6s} {'d':>8s} {'reward':>8s} {'success':>7s}  q (deg)")
+    if table is None:
+        return 0
+    if n == 0:
+        why = {STATUS_STOPPED: "stopped before its first tick",
+               STATUS_INTERRUPTED: "the process ended before a row reached the disk"}
+        print(f"  no ticks recorded: {why.get(ep.status, 'empty episode')}")
+        return 0
+    if not step_rows:
+        print("  no step ended")
+    else:
+        print(f"  {'step':>4s} {'tick':>6s} {'d':>8s} {'reward':>8s} {'success':>7s}  q (deg)")
     for r in step_rows:
         q = "-" if r["q"] is None else str(np.round(np.degrees(r["q"]), 1).tolist())
-        print(f"  {r['step']:4d} {r['tick']:6d} {_fmt(r['d'], 1, 4):>8s} "
+        print(f"  {_int(r['step'], 4)} {_int(r['tick'], 6)} {_fmt(r['d'], 1, 4):>8s} "
               f"{_fmt(r['reward'], 1, 3):>8s} {'yes' if r['success'] else 'no':>7s}  {q}")
-    print("  phases  " + ", ".join(f"{k} {v['median_ms']:.2f}/{v['p99_ms']:.2f} ms"
-                                   for k, v in phases.items()) + " (median/p99)")
+    if phases:
+        print("  phases  " + ", ".join(f"{k} {v['median_ms']:.2f}/{v['p99_ms']:.2f} ms"
+                                       for k, v in phases.items()) + " (median/p99)")
     print(f"  faults  {len(faults)}" + "".join(f"\n    tick {t}: {f}" for t, f in faults[:20]))
     return 0

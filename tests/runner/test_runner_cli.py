@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from hil.cli import main
-from hil.recorder import STATUS_COMPLETE, STATUS_STOPPED, RunRecorder
+from hil.recorder import RunRecorder
+from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED
 
 
 def _row(k: int, step: int, end: bool = False) -> dict[str, object]:

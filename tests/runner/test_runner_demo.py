@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import pytest
 
-from hil.recorder import STATUS_COMPLETE, load_run
+from policies.episodes import STATUS_COMPLETE, load_run
 from policies.onnx_policy import shipped_policy_path
 from policies.robot import load_robot
 

@@ -16,7 +16,7 @@ import pytest
 
 from hil.bus import open_bus
 from hil.mock import FaultConfig, MockRobot
-from hil.recorder import STATUS_COMPLETE, STATUS_STOPPED, RunRecorder, load_run
+from hil.recorder import RunRecorder
 from hil.runner import (
     PolicyRunner,
     RunnerConfig,
@@ -27,6 +27,7 @@ from hil.runner import (
     summarize,
 )
 from hil.safety import SafetyError
+from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED, load_run
 from policies.ik import solve_ik
 from policies.onnx_policy import OnnxPolicy, PolicyLoadError
 from policies.robot import load_robot

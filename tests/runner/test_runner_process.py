@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from mock_serve import MockServer
 
-from hil.recorder import STATUS_COMPLETE, STATUS_STOPPED, load_run
+from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED, load_run
 from policies.ik import solve_ik
 from policies.robot import load_robot
 from policies.targets import target_pose_for_block

@@ -5,19 +5,20 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from hil.recorder import (
+from hil.recorder import RunRecorder, contact_sheet
+from policies.episodes import (
     PARTIAL_SUFFIX,
     STATUS_COMPLETE,
     STATUS_INTERRUPTED,
     STATUS_STOPPED,
     RecordingError,
-    RunRecorder,
-    contact_sheet,
+    Tick,
     load_run,
     read_episode,
 )
@@ -50,6 +51,7 @@ def test_complete_and_stopped_episodes(tmp_path: Path) -> None:
     assert [e.status for e in run.episodes] == [STATUS_COMPLETE, STATUS_STOPPED]
     assert not run.episodes[0].partial and run.episodes[1].partial
     assert run.episodes[1].meta["cause"] == "bus: port closed"
+    assert run.all_damage() == []
     table = run.episodes[0].table()
     assert table.num_rows == 25
     np.testing.assert_allclose(table.column("q").to_pylist()[3], [0.3] * 4)
@@ -64,12 +66,62 @@ def test_existing_recording_not_overwritten(tmp_path: Path) -> None:
         RunRecorder(tmp_path, 4, {})
 
 
+def _disk_rows(path: Path) -> list[int]:
+    return read_episode(path)[0].column("tick").to_pylist()
+
+
+def test_rows_flushed_in_batches_of_flush_every(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path / "run", 4, {}, flush_every=10)
+    ep = rec.episode(0)
+    for k in range(35):
+        ep.append(_row(k))
+    assert len(_disk_rows(ep.partial_path)) == 30
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"bogus": 1}, r"unknown episode column\(s\) \['bogus'\]"),
+    ({"q": ...}, r"lacks required column\(s\) \['q'\]"),
+    ({"command": None}, r"column 'command' may not be null"),
+    ({"p_e": [0.0] * 5}, r"do not fit the schema"),
+], ids=["unknown", "missing", "null", "wrong-length"])
+def test_bad_rows_refused_naming_the_column(tmp_path: Path, change: dict[str, object],
+                                            message: str) -> None:
+    ep = RunRecorder(tmp_path / "run", 4, {}).episode(0)
+    row = {**_row(0), **change}
+    row = {k: v for k, v in row.items() if v is not ...}
+    with pytest.raises(RecordingError, match=message):
+        ep.append(row)
+        ep.flush()
+
+
+def test_a_tick_round_trips(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path / "run", 4, {})
+    ep = rec.episode(2)
+    tick = Tick(episode=-1, step=1, tick=7, t=0.07, t_read=0.001, ticks=None, q=None,
+                action_raw=[0.1, 0.2, 0.3, 0.4], command=[0.0] * 4, filter_flags=3,
+                p_e=[np.nan] * 6, p_g=[1.0] * 6, d=np.nan, fault="read failed")
+    ep.append(tick)
+    ep.close(STATUS_COMPLETE)
+    (row,) = load_run(tmp_path / "run").episodes[0].table().to_pylist()
+    assert row["episode"] == 2  # the writer's index
+    expected = {f.name: getattr(tick, f.name) for f in fields(Tick)} | {"episode": 2}
+    for name, value in expected.items():
+        got = row[name]
+        if isinstance(value, float) and np.isnan(value):
+            assert np.isnan(got), name
+        elif name == "p_e":
+            assert np.all(np.isnan(got))
+        else:
+            assert got == value, name
+
+
 CRASH = """
 import os, sys
 import numpy as np
 sys.path.insert(0, {tests!r})
 from test_runner_recorder import _row
-from hil.recorder import RunRecorder, STATUS_COMPLETE
+from hil.recorder import RunRecorder
+from policies.episodes import STATUS_COMPLETE
 rec = RunRecorder({out!r}, 4, {{"robot": {{"name": "arm4"}}}}, flush_every=10)
 ep = rec.episode(0)
 for k in range(12):
@@ -100,6 +152,8 @@ def test_crash_loses_at_most_the_episode_in_progress(tmp_path: Path) -> None:
     crashed.path.write_bytes(data[:-100])
     table, meta = read_episode(crashed.path)
     assert table.num_rows == 20 and meta["status"] == STATUS_INTERRUPTED
+    (torn,) = load_run(out).episodes[1].damage
+    assert torn.path == crashed.path and "cut off mid-write" in str(torn)
 
 
 def test_load_run_errors(tmp_path: Path) -> None:

@@ -1,0 +1,540 @@
+"""The episode format: a run directory, one recorded tick, the readers, and MDP transitions.
+
+pyarrow and numpy only: fine-tuning reads recordings through this module without importing
+``hil`` (which writes them: :mod:`hil.recorder`).
+
+Layout of a run directory::
+
+    run.json                     format, robot / calibration / policy hashes, versions, config,
+                                 and one summary per finished episode (rewritten atomically)
+    episode_0000.parquet         a finished episode: one row per servo tick (:class:`Tick`), its
+                                 metadata (status, cause, target, detection, summary) as JSON
+                                 under the schema metadata key ``fkdrl.episode``
+    episode_0001.arrows.partial  an episode being written, or cut off by a kill or a power cut:
+                                 an Arrow IPC stream whose schema metadata holds the episode's
+                                 header (target, detection, rate, ...) and whose record batches
+                                 hold the rows flushed so far
+
+Statuses: ``complete`` (ended by success or the step limit), ``stopped`` (ended by a safe stop:
+its rows are intact, the episode was cut short), ``interrupted`` (the process died while
+writing it: what was flushed is read back from the stream), ``unknown`` (the file's metadata is
+lost and ``run.json`` does not list it). The last three are *partial*.
+
+Damage: :func:`load_run` reads whatever a damaged recording still holds and names what it cannot,
+per file (:class:`Damage`): a stream cut off mid-batch gives its complete batches; a Parquet file
+without its footer, a garbage file or a missing one gives no rows (its summary, if ``run.json``
+lists it, is still shown); ``run.json`` or episode metadata that is not JSON, or whose fields
+have the wrong types, loses those fields only. :class:`RecordingError` is raised only when
+nothing at all can be read, or for a recording of another format version.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import MISSING, dataclass, field, fields
+from pathlib import Path
+from typing import Any, ClassVar
+
+import pyarrow as pa
+import pyarrow.ipc as ipc
+import pyarrow.parquet as pq
+
+RUN_FORMAT = "fkdrl-run/1"
+EPISODE_KEY = b"fkdrl.episode"
+RUN_FILE = "run.json"
+PARQUET_SUFFIX = ".parquet"
+PARTIAL_SUFFIX = ".arrows.partial"
+
+STATUS_COMPLETE = "complete"
+STATUS_STOPPED = "stopped"          # ended by a safe stop: data intact, episode cut short
+STATUS_INTERRUPTED = "interrupted"  # the process died while writing: recovered from the stream
+STATUS_UNKNOWN = "unknown"          # metadata lost and not listed in run.json
+PARTIAL_STATUSES = (STATUS_STOPPED, STATUS_INTERRUPTED, STATUS_UNKNOWN)
+
+PHASES = ("read", "fk", "camera", "inference", "filter", "write", "health")
+"""Loop phases timed per tick; column ``t_<phase>`` of :class:`Tick`."""
+
+
+class RecordingError(Exception):
+    """A recording cannot be written or read (the message names the file)."""
+
+
+def episode_file_name(index: int) -> str:
+    return f"episode_{index:04d}{PARQUET_SUFFIX}"
+
+
+def partial_file_name(index: int) -> str:
+    return f"episode_{index:04d}{PARTIAL_SUFFIX}"
+
+
+# -- one tick ---------------------------------------------------------------------------------
+
+# Arrow type of a column, from the number of joints n.
+_ARROW_TYPES: dict[str, Callable[[int], pa.DataType]] = {
+    "int32": lambda n: pa.int32(),
+    "float64": lambda n: pa.float64(),
+    "bool": lambda n: pa.bool_(),
+    "string": lambda n: pa.string(),
+    "int32[n]": lambda n: pa.list_(pa.int32(), n),
+    "float64[n]": lambda n: pa.list_(pa.float64(), n),
+    "float64[6]": lambda n: pa.list_(pa.float64(), 6),
+}
+
+
+def _arrow(kind: str, nullable: bool = False) -> dict[str, Any]:
+    """Field metadata of a :class:`Tick` column: its Arrow type (a key of ``_ARROW_TYPES``)
+    and whether it may hold nulls."""
+    if kind not in _ARROW_TYPES:
+        raise ValueError(f"unknown column type {kind!r}")
+    return {"arrow": kind, "nullable": nullable}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Tick:
+    """One servo tick as recorded: one row of an episode table.
+
+    The episode's Arrow schema is built from these fields (:func:`episode_schema`), so a
+    column exists exactly when a field does; each field states its Arrow type and whether it
+    may be null. ``t``: monotonic seconds since the run started. ``t_<phase>``: duration (s)
+    of each phase in this tick, NaN when the phase did not run. ``ticks``: raw servo
+    positions, ``q``: measured joint angles (rad, robot joint order), both null when the read
+    failed; ``action_raw``: the policy's joint targets (rad) before the safety filter,
+    ``command``: what was written after it; ``filter_flags``: ``hil.safety.Flag`` bits.
+    ``p_e``/``p_g``: FK tool pose of ``q`` and target pose (m, rad; ``p_e`` NaN when the read
+    failed). ``d``: pose distance; on the tick that ends an MDP step (``step_end``) it is the
+    step's final distance, and ``reward``/``success`` are the step's (``reward`` NaN
+    elsewhere). ``step``: MDP step, 0 for the ticks before the first inference.
+    ``bus_errors``: failed bus calls so far in the run; ``fault``: text of a fault on this
+    tick. ``frame_seq``/``frame_age``: camera frame noted (-1/NaN when none).
+    """
+
+    episode: int = field(metadata=_arrow("int32"))
+    step: int = field(metadata=_arrow("int32"))
+    tick: int = field(metadata=_arrow("int32"))
+    t: float = field(metadata=_arrow("float64"))
+    t_read: float = field(default=math.nan, metadata=_arrow("float64"))
+    t_fk: float = field(default=math.nan, metadata=_arrow("float64"))
+    t_camera: float = field(default=math.nan, metadata=_arrow("float64"))
+    t_inference: float = field(default=math.nan, metadata=_arrow("float64"))
+    t_filter: float = field(default=math.nan, metadata=_arrow("float64"))
+    t_write: float = field(default=math.nan, metadata=_arrow("float64"))
+    t_health: float = field(default=math.nan, metadata=_arrow("float64"))
+    ticks: list[int] | None = field(metadata=_arrow("int32[n]", nullable=True))
+    q: list[float] | None = field(metadata=_arrow("float64[n]", nullable=True))
+    action_raw: list[float] = field(metadata=_arrow("float64[n]"))
+    command: list[float] = field(metadata=_arrow("float64[n]"))
+    filter_flags: int = field(metadata=_arrow("int32"))
+    p_e: list[float] = field(metadata=_arrow("float64[6]"))
+    p_g: list[float] = field(metadata=_arrow("float64[6]"))
+    d: float = field(metadata=_arrow("float64"))
+    reward: float = field(default=math.nan, metadata=_arrow("float64"))
+    step_end: bool = field(default=False, metadata=_arrow("bool"))
+    success: bool = field(default=False, metadata=_arrow("bool"))
+    bus_errors: int = field(default=0, metadata=_arrow("int32"))
+    fault: str | None = field(default=None, metadata=_arrow("string", nullable=True))
+    frame_seq: int = field(default=-1, metadata=_arrow("int32"))
+    frame_age: float = field(default=math.nan, metadata=_arrow("float64"))
+
+    COLUMNS: ClassVar[tuple[str, ...]]
+
+    @classmethod
+    def from_mapping(cls, row: Mapping[str, Any]) -> Tick:
+        """A tick from a row mapping; :class:`RecordingError` names unknown or missing keys."""
+        unknown = sorted(set(row) - set(cls.COLUMNS))
+        if unknown:
+            raise RecordingError(f"unknown episode column(s) {unknown}; the columns are "
+                                 f"{list(cls.COLUMNS)}")
+        missing = [f.name for f in fields(cls) if f.name not in row and _required(f)]
+        if missing:
+            raise RecordingError(f"episode row lacks required column(s) {missing}")
+        return cls(**row)
+
+
+def _required(f: Any) -> bool:
+    return f.default is MISSING and f.default_factory is MISSING
+
+
+Tick.COLUMNS = tuple(f.name for f in fields(Tick))
+
+
+def episode_schema(n_joints: int) -> pa.Schema:
+    """Arrow schema of an episode table for an ``n_joints`` arm: one column per :class:`Tick`
+    field, in field order."""
+    if n_joints < 1:
+        raise ValueError(f"n_joints must be >= 1, got {n_joints!r}")
+    return pa.schema([pa.field(f.name, _ARROW_TYPES[f.metadata["arrow"]](n_joints),
+                               nullable=f.metadata["nullable"]) for f in fields(Tick)])
+
+
+def record_batch(ticks: Sequence[Tick], schema: pa.Schema) -> pa.RecordBatch:
+    """``ticks`` as one record batch of ``schema``; refuses (naming the column) a null in a
+    column that may not hold one, or a list of the wrong length."""
+    cols = {name: [getattr(t, name) for t in ticks] for name in schema.names}
+    try:
+        batch = pa.RecordBatch.from_pydict(cols, schema=schema)
+    except (pa.ArrowException, ValueError, TypeError) as err:
+        raise RecordingError(f"episode rows do not fit the schema: {_one_line(err)}") from err
+    for i, f in enumerate(schema):
+        if not f.nullable and batch.column(i).null_count:
+            raise RecordingError(f"episode column {f.name!r} may not be null")
+    return batch
+
+
+# -- damage -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Damage:
+    """What is wrong with one file of a recording: ``problems``, each one short sentence."""
+
+    path: Path
+    problems: tuple[str, ...]
+
+    def __str__(self) -> str:
+        return f"{str(self.path)!r}: {'; '.join(self.problems)}"
+
+
+def _one_line(err: object) -> str:
+    return " ".join(str(err).split())
+
+
+_NONE: type = type(None)
+_NUM = (int, float)
+Spec = Mapping[str, "tuple[type, ...] | Spec"]
+
+_RESULT_FIELDS: Spec = {
+    "index": (int,), "status": (str,), "success": (bool,), "steps": (int,), "ticks": (int,),
+    "distance": (*_NUM, _NONE), "pos_error": (*_NUM, _NONE), "rot_error": (*_NUM, _NONE),
+    "target": (list,), "final_q": (list,), "duration_s": (*_NUM, _NONE), "faults": (dict,),
+    "stop_cause": (str, _NONE), "detection": (dict, _NONE), "extra": (dict,),
+}
+_EPISODE_FIELDS: Spec = {
+    "index": (int,), "status": (str,), "cause": (str, _NONE), "rows": (int,),
+    "summary": _RESULT_FIELDS, "target": (list,), "detection": (dict, _NONE),
+    "rate_hz": _NUM, "max_steps": (int,), "eps": _NUM, "frame_seq": (int, _NONE),
+}
+_RUN_FIELDS: Spec = {
+    "format": (str,), "created_unix": _NUM, "versions": (dict,),
+    "robot": {"name": (str,), "sha256": (str,)},
+    "policy": {"path": (str,), "sha256": (str, _NONE)},
+    "calibration": (dict, _NONE), "runner": (dict,), "safety": (dict,),
+    "episodes": (list,), "finished": (bool,), "summary": (dict, _NONE),
+}
+_ENTRY_FIELDS: Spec = {"file": (str,), "index": (int,), "status": (str,),
+                       "cause": (str, _NONE), "rows": (int,), "summary": _RESULT_FIELDS}
+
+_KIND = {dict: "an object", list: "a list", str: "a string", bool: "a boolean", int: "an integer",
+         float: "a number", _NONE: "null"}
+
+
+def _kind(v: object) -> str:
+    return _KIND.get(type(v), type(v).__name__)
+
+
+def _is(v: object, want: tuple[type, ...]) -> bool:
+    if isinstance(v, bool):
+        return bool in want
+    return isinstance(v, want)
+
+
+def _checked(obj: dict[str, Any], spec: Spec, problems: list[str],
+             prefix: str = "") -> dict[str, Any]:
+    """``obj`` without the fields of ``spec`` that have the wrong type (each one noted)."""
+    out = dict(obj)
+    for key, want in spec.items():
+        if key not in out:
+            continue
+        v = out[key]
+        name = f"{prefix}{key}"
+        if isinstance(want, Mapping):
+            if isinstance(v, dict):
+                out[key] = _checked(v, want, problems, f"{name}.")
+                continue
+            expected = "an object"
+        elif _is(v, want):
+            continue
+        else:
+            expected = " or ".join(dict.fromkeys(_KIND.get(t, t.__name__) for t in want))
+        problems.append(f"field {name!r} is {_kind(v)}, expected {expected}")
+        del out[key]
+    return out
+
+
+def _json_object(raw: bytes | str | None, what: str, problems: list[str]) -> dict[str, Any] | None:
+    if raw is None:
+        problems.append(f"no {what}")
+        return None
+    try:
+        obj = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        problems.append(f"{what} is not JSON ({_one_line(err)})")
+        return None
+    if not isinstance(obj, dict):
+        problems.append(f"{what} is {_kind(obj)}, expected an object")
+        return None
+    return obj
+
+
+# -- reading one episode file -----------------------------------------------------------------
+
+
+def _episode_meta(schema: pa.Schema, problems: list[str]) -> dict[str, Any]:
+    raw = (schema.metadata or {}).get(EPISODE_KEY)
+    meta = _json_object(raw, f"episode metadata ({EPISODE_KEY.decode()})", problems)
+    return {} if meta is None else _checked(meta, _EPISODE_FIELDS, problems)
+
+
+def _schema_problems(schema: pa.Schema) -> list[str]:
+    missing = [c for c in Tick.COLUMNS if c not in schema.names]
+    extra = [c for c in schema.names if c not in Tick.COLUMNS]
+    out = []
+    if missing:
+        out.append(f"columns {missing} missing")
+    if extra:
+        out.append(f"unknown columns {extra}")
+    return out
+
+
+class _Unreadable(Exception):
+    """No rows of an episode file can be read; ``reason`` says why (without the file name)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def _read_stream(path: Path) -> tuple[pa.Table, dict[str, Any], list[str]]:
+    """Every complete record batch of an IPC stream, even one cut off mid-write."""
+    problems: list[str] = []
+    try:
+        size = path.stat().st_size
+        f = open(path, "rb")  # noqa: SIM115 - closed below, after the reader is done
+    except OSError as err:
+        raise _Unreadable(f"cannot be opened ({_one_line(err)})") from err
+    with f:
+        try:
+            reader = ipc.open_stream(f)
+        except (pa.ArrowException, OSError, ValueError) as err:
+            if size == 0:
+                raise _Unreadable("empty (0 bytes): the episode's header never reached the "
+                                  "disk") from err
+            raise _Unreadable(f"not an Arrow stream: its header is unreadable "
+                              f"({_one_line(err)})") from err
+        schema = reader.schema
+        end = f.tell()
+        batches: list[pa.RecordBatch] = []
+        while True:
+            try:
+                batches.append(reader.read_next_batch())
+            except StopIteration:
+                end = f.tell()
+                break
+            except (pa.ArrowException, OSError, ValueError):  # a batch cut off mid-write
+                break
+            end = f.tell()
+    if end < size:
+        problems.append(f"{size - end} bytes after the last complete record batch skipped "
+                        "(a batch cut off mid-write)")
+    meta = _episode_meta(schema, problems)
+    problems += _schema_problems(schema)
+    table = pa.Table.from_batches(batches, schema=schema)
+    meta.update(status=STATUS_INTERRUPTED, rows=table.num_rows,
+                cause=meta.get("cause") or "the process ended while writing this episode")
+    return table, meta, problems
+
+
+def _open_parquet(path: Path) -> pq.ParquetFile:
+    try:
+        return pq.ParquetFile(path)
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise _Unreadable(f"not a readable Parquet file ({_one_line(err)})") from err
+
+
+def _read_file(path: Path, rows_only: bool = False
+               ) -> tuple[pa.Table | None, int, dict[str, Any], list[str]]:
+    """``(table, rows, meta, problems)`` of one episode file; ``table`` is ``None`` with
+    ``rows_only`` (a Parquet file then has only its footer read). Raises :class:`_Unreadable`
+    when no rows can be read."""
+    if path.name.endswith(PARTIAL_SUFFIX):
+        table, meta, stream_problems = _read_stream(path)
+        return table, table.num_rows, meta, stream_problems
+    pf = _open_parquet(path)
+    problems: list[str] = []
+    schema = pf.schema_arrow
+    meta = _episode_meta(schema, problems)
+    problems += _schema_problems(schema)
+    if rows_only:
+        return None, pf.metadata.num_rows, meta, problems
+    try:
+        table = pf.read()
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise _Unreadable(f"the rows cannot be read ({_one_line(err)})") from err
+    return table, table.num_rows, meta, problems
+
+
+def read_episode(path: str | Path) -> tuple[pa.Table, dict[str, Any]]:
+    """The table and metadata of one episode file: a Parquet file, or a left-over stream
+    (whose metadata then says ``status = "interrupted"``; a batch cut off mid-write is
+    skipped). Metadata that is not JSON reads as ``{}``. Raises :class:`RecordingError`,
+    naming the file, when no rows can be read."""
+    p = Path(path)
+    try:
+        table, _, meta, _ = _read_file(p)
+    except _Unreadable as err:
+        raise RecordingError(str(Damage(p, (err.reason,)))) from err
+    assert table is not None
+    return table, meta
+
+
+# -- reading a run ----------------------------------------------------------------------------
+
+
+@dataclass
+class EpisodeRecord:
+    """One episode of a recording as found on disk.
+
+    ``rows``: rows that can be read (0 when the file is unreadable or missing: ``readable``
+    is then false). ``meta``: the file's metadata, completed by what ``run.json`` says about
+    the episode. ``damage``: what is wrong with its files.
+    """
+
+    index: int
+    path: Path
+    status: str
+    meta: dict[str, Any] = field(default_factory=dict)
+    rows: int = 0
+    damage: list[Damage] = field(default_factory=list)
+    readable: bool = True
+
+    @property
+    def partial(self) -> bool:
+        return self.status in PARTIAL_STATUSES
+
+    @property
+    def damaged(self) -> bool:
+        return bool(self.damage)
+
+    def table(self) -> pa.Table:
+        """The episode's rows; :class:`RecordingError` (naming the file) when unreadable."""
+        if not self.readable:
+            raise RecordingError(str(self.damage[0]) if self.damage else
+                                 f"{str(self.path)!r} cannot be read")
+        return read_episode(self.path)[0]
+
+
+@dataclass
+class Recording:
+    """A run directory as loaded: its ``run.json`` and its episodes in index order.
+
+    ``damage``: what is wrong with ``run.json`` (episode damage is on each episode)."""
+
+    directory: Path
+    meta: dict[str, Any]
+    episodes: list[EpisodeRecord]
+    damage: list[Damage] = field(default_factory=list)
+
+    def all_damage(self) -> list[Damage]:
+        return self.damage + [d for e in self.episodes for d in e.damage]
+
+
+def _read_run_file(run_file: Path) -> tuple[dict[str, Any] | None, list[str]]:
+    problems: list[str] = []
+    try:
+        raw = run_file.read_bytes()
+    except OSError as err:
+        return None, [f"cannot be read ({_one_line(err)})"]
+    meta = _json_object(raw, "the run metadata", problems)
+    if meta is None:
+        return None, problems
+    fmt = meta.get("format")
+    if isinstance(fmt, str) and fmt != RUN_FORMAT:
+        raise RecordingError(f"{str(run_file)!r}: format {fmt!r}, this version reads "
+                             f"{RUN_FORMAT!r}")
+    if "format" not in meta:
+        problems.append("no 'format' field")
+    meta = _checked(meta, _RUN_FIELDS, problems)
+    entries = []
+    for i, entry in enumerate(meta.get("episodes", [])):
+        if not isinstance(entry, dict):
+            problems.append(f"episodes[{i}] is {_kind(entry)}, expected an object")
+            continue
+        had_index = "index" in entry
+        entry = _checked(entry, _ENTRY_FIELDS, problems, f"episodes[{i}].")
+        if "index" not in entry:
+            if not had_index:  # a wrong-typed one is noted already
+                problems.append(f"episodes[{i}] has no index")
+            continue
+        entries.append(entry)
+    meta["episodes"] = entries
+    return meta, problems
+
+
+def _index_of(path: Path) -> int | None:
+    stem = path.name[len("episode_"):].split(".", 1)[0]
+    return int(stem) if stem.isdigit() else None
+
+
+def _episode_record(index: int, files: list[Path], entry: Mapping[str, Any] | None,
+                    directory: Path) -> EpisodeRecord:
+    """The first readable of ``files`` (Parquet before stream), else an unreadable record."""
+    damage: list[Damage] = []
+    for p in files:
+        try:
+            _, rows, meta, problems = _read_file(p, rows_only=True)
+        except _Unreadable as err:
+            damage.append(Damage(p, (err.reason,)))
+            continue
+        if problems:
+            damage.append(Damage(p, tuple(problems)))
+        merged = {**(entry or {}), **meta, "rows": rows}
+        if p.name.endswith(PARTIAL_SUFFIX):
+            status = STATUS_INTERRUPTED
+        else:
+            status = str(meta.get("status") or (entry or {}).get("status") or STATUS_UNKNOWN)
+        merged["status"] = status
+        return EpisodeRecord(index, p, status, merged, rows, damage)
+    meta = dict(entry or {})
+    if files:
+        path = files[0]
+    else:
+        path = directory / str(meta.get("file") or episode_file_name(index))
+        damage.append(Damage(path, ("missing (run.json lists this episode)",)))
+    status = str(meta.get("status") or STATUS_UNKNOWN)
+    return EpisodeRecord(index, path, status, meta, 0, damage, readable=False)
+
+
+def load_run(directory: str | Path) -> Recording:
+    """Load a run directory written by ``hil.recorder.RunRecorder``: partial episodes
+    included, damage noted per file (see the module docstring). Raises
+    :class:`RecordingError` when nothing in it can be read, or for another format."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise RecordingError(f"{str(d)!r} is not a directory")
+    files: dict[int, list[Path]] = {}
+    for suffix in (PARQUET_SUFFIX, PARTIAL_SUFFIX):  # a finished Parquet file first
+        for p in sorted(d.glob(f"episode_*{suffix}")):
+            index = _index_of(p)
+            if index is not None:
+                files.setdefault(index, []).append(p)
+    run_file = d / RUN_FILE
+    run_damage: list[Damage] = []
+    meta: dict[str, Any] | None = None
+    if run_file.is_file():
+        meta, problems = _read_run_file(run_file)
+        if problems:
+            run_damage.append(Damage(run_file, tuple(problems)))
+    elif not files:
+        raise RecordingError(f"{str(d)!r} has no {RUN_FILE}: not a recording")
+    else:
+        run_damage.append(Damage(run_file, ("missing: the run's metadata is lost; the "
+                                            "episode files are read on their own",)))
+    entries = {int(e["index"]): e for e in (meta or {}).get("episodes", [])}
+    episodes = [_episode_record(i, files.get(i, []), entries.get(i), d)
+                for i in sorted(set(files) | set(entries))]
+    if meta is None and not any(e.readable for e in episodes):
+        dmg = run_damage + [x for e in episodes for x in e.damage]
+        more = f" (and {len(dmg) - 1} more damaged files)" if len(dmg) > 1 else ""
+        raise RecordingError(f"nothing readable in {str(d)!r}: {dmg[0]}{more}")
+    return Recording(d, meta or {}, episodes, run_damage)
