@@ -4,12 +4,23 @@
 an :class:`EpisodeWriter`. The layout, the columns (:class:`policies.episodes.Tick`) and the
 readers are in :mod:`policies.episodes`.
 
-Crash safety: while an episode runs, its rows go to ``episode_NNNN.arrows.partial`` as an Arrow
-IPC *stream*, one record batch every ``flush_every`` rows, flushed and fsynced. A stream needs
-no footer, so after a crash or power cut every batch written before it can still be read. When
-the episode ends (success, step limit, or a safe stop) the rows are written to
-``episode_NNNN.parquet.tmp``, fsynced, and renamed to ``episode_NNNN.parquet`` (atomic on
-POSIX), then the stream file is removed.
+What is on disk when (each step flushed and fsynced, so it survives a kill and a power cut):
+
+* **Episode open**: ``episode_NNNN.arrows.partial``, an Arrow IPC stream holding the schema
+  and the episode's header (target, detection, rate, ...) as schema metadata, written to a
+  temporary name, fsynced and renamed into place, so the header is whole or absent. pyarrow
+  writes a stream's schema only with its first batch, so the header goes out with an empty
+  batch.
+* **Rows**: appended to the stream as record batches, flushed (and fsynced) at the end of every
+  MDP step (:meth:`EpisodeWriter.end_step`) and, within a step, before a row is added once
+  ``flush_interval`` seconds of the writer's clock (the runner's) have passed since the last
+  flush, or ``flush_every`` rows are pending. The newest row stays in memory until then, so
+  the end-of-step reward can amend it. A stream needs no footer: after a kill every batch
+  written before it is read back, and a kill loses at most the rows of the step in progress
+  that came in the last ``flush_interval`` seconds.
+* **Episode end** (success, step limit, or a safe stop): the rows are written to
+  ``episode_NNNN.parquet.tmp``, fsynced and renamed to ``episode_NNNN.parquet`` (atomic on
+  POSIX), the stream is removed, and ``run.json`` gets the episode's summary.
 """
 
 from __future__ import annotations
@@ -20,7 +31,7 @@ import json
 import os
 import platform
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import replace
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -43,8 +54,10 @@ from policies.episodes import (
     record_batch,
 )
 
+FLUSH_INTERVAL_S = 0.25
+"""Most seconds (of the writer's clock) that recorded rows wait in memory within a step."""
 FLUSH_EVERY_ROWS = 50
-"""Rows per record batch of the stream."""
+"""Most rows that wait in memory (a bound when the clock stands still)."""
 
 
 def sha256_file(path: str | Path) -> str:
@@ -116,17 +129,24 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 
 class EpisodeWriter:
-    """Rows of one episode: streamed to the ``.arrows.partial`` file, then Parquet on close."""
+    """Rows of one episode: streamed to the ``.arrows.partial`` file, then Parquet on close.
+
+    ``clock``: monotonic seconds, for ``flush_interval`` (the runner passes its own)."""
 
     def __init__(self, run: RunRecorder, index: int, info: Mapping[str, Any], *,
-                 flush_every: int = FLUSH_EVERY_ROWS) -> None:
+                 flush_every: int = FLUSH_EVERY_ROWS, flush_interval: float = FLUSH_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if flush_every < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every!r}")
+        if not flush_interval > 0:
+            raise ValueError(f"flush_interval must be positive, got {flush_interval!r}")
         self.run = run
         self.index = index
         self.info = dict(info)
         self.schema = run.schema
         self.flush_every = flush_every
+        self.flush_interval = flush_interval
+        self.clock = clock
         self.path = run.directory / episode_file_name(index)
         self.partial_path = run.directory / partial_file_name(index)
         self._rows: list[Tick] = []
@@ -134,8 +154,23 @@ class EpisodeWriter:
         self.closed = False
         header = {EPISODE_KEY: json.dumps(_clean({"index": index, **self.info}),
                                           default=_json_default).encode()}
-        self._file = open(self.partial_path, "wb")  # noqa: SIM115 - kept open for the episode
-        self._stream = ipc.new_stream(self._file, self.schema.with_metadata(header))
+        tmp = self.partial_path.with_name(self.partial_path.name + ".tmp")
+        self._file = open(tmp, "wb")  # noqa: SIM115 - kept open for the episode
+        try:
+            self._stream = ipc.new_stream(self._file, self.schema.with_metadata(header))
+            self._stream.write_batch(record_batch([], self.schema))
+            self._sync()
+            os.replace(tmp, self.partial_path)  # the open file follows the rename
+            _fsync_dir(self.partial_path.parent)
+        except BaseException:
+            self._file.close()
+            tmp.unlink(missing_ok=True)
+            raise
+        self._last_flush = clock()
+
+    def _sync(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
 
     def append(self, row: Tick | Mapping[str, Any]) -> None:
         """Add one tick's row: a :class:`~policies.episodes.Tick` or a mapping of its fields
@@ -147,7 +182,8 @@ class EpisodeWriter:
             Tick.from_mapping({"episode": self.index, **row})
         # Flush before appending, so the newest row stays in memory and update_last can
         # still amend it (the end-of-step reward is known only after the tick was recorded).
-        if len(self._pending) >= self.flush_every:
+        if len(self._pending) >= self.flush_every or \
+                self.clock() - self._last_flush >= self.flush_interval:
             self.flush()
         self._rows.append(tick)
         self._pending.append(tick)
@@ -162,18 +198,28 @@ class EpisodeWriter:
         tick = replace(self._pending[-1], **fields)
         self._pending[-1] = self._rows[-1] = tick
 
+    def end_step(self, **fields: Any) -> None:
+        """The newest row ends an MDP step: amend it with ``fields`` (the step's ``d``,
+        ``reward``, ``success``), mark it ``step_end`` and flush the step to disk."""
+        self.update_last(**fields, step_end=True)
+        self.flush()
+
     def flush(self) -> None:
         """Write the pending rows as one record batch and push them to disk."""
-        if not self._pending:
-            return
-        self._stream.write_batch(record_batch(self._pending, self.schema))
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._pending = []
+        if self._pending:
+            self._stream.write_batch(record_batch(self._pending, self.schema))
+            self._sync()
+            self._pending = []
+        self._last_flush = self.clock()
 
     @property
     def rows(self) -> int:
         return len(self._rows)
+
+    @property
+    def pending(self) -> int:
+        """Rows recorded but not yet on disk."""
+        return len(self._pending)
 
     def close(self, status: str, summary: Mapping[str, Any] | None = None,
               cause: str | None = None) -> Path:
@@ -181,7 +227,8 @@ class EpisodeWriter:
 
         ``status``: :data:`~policies.episodes.STATUS_COMPLETE` or
         :data:`~policies.episodes.STATUS_STOPPED`; ``cause`` says why a stopped episode
-        stopped.
+        stopped. An episode stopped before its first tick is written with 0 rows and its
+        header.
         """
         if self.closed:
             return self.path
@@ -210,7 +257,8 @@ class RunRecorder:
     """A run directory: ``run.json`` plus one episode file per episode."""
 
     def __init__(self, directory: str | Path, n_joints: int, metadata: Mapping[str, Any], *,
-                 flush_every: int = FLUSH_EVERY_ROWS) -> None:
+                 flush_every: int = FLUSH_EVERY_ROWS, flush_interval: float = FLUSH_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         if (self.directory / RUN_FILE).exists():
@@ -218,6 +266,8 @@ class RunRecorder:
                                  "choose a new directory")
         self.schema = episode_schema(n_joints)
         self.flush_every = flush_every
+        self.flush_interval = flush_interval
+        self.clock = clock
         self.meta: dict[str, Any] = {
             "format": RUN_FORMAT, "created_unix": time.time(), "versions": versions(),
             **dict(metadata), "episodes": [], "finished": False,
@@ -227,8 +277,13 @@ class RunRecorder:
     def _save(self) -> None:
         write_atomic(self.directory / RUN_FILE, dumps(self.meta).encode())
 
-    def episode(self, index: int, info: Mapping[str, Any] | None = None) -> EpisodeWriter:
-        return EpisodeWriter(self, index, info or {}, flush_every=self.flush_every)
+    def episode(self, index: int, info: Mapping[str, Any] | None = None, *,
+                clock: Callable[[], float] | None = None) -> EpisodeWriter:
+        """Open episode ``index`` (its header ``info`` is on disk when this returns);
+        ``clock``: the caller's monotonic clock for the flush interval (default the
+        recorder's)."""
+        return EpisodeWriter(self, index, info or {}, flush_every=self.flush_every,
+                             flush_interval=self.flush_interval, clock=clock or self.clock)
 
     def _episode_closed(self, meta: Mapping[str, Any], path: Path) -> None:
         self.meta["episodes"].append({"file": path.name, **{k: meta[k] for k in

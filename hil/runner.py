@@ -612,7 +612,8 @@ class PolicyRunner:
             writer = self.recorder.episode(index, {
                 "target": goal.tolist(), "detection": dict(detection or {}),
                 "rate_hz": self.config.rate_hz, "max_steps": self.max_steps,
-                "eps": self.task.config.eps, "frame_seq": None if frame is None else frame.seq})
+                "eps": self.task.config.eps, "frame_seq": None if frame is None else frame.seq},
+                clock=self.clock)
         t0 = self.clock()
         self._episode_tick0 = self._tick_in_run
         self.scheduler.start()
@@ -699,7 +700,8 @@ class PolicyRunner:
 
     @staticmethod
     def _mark_step_end(writer: Any, d: float, reward: float, success: bool) -> None:
-        writer.update_last(d=d, reward=reward, step_end=True, success=success)
+        # Amends the step's last row and flushes the step to disk.
+        writer.end_step(d=d, reward=reward, success=success)
 
     def _result(self, index: int, status: str, success: bool, steps: int, goal: FloatArray,
                 q_last: FloatArray | None, t0: float, faults_before: Mapping[str, int],

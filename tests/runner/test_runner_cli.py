@@ -26,8 +26,10 @@ def _row(k: int, step: int, end: bool = False) -> dict[str, object]:
 @pytest.fixture
 def recording(tmp_path: Path) -> Path:
     d = tmp_path / "runs" / "run-a"
+    # A clock that stands still: only the row count (50) makes the writer flush.
     rec = RunRecorder(d, 4, {"robot": {"name": "arm4"}, "policy": {"path": "p.onnx",
-                                                                   "sha256": "ab" * 32}})
+                                                                   "sha256": "ab" * 32}},
+                      clock=lambda: 0.0)
     ep = rec.episode(0, {"target": [0.17, 0.05, 0.03, 0.29, 0.71, 1.57]})
     for k in range(6):
         ep.append(_row(k, 1, end=k == 5))

@@ -40,7 +40,7 @@ def _row(k: int, step: int, end: bool = False) -> dict[str, object]:
 def _record(d: Path) -> Path:
     rec = RunRecorder(d, 4, {"robot": {"name": "arm4"},
                              "policy": {"path": "p.onnx", "sha256": "ab" * 32}},
-                      flush_every=10)
+                      flush_every=10, clock=lambda: 0.0)
     ep = rec.episode(0, {"target": [0.17, 0.05, 0.03, 0.29, 0.71, 1.57]})
     for k in range(6):
         ep.append(_row(k, 1, end=k == 5))

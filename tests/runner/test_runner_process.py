@@ -15,12 +15,23 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from mock_serve import MockServer
 
-from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED, load_run
+from hil.cli import main
+from policies.episodes import (
+    PARTIAL_SUFFIX,
+    STATUS_COMPLETE,
+    STATUS_INTERRUPTED,
+    STATUS_STOPPED,
+    RecordingError,
+    load_run,
+    read_episode,
+)
 from policies.ik import solve_ik
 from policies.robot import load_robot
 from policies.targets import target_pose_for_block
@@ -32,6 +43,8 @@ ARM4 = load_robot("arm4")
 GOAL = target_pose_for_block(ARM4, np.array([0.17, 0.05]), 0.0)
 Q_STAR = solve_ik(ARM4, GOAL, ARM4.home_q)
 TARGET_ARG = ",".join(f"{v:.6f}" for v in GOAL)
+# Joints a constant policy can command that never reach GOAL: every episode runs 16 steps.
+Q_OTHER = solve_ik(ARM4, target_pose_for_block(ARM4, np.array([0.14, -0.08]), 0.0), ARM4.home_q)
 
 # Runs the fkdrl CLI, then reports which forbidden modules the process had loaded.
 RUNNER = (
@@ -101,6 +114,40 @@ def test_faulty_replies_counted_episode_completes(server: MockServer, tmp_path: 
     assert bus["checksum_errors"] + bus["timeouts"] > 0
 
 
+def _wait_for(proc: subprocess.Popen[str], what: str, check: Callable[[], Any],
+              timeout: float = 60.0) -> Any:
+    """Poll ``check()`` until it returns something; fails if the runner exits first. The
+    test acts on what it observed on disk, never on elapsed time."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = check()
+        if found is not None:
+            return found
+        if proc.poll() is not None:
+            _, err = proc.communicate()
+            raise AssertionError(f"the runner exited ({proc.returncode}) before {what}: {err}")
+        time.sleep(0.002)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _open_episode(out: Path, min_index: int = 0, min_rows: int = 0,
+                  min_step_ends: int = 0) -> tuple[int, pa.Table] | None:
+    """An episode being written (index >= ``min_index``) whose stream on disk already holds
+    ``min_rows`` rows and ``min_step_ends`` step ends: ``(index, table read)``, else None."""
+    for p in sorted(out.glob(f"episode_*{PARTIAL_SUFFIX}")):
+        index = int(p.name.split("_")[1].split(".")[0])
+        if index < min_index:
+            continue
+        try:
+            table, _ = read_episode(p)
+        except RecordingError:  # closed (renamed away) while we looked
+            continue
+        if table.num_rows >= min_rows and \
+                sum(table.column("step_end").to_pylist()) >= min_step_ends:
+            return index, table
+    return None
+
+
 def test_sigint_is_a_safe_stop_with_data_intact(server: MockServer, tmp_path: Path,
                                                 constant_policy: Callable[..., Path]) -> None:
     policy = constant_policy(ARM4, Q_STAR)
@@ -129,21 +176,13 @@ def test_sigint_is_a_safe_stop_with_data_intact(server: MockServer, tmp_path: Pa
 def test_server_gone_mid_episode_stops_and_keeps_partial_episode(
         server: MockServer, tmp_path: Path, constant_policy: Callable[..., Path]) -> None:
     # A policy that never reaches the target keeps the episode running for its 16 steps.
-    other = solve_ik(ARM4, target_pose_for_block(ARM4, np.array([0.14, -0.08]), 0.0),
-                     ARM4.home_q)
-    policy = constant_policy(ARM4, other)
+    policy = constant_policy(ARM4, Q_OTHER)
     out = tmp_path / "run"
     proc = subprocess.Popen(_run_args(server.path, policy, out, "--target", TARGET_ARG,
                                       "--episodes", "1", "-v", "--max-bus-failures", "3"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # Unplug once the episode has rows on disk: its stream grew past the schema header.
-    partial = out / "episode_0000.arrows.partial"
-    deadline = time.monotonic() + 60
-    while not partial.exists() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    header = partial.stat().st_size
-    while partial.stat().st_size <= header and time.monotonic() < deadline:
-        time.sleep(0.01)
+    # Unplug once the episode has rows on disk.
+    _, seen = _wait_for(proc, "rows on disk", lambda: _open_episode(out, min_rows=1))
     server.proc.kill()  # the adapter is unplugged: the pseudo-terminal goes away
     server.proc.wait()
     stdout, stderr = proc.communicate(timeout=60)
@@ -151,8 +190,68 @@ def test_server_gone_mid_episode_stops_and_keeps_partial_episode(
     run = load_run(out)
     (ep,) = run.episodes
     assert ep.status == STATUS_STOPPED and ep.partial
-    assert ep.table().num_rows == ep.rows >= 50
+    assert ep.table().num_rows == ep.rows >= seen.num_rows
     assert ep.meta["cause"]
+
+
+# -- SIGKILL: what a kill leaves ------------------------------------------------------------
+
+# Where the runner is killed: (policy joints, how many episodes must be done, rows and step
+# ends that must be on disk in the episode being written). Q_STAR reaches the target in one
+# step (a normal 22-27-tick episode); Q_OTHER never does (16 steps, rows flushed per step).
+KILL_POINTS = {
+    "header-only": ("star", 0, 0, 0),
+    "first-rows": ("other", 0, 1, 0),
+    "third-step": ("other", 0, 1, 3),
+    "second-episode": ("other", 1, 1, 1),
+}
+
+
+@pytest.mark.parametrize("point", list(KILL_POINTS))
+def test_sigkill_keeps_header_and_every_flushed_row(server: MockServer, tmp_path: Path,
+                                                    constant_policy: Callable[..., Path],
+                                                    capsys: pytest.CaptureFixture[str],
+                                                    point: str) -> None:
+    which, min_index, min_rows, min_steps = KILL_POINTS[point]
+    policy = constant_policy(ARM4, Q_STAR if which == "star" else Q_OTHER)
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_run_args(server.path, policy, out, "--target", TARGET_ARG,
+                                      "--episodes", "50"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    index, seen = _wait_for(proc, f"the kill point {point}",
+                            lambda: _open_episode(out, min_index, min_rows, min_steps))
+    proc.kill()
+    proc.communicate(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+
+    run = load_run(out)
+    assert not run.meta["finished"] and run.damage == []
+    assert [e.index for e in run.episodes][-1] == index
+    for e in run.episodes[:-1]:
+        assert e.status == STATUS_COMPLETE and e.rows > 0 and not e.damage
+    killed = run.episodes[-1]
+    assert killed.status == STATUS_INTERRUPTED and killed.partial
+    # The header: written when the episode opened.
+    np.testing.assert_allclose(killed.meta["target"], GOAL, atol=1e-6)
+    assert killed.meta["rate_hz"] == 100 and killed.meta["index"] == index
+    # Every row seen on disk before the kill is still there, unchanged (the runner may have
+    # flushed more before it died).
+    table = killed.table()
+    assert table.num_rows == killed.rows >= seen.num_rows >= min_rows
+    np.testing.assert_equal(table.slice(0, seen.num_rows).to_pylist(), seen.to_pylist())
+    # A kill between two writes leaves whole batches; one inside a write, a torn batch that
+    # the reader skips and names.
+    for d in killed.damage:
+        assert d.path == killed.path and "cut off mid-write" in str(d)
+    assert main(["episodes", "ls", str(out)]) == 0
+    listed = capsys.readouterr()
+    assert "interrupted *" in listed.out and "Traceback" not in listed.err
+    assert main(["episodes", "show", str(out), str(index)]) == 0
+    shown = capsys.readouterr()
+    assert f"episode {index} of {out}: interrupted (partial), {killed.rows} ticks" in shown.out
+    print(f"kill at {point}: episode {index}, {seen.num_rows} rows seen on disk, "
+          f"{killed.rows} kept, {sum(table.column('step_end').to_pylist())} step ends, "
+          f"{len(killed.damage)} torn batches")
 
 
 def test_mismatching_policy_refused_by_cli(server: MockServer, tmp_path: Path,

@@ -1,4 +1,5 @@
-"""The recorder: Parquet per episode, run.json, crash safety, partial episodes recognised."""
+"""The recorder: Parquet per episode, run.json, the header on disk at open, rows flushed every
+step and every 0.25 s of the writer's clock, crash safety, partial episodes recognised."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.recorder import RunRecorder, contact_sheet
+from hil.recorder import FLUSH_EVERY_ROWS, FLUSH_INTERVAL_S, RunRecorder, contact_sheet
+from hil.timing import FakeClock
 from policies.episodes import (
     PARTIAL_SUFFIX,
     STATUS_COMPLETE,
@@ -32,8 +34,14 @@ def _row(k: int, n: int = 4) -> dict[str, object]:
             "frame_seq": -1, "frame_age": np.nan}
 
 
+def _still() -> float:
+    """A clock that stands still: only the row count makes the writer flush."""
+    return 0.0
+
+
 def test_complete_and_stopped_episodes(tmp_path: Path) -> None:
-    rec = RunRecorder(tmp_path / "run", 4, {"robot": {"name": "arm4"}}, flush_every=7)
+    rec = RunRecorder(tmp_path / "run", 4, {"robot": {"name": "arm4"}}, flush_every=7,
+                      clock=_still)
     ep = rec.episode(0, {"target": [0.1, 0, 0.03, 0, 1, 1.57]})
     for k in range(25):
         ep.append(_row(k))
@@ -66,15 +74,64 @@ def test_existing_recording_not_overwritten(tmp_path: Path) -> None:
         RunRecorder(tmp_path, 4, {})
 
 
+def test_header_on_disk_when_the_episode_opens(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path / "run", 4, {}, clock=_still)
+    target = [0.17, 0.05, 0.03, 0.29, 0.71, 1.57]
+    ep = rec.episode(3, {"target": target, "rate_hz": 100.0})
+    # No row yet, and the writer still open: the header is already whole on disk.
+    table, meta = read_episode(ep.partial_path)
+    assert table.num_rows == 0 and table.schema.names == list(Tick.COLUMNS)
+    assert meta["target"] == target and meta["index"] == 3
+    assert meta["status"] == STATUS_INTERRUPTED
+    assert not list((tmp_path / "run").glob("*.tmp"))  # written aside, renamed into place
+    (e,) = load_run(tmp_path / "run").episodes
+    assert (e.index, e.rows, e.status, e.damage) == (3, 0, STATUS_INTERRUPTED, [])
+
+
 def _disk_rows(path: Path) -> list[int]:
     return read_episode(path)[0].column("tick").to_pylist()
 
 
-def test_rows_flushed_in_batches_of_flush_every(tmp_path: Path) -> None:
-    rec = RunRecorder(tmp_path / "run", 4, {}, flush_every=10)
+def test_rows_flushed_every_interval_of_the_writer_clock(tmp_path: Path) -> None:
+    # Ticks 1/64 s apart (exact in binary): the 0.25 s interval is 16 ticks.
+    clock = FakeClock()
+    rec = RunRecorder(tmp_path / "run", 4, {}, clock=clock)
+    ep = rec.episode(0)
+    dt = 1 / 64
+    most_pending = 0
+    for k in range(100):
+        clock.advance(dt)
+        ep.append(_row(k))
+        on_disk = _disk_rows(ep.partial_path)
+        assert on_disk == list(range(len(on_disk)))  # a prefix of what was appended
+        assert len(on_disk) + ep.pending == k + 1
+        most_pending = max(most_pending, ep.pending)
+    # What a kill can lose: the rows of under 0.25 s (16 ticks here), not FLUSH_EVERY_ROWS.
+    assert most_pending == round(FLUSH_INTERVAL_S / dt) == 16 < FLUSH_EVERY_ROWS
+
+
+def test_rows_flushed_every_step(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path / "run", 4, {}, clock=_still)
+    ep = rec.episode(0)
+    for k in range(5):
+        ep.append(_row(k))
+    ep.end_step(d=0.004, reward=20.9, success=True)
+    assert ep.pending == 0
+    table, _ = read_episode(ep.partial_path)
+    assert table.num_rows == 5
+    last = table.slice(4).to_pylist()[0]
+    assert (last["step_end"], last["reward"], last["success"], last["d"]) == \
+        (True, 20.9, True, 0.004)
+    with pytest.raises(RecordingError, match="already flushed"):
+        ep.update_last(reward=1.0)
+
+
+def test_row_count_bounds_the_pending_rows_when_the_clock_stands_still(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path / "run", 4, {}, flush_every=10, clock=_still)
     ep = rec.episode(0)
     for k in range(35):
         ep.append(_row(k))
+        assert ep.pending <= 10
     assert len(_disk_rows(ep.partial_path)) == 30
 
 
@@ -86,7 +143,7 @@ def test_rows_flushed_in_batches_of_flush_every(tmp_path: Path) -> None:
 ], ids=["unknown", "missing", "null", "wrong-length"])
 def test_bad_rows_refused_naming_the_column(tmp_path: Path, change: dict[str, object],
                                             message: str) -> None:
-    ep = RunRecorder(tmp_path / "run", 4, {}).episode(0)
+    ep = RunRecorder(tmp_path / "run", 4, {}, clock=_still).episode(0)
     row = {**_row(0), **change}
     row = {k: v for k, v in row.items() if v is not ...}
     with pytest.raises(RecordingError, match=message):
@@ -95,7 +152,7 @@ def test_bad_rows_refused_naming_the_column(tmp_path: Path, change: dict[str, ob
 
 
 def test_a_tick_round_trips(tmp_path: Path) -> None:
-    rec = RunRecorder(tmp_path / "run", 4, {})
+    rec = RunRecorder(tmp_path / "run", 4, {}, clock=_still)
     ep = rec.episode(2)
     tick = Tick(episode=-1, step=1, tick=7, t=0.07, t_read=0.001, ticks=None, q=None,
                 action_raw=[0.1, 0.2, 0.3, 0.4], command=[0.0] * 4, filter_flags=3,
@@ -122,7 +179,8 @@ sys.path.insert(0, {tests!r})
 from test_runner_recorder import _row
 from hil.recorder import RunRecorder
 from policies.episodes import STATUS_COMPLETE
-rec = RunRecorder({out!r}, 4, {{"robot": {{"name": "arm4"}}}}, flush_every=10)
+rec = RunRecorder({out!r}, 4, {{"robot": {{"name": "arm4"}}}}, flush_every=10,
+                  clock=lambda: 0.0)
 ep = rec.episode(0)
 for k in range(12):
     ep.append(_row(k))
@@ -144,7 +202,7 @@ def test_crash_loses_at_most_the_episode_in_progress(tmp_path: Path) -> None:
     assert run.episodes[0].table().num_rows == 12
     crashed = run.episodes[1]
     assert crashed.partial
-    # 37 rows appended, flushed every 10: 30 are on disk.
+    # 37 rows appended, flushed every 10 (the clock stands still): 30 are on disk.
     assert crashed.table().num_rows == 30
     assert crashed.meta["target"] == [1, 2, 3, 4, 5, 6]
     # A torn last batch (power cut mid-write) still leaves the earlier batches readable.
