@@ -37,6 +37,8 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
+import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.ipc as ipc
 import pyarrow.parquet as pq
@@ -538,3 +540,131 @@ def load_run(directory: str | Path) -> Recording:
         more = f" (and {len(dmg) - 1} more damaged files)" if len(dmg) > 1 else ""
         raise RecordingError(f"nothing readable in {str(d)!r}: {dmg[0]}{more}")
     return Recording(d, meta or {}, episodes, run_damage)
+
+
+# -- MDP transitions --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """MDP transitions ``(s, a, r, s', terminated, truncated)``, one per recorded step.
+
+    ``obs``, ``next_obs``: ``(N, n + 12)`` observations ``[q, p_e, p_g]`` as the policy saw
+    them (the layout of :mod:`policies.task`: rad, m); ``action``: ``(N, n)`` the policy's
+    absolute joint targets (rad, as exported policies output them;
+    ``ReachTask.action_from_joints`` gives the normalised action); ``reward``: ``(N,)``;
+    ``terminated``: the step reached the target (``d < eps``); ``truncated``: the last step of
+    a complete episode that hit the step limit. An episode cut short (stopped, interrupted)
+    gives its recorded steps, none of them ending it. ``episode``, ``step``: ``(N,)`` where
+    each transition comes from.
+    """
+
+    obs: npt.NDArray[np.float64]
+    action: npt.NDArray[np.float64]
+    reward: npt.NDArray[np.float64]
+    next_obs: npt.NDArray[np.float64]
+    terminated: npt.NDArray[np.bool_]
+    truncated: npt.NDArray[np.bool_]
+    episode: npt.NDArray[np.int64]
+    step: npt.NDArray[np.int64]
+
+    @property
+    def done(self) -> npt.NDArray[np.bool_]:
+        out: npt.NDArray[np.bool_] = self.terminated | self.truncated
+        return out
+
+    def __len__(self) -> int:
+        return len(self.reward)
+
+    @staticmethod
+    def empty(n_joints: int) -> Transitions:
+        z = np.zeros
+        return Transitions(z((0, n_joints + 12)), z((0, n_joints)), z(0),
+                           z((0, n_joints + 12)), z(0, bool), z(0, bool), z(0, np.int64),
+                           z(0, np.int64))
+
+    @staticmethod
+    def concatenate(parts: Sequence[Transitions], n_joints: int) -> Transitions:
+        if not parts:
+            return Transitions.empty(n_joints)
+        return Transitions(*(np.concatenate([getattr(p, f.name) for p in parts])
+                             for f in fields(Transitions)))
+
+
+def _joints_of(schema: pa.Schema) -> int:
+    t = schema.field("q").type
+    if not isinstance(t, pa.FixedSizeListType):
+        raise RecordingError(f"column 'q' is {t}, expected a fixed-size list")
+    return int(t.list_size)
+
+
+def episode_transitions(table: pa.Table, status: str = STATUS_COMPLETE) -> Transitions:
+    """The transitions of one episode table (see :class:`Transitions`).
+
+    As the runner does: the observation before step ``k`` is built from the last tick before
+    the step's first tick whose joint read succeeded, the one after it from the last such tick
+    up to the tick that ends the step (``step_end``); the action, reward and success are that
+    tick's. ``status`` is the episode's (only a ``complete`` episode can be truncated)."""
+    n = _joints_of(table.schema)
+    cols = table.select(["episode", "step", "q", "p_e", "p_g", "action_raw", "reward",
+                         "step_end", "success"]).to_pydict()
+    rows = len(cols["step"])
+    obs = np.full((rows, n + 12), np.nan)
+    valid = np.zeros(rows, bool)
+    for i in range(rows):
+        q = cols["q"][i]
+        if q is not None:
+            obs[i] = np.concatenate([q, cols["p_e"][i], cols["p_g"][i]])
+            valid[i] = True
+    ends = [i for i in range(rows) if cols["step_end"][i]]
+    last_valid = np.maximum.accumulate(np.where(valid, np.arange(rows), -1)) if rows else \
+        np.zeros(0, int)
+    parts: dict[str, list[Any]] = {f.name: [] for f in fields(Transitions)}
+    for i in ends:
+        step = cols["step"][i]
+        first = next(j for j in range(i, -1, -1) if j == 0 or cols["step"][j - 1] != step)
+        before = last_valid[first - 1] if first > 0 else -1
+        after = last_valid[i]
+        if before < 0 or after < 0 or cols["action_raw"][i] is None:
+            continue  # no reading before the step (not a runner recording): no transition
+        parts["obs"].append(obs[before])
+        parts["next_obs"].append(obs[after])
+        parts["action"].append(np.asarray(cols["action_raw"][i], dtype=np.float64))
+        reward = cols["reward"][i]
+        parts["reward"].append(math.nan if reward is None else reward)
+        parts["terminated"].append(bool(cols["success"][i]))
+        parts["truncated"].append(False)
+        parts["episode"].append(cols["episode"][i])
+        parts["step"].append(step)
+    if not parts["reward"]:
+        return Transitions.empty(n)
+    if status == STATUS_COMPLETE and not parts["terminated"][-1]:
+        parts["truncated"][-1] = True
+    return Transitions(
+        obs=np.array(parts["obs"]), action=np.array(parts["action"]),
+        reward=np.array(parts["reward"], dtype=np.float64), next_obs=np.array(parts["next_obs"]),
+        terminated=np.array(parts["terminated"], bool), truncated=np.array(parts["truncated"], bool),
+        episode=np.array(parts["episode"], np.int64), step=np.array(parts["step"], np.int64))
+
+
+def load_transitions(directory: str | Path) -> Transitions:
+    """The transitions of every readable episode of a run, in episode order (a damaged
+    episode gives what it still holds; an unreadable one nothing)."""
+    rec = load_run(directory)
+    parts = []
+    n: int | None = None
+    for e in rec.episodes:
+        if not e.readable:
+            continue
+        try:
+            table = e.table()
+        except RecordingError:
+            continue
+        n = _joints_of(table.schema)
+        parts.append(episode_transitions(table, e.status))
+    if n is None:
+        joints = (rec.meta.get("robot") or {}).get("joints")
+        n = len(joints) if isinstance(joints, list) and joints else 0
+        if not n:
+            raise RecordingError(f"no readable episode in {str(rec.directory)!r}")
+    return Transitions.concatenate(parts, n)
