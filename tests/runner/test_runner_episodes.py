@@ -1,5 +1,6 @@
 """Recordings made by the runner on the lock-step mock, read back through
-:mod:`policies.episodes`: MDP transitions, and each step on disk before the next inference.
+:mod:`policies.episodes`: MDP transitions, each step on disk before the next inference, and an
+episode stopped before its first tick.
 
 Policies are the constant-output TEST FIXTURE of ``conftest.py``, wrapped to note what the
 runner gave them.
@@ -16,10 +17,12 @@ import numpy.typing as npt
 import pytest
 
 from hil.bus import open_bus
+from hil.cli import main
 from hil.mock import MockRobot
 from hil.recorder import RunRecorder
 from hil.runner import PolicyRunner, RunnerConfig, run_session
 from policies.episodes import (
+    STATUS_COMPLETE,
     STATUS_STOPPED,
     episode_transitions,
     load_run,
@@ -166,3 +169,36 @@ def test_each_step_is_on_disk_before_the_next_inference(mock: MockRobot, tmp_pat
         # Before step k's inference, every row up to the end of step k - 1 is on disk.
         assert ends_step and step == k - 1
         assert rows == sum(1 for s in cols["step"] if s < k)
+
+
+def test_stop_before_the_first_tick_leaves_a_stopped_episode_with_its_header(
+        mock: MockRobot, tmp_path: Path, policies: dict[str, OnnxPolicy],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    runner = _runner(mock, policies["star"], out)
+
+    def stop_at_second(i: int) -> None:  # as a SIGINT landing just before episode 1 opens
+        if i == 1:
+            runner.stop_event.set()
+
+    session = run_session(runner, 3, target=GOAL, before_episode=stop_at_second)
+    assert session.stop is not None and session.stop.cause == "stop requested received"
+    assert [r.status for r in session.results] == ["success", "stopped"]
+    assert session.results[1].ticks == 0 and session.results[1].steps == 0
+    runner.recorder.finish({})  # type: ignore[union-attr]
+    run = load_run(out)
+    assert [(e.status, e.rows > 0) for e in run.episodes] == \
+        [(STATUS_COMPLETE, True), (STATUS_STOPPED, False)]
+    stopped = run.episodes[1]
+    assert stopped.table().num_rows == 0 and stopped.damage == []
+    np.testing.assert_allclose(stopped.meta["target"], GOAL, atol=1e-12)
+    assert stopped.meta["cause"] == "stop requested received"
+    assert main(["episodes", "ls", str(out)]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    row = next(ln for ln in listed if ln.split()[:1] == ["1"])
+    assert row.split()[1:5] == ["stopped", "*", "0", "no"] and row.split()[6] == "0"
+    assert main(["episodes", "show", str(out), "1"]) == 0
+    shown = capsys.readouterr().out
+    assert "episode 1 of" in shown and "stopped (partial), 0 ticks" in shown
+    assert "no ticks recorded: stopped before its first tick" in shown
+    assert len(load_transitions(out)) == 1  # the stopped episode has no step

@@ -149,28 +149,40 @@ def _open_episode(out: Path, min_index: int = 0, min_rows: int = 0,
 
 
 def test_sigint_is_a_safe_stop_with_data_intact(server: MockServer, tmp_path: Path,
-                                                constant_policy: Callable[..., Path]) -> None:
+                                                constant_policy: Callable[..., Path],
+                                                capsys: pytest.CaptureFixture[str]) -> None:
     policy = constant_policy(ARM4, Q_STAR)
     out = tmp_path / "run"
     proc = subprocess.Popen(_run_args(server.path, policy, out, "--target", TARGET_ARG,
                                       "--episodes", "200", "-v"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert proc.stderr is not None
-    for line in proc.stderr:  # wait until the arm is live
-        if "torque on" in line:
-            break
-    time.sleep(1.0)
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    # Once episode 1 is open, episode 0 is complete; the signal then lands anywhere: in an
+    # episode (before its first tick or after), or between episodes, on the way home.
+    _wait_for(proc, "episode 1 opened", lambda: _open_episode(out, min_index=1))
     proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 3, stderr
+    stdout, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 3, stdout
     assert "SAFE STOP" in stdout and "SIGINT received" in stdout
     run = load_run(out)
-    assert run.meta["finished"]
+    assert run.meta["finished"] and run.all_damage() == []
     assert run.meta["summary"]["safe_stops"][0]["cause"] == "SIGINT received"
-    assert run.episodes and all(e.status in (STATUS_COMPLETE, STATUS_STOPPED)
-                                for e in run.episodes)
-    for e in run.episodes:
+    assert not list(out.glob(f"*{PARTIAL_SUFFIX}"))  # a stopped episode is closed too
+    *done, last = run.episodes
+    assert len(done) >= 1 and all(e.status == STATUS_COMPLETE for e in done)
+    for e in done:
         assert e.table().num_rows == e.rows > 0
+    assert last.status in (STATUS_COMPLETE, STATUS_STOPPED)
+    assert last.table().num_rows == last.rows
+    if last.status == STATUS_COMPLETE:  # stopped on the way home: no episode cut short
+        assert last.rows > 0
+        return
+    # A stop before the episode's first tick leaves it with 0 rows, but with its header.
+    assert last.meta["cause"] == "SIGINT received" and last.rows >= 0
+    np.testing.assert_allclose(last.meta["target"], GOAL, atol=1e-6)
+    assert main(["episodes", "show", str(out), str(last.index)]) == 0
+    shown = capsys.readouterr().out
+    assert "stopped (partial)" in shown
+    assert (last.rows == 0) == ("stopped before its first tick" in shown)
 
 
 def test_server_gone_mid_episode_stops_and_keeps_partial_episode(

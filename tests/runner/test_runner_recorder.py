@@ -88,6 +88,16 @@ def test_header_on_disk_when_the_episode_opens(tmp_path: Path) -> None:
     assert (e.index, e.rows, e.status, e.damage) == (3, 0, STATUS_INTERRUPTED, [])
 
 
+def test_stop_before_the_first_tick_keeps_a_zero_row_episode(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path / "run", 4, {})
+    ep = rec.episode(0, {"target": [1, 2, 3, 4, 5, 6]})
+    ep.close(STATUS_STOPPED, {"steps": 0, "success": False}, cause="SIGINT received")
+    (e,) = load_run(tmp_path / "run").episodes
+    assert (e.status, e.rows, e.partial, e.damage) == (STATUS_STOPPED, 0, True, [])
+    assert e.table().num_rows == 0 and e.meta["target"] == [1, 2, 3, 4, 5, 6]
+    assert e.meta["cause"] == "SIGINT received"
+
+
 def _disk_rows(path: Path) -> list[int]:
     return read_episode(path)[0].column("tick").to_pylist()
 
