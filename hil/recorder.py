@@ -4,7 +4,8 @@
 an :class:`EpisodeWriter`. The layout, the columns (:class:`policies.episodes.Tick`) and the
 readers are in :mod:`policies.episodes`.
 
-What is on disk when (each step flushed and fsynced, so it survives a kill and a power cut):
+What is on disk when (every write below is flushed and fsynced, so it survives a kill and a
+power cut):
 
 * **Episode open**: ``episode_NNNN.arrows.partial``, an Arrow IPC stream holding the schema
   and the episode's header (target, detection, rate, ...) as schema metadata, written to a
