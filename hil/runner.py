@@ -47,9 +47,12 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from hil.bus.config import BusStats
+from hil.bus.core import ServoHealth
 from hil.bus.profiles import hazard_names
 from hil.camera import CameraError, Frame, StaleFrameError, ThreadedCamera
 from hil.errors import PortClosedError, ServoBusError, ServoStatusError
+from hil.joint_map import JointMap
 from hil.recorder import RunRecorder
 from hil.safety import Flag, SafetyConfig, SafetyFilter, check_measured_pose
 from hil.timing import Clock, PhaseTimer, RateScheduler, Sleep
@@ -58,7 +61,7 @@ from policies.ik import solve_ik
 from policies.kinematics import FloatArray
 from policies.robot import RobotModel
 from policies.targets import target_pose_for_block
-from policies.task import ReachTask, StepSemantics
+from policies.task import ReachTask, StepSemantics, TaskConfig
 
 log = logging.getLogger("hil.runner")
 
@@ -83,34 +86,102 @@ class SafeStop(RunnerError):
 
 
 class Policy(Protocol):
-    """What the runner needs of a policy (:class:`policies.onnx_policy.OnnxPolicy`)."""
+    """What the runner uses of a policy (:class:`policies.onnx_policy.OnnxPolicy`)."""
 
-    path: str
-
-    def act(self, obs: npt.ArrayLike) -> FloatArray: ...
+    def act(self, obs: npt.ArrayLike) -> FloatArray:
+        """Absolute joint targets ``(n,)`` rad for one observation (``policies.task`` layout)."""
+        ...
 
     @property
-    def step(self) -> StepSemantics: ...
+    def step(self) -> StepSemantics:
+        """When one MDP step is over (the settle criterion the policy was validated with)."""
+        ...
+
+    @property
+    def task_config(self) -> TaskConfig:
+        """The reach task the policy was trained on (``eps``, ``T1``, reward weights)."""
+        ...
 
 
 class Bus(Protocol):
-    """The subset of :class:`hil.bus.ServoBus` the runner uses."""
+    """What the runner uses of a servo bus (:class:`hil.bus.ServoBus`)."""
 
-    joint_map: Any
-    stats: Any
+    @property
+    def joint_map(self) -> JointMap:
+        """Ticks <-> radians of the servos on this bus (its ``servos`` give the encoder step)."""
+        ...
 
-    def read_ticks(self) -> npt.NDArray[np.int64]: ...
+    @property
+    def stats(self) -> BusStats:
+        """Transaction and fault counters, for the run summary."""
+        ...
 
-    def write_joint_positions(self, q_rad: npt.ArrayLike) -> None: ...
+    def read_ticks(self) -> npt.NDArray[np.int64]:
+        """Present positions ``(n,)`` ticks, robot joint order."""
+        ...
+
+    def write_ticks(self, ticks: npt.ArrayLike, speeds: npt.ArrayLike | None = None) -> None:
+        """Goal positions ``(n,)`` ticks, unconverted (the torque-on hold goal)."""
+        ...
+
+    def write_joint_positions(self, q_rad: npt.ArrayLike, move_time: float | None = None
+                              ) -> None:
+        """Goal joint angles ``(n,)`` rad."""
+        ...
 
     def set_torque(self, enabled: bool) -> None: ...
 
-    def read_health(self) -> Mapping[int, Any]: ...
+    def read_health(self) -> Mapping[int, ServoHealth]:
+        """Voltage, temperature and error flags by servo id."""
+        ...
 
 
-Locator = Callable[[np.ndarray], Any]
-"""``locate(image) -> detection`` with ``.x``, ``.y`` (m, base frame), ``.yaw`` (rad) and
-``.ok``; see :func:`calibration.localize.locate_block`."""
+class Detection(Protocol):
+    """What a locator returns (:class:`calibration.localize.BlockDetection`): whether one
+    block was found (else ``reason`` says why), its centre ``xy`` ``(2,)`` in the base frame
+    (m) and ``yaw`` (rad), and a JSON-ready view for the recording."""
+
+    @property
+    def found(self) -> bool: ...
+
+    @property
+    def xy(self) -> FloatArray: ...
+
+    @property
+    def yaw(self) -> float: ...
+
+    @property
+    def reason(self) -> str: ...
+
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+Locator = Callable[[npt.NDArray[np.uint8]], Detection]
+"""``locate(image_bgr) -> detection``; see :func:`calibration.localize.locate_block`."""
+
+
+class StopRequest:
+    """A request to stop the loop safely at its next tick, and why (set by a signal handler,
+    :func:`stop_on_signals`, or by another thread). Thread-safe; set once, first reason wins."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self._reason = ""
+        self._lock = threading.Lock()
+
+    def request(self, reason: str) -> None:
+        with self._lock:
+            if not self._event.is_set():
+                self._reason = reason
+                self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    @property
+    def reason(self) -> str:
+        """Why the stop was requested (``""`` while none was)."""
+        return self._reason
 
 
 @dataclass(frozen=True)
@@ -185,10 +256,10 @@ class EpisodeResult:
 
 
 @contextlib.contextmanager
-def stop_on_signals(event: threading.Event,
+def stop_on_signals(stop: StopRequest,
                     signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
-    """Turn SIGINT/SIGTERM into ``event.set()`` while the block runs (main thread only), so
-    the loop stops safely at its next tick instead of dying mid-transaction."""
+    """Turn SIGINT/SIGTERM into ``stop.request("SIGTERM received")`` while the block runs (main
+    thread only), so the loop stops safely at its next tick instead of dying mid-transaction."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -196,8 +267,7 @@ def stop_on_signals(event: threading.Event,
 
     def handler(signum: int, frame: FrameType | None) -> None:
         del frame
-        event.set()
-        event.signal_name = signal.Signals(signum).name  # type: ignore[attr-defined]
+        stop.request(f"{signal.Signals(signum).name} received")
 
     for s in signals:
         previous[s] = signal.signal(s, handler)
@@ -213,23 +283,6 @@ def _hazard(flags: Any) -> str | None:
     return hazard_names(flags)
 
 
-def detection_dict(det: Any) -> dict[str, Any]:
-    """A JSON-ready view of a block detection (whatever fields it has)."""
-    out: dict[str, Any] = {}
-    for key in ("ok", "x", "y", "z", "yaw", "u", "v", "confidence", "area_px", "count",
-                "reason", "message", "status", "pixel", "xy", "center_px"):
-        if hasattr(det, key):
-            value = getattr(det, key)
-            if isinstance(value, np.ndarray):
-                value = value.tolist()
-            elif isinstance(value, np.generic):
-                value = value.item()
-            elif not isinstance(value, int | float | str | bool | list | tuple | type(None)):
-                value = str(value)
-            out[key] = value
-    return out
-
-
 class PolicyRunner:
     """Runs ``policy`` on ``bus`` for ``model``; see the module docstring."""
 
@@ -238,7 +291,7 @@ class PolicyRunner:
                  recorder: RunRecorder | None = None, camera: ThreadedCamera | None = None,
                  locator: Locator | None = None, task: ReachTask | None = None,
                  clock: Clock = time.monotonic, sleep: Sleep = time.sleep,
-                 stop_event: threading.Event | None = None) -> None:
+                 stop: StopRequest | None = None) -> None:
         self.bus = bus
         self.model = model
         self.policy = policy
@@ -248,13 +301,12 @@ class PolicyRunner:
         self.recorder = recorder
         self.camera = camera
         self.locator = locator
-        task_config = getattr(policy, "task_config", None)
-        self.task = task or ReachTask(model, task_config)
+        self.task = task or ReachTask(model, policy.task_config)
         self.step_semantics: StepSemantics = policy.step
         self.max_steps = self.config.max_steps or self.task.config.max_steps
         self.clock = clock
         self.sleep = sleep
-        self.stop_event = stop_event or threading.Event()
+        self.stop = stop or StopRequest()
         self.scheduler = RateScheduler(self.config.rate_hz, clock=clock, sleep=sleep)
         self.phases = PhaseTimer(clock=clock)
         self.t_origin = clock()
@@ -273,7 +325,7 @@ class PolicyRunner:
         self._episode_tick0 = 0
         # The encoder step of the servos actually on the bus (an SCS bus adapts the robot
         # file's map to its coarser resolution), for the settle test.
-        servos = getattr(bus, "servo_map", None) or model.servos
+        servos = bus.joint_map.servos
         tick_rad = [2 * math.pi / s.ticks_per_rev for s in servos]
         self._quantum = float(max(tick_rad)) if tick_rad else 0.0
 
@@ -337,18 +389,17 @@ class PolicyRunner:
         self.health = dict(health)
         cfg = self.config
         for sid, h in self.health.items():
-            hazard = _hazard(getattr(h, "error", 0))
+            hazard = _hazard(h.error)
             if hazard:
                 self._count("hazard")
                 self._safe_stop_and_raise(f"servo {sid} reports {hazard}")
-            temp = getattr(h, "temperature_c", None)
-            if cfg.max_temperature_c is not None and temp is not None \
-                    and temp > cfg.max_temperature_c:
+            temp = h.temperature_c
+            if cfg.max_temperature_c is not None and temp > cfg.max_temperature_c:
                 self._count("hazard")
                 self._safe_stop_and_raise(f"servo {sid} at {temp:.0f} degC, over the "
                                           f"{cfg.max_temperature_c:.0f} degC limit")
-            volt = getattr(h, "voltage_v", None)
-            if cfg.min_voltage_v is not None and volt is not None and volt < cfg.min_voltage_v:
+            volt = h.voltage_v
+            if cfg.min_voltage_v is not None and volt < cfg.min_voltage_v:
                 self._count("hazard")
                 self._safe_stop_and_raise(f"servo {sid} at {volt:.1f} V, under the "
                                           f"{cfg.min_voltage_v:.1f} V limit")
@@ -385,9 +436,8 @@ class PolicyRunner:
         raise SafeStop(cause, done)
 
     def _check_stop_request(self) -> None:
-        if self.stop_event.is_set():
-            name = getattr(self.stop_event, "signal_name", "stop requested")
-            self._safe_stop_and_raise(f"{name} received")
+        if self.stop.is_set():
+            self._safe_stop_and_raise(self.stop.reason or "stop requested")
 
     # -- lifecycle -------------------------------------------------------------------
 
@@ -457,18 +507,13 @@ class PolicyRunner:
             raise RunnerError(f"camera failed: {err}") from err
         with self.phases.phase("locate"):
             det = self.locator(frame.image)
-        info = det.to_dict() if hasattr(det, "to_dict") else detection_dict(det)
+        info = det.to_dict()
         info["frame_seq"] = frame.seq
         self.last_frame, self.last_detection = frame, info
-        found = getattr(det, "found", getattr(det, "ok", True))
-        if not found:
-            why = getattr(det, "reason", "") or "no block"
-            raise TargetRefused(f"block not located: {why}")
-        if hasattr(det, "xy"):
-            xy = np.asarray(det.xy, dtype=np.float64)
-        else:
-            xy = np.array([float(det.x), float(det.y)])
-        p_g = target_pose_for_block(self.model, xy, float(getattr(det, "yaw", 0.0)))
+        if not det.found:
+            raise TargetRefused(f"block not located: {det.reason or 'no block'}")
+        xy = np.asarray(det.xy, dtype=np.float64)
+        p_g = target_pose_for_block(self.model, xy, float(det.yaw))
         return p_g, info, frame
 
     def check_target(self, p_g: npt.ArrayLike) -> FloatArray:
@@ -771,8 +816,7 @@ def summarize(results: list[EpisodeResult], runner: PolicyRunner,
         vals = [v for v in values if v is not None and math.isfinite(v)]
         return float(np.median(vals)) if vals else None
 
-    bus_stats: Any = getattr(runner.bus, "stats", None)
-    bus = bus_stats.as_dict() if bus_stats is not None and hasattr(bus_stats, "as_dict") else {}
+    bus = runner.bus.stats.as_dict()
     return {
         "episodes": attempted,
         "completed": len(done),

@@ -13,7 +13,7 @@ Every joint command goes through :meth:`SafetyFilter.filter` before it is writte
 
 The filter only ever outputs the previous command or a command that passed every check, so if
 the previous command was safe, so is everything that comes out (property-tested in
-``tests/runner/test_safety.py``). The runner starts it from the measured pose after
+``tests/runner/test_runner_safety.py``). The runner starts it from the measured pose after
 :func:`check_measured_pose` has accepted that pose.
 """
 

@@ -10,7 +10,6 @@ import argparse
 import json
 import math
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -221,11 +220,9 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         except Exception as err:  # the picture is a by-product; never lose the run over it
             note(f"  (no final frame: {err})")
 
-    stop_event = threading.Event()
-    runner.stop_event = stop_event
     code = 0
     try:
-        with stop_on_signals(stop_event):
+        with stop_on_signals(runner.stop):
             runner.connect()
             runner.enable()
             outcome = run_session(runner, args.episodes, before_episode=place,

@@ -12,7 +12,6 @@ import json
 import logging
 import math
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -193,6 +192,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil.runner import (
         PolicyRunner,
         RunnerError,
+        StopRequest,
         TargetRefused,
         run_session,
         stop_on_signals,
@@ -241,7 +241,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except BaseException:
         bus.close()
         raise
-    stop_event = threading.Event()
+    stop = StopRequest()
     try:
         recorder = RunRecorder(out, model.n_joints, _run_metadata(
             model, policy, args.calibration, cfg, safety,
@@ -251,8 +251,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
                               recorder=recorder, camera=camera, locator=locator,
                               clock=bus.transport.clock, sleep=bus.transport.sleep,
-                              stop_event=stop_event)
-        with stop_on_signals(stop_event):
+                              stop=stop)
+        with stop_on_signals(stop):
             try:
                 runner.connect()
                 runner.enable()

@@ -138,7 +138,8 @@ def test_a_stopped_episode_gives_its_steps_none_of_them_final(
         mock: MockRobot, tmp_path: Path, policies: dict[str, OnnxPolicy]) -> None:
     noting = NotingPolicy(policies["other"])
     runner = _runner(mock, noting, tmp_path / "run", max_steps=5)
-    noting.on_act = lambda: runner.stop_event.set() if len(noting.seen) == 2 else None
+    noting.on_act = lambda: runner.stop.request("SIGINT received") if len(noting.seen) == 2 \
+        else None
     session = run_session(runner, 1, target=GOAL)
     assert session.stop is not None
     (ep,) = load_run(tmp_path / "run").episodes
@@ -179,10 +180,10 @@ def test_stop_before_the_first_tick_leaves_a_stopped_episode_with_its_header(
 
     def stop_at_second(i: int) -> None:  # as a SIGINT landing just before episode 1 opens
         if i == 1:
-            runner.stop_event.set()
+            runner.stop.request("SIGINT received")
 
     session = run_session(runner, 3, target=GOAL, before_episode=stop_at_second)
-    assert session.stop is not None and session.stop.cause == "stop requested received"
+    assert session.stop is not None and session.stop.cause == "SIGINT received"
     assert [r.status for r in session.results] == ["success", "stopped"]
     assert session.results[1].ticks == 0 and session.results[1].steps == 0
     runner.recorder.finish({})  # type: ignore[union-attr]
@@ -192,7 +193,7 @@ def test_stop_before_the_first_tick_leaves_a_stopped_episode_with_its_header(
     stopped = run.episodes[1]
     assert stopped.table().num_rows == 0 and stopped.damage == []
     np.testing.assert_allclose(stopped.meta["target"], GOAL, atol=1e-12)
-    assert stopped.meta["cause"] == "stop requested received"
+    assert stopped.meta["cause"] == "SIGINT received"
     assert main(["episodes", "ls", str(out)]) == 0
     listed = capsys.readouterr().out.splitlines()
     row = next(ln for ln in listed if ln.split()[:1] == ["1"])

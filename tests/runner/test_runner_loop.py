@@ -162,8 +162,7 @@ def test_stop_request_is_a_safe_stop(mock: MockRobot, policy: OnnxPolicy) -> Non
     runner = _runner(mock, policy)
     runner.connect()
     runner.enable()
-    runner.stop_event.set()
-    runner.stop_event.signal_name = "SIGTERM"  # type: ignore[attr-defined]
+    runner.stop.request("SIGTERM received")
     with pytest.raises(SafeStop, match="SIGTERM received"):
         runner.run_episode(0, GOAL)
     assert runner.stops[-1]["action"] == "holding the measured pose"
@@ -255,16 +254,16 @@ def test_stop_on_signals_sets_the_event_and_restores_handlers() -> None:
     import os
     import signal
 
-    from hil.runner import stop_on_signals
+    from hil.runner import StopRequest, stop_on_signals
 
     before = signal.getsignal(signal.SIGTERM)
-    event = threading.Event()
-    with stop_on_signals(event):
+    stop = StopRequest()
+    with stop_on_signals(stop):
         os.kill(os.getpid(), signal.SIGTERM)
         deadline = time.monotonic() + 5
-        while not event.is_set() and time.monotonic() < deadline:
+        while not stop.is_set() and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert event.is_set() and event.signal_name == "SIGTERM"  # type: ignore[attr-defined]
+        assert stop.is_set() and stop.reason == "SIGTERM received"
     assert signal.getsignal(signal.SIGTERM) == before
 
 
