@@ -42,11 +42,12 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from types import FrameType
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, NoReturn, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
+from firmware_protocol.errors import ProtocolError
 from hil.bus.config import BusStats
 from hil.bus.core import ServoHealth
 from hil.bus.profiles import hazard_names
@@ -54,7 +55,7 @@ from hil.camera import CameraError, Frame, StaleFrameError, ThreadedCamera
 from hil.errors import PortClosedError, ServoBusError, ServoStatusError
 from hil.joint_map import JointMap
 from hil.recorder import RunRecorder
-from hil.safety import Flag, SafetyConfig, SafetyFilter, check_measured_pose
+from hil.safety import Flag, SafetyConfig, SafetyError, SafetyFilter, check_measured_pose
 from hil.timing import Clock, PhaseTimer, RateScheduler, Sleep
 from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED
 from policies.ik import solve_ik
@@ -64,6 +65,22 @@ from policies.targets import target_pose_for_block
 from policies.task import ReachTask, StepSemantics, TaskConfig
 
 log = logging.getLogger("hil.runner")
+
+
+BUS_FAILURES: tuple[type[Exception], ...] = (ServoBusError, ProtocolError, ValueError)
+"""Exceptions a bus call may raise that count as a *bus failure*: the typed errors of the bus
+(:class:`hil.errors.ServoBusError`) and, defensively, those a malformed reply can raise while it
+is decoded (:class:`firmware_protocol.errors.ProtocolError`, whose ``EncodeError`` and
+``DecodeError`` are ``ValueError``s, and any other ``ValueError``). The runner validates what
+it hands the bus (finite, right shape), so a ``ValueError`` from inside a bus call comes from
+the bytes on the wire, not from the runner. Each is counted; ``max_bus_failures`` in a row of
+one operation are a safe stop."""
+
+PROGRAMMING_ERRORS: tuple[type[BaseException], ...] = (
+    TypeError, AttributeError, AssertionError, NameError, LookupError, NotImplementedError)
+"""Exceptions that mean a bug in our code, wherever they come from: they propagate (a
+traceback) after a best-effort safe stop. Any other exception from a bus call (an ``OSError``,
+``termios.error`` when an adapter vanishes) means the port is gone: a safe stop at once."""
 
 
 class RunnerError(Exception):
@@ -321,6 +338,7 @@ class PolicyRunner:
         self.last_detection: dict[str, Any] | None = None
         self._consecutive_failures: dict[str, int] = {}
         self._consecutive_rejections = 0
+        self._error_stopped: BaseException | None = None
         self._tick_in_run = 0
         self._episode_tick0 = 0
         # The encoder step of the servos actually on the bus (an SCS bus adapts the robot
@@ -341,23 +359,23 @@ class PolicyRunner:
             result = fn()
         except PortClosedError as err:
             self._count("port_closed")
-            self._safe_stop_and_raise(f"{what}: port closed ({err})", bus_alive=False)
+            self.safe_stop_and_raise(f"{what}: port closed ({err})", bus_alive=False)
         except ServoStatusError as err:
             hazard = _hazard(err.flags)
             self._count("status_error")
             if hazard:
-                self._safe_stop_and_raise(f"servo {err.servo_id} reports {hazard}")
+                self.safe_stop_and_raise(f"servo {err.servo_id} reports {hazard}")
             return None, self._failure(what, err)
-        except ServoBusError as err:
+        except BUS_FAILURES as err:
             self._count(type(err).__name__)
             return None, self._failure(what, err)
-        except (ValueError, TypeError, AssertionError):
-            raise  # our own argument checks and programming errors are not bus faults
+        except PROGRAMMING_ERRORS:
+            raise  # a bug: run_lifecycle / run_episode stop the arm, then it propagates
         except Exception as err:
             # An untyped error from below the bus (an OSError, or termios.error when a
             # pseudo-terminal or USB adapter vanishes): the port's state is unknown, stop now.
             self._count("port_error")
-            self._safe_stop_and_raise(f"{what}: port failed ({type(err).__name__}: {err})",
+            self.safe_stop_and_raise(f"{what}: port failed ({type(err).__name__}: {err})",
                                       bus_alive=False)
         self._consecutive_failures[what] = 0
         return result, None
@@ -370,7 +388,7 @@ class PolicyRunner:
         text = f"{what}: {type(err).__name__}: {err}"
         log.warning("bus fault (%d in a row): %s", count, text)
         if count >= self.config.max_bus_failures:
-            self._safe_stop_and_raise(f"{count} consecutive bus failures, last: {text}")
+            self.safe_stop_and_raise(f"{count} consecutive bus failures, last: {text}")
         return text
 
     def _read(self) -> tuple[npt.NDArray[np.int64], FloatArray] | None:
@@ -392,16 +410,16 @@ class PolicyRunner:
             hazard = _hazard(h.error)
             if hazard:
                 self._count("hazard")
-                self._safe_stop_and_raise(f"servo {sid} reports {hazard}")
+                self.safe_stop_and_raise(f"servo {sid} reports {hazard}")
             temp = h.temperature_c
             if cfg.max_temperature_c is not None and temp > cfg.max_temperature_c:
                 self._count("hazard")
-                self._safe_stop_and_raise(f"servo {sid} at {temp:.0f} degC, over the "
+                self.safe_stop_and_raise(f"servo {sid} at {temp:.0f} degC, over the "
                                           f"{cfg.max_temperature_c:.0f} degC limit")
             volt = h.voltage_v
             if cfg.min_voltage_v is not None and volt < cfg.min_voltage_v:
                 self._count("hazard")
-                self._safe_stop_and_raise(f"servo {sid} at {volt:.1f} V, under the "
+                self.safe_stop_and_raise(f"servo {sid} at {volt:.1f} V, under the "
                                           f"{cfg.min_voltage_v:.1f} V limit")
 
     # -- safe stop -------------------------------------------------------------------
@@ -416,41 +434,55 @@ class PolicyRunner:
                     self.bus.set_torque(False)
                     self.enabled = False
                     done = "torque off"
-                else:
-                    hold = self.q_measured if self.q_measured is not None else self.q_command
-                    if hold is not None:
-                        self.bus.write_joint_positions(hold)
-                        self.q_command = np.array(hold, dtype=np.float64)
+                elif self.ticks_measured is not None and self.q_measured is not None:
+                    # The encoder reading itself as the goal: exact whatever the servo map.
+                    self.bus.write_ticks(self.ticks_measured)
+                    self.q_command = self.q_measured.copy()
                     done = "holding the measured pose"
+                elif self.q_command is not None:
+                    self.bus.write_joint_positions(self.q_command)
+                    done = "holding the last command"
             except Exception as err:  # a safe stop must never raise
                 done = f"{action} failed: {type(err).__name__}: {err}"
         elif bus_alive:
-            done = "none (torque was off)"
+            done = "none (torque not enabled by the runner)"
         entry = {"cause": cause, "action": done, "t": self.clock() - self.t_origin}
         self.stops.append(entry)
         log.error("SAFE STOP: %s; action: %s", cause, done)
         return done
 
-    def _safe_stop_and_raise(self, cause: str, bus_alive: bool = True) -> None:
+    def safe_stop_and_raise(self, cause: str, bus_alive: bool = True) -> NoReturn:
+        """:meth:`safe_stop`, then raise :class:`SafeStop` with the cause and what was done."""
         done = self.safe_stop(cause, bus_alive)
         raise SafeStop(cause, done)
 
+    def stop_after_error(self, err: BaseException) -> None:
+        """Best-effort safe stop for an unexpected error ``err`` (a bug, an interrupt), once
+        per error however many layers see it go by; the caller re-raises ``err``."""
+        if self._error_stopped is err:
+            return
+        self._error_stopped = err
+        self.safe_stop(f"unexpected error: {type(err).__name__}: {err}")
+
     def _check_stop_request(self) -> None:
         if self.stop.is_set():
-            self._safe_stop_and_raise(self.stop.reason or "stop requested")
+            self.safe_stop_and_raise(self.stop.reason or "stop requested")
 
     # -- lifecycle -------------------------------------------------------------------
 
+    def _retry(self, what: str, fn: Callable[[], Any]) -> Any:
+        """One bus operation, tried until it succeeds; ``max_bus_failures`` failures in a row
+        are a :class:`SafeStop` (raised by :meth:`_failure`)."""
+        while True:
+            result, fault = self._bus_call(what, fn)
+            if fault is None:
+                return result
+
     def connect(self) -> FloatArray:
         """Read the arm with torque untouched; refuse (:class:`SafetyError`) a measured pose
-        outside the limits. Returns the measured joint angles (rad)."""
-        last: str | None = None
-        for _ in range(max(self.config.max_bus_failures, 1)):
-            ticks, last = self._bus_call("read positions", self.bus.read_ticks)
-            if last is None:
-                break
-        if last is not None or ticks is None:
-            raise RunnerError(f"cannot read the arm: {last}")
+        outside the limits. Returns the measured joint angles (rad). A bus that keeps failing
+        is a :class:`SafeStop` (nothing was enabled)."""
+        ticks = self._retry("read positions", self.bus.read_ticks)
         self.ticks_measured = np.asarray(ticks, dtype=np.int64)
         self.q_measured = np.asarray(self.bus.joint_map.radians_from_ticks(ticks), dtype=float)
         check_measured_pose(self.safety, self.q_measured)
@@ -459,27 +491,27 @@ class PolicyRunner:
         return self.q_measured
 
     def enable(self) -> None:
-        """Torque on, holding the measured pose (the goal is written first)."""
+        """Torque on, holding the measured pose (the goal is written first). A bus failure
+        is a :class:`SafeStop`."""
         if self.q_measured is None:
             self.connect()
         assert self.q_measured is not None
         check_measured_pose(self.safety, self.q_measured)
         q0 = np.clip(self.q_measured, self.safety.lower, self.safety.upper)
-        _, fault = self._bus_call("write goals", lambda: self.bus.write_joint_positions(q0))
-        if fault is not None:
-            raise RunnerError(f"cannot write the hold goal before enabling torque: {fault}")
-        _, fault = self._bus_call("torque on", lambda: self.bus.set_torque(True))
-        if fault is not None:
-            raise RunnerError(f"cannot enable torque: {fault}")
+        self._retry("write goals", lambda: self.bus.write_joint_positions(q0))
+        # From the first torque-on attempt the torque state is unknown (a sync write that
+        # failed may have reached some servos): count the arm as enabled, so that a safe
+        # stop acts on it.
         self.enabled = True
         self.q_command = q0
+        self._retry("torque on", lambda: self.bus.set_torque(True))
         log.info("torque on, holding %s rad", np.round(q0, 3).tolist())
 
     def close(self, torque_off: bool = False) -> None:
-        """End of the run: torque off if asked (else the arm keeps holding)."""
+        """End of the run: torque off if asked (else the arm keeps holding). A bus failure
+        turning torque off is a :class:`SafeStop`."""
         if torque_off and self.enabled:
-            with contextlib.suppress(ServoBusError):
-                self.bus.set_torque(False)
+            self._retry("torque off", lambda: self.bus.set_torque(False))
             self.enabled = False
 
     # -- targets ---------------------------------------------------------------------
@@ -600,14 +632,14 @@ class PolicyRunner:
         with self.phases.phase("filter"):
             out = self.safety.filter(target, self.q_command)
         if out.flags & Flag.NOT_FINITE:
-            self._safe_stop_and_raise("the policy produced a non-finite joint target")
+            self.safe_stop_and_raise("the policy produced a non-finite joint target")
         if out.accepted:
             self._consecutive_rejections = 0
         else:
             self._consecutive_rejections += 1
             self._count("rejected")
             if self._consecutive_rejections >= self.config.max_rejections:
-                self._safe_stop_and_raise(
+                self.safe_stop_and_raise(
                     f"safety filter refused {self._consecutive_rejections} commands in a row "
                     f"({out.describe()})")
         with self.phases.phase("write"):
@@ -720,7 +752,7 @@ class PolicyRunner:
             # Anything unexpected still stops the arm and leaves the rows on disk, marked
             # stopped.
             cause = f"{type(err).__name__}: {err}"
-            self.safe_stop(f"unexpected error in the loop: {cause}")
+            self.stop_after_error(err)
             if writer is not None:
                 result = self._result(index, "stopped", False, steps, goal, q_last, t0,
                                       faults_before, detection, cause)
@@ -740,8 +772,7 @@ class PolicyRunner:
             q, _, _ = self._tick(hold, goal, writer, step, episode, {})
             if q is not None:
                 return q
-        self._safe_stop_and_raise("no joint reading at the start of the episode")
-        raise AssertionError("unreachable")  # _safe_stop_and_raise always raises
+        self.safe_stop_and_raise("no joint reading at the start of the episode")
 
     @staticmethod
     def _mark_step_end(writer: Any, d: float, reward: float, success: bool) -> None:
@@ -838,27 +869,33 @@ def summarize(results: list[EpisodeResult], runner: PolicyRunner,
 
 @dataclass
 class SessionOutcome:
-    """Results of :func:`run_session`: finished episodes, and the stop that ended it early."""
+    """Results of :func:`run_session`: finished episodes, the stop that ended the session
+    early, refused episodes, and the refusal that ended it (a :class:`TargetRefused`, or a
+    :class:`~hil.safety.SafetyError` from :meth:`PolicyRunner.connect`: nothing moved)."""
 
-    results: list[EpisodeResult]
+    results: list[EpisodeResult] = field(default_factory=list)
     stop: SafeStop | None = None
     refused: list[dict[str, Any]] = field(default_factory=list)
+    refusal: Exception | None = None
 
 
 def run_session(runner: PolicyRunner, episodes: int, *,
                 target: npt.ArrayLike | None = None,
                 before_episode: Callable[[int], None] | None = None,
                 after_episode: Callable[[EpisodeResult], None] | None = None,
-                return_home: bool = True, skip_refused: bool = False) -> SessionOutcome:
-    """Run ``episodes`` episodes: the loop of both ``fkdrl run`` and ``fkdrl demo``.
+                return_home: bool = True, skip_refused: bool = False,
+                outcome: SessionOutcome | None = None) -> SessionOutcome:
+    """Run ``episodes`` episodes on an enabled arm: the loop of ``fkdrl run`` and ``fkdrl demo``.
 
     ``target``: a fixed target pose ``(6,)``, else each episode locates the block.
     ``before_episode(i)`` runs before episode ``i`` is located (the demo places a block
     there); ``after_episode(result)`` right after it ends, before the arm goes home (the demo
     reads the simulator's true tool pose there). A :class:`SafeStop` ends the session (the
-    stopped episode is on disk); a :class:`TargetRefused` ends it too unless ``skip_refused``.
+    stopped episode is on disk), and so does a camera that fails (after a safe stop); a
+    :class:`TargetRefused` ends it too (``outcome.refusal``) unless ``skip_refused``.
+    ``outcome``: filled in place (so a caller keeps the results when an error propagates).
     """
-    outcome = SessionOutcome([])
+    outcome = outcome if outcome is not None else SessionOutcome()
     observe = runner.config.observe_pose
     for i in range(episodes):
         if before_episode is not None:
@@ -868,21 +905,27 @@ def run_session(runner: PolicyRunner, episodes: int, *,
             if goal is None and runner.camera is not None:
                 if observe is not None:
                     runner.move_to(observe)
-                goal, detection, _ = runner.locate_target()
+                try:
+                    goal, detection, _ = runner.locate_target()
+                except TargetRefused:
+                    raise
+                except RunnerError as err:  # the camera failed: the arm must not wait on it
+                    runner.safe_stop_and_raise(f"episode {i}: {err}")
                 if observe is not None:
                     runner.go_home()
             result = runner.run_episode(i, goal, detection)
-        except TargetRefused as err:
-            log.warning("episode %d refused: %s", i, err)
-            outcome.refused.append({"index": i, "reason": str(err)})
-            if not skip_refused:
-                raise
-            continue
         except SafeStop as stop:
             outcome.stop = stop
             if stop.result is not None:
                 outcome.results.append(stop.result)
             return outcome
+        except TargetRefused as err:
+            log.warning("episode %d refused: %s", i, err)
+            outcome.refused.append({"index": i, "reason": str(err)})
+            if not skip_refused:
+                outcome.refusal = err
+                return outcome
+            continue
         if after_episode is not None:
             after_episode(result)
         outcome.results.append(result)
@@ -893,4 +936,43 @@ def run_session(runner: PolicyRunner, episodes: int, *,
             except SafeStop as stop:
                 outcome.stop = stop
                 return outcome
+    return outcome
+
+
+def run_lifecycle(runner: PolicyRunner, episodes: int, *,
+                  target: npt.ArrayLike | None = None,
+                  before_episode: Callable[[int], None] | None = None,
+                  after_episode: Callable[[EpisodeResult], None] | None = None,
+                  return_home: bool = True, skip_refused: bool = False,
+                  torque_off_at_end: bool = False,
+                  outcome: SessionOutcome | None = None) -> SessionOutcome:
+    """Connect, enable, :func:`run_session`, close: the whole run, with the safe-stop guarantee.
+
+    Every bus failure, wherever it happens (connect, enable, an episode, going home, close),
+    ends as ``outcome.stop`` after the safe-stop action; a pose outside the limits at connect
+    or a refused target ends as ``outcome.refusal``. Anything else (a bug, an interrupt)
+    propagates, after a best-effort safe stop; ``outcome`` (filled in place when given) keeps
+    what was done until then.
+    """
+    outcome = outcome if outcome is not None else SessionOutcome()
+    try:
+        try:
+            runner.connect()
+            runner.enable()
+        except SafetyError as err:
+            outcome.refusal = err
+            return outcome
+        except SafeStop as stop:
+            outcome.stop = stop
+            return outcome
+        run_session(runner, episodes, target=target, before_episode=before_episode,
+                    after_episode=after_episode, return_home=return_home,
+                    skip_refused=skip_refused, outcome=outcome)
+        try:
+            runner.close(torque_off=torque_off_at_end)
+        except SafeStop as stop:
+            outcome.stop = outcome.stop or stop
+    except BaseException as err:
+        runner.stop_after_error(err)
+        raise
     return outcome

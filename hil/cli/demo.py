@@ -25,6 +25,7 @@ from hil.cli.run import (
     _make_locator,
     _run_metadata,
     _setup_logging,
+    close_port,
     print_summary,
 )
 
@@ -114,8 +115,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     from hil.bus import open_bus
     from hil.camera import CallableSource, ThreadedCamera
     from hil.mock import FaultConfig, MockRobot
-    from hil.recorder import contact_sheet
-    from hil.runner import PolicyRunner, run_session, stop_on_signals, summarize
+    from hil.runner import PolicyRunner, SessionOutcome, run_lifecycle, stop_on_signals
     from hil.sim.camera import default_virtual_camera
     from hil.sim.wizard_mock import MockEnv
     from policies.onnx_policy import shipped_policy_path
@@ -220,21 +220,38 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         except Exception as err:  # the picture is a by-product; never lose the run over it
             note(f"  (no final frame: {err})")
 
-    code = 0
+    # Whatever happens from here, the arm is stopped safely and the summary is written
+    # (run.json and summary.json) before this returns or an error propagates.
+    outcome = SessionOutcome()
+    port_ok = True
     try:
         with stop_on_signals(runner.stop):
-            runner.connect()
-            runner.enable()
-            outcome = run_session(runner, args.episodes, before_episode=place,
-                                  after_episode=after, return_home=not args.no_home,
-                                  skip_refused=True)
-        if outcome.stop is not None:
-            code = EXIT_SAFE_STOP
-        summary = summarize(outcome.results, runner, outcome.refused)
+            run_lifecycle(runner, args.episodes, before_episode=place, after_episode=after,
+                          return_home=not args.no_home, skip_refused=True, outcome=outcome)
     finally:
         camera.stop()
-        bus.close()
+        port_ok = close_port(bus, runner)
         mock.close()
+        summary = _demo_summary(outcome, runner, model, policy_path, cal_path, cal_source, out,
+                                tiles, labels)
+        recorder.finish(summary)
+        with open(out / "summary.json", "w", encoding="utf-8") as f:
+            json.dump(_json_ready(summary), f, indent=2)
+    if outcome.refusal is not None:
+        raise CliError(f"not enabling torque: {outcome.refusal}")
+    return summary, EXIT_SAFE_STOP if outcome.stop is not None or not port_ok else 0
+
+
+def _demo_summary(outcome: Any, runner: Any, model: Any, policy_path: Path, cal_path: Path,
+                  cal_source: str, out: Path, tiles: list[Any], labels: list[str]
+                  ) -> dict[str, Any]:
+    """The run summary plus the demo's own figures (simulator truth, localization)."""
+    import numpy as np
+
+    from hil.recorder import contact_sheet
+    from hil.runner import summarize
+
+    summary = summarize(outcome.results, runner, outcome.refused)
 
     def stats(key: str) -> dict[str, float | None]:
         raw = [r.extra.get(key) for r in outcome.results]
@@ -261,10 +278,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         sheet_path = out / "contact_sheet.png"
         cv2.imwrite(str(sheet_path), contact_sheet(tiles, labels, columns=4))
         summary["picture"] = str(sheet_path)
-    recorder.finish(summary)
-    with open(out / "summary.json", "w", encoding="utf-8") as f:
-        json.dump(_json_ready(summary), f, indent=2)
-    return summary, code
+    return summary
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

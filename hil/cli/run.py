@@ -191,10 +191,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil.recorder import RunRecorder
     from hil.runner import (
         PolicyRunner,
-        RunnerError,
-        StopRequest,
-        TargetRefused,
-        run_session,
+        SessionOutcome,
+        run_lifecycle,
         stop_on_signals,
         summarize,
     )
@@ -241,39 +239,37 @@ def cmd_run(args: argparse.Namespace) -> int:
     except BaseException:
         bus.close()
         raise
-    stop = StopRequest()
+    recorder = RunRecorder(out, model.n_joints, _run_metadata(
+        model, policy, args.calibration, cfg, safety,
+        {"port": args.port, "protocol": args.protocol, "verb": "run"}))
+    # The transport's clock: wall time on a real port, simulated time on a lock-stepped
+    # simservo:// mock (whose world only moves while the host waits on it).
+    runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
+                          recorder=recorder, camera=camera, locator=locator,
+                          clock=bus.transport.clock, sleep=bus.transport.sleep)
+    tiles: list[Any] = []
+    labels: list[str] = []
+
+    def keep_view(result: Any) -> None:  # the located block, for the contact sheet
+        if camera is not None and runner.last_frame is not None:
+            tiles.append(_draw_detection(runner.last_frame.image, runner.last_detection, ""))
+            labels.append(f"ep {result.index}: "
+                          f"{'success' if result.success else result.status}, "
+                          f"{result.steps} steps")
+
+    # Whatever happens from here (a safe stop, a refusal, even a bug), the arm is stopped
+    # safely and run.json gets its summary before this returns or the error propagates.
+    outcome = SessionOutcome()
+    port_ok = True
     try:
-        recorder = RunRecorder(out, model.n_joints, _run_metadata(
-            model, policy, args.calibration, cfg, safety,
-            {"port": args.port, "protocol": args.protocol, "verb": "run"}))
-        # The transport's clock: wall time on a real port, simulated time on a lock-stepped
-        # simservo:// mock (whose world only moves while the host waits on it).
-        runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
-                              recorder=recorder, camera=camera, locator=locator,
-                              clock=bus.transport.clock, sleep=bus.transport.sleep,
-                              stop=stop)
-        with stop_on_signals(stop):
-            try:
-                runner.connect()
-                runner.enable()
-            except (SafetyError, RunnerError) as err:
-                raise CliError(f"not enabling torque: {err}") from err
-            tiles: list[Any] = []
-            labels: list[str] = []
-
-            def keep_view(result: Any) -> None:  # the located block, for the contact sheet
-                if camera is not None and runner.last_frame is not None:
-                    tiles.append(_draw_detection(runner.last_frame.image,
-                                                 runner.last_detection, ""))
-                    labels.append(f"ep {result.index}: "
-                                  f"{'success' if result.success else result.status}, "
-                                  f"{result.steps} steps")
-
-            try:
-                outcome = run_session(runner, args.episodes, target=target,
-                                      after_episode=keep_view, return_home=not args.no_home)
-            except TargetRefused as err:
-                raise CliError(f"target refused: {err}") from err
+        with stop_on_signals(runner.stop):
+            run_lifecycle(runner, args.episodes, target=target, after_episode=keep_view,
+                          return_home=not args.no_home,
+                          torque_off_at_end=args.torque_off_at_end, outcome=outcome)
+    finally:
+        if camera is not None:
+            camera.stop()
+        port_ok = close_port(bus, runner)
         summary = summarize(outcome.results, runner, outcome.refused)
         summary["recording"] = str(out)
         if tiles:
@@ -285,16 +281,33 @@ def cmd_run(args: argparse.Namespace) -> int:
             cv2.imwrite(str(sheet), contact_sheet(tiles, labels, columns=4))
             summary["picture"] = str(sheet)
         recorder.finish(summary)
-        runner.close(torque_off=args.torque_off_at_end)
-    finally:
-        if camera is not None:
-            camera.stop()
-        bus.close()
+    if isinstance(outcome.refusal, SafetyError):
+        raise CliError(f"not enabling torque: {outcome.refusal}")
+    if outcome.refusal is not None:
+        raise CliError(f"target refused: {outcome.refusal}")
     if args.json:
         print(json.dumps(_json_ready(summary), indent=2))
     else:
         print_summary(summary, f"fkdrl run: {model.name}, policy {args.policy}")
-    return EXIT_SAFE_STOP if outcome.stop is not None else 0
+    return EXIT_SAFE_STOP if outcome.stop is not None or not port_ok else 0
+
+
+def close_port(bus: Any, runner: Any) -> bool:
+    """Close the servo port at the end of a run; a failure is logged and recorded as a safe
+    stop of the runner (nothing more can be done on a port that will not close). Returns
+    whether the port closed cleanly."""
+    from hil.runner import BUS_FAILURES, PROGRAMMING_ERRORS
+
+    port_failures: tuple[type[Exception], ...] = (*BUS_FAILURES, OSError)
+    try:
+        bus.close()
+    except PROGRAMMING_ERRORS:
+        raise
+    except port_failures as err:
+        runner.safe_stop(f"closing the port failed: {type(err).__name__}: {err}",
+                         bus_alive=False)
+        return False
+    return True
 
 
 def _open_camera(spec: str, bus: Any, max_age: float) -> Any:
