@@ -34,6 +34,7 @@ episode in progress is closed as ``stopped`` so its rows are on disk.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import signal
@@ -491,21 +492,57 @@ class PolicyRunner:
         return self.q_measured
 
     def enable(self) -> None:
-        """Torque on, holding the measured pose (the goal is written first). A bus failure
-        is a :class:`SafeStop`."""
-        if self.q_measured is None:
-            self.connect()
-        assert self.q_measured is not None
-        check_measured_pose(self.safety, self.q_measured)
-        q0 = np.clip(self.q_measured, self.safety.lower, self.safety.upper)
-        self._retry("write goals", lambda: self.bus.write_joint_positions(q0))
+        """Torque on without a jump, then into the limits at the filter's speed.
+
+        The joints are read again (an arm with torque off may have sagged since
+        :meth:`connect`) and checked; the encoder reading itself is written as the goal, in
+        ticks, so whatever the servo map says (a wrong direction or zero makes the measured
+        angles wrong, not the ticks) each servo's first goal is where it stands. Then torque
+        goes on, and a pose outside the filter's margined limits is ramped inside them within
+        the per-tick step limit. A bus failure is a :class:`SafeStop`; a pose outside the
+        limits is refused (:class:`SafetyError`) before torque goes on.
+        """
+        ticks = np.asarray(self._retry("read positions", self.bus.read_ticks), dtype=np.int64)
+        q = np.asarray(self.bus.joint_map.radians_from_ticks(ticks), dtype=np.float64)
+        self.ticks_measured, self.q_measured = ticks, q
+        check_measured_pose(self.safety, q)
+        q_in = np.clip(q, self.safety.lower, self.safety.upper)
+        if self.safety.pose_violations(q_in):
+            raise SafetyError(f"the measured pose moved inside the limits (limit_margin "
+                              f"{self.safety.config.limit_margin} rad) fails the table or "
+                              "workspace check: move the arm toward home by hand (torque off)")
+        self._retry("write goals", lambda: self.bus.write_ticks(ticks))
         # From the first torque-on attempt the torque state is unknown (a sync write that
         # failed may have reached some servos): count the arm as enabled, so that a safe
         # stop acts on it.
         self.enabled = True
-        self.q_command = q0
+        self.q_command = q.copy()
         self._retry("torque on", lambda: self.bus.set_torque(True))
-        log.info("torque on, holding %s rad", np.round(q0, 3).tolist())
+        if np.any(q_in != q):
+            self._ramp_in(q_in)
+        self.q_command = q_in
+        log.info("torque on, holding %s rad", np.round(q_in, 3).tolist())
+
+    def _ramp_in(self, q_in: FloatArray) -> None:
+        """From a measured pose outside the margined limits to ``q_in`` inside them, one
+        step-limited waypoint per tick. The waypoints lie outside the limits the filter (and
+        the bus, which clips every goal in radians to the joint limits) would enforce, so they
+        are written as ticks; each is within the step limit of the one before."""
+        assert self.q_command is not None
+        limit = self.safety.step_limit
+        self.scheduler.start()
+        while np.any(self.q_command != q_in):
+            self._check_stop_request()
+            self.scheduler.wait()
+            self._read()
+            delta = q_in - self.q_command
+            # The last step lands exactly on q_in (a + (b - a) need not equal b in floats).
+            waypoint = np.where(np.abs(delta) <= limit, q_in,
+                                self.q_command + np.sign(delta) * limit)
+            goal = self.bus.joint_map.ticks_from_radians(waypoint)
+            _, fault = self._bus_call("write goals", functools.partial(self.bus.write_ticks, goal))
+            if fault is None:  # a failed write is tried again from the last goal sent
+                self.q_command = waypoint
 
     def close(self, torque_off: bool = False) -> None:
         """End of the run: torque off if asked (else the arm keeps holding). A bus failure
