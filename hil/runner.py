@@ -33,6 +33,7 @@ episode in progress is closed as ``stopped`` so its rows are on disk.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import logging
@@ -219,6 +220,11 @@ class RunnerConfig:
     ``observe_pose``: joint angles (rad) the arm moves to before the camera looks for the
     block, so that the arm does not hide it (it then goes home, where the policy's episodes
     start); ``None`` locates from wherever the arm is.
+
+    Tracking monitor (see :meth:`PolicyRunner._check_tracking`): a joint farther than
+    ``tracking_error_rad`` from every command sent to it in the last ``tracking_lag_s`` (the
+    servo's response lag), continuously for ``tracking_timeout_s``, is a safe stop: stalled,
+    blocked or overloaded. ``tracking_error_rad = None`` switches the monitor off.
     """
 
     rate_hz: float = 100.0
@@ -236,6 +242,9 @@ class RunnerConfig:
     home_tolerance: float = math.radians(2.0)
     home_timeout: float = 10.0
     observe_pose: tuple[float, ...] | None = None
+    tracking_error_rad: float | None = 0.1
+    tracking_timeout_s: float = 0.5
+    tracking_lag_s: float = 0.1
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
@@ -347,6 +356,12 @@ class PolicyRunner:
         servos = bus.joint_map.servos
         tick_rad = [2 * math.pi / s.ticks_per_rev for s in servos]
         self._quantum = float(max(tick_rad)) if tick_rad else 0.0
+        # Tracking monitor state: commands sent, as (clock time, (n,) rad), over the lag
+        # window; per joint the clock time since which it has been off its commands (NaN:
+        # on track); the largest tracking error seen (rad), for the summary.
+        self._sent: collections.deque[tuple[float, FloatArray]] = collections.deque()
+        self._off_since = np.full(model.n_joints, np.nan)
+        self.tracking_error_peak = np.zeros(model.n_joints)
 
     # -- bus access with fault accounting ----------------------------------------------
 
@@ -423,6 +438,62 @@ class PolicyRunner:
                 self.safe_stop_and_raise(f"servo {sid} at {volt:.1f} V, under the "
                                           f"{cfg.min_voltage_v:.1f} V limit")
 
+    # -- tracking monitor ------------------------------------------------------------
+
+    def _start_tracking(self) -> None:
+        """Forget earlier commands: the servos now hold ``q_command`` (torque just went on)."""
+        assert self.q_command is not None
+        self._sent.clear()
+        self._off_since[:] = np.nan
+        self._note_command(self.q_command)
+
+    def _note_command(self, q: FloatArray) -> None:
+        """Command ``q`` ``(n,)`` rad was written now."""
+        now = self.clock()
+        self._sent.append((now, np.array(q, dtype=np.float64)))
+        # Keep the window, and the last command before it (in force at its start).
+        horizon = now - self.config.tracking_lag_s
+        while len(self._sent) > 1 and self._sent[1][0] <= horizon:
+            self._sent.popleft()
+
+    def tracking_error(self, q: FloatArray, now: float) -> FloatArray:
+        """How far each measured joint angle of ``q`` ``(n,)`` rad lies outside the range of
+        the commands sent to it over the last ``tracking_lag_s`` (``(n,)`` rad, 0 inside).
+
+        A servo follows a moving goal some time behind it; a healthy one is at or between
+        goals it was sent within its lag, so the allowance grows with the commanded speed
+        (the filter's ramp), and shrinks to the command itself once the command stands
+        still. A stalled joint falls out of that range as soon as its command moves on."""
+        horizon = now - self.config.tracking_lag_s
+        recent = [c for t, c in self._sent if t > horizon]
+        older = [c for t, c in self._sent if t <= horizon]
+        window = np.array(([older[-1]] if older else []) + recent)
+        lo, hi = window.min(axis=0), window.max(axis=0)
+        return np.maximum(np.maximum(lo - q, q - hi), 0.0)
+
+    def _check_tracking(self, q: FloatArray) -> None:
+        """Safe stop when a joint has been more than ``tracking_error_rad`` off its commands
+        (:meth:`tracking_error`) for ``tracking_timeout_s`` without a break, on the runner's
+        clock. Called after every successful read while torque is on."""
+        cfg = self.config
+        if cfg.tracking_error_rad is None or not self._sent:
+            return
+        now = self.clock()
+        err = self.tracking_error(q, now)
+        np.maximum(self.tracking_error_peak, err, out=self.tracking_error_peak)
+        off = err > cfg.tracking_error_rad
+        self._off_since[~off] = np.nan
+        self._off_since[off & np.isnan(self._off_since)] = now
+        duration = np.where(off, now - self._off_since, 0.0)
+        j = int(np.argmax(duration))
+        if duration[j] >= cfg.tracking_timeout_s:
+            self._count("tracking")
+            self.safe_stop_and_raise(
+                f"joint {self.model.joint_names[j]!r} is {err[j]:.3f} rad "
+                f"({math.degrees(err[j]):.1f} deg) from its command and has been more than "
+                f"{cfg.tracking_error_rad:.3f} rad off for {duration[j]:.2f} s (limit "
+                f"{cfg.tracking_timeout_s:.2f} s): stalled, blocked or overloaded")
+
     # -- safe stop -------------------------------------------------------------------
 
     def safe_stop(self, cause: str, bus_alive: bool = True) -> str:
@@ -439,6 +510,7 @@ class PolicyRunner:
                     # The encoder reading itself as the goal: exact whatever the servo map.
                     self.bus.write_ticks(self.ticks_measured)
                     self.q_command = self.q_measured.copy()
+                    self._start_tracking()
                     done = "holding the measured pose"
                 elif self.q_command is not None:
                     self.bus.write_joint_positions(self.q_command)
@@ -518,6 +590,7 @@ class PolicyRunner:
         self.enabled = True
         self.q_command = q.copy()
         self._retry("torque on", lambda: self.bus.set_torque(True))
+        self._start_tracking()
         if np.any(q_in != q):
             self._ramp_in(q_in)
         self.q_command = q_in
@@ -534,7 +607,9 @@ class PolicyRunner:
         while np.any(self.q_command != q_in):
             self._check_stop_request()
             self.scheduler.wait()
-            self._read()
+            reading = self._read()
+            if reading is not None:
+                self._check_tracking(reading[1])
             delta = q_in - self.q_command
             # The last step lands exactly on q_in (a + (b - a) need not equal b in floats).
             waypoint = np.where(np.abs(delta) <= limit, q_in,
@@ -543,6 +618,7 @@ class PolicyRunner:
             _, fault = self._bus_call("write goals", functools.partial(self.bus.write_ticks, goal))
             if fault is None:  # a failed write is tried again from the last goal sent
                 self.q_command = waypoint
+                self._note_command(waypoint)
 
     def close(self, torque_off: bool = False) -> None:
         """End of the run: torque off if asked (else the arm keeps holding). A bus failure
@@ -656,6 +732,7 @@ class PolicyRunner:
             ticks = q = None
         else:
             ticks, q = reading
+            self._check_tracking(q)
         with self.phases.phase("fk"):
             p_e = self.task.tool_pose(q) if q is not None else np.full(6, np.nan)
         frame_seq, frame_age = -1, math.nan
@@ -684,6 +761,7 @@ class PolicyRunner:
                                        lambda: self.bus.write_joint_positions(out.q))
         if wfault is None:
             self.q_command = out.q
+            self._note_command(out.q)
         fault = wfault or fault
         self._tick_in_run += 1
         if self.config.health_every and self._tick_in_run % self.config.health_every == 0:
@@ -899,6 +977,8 @@ def summarize(results: list[EpisodeResult], runner: PolicyRunner,
                                    "median": median([r.rot_error for r in results])},
         "loop": runner.loop_stats(),
         "faults": dict(runner.faults),
+        "tracking_error_peak_rad": dict(zip(runner.model.joint_names,
+                                            runner.tracking_error_peak.tolist(), strict=True)),
         "bus": bus,
         "safe_stops": list(runner.stops),
     }
