@@ -44,7 +44,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from types import FrameType
-from typing import Any, Literal, NoReturn, Protocol
+from typing import Any, ClassVar, Literal, NoReturn, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -55,6 +55,7 @@ from hil.bus.core import ServoHealth
 from hil.bus.profiles import hazard_names
 from hil.camera import CameraError, Frame, StaleFrameError, ThreadedCamera
 from hil.errors import PortClosedError, ServoBusError, ServoStatusError
+from hil.fields import Choice, Number, Numbers, Rule, check_fields
 from hil.joint_map import JointMap
 from hil.recorder import RunRecorder
 from hil.safety import Flag, SafetyConfig, SafetyError, SafetyFilter, check_measured_pose
@@ -246,16 +247,29 @@ class RunnerConfig:
     tracking_timeout_s: float = 0.5
     tracking_lag_s: float = 0.1
 
+    FIELD_RULES: ClassVar[dict[str, Rule]] = {
+        "rate_hz": Number(gt=0),
+        "max_steps": Number(ge=1, integer=True, optional=True),
+        "safe_stop": Choice(("hold", "torque_off")),
+        "max_bus_failures": Number(ge=1, integer=True),
+        "max_rejections": Number(ge=1, integer=True),
+        "health_every": Number(ge=0, integer=True),
+        "max_temperature_c": Number(optional=True),
+        "min_voltage_v": Number(ge=0, optional=True),
+        "settle_window": Number(gt=0),
+        "max_frame_age": Number(gt=0),
+        "target_margin": Number(ge=0),
+        "reach_factor": Number(gt=0),
+        "home_tolerance": Number(gt=0),
+        "home_timeout": Number(gt=0),
+        "observe_pose": Numbers(optional=True),
+        "tracking_error_rad": Number(gt=0, optional=True),
+        "tracking_timeout_s": Number(gt=0),
+        "tracking_lag_s": Number(ge=0),
+    }
+
     def __post_init__(self) -> None:
-        if not self.rate_hz > 0:
-            raise ValueError(f"RunnerConfig.rate_hz must be positive, got {self.rate_hz!r}")
-        if self.safe_stop not in ("hold", "torque_off"):
-            raise ValueError(f"RunnerConfig.safe_stop must be 'hold' or 'torque_off', got "
-                             f"{self.safe_stop!r}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"RunnerConfig.max_steps must be >= 1, got {self.max_steps!r}")
-        if self.max_bus_failures < 1 or self.max_rejections < 1:
-            raise ValueError("RunnerConfig.max_bus_failures and max_rejections must be >= 1")
+        check_fields(self, self.FIELD_RULES)
 
 
 @dataclass

@@ -5,7 +5,8 @@ Every joint command goes through :meth:`SafetyFilter.filter` before it is writte
 1. a command with a NaN or an infinity is rejected (the previous command is held);
 2. each joint is clamped to its limits (shrunk by ``limit_margin``);
 3. the change from the previous command is limited per tick, by ``max_step`` and by the
-   joint speed limit (``speed_fraction * max_speed * dt``), so the servos never see a jump;
+   joint speed limit (``speed_fraction * max_speed * dt``, and ``max_speed_rad_s * dt``), so
+   the servos never see a jump;
 4. forward kinematics of the limited command must keep every frame origin (the links' joints
    and the tool) at least ``table_clearance`` above the table plane, and the tool inside the
    workspace rectangle grown by ``workspace_margin`` (and under ``max_tool_height``); a command
@@ -22,10 +23,12 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
 
+from hil.fields import Number, Rule, check_fields
 from policies.kinematics import FloatArray, frame_positions
 from policies.robot import RobotModel
 
@@ -39,34 +42,37 @@ class SafetyConfig:
     """Limits applied to every command (radians, seconds, metres).
 
     ``max_step``: largest joint change per servo tick (rad). ``speed_fraction``: fraction of each
-    joint's ``max_speed`` a command may ask for. ``limit_margin``: how far inside the joint
-    limits commands are clamped (rad). ``table_clearance``: minimum height of every frame origin
-    above the table (m). ``workspace_margin``: how far outside the robot file's workspace
-    rectangle the tool may go (m); home poses and the approach to a block pass through points
-    beside the rectangle, so this is a margin, not the rectangle itself. ``None`` (default)
-    takes 0.15 m or 30 % of the arm's reach, whichever is larger (see
-    :func:`default_workspace_margin`). ``max_tool_height``:
-    highest tool position above the table (m), ``None`` for no ceiling.
+    joint's ``max_speed`` a command may ask for. ``max_speed_rad_s``: a joint speed no command
+    may exceed whatever the servos could do (rad/s; ``None``: only ``speed_fraction``).
+    ``limit_margin``: how far inside the joint limits commands are clamped (rad).
+    ``table_clearance``: minimum height of every frame origin above the table (m).
+    ``workspace_margin``: how far outside the robot file's workspace rectangle the tool may go
+    (m); home poses and the approach to a block pass through points beside the rectangle, so
+    this is a margin, not the rectangle itself. ``None`` (default) takes 0.15 m or 30 % of the
+    arm's reach, whichever is larger (see :func:`default_workspace_margin`).
+    ``max_tool_height``: highest tool position above the table (m), ``None`` for no ceiling.
     """
 
     max_step: float = 0.05
     speed_fraction: float = 0.8
+    max_speed_rad_s: float | None = None
     limit_margin: float = 0.0
     table_clearance: float = 0.0
     workspace_margin: float | None = None
     max_tool_height: float | None = None
 
+    FIELD_RULES: ClassVar[dict[str, Rule]] = {
+        "max_step": Number(gt=0),
+        "speed_fraction": Number(gt=0, le=1),
+        "max_speed_rad_s": Number(gt=0, optional=True),
+        "limit_margin": Number(ge=0),
+        "table_clearance": Number(ge=0),
+        "workspace_margin": Number(ge=0, optional=True),
+        "max_tool_height": Number(gt=0, optional=True),
+    }
+
     def __post_init__(self) -> None:
-        for name in ("max_step", "speed_fraction"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value <= 0:
-                raise ValueError(f"SafetyConfig.{name} must be a positive number, got {value!r}")
-        for name in ("limit_margin", "table_clearance", "workspace_margin"):
-            value = getattr(self, name)
-            if value is None and name == "workspace_margin":
-                continue
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"SafetyConfig.{name} must be >= 0, got {value!r}")
+        check_fields(self, self.FIELD_RULES)
 
 
 def default_workspace_margin(model: RobotModel) -> float:
@@ -131,7 +137,10 @@ class SafetyFilter:
         if np.any(self.lower > self.upper):
             raise ValueError("SafetyConfig.limit_margin leaves no room inside the joint limits")
         #: Largest change per tick for each joint, ``(n,)`` rad.
-        self.step_limit = np.minimum(c.max_step, c.speed_fraction * model.max_speed * dt)
+        speed = c.speed_fraction * model.max_speed
+        if c.max_speed_rad_s is not None:
+            speed = np.minimum(speed, c.max_speed_rad_s)
+        self.step_limit = np.minimum(c.max_step, speed * dt)
         # The tool box: the workspace rectangle and the home tool position (so the arm may
         # always go home), grown by the margin; (x range, y range) in the base frame, m.
         ws = model.workspace

@@ -17,9 +17,11 @@ from typing import Any
 from hil.cli import EXIT_SAFE_STOP, CliError, robot_arg
 from hil.cli.run import (
     _add_loop_options,
+    _bus_config,
     _configs,
     _default_out,
     _draw_detection,
+    _file_ref,
     _json_ready,
     _load_policy,
     _make_locator,
@@ -112,7 +114,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
 
     from calibration.store import CalibrationFileError, load_calibration
     from calibration.wizard import WizardOptions, run_wizard
-    from hil.bus import open_bus
+    from hil.bus import default_baud, open_bus
     from hil.camera import CallableSource, ThreadedCamera
     from hil.mock import FaultConfig, MockRobot
     from hil.runner import PolicyRunner, SessionOutcome, run_lifecycle, stop_on_signals
@@ -160,11 +162,16 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         raise CliError(f"calibration refused: {err}") from err
     servo_map = _demo_servo_map(calib, model, note)
 
-    cfg, safety = _configs(args)
-    observe = DEMO_OBSERVE_POSES.get(model.name)
+    cfg, safety, config_file = _configs(args, model)
     from dataclasses import replace
 
-    cfg = replace(cfg, observe_pose=observe, max_frame_age=2.0)
+    # The demo's camera needs the arm out of its view, and renders slowly on a CPU: its own
+    # observation pose and frame age, unless the config file says otherwise.
+    runner_given = config_file.given.get("runner", frozenset())
+    if "observe_pose" not in runner_given:
+        cfg = replace(cfg, observe_pose=DEMO_OBSERVE_POSES.get(model.name))
+    if "max_frame_age" not in runner_given:
+        cfg = replace(cfg, max_frame_age=2.0)
     try:
         faults = FaultConfig.from_options(_parse_faults(args.faults))
     except ValueError as err:
@@ -174,13 +181,17 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     vcam = default_virtual_camera(mock.world, lock=mock.world_lock)
     camera = ThreadedCamera(CallableSource(vcam.render), max_age=cfg.max_frame_age,
                             triggered=True, name="virtual camera").start()
-    bus = open_bus(mock.url, args.protocol, model, servo_map=servo_map)
+    # The mock's servos listen at the family's usual baud rate: the bus section's other
+    # settings apply, its baud rate does not.
+    bus = open_bus(mock.url, args.protocol, model, servo_map=servo_map,
+                   config=_bus_config(config_file, default_baud(args.protocol), args.protocol))
     from hil.recorder import RunRecorder
 
     recorder = RunRecorder(out / "recording", model.n_joints, _run_metadata(
         model, policy, cal_path, cfg, safety,
         {"verb": "demo", "protocol": args.protocol, "seed": args.seed,
-         "faults": faults.as_dict(), "calibration_source": cal_source}))
+         "faults": faults.as_dict(), "calibration_source": cal_source,
+         "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path)}))
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety, recorder=recorder,
                           camera=camera, locator=_make_locator(calib, model), task=task)
     rng = np.random.default_rng(args.seed)

@@ -20,12 +20,17 @@ from hil.cli import EXIT_SAFE_STOP, CliError, add_bus_options, float_list, float
 
 
 def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
+    # The flags that set a RunnerConfig field default to None: given, they override the
+    # --config file; not given, the file's value (or the RunnerConfig default) holds.
+    p.add_argument("--config", type=Path, metavar="YAML",
+                   help="run settings: sections runner, safety, bus (see docs/runner.md); "
+                        "the flags below override it")
     p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
-    p.add_argument("--rate", type=float, default=rate, help=f"servo loop rate, Hz (default {rate:g})")
+    p.add_argument("--rate", type=float, help=f"servo loop rate, Hz (default {rate:g})")
     p.add_argument("--max-steps", type=int, help="MDP steps per episode (default: the policy's T1)")
-    p.add_argument("--safe-stop", choices=("hold", "torque_off"), default="hold",
+    p.add_argument("--safe-stop", choices=("hold", "torque_off"),
                    help="what a safe stop does (default hold: keep torque, hold the measured pose)")
-    p.add_argument("--max-bus-failures", type=int, default=5,
+    p.add_argument("--max-bus-failures", type=int,
                    help="consecutive failed bus calls before a safe stop (default 5)")
     p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
     p.add_argument("--out", type=Path, help="recording directory (default runs/<verb>-<time>)")
@@ -101,6 +106,12 @@ def _run_metadata(model: Any, policy: Any, calibration: Path | None, config: Any
     return meta
 
 
+def _file_ref(path: Path | None) -> dict[str, str] | None:
+    from hil.recorder import sha256_file
+
+    return None if path is None else {"path": str(path), "sha256": sha256_file(path)}
+
+
 def _fmt(v: Any, scale: float = 1.0, digits: int = 1) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
@@ -147,16 +158,48 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
         print(f"  picture        {summary['picture']}")
 
 
-def _configs(args: argparse.Namespace) -> tuple[Any, Any]:
-    from hil.runner import RunnerConfig
-    from hil.safety import SafetyConfig
+# The flags that override a runner setting of the config file: flag -> RunnerConfig field.
+RUNNER_FLAGS = {"--rate": "rate_hz", "--max-steps": "max_steps", "--safe-stop": "safe_stop",
+                "--max-bus-failures": "max_bus_failures", "--observe-pose": "observe_pose"}
+
+
+def _configs(args: argparse.Namespace, model: Any) -> tuple[Any, Any, Any]:
+    """``(RunnerConfig, SafetyConfig, RunConfigFile)``: the ``--config`` file (or the
+    defaults) with the runner flags that were given on top."""
+    from dataclasses import replace
+
+    from hil.fields import ConfigFieldError
+    from hil.run_config import RunConfigError, RunConfigFile, load_run_config
 
     try:
-        cfg = RunnerConfig(rate_hz=args.rate, max_steps=args.max_steps, safe_stop=args.safe_stop,
-                           max_bus_failures=args.max_bus_failures)
-    except ValueError as err:
-        raise CliError(str(err)) from err
-    return cfg, SafetyConfig()
+        file = RunConfigFile() if args.config is None else load_run_config(args.config)
+    except RunConfigError as err:
+        raise CliError(f"--config: {err}") from err
+    flags = {flag: getattr(args, flag[2:].replace("-", "_"), None) for flag in RUNNER_FLAGS}
+    given = {flag: value for flag, value in flags.items() if value is not None}
+    try:
+        cfg = replace(file.runner, **{RUNNER_FLAGS[f]: v for f, v in given.items()})
+    except ConfigFieldError as err:
+        flag = next(f for f, name in RUNNER_FLAGS.items() if name == err.field)
+        raise CliError(f"{flag}: expected {err.expected}, got {err.value!r}") from err
+    observe = cfg.observe_pose
+    if observe is not None and len(observe) != model.n_joints:
+        where = "--observe-pose" if "--observe-pose" in given else "runner.observe_pose"
+        raise CliError(f"{where} needs {model.n_joints} joint angles for {model.name}, got "
+                       f"{len(observe)}")
+    return cfg, file.safety, file
+
+
+def _bus_config(file: Any, baud: int | None, protocol: str) -> Any:
+    """The file's bus section at ``--baud``, else at the file's baud rate, else at the
+    protocol family's usual one."""
+    from dataclasses import replace
+
+    from hil.bus import default_baud
+
+    if baud is None and "baudrate" not in file.given.get("bus", ()):
+        baud = default_baud(protocol)
+    return file.bus if baud is None else replace(file.bus, baudrate=baud)
 
 
 def _draw_detection(image: Any, det: dict[str, Any] | None, label: str) -> Any:
@@ -186,7 +229,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _setup_logging(args.verbose)
     import numpy as np
 
-    from hil.bus import BusConfig, default_baud, open_bus
+    from hil.bus import open_bus
     from hil.errors import ServoBusError
     from hil.recorder import RunRecorder
     from hil.runner import (
@@ -201,14 +244,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     model = args.robot
     policy = _load_policy(args.policy, model)
-    cfg, safety = _configs(args)
-    if args.observe_pose is not None:
-        from dataclasses import replace
-
-        if len(args.observe_pose) != model.n_joints:
-            raise CliError(f"--observe-pose needs {model.n_joints} joint angles for "
-                           f"{model.name}, got {len(args.observe_pose)}")
-        cfg = replace(cfg, observe_pose=tuple(args.observe_pose))
+    cfg, safety, config_file = _configs(args, model)
     servo_map = None
     calib = None
     if args.calibration is not None:
@@ -222,7 +258,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = args.out or _default_out("run")
     try:
         bus = open_bus(args.port, args.protocol, model, servo_map=servo_map,
-                       config=BusConfig(baudrate=args.baud or default_baud(args.protocol)))
+                       config=_bus_config(config_file, args.baud, args.protocol))
     except (ServoBusError, ValueError) as err:
         raise CliError(f"cannot open {args.port!r}: {err}") from err
     camera = locator = None
@@ -241,7 +277,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise
     recorder = RunRecorder(out, model.n_joints, _run_metadata(
         model, policy, args.calibration, cfg, safety,
-        {"port": args.port, "protocol": args.protocol, "verb": "run"}))
+        {"port": args.port, "protocol": args.protocol, "verb": "run",
+         "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path)}))
     # The transport's clock: wall time on a real port, simulated time on a lock-stepped
     # simservo:// mock (whose world only moves while the host waits on it).
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,

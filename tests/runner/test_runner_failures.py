@@ -48,7 +48,9 @@ class FailingBus:
         self.armed = armed
         self.only_torque = only_torque
         self.raised = 0
+        # What the CLI itself uses of the bus it opened, besides the runner's protocol.
         self.transport = inner.transport
+        self.config = inner.config
 
     def _maybe_fail(self, method: str, torque: bool | None = None) -> None:
         if self.armed and method == self.method and (

@@ -169,3 +169,25 @@ def test_default_margin_lets_arm7_go_home_from_a_top_down_reach() -> None:
     side[1] = np.radians(90)  # the arm laid flat at shoulder height (0.78 m long) ...
     side[0] = np.radians(90)  # ... and turned toward y, far beside the rectangle
     assert filt.pose_violations(side) & Flag.OUTSIDE_WORKSPACE
+
+
+def test_max_speed_caps_the_step_limit() -> None:
+    model = MODELS["arm4"]
+    flt = SafetyFilter(model, SafetyConfig(max_speed_rad_s=1.0), dt=0.01)
+    np.testing.assert_allclose(flt.step_limit, 0.01)  # under 0.8 * 3.14 rad/s and max_step
+    prev = model.home_q
+    out = flt.filter(prev + 1.0, prev)
+    assert np.all(np.abs(out.q - prev) <= 0.01 + 1e-12)
+
+
+@pytest.mark.parametrize(("field", "value", "expected"), [
+    ("max_speed_rad_s", "fast", "a number > 0, or null"),
+    ("max_speed_rad_s", 0, "a number > 0, or null"),
+    ("speed_fraction", 1.5, "a number > 0 and <= 1"),
+    ("limit_margin", float("nan"), "a number >= 0"),
+    ("max_step", True, "a number > 0"),
+])
+def test_config_errors_name_the_field(field: str, value: object, expected: str) -> None:
+    with pytest.raises(ValueError) as err:
+        SafetyConfig(**{field: value})  # type: ignore[arg-type]
+    assert str(err.value) == f"SafetyConfig.{field}: expected {expected}, got {value!r}"

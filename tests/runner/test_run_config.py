@@ -1,0 +1,135 @@
+"""The run config file: runner, safety and bus settings from one YAML file, errors naming the
+field, unknown keys refused by name; ``fkdrl run --config`` with flags overriding the file."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.bus import BusConfig
+from hil.cli import main
+from hil.run_config import RunConfigError, load_run_config, section_from_dict
+from hil.runner import RunnerConfig
+from hil.safety import SafetyConfig
+from policies.episodes import load_run
+from policies.ik import solve_ik
+from policies.robot import load_robot
+from policies.targets import target_pose_for_block
+
+ARM4 = load_robot("arm4")
+GOAL = target_pose_for_block(ARM4, np.array([0.17, 0.05]), 0.0)
+Q_STAR = solve_ik(ARM4, GOAL, ARM4.home_q)
+
+EXAMPLE = """\
+version: 1
+runner:
+  rate_hz: 50
+  max_bus_failures: 7
+  tracking_error_rad: 0.08
+  observe_pose: [0, 1.5708, 0, 0]
+safety:
+  max_speed_rad_s: 1.0
+  limit_margin: 0.02
+  max_tool_height: 1e-1
+bus:
+  retries: 6
+  margin_s: 0.02
+"""
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "run.yaml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_example_file_loads(tmp_path: Path) -> None:
+    cfg = load_run_config(_write(tmp_path, EXAMPLE))
+    assert cfg.runner == RunnerConfig(rate_hz=50, max_bus_failures=7, tracking_error_rad=0.08,
+                                      observe_pose=(0.0, 1.5708, 0.0, 0.0))
+    assert cfg.safety == SafetyConfig(max_speed_rad_s=1.0, limit_margin=0.02,
+                                      max_tool_height=0.1)
+    assert cfg.bus == BusConfig(retries=6, margin_s=0.02)
+    assert cfg.given["runner"] == {"rate_hz", "max_bus_failures", "tracking_error_rad",
+                                   "observe_pose"}
+    assert isinstance(cfg.runner.rate_hz, float) and isinstance(cfg.runner.max_bus_failures, int)
+
+
+def test_empty_file_is_the_defaults(tmp_path: Path) -> None:
+    cfg = load_run_config(_write(tmp_path, ""))
+    assert (cfg.runner, cfg.safety, cfg.bus) == (RunnerConfig(), SafetyConfig(), BusConfig())
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("safety:\n  max_speed_rad_s: fast\n",
+     "safety.max_speed_rad_s: expected a number > 0, or null, got 'fast'"),
+    ("runner:\n  max_bus_failures: 2.5\n",
+     "runner.max_bus_failures: expected an integer >= 1, got 2.5"),
+    ("runner:\n  safe_stop: limp\n",
+     "runner.safe_stop: expected one of 'hold', 'torque_off', got 'limp'"),
+    ("runner:\n  observe_pose: upright\n",
+     "runner.observe_pose: expected a list of numbers, or null, got 'upright'"),
+    ("bus:\n  retries: many\n", "bus.retries: expected an integer, got 'many'"),
+    ("bus:\n  echo: 3\n", "bus.echo: expected true or false, got 3"),
+    ("bus:\n  bits_per_byte: 9\n", "bus: BusConfig.bits_per_byte must be 10 (8N1), 11 or 12"),
+    ("safety:\n  max_sped: 1\n", "safety: unknown setting(s) max_sped; known: max_step,"),
+    ("servo:\n  id: 1\n", "unknown section(s) servo; known: runner, safety, bus"),
+    ("safety: 3\n", "safety: expected a mapping of settings, got 3"),
+    ("version: 2\n", "version: expected 1, got 2"),
+    ("runner: [1\n", "not valid YAML"),
+], ids=["number", "integer", "choice", "list", "bus-type", "bus-bool", "bus-own-check",
+        "unknown-key", "unknown-section", "not-a-mapping", "version", "yaml"])
+def test_errors_name_file_and_field(tmp_path: Path, text: str, message: str) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(RunConfigError) as err:
+        load_run_config(path)
+    assert str(err.value).startswith(f"{path}: ")
+    assert message in str(err.value)
+
+
+def test_section_from_dict_alone() -> None:
+    assert section_from_dict("safety", {"max_step": 1}) == SafetyConfig(max_step=1.0)
+    with pytest.raises(RunConfigError, match=r"^runner.rate_hz: expected a number > 0, got -1$"):
+        section_from_dict("runner", {"rate_hz": -1})
+
+
+def test_fkdrl_run_takes_the_file_and_flags_override_it(
+        tmp_path: Path, constant_policy: Callable[..., Path]) -> None:
+    path = _write(tmp_path, EXAMPLE.replace("  observe_pose: [0, 1.5708, 0, 0]\n", ""))
+    out = tmp_path / "run"
+    rc = main(["run", "--robot", "arm4", "--port", "simservo://arm4?realtime=0",
+               "--protocol", "feetech", "--policy", str(constant_policy(ARM4, Q_STAR)),
+               "--out", str(out), "--target", ",".join(f"{v:.6f}" for v in GOAL),
+               "--config", str(path), "--rate", "100", "--no-home"])
+    assert rc == 0
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["runner"]["rate_hz"] == 100.0  # the flag
+    assert meta["runner"]["max_bus_failures"] == 7 and meta["runner"]["tracking_error_rad"] == 0.08
+    assert meta["safety"]["max_speed_rad_s"] == 1.0
+    assert meta["bus"]["retries"] == 6 and meta["bus"]["baudrate"] == 1_000_000
+    assert meta["config_file"]["path"] == str(path) and len(meta["config_file"]["sha256"]) == 64
+    # The file's speed limit holds: 1 rad/s at 100 Hz is 0.01 rad per tick.
+    cmd = np.array(load_run(out).episodes[0].table().to_pydict()["command"])
+    steps = np.abs(np.diff(cmd, axis=0))
+    assert steps.max() <= 0.01 + 1e-9 and steps.max() > 0.009
+
+
+def test_fkdrl_run_refuses_a_bad_file_or_flag(tmp_path: Path,
+                                              constant_policy: Callable[..., Path],
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["run", "--robot", "arm4", "--port", "simservo://arm4?realtime=0", "--protocol",
+            "feetech", "--policy", str(constant_policy(ARM4, Q_STAR)), "--out",
+            str(tmp_path / "o"), "--target", ",".join(f"{v:.6f}" for v in GOAL)]
+    bad = _write(tmp_path, "safety:\n  max_speed_rad_s: fast\n")
+    assert main([*base, "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "--config" in err and "safety.max_speed_rad_s: expected a number > 0" in err
+    assert main([*base, "--rate", "-5"]) == 2
+    assert "--rate: expected a number > 0, got -5.0" in capsys.readouterr().err
+    short = _write(tmp_path, "runner:\n  observe_pose: [0, 1]\n")
+    assert main([*base, "--config", str(short)]) == 2
+    assert "runner.observe_pose needs 4 joint angles" in capsys.readouterr().err
