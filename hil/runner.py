@@ -1,10 +1,12 @@
 """The on-robot policy runner: an exported reach policy driving a servo bus, safe by default.
 
 Lifecycle (as ros2_control's hardware lifecycle): :meth:`PolicyRunner.connect` reads the arm
-with torque still off and refuses a pose outside the limits; :meth:`PolicyRunner.enable` writes
-the measured pose as the goal and only then turns torque on, so nothing jumps;
-:meth:`PolicyRunner.run_episode` runs one reach episode; :meth:`PolicyRunner.go_home` ramps
-home; :meth:`PolicyRunner.close` disables as configured.
+with torque still off and refuses a pose outside the limits; :meth:`PolicyRunner.enable` reads
+again, writes the encoder reading itself as the goal and only then turns torque on, so nothing
+jumps (whatever the servo map says), then ramps a pose outside the filter's margined limits
+inside them at the filter's speed; :meth:`PolicyRunner.run_episode` runs one reach episode;
+:meth:`PolicyRunner.go_home` ramps home; :meth:`PolicyRunner.close` disables as configured.
+:func:`run_lifecycle` does all of it with the safe-stop guarantee below.
 
 One episode: the target ``p_g`` comes from the camera (the block located in the latest fresh
 frame, turned into a pose by the robot's target rule) or is given; it is refused if it lies
@@ -22,13 +24,20 @@ tick of a 4096-tick encoder in 10 ms reads as 0.15 rad/s against a threshold of 
 so the runner calls the joints settled when, over the last ``settle_window`` seconds, no joint
 moved more than ``settle_velocity * window`` or two encoder ticks, whichever is larger.
 
-Safe stop: ``max_bus_failures`` consecutive failed bus calls, a closed port, a servo reporting
+Tracking: after every read the measured joints are compared with the range of commands sent
+over the last ``tracking_lag_s`` (:meth:`PolicyRunner.tracking_error`); a joint outside it by
+more than ``tracking_error_rad`` for ``tracking_timeout_s`` on the runner's clock has stalled.
+
+Safe stop: ``max_bus_failures`` consecutive failed bus calls (:data:`BUS_FAILURES`) of one
+operation, anywhere from connect to close, a closed or vanished port, a servo reporting
 over-temperature / under-voltage / overload (or a configured temperature / voltage threshold),
 a non-finite policy output, ``max_rejections`` consecutive commands refused by the safety
-filter, or SIGINT/SIGTERM (:func:`stop_on_signals`) raise :class:`SafeStop` out of the loop
-after the configured action (``hold``: write the measured pose as the goal, torque stays on;
-``torque_off``). The cause is logged, stored in the episode file and in ``run.json``; the
-episode in progress is closed as ``stopped`` so its rows are on disk.
+filter, a stalled joint, a camera that fails, or a :class:`StopRequest` (SIGINT/SIGTERM through
+:func:`stop_on_signals`) raise :class:`SafeStop` after the configured action (``hold``: write
+the measured pose as the goal, torque stays on; ``torque_off``). The cause is logged, stored in
+the episode file and in ``run.json``; the episode in progress is closed as ``stopped`` so its
+rows are on disk. A programming error (:data:`PROGRAMMING_ERRORS`) propagates, after a
+best-effort safe stop.
 """
 
 from __future__ import annotations

@@ -133,3 +133,12 @@ def test_fkdrl_run_refuses_a_bad_file_or_flag(tmp_path: Path,
     short = _write(tmp_path, "runner:\n  observe_pose: [0, 1]\n")
     assert main([*base, "--config", str(short)]) == 2
     assert "runner.observe_pose needs 4 joint angles" in capsys.readouterr().err
+
+
+def test_the_documented_example_loads(tmp_path: Path) -> None:
+    doc = (Path(__file__).parents[2] / "docs" / "runner.md").read_text(encoding="utf-8")
+    section = doc[doc.index("### The config file"):]
+    example = section[section.index("```yaml\n") + 8:section.index("```", section.index("```yaml\n") + 8)]
+    cfg = load_run_config(_write(tmp_path, example))
+    assert cfg.safety.max_speed_rad_s == 1.5 and cfg.runner.tracking_error_rad == 0.1
+    assert all(cfg.given[name] for name in ("runner", "safety", "bus"))
