@@ -149,13 +149,13 @@ class Bus(Protocol):
         """Present positions ``(n,)`` ticks, robot joint order."""
         ...
 
-    def write_ticks(self, ticks: npt.ArrayLike, speeds: npt.ArrayLike | None = None) -> None:
-        """Goal positions ``(n,)`` ticks, unconverted (the torque-on hold goal)."""
+    def write_ticks(self, ticks: npt.ArrayLike) -> None:
+        """Goal positions ``(n,)`` ticks, unconverted (the torque-on hold goal, the ramp into
+        the limits, the safe-stop hold)."""
         ...
 
-    def write_joint_positions(self, q_rad: npt.ArrayLike, move_time: float | None = None
-                              ) -> None:
-        """Goal joint angles ``(n,)`` rad."""
+    def write_joint_positions(self, q_rad: npt.ArrayLike) -> None:
+        """Goal joint angles ``(n,)`` rad (every filtered command)."""
         ...
 
     def set_torque(self, enabled: bool) -> None: ...

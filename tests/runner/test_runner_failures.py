@@ -70,14 +70,13 @@ class FailingBus:
         self._maybe_fail("read_ticks")
         return self.inner.read_ticks()
 
-    def write_ticks(self, ticks: npt.ArrayLike, speeds: npt.ArrayLike | None = None) -> None:
+    def write_ticks(self, ticks: npt.ArrayLike) -> None:
         self._maybe_fail("write_ticks")
-        self.inner.write_ticks(ticks, speeds)
+        self.inner.write_ticks(ticks)
 
-    def write_joint_positions(self, q_rad: npt.ArrayLike, move_time: float | None = None
-                              ) -> None:
+    def write_joint_positions(self, q_rad: npt.ArrayLike) -> None:
         self._maybe_fail("write_joint_positions")
-        self.inner.write_joint_positions(q_rad, move_time)
+        self.inner.write_joint_positions(q_rad)
 
     def set_torque(self, enabled: bool) -> None:
         self._maybe_fail("set_torque", enabled)
