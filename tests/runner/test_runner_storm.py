@@ -4,8 +4,9 @@ and always with the run summary in run.json.
 Each run is its own process (as a user starts it), against a lock-stepped ``simservo://`` mock
 with every wire fault of :class:`hil.mock.FaultConfig` on: 2 % of replies dropped, 5 % with a
 byte flipped, 2 % behind random bytes, 1 % late. 20 one-step episodes of the constant-output
-TEST FIXTURE policy (``conftest.py``) are some 2 400 transactions; before the runner counted a
-malformed reply's ``ValueError`` as a bus failure, seeds 2 and 6 died with a traceback.
+TEST FIXTURE policy (``conftest.py``) are some 2 400 transactions. With the runner that
+re-raised a ``ValueError`` from a bus call, and a bus that decoded short replies unchecked,
+seeds 2 and 6 died with a traceback (an ``EncodeError`` from a reply's missing bytes).
 """
 
 from __future__ import annotations
