@@ -375,10 +375,8 @@ def _json_ready(obj: Any) -> Any:
 
 
 def _load_calibration(path: Path, model: Any) -> Any:
-    try:
-        from calibration.store import load_calibration
-    except ImportError as err:  # pragma: no cover - the calibration package is part of us
-        raise CliError(f"calibration support unavailable: {err}") from err
+    from calibration.store import load_calibration
+
     try:
         return load_calibration(path, model)
     except (ValueError, OSError) as err:
