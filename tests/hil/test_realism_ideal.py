@@ -1,0 +1,84 @@
+"""The mock and the PyBullet environment before any realism model: digests of their behaviour
+for a fixed seed and fixed traffic, taken on the code as it was before the realism model
+existed. The ``ideal`` realism profile must reproduce them exactly (same wire bytes, same
+readings, same simulated time), so adding the model changed nothing for anyone not asking
+for it.
+
+The mock digests cover integers only (the tick readings the bus returned and the reply frames
+the servos encoded); the environment digest covers observations rounded to 1e-6, far above
+the last-bit differences another CPU could produce.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hil.bus import open_bus
+from hil.mock import FaultConfig, MockRobot
+from policies.envs.pybullet_env import PyBulletReachEnv
+from policies.robot import load_robot
+
+ARM4 = load_robot("arm4")
+
+# (faults, digest of the readings, digest of the reply frames, simulated clock at the end)
+MOCK_GOLDEN = [
+    (FaultConfig(),
+     "6fada08d75135f4d518960477f8992c0b9d6dedfc91faf151108198918669daf",
+     "4cb0da044f29a4a372b4db1f831d4c2343b7683cfb086952d1d96dc3a891b19d", 2.408040000000005),
+    (FaultConfig(drop=0.05, corrupt=0.05, encoder_noise=1.5),
+     "2f47dbd46b314258961654624f44bf2d8930f89350d770008632de3073b5cdf2",
+     "d3c209859d8f8365ca5afcb535a896f2505f9235501a1c327b58a7496e5b8d3b", 2.6567900000000026),
+]
+ENV_GOLDEN = "2c13ad1d869a004cfad2bff78598f581b469b3eb99e005a195a41129ede646ab"
+
+
+def _traffic(mock: MockRobot) -> str:
+    """Forty rounds of read, write a random goal near home, wait; digest of the readings."""
+    h = hashlib.sha256()
+    with open_bus(mock.url, mock.protocol_name, mock.model) as bus:
+        rng = np.random.default_rng(5)
+        for k in range(40):
+            h.update(np.asarray(bus.read_ticks(), dtype=np.int64).tobytes())
+            bus.write_joint_positions(ARM4.home_q + rng.uniform(-0.4, 0.4, 4))
+            bus.transport.sleep(0.05 + 0.01 * (k % 3))
+        h.update(np.asarray(bus.read_ticks(), dtype=np.int64).tobytes())
+    return h.hexdigest()
+
+
+def _mock_run(faults: FaultConfig, **kw: Any) -> tuple[str, str, float, np.ndarray]:
+    with MockRobot(ARM4, faults=faults, seed=3, realtime=False, record_answers=True,
+                   **kw) as mock:
+        readings = _traffic(mock)
+        frames = hashlib.sha256(b"".join(a.frame for a in mock.answers)).hexdigest()
+        return readings, frames, mock.clock(), mock.joint_positions()
+
+
+def _env_run(**kw: Any) -> tuple[str, np.ndarray]:
+    env = PyBulletReachEnv(ARM4, **kw)
+    try:
+        h = hashlib.sha256()
+        obs, _ = env.reset(seed=4)
+        h.update(np.round(obs.astype(np.float64), 6).tobytes())
+        rng = np.random.default_rng(9)
+        for _ in range(6):
+            obs, *_rest = env.step(rng.uniform(-1, 1, 4))
+            h.update(np.round(obs.astype(np.float64), 6).tobytes())
+        return h.hexdigest(), obs
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize(("faults", "readings", "frames", "clock"), MOCK_GOLDEN,
+                         ids=["no-faults", "wire-faults-and-noise"])
+def test_mock_without_realism_is_todays_mock(faults: FaultConfig, readings: str, frames: str,
+                                             clock: float) -> None:
+    got = _mock_run(faults)
+    assert got[:3] == (readings, frames, clock)
+
+
+def test_env_without_realism_is_todays_env() -> None:
+    assert _env_run()[0] == ENV_GOLDEN
