@@ -7,8 +7,17 @@ the block localization).
 
 Joints are position-controlled with each joint's torque (``max_effort``) and speed
 (``max_speed``) limits from the robot file, under gravity, so a commanded angle takes time to
-arrive and sags under load. Angles are radians in the robot model's convention (the URDF is
-generated from the same D-H model, so simulator zero equals model zero).
+arrive. Angles are radians in the robot model's convention (the URDF is generated from the
+same D-H model, so simulator zero equals model zero).
+
+With a :class:`~policies.realism.Realism` the world is the arm as built, not as designed: the
+body comes from :meth:`~policies.realism.Realism.true_model` (perturbed link lengths), and
+when the servos' position loops are imperfect (sag, friction, backlash, a lower torque limit)
+every physics step turns the commanded goals into the angles the joint motors hold through
+:class:`~policies.realism.ServoLoop`, with the static load on each joint from the simulator's
+inverse dynamics. Angles stay in the true joint frame here: zero offsets, deadband and encoder
+noise belong to whoever reads the joints (the mock's servos, the PyBullet environment).
+Without one (or with ``ideal``) nothing changes: same body, same motor commands.
 """
 
 from __future__ import annotations
@@ -22,6 +31,7 @@ import numpy.typing as npt
 import pybullet as pb
 
 from policies.kinematics import FloatArray, euler_from_matrix
+from policies.realism import Realism, ServoLoop
 from policies.robot import RobotModel
 from policies.urdf import urdf_from_model
 
@@ -43,15 +53,30 @@ class WorldConfig:
 
 
 class SimWorld:
-    """One PyBullet physics client holding the robot, the table and the block."""
+    """One PyBullet physics client holding the robot, the table and the block.
 
-    def __init__(self, model: RobotModel, config: WorldConfig | None = None) -> None:
+    ``model`` is the robot file; ``realism`` (default: none) the way this arm departs from it
+    (see the module docstring). :attr:`body_model` is the model the body was built from.
+    """
+
+    def __init__(self, model: RobotModel, config: WorldConfig | None = None,
+                 realism: Realism | None = None) -> None:
         self.model = model
         self.config = config or WorldConfig()
+        self.realism = realism
+        self.body_model = realism.true_model(model) if realism is not None else model
+        self._loop: ServoLoop | None = None
+        if realism is not None and not realism.servos.loop_is_ideal(model):
+            self._loop = ServoLoop(realism.servos, model.home_q)
+            self._torque_limit = realism.servos.array("torque_limit")
+        self._goal = model.home_q.copy()
+        self._speed = model.max_speed.copy()
+        self._enabled = np.ones(model.n_joints, dtype=bool)
+        self._friction = 0.02
         self.client = pb.connect(pb.DIRECT)
         self._tmp = tempfile.TemporaryDirectory(prefix="fkdrl-urdf-")
         urdf_path = Path(self._tmp.name) / f"{model.name}.urdf"
-        urdf_path.write_text(urdf_from_model(model), encoding="utf-8")
+        urdf_path.write_text(urdf_from_model(self.body_model), encoding="utf-8")
         c = self.client
         pb.setGravity(0, 0, -self.config.gravity, physicsClientId=c)
         pb.setTimeStep(self.config.time_step, physicsClientId=c)
@@ -110,11 +135,16 @@ class SimWorld:
         qa = np.asarray(q, dtype=np.float64)
         for j, angle in zip(self.joint_indices, qa, strict=True):
             pb.resetJointState(self.robot, j, float(angle), 0.0, physicsClientId=self.client)
+        if self._loop is not None:
+            self._loop.reset(qa)
         self.set_joint_targets(qa)
 
     def set_joint_targets(self, q: npt.ArrayLike) -> None:
         """Command position targets ``q`` (rad); the joints move there within their limits."""
         qa = np.asarray(q, dtype=np.float64)
+        if self._loop is not None:
+            self.set_joint_motors(qa, self.model.max_speed, np.ones(len(qa), dtype=bool))
+            return
         for j, spec, angle in zip(self.joint_indices, self.model.joints, qa, strict=True):
             pb.setJointMotorControl2(
                 self.robot, j, pb.POSITION_CONTROL, targetPosition=float(angle),
@@ -126,10 +156,16 @@ class SimWorld:
                          enabled: npt.ArrayLike, friction: float = 0.02) -> None:
         """Per-joint servo command: position targets ``q`` (rad) at up to ``max_speed``
         (rad/s, each capped at the joint's limit) where ``enabled``; elsewhere the joint is
-        limp (torque off), held only by ``friction`` (N m)."""
+        limp (torque off), held only by ``friction`` (N m). With imperfect servo loops the
+        targets are goals that :meth:`step` turns into motor angles every physics step."""
         qa = np.asarray(q, dtype=np.float64)
         sa = np.asarray(max_speed, dtype=np.float64)
         ea = np.asarray(enabled, dtype=bool)
+        if self._loop is not None:
+            self._goal, self._speed, self._enabled = qa.copy(), sa.copy(), ea.copy()
+            self._friction = friction
+            self._apply_loop()
+            return
         for k, (j, spec) in enumerate(zip(self.joint_indices, self.model.joints, strict=True)):
             if ea[k]:
                 pb.setJointMotorControl2(
@@ -142,9 +178,41 @@ class SimWorld:
                     self.robot, j, pb.VELOCITY_CONTROL, targetVelocity=0.0, force=friction,
                     physicsClientId=self.client)
 
+    def gravity_load(self) -> FloatArray:
+        """Torque ``(n,)`` (N m) each joint needs to hold the arm still where it is now: the
+        static load its servo carries (inverse dynamics at zero speed and acceleration)."""
+        q = [s[0] for s in pb.getJointStates(self.robot, self.joint_indices,
+                                             physicsClientId=self.client)]
+        zeros = [0.0] * len(q)
+        return np.array(pb.calculateInverseDynamics(self.robot, q, zeros, zeros,
+                                                    physicsClientId=self.client))
+
+    def _apply_loop(self) -> None:
+        """One physics step of the imperfect servo loops: goals -> motor angles."""
+        assert self._loop is not None
+        loop = self._loop
+        targets = loop.link_targets(self._goal, self.gravity_load())
+        c = self.client
+        for k, (j, spec) in enumerate(zip(self.joint_indices, self.model.joints, strict=True)):
+            if self._enabled[k]:
+                pb.setJointMotorControl2(
+                    self.robot, j, pb.POSITION_CONTROL, targetPosition=float(targets[k]),
+                    force=float(self._torque_limit[k]),
+                    maxVelocity=float(min(self._speed[k], spec.max_speed)),
+                    positionGain=self.config.position_gain,
+                    velocityGain=self.config.velocity_gain, physicsClientId=c)
+            else:
+                # A limp joint: the loop starts again from wherever it is left.
+                qk = pb.getJointState(self.robot, j, physicsClientId=c)[0]
+                loop.rest[k] = loop.link[k] = qk
+                pb.setJointMotorControl2(self.robot, j, pb.VELOCITY_CONTROL, targetVelocity=0.0,
+                                         force=self._friction, physicsClientId=c)
+
     def step(self, n: int = 1) -> None:
         """Advance the physics by ``n`` time steps."""
         for _ in range(n):
+            if self._loop is not None:
+                self._apply_loop()
             pb.stepSimulation(physicsClientId=self.client)
         self.sim_time += n * self.config.time_step
 
