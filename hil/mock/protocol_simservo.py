@@ -8,9 +8,13 @@
 Query options of a new robot: ``protocol`` (feetech, scs, dynamixel, lx), ``seed``,
 ``realtime`` (1: wall clock, the default; 0: lock-step), ``timing`` (1: model byte times),
 ``baud`` (the servos' baud rate, default 1000000; LX 115200), ``torque`` (1: start holding the home
-pose), and every :class:`~hil.mock.faults.FaultConfig` field (``drop``, ``corrupt``,
-``missing=3``, ``zero_offset=10,0,-5,0``, ...). The robot may also be a robot file path:
-``simservo:///path/to/robot.yaml?...``.
+pose), ``realism`` (a realism profile of the simulated arm: ``ideal``, the default, or
+``worn``) and ``realism_seed`` (which arm of that profile), and every
+:class:`~hil.mock.faults.FaultConfig` field (``drop``, ``corrupt``, ``missing=3``,
+``zero_offset=10,0,-5,0``, ``backlash=12``, ...). The robot may also be a robot file path:
+``simservo:///path/to/robot.yaml?...``::
+
+    simservo://arm4?protocol=feetech&realtime=0&realism=worn&realism_seed=3
 
 pyserial finds this module as ``hil.mock.protocol_simservo`` once
 :func:`hil.transport.register_url_handlers` has added ``hil.mock`` to
@@ -27,7 +31,8 @@ from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from hil.mock.faults import FaultConfig
 
-_ROBOT_OPTIONS = {"protocol", "seed", "realtime", "timing", "baud", "torque"}
+_ROBOT_OPTIONS = {"protocol", "seed", "realtime", "timing", "baud", "torque", "realism",
+                  "realism_seed"}
 _FOREVER = 1e9
 
 
@@ -60,7 +65,8 @@ def robot_from_url(url: str) -> tuple[Any, bool]:
             seed=int(opts.get("seed", 0)), realtime=_flag(opts.get("realtime", "1")),
             timing=_flag(opts.get("timing", "1")),
             baud=int(opts["baud"]) if "baud" in opts else None,
-            torque_on=_flag(opts.get("torque", "1")))
+            torque_on=_flag(opts.get("torque", "1")),
+            realism=opts.get("realism"), realism_seed=int(opts.get("realism_seed", 0)))
     except (ValueError, LookupError, NotImplementedError) as err:
         raise SerialException(f"{url!r}: {err}") from err
     return mock, True

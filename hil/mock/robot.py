@@ -13,6 +13,15 @@ as the CPU allows and are deterministic. In both modes the simulated time since 
 
 Threads: everything that touches :attr:`MockRobot.world` holds :attr:`MockRobot.world_lock`
 (an ``RLock``); so must a caller rendering or reading the world from another thread.
+
+Realism (``realism="worn"``, ``realism_seed``, or a :class:`~policies.realism.Realism`): the
+arm behind the servos is not the robot file's. Its body is built from perturbed link lengths,
+its servos have zero offsets, a finite-gain position loop that sags under load, friction,
+backlash, a deadband and encoder noise (:mod:`policies.realism`). The servo faults of
+:class:`~hil.mock.faults.FaultConfig` add to the profile's errors in one servo model. The bus
+sees only what real servos would show (ticks, speeds, loads); the truth is in
+:attr:`MockRobot.truth` and the simulator (``world.tool_pose()``, :meth:`joint_positions`).
+``realism=None`` (or ``"ideal"``) is the mock as it always was, byte for byte.
 """
 
 from __future__ import annotations
@@ -41,6 +50,7 @@ from hil.mock.faults import FaultConfig
 from hil.mock.lx_chain import LxChain, LxServo
 from hil.mock.registers import factory_registers
 from policies.kinematics import FloatArray
+from policies.realism import Realism, ServoErrors, resolve_realism
 from policies.robot import RobotModel, ServoSpec, load_robot
 from policies.world import SimWorld, WorldConfig
 
@@ -72,6 +82,24 @@ class Answer:
     faults: tuple[str, ...] = ()
 
 
+@dataclass(frozen=True)
+class MockTruth:
+    """What the mock knows and its bus never says: the arm as built.
+
+    ``realism``: the profile draw asked for; ``model``: the D-H model the simulated body was
+    built from (the robot file's, with the link errors); ``servos``: every servo imperfection
+    in effect, the profile's and the servo faults' combined, with the zero offsets and
+    deadbands as the servos realise them (whole ticks); ``zero_offset_ticks``: those offsets
+    in ticks. The true joint angles and tool pose are the simulator's
+    (:meth:`MockRobot.joint_positions`, ``world.tool_pose()``).
+    """
+
+    realism: Realism
+    model: RobotModel
+    servos: ServoErrors
+    zero_offset_ticks: tuple[int, ...]
+
+
 def attached(key: str) -> MockRobot:
     """The live :class:`MockRobot` registered under ``key`` (the host of its :attr:`url`)."""
     robot = _REGISTRY.get(key)
@@ -93,11 +121,15 @@ class MockRobot:
             another rate is not heard.
         timing: model byte and return-delay times (``False``: replies are immediate).
         servo_map: the servos' true map (defaults to the robot model's); the fault
-            ``zero_offset`` is added on top of it.
+            ``zero_offset`` and the realism's zero offsets are added on top of it.
         torque_on: servos start with torque enabled, holding the home pose.
         world_config: physics settings of the :class:`SimWorld`.
         record_answers: keep every reply frame the servos send in :attr:`answers`
             (ground truth for tests; the reader clears the list as it goes).
+        realism: how the simulated arm departs from its robot file: a profile name
+            (``"ideal"``, ``"worn"``) drawn with ``realism_seed``, or a
+            :class:`~policies.realism.Realism`; ``None`` is ``"ideal"`` (see module doc).
+        realism_seed: seed of the profile draw (one seed, one arm).
     """
 
     def __init__(self, model: RobotModel | str, protocol: str = "feetech", *,
@@ -105,7 +137,8 @@ class MockRobot:
                  baud: int | None = None, timing: bool = True,
                  servo_map: Sequence[ServoSpec] | None = None, torque_on: bool = True,
                  world_config: WorldConfig | None = None,
-                 record_answers: bool = False) -> None:
+                 record_answers: bool = False, realism: Realism | str | None = None,
+                 realism_seed: int = 0) -> None:
         self.model = load_robot(model) if isinstance(model, str) else model
         self.protocol_name = protocol
         self.profile: FamilyProfile = profile_for(protocol)
@@ -117,18 +150,45 @@ class MockRobot:
         self.timing = timing
         n = self.model.n_joints
 
-        # The servos' true map: nominal map plus the zero-offset fault.
+        self.realism = resolve_realism(self.model, realism, realism_seed)
+        servo_errors = self.realism.servos
+
+        # The servos' true map: nominal map plus the zero offsets (fault and realism).
         nominal = joint_map_for(self.model, self.profile, servo_map)
-        offsets = self._zero_offsets(n)
+        tick = np.array([2.0 * math.pi / s.ticks_per_rev for s in nominal.servos])
+        direction = np.array([s.direction for s in nominal.servos], dtype=np.float64)
+        offsets = tuple(
+            int(f) + round(d * r / k) for f, d, r, k in zip(
+                self._zero_offsets(n), direction, servo_errors.zero_offset, tick, strict=True))
         true_specs = tuple(
             _with_zero(s, (s.zero_ticks + int(off)) % s.ticks_per_rev)
             for s, off in zip(nominal.servos, offsets, strict=True))
         self.zero_offset_ticks = offsets
+        """Zero offset of each servo (ticks): the fault's plus the realism's, rounded."""
         self.true_map = JointMap(true_specs, nominal.tick_ranges, nominal.centers)
+
+        # The encoder side of the servo model, in the servos' ticks: deadband and noise.
+        self._deadband = np.maximum(
+            self.faults.deadband, np.rint(servo_errors.array("deadband") / tick)).astype(np.int64)
+        self._deadband_l = self._deadband.tolist()
+        self._noise = np.hypot(self.faults.encoder_noise,
+                               servo_errors.array("encoder_noise") / tick)
+        self._noisy = bool(np.any(self._noise))
+        # The position loop (sag, friction, backlash, torque limit) runs in the world.
+        loop = servo_errors.combined(self.faults.servo_errors(
+            self.model, [s.ticks_per_rev for s in nominal.servos]))
+        realised = ServoErrors.from_arrays(
+            zero_offset=direction * np.array(offsets) * tick,
+            backlash=loop.backlash, sag=loop.sag, friction=loop.friction,
+            torque_limit=loop.torque_limit, deadband=self._deadband * tick,
+            encoder_noise=self._noise * tick)
+        world_realism = self.realism.with_servos(realised)
 
         # Everything above validates the arguments; the simulator starts only now.
         self.world_lock = threading.RLock()
-        self.world = SimWorld(self.model, world_config)
+        self.world = SimWorld(self.model, world_config, world_realism)
+        self.truth = MockTruth(self.realism, self.world.body_model, realised, offsets)
+        """The arm as built (see :class:`MockTruth`); never visible on the bus."""
         self._line = threading.Condition(threading.RLock())
         self._closed = False
 
@@ -257,7 +317,7 @@ class MockRobot:
                 self._apply_motors()
             for _ in range(max(0, steps)):
                 self.world.step()
-                if self.faults.sag or self.faults.stall:
+                if self.faults.stall:
                     self._apply_motors()
 
     # -- servo physics --------------------------------------------------------------------
@@ -269,9 +329,8 @@ class MockRobot:
             q, dq, tau = self.world.joint_state()
         self._tau = tau
         ticks = self.true_map.ticks_from_radians(q)
-        noise = self.faults.encoder_noise
-        if noise:
-            ticks = ticks + np.rint(self.rng.normal(0.0, noise, len(ticks))).astype(np.int64)
+        if self._noisy:
+            ticks = ticks + np.rint(self.rng.normal(0.0, self._noise)).astype(np.int64)
             lo, hi = p.position_range
             if self.true_map.servos[0].ticks_per_rev == hi - lo + 1:
                 ticks = lo + np.mod(ticks - lo, hi - lo + 1)
@@ -303,7 +362,7 @@ class MockRobot:
         """A servo's new goal: joint ``joint`` drives to ``goal_ticks`` (through the true
         map; the deadband fault may hold it), in ``move_time_s`` if given."""
         q_goal = self.true_map.joint_radians(joint, goal_ticks)
-        deadband = self.faults.deadband
+        deadband = self._deadband_l[joint]
         if deadband or move_time_s:
             with self.world_lock:
                 q_now = self.world.joint_state()[0]
@@ -354,9 +413,7 @@ class MockRobot:
             for servo in self.chain.servos:
                 if self.true_map.servos[servo.joint].id in f.stall:
                     target[servo.joint] = self._stalled_at[servo.joint]
-        if f.sag:
-            tau = self.world.joint_state()[2]
-            target = target - f.sag * tau
+        # Sag, friction, backlash and the torque limit act in the world, every physics step.
         self.world.set_joint_motors(target, self._speed, self._enabled)
 
     # -- the line (host side) --------------------------------------------------------------
