@@ -5,6 +5,13 @@ steps / episodes; *average reward* = total episode reward / episodes. Also repor
 (mm) and orientation (deg) error percentiles at the end of each episode (at success or after
 ``T1`` steps) and the steps to success. Targets and start poses come from a seeded generator,
 so a figure is reproducible from its command.
+
+The PyBullet rollout may run on a simulated arm that is not its robot file (``realism``: a
+profile name drawn with ``realism_seed``, or a :class:`~policies.realism.Realism`; see
+:mod:`policies.realism`). Then the episode ends when the policy believes it succeeded (by
+forward kinematics of the encoder readings, as on a real arm), and the report adds the
+truth: ``true_success_rate`` and the position and orientation errors of the simulator's tool
+pose (``true_pos_error_mm``, ``true_rot_error_deg``) at the end of each episode.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from policies.kinematics import FloatArray
+from policies.realism import Realism
 from policies.robot import RobotModel
 from policies.targets import sample_blocks, target_pose_for_block
 from policies.task import ReachTask, StepSemantics
@@ -78,14 +86,18 @@ def rollout_fk(task: ReachTask, policy: PolicyFn, starts: FloatArray, goals: Flo
 
 def rollout_pybullet(task: ReachTask, policy: PolicyFn, starts: FloatArray, blocks: FloatArray,
                      goals: FloatArray, step: StepSemantics | None = None,
-                     block_collision: bool = False) -> dict[str, FloatArray]:
-    """Run the episodes one after another in the PyBullet environment (block on the table)."""
+                     block_collision: bool = False, realism: Realism | str | None = None,
+                     realism_seed: int = 0) -> dict[str, FloatArray]:
+    """Run the episodes one after another in the PyBullet environment (block on the table),
+    on the arm ``realism`` describes (default: the robot file's)."""
     from policies.envs.pybullet_env import PyBulletReachEnv
 
-    env = PyBulletReachEnv(task.model, task.config, step=step, block_collision=block_collision)
+    env = PyBulletReachEnv(task.model, task.config, step=step, block_collision=block_collision,
+                           realism=realism, realism_seed=realism_seed)
     E = starts.shape[0]
     out = {k: np.zeros(E) for k in ("success", "return", "steps", "pos_error", "rot_error",
-                                    "sim_time")}
+                                    "sim_time", "true_success", "true_pos_error",
+                                    "true_rot_error")}
     try:
         for i in range(E):
             opts: dict[str, Any] = {"q0": starts[i]}
@@ -111,6 +123,9 @@ def rollout_pybullet(task: ReachTask, policy: PolicyFn, starts: FloatArray, bloc
             out["pos_error"][i] = info["pos_error"]
             out["rot_error"][i] = info["rot_error"]
             out["sim_time"][i] = sim_time
+            out["true_success"][i] = float(info["true_success"])
+            out["true_pos_error"][i] = info["true_pos_error"]
+            out["true_rot_error"][i] = info["true_rot_error"]
     finally:
         env.close()
     return out
@@ -133,17 +148,29 @@ def summarize(res: dict[str, FloatArray]) -> dict[str, Any]:
     }
     if "sim_time" in res:
         rep["sim_seconds_per_episode"] = float(np.mean(res["sim_time"]))
+    if "true_success" in res:
+        rep["true_success_rate"] = float(np.mean(res["true_success"]))
+        rep["true_pos_error_mm"] = {f"p{p}": float(np.percentile(res["true_pos_error"], p) * 1e3)
+                                    for p in pct}
+        rep["true_rot_error_deg"] = {
+            f"p{p}": float(np.degrees(np.percentile(res["true_rot_error"], p))) for p in pct}
     return rep
 
 
 def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: int,
-             step: StepSemantics | None = None, block_collision: bool = False
-             ) -> dict[str, Any]:
+             step: StepSemantics | None = None, block_collision: bool = False,
+             realism: Realism | str | None = None, realism_seed: int = 0) -> dict[str, Any]:
+    """Evaluate ``policy`` on the seeded episode set; ``realism`` (PyBullet only) names the
+    simulated arm's departures from its robot file."""
     starts, blocks, goals = eval_episodes(task, episodes, seed)
     if env == "fk":
+        if realism not in (None, "ideal"):
+            raise EvalError("the FK model env is the robot file itself: realism needs "
+                            "env 'pybullet'")
         res = rollout_fk(task, policy, starts, goals)
     elif env == "pybullet":
-        res = rollout_pybullet(task, policy, starts, blocks, goals, step, block_collision)
+        res = rollout_pybullet(task, policy, starts, blocks, goals, step, block_collision,
+                               realism, realism_seed)
     else:
         raise EvalError(f"unknown env {env!r}")
     rep = summarize(res)
@@ -151,6 +178,10 @@ def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: i
                max_steps=task.config.max_steps)
     if env == "pybullet":
         rep["block_collision"] = block_collision
+        if realism is not None:
+            profile = realism if isinstance(realism, str) else realism.profile
+            rep["realism"] = {"profile": profile, "seed": realism_seed if isinstance(
+                realism, str) else realism.seed}
     return rep
 
 
@@ -166,8 +197,10 @@ def evaluate_run(run_dir: Path, episodes: int, env: str, seed: int,
 
 
 def evaluate_onnx(path: Path, model: RobotModel, episodes: int, env: str, seed: int,
-                  block_collision: bool = False) -> dict[str, Any]:
-    """Evaluate an exported ONNX policy with the task and step semantics of its metadata."""
+                  block_collision: bool = False, realism: Realism | str | None = None,
+                  realism_seed: int = 0) -> dict[str, Any]:
+    """Evaluate an exported ONNX policy with the task and step semantics of its metadata
+    (``realism``: see :func:`evaluate`)."""
     from policies.onnx_policy import OnnxPolicy, PolicyLoadError
 
     try:
@@ -175,7 +208,8 @@ def evaluate_onnx(path: Path, model: RobotModel, episodes: int, env: str, seed: 
     except PolicyLoadError as err:
         raise EvalError(str(err)) from err
     task = ReachTask(model, pol.task_config)
-    rep = evaluate(task, pol.act_batch, episodes, env, seed, pol.step, block_collision)
+    rep = evaluate(task, pol.act_batch, episodes, env, seed, pol.step, block_collision,
+                   realism, realism_seed)
     rep.update(policy=str(path), algorithm=pol.metadata.algorithm, run_id=pol.metadata.run_id)
     return rep
 
@@ -186,7 +220,9 @@ def format_report(rep: dict[str, Any]) -> str:
     lines = [
         f"{rep['robot']} {rep.get('algorithm', '')} in {rep['env']} env, {rep['episodes']} "
         f"episodes (seed {rep['seed']}, eps {rep['eps']}, T1 {rep['max_steps']}"
-        + (", block contact on" if rep.get("block_collision") else "") + ")",
+        + (", block contact on" if rep.get("block_collision") else "")
+        + (f", realism {rep['realism']['profile']} seed {rep['realism']['seed']}"
+           if rep.get("realism") else "") + ")",
         f"  success rate    {rep['success_rate'] * 100:.1f} %",
         f"  average reward  {rep['average_reward']:.3f}",
         f"  position error  p50 {pe['p50']:.2f}  p90 {pe['p90']:.2f}  p99 {pe['p99']:.2f}  "
@@ -196,6 +232,15 @@ def format_report(rep: dict[str, Any]) -> str:
         "  steps to success " + (f"mean {sts['mean']:.2f}  median {sts['median']:.1f}"
                                  if sts else "n/a"),
     ]
+    if "true_success_rate" in rep:
+        tp, tr = rep["true_pos_error_mm"], rep["true_rot_error_deg"]
+        lines += [
+            f"  true success    {rep['true_success_rate'] * 100:.1f} % (simulator's tool pose)",
+            f"  true position   p50 {tp['p50']:.2f}  p90 {tp['p90']:.2f}  p99 {tp['p99']:.2f}  "
+            f"max {tp['p100']:.2f} mm",
+            f"  true rotation   p50 {tr['p50']:.2f}  p90 {tr['p90']:.2f}  p99 {tr['p99']:.2f}  "
+            f"max {tr['p100']:.2f} deg",
+        ]
     return "\n".join(lines)
 
 

@@ -7,6 +7,16 @@ on real servos waits for). The next observation is built from the *measured* joi
 never from the commanded ones. With ``place_block`` the target block sits on the table at the
 sampled placement, as in the demo.
 
+With ``realism`` (a profile name such as ``"worn"`` drawn with ``realism_seed``, or a
+:class:`~policies.realism.Realism`) the simulated arm is the arm as built rather than its robot
+file: a perturbed body and imperfect servo loops in the world, and on the encoder side zero
+offsets, a deadband, noise and the encoder's ticks. The observation is then what the encoders
+report, and the episode ends when the policy *believes* it has succeeded (the pose by forward
+kinematics of the readings, as a runner on a real arm judges it); ``info`` also carries the
+truth: ``true_pos_error``, ``true_rot_error``, ``true_distance`` and ``true_success``, from
+the simulator's tool pose. Without one (or with ``"ideal"``) the environment is what it always
+was.
+
 Block contact is off by default (``block_collision=False``): the target rule puts the tool
 tip on the block's top face, where the last link's collision cylinder would already
 penetrate the block, so with contact on the arm stalls about a centimetre short of every
@@ -23,6 +33,7 @@ import numpy.typing as npt
 
 from policies.envs.spaces import action_space, observation_space
 from policies.kinematics import FloatArray
+from policies.realism import Realism, apply_deadband, resolve_realism
 from policies.robot import RobotModel
 from policies.targets import sample_blocks, target_pose_for_block
 from policies.task import ReachTask, StepSemantics, TaskConfig
@@ -34,19 +45,29 @@ class PyBulletReachEnv(gym.Env):
 
     ``info``: ``distance``, ``success``/``is_success``, ``pos_error`` (m), ``rot_error`` (rad),
     ``step_time`` (simulated seconds the step took), ``settled`` (whether the settle criterion
-    was met before ``max_time``), ``q_command`` (rad).
+    was met before ``max_time``), ``q_command`` (rad), and the truth from the simulator's tool
+    pose: ``true_distance``, ``true_success``, ``true_pos_error`` (m), ``true_rot_error`` (rad).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
 
     def __init__(self, model: RobotModel, config: TaskConfig | None = None,
                  step: StepSemantics | None = None, world: WorldConfig | None = None,
-                 place_block: bool = True, block_collision: bool = False) -> None:
+                 place_block: bool = True, block_collision: bool = False,
+                 realism: Realism | str | None = None, realism_seed: int = 0) -> None:
         self.task = ReachTask(model, config)
         self.step_semantics = step or StepSemantics()
         world_cfg = world or WorldConfig(time_step=self.step_semantics.physics_dt,
                                          block_contact=block_collision)
-        self.world = SimWorld(model, world_cfg)
+        self.realism = resolve_realism(model, realism, realism_seed)
+        self._real = not self.realism.is_ideal
+        self.world = SimWorld(model, world_cfg, self.realism if self._real else None)
+        servos = self.realism.servos
+        self._zero = servos.array("zero_offset")
+        self._deadband = servos.array("deadband")
+        self._noise = servos.array("encoder_noise")
+        self._tick = np.array([2.0 * np.pi / s.ticks_per_rev for s in model.servos])
+        self._q_read = model.home_q.copy()
         self.place_block = place_block
         self.observation_space = observation_space(self.task)
         self.action_space = action_space(self.task)
@@ -68,9 +89,40 @@ class PyBulletReachEnv(gym.Env):
                 return elapsed, True
         return elapsed, False
 
-    def _observe(self) -> FloatArray:
+    def _read_joints(self) -> FloatArray:
+        """What the encoders report (rad, the robot file's frame): the true angles plus the
+        zero offsets and noise, in whole encoder ticks when the realism quantises."""
         q, _, _ = self.world.joint_state()
-        return self.task.observation(q, self._goal)
+        if not self._real:
+            return q
+        q = q + self._zero
+        if np.any(self._noise):
+            q = q + self.np_random.normal(0.0, 1.0, q.shape) * self._noise
+        if self.realism.quantise:
+            q = np.rint(q / self._tick) * self._tick
+        return q
+
+    def _observe(self) -> FloatArray:
+        self._q_read = self._read_joints()
+        return self.task.observation(self._q_read, self._goal)
+
+    def _command(self, q_cmd: FloatArray) -> None:
+        """Goals (rad, as read by the encoders) to the servos: the deadband holds a goal near
+        the present reading; the link goes where the reading would equal the goal."""
+        if not self._real:
+            self.world.set_joint_targets(q_cmd)
+            return
+        goal = apply_deadband(q_cmd, self._q_read, self._deadband)
+        self.world.set_joint_targets(np.clip(goal - self._zero, self.task.lower,
+                                             self.task.upper))
+
+    def true_errors(self) -> tuple[float, float, float]:
+        """Pose distance, position error (m) and rotation error (rad) of the simulator's
+        true tool pose from the goal."""
+        true_pose = self.world.tool_pose()
+        d = float(self.task.distance(true_pose, self._goal))
+        pos, rot = self.task.errors(true_pose, self._goal)
+        return d, float(pos), float(rot)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
@@ -97,7 +149,9 @@ class PyBulletReachEnv(gym.Env):
             xy, yaw = self._goal[:2], 0.0
         if self.place_block:
             self.world.place_block(float(xy[0]), float(xy[1]), float(yaw))
-        self.world.reset_joints(q0)
+        # ``q0`` is a reading: the links start where the encoders would read it.
+        self.world.reset_joints(np.clip(q0 - self._zero, self.task.lower, self.task.upper)
+                                if self._real else q0)
         self._settle()
         obs = self._observe()
         n = self.task.n
@@ -107,7 +161,7 @@ class PyBulletReachEnv(gym.Env):
 
     def step(self, action: npt.ArrayLike) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         q_cmd = self.task.joints_from_action(action)
-        self.world.set_joint_targets(q_cmd)
+        self._command(q_cmd)
         step_time, settled = self._settle()
         obs = self._observe()
         n = self.task.n
@@ -118,9 +172,12 @@ class PyBulletReachEnv(gym.Env):
         terminated = bool(self.task.success(d))
         truncated = (self._t >= self.task.config.max_steps) and not terminated
         pos, rot = self.task.errors(obs[n:n + 6], self._goal)
+        true_d, true_pos, true_rot = self.true_errors()
         info = {"distance": d, "success": terminated, "is_success": terminated,
                 "pos_error": float(pos), "rot_error": float(rot), "step_time": step_time,
-                "settled": settled, "q_command": q_cmd}
+                "settled": settled, "q_command": q_cmd, "true_distance": true_d,
+                "true_success": bool(self.task.success(true_d)), "true_pos_error": true_pos,
+                "true_rot_error": true_rot}
         return obs.astype(np.float32), reward, terminated, truncated, info
 
     def close(self) -> None:
