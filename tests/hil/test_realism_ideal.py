@@ -19,7 +19,9 @@ import pytest
 
 from hil.bus import open_bus
 from hil.mock import FaultConfig, MockRobot
+from hil.mock.protocol_simservo import robot_from_url
 from policies.envs.pybullet_env import PyBulletReachEnv
+from policies.realism import Realism
 from policies.robot import load_robot
 
 ARM4 = load_robot("arm4")
@@ -82,3 +84,31 @@ def test_mock_without_realism_is_todays_mock(faults: FaultConfig, readings: str,
 
 def test_env_without_realism_is_todays_env() -> None:
     assert _env_run()[0] == ENV_GOLDEN
+
+
+@pytest.mark.parametrize("realism", ["ideal", "ideal-object", "url"])
+def test_ideal_realism_is_todays_mock_bit_for_bit(realism: str) -> None:
+    """Same seed, same traffic: the same wire bytes, clock and simulated joint angles (to the
+    last bit) as the mock without a realism model, which is the golden one above."""
+    faults, readings, frames, clock = MOCK_GOLDEN[1]
+    plain = _mock_run(faults)
+    if realism == "url":
+        mock, _ = robot_from_url("simservo://arm4?realtime=0&seed=3&drop=0.05&corrupt=0.05"
+                                 "&encoder_noise=1.5&realism=ideal&realism_seed=9")
+        with mock:
+            mock.record_answers = True
+            got = (_traffic(mock),
+                   hashlib.sha256(b"".join(a.frame for a in mock.answers)).hexdigest(),
+                   mock.clock(), mock.joint_positions())
+    else:
+        arg = Realism.ideal(ARM4) if realism == "ideal-object" else "ideal"
+        got = _mock_run(faults, realism=arg, realism_seed=9)
+    assert got[:3] == (readings, frames, clock)
+    assert got[3].tobytes() == plain[3].tobytes()
+
+
+def test_ideal_realism_is_todays_env_bit_for_bit() -> None:
+    plain_digest, plain_obs = _env_run()
+    digest, obs = _env_run(realism="ideal", realism_seed=4)
+    assert digest == plain_digest == ENV_GOLDEN
+    assert obs.tobytes() == plain_obs.tobytes()
