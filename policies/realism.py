@@ -374,6 +374,10 @@ def apply_deadband(goal: npt.ArrayLike, present: npt.ArrayLike,
     return out
 
 
+_LOAD_EPS = 1e-9
+"""N m: loads below this are rounding, not a load (see :class:`ServoLoop`)."""
+
+
 class ServoLoop:
     """The position loops of the servos, one physics step at a time (module docstring).
 
@@ -388,6 +392,9 @@ class ServoLoop:
         self._sag = servos.array("sag")
         self._friction = servos.array("friction")
         self._band = self._friction * self._sag
+        # A load must beat friction to pick the gear's flank; a frictionless gear needs a load
+        # above the inverse dynamics' rounding (a vertical axis carries 1e-16 N m or so).
+        self._hold = np.maximum(self._friction, _LOAD_EPS)
         self._half_play = servos.array("backlash") / 2.0
         self.rest = np.array(q0, dtype=np.float64)
         self.link = self.rest.copy()
@@ -411,6 +418,6 @@ class ServoLoop:
         # one leaves it where the last motion pushed it.
         hp = self._half_play
         played = np.clip(self.link, self.rest - hp, self.rest + hp)
-        self.link = np.where(tau > self._friction, self.rest - hp,
-                             np.where(tau < -self._friction, self.rest + hp, played))
+        self.link = np.where(tau > self._hold, self.rest - hp,
+                             np.where(tau < -self._hold, self.rest + hp, played))
         return self.link.copy()
