@@ -186,12 +186,15 @@ def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: i
 
 
 def evaluate_run(run_dir: Path, episodes: int, env: str, seed: int,
-                 block_collision: bool = False) -> dict[str, Any]:
-    """Evaluate the best actor of a training run (``actor.pt``)."""
+                 block_collision: bool = False, realism: Realism | str | None = None,
+                 realism_seed: int = 0) -> dict[str, Any]:
+    """Evaluate the best actor of a training run (``actor.pt``; ``realism``: see
+    :func:`evaluate`)."""
     from policies.algos.run_dir import load_policy
 
     cfg, task, policy = load_policy(run_dir)
-    rep = evaluate(task, policy, episodes, env, seed, cfg.step, block_collision)
+    rep = evaluate(task, policy, episodes, env, seed, cfg.step, block_collision, realism,
+                   realism_seed)
     rep.update(run=str(run_dir), algorithm=cfg.algo)
     return rep
 
