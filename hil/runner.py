@@ -22,7 +22,9 @@ MDP step on the robot matches one in training. Reward and success (``d < eps``) 
 Settling with quantised encoders: a velocity from two successive reads is too noisy (one
 tick of a 4096-tick encoder in 10 ms reads as 0.15 rad/s against a threshold of 0.02 rad/s),
 so the runner calls the joints settled when, over the last ``settle_window`` seconds, no joint
-moved more than ``settle_velocity * window`` or two encoder ticks, whichever is larger.
+moved more than ``settle_velocity * window`` or two encoder ticks, whichever is larger, or (for
+encoders that flicker by more than that) when the mean readings of the older and the newer half
+of the window differ by no more than ``settle_velocity * window / 2`` plus one tick.
 
 Tracking: after every read the measured joints are compared with the range of commands sent
 over the last ``tracking_lag_s`` (:meth:`PolicyRunner.tracking_error`); a joint outside it by
@@ -736,7 +738,16 @@ class PolicyRunner:
         if len(recent) < 2:
             return False
         span = np.max(recent.max(axis=0) - recent.min(axis=0))
-        return bool(span <= max(sem.settle_velocity * window, 2 * self._quantum) + 1e-12)
+        if span <= max(sem.settle_velocity * window, 2 * self._quantum) + 1e-12:
+            return True
+        # Noisy encoders flicker by a tick or more, so the span of a still joint's readings
+        # exceeds two ticks; the drift between the mean readings of the older and the newer
+        # half of the window does not (the noise averages out of the half-means).
+        half = len(recent) // 2
+        if half < 2:
+            return False
+        drift = np.max(np.abs(recent[-half:].mean(axis=0) - recent[:half].mean(axis=0)))
+        return bool(drift <= sem.settle_velocity * window / 2 + self._quantum + 1e-12)
 
     def _tick(self, target: FloatArray, p_g: FloatArray, writer: Any, step: int,
               episode: int, extra: Mapping[str, Any]) -> tuple[FloatArray | None, str | None,

@@ -264,15 +264,9 @@ def test_runner_settles_and_returns_home_on_a_worn_arm(seed: int) -> None:
 
 
 @needs_policy
-@pytest.mark.xfail(strict=True, reason=(
-    "hil.runner.PolicyRunner._settled calls the joints settled when the max-min span of the "
-    "readings over the window is within max(settle_velocity * window, 2 ticks); with 2 ticks "
-    "of reading noise the span of 10 readings is about 6 ticks, so no step settles before "
-    "max_time and move_to/go_home never return True. Needed: test the drift between the mean "
-    "readings of the older and the newer half of the window against settle_velocity * window "
-    "/ 2 plus one tick (noise averages out of the half-means), keeping the span test only as "
-    "a fast path."))
 def test_runner_settles_and_returns_home_with_noisy_encoders() -> None:
+    """Two ticks of reading noise: steps settle (on the half-window means) and the arm gets
+    home, where the span test alone never settled and every return home timed out."""
     with MockRobot(ARM4, realtime=False, faults=FaultConfig(encoder_noise=2.0)) as mock:
         runner = _runner(mock)
         try:
