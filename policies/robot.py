@@ -27,6 +27,8 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
+from firmware_protocol import dynamixel, feetech, lx
+
 FloatArray = npt.NDArray[np.float64]
 
 ROBOT_FORMAT = "fkdrl-robot/1"
@@ -214,9 +216,18 @@ def load_robot(name_or_path: str | Path) -> RobotModel:
         text = res.read_text(encoding="utf-8")
         source = f"builtin:{name_or_path}"
     elif candidate.suffix in (".yaml", ".yml") or candidate.exists():
-        if not candidate.is_file():
+        if not candidate.exists():
             raise RobotModelError(f"robot file {str(candidate)!r} does not exist")
-        text = candidate.read_text(encoding="utf-8")
+        if not candidate.is_file():
+            raise RobotModelError(f"robot file {str(candidate)!r} is not a regular file")
+        try:
+            text = candidate.read_text(encoding="utf-8")
+        except UnicodeDecodeError as err:
+            raise RobotModelError(f"robot file {str(candidate)!r} is not a text (UTF-8) file: "
+                                  f"byte {err.start} is 0x{err.object[err.start]:02x}") from err
+        except OSError as err:
+            raise RobotModelError(f"robot file {str(candidate)!r} cannot be read: "
+                                  f"{err.strerror or err}") from err
         source = str(candidate.resolve())
     else:
         raise RobotModelError(
@@ -352,6 +363,12 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "") -> R
     geometry = Geometry(_number(geo["link_radius"], f"{source}: geometry.link_radius") * m,
                         _number(geo["density"], f"{source}: geometry.density"),
                         _number(geo["servo_mass"], f"{source}: geometry.servo_mass"))
+    for key, value, ok in (("link_radius", geometry.link_radius, geometry.link_radius > 0),
+                           ("density", geometry.density, geometry.density > 0),
+                           ("servo_mass", geometry.servo_mass, geometry.servo_mass >= 0)):
+        if not ok:
+            bound = ">= 0" if key == "servo_mass" else "positive"
+            raise RobotModelError(f"{source}: geometry.{key} must be {bound}, got {value:g}")
     servos = _servo_map(top.get("servos", {}), names, f"{source}: servos")
     derived = (_derived_from(top["derived_from"], f"{source}: derived_from")
                if "derived_from" in top else None)
@@ -409,13 +426,98 @@ def _target_rule(data: Any, where: str, deg: float, m: float) -> TargetRule:
                       _number(td.get("roll", 0.0), f"{where}.roll") * deg)
 
 
+SERVO_ID_MAX: Mapping[str, int] = {
+    "feetech": feetech.MAX_SERVO_ID,
+    "scs": feetech.MAX_SERVO_ID,
+    "dynamixel": dynamixel.MAX_SERVO_ID,
+    "lx": lx.MAX_SERVO_ID,
+}
+"""Servo families a servo map may name, and the highest unicast id of each (the rest of the
+id byte is broadcast or reserved: Feetech and LX 0..253, Dynamixel 2.0 0..252)."""
+
+SERVO_FIELDS = ("joint", "id", "family", "model", "ticks_per_rev", "direction", "zero_ticks")
+"""The fields of one servo map entry (:class:`ServoSpec`), in its order."""
+
+
+def _integer(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise RobotModelError(f"{where} must be an integer, got {value!r}")
+    return value
+
+
+def servo_spec_from_fields(entry: Any, where: str, joint: str) -> ServoSpec:
+    """Validate one servo map entry (a mapping with every field of :data:`SERVO_FIELDS`) for
+    the joint named ``joint`` and build its :class:`ServoSpec`.
+
+    The one check of a servo map, shared by the robot file and the calibration file: ``joint``
+    as expected (joint order); ``family`` one of :data:`SERVO_ID_MAX`; ``id`` an integer
+    within the family's unicast ids; ``model`` a non-empty string; ``ticks_per_rev`` a
+    positive integer; ``direction`` 1 or -1; ``zero_ticks`` an integer in
+    ``[0, ticks_per_rev)``. Raises :class:`RobotModelError` naming the field
+    (``servos.map.base_yaw.direction must be 1 or -1, got 0``); ``where`` names the entry.
+    """
+    if not isinstance(entry, Mapping):
+        raise RobotModelError(f"{where}: expected a mapping, got {type(entry).__name__}")
+    missing = [k for k in SERVO_FIELDS if k not in entry]
+    if missing:
+        raise RobotModelError(f"{where}: missing field(s) {missing}")
+    if entry["joint"] != joint:
+        raise RobotModelError(f"{where}.joint is {entry['joint']!r}; expected {joint!r} "
+                              "(joint order)")
+    family = entry["family"]
+    if family not in SERVO_ID_MAX:
+        raise RobotModelError(f"{where}.family must be one of {sorted(SERVO_ID_MAX)}, "
+                              f"got {family!r}")
+    model = entry["model"]
+    if not isinstance(model, str) or not model:
+        raise RobotModelError(f"{where}.model must be a non-empty string, got {model!r}")
+    top = SERVO_ID_MAX[family]
+    sid = _integer(entry["id"], f"{where}.id")
+    if not 0 <= sid <= top:
+        raise RobotModelError(f"{where}.id must be an integer 0..{top} ({family} ids), "
+                              f"got {sid!r}")
+    tpr = _integer(entry["ticks_per_rev"], f"{where}.ticks_per_rev")
+    if tpr <= 0:
+        raise RobotModelError(f"{where}.ticks_per_rev must be a positive integer, got {tpr!r}")
+    direction = entry["direction"]
+    if isinstance(direction, bool) or direction not in (1, -1) or not isinstance(direction, int):
+        raise RobotModelError(f"{where}.direction must be 1 or -1, got {direction!r}")
+    zero = _integer(entry["zero_ticks"], f"{where}.zero_ticks")
+    if not 0 <= zero < tpr:
+        raise RobotModelError(f"{where}.zero_ticks must be an integer in [0, {tpr}), got "
+                              f"{zero!r}")
+    return ServoSpec(joint, sid, family, model, tpr, direction, zero)
+
+
+def check_unique_ids(specs: Sequence[ServoSpec], where: str) -> None:
+    """Refuse a servo map that gives two joints the same id (``RobotModelError``)."""
+    ids = [s.id for s in specs]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        joints = [s.joint for s in specs if s.id in dup]
+        raise RobotModelError(f"{where}: servo ids must be unique, got id(s) {dup} for joints "
+                              f"{joints}")
+
+
+def entry_where(where: str, index: int, entry: Any) -> str:
+    """How a message names map entry ``index``: by its joint when it has a readable one
+    (``servos.map.elbow``), else by position (``servos.map[2]``)."""
+    joint = entry.get("joint") if isinstance(entry, Mapping) else None
+    if isinstance(joint, str) and joint.isidentifier():
+        return f"{where}.{joint}"
+    return f"{where}[{index}]"
+
+
 def _servo_map(data: Any, names: list[str], where: str) -> tuple[ServoSpec, ...]:
     sd = _check_keys(data, {"family", "model", "ticks_per_rev", "map"}, set(), where)
-    family = str(sd.get("family", "feetech"))
-    model = str(sd.get("model", "sts3215"))
-    tpr = sd.get("ticks_per_rev", 4096)
-    if not isinstance(tpr, int) or tpr <= 0:
+    section = {"family": sd.get("family", "feetech"), "model": sd.get("model", "sts3215"),
+               "ticks_per_rev": sd.get("ticks_per_rev", 4096)}
+    tpr = section["ticks_per_rev"]
+    if isinstance(tpr, bool) or not isinstance(tpr, int) or tpr <= 0:
         raise RobotModelError(f"{where}.ticks_per_rev must be a positive integer, got {tpr!r}")
+    if section["family"] not in SERVO_ID_MAX:
+        raise RobotModelError(f"{where}.family must be one of {sorted(SERVO_ID_MAX)}, got "
+                              f"{section['family']!r}")
     entries = sd.get("map")
     if entries is None:
         entries = [{"joint": nm, "id": i + 1} for i, nm in enumerate(names)]
@@ -423,21 +525,9 @@ def _servo_map(data: Any, names: list[str], where: str) -> tuple[ServoSpec, ...]
         raise RobotModelError(f"{where}.map must have one entry per joint ({len(names)})")
     out = []
     for i, e in enumerate(entries):
-        w = f"{where}.map[{i}]"
+        w = entry_where(f"{where}.map", i, e)
         ed = _check_keys(e, {"joint", "id", "direction", "zero_ticks"}, {"joint", "id"}, w)
-        if ed["joint"] != names[i]:
-            raise RobotModelError(f"{w}.joint is {ed['joint']!r}; expected {names[i]!r} (joint order)")
-        sid = ed["id"]
-        if not isinstance(sid, int) or not 0 <= sid <= 252:
-            raise RobotModelError(f"{w}.id must be an integer 0..252, got {sid!r}")
-        direction = ed.get("direction", 1)
-        if direction not in (1, -1):
-            raise RobotModelError(f"{w}.direction must be 1 or -1, got {direction!r}")
-        zero = ed.get("zero_ticks", tpr // 2)
-        if not isinstance(zero, int) or not 0 <= zero < tpr:
-            raise RobotModelError(f"{w}.zero_ticks must be an integer in [0, {tpr}), got {zero!r}")
-        out.append(ServoSpec(names[i], sid, family, model, tpr, direction, zero))
-    ids = [s.id for s in out]
-    if len(set(ids)) != len(ids):
-        raise RobotModelError(f"{where}: servo ids must be unique, got {ids}")
+        full = {**section, "direction": 1, "zero_ticks": tpr // 2, **ed}
+        out.append(servo_spec_from_fields(full, w, names[i]))
+    check_unique_ids(out, where)
     return tuple(out)
