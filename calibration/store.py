@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
@@ -43,11 +44,19 @@ import numpy as np
 
 from calibration.boards import BoardSpec
 from calibration.camera import CameraIntrinsics, FloatArray
-from policies.robot import RobotModel, ServoSpec
+from policies.robot import (
+    RobotModel,
+    RobotModelError,
+    ServoSpec,
+    check_unique_ids,
+    entry_where,
+    servo_spec_from_fields,
+)
 
 CALIBRATION_FORMAT = "fkdrl-calibration"
 CALIBRATION_VERSION = 1
 STEPS = ("servos", "intrinsics", "extrinsics", "check")
+STEP_STATUSES = ("done", "skipped", "pending")
 
 
 class CalibrationFileError(ValueError):
@@ -208,6 +217,39 @@ def _get(d: Any, key: str, where: str) -> Any:
     return d[key]
 
 
+def _mapping(v: Any, where: str) -> Mapping[str, Any]:
+    if not isinstance(v, Mapping):
+        raise CalibrationCorruptError(f"{where}: expected an object, got {_kind(v)}")
+    return v
+
+
+def _kind(v: Any) -> str:
+    return "null" if v is None else type(v).__name__
+
+
+def _string(v: Any, where: str) -> str:
+    if not isinstance(v, str):
+        raise CalibrationCorruptError(f"{where}: expected a string, got {_kind(v)}")
+    return v
+
+
+def _strings(v: Any, where: str) -> tuple[str, ...]:
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        raise CalibrationCorruptError(f"{where}: expected a list of strings, got {v!r:.80}")
+    return tuple(v)
+
+
+def _real(v: Any, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise CalibrationCorruptError(f"{where}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _report(d: Mapping[str, Any], where: str) -> Mapping[str, Any]:
+    """A step's report: an object, or absent (``{}``)."""
+    return {} if d.get("report") is None else _mapping(d["report"], f"{where}.report")
+
+
 def _float_matrix(v: Any, shape: tuple[int, int], where: str) -> FloatArray:
     try:
         a = np.array(v, dtype=np.float64)
@@ -218,22 +260,69 @@ def _float_matrix(v: Any, shape: tuple[int, int], where: str) -> FloatArray:
     return a
 
 
+def camera_from_dict(c: Any, where: str) -> CameraIntrinsics:
+    """Validated intrinsics from their JSON object: ``fx``, ``fy`` positive, ``cx``, ``cy``
+    finite (pixels), ``width``, ``height`` positive integers, ``dist`` at most 14 finite
+    coefficients (OpenCV's largest model)."""
+    c = _mapping(c, where)
+    fx, fy, cx, cy = (_real(_get(c, k, where), f"{where}.{k}") for k in ("fx", "fy", "cx", "cy"))
+    for k, v in (("fx", fx), ("fy", fy)):
+        if v <= 0:
+            raise CalibrationCorruptError(f"{where}.{k}: focal length must be positive, got {v!r}")
+    size = []
+    for k in ("width", "height"):
+        v = _get(c, k, where)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise CalibrationCorruptError(f"{where}.{k}: expected a positive integer (pixels), "
+                                          f"got {v!r}")
+        size.append(v)
+    dist = _get(c, "dist", where)
+    if not isinstance(dist, list) or len(dist) > 14:
+        raise CalibrationCorruptError(f"{where}.dist: expected a list of at most 14 distortion "
+                                      f"coefficients, got {dist!r:.80}")
+    coeffs = tuple(_real(v, f"{where}.dist[{i}]") for i, v in enumerate(dist))
+    return CameraIntrinsics(fx, fy, cx, cy, size[0], size[1], coeffs)
+
+
+def servo_map_from_list(entries: Any, joints: tuple[str, ...], where: str
+                        ) -> tuple[ServoSpec, ...]:
+    """The calibrated servo map, one entry per joint of ``joints`` in that order, each checked
+    by the robot file's own rule (:func:`policies.robot.servo_spec_from_fields`: direction 1
+    or -1, ticks per turn positive, ids within the family's range, integer fields)."""
+    if not isinstance(entries, list) or len(entries) != len(joints):
+        raise CalibrationCorruptError(f"{where}: expected a list of one entry per joint "
+                                      f"({len(joints)}: {list(joints)}), got {entries!r:.80}")
+    try:
+        specs = tuple(servo_spec_from_fields(e, entry_where(where, i, e), joints[i])
+                      for i, e in enumerate(entries))
+        check_unique_ids(specs, where)
+    except RobotModelError as err:
+        raise CalibrationCorruptError(str(err)) from err
+    return specs
+
+
 def calibration_from_dict(data: Any, where: str = "<calibration>") -> Calibration:
-    """Validate a parsed file (checksum, version, fields) and build the :class:`Calibration`."""
+    """Validate a parsed file (checksum, version, fields) and build the :class:`Calibration`.
+
+    Every field is checked for its type and range, and a bad one is refused by name
+    (:class:`CalibrationCorruptError`: ``servos.map.base_yaw.direction must be 1 or -1, got
+    0``): a checksum proves only that the file is as it was written, not that whatever wrote
+    it wrote sense.
+    """
     if not isinstance(data, dict):
-        raise CalibrationCorruptError(f"{where}: expected a JSON object")
+        raise CalibrationCorruptError(f"{where}: expected a JSON object, got {_kind(data)}")
     if data.get("format") != CALIBRATION_FORMAT:
-        raise CalibrationCorruptError(f"{where}: 'format' is {data.get('format')!r}, expected "
-                                      f"{CALIBRATION_FORMAT!r}: not a calibration file")
+        raise CalibrationCorruptError(f"{where}: 'format' is {data.get('format')!r:.60}, "
+                                      f"expected {CALIBRATION_FORMAT!r}: not a calibration file")
     version = data.get("version")
-    if not isinstance(version, int):
+    if isinstance(version, bool) or not isinstance(version, int):
         raise CalibrationCorruptError(f"{where}: 'version' missing or not an integer")
     body = {k: v for k, v in data.items() if k != "checksum"}
     checksum = data.get("checksum")
     expected = "sha256:" + hashlib.sha256(_canonical(body)).hexdigest()
     if checksum != expected:
         raise CalibrationCorruptError(
-            f"{where}: checksum mismatch (file {checksum!r}): the file was edited or damaged "
+            f"{where}: checksum mismatch (file {checksum!r:.80}): the file was edited or damaged "
             "after it was written; re-run the calibration (or the step you edited)")
     while version != CALIBRATION_VERSION:
         if version > CALIBRATION_VERSION:
@@ -247,25 +336,19 @@ def calibration_from_dict(data: Any, where: str = "<calibration>") -> Calibratio
         body = MIGRATIONS[version](body)
         version = int(body["version"])
 
-    robot = _get(body, "robot", where)
-    name = _get(robot, "name", f"{where}: robot")
-    joints = tuple(str(j) for j in _get(robot, "joints", f"{where}: robot"))
-    models = tuple(str(m) for m in _get(robot, "servo_models", f"{where}: robot"))
+    robot = _mapping(_get(body, "robot", where), f"{where}: robot")
+    name = _string(_get(robot, "name", f"{where}: robot"), f"{where}: robot.name")
+    joints = _strings(_get(robot, "joints", f"{where}: robot"), f"{where}: robot.joints")
+    models = _strings(_get(robot, "servo_models", f"{where}: robot"),
+                      f"{where}: robot.servo_models")
+    sha = _string(robot.get("model_sha256", ""), f"{where}: robot.model_sha256")
 
     camera = None
     cam_report: Mapping[str, Any] = {}
     cam_d = _get(body, "camera", where)
     if cam_d is not None:
-        w = f"{where}: camera"
-        try:
-            camera = CameraIntrinsics(
-                float(_get(cam_d, "fx", w)), float(_get(cam_d, "fy", w)),
-                float(_get(cam_d, "cx", w)), float(_get(cam_d, "cy", w)),
-                int(_get(cam_d, "width", w)), int(_get(cam_d, "height", w)),
-                tuple(float(v) for v in _get(cam_d, "dist", w)))
-        except (TypeError, ValueError) as err:
-            raise CalibrationCorruptError(f"{w}: malformed value: {err}") from err
-        cam_report = cam_d.get("report", {})
+        camera = camera_from_dict(cam_d, f"{where}: camera")
+        cam_report = _report(cam_d, f"{where}: camera")
 
     T_base_cam = None
     extr_report: Mapping[str, Any] = {}
@@ -273,13 +356,16 @@ def calibration_from_dict(data: Any, where: str = "<calibration>") -> Calibratio
     ex_d = _get(body, "extrinsics", where)
     if ex_d is not None:
         w = f"{where}: extrinsics"
+        ex_d = _mapping(ex_d, w)
         T_base_cam = _float_matrix(_get(ex_d, "T_base_cam", w), (4, 4), f"{w}.T_base_cam")
-        extr_report = ex_d.get("report", {})
+        extr_report = _report(ex_d, w)
         tb = ex_d.get("table_board")
         if tb is not None:
             try:
                 board = BoardSpec.from_dict(_get(tb, "board", f"{w}.table_board"))
-            except (KeyError, TypeError, ValueError) as err:
+            except (KeyError, TypeError, ValueError, AttributeError) as err:
+                if isinstance(err, CalibrationCorruptError):
+                    raise
                 raise CalibrationCorruptError(f"{w}.table_board.board: {err}") from err
             table_board = TableBoard(board, _float_matrix(
                 _get(tb, "T_base_board", f"{w}.table_board"), (4, 4),
@@ -290,26 +376,21 @@ def calibration_from_dict(data: Any, where: str = "<calibration>") -> Calibratio
     sv = _get(body, "servos", where)
     if sv is not None:
         w = f"{where}: servos"
-        specs = []
-        for i, e in enumerate(_get(sv, "map", w)):
-            wi = f"{w}.map[{i}]"
-            try:
-                specs.append(ServoSpec(str(_get(e, "joint", wi)), int(_get(e, "id", wi)),
-                                       str(_get(e, "family", wi)), str(_get(e, "model", wi)),
-                                       int(_get(e, "ticks_per_rev", wi)),
-                                       int(_get(e, "direction", wi)),
-                                       int(_get(e, "zero_ticks", wi))))
-            except (TypeError, ValueError) as err:
-                raise CalibrationCorruptError(f"{wi}: malformed value: {err}") from err
-        servo_map = tuple(specs)
-        servo_report = sv.get("report", {})
+        sv = _mapping(sv, w)
+        servo_map = servo_map_from_list(_get(sv, "map", w), joints, f"{w}.map")
+        servo_report = _report(sv, w)
 
-    return Calibration(robot=str(name), joints=joints, servo_models=models,
-                       model_sha256=str(robot.get("model_sha256", "")), camera=camera,
-                       camera_report=cam_report, T_base_cam=T_base_cam,
+    steps_d = _mapping(body.get("steps", {}), f"{where}: steps")
+    for step, status in steps_d.items():
+        if step not in STEPS or status not in STEP_STATUSES:
+            raise CalibrationCorruptError(
+                f"{where}: steps.{step} is {status!r:.40}; steps are {list(STEPS)}, each one "
+                f"of {list(STEP_STATUSES)}")
+    return Calibration(robot=name, joints=joints, servo_models=models, model_sha256=sha,
+                       camera=camera, camera_report=cam_report, T_base_cam=T_base_cam,
                        extrinsics_report=extr_report, table_board=table_board,
-                       servo_map=servo_map, servo_report=servo_report,
-                       steps=dict(body.get("steps", {})), created=str(body.get("created", "")))
+                       servo_map=servo_map, servo_report=servo_report, steps=dict(steps_d),
+                       created=str(body.get("created", "")))
 
 
 def check_matches(cal: Calibration, model: RobotModel, where: str = "<calibration>"
@@ -339,6 +420,41 @@ def check_matches(cal: Calibration, model: RobotModel, where: str = "<calibratio
     return replace(cal, warnings=tuple(warnings))
 
 
+def _reject_constant(name: str) -> Any:
+    # JSON has no NaN or Infinity; Python's json module reads them anyway. A calibration
+    # never holds one (they are written with allow_nan=False), so one is damage.
+    raise CalibrationCorruptError(f"holds {name}, which is not JSON (and not a number a "
+                                  "calibration can use)")
+
+
+def read_json_file(path: Path, what: str) -> Any:
+    """Parse the JSON file ``path`` (a ``what``: "calibration file", ...), or a
+    :class:`CalibrationFileError` saying why not: missing, a folder, unreadable, not UTF-8
+    text, not JSON, or JSON with NaN/Infinity in it."""
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError as err:
+        raise CalibrationFileError(f"{what} {path} does not exist") from err
+    except IsADirectoryError as err:
+        raise CalibrationFileError(f"{what} {path} is a folder, not a file") from err
+    except OSError as err:
+        raise CalibrationFileError(f"{what} {path} cannot be read: "
+                                   f"{err.strerror or err}") from err
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise CalibrationCorruptError(f"{path}: not a JSON text file (byte {err.start} is "
+                                      f"0x{raw[err.start]:02x}, not UTF-8)") from err
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except CalibrationCorruptError as err:
+        raise CalibrationCorruptError(f"{path}: {err}") from None
+    except json.JSONDecodeError as err:
+        raise CalibrationCorruptError(f"{path}: not valid JSON ({err})") from err
+    except RecursionError as err:
+        raise CalibrationCorruptError(f"{path}: JSON nested too deeply") from err
+
+
 def load_calibration(path: str | Path, model: RobotModel) -> Calibration:
     """Read, verify and check a calibration file against the robot ``model``.
 
@@ -346,14 +462,7 @@ def load_calibration(path: str | Path, model: RobotModel) -> Calibration:
     :class:`CalibrationMismatchError` (all :class:`CalibrationFileError`) with the reason.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError as err:
-        raise CalibrationFileError(f"calibration file {p} does not exist") from err
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise CalibrationCorruptError(f"{p}: not valid JSON ({err})") from err
+    data = read_json_file(p, "calibration file")
     return check_matches(calibration_from_dict(data, str(p)), model, str(p))
 
 
@@ -386,12 +495,7 @@ def load_intrinsics(path: str | Path) -> tuple[CameraIntrinsics, Mapping[str, An
     """Intrinsics (and their report) from an intrinsics file or from a full calibration file
     (robot checks are not applied: the camera does not depend on the robot)."""
     p = Path(path)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError as err:
-        raise CalibrationFileError(f"file {p} does not exist") from err
-    except json.JSONDecodeError as err:
-        raise CalibrationCorruptError(f"{p}: not valid JSON ({err})") from err
+    data = read_json_file(p, "file")
     if isinstance(data, dict) and data.get("format") == CALIBRATION_FORMAT:
         cal = calibration_from_dict(data, str(p))
         if cal.camera is None:
@@ -405,14 +509,8 @@ def load_intrinsics(path: str | Path) -> tuple[CameraIntrinsics, Mapping[str, An
     if data.get("version") != INTRINSICS_VERSION:
         raise CalibrationVersionError(f"{p}: intrinsics format version {data.get('version')!r}"
                                       f", this fkdrl reads {INTRINSICS_VERSION}")
-    c = _get(data, "camera", str(p))
-    try:
-        cam = CameraIntrinsics(float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]),
-                               int(c["width"]), int(c["height"]),
-                               tuple(float(v) for v in c["dist"]))
-    except (KeyError, TypeError, ValueError) as err:
-        raise CalibrationCorruptError(f"{p}: camera: malformed ({err})") from err
-    return cam, data.get("report", {})
+    cam = camera_from_dict(_get(data, "camera", str(p)), f"{p}: camera")
+    return cam, _report(data, str(p))
 
 
 # --------------------------------------------------------------------------------------------
