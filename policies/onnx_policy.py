@@ -45,11 +45,15 @@ Metadata (ONNX ``metadata_props``; every value is a string, structured values ar
 
 The loader refuses a model whose format, robot name, robot hash, joint order, limits,
 dimensions or graph signature do not match, with a :class:`PolicyLoadError` naming the field.
+It also refuses metadata no trained policy has: limits that are not finite or not ordered, and
+task or step values outside :data:`TASK_BOUNDS` / :data:`STEP_BOUNDS` (``eps`` above 5 cm, a
+NaN, a settle criterion that never ends), which would fake successes or stall the runner.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,6 +80,62 @@ REQUIRED_KEYS = (
 
 class PolicyLoadError(ValueError):
     """An ONNX policy is malformed or does not match the robot; the message says why."""
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The accepted range of one numeric metadata field: ``lo`` (exclusive when
+    ``lo_open``) to ``hi`` (inclusive), in ``unit``; ``integer`` for counts."""
+
+    lo: float
+    hi: float
+    unit: str = ""
+    lo_open: bool = False
+    integer: bool = False
+
+    def text(self) -> str:
+        unit = f" {self.unit}" if self.unit else ""
+        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]{unit}"
+
+    def holds(self, v: float) -> bool:
+        return (self.lo < v if self.lo_open else self.lo <= v) and v <= self.hi
+
+
+TASK_BOUNDS: Mapping[str, Bound] = {
+    # A success further than 5 cm (pose distance) from the target is no reach: a policy file
+    # claiming eps = 1e9 would report every episode a success. The training presets use
+    # 0.01; quick tests train with 0.05.
+    "eps": Bound(0.0, 0.05, "m", lo_open=True),
+    "eta": Bound(0.0, 1000.0),
+    "rot_weight": Bound(0.0, 1.0, "m/rad"),
+    "max_steps": Bound(1, 1000, "steps", integer=True),
+    "start_noise": Bound(0.0, math.pi, "rad"),
+}
+"""What a reach task may hold in a policy file (and what ``fkdrl train`` accepts)."""
+
+STEP_BOUNDS: Mapping[str, Bound] = {
+    "settle_velocity": Bound(0.0, 10.0, "rad/s", lo_open=True),
+    "settle_time": Bound(0.0, 10.0, "s"),
+    "min_time": Bound(0.0, 60.0, "s"),
+    "max_time": Bound(0.0, 60.0, "s", lo_open=True),
+    "physics_dt": Bound(0.0, 0.1, "s", lo_open=True),
+}
+"""What the step semantics (how long one MDP step lasts on the robot) may hold."""
+
+
+def check_fields(values: Mapping[str, Any], bounds: Mapping[str, Bound], where: str) -> None:
+    """Refuse (``PolicyLoadError``, naming ``where.field``) a value of ``values`` that is not a
+    finite number within its :class:`Bound` (fields without a bound are not checked here)."""
+    for key, bound in bounds.items():
+        if key not in values:
+            continue
+        v = values[key]
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise PolicyLoadError(f"{where}.{key} must be a number, got {v!r:.40}")
+        if bound.integer and not (isinstance(v, int) or float(v).is_integer()):
+            raise PolicyLoadError(f"{where}.{key} must be an integer in {bound.text()}, got {v!r}")
+        if not math.isfinite(v) or not bound.holds(v):
+            raise PolicyLoadError(f"{where}.{key} must be in {bound.text()}, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -143,8 +203,11 @@ class PolicyMetadata:
 
         def floats(key: str) -> tuple[float, ...]:
             v = js(key)
-            if not isinstance(v, list) or not all(isinstance(x, int | float) for x in v):
-                raise PolicyLoadError(f"{where}: metadata {key!r} must be a list of numbers")
+            if not isinstance(v, list) or not all(isinstance(x, int | float)
+                                                  and not isinstance(x, bool)
+                                                  and math.isfinite(x) for x in v):
+                raise PolicyLoadError(f"{where}: metadata {key!r} must be a list of finite "
+                                      f"numbers, got {props[key]!r:.120}")
             return tuple(float(x) for x in v)
 
         def strings(key: str) -> tuple[str, ...]:
@@ -153,16 +216,19 @@ class PolicyMetadata:
                 raise PolicyLoadError(f"{where}: metadata {key!r} must be a list of strings")
             return tuple(v)
 
+        task_raw, step_raw = js("fkdrl.task"), js("fkdrl.step")
+        if not isinstance(task_raw, dict) or not isinstance(step_raw, dict):
+            raise PolicyLoadError(f"{where}: 'fkdrl.task' and 'fkdrl.step' must be objects")
+        check_fields(task_raw, TASK_BOUNDS, f"{where}: metadata fkdrl.task")
+        check_fields(step_raw, STEP_BOUNDS, f"{where}: metadata fkdrl.step")
         try:
-            task_raw, step_raw = js("fkdrl.task"), js("fkdrl.step")
-            if not isinstance(task_raw, dict) or not isinstance(step_raw, dict):
-                raise PolicyLoadError(f"{where}: 'fkdrl.task' and 'fkdrl.step' must be objects")
             task = TaskConfig.from_dict(task_raw)
             step = StepSemantics.from_dict(step_raw)
         except (TaskConfigError, TypeError, ValueError) as err:
-            if isinstance(err, PolicyLoadError):
-                raise
             raise PolicyLoadError(f"{where}: bad task/step metadata: {err}") from err
+        if step.max_time < step.min_time:
+            raise PolicyLoadError(f"{where}: metadata fkdrl.step.max_time ({step.max_time:g} s) "
+                                  f"is below min_time ({step.min_time:g} s)")
         versions = js("fkdrl.versions") if "fkdrl.versions" in props else {}
         meta = cls(
             robot=props["fkdrl.robot"], robot_sha256=props["fkdrl.robot_sha256"],
@@ -174,6 +240,8 @@ class PolicyMetadata:
             versions=versions if isinstance(versions, dict) else {},
         )
         n = meta.act_dim
+        if n < 1:
+            raise PolicyLoadError(f"{where}: fkdrl.act_dim must be a positive integer, got {n}")
         if meta.obs_dim != n + 12:
             raise PolicyLoadError(f"{where}: fkdrl.obs_dim is {meta.obs_dim}, expected act_dim + 12 "
                                   f"= {n + 12}")
@@ -181,6 +249,10 @@ class PolicyMetadata:
                          ("action_upper", meta.action_upper)):
             if len(seq) != n:
                 raise PolicyLoadError(f"{where}: fkdrl.{key} has {len(seq)} entries, act_dim is {n}")
+        for i, (lo, hi) in enumerate(zip(meta.action_lower, meta.action_upper, strict=True)):
+            if not lo < hi:
+                raise PolicyLoadError(f"{where}: fkdrl.action_lower[{i}] ({lo:g} rad) is not "
+                                      f"below fkdrl.action_upper[{i}] ({hi:g} rad)")
         if len(meta.obs_layout) != meta.obs_dim:
             raise PolicyLoadError(f"{where}: fkdrl.obs_layout has {len(meta.obs_layout)} entries, "
                                   f"obs_dim is {meta.obs_dim}")

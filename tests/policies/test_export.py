@@ -87,7 +87,7 @@ def _rewrite(path: Path, key: str, value: str | None) -> Path:
     pytest.param("fkdrl.format", "other/2", "fkdrl.format", id="format"),
     pytest.param("fkdrl.task", None, "lacks key", id="missing-key"),
     pytest.param("fkdrl.task", "{not json", "not valid JSON", id="bad-json"),
-    pytest.param("fkdrl.task", '{"eps": -1}', "bad task", id="bad-task"),
+    pytest.param("fkdrl.task", '{"eps": -1}', "fkdrl.task.eps", id="bad-task"),
     pytest.param("fkdrl.joint_names", '["a", "b", "c", "d"]', "joint order", id="joint-order"),
     pytest.param("fkdrl.action_upper", "[1, 1, 1, 1]", "joint limits", id="limits"),
     pytest.param("fkdrl.obs_dim", "15", "obs_dim", id="obs-dim"),
