@@ -5,17 +5,36 @@ Each module in :data:`COMMAND_MODULES` exposes ``register(subparsers)``, adding 
 handlers so that ``fkdrl --help`` stays fast and the on-robot verbs never load a trainer.
 
 This module also holds what the verbs share: :class:`CliError`, the exit statuses, the
-argument types (``--robot``, number and id lists) and the bus options.
+argument types (``--robot``, range-checked numbers, finite number lists, id lists, baud
+rates, output paths), the bus options, and the one top-level error handler of :func:`main`.
+
+Exit statuses and what reaches stderr
+-------------------------------------
+* ``0`` done; ``1`` a verb's own "no" (``bus scan`` found nothing, ``calibrate check`` says
+  the camera moved), or a bug (below);
+* ``2`` a refusal: a bad flag (refused while parsing, before anything runs, with the accepted
+  range: ``fkdrl: error: --rate: expected a number in [1, 1000] Hz, got inf``), a bad or
+  damaged file, a servo bus that does not answer, a path that cannot be written. One line
+  ``fkdrl: error: ...``;
+* ``3`` a safe stop of the runner (``fkdrl run`` and ``fkdrl demo`` return it themselves);
+* any other exception is a bug: one line saying so and where its traceback was written
+  (:func:`crash_log_dir`), exit status 1. No traceback is ever printed on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
+import platform
 import sys
+import tempfile
+import time
+import traceback
 from collections.abc import Callable, Sequence
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
 
 # Explicit list, in the order shown by ``fkdrl --help``: no registration by import side effect.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -28,6 +47,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hil.cli.calibrate",
 )
 
+EXIT_BUG = 1
+"""An unexpected exception: a bug, its traceback written to a log file."""
 EXIT_USAGE = 2
 """A refused command: bad flag, bad file, nothing done (or nothing moved)."""
 EXIT_SAFE_STOP = 3
@@ -38,7 +59,108 @@ class CliError(Exception):
     """A user-facing error: printed as ``fkdrl: error: ...`` with exit status 2."""
 
 
-# -- argument types shared by the verbs --------------------------------------------------------
+# The library's typed errors: each says what is wrong with an input (a file, a device, a
+# setting) in its message, so the handler prints it as a refusal, not as a bug. By module
+# and name, so that checking an error imports nothing (torch stays out of `fkdrl bus`): an
+# error of a module that was never imported cannot have been raised.
+EXPECTED_ERRORS: tuple[tuple[str, str], ...] = (
+    ("policies.robot", "RobotModelError"),
+    ("policies.task", "TaskConfigError"),
+    ("policies.onnx_policy", "PolicyLoadError"),
+    ("policies.evaluate", "EvalError"),
+    ("policies.export", "ExportError"),
+    ("policies.algos.config", "ConfigError"),
+    ("policies.algos.run_dir", "RunDirError"),
+    ("policies.algos.trainer", "TrainError"),
+    ("calibration.store", "CalibrationFileError"),
+    ("calibration.servos", "ServoCalibrationError"),
+    ("calibration.intrinsics", "CalibrationFailed"),
+    ("calibration.extrinsics", "ExtrinsicsError"),
+    ("calibration.handeye", "HandEyeInputError"),
+    ("calibration.wizard", "WizardError"),
+    ("hil.errors", "ServoBusError"),
+    ("hil.camera", "CameraError"),
+    ("hil.recorder", "RecordingError"),
+    ("hil.safety", "SafetyError"),
+    ("hil.runner", "RunnerError"),
+)
+SAFE_STOP_ERRORS: tuple[tuple[str, str], ...] = (("hil.runner", "SafeStop"),)
+"""Errors that mean the runner stopped the arm safely: exit status 3, not 2."""
+
+
+def _loaded(names: tuple[tuple[str, str], ...]) -> tuple[type[BaseException], ...]:
+    out = []
+    for module, name in names:
+        mod = sys.modules.get(module)
+        cls = getattr(mod, name, None) if mod is not None else None
+        if isinstance(cls, type) and issubclass(cls, BaseException):
+            out.append(cls)
+    return tuple(out)
+
+
+def one_line(text: object) -> str:
+    """``text`` on one line (a YAML or ONNX runtime message may span several)."""
+    return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
+
+
+# -- the parser -----------------------------------------------------------------------------
+
+
+class CliParser(argparse.ArgumentParser):
+    """argparse, with a parse error as one line ``fkdrl: error: --flag: ...`` (status 2)
+    instead of the usage block: the message names the flag and what it accepts, and
+    ``--help`` has the usage."""
+
+    def error(self, message: str) -> NoReturn:
+        if message.startswith("argument "):
+            message = message[len("argument "):]
+        self.exit(EXIT_USAGE, f"fkdrl: error: {one_line(message)} (see {self.prog} --help)\n")
+
+
+def _got(text: str) -> str:
+    return text if text.strip() else repr(text)
+
+
+def number(lo: float, hi: float, unit: str = "", *, lo_open: bool = False
+           ) -> Callable[[str], float]:
+    """argparse type: a finite number in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``), in
+    ``unit``; refused with the range: ``expected a number in [1, 1000] Hz, got inf``."""
+    span = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]{' ' + unit if unit else ''}"
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v) or v > hi or v < lo or (lo_open and v == lo):
+            raise argparse.ArgumentTypeError(f"expected a number in {span}, got {_got(text)}")
+        return v
+
+    parse.__name__ = "number"
+    return parse
+
+
+def integer(lo: int, hi: int, unit: str = "") -> Callable[[str], int]:
+    """argparse type: an integer in ``[lo, hi]`` (``unit`` in the message)."""
+    span = f"[{lo}, {hi}]{' ' + unit if unit else ''}"
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected an integer in {span}, got {_got(text)}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"expected an integer in {span}, got {v}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+SEED = integer(0, 2**32 - 1)
+"""argparse type of every ``--seed``: what numpy's and torch's generators take from a user."""
+PROBABILITY = number(0.0, 1.0)
 
 
 def robot_arg(value: str) -> Any:
@@ -52,34 +174,51 @@ def robot_arg(value: str) -> Any:
 
 
 def float_list(value: str) -> list[float]:
-    """argparse type for comma-separated numbers: ``0.1,0.2,-0.3``."""
-    try:
-        return [float(v) for v in value.split(",") if v.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {value!r}") from err
+    """argparse type for comma-separated finite numbers: ``0.1,0.2,-0.3``."""
+    out: list[float] = []
+    for i, part in enumerate(p for p in value.split(",") if p.strip()):
+        try:
+            v = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected comma-separated numbers, got {value!r} (entry {i + 1} is "
+                f"{part.strip()!r})") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(
+                f"expected finite numbers, got {value!r} (entry {i + 1} is {part.strip()})")
+        out.append(v)
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {value!r}")
+    return out
 
 
 def floats(n: int) -> Callable[[str], list[float]]:
-    """argparse type for exactly ``n`` comma-separated numbers."""
+    """argparse type for exactly ``n`` comma-separated finite numbers."""
     def parse(value: str) -> list[float]:
         out = float_list(value)
         if len(out) != n:
             raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got "
                                              f"{len(out)} in {value!r}")
         return out
+    parse.__name__ = "floats"
     return parse
 
 
 def int_list(text: str) -> list[int]:
-    """argparse type for comma-separated integers: ``1000000,115200``."""
+    """argparse type for comma-separated integers: ``12,-8,0,5``."""
     try:
         return [int(v) for v in text.split(",") if v.strip()]
     except ValueError as err:
-        raise argparse.ArgumentTypeError(f"bad integer list {text!r}") from err
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got "
+                                         f"{text!r}") from err
+
+
+MAX_ID = 253
+"""Highest servo id of any family (Feetech and LX: 0..253; Dynamixel 2.0: 0..252)."""
 
 
 def parse_ids(text: str) -> list[int]:
-    """``"1-4,7"`` -> ``[1, 2, 3, 4, 7]``."""
+    """``"1-4,7"`` -> ``[1, 2, 3, 4, 7]``: ids 0..253, ranges low to high."""
     out: list[int] = []
     try:
         for part in text.split(","):
@@ -88,14 +227,110 @@ def parse_ids(text: str) -> list[int]:
                 continue
             if "-" in part:
                 lo, hi = (int(v) for v in part.split("-", 1))
+                if lo > hi:
+                    raise argparse.ArgumentTypeError(
+                        f"id range {part!r} runs backwards (write {hi}-{lo})")
                 out.extend(range(lo, hi + 1))
             else:
                 out.append(int(part))
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"bad id list {text!r} (expected e.g. 1-4,7)") from err
-    if any(not 0 <= i <= 253 for i in out):
-        raise argparse.ArgumentTypeError(f"ids must be 0..253, got {text!r}")
+    if not out:
+        raise argparse.ArgumentTypeError(f"no ids in {text!r} (expected e.g. 1-4,7)")
+    bad = [i for i in out if not 0 <= i <= MAX_ID]
+    if bad:
+        raise argparse.ArgumentTypeError(f"ids must be 0..{MAX_ID}, got {bad[0]} in {text!r}")
     return out
+
+
+def _family_bauds() -> dict[str, tuple[int, ...]]:
+    from hil.bus.profiles import PROTOCOLS, profile_for
+
+    return {p: tuple(b for b, _ in profile_for(p).baud_codes) for p in PROTOCOLS}
+
+
+def baud_arg(text: str) -> int:
+    """argparse type for ``--baud``: a rate some servo family talks at (the family's own
+    set is checked once the protocol is known, :func:`check_bus_args`)."""
+    known = sorted({b for bauds in _family_bauds().values() for b in bauds})
+    try:
+        v = int(text.strip())
+    except ValueError:
+        v = -1
+    if v not in known:
+        raise argparse.ArgumentTypeError(f"expected a servo baud rate ({', '.join(map(str, known))}), "
+                                         f"got {_got(text)}")
+    return v
+
+
+def baud_list(text: str) -> list[int]:
+    """argparse type for ``--bauds``: comma-separated servo baud rates."""
+    out = [baud_arg(part) for part in text.split(",") if part.strip()]
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected comma-separated baud rates, got {text!r}")
+    return out
+
+
+def check_bus_args(args: argparse.Namespace) -> None:
+    """After parsing: ``--baud``/``--bauds`` among the rates ``--protocol``'s servos support
+    (a servo answers at no other, and a rate of 12 baud makes every timeout a minute)."""
+    protocol = getattr(args, "protocol", None)
+    if protocol is None:
+        return
+    bauds = _family_bauds().get(protocol)
+    if bauds is None:
+        return
+    for flag in ("baud", "bauds"):
+        value = getattr(args, flag, None)
+        for b in value if isinstance(value, list) else [value]:
+            if b is not None and b not in bauds:
+                raise CliError(f"--{flag}: {protocol} servos talk at "
+                               f"{', '.join(map(str, bauds))} baud, got {b}")
+
+
+def _unwritable(path: Path, *, directory: bool) -> str | None:
+    """Why ``path`` (a folder to create or fill, or a file to write) cannot be written, or
+    ``None``. Nothing is created here: a refused command leaves no folder behind."""
+    try:
+        if path.exists():
+            if directory and not path.is_dir():
+                return f"{path} exists and is not a folder"
+            if not directory and path.is_dir():
+                return f"{path} is a folder"
+            target = path if directory else path.parent
+            return None if os.access(target, os.W_OK | os.X_OK) else f"{target} is not writable"
+        parent = path.absolute().parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+    except OSError as err:
+        return f"{path}: {err.strerror or err}"
+    if not parent.is_dir():
+        return f"cannot create {path}: {parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"cannot create {path}: {parent} is not writable"
+    return None
+
+
+def out_dir(text: str) -> Path:
+    """argparse type for an output folder (``--out`` of train, run, demo): one that exists or
+    can be created."""
+    path = Path(text)
+    why = _unwritable(path, directory=True)
+    if why:
+        raise argparse.ArgumentTypeError(why)
+    return path
+
+
+def out_file(text: str) -> Path:
+    """argparse type for an output file (``--out`` of export, calibrate): writable where it
+    is, or in a folder that can be created."""
+    path = Path(text)
+    if not path.name:
+        raise argparse.ArgumentTypeError(f"{text!r} names no file")
+    why = _unwritable(path, directory=False)
+    if why:
+        raise argparse.ArgumentTypeError(why)
+    return path
 
 
 def add_bus_options(p: argparse.ArgumentParser, *, robot: bool = True,
@@ -110,12 +345,13 @@ def add_bus_options(p: argparse.ArgumentParser, *, robot: bool = True,
     if robot:
         p.add_argument("--robot", default=None,
                        help="robot model name or file (default: arm4, arm7 for dynamixel)")
-    p.add_argument("--baud", type=int, default=baud_default,
-                   help="baud rate (default 1000000; 115200 for lx)")
+    p.add_argument("--baud", type=baud_arg, default=baud_default,
+                   help="baud rate, one the servos support (default 1000000; 115200 for lx)")
+    p.set_defaults(check_args=check_bus_args)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = CliParser(
         prog="fkdrl",
         description="fkdrl-hil: train FK-DRL reach policies, calibrate, and run them on "
                     "UART serial-bus servo arms (or on the PyBullet mock robot).",
@@ -126,18 +362,70 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    func = getattr(args, "func", None)
-    if func is None:
-        parser.print_help()
-        return 0 if args.command is None else 2
+# -- the top-level handler ------------------------------------------------------------------
+
+
+def crash_log_dir() -> Path:
+    """Where bug reports go: ``$FKDRL_LOG_DIR``, else ``$XDG_STATE_HOME/fkdrl``, else
+    ``~/.local/state/fkdrl``."""
+    if os.environ.get("FKDRL_LOG_DIR"):
+        return Path(os.environ["FKDRL_LOG_DIR"])
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(state) / "fkdrl"
+
+
+def write_crash_log(argv: Sequence[str], report: str) -> Path | None:
+    """Write ``report`` (a traceback) with the command line and versions to a new file in
+    :func:`crash_log_dir` (or, when that cannot be written, the temporary folder); returns
+    its path, or ``None`` when nothing could be written."""
+    from importlib.metadata import PackageNotFoundError, version
+
     try:
+        own = version("fkdrl-hil")
+    except PackageNotFoundError:
+        own = "unknown"
+    text = (f"fkdrl {own}, Python {platform.python_version()} on {platform.platform()}\n"
+            f"time: {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n"
+            f"command: fkdrl {' '.join(argv)}\n\n{report}")
+    prefix = f"crash-{time.strftime('%Y%m%d-%H%M%S')}-"
+    for folder in (crash_log_dir(), Path(tempfile.gettempdir())):
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, name = tempfile.mkstemp(prefix=prefix, suffix=".log", dir=folder)
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+            return Path(name)
+        except OSError:
+            continue
+    return None
+
+
+def _os_error_text(err: OSError) -> str:
+    what = err.strerror or str(err)
+    if err.filename is None:
+        return what
+    text = f"{what}: {err.filename}"
+    return text if err.filename2 is None else f"{text} -> {err.filename2}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one ``fkdrl`` command; returns its exit status (parse errors and ``--help`` exit
+    through ``SystemExit``, status 2 and 0, as argparse does)."""
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    try:
+        parser = build_parser()
+        args = parser.parse_args(args_list)
+        func = getattr(args, "func", None)
+        if func is None:
+            parser.print_help()
+            return 0 if args.command is None else EXIT_USAGE
+        check = getattr(args, "check_args", None)
+        if check is not None:
+            check(args)
         return int(func(args) or 0)
     except CliError as err:
-        print(f"fkdrl: error: {err}", file=sys.stderr)
-        return 2
+        print(f"fkdrl: error: {one_line(err)}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("fkdrl: interrupted", file=sys.stderr)
         return 130
@@ -146,6 +434,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 141
+    except Exception as err:
+        if isinstance(err, _loaded(SAFE_STOP_ERRORS)):
+            print(f"fkdrl: safe stop: {one_line(err)}", file=sys.stderr)
+            return EXIT_SAFE_STOP
+        if isinstance(err, _loaded(EXPECTED_ERRORS)):
+            print(f"fkdrl: error: {one_line(err)}", file=sys.stderr)
+            return EXIT_USAGE
+        if isinstance(err, OSError):
+            # A path the user gave (or the folder a verb writes into) cannot be used.
+            print(f"fkdrl: error: {one_line(_os_error_text(err))}", file=sys.stderr)
+            return EXIT_USAGE
+        log = write_crash_log(args_list, traceback.format_exc())
+        where = f"the traceback is in {log}" if log is not None else \
+            "and no log file could be written"
+        print(f"fkdrl: internal error (a bug in fkdrl, please report it with its log): "
+              f"{type(err).__name__}: {one_line(err)[:300]}; {where}", file=sys.stderr)
+        return EXIT_BUG
 
 
 if __name__ == "__main__":
