@@ -23,7 +23,33 @@ import sys
 from typing import Any
 
 from hil.bus.profiles import PROTOCOLS, default_baud
-from hil.cli import CliError, add_bus_options, float_list, int_list, parse_ids
+from hil.cli import (
+    MAX_ID,
+    PROBABILITY,
+    SEED,
+    CliError,
+    add_bus_options,
+    baud_arg,
+    baud_list,
+    check_bus_args,
+    float_list,
+    int_list,
+    integer,
+    number,
+    one_line,
+    parse_ids,
+    robot_arg,
+)
+
+MAX_MOVE_TIME_S = 60.0
+"""Longest ``bus write --move-time``: a slower move is a mistake in units (ms for s)."""
+
+
+def robot_name(text: str) -> str:
+    """argparse type for ``mock serve --robot``: a robot that loads (the mock loads it by
+    name again)."""
+    robot_arg(text)
+    return text
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -34,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     add_bus_options(scan)
     scan.add_argument("--ids", type=parse_ids, default=list(range(0, 253)),
                       help="ids to ping, e.g. 1-20 (default 0-252)")
-    scan.add_argument("--bauds", type=int_list, default=None,
+    scan.add_argument("--bauds", type=baud_list, default=None,
                       help="comma-separated baud rates to try (default: --baud)")
     scan.add_argument("--set-latency", action="store_true",
                       help="set the FTDI adapter's latency timer to 1 ms (Linux sysfs)")
@@ -50,11 +76,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
     write = verbs.add_parser("write", help="write a register or joint goals (needs --yes)")
     add_bus_options(write)
-    write.add_argument("--id", type=int, help="servo id for --register")
+    write.add_argument("--id", type=integer(0, MAX_ID), help="servo id for --register")
     write.add_argument("--register", help="control-table register name, e.g. GOAL_POSITION")
-    write.add_argument("--value", type=int, help="register value (raw units)")
+    write.add_argument("--value", type=integer(-(2**31), 2**32 - 1),
+                       help="register value (raw units; checked against the register's size)")
     write.add_argument("--joints", type=float_list, help="joint goals in rad, robot joint order")
-    write.add_argument("--move-time", type=float, default=None, help="seconds for the move")
+    write.add_argument("--move-time", type=number(0.0, MAX_MOVE_TIME_S, "s", lo_open=True),
+                       default=None, help="seconds for the move")
     write.add_argument("--torque", choices=("on", "off"), help="torque on/off for all servos")
     write.add_argument("--yes", action="store_true", help="confirm: this moves the servos")
     write.set_defaults(func=cmd_write)
@@ -63,38 +91,43 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     mverbs = mock.add_subparsers(title="mock commands", metavar="VERB", dest="mock_command")
     serve = mverbs.add_parser(
         "serve", help="run the mock robot and serve it on a pty (prints the device path)")
-    serve.add_argument("--robot", default="arm4")
+    serve.add_argument("--robot", type=robot_name, default="arm4",
+                       help="built-in robot or robot YAML (default arm4)")
     serve.add_argument("--protocol", default="feetech", choices=PROTOCOLS)
-    serve.add_argument("--baud", type=int, default=None,
+    serve.add_argument("--baud", type=baud_arg, default=None,
                        help="baud rate the servos listen at (default 1000000; 115200 for lx)")
-    serve.add_argument("--seed", type=int, default=0, help="seed of the fault generator")
+    serve.add_argument("--seed", type=SEED, default=0, help="seed of the fault generator")
     serve.add_argument("--no-timing", action="store_true",
                        help="answer at once instead of modelling byte times")
     serve.add_argument("--torque-off", action="store_true", help="start with torque off")
     faults = serve.add_argument_group("faults (deterministic with --seed)")
-    faults.add_argument("--drop", type=float, default=0.0, help="probability a reply is lost")
-    faults.add_argument("--corrupt", type=float, default=0.0, help="probability a reply byte flips")
-    faults.add_argument("--garbage", type=float, default=0.0,
+    faults.add_argument("--drop", type=PROBABILITY, default=0.0,
+                        help="probability a reply is lost")
+    faults.add_argument("--corrupt", type=PROBABILITY, default=0.0,
+                        help="probability a reply byte flips")
+    faults.add_argument("--garbage", type=PROBABILITY, default=0.0,
                         help="probability of junk bytes before a reply")
-    faults.add_argument("--delay", type=float, default=0.0, help="probability a reply is late")
-    faults.add_argument("--delay-s", type=float, default=0.05, help="lateness of a late reply (s)")
+    faults.add_argument("--delay", type=PROBABILITY, default=0.0,
+                        help="probability a reply is late")
+    faults.add_argument("--delay-s", type=number(0.0, 10.0, "s"), default=0.05,
+                        help="lateness of a late reply (s)")
     faults.add_argument("--missing", type=parse_ids, default=[], help="ids that never answer")
     faults.add_argument("--stall", type=parse_ids, default=[], help="ids that stop moving")
-    faults.add_argument("--stall-after", type=float, default=0.0,
+    faults.add_argument("--stall-after", type=number(0.0, 1e6, "s"), default=0.0,
                         help="seconds after start when --stall servos freeze")
-    faults.add_argument("--encoder-noise", type=float, default=0.0,
+    faults.add_argument("--encoder-noise", type=number(0.0, 1000.0, "ticks"), default=0.0,
                         help="position noise, ticks (standard deviation)")
     faults.add_argument("--zero-offset", type=int_list, default=[],
                         help="per-joint zero error in ticks, e.g. 12,-8,0,5")
-    faults.add_argument("--zero-offset-max", type=int, default=0,
+    faults.add_argument("--zero-offset-max", type=integer(0, 2048, "ticks"), default=0,
                         help="random per-joint zero error up to this many ticks")
-    faults.add_argument("--sag", type=float, default=0.0,
+    faults.add_argument("--sag", type=number(0.0, 10.0, "rad/(N m)"), default=0.0,
                         help="tracking error under load, rad per N m")
-    faults.add_argument("--deadband", type=int, default=0,
+    faults.add_argument("--deadband", type=integer(0, 4096, "ticks"), default=0,
                         help="goal changes below this many ticks do not move the servo")
     faults.add_argument("--echo", action="store_true",
                         help="echo requests back, like a single-wire half-duplex adapter")
-    serve.set_defaults(func=cmd_mock_serve)
+    serve.set_defaults(func=cmd_mock_serve, check_args=check_bus_args)
 
     bus.set_defaults(func=lambda args: _help(bus))
     mock.set_defaults(func=lambda args: _help(mock))
@@ -106,16 +139,21 @@ def _help(parser: argparse.ArgumentParser) -> int:
 
 
 # -- bus verbs ----------------------------------------------------------------------------
-def _open(args: argparse.Namespace) -> Any:
-    from hil.bus import BusConfig, open_bus
-    from hil.errors import ServoBusError
+def _model(args: argparse.Namespace) -> Any:
     from policies.robot import RobotModelError, load_robot
 
     robot = args.robot or ("arm7" if args.protocol == "dynamixel" else "arm4")
     try:
-        model = load_robot(robot)
+        return load_robot(robot)
     except RobotModelError as err:
-        raise CliError(str(err)) from err
+        raise CliError(f"--robot: {err}") from err
+
+
+def _open(args: argparse.Namespace, model: Any = None) -> Any:
+    from hil.bus import BusConfig, open_bus
+    from hil.errors import ServoBusError
+
+    model = model or _model(args)
     baud = args.baud or default_baud(args.protocol)
     try:
         return open_bus(args.port, args.protocol, model, config=BusConfig(baudrate=baud))
@@ -193,9 +231,12 @@ def cmd_write(args: argparse.Namespace) -> int:
         raise CliError("give exactly one of --register/--value (with --id), --joints, --torque")
     if args.register is not None and (args.id is None or args.value is None):
         raise CliError("--register needs --id and --value")
+    model = _model(args)
+    if args.joints is not None:
+        _check_joint_goals(args.joints, model)
     if not args.yes:
         raise CliError("this moves the servos; repeat with --yes to confirm")
-    with _open(args) as bus:
+    with _open(args, model) as bus:
         try:
             if args.torque is not None:
                 bus.set_torque(args.torque == "on")
@@ -205,12 +246,33 @@ def cmd_write(args: argparse.Namespace) -> int:
                 bus.write_joint_positions(args.joints, move_time=args.move_time)
                 print(f"goals written to ids {list(bus.ids)}")
             else:
-                reg = bus.register_named(args.register)
-                bus.write_register(args.id, reg, args.value)
+                try:
+                    reg = bus.register_named(args.register)
+                except (KeyError, ValueError) as err:
+                    raise CliError(f"--register: {one_line(err.args[0] if err.args else err)}"
+                                   ) from err
+                try:
+                    bus.write_register(args.id, reg, args.value)
+                except ValueError as err:
+                    raise CliError(f"--value {args.value} for {reg.name}: {err}") from err
                 print(f"id {args.id}: {reg.name} = {args.value}")
         except (ServoBusError, ValueError, KeyError) as err:
             raise CliError(str(err)) from err
     return 0
+
+
+def _check_joint_goals(q: list[float], model: Any) -> None:
+    """``--joints``: one angle per joint, each within the robot file's limits."""
+    import numpy as np
+
+    if len(q) != model.n_joints:
+        raise CliError(f"--joints has {len(q)} values; robot {model.name!r} has "
+                       f"{model.n_joints} joints ({', '.join(model.joint_names)})")
+    for name, v, lo, hi in zip(model.joint_names, q, model.lower, model.upper, strict=True):
+        if not lo <= v <= hi:
+            raise CliError(f"--joints: {name} = {v:g} rad is outside its limits "
+                           f"[{lo:.4f}, {hi:.4f}] rad ({np.degrees(v):.1f} deg, limits "
+                           f"[{np.degrees(lo):.1f}, {np.degrees(hi):.1f}] deg)")
 
 
 # -- mock serve ---------------------------------------------------------------------------

@@ -15,9 +15,27 @@ import math
 from pathlib import Path
 from typing import Any
 
-from hil.cli import CliError, float_list, robot_arg
+from hil.bus.profiles import PROTOCOLS
+from hil.cli import SEED, CliError, float_list, integer, number, out_file, robot_arg
 
 MAX_MISSED_FRAMES = 100
+
+BOARD_SIZE = integer(2, 100)
+"""Squares (or inner corners) per board side."""
+BOARD_LENGTH = number(0.0, 1.0, "m", lo_open=True)
+"""A board's square or marker side: positive, and at most a metre (a value in mm is a
+mistake)."""
+VIEWS = integer(3, 500)
+POSES = integer(3, 500)
+
+
+def board_pose(text: str) -> list[float]:
+    """argparse type for ``--board-pose X,Y,YAW[,Z]``: 3 or 4 finite numbers."""
+    values = float_list(text)
+    if len(values) not in (3, 4):
+        raise argparse.ArgumentTypeError(f"expected X,Y,YAW[,Z] (3 or 4 numbers), got "
+                                         f"{len(values)} in {text!r}")
+    return values
 
 HAND_EYE_EPILOG = """\
 sources:
@@ -54,13 +72,13 @@ def _add_board_args(p: argparse.ArgumentParser, prefix: str = "", *, required: b
     p.add_argument(f"--{prefix}pattern", dest=f"{d}pattern", choices=("chessboard", "charuco"),
                    default=None if required else "charuco",
                    required=required, help=f"{what} kind")
-    p.add_argument(f"--{prefix}cols", dest=f"{d}cols", type=int, required=required,
+    p.add_argument(f"--{prefix}cols", dest=f"{d}cols", type=BOARD_SIZE, required=required,
                    help="chessboard: inner corners per row; charuco: squares per row")
-    p.add_argument(f"--{prefix}rows", dest=f"{d}rows", type=int, required=required,
+    p.add_argument(f"--{prefix}rows", dest=f"{d}rows", type=BOARD_SIZE, required=required,
                    help="chessboard: inner corners per column; charuco: squares per column")
-    p.add_argument(f"--{prefix}square", dest=f"{d}square", type=float, required=required,
+    p.add_argument(f"--{prefix}square", dest=f"{d}square", type=BOARD_LENGTH, required=required,
                    metavar="M", help="square side in metres")
-    p.add_argument(f"--{prefix}marker", dest=f"{d}marker", type=float, default=None,
+    p.add_argument(f"--{prefix}marker", dest=f"{d}marker", type=BOARD_LENGTH, default=None,
                    metavar="M", help="charuco: marker side in metres (default 0.75 x square)")
     p.add_argument(f"--{prefix}dict", dest=f"{d}dict", default="5X5_100",
                    help="charuco: ArUco dictionary (default 5X5_100)")
@@ -101,9 +119,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     src.add_argument("--camera", metavar="CAM",
                      help="live camera: device index (0) or capture URL")
     _add_board_args(p)
-    p.add_argument("--out", type=Path, required=True, metavar="FILE",
+    p.add_argument("--out", type=out_file, required=True, metavar="FILE",
                    help="intrinsics JSON to write")
-    p.add_argument("--views", type=int, default=15, help="live camera: views to capture")
+    p.add_argument("--views", type=VIEWS, default=15, help="live camera: views to capture")
     p.add_argument("--rational", action="store_true",
                    help="8-coefficient rational distortion model (wide-angle lenses)")
     p.add_argument("--keep-outliers", action="store_true", help="do not drop outlier views")
@@ -120,11 +138,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                    help="image of the table board (repeat for several placements, each with "
                         "its --board-pose)")
     _add_board_args(p)
-    p.add_argument("--board-pose", type=float_list, action="append", required=True,
+    p.add_argument("--board-pose", type=board_pose, action="append", required=True,
                    metavar="X,Y,YAW[,Z]",
                    help="board origin (m) and x-axis heading (deg) in the base frame, lying "
                         "face up; Z defaults to the table height")
-    p.add_argument("--out", type=Path, required=True, metavar="FILE",
+    p.add_argument("--out", type=out_file, required=True, metavar="FILE",
                    help="calibration file to write or update")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_extrinsics)
@@ -153,14 +171,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                      help="the mock world carries the board through poses in view")
     p.add_argument("--joints", type=Path, metavar="FILE",
                    help="offline: joint readings, one row per image (CSV or JSON, below)")
-    p.add_argument("--protocol", default=None,
+    p.add_argument("--protocol", default=None, choices=PROTOCOLS,
                    help="live/mock: servo protocol (default: the robot's servo family)")
     p.add_argument("--camera", metavar="CAM", help="live: camera index or capture URL")
-    p.add_argument("--poses", type=int, default=10,
+    p.add_argument("--poses", type=POSES, default=10,
                    help="live/mock: poses to take (live: or fewer, typing done; default 10)")
-    p.add_argument("--seed", type=int, default=0, help="mock: seed of the simulated person")
+    p.add_argument("--seed", type=SEED, default=0, help="mock: seed of the simulated person")
     _add_board_args(p, required=False, what="board on the tool")
-    p.add_argument("--out", type=Path, required=True, metavar="FILE",
+    p.add_argument("--out", type=out_file, required=True, metavar="FILE",
                    help="calibration file to write or update")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_hand_eye)
@@ -173,8 +191,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--image", type=Path)
     src.add_argument("--camera", metavar="CAM")
-    p.add_argument("--tolerance-px", type=float, default=2.0)
-    p.add_argument("--tolerance-mm", type=float, default=2.0)
+    p.add_argument("--tolerance-px", type=number(0.0, 100.0, "px", lo_open=True), default=2.0)
+    p.add_argument("--tolerance-mm", type=number(0.0, 1000.0, "mm", lo_open=True), default=2.0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_check)
 
@@ -195,8 +213,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 
     p = cs.add_parser("board", help="write a printable board image (PNG)")
     _add_board_args(p)
-    p.add_argument("--dpi", type=int, default=300, help="print resolution (default 300)")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--dpi", type=integer(50, 2400, "dpi"), default=300,
+                   help="print resolution (default 300)")
+    p.add_argument("--out", type=out_file, required=True)
     p.set_defaults(func=cmd_board)
 
     p = cs.add_parser(
@@ -206,23 +225,23 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                     "With --mock the PyBullet mock world plays the person.")
     p.add_argument("--robot", type=robot_arg, required=True)
     p.add_argument("--port", help="servo bus port or URL")
-    p.add_argument("--protocol", default=None,
+    p.add_argument("--protocol", default=None, choices=PROTOCOLS,
                    help="servo protocol (default: the robot's servo family)")
     p.add_argument("--camera", metavar="CAM", help="camera index, URL, or image folder")
     p.add_argument("--mock", action="store_true", help="run unattended on the mock robot")
-    p.add_argument("--seed", type=int, default=0, help="mock: seed of the simulated person")
+    p.add_argument("--seed", type=SEED, default=0, help="mock: seed of the simulated person")
     p.add_argument("--mock-nominal-servos", action="store_true",
                    help="mock: servos mounted exactly as the robot file says (like the demo's "
                         "mock robot); by default they have zero offsets and one is reversed, "
                         "for the servo step to find")
-    p.add_argument("--out", type=Path, default=None, metavar="FILE",
+    p.add_argument("--out", type=out_file, default=None, metavar="FILE",
                    help="calibration file (default calibration-ROBOT.json)")
     p.add_argument("--skip", default="", metavar="STEPS", help="comma-separated steps to skip")
     p.add_argument("--redo", default="", metavar="STEPS", help="steps to run again")
     p.add_argument("--fresh", action="store_true", help="start over, replacing FILE")
-    p.add_argument("--views", type=int, default=15, help="intrinsics views to capture")
+    p.add_argument("--views", type=VIEWS, default=15, help="intrinsics views to capture")
     _add_board_args(p, "table-", required=False, what="table board")
-    p.add_argument("--board-pose", type=float_list, default=None, metavar="X,Y,YAW[,Z]",
+    p.add_argument("--board-pose", type=board_pose, default=None, metavar="X,Y,YAW[,Z]",
                    help="table board pose (default: centred on the workspace, x along base x)")
     p.add_argument("--extrinsics", choices=("table", "hand-eye"), default="table",
                    help="extrinsics from the table board (default) or from a board carried "
@@ -230,7 +249,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     _add_board_args(p, "tool-", required=False,
                     what="hand-eye: board on the tool (default: ChArUco 4 x 4 squares of "
                          "30 mm, 22 mm markers, 4X4_50);")
-    p.add_argument("--poses", type=int, default=10, help="hand-eye: poses to take")
+    p.add_argument("--poses", type=POSES, default=10, help="hand-eye: poses to take")
     p.set_defaults(func=cmd_wizard)
 
 
@@ -432,8 +451,6 @@ def cmd_hand_eye(args: argparse.Namespace) -> int:
         raise CliError("--port needs --camera CAM (the fixed camera)")
     if args.joints is not None and args.images is None:
         raise CliError("--joints goes with --images DIR")
-    if args.poses < 3:
-        raise CliError("--poses must be at least 3 (8 or more recommended)")
     cal = _load_cal(args.out, model) if args.out.exists() else Calibration.empty(model)
     if args.intrinsics is not None:
         try:
@@ -612,6 +629,9 @@ def cmd_board(args: argparse.Namespace) -> int:
     import cv2
 
     board = _board(args)
+    if not cv2.haveImageWriter(str(args.out)):
+        raise CliError(f"--out: cannot write an image named {str(args.out)!r}: give a .png "
+                       "(or .jpg, .bmp, .tif) file")
     px = max(20, round(board.square / 0.0254 * args.dpi))
     img, _ = board.image(px_per_square=px)
     if not cv2.imwrite(str(args.out), img):
@@ -625,6 +645,7 @@ def cmd_board(args: argparse.Namespace) -> int:
 
 def cmd_wizard(args: argparse.Namespace) -> int:
     from calibration.boards import default_table_board, default_tool_board
+    from calibration.store import STEPS
     from calibration.wizard import WizardError, WizardOptions, run_wizard
     from hil.errors import ServoBusError
     from hil.sim.wizard_mock import MockEnv
@@ -633,6 +654,11 @@ def cmd_wizard(args: argparse.Namespace) -> int:
     model = args.robot
     out = args.out or Path(f"calibration-{model.name}.json")
     protocol = args.protocol or model.servos[0].family
+    for flag in ("skip", "redo"):
+        unknown = [st for st in getattr(args, flag).split(",") if st and st not in STEPS]
+        if unknown:
+            raise CliError(f"--{flag}: unknown step {unknown[0]!r}; the steps are "
+                           f"{', '.join(STEPS)}")
     table_board = _board(args, "table_") or default_table_board()
     opts = WizardOptions(
         table_board=table_board,

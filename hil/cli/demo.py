@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.cli import EXIT_SAFE_STOP, CliError, robot_arg
+from hil.cli import EXIT_SAFE_STOP, SEED, CliError, robot_arg
 from hil.cli.run import (
     _add_loop_options,
     _bus_config,
@@ -46,7 +46,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     demo.add_argument("--calibration", type=Path, help="calibration file (default: calibrate "
                                                        "the virtual camera now)")
     demo.add_argument("--protocol", default="feetech", choices=("feetech", "scs", "dynamixel"))
-    demo.add_argument("--seed", type=int, default=0, help="seed of the block placements")
+    demo.add_argument("--seed", type=SEED, default=0, help="seed of the block placements")
     demo.add_argument("--faults", default="", metavar="OPTS",
                       help="mock fault options, e.g. 'drop=0.02,corrupt=0.05'")
     _add_loop_options(demo, 100.0)

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.cli import CliError, float_list, robot_arg
+from hil.cli import CliError, float_list, floats, integer, robot_arg
 from policies.kinematics import fk, in_limits, pose_from_transform
 from policies.robot import RobotModel, Workspace, builtin_robots, load_robot
 
@@ -25,9 +25,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description="Solve IK for the target pose of a block at each point of a grid over the "
                     "workspace (within joint limits, no link below the table) and print a map.")
     chk.add_argument("robot", type=robot_arg, help="built-in robot name or path to a robot YAML")
-    chk.add_argument("--workspace", type=float_list, metavar="X0,Y0,X1,Y1",
+    chk.add_argument("--workspace", type=floats(4), metavar="X0,Y0,X1,Y1",
                      help="rectangle to check instead of the robot's own (metres, base frame)")
-    chk.add_argument("--grid", type=int, default=11, help="grid points per side (default 11)")
+    chk.add_argument("--grid", type=integer(2, 101), default=11,
+                     help="grid points per side, 2..101 (default 11)")
     chk.add_argument("--json", action="store_true", help="print JSON")
     chk.set_defaults(func=cmd_check)
 
@@ -68,8 +69,6 @@ def cmd_check(args: argparse.Namespace) -> int:
     model: RobotModel = args.robot
     ws = model.workspace
     if args.workspace is not None:
-        if len(args.workspace) != 4:
-            raise CliError(f"--workspace needs X0,Y0,X1,Y1, got {args.workspace}")
         x0, y0, x1, y1 = args.workspace
         ws = Workspace((min(x0, x1), max(x0, x1)), (min(y0, y1), max(y0, y1)))
     rep = check_workspace(model, ws, grid=args.grid)

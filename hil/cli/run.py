@@ -16,7 +16,17 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.cli import EXIT_SAFE_STOP, CliError, add_bus_options, float_list, floats, robot_arg
+from hil.cli import (
+    EXIT_SAFE_STOP,
+    CliError,
+    add_bus_options,
+    float_list,
+    floats,
+    integer,
+    number,
+    out_dir,
+    robot_arg,
+)
 
 
 def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
@@ -25,15 +35,18 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
     p.add_argument("--config", type=Path, metavar="YAML",
                    help="run settings: sections runner, safety, bus (see docs/runner.md); "
                         "the flags below override it")
-    p.add_argument("--episodes", type=int, default=1, help="episodes to run (default 1)")
-    p.add_argument("--rate", type=float, help=f"servo loop rate, Hz (default {rate:g})")
-    p.add_argument("--max-steps", type=int, help="MDP steps per episode (default: the policy's T1)")
+    p.add_argument("--episodes", type=integer(1, 10_000), default=1,
+                   help="episodes to run (default 1)")
+    p.add_argument("--rate", type=number(1.0, 1000.0, "Hz"),
+                   help=f"servo loop rate, Hz (default {rate:g})")
+    p.add_argument("--max-steps", type=integer(1, 10_000),
+                   help="MDP steps per episode (default: the policy's T1)")
     p.add_argument("--safe-stop", choices=("hold", "torque_off"),
                    help="what a safe stop does (default hold: keep torque, hold the measured pose)")
-    p.add_argument("--max-bus-failures", type=int,
+    p.add_argument("--max-bus-failures", type=integer(1, 1000),
                    help="consecutive failed bus calls before a safe stop (default 5)")
     p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
-    p.add_argument("--out", type=Path, help="recording directory (default runs/<verb>-<time>)")
+    p.add_argument("--out", type=out_dir, help="recording directory (default runs/<verb>-<time>)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("-v", "--verbose", action="store_true", help="log each fault and stop")
 

@@ -9,8 +9,10 @@ import argparse
 import json
 from pathlib import Path
 
-from hil.cli import CliError, robot_arg
+from hil.cli import SEED, CliError, integer, number, out_dir, out_file, robot_arg
 from policies.algos.config import ALGOS
+
+MAX_MINUTES = 7 * 24 * 60.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,11 +27,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="FK model environment (vectorised) or the PyBullet simulation")
     tr.add_argument("--preset", choices=("paper", "fast"), default="paper",
                     help="paper: Table 3 hyperparameters; fast: vectorised, batched (see docs)")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--steps", type=int, help="budget: environment steps (all envs counted)")
-    tr.add_argument("--episodes", type=int, help="budget: environment episodes")
-    tr.add_argument("--minutes", type=float, help="budget: wall-clock minutes of this invocation")
-    tr.add_argument("--out", type=Path, required=True, help="run directory (e.g. runs/NAME)")
+    tr.add_argument("--seed", type=SEED, default=0)
+    tr.add_argument("--steps", type=integer(1, 10**10),
+                    help="budget: environment steps (all envs counted)")
+    tr.add_argument("--episodes", type=integer(1, 10**9), help="budget: environment episodes")
+    tr.add_argument("--minutes", type=number(0, MAX_MINUTES, "min", lo_open=True),
+                    help="budget: wall-clock minutes of this invocation (at most a week)")
+    tr.add_argument("--out", type=out_dir, required=True, help="run directory (e.g. runs/NAME)")
     tr.add_argument("--resume", action="store_true",
                     help="continue the run in --out from its checkpoint (same configuration)")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -52,9 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--run", type=Path, help="run directory written by fkdrl train")
     src.add_argument("--policy", type=Path, help="exported .onnx policy (needs --robot)")
     ev.add_argument("--robot", type=robot_arg, help="robot for --policy")
-    ev.add_argument("--episodes", type=int, default=100)
+    ev.add_argument("--episodes", type=integer(1, 100_000), default=100)
     ev.add_argument("--env", choices=("fk", "pybullet"), default="fk")
-    ev.add_argument("--seed", type=int, default=12345, help="seed of the evaluation targets")
+    ev.add_argument("--seed", type=SEED, default=12345, help="seed of the evaluation targets")
     ev.add_argument("--block-collision", action="store_true",
                     help="pybullet: let the arm touch the block (see policies.envs.pybullet_env)")
     ev.add_argument("--json", action="store_true", help="print JSON")
@@ -65,8 +69,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                     "scaling) as one ONNX graph with fkdrl metadata, and check "
                                     "parity with the torch actor on 10,000 observations.")
     ex.add_argument("--run", type=Path, required=True)
-    ex.add_argument("--out", type=Path, required=True)
-    ex.add_argument("--parity-samples", type=int, default=10_000)
+    ex.add_argument("--out", type=out_file, required=True)
+    ex.add_argument("--parity-samples", type=integer(1, 10_000_000), default=10_000)
     ex.set_defaults(func=cmd_export)
 
 
@@ -74,6 +78,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from policies.algos.config import ConfigError, build_config
     from policies.algos.run_dir import RunDirError
     from policies.algos.trainer import TrainError, train
+    from policies.onnx_policy import TASK_BOUNDS, PolicyLoadError, check_fields
 
     if args.resume:
         if not (args.out / "config.json").is_file():
@@ -88,6 +93,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                            update_matched=args.update_matched)
     except ConfigError as err:
         raise CliError(str(err)) from err
+    try:
+        # The bounds the policy loader applies to a file's task: a run whose policy no robot
+        # would load (eps = 1e9 makes every episode a success) is refused before it trains.
+        check_fields(cfg.task.to_dict(), TASK_BOUNDS, "task")
+    except PolicyLoadError as err:
+        raise CliError(f"--set {err}") from err
     try:
         summary = train(cfg, args.out, steps=args.steps, episodes=args.episodes,
                         minutes=args.minutes, resume=args.resume, progress=not args.no_progress)
