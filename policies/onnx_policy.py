@@ -302,8 +302,10 @@ class OnnxPolicy:
 
         p = Path(path)
         where = f"policy {str(p)!r}"
-        if not p.is_file():
+        if not p.exists():
             raise PolicyLoadError(f"{where} does not exist")
+        if not p.is_file():
+            raise PolicyLoadError(f"{where} is not a file")
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = 1
         opts.inter_op_num_threads = 1
