@@ -254,6 +254,20 @@ class EpisodeWriter:
         return self.path
 
 
+def _left_empty(directory: Path) -> bool:
+    """Whether ``directory`` holds only the ``run.json`` of a run that finished without
+    recording an episode (refused before its first one: a target out of reach, a pose it
+    would not enable from). Running again into it replaces that file: nothing recorded is
+    lost. An unfinished ``run.json`` may belong to a run still going, and is kept."""
+    if any(p.name not in (RUN_FILE, RUN_FILE + ".tmp") for p in directory.iterdir()):
+        return False
+    try:
+        meta = json.loads((directory / RUN_FILE).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(meta, dict) and meta.get("episodes") == [] and meta.get("finished") is True
+
+
 class RunRecorder:
     """A run directory: ``run.json`` plus one episode file per episode."""
 
@@ -262,7 +276,7 @@ class RunRecorder:
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
-        if (self.directory / RUN_FILE).exists():
+        if (self.directory / RUN_FILE).exists() and not _left_empty(self.directory):
             raise RecordingError(f"{str(self.directory)!r} already holds a recording; "
                                  "choose a new directory")
         self.schema = episode_schema(n_joints)
