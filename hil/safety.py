@@ -7,8 +7,10 @@ Every joint command goes through :meth:`SafetyFilter.filter` before it is writte
 3. the change from the previous command is limited per tick, by ``max_step`` and by the
    joint speed limit (``speed_fraction * max_speed * dt``, and ``max_speed_rad_s * dt``), so
    the servos never see a jump;
-4. forward kinematics of the limited command must keep every frame origin (the links' joints
-   and the tool) at least ``table_clearance`` above the table plane, and the tool inside the
+4. forward kinematics of the limited command must keep every body of the arm at least
+   ``table_clearance`` above the table plane: the links as capsules of the robot file's link
+   radius between consecutive frame origins, the link carrying the tool flat at the tool tip,
+   and the tip (:func:`policies.kinematics.body_clearances`), and the tool inside the
    workspace rectangle grown by ``workspace_margin`` (and under ``max_tool_height``); a command
    that fails is rejected and the previous command is held.
 
@@ -29,7 +31,13 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.fields import Number, Rule, check_fields
-from policies.kinematics import FloatArray, frame_positions
+from policies.kinematics import (
+    FloatArray,
+    body_clearances,
+    body_names,
+    clearances_of_frames,
+    frame_positions,
+)
 from policies.robot import RobotModel
 
 
@@ -45,7 +53,7 @@ class SafetyConfig:
     joint's ``max_speed`` a command may ask for. ``max_speed_rad_s``: a joint speed no command
     may exceed whatever the servos could do (rad/s; ``None``: only ``speed_fraction``).
     ``limit_margin``: how far inside the joint limits commands are clamped (rad).
-    ``table_clearance``: minimum height of every frame origin above the table (m).
+    ``table_clearance``: minimum height of every link body's lowest point above the table (m).
     ``workspace_margin``: how far outside the robot file's workspace rectangle the tool may go
     (m); home poses and the approach to a block pass through points beside the rectangle, so
     this is a margin, not the rectangle itself. ``None`` (default) takes 0.15 m or 30 % of the
@@ -154,13 +162,14 @@ class SafetyFilter:
     # -- checks --------------------------------------------------------------------------
 
     def pose_violations(self, q: npt.ArrayLike) -> Flag:
-        """FK checks of a joint vector ``q`` (``(n,)``, rad): below table / outside workspace."""
-        pts = frame_positions(self.model, np.asarray(q, dtype=np.float64))
+        """FK checks of a joint vector ``q`` (``(n,)``, rad): a link body nearer the table
+        than ``table_clearance`` (:func:`policies.kinematics.body_clearances`) / the tool
+        outside the workspace."""
+        frames = frame_positions(self.model, np.asarray(q, dtype=np.float64))
         flags = Flag.NONE
-        floor = self.model.table_height + self.config.table_clearance
-        if np.any(pts[:, 2] < floor - 1e-12):
+        if np.min(clearances_of_frames(self.model, frames)) < self.config.table_clearance - 1e-12:
             flags |= Flag.BELOW_TABLE
-        tool = pts[-1]
+        tool = frames[-1]
         (x0, x1), (y0, y1) = self.tool_box_xy
         outside = not (x0 <= tool[0] <= x1 and y0 <= tool[1] <= y1)
         ceiling = self.config.max_tool_height
@@ -220,7 +229,8 @@ def check_measured_pose(safety: SafetyFilter, q_measured: npt.ArrayLike,
                         tolerance: float = np.radians(2.0)) -> None:
     """Refuse to enable torque from a measured pose ``q_measured`` (``(n,)``, rad) that is not
     finite, lies outside the joint limits by more than ``tolerance`` (rad, encoder noise), or
-    puts a link below the table. Raises :class:`SafetyError` naming the joint."""
+    puts a link body (its radius included) nearer the table than ``table_clearance``. Raises
+    :class:`SafetyError` naming the joint or the link."""
     model = safety.model
     q = np.asarray(q_measured, dtype=np.float64)
     if q.shape != (model.n_joints,) or not np.all(np.isfinite(q)):
@@ -231,10 +241,16 @@ def check_measured_pose(safety: SafetyFilter, q_measured: npt.ArrayLike,
                 f"joint {name!r} measures {np.degrees(angle):.1f} deg, outside its limits "
                 f"[{np.degrees(lo):.1f}, {np.degrees(hi):.1f}] deg: move it back by hand "
                 "(torque off) before enabling")
-    flags = safety.pose_violations(np.clip(q, model.lower, model.upper))
+    q_in = np.clip(q, model.lower, model.upper)
+    flags = safety.pose_violations(q_in)
     if flags & Flag.BELOW_TABLE:
-        raise SafetyError("the measured pose puts a link below the table plane: check the servo "
-                          "calibration (zero offsets and directions)")
+        heights = body_clearances(model, q_in)
+        worst = int(np.argmin(heights))
+        raise SafetyError(
+            f"the measured pose puts {body_names(model)[worst]} {heights[worst] * 1e3:.1f} mm "
+            f"from the table plane (it must stay {safety.config.table_clearance * 1e3:.1f} mm "
+            "above it, link radius included): check the servo calibration (zero offsets and "
+            "directions)")
     if flags & Flag.OUTSIDE_WORKSPACE:
         (x0, x1), (y0, y1) = safety.tool_box_xy
         raise SafetyError(

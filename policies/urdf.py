@@ -14,7 +14,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from policies.kinematics import FloatArray, euler_from_matrix
+from policies.kinematics import TOOL_TIP_RADIUS, FloatArray, euler_from_matrix
 from policies.robot import DHRow, RobotModel
 
 
@@ -95,7 +95,7 @@ def urdf_from_model(model: RobotModel) -> str:
             f'<dynamics damping="0.01" friction="0.0"/></joint>'
         )
         parent = child
-    tip = geo.link_radius * 0.6
+    tip = geo.link_radius * TOOL_TIP_RADIUS
     parts.append('<link name="tool">'
                  + _segment(np.zeros(3), np.zeros(3), tip, geo.density, 0.0) + "</link>")
     parts.append(f'<joint name="tool_fixed" type="fixed"><parent link="{parent}"/>'
