@@ -238,6 +238,9 @@ def load_robot(name_or_path: str | Path) -> RobotModel:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         raise RobotModelError(f"{source}: not valid YAML: {err}") from err
+    if not isinstance(data, Mapping):
+        raise RobotModelError(f"{source}: not a robot file (expected a YAML mapping of fields, "
+                              f"got {type(data).__name__})")
     return robot_from_dict(data, source=source, sha256=hashlib.sha256(text.encode()).hexdigest())
 
 
