@@ -579,10 +579,13 @@ def cmd_locate(args: argparse.Namespace) -> int:
 
     cal = _load_cal(args.calibration, args.robot)
     _require_camera(cal)
-    try:
-        hsv = tuple(HsvRange.parse(h) for h in args.hsv) if args.hsv else RED
-    except ValueError as err:
-        raise CliError(str(err)) from err
+    hsv: HsvRange | tuple[HsvRange, ...] = RED
+    if args.hsv:
+        try:
+            hsv = tuple(HsvRange.parse(h) for h in args.hsv)
+        except ValueError as err:
+            raise CliError(f"--hsv: expected H0,H1[,S0,S1,V0,V1] (OpenCV HSV, H 0..179), got "
+                           f"{' '.join(args.hsv)!r}: {err}") from err
     det = locate_block(_read_image(args.image), cal, args.robot, hsv=hsv)
     out = det.to_dict()
     if det.found:
