@@ -78,9 +78,12 @@ EXPECTED_ERRORS: tuple[tuple[str, str], ...] = (
     ("calibration.extrinsics", "ExtrinsicsError"),
     ("calibration.handeye", "HandEyeInputError"),
     ("calibration.wizard", "WizardError"),
+    ("calibration.kinematics_id", "IdentificationError"),
+    ("policies.episodes", "RecordingError"),
     ("hil.errors", "ServoBusError"),
     ("hil.camera", "CameraError"),
-    ("hil.recorder", "RecordingError"),
+    ("hil.fields", "ConfigFieldError"),
+    ("hil.run_config", "RunConfigError"),
     ("hil.safety", "SafetyError"),
     ("hil.runner", "RunnerError"),
 )
