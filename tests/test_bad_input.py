@@ -568,6 +568,21 @@ def test_a_finished_recording_without_episodes_can_be_run_into_again(tmp_path: P
         RunRecorder(tmp_path / "live", 4, {})
 
 
+def test_a_refused_run_can_be_run_again_into_its_folder(
+        files: Files, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The target is refused after the recording started (the arm connected, nothing moved):
+    # the folder holds a finished run.json with no episode, and the same command again runs.
+    out = tmp_path / "run"
+    argv = _run("--target", "5,0.05,0.03,0.286,0.710,1.571", "--out", str(out))(files)
+    for _ in range(2):
+        assert _invoke(argv) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" not in err and "already holds" not in err
+        assert err.strip().splitlines()[-1].startswith("fkdrl: error: target refused: target "
+                                                       "x=5.000 m")
+        assert sorted(p.name for p in out.iterdir()) == ["run.json"]
+
+
 def test_a_refused_demo_can_be_run_again_into_its_folder(
         files: Files, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "demo"
