@@ -403,10 +403,9 @@ def _snapshot(*roots: Path) -> dict[str, tuple[int, int]]:
 
 
 def _invoke(argv: list[str]) -> int:
-    try:
-        return main(argv)
-    except SystemExit as exc:  # a parse error (argparse exits with status 2)
-        return int(exc.code or 0)
+    status = main(argv)
+    assert isinstance(status, int)
+    return status
 
 
 @pytest.mark.parametrize("case", list(CASES.values()), ids=list(CASES))

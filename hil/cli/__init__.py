@@ -412,12 +412,15 @@ def _os_error_text(err: OSError) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one ``fkdrl`` command; returns its exit status (parse errors and ``--help`` exit
-    through ``SystemExit``, status 2 and 0, as argparse does)."""
+    """Run one ``fkdrl`` command and return its exit status (also for ``--help`` and parse
+    errors, which argparse ends with ``SystemExit``)."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     try:
         parser = build_parser()
-        args = parser.parse_args(args_list)
+        try:
+            args = parser.parse_args(args_list)
+        except SystemExit as done:  # --help (0), or a parse error already printed (2)
+            return done.code if isinstance(done.code, int) else EXIT_USAGE
         func = getattr(args, "func", None)
         if func is None:
             parser.print_help()

@@ -31,9 +31,7 @@ def test_help_lists_every_command() -> None:
 
 @pytest.mark.parametrize("verb", [["robots", "list"], ["robots", "check"], ["fk"]])
 def test_each_verb_has_help(verb: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main([*verb, "--help"])
-    assert exc.value.code == 0
+    assert main([*verb, "--help"]) == 0
     assert "usage: fkdrl" in capsys.readouterr().out
 
 
@@ -63,9 +61,7 @@ def test_robots_list_and_check(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_unknown_robot_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main(["fk", "--robot", "arm5", "--q", "0"])
-    assert exc.value.code == 2
+    assert main(["fk", "--robot", "arm5", "--q", "0"]) == 2
     assert "unknown robot 'arm5'" in capsys.readouterr().err
 
 

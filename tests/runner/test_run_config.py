@@ -129,7 +129,7 @@ def test_fkdrl_run_refuses_a_bad_file_or_flag(tmp_path: Path,
     err = capsys.readouterr().err
     assert "--config" in err and "safety.max_speed_rad_s: expected a number > 0" in err
     assert main([*base, "--rate", "-5"]) == 2
-    assert "--rate: expected a number > 0, got -5.0" in capsys.readouterr().err
+    assert "--rate: expected a number in [1, 1000] Hz, got -5" in capsys.readouterr().err
     short = _write(tmp_path, "runner:\n  observe_pose: [0, 1]\n")
     assert main([*base, "--config", str(short)]) == 2
     assert "runner.observe_pose needs 4 joint angles" in capsys.readouterr().err
