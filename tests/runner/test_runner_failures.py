@@ -22,7 +22,7 @@ import hil.bus
 from firmware_protocol.errors import EncodeError
 from hil.bus import ServoBus, ServoHealth
 from hil.bus.config import BusStats
-from hil.cli import EXIT_SAFE_STOP, main
+from hil.cli import EXIT_BUG, EXIT_SAFE_STOP, main
 from hil.errors import BusTimeoutError
 from hil.joint_map import JointMap
 from hil.runner import PolicyRunner
@@ -187,14 +187,19 @@ def test_bus_failure_anywhere_is_a_safe_stop_with_summary(
 
 def test_programming_error_propagates_after_a_safe_stop(
         failing_bus: Callable[..., list[FailingBus]], tmp_path: Path,
-        constant_policy: Callable[..., Path]) -> None:
+        constant_policy: Callable[..., Path], monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
     def bug() -> Exception:
         return TypeError("unsupported operand type(s) for +: 'int' and 'NoneType'")
 
     opened = failing_bus("read_ticks", bug, "run_episode")
     out = tmp_path / "run"
-    with pytest.raises(TypeError, match="unsupported operand"):
-        _run(constant_policy(ARM4, Q_STAR), out)
+    monkeypatch.setenv("FKDRL_LOG_DIR", str(tmp_path / "logs"))
+    # The bug propagates out of the runner to the CLI's top-level handler: a bug report.
+    assert _run(constant_policy(ARM4, Q_STAR), out) == EXIT_BUG
+    assert "a bug in fkdrl" in capsys.readouterr().err
+    (log,) = (tmp_path / "logs").iterdir()
+    assert "TypeError: unsupported operand" in log.read_text()
     (fake,) = opened
     assert fake.raised == 1  # not retried: a bug is not a bus fault
     meta = _run_json(out)
