@@ -66,6 +66,7 @@ class CliError(Exception):
 EXPECTED_ERRORS: tuple[tuple[str, str], ...] = (
     ("policies.robot", "RobotModelError"),
     ("policies.task", "TaskConfigError"),
+    ("policies.realism", "RealismError"),
     ("policies.onnx_policy", "PolicyLoadError"),
     ("policies.evaluate", "EvalError"),
     ("policies.export", "ExportError"),
