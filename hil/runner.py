@@ -259,7 +259,7 @@ class RunnerConfig:
     tracking_lag_s: float = 0.1
 
     FIELD_RULES: ClassVar[dict[str, Rule]] = {
-        "rate_hz": Number(gt=0),
+        "rate_hz": Number(ge=1, le=1000),
         "max_steps": Number(ge=1, integer=True, optional=True),
         "safe_stop": Choice(("hold", "torque_off")),
         "max_bus_failures": Number(ge=1, integer=True),

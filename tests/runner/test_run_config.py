@@ -93,8 +93,10 @@ def test_errors_name_file_and_field(tmp_path: Path, text: str, message: str) -> 
 
 def test_section_from_dict_alone() -> None:
     assert section_from_dict("safety", {"max_step": 1}) == SafetyConfig(max_step=1.0)
-    with pytest.raises(RunConfigError, match=r"^runner.rate_hz: expected a number > 0, got -1$"):
+    with pytest.raises(RunConfigError, match=r"^runner.rate_hz: expected a number >= 1 and <= 1000, got -1$"):
         section_from_dict("runner", {"rate_hz": -1})
+    with pytest.raises(RunConfigError, match=r"^runner.rate_hz: .* got 0.001$"):
+        section_from_dict("runner", {"rate_hz": 0.001})  # a loop that would never finish a step
 
 
 def test_fkdrl_run_takes_the_file_and_flags_override_it(
