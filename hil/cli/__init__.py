@@ -337,6 +337,19 @@ def out_file(text: str) -> Path:
     return path
 
 
+def add_realism_options(p: argparse.ArgumentParser) -> None:
+    """``--realism PROFILE`` and ``--realism-seed S``: how far the simulated arm departs from
+    its robot file (:mod:`policies.realism`); ``ideal`` is the robot file itself."""
+    from policies.realism import PROFILES
+
+    p.add_argument("--realism", choices=sorted(PROFILES), default="ideal",
+                   help="simulated arm: ideal (the robot file exactly) or worn (zero offsets, "
+                        "link errors, sag, backlash, friction, encoder noise of a hobby arm; "
+                        "docs/reality-gap.md); default ideal")
+    p.add_argument("--realism-seed", type=SEED, default=0,
+                   help="which worn arm: the seed its departures are drawn from (default 0)")
+
+
 def add_bus_options(p: argparse.ArgumentParser, *, robot: bool = True,
                     baud_default: int | None = None) -> None:
     """``--port``, ``--protocol``, ``--baud`` (and ``--robot`` unless the verb has its own)."""

@@ -29,6 +29,7 @@ from hil.cli import (
     SEED,
     CliError,
     add_bus_options,
+    add_realism_options,
     baud_arg,
     baud_list,
     check_bus_args,
@@ -97,6 +98,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     serve.add_argument("--baud", type=baud_arg, default=None,
                        help="baud rate the servos listen at (default 1000000; 115200 for lx)")
     serve.add_argument("--seed", type=SEED, default=0, help="seed of the fault generator")
+    add_realism_options(serve)
     serve.add_argument("--no-timing", action="store_true",
                        help="answer at once instead of modelling byte times")
     serve.add_argument("--torque-off", action="store_true", help="start with torque off")
@@ -291,7 +293,8 @@ def cmd_mock_serve(args: argparse.Namespace) -> int:
             sag=args.sag, deadband=args.deadband, echo=args.echo)
         mock = MockRobot(args.robot, args.protocol, faults=faults, seed=args.seed,
                          realtime=True, baud=args.baud or default_baud(args.protocol),
-                         timing=not args.no_timing, torque_on=not args.torque_off)
+                         timing=not args.no_timing, torque_on=not args.torque_off,
+                         realism=args.realism, realism_seed=args.realism_seed)
     except (ValueError, RobotModelError, NotImplementedError) as err:
         raise CliError(str(err)) from err
     with mock, PtyServer(mock) as server:

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.cli import EXIT_SAFE_STOP, SEED, CliError, robot_arg
+from hil.cli import EXIT_SAFE_STOP, SEED, CliError, add_realism_options, robot_arg
 from hil.cli.run import (
     _add_loop_options,
     _bus_config,
@@ -49,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     demo.add_argument("--seed", type=SEED, default=0, help="seed of the block placements")
     demo.add_argument("--faults", default="", metavar="OPTS",
                       help="mock fault options, e.g. 'drop=0.02,corrupt=0.05'")
+    add_realism_options(demo)
     _add_loop_options(demo, 100.0)
     demo.set_defaults(func=cmd_demo, episodes=10)
 
@@ -177,7 +178,8 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     except ValueError as err:
         raise CliError(f"--faults: {err}") from err
     task = ReachTask(model, policy.task_config)
-    mock = MockRobot(model, args.protocol, faults=faults, seed=args.seed, realtime=True)
+    mock = MockRobot(model, args.protocol, faults=faults, seed=args.seed, realtime=True,
+                     realism=args.realism, realism_seed=args.realism_seed)
     vcam = default_virtual_camera(mock.world, lock=mock.world_lock)
     camera = ThreadedCamera(CallableSource(vcam.render), max_age=cfg.max_frame_age,
                             triggered=True, name="virtual camera").start()
@@ -191,6 +193,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         model, policy, cal_path, cfg, safety,
         {"verb": "demo", "protocol": args.protocol, "seed": args.seed,
          "faults": faults.as_dict(), "calibration_source": cal_source,
+         "realism": {"profile": args.realism, "seed": args.realism_seed},
          "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path)}))
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety, recorder=recorder,
                           camera=camera, locator=_make_locator(calib, model), task=task)

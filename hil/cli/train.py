@@ -9,7 +9,16 @@ import argparse
 import json
 from pathlib import Path
 
-from hil.cli import SEED, CliError, integer, number, out_dir, out_file, robot_arg
+from hil.cli import (
+    SEED,
+    CliError,
+    add_realism_options,
+    integer,
+    number,
+    out_dir,
+    out_file,
+    robot_arg,
+)
 from policies.algos.config import ALGOS
 
 MAX_MINUTES = 7 * 24 * 60.0
@@ -62,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--block-collision", action="store_true",
                     help="pybullet: let the arm touch the block (see policies.envs.pybullet_env)")
     ev.add_argument("--json", action="store_true", help="print JSON")
+    add_realism_options(ev)
     ev.set_defaults(func=cmd_eval)
 
     ex = sub.add_parser("export", help="export a run's deterministic policy to ONNX",
@@ -115,13 +125,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     try:
         if args.run is not None:
             report = evaluate_run(args.run, episodes=args.episodes, env=args.env, seed=args.seed,
-                                  block_collision=args.block_collision)
+                                  block_collision=args.block_collision, realism=args.realism,
+                                  realism_seed=args.realism_seed)
         else:
             if args.robot is None:
                 raise CliError("--policy needs --robot")
             report = evaluate_onnx(args.policy, args.robot, episodes=args.episodes,
                                    env=args.env, seed=args.seed,
-                                   block_collision=args.block_collision)
+                                   block_collision=args.block_collision, realism=args.realism,
+                                   realism_seed=args.realism_seed)
     except (EvalError, RunDirError) as err:
         raise CliError(str(err)) from err
     print(json.dumps(report, indent=2) if args.json else format_report(report))
