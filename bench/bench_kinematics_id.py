@@ -33,10 +33,10 @@ import numpy as np
 from calibration.kinematics_id import (
     IdentificationError,
     IdentificationResult,
+    expected_corrections,
     identify_kinematics,
-    matrix_from_rotation_vector,
 )
-from policies.kinematics import fk, rotation_vector_from_matrix
+from policies.kinematics import fk, matrix_from_rotation_vector
 from policies.robot import DHRow, RobotModel, load_robot
 
 NOISE_M = 1e-3
@@ -64,24 +64,6 @@ def observation_frame(rng: np.random.Generator) -> np.ndarray:
     T[:3, :3] = matrix_from_rotation_vector(rng.normal(0.0, math.radians(1.0), 3))
     T[:3, 3] = rng.normal(0.0, 4e-3, 3)
     return T
-
-
-def expected(result: IdentificationResult, delta: dict[str, float],
-             T_obs_base: np.ndarray) -> dict[str, float]:
-    """The value each estimated parameter should take (excluded parameters folded in)."""
-    out = dict(delta)
-    for e in result.excluded:
-        for name, coef in e.equivalent:
-            if not name.startswith("base."):
-                out[name] = out.get(name, 0.0) + coef * delta.get(e.name, 0.0)
-    Z = np.eye(4)
-    Z[:3, :3] = matrix_from_rotation_vector([0.0, 0.0, delta["dh[0].theta"]])
-    Z[2, 3] = delta["dh[0].d"]
-    T = T_obs_base @ Z
-    rv = rotation_vector_from_matrix(T[:3, :3])
-    for k, axis in enumerate("xyz"):
-        out[f"base.r{axis}"], out[f"base.{axis}"] = float(rv[k]), float(T[k, 3])
-    return out
 
 
 def one_fit(model: RobotModel, seed: int, samples: int, rotations: bool,
@@ -122,7 +104,7 @@ def main() -> None:
             zs = []
             for seed in range(args.seeds):
                 r, _, d, T, _ = one_fit(model, 100 + seed, args.samples, rotations)
-                e = expected(r, d, T)
+                e = expected_corrections(r, d, T)
                 zs += [(p.correction - e.get(p.name, 0.0)) / p.std for p in r.parameters]
             z = np.array(zs)
             b, a = result.residual_before, result.residual_after

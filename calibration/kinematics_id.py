@@ -97,7 +97,13 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
-from policies.kinematics import fk, link_transforms, rotation_vector_from_matrix
+from policies.kinematics import (
+    fk,
+    link_transforms,
+    matrix_from_rotation_vector,
+    rotation_vector_from_matrix,
+    skew_matrix,
+)
 from policies.robot import (
     ROBOT_FORMAT,
     DerivedFrom,
@@ -237,31 +243,10 @@ def parameter_meaning(model: RobotModel, name: str) -> str:
 # --------------------------------------------------------------------------------------------
 
 
-def _skew(v: FloatArray) -> FloatArray:
-    out = np.zeros((*v.shape[:-1], 3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
-def matrix_from_rotation_vector(r: npt.ArrayLike) -> FloatArray:
-    """Rodrigues: rotation ``(..., 3, 3)`` of the rotation vector ``r`` ``(..., 3)``, rad."""
-    v = np.asarray(r, dtype=np.float64)
-    theta = np.linalg.norm(v, axis=-1)[..., None, None]
-    K = _skew(v)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
-    out: FloatArray = np.eye(3) + a * K + b * (K @ K)
-    return out
-
-
 def _left_jacobian_inverse(e: FloatArray) -> FloatArray:
     """``J_l^-1(e)`` of SO(3), ``(..., 3, 3)``: ``log(exp(d) exp(e)) = e + J_l^-1(e) d + ...``."""
     theta = np.linalg.norm(e, axis=-1)[..., None, None]
-    K = _skew(e)
+    K = skew_matrix(e)
     small = theta < 1e-5
     safe = np.where(small, 1.0, theta)
     c = np.where(small, 1.0 / 12.0,
@@ -1049,6 +1034,37 @@ def write_corrected_robot(result: IdentificationResult, path: str | Path, *, der
 # --------------------------------------------------------------------------------------------
 # Summary
 # --------------------------------------------------------------------------------------------
+
+
+def expected_corrections(result: IdentificationResult, departure: dict[str, float],
+                         T_obs_base: npt.ArrayLike) -> dict[str, float]:
+    """What a fit should estimate when the arm truly departs from its robot file by
+    ``departure`` (parameter name -> true correction, rad or m) and is observed through the
+    true frame ``T_obs_base``: each parameter's own departure plus those of the excluded
+    parameters it stands in for (:attr:`ExcludedParameter.equivalent`); with the base
+    estimated, the observation frame with joint 1's zero offset and ``dh[0].d`` folded in
+    (they commute with the base frame's yaw and height when row 0 has ``a = alpha = 0``, as on
+    both built-in arms). For synthetic studies and tests of the fit."""
+    out = dict(departure)
+    for e in result.excluded:
+        for name, coef in e.equivalent:
+            if not name.startswith("base."):
+                out[name] = out.get(name, 0.0) + coef * departure.get(e.name, 0.0)
+    if result.base == "estimate":
+        row0 = result.nominal.dh[0]
+        if row0.a != 0.0 or row0.alpha != 0.0:
+            raise IdentificationError(
+                f"{result.nominal.name}: dh[0] has a = {row0.a}, alpha = {row0.alpha}; joint "
+                "1's zero offset does not fold into the base frame", ["dh[0].theta"], [])
+        Z = np.eye(4)
+        Z[:3, :3] = matrix_from_rotation_vector([0.0, 0.0, departure.get("dh[0].theta", 0.0)])
+        Z[2, 3] = departure.get("dh[0].d", 0.0)
+        T = np.asarray(T_obs_base, dtype=np.float64) @ Z
+        rv = rotation_vector_from_matrix(T[:3, :3])
+        for k, axis in enumerate("xyz"):
+            out[f"base.r{axis}"] = float(rv[k])
+            out[f"base.{axis}"] = float(T[k, 3])
+    return out
 
 
 def format_identification(result: IdentificationResult) -> str:

@@ -295,6 +295,31 @@ def rotation_vector_from_matrix(R: npt.ArrayLike) -> FloatArray:
     return out
 
 
+def skew_matrix(v: npt.ArrayLike) -> FloatArray:
+    """Cross-product matrices ``(..., 3, 3)`` of vectors ``(..., 3)``:
+    ``skew_matrix(a) @ b == np.cross(a, b)``."""
+    v = np.asarray(v, dtype=np.float64)
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def matrix_from_rotation_vector(r: npt.ArrayLike) -> FloatArray:
+    """Rotations ``(..., 3, 3)`` of rotation vectors ``r`` ``(..., 3)``, rad (Rodrigues; the
+    inverse of :func:`rotation_vector_from_matrix`, accurate down to zero angle)."""
+    v = np.asarray(r, dtype=np.float64)
+    theta = np.linalg.norm(v, axis=-1)[..., None, None]
+    K = skew_matrix(v)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    out: FloatArray = np.eye(3) + a * K + b * (K @ K)
+    return out
+
+
 DEFAULT_ROT_WEIGHT = 0.1
 """Metres of pose distance per radian of rotation error: 1 cm counts like 5.7 degrees."""
 

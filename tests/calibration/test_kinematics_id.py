@@ -29,12 +29,12 @@ from calibration.kinematics_id import (
     _update_base,
     _with_corrections,
     default_parameters,
+    expected_corrections,
     format_identification,
     identify_kinematics,
-    matrix_from_rotation_vector,
     write_corrected_robot,
 )
-from policies.kinematics import fk, rotation_vector_from_matrix
+from policies.kinematics import fk, matrix_from_rotation_vector, rotation_vector_from_matrix
 from policies.robot import DerivedFrom, RobotModel, load_robot, robot_from_dict
 
 ARMS = ["arm4", "arm7"]
@@ -81,30 +81,6 @@ def observe(truth: RobotModel, q: np.ndarray, rng: np.random.Generator, T_obs_ba
         return p, None
     R = matrix_from_rotation_vector(rng.normal(0.0, NOISE_RAD, (len(q), 3))) @ T[:, :3, :3]
     return p, R
-
-
-def expected_corrections(result: IdentificationResult, delta: dict[str, float],
-                         T_obs_base: np.ndarray) -> dict[str, float]:
-    """What each estimated parameter should come out as: its own injected error plus those of
-    the excluded parameters it stands in for (``ExcludedParameter.equivalent``); for the base,
-    the true observation frame with joint 1's zero offset and ``dh[0].d`` folded in (exactly:
-    they commute with the base frame's yaw and height for both arms, whose row 0 has
-    ``a = alpha = 0``)."""
-    expected = dict(delta)
-    for e in result.excluded:
-        for name, coef in e.equivalent:
-            if not name.startswith("base."):
-                expected[name] = expected.get(name, 0.0) + coef * delta.get(e.name, 0.0)
-    if result.base == "estimate":
-        Z = np.eye(4)
-        Z[:3, :3] = matrix_from_rotation_vector([0.0, 0.0, delta["dh[0].theta"]])
-        Z[2, 3] = delta["dh[0].d"]
-        T = T_obs_base @ Z
-        rv = rotation_vector_from_matrix(T[:3, :3])
-        for k, axis in enumerate("xyz"):
-            expected[f"base.r{axis}"] = float(rv[k])
-            expected[f"base.{axis}"] = float(T[k, 3])
-    return expected
 
 
 def z_scores(result: IdentificationResult, expected: dict[str, float]) -> dict[str, float]:

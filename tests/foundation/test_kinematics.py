@@ -170,3 +170,7 @@ def test_rotation_vector_round_trip_over_the_whole_range(angle: float) -> None:
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), angle, atol=1e-9)
     if 0 < angle < math.pi - 1e-6:
         np.testing.assert_allclose(v, axes * angle, atol=1e-9, rtol=1e-7)
+    # The exp map is the log map's inverse over the same range, against the same matrices.
+    from policies.kinematics import matrix_from_rotation_vector
+
+    np.testing.assert_allclose(matrix_from_rotation_vector(axes * angle), R, atol=1e-12)
