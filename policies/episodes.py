@@ -110,6 +110,9 @@ class Tick:
     elsewhere). ``step``: MDP step, 0 for the ticks before the first inference.
     ``bus_errors``: failed bus calls so far in the run; ``fault``: text of a fault on this
     tick. ``frame_seq``/``frame_age``: camera frame noted (-1/NaN when none).
+    ``p_obs``: the tool pose observed by the camera (the tool marker), in the base frame and
+    the layout of ``p_e``, null when no marker was seen; orientation NaN where the marker gives
+    position only. ``obs_err_px``: the marker's reprojection error (RMS px), NaN when none.
     """
 
     episode: int = field(metadata=_arrow("int32"))
@@ -138,6 +141,8 @@ class Tick:
     fault: str | None = field(default=None, metadata=_arrow("string", nullable=True))
     frame_seq: int = field(default=-1, metadata=_arrow("int32"))
     frame_age: float = field(default=math.nan, metadata=_arrow("float64"))
+    p_obs: list[float] | None = field(default=None, metadata=_arrow("float64[6]", nullable=True))
+    obs_err_px: float = field(default=math.nan, metadata=_arrow("float64"))
 
     COLUMNS: ClassVar[tuple[str, ...]]
 
@@ -159,6 +164,10 @@ def _required(f: Any) -> bool:
 
 
 Tick.COLUMNS = tuple(f.name for f in fields(Tick))
+
+ADDED_COLUMNS = ("p_obs", "obs_err_px")
+"""Columns added after the format's first recordings: a recording without them reads with
+their defaults (no observation), not as damaged."""
 
 
 def episode_schema(n_joints: int) -> pa.Schema:
@@ -289,7 +298,7 @@ def _episode_meta(schema: pa.Schema, problems: list[str]) -> dict[str, Any]:
 
 
 def _schema_problems(schema: pa.Schema) -> list[str]:
-    missing = [c for c in Tick.COLUMNS if c not in schema.names]
+    missing = [c for c in Tick.COLUMNS if c not in schema.names and c not in ADDED_COLUMNS]
     extra = [c for c in schema.names if c not in Tick.COLUMNS]
     out = []
     if missing:
@@ -297,6 +306,19 @@ def _schema_problems(schema: pa.Schema) -> list[str]:
     if extra:
         out.append(f"unknown columns {extra}")
     return out
+
+
+def _completed(table: pa.Table) -> pa.Table:
+    """``table`` with the :data:`ADDED_COLUMNS` it lacks, filled with their defaults."""
+    if "q" not in table.schema.names:
+        return table
+    n = _joints_of(table.schema)
+    for f in fields(Tick):
+        if f.name in ADDED_COLUMNS and f.name not in table.schema.names:
+            kind = _ARROW_TYPES[f.metadata["arrow"]](n)
+            table = table.append_column(pa.field(f.name, kind, nullable=f.metadata["nullable"]),
+                                        pa.array([f.default] * table.num_rows, type=kind))
+    return table
 
 
 class _Unreadable(Exception):
@@ -341,7 +363,7 @@ def _read_stream(path: Path) -> tuple[pa.Table, dict[str, Any], list[str]]:
                         "(a batch cut off mid-write)")
     meta = _episode_meta(schema, problems)
     problems += _schema_problems(schema)
-    table = pa.Table.from_batches(batches, schema=schema)
+    table = _completed(pa.Table.from_batches(batches, schema=schema))
     meta.update(status=STATUS_INTERRUPTED, rows=table.num_rows,
                 cause=meta.get("cause") or "the process ended while writing this episode")
     return table, meta, problems
@@ -370,7 +392,7 @@ def _read_file(path: Path, rows_only: bool = False
     if rows_only:
         return None, pf.metadata.num_rows, meta, problems
     try:
-        table = pf.read()
+        table = _completed(pf.read())
     except (pa.ArrowException, OSError, ValueError) as err:
         raise _Unreadable(f"the rows cannot be read ({_one_line(err)})") from err
     return table, table.num_rows, meta, problems

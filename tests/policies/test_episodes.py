@@ -7,19 +7,24 @@ import subprocess
 import sys
 import typing
 from dataclasses import fields
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from policies.episodes import (
+    ADDED_COLUMNS,
     PHASES,
     STATUS_COMPLETE,
     STATUS_STOPPED,
     Tick,
     episode_schema,
     episode_transitions,
+    load_run,
+    read_episode,
     record_batch,
 )
 
@@ -42,7 +47,7 @@ def test_typed_row_and_schema_agree() -> None:
             (item,) = typing.get_args(base)
             assert isinstance(col.type, pa.FixedSizeListType), f.name
             assert col.type.value_type == _ARROW_OF[item], f.name
-            assert col.type.list_size == (6 if f.name in ("p_e", "p_g") else n), f.name
+            assert col.type.list_size == (6 if f.name in ("p_e", "p_g", "p_obs") else n), f.name
         else:
             assert col.type == _ARROW_OF[base], f.name
     # Every phase the runner times has its column.
@@ -115,3 +120,16 @@ def test_no_transition_without_a_whole_step(rows: list[Any]) -> None:
     tr = episode_transitions(_table(rows))
     assert len(tr) == 0
     assert tr.obs.shape == tr.next_obs.shape == (0, N + 12) and tr.action.shape == (0, N)
+
+
+def test_a_recording_from_before_the_observed_pose_reads_without_it(tmp_path: Path) -> None:
+    # A file written before the p_obs / obs_err_px columns existed: not damage, no observation.
+    old = _table(STEPS).drop_columns(list(ADDED_COLUMNS))
+    pq.write_table(old, tmp_path / "episode_0000.parquet")
+    table, _ = read_episode(tmp_path / "episode_0000.parquet")
+    assert table.schema.names == list(Tick.COLUMNS)
+    assert table.column("p_obs").null_count == table.num_rows
+    assert np.isnan(table.column("obs_err_px").to_numpy()).all()
+    # (this bare file has no run.json and no episode metadata: only that is damage)
+    problems = [p for d in load_run(tmp_path).all_damage() for p in d.problems]
+    assert problems and not [p for p in problems if "column" in p]
