@@ -904,7 +904,9 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
     _check_uncertainty(model, estimates, data, m)
 
     corrected = robot_from_dict(robot_document(current), source=f"<{model.name} corrected>")
-    corrected = dataclasses.replace(corrected, derived_from=DerivedFrom(model.name, model.sha256))
+    # A correction of a corrected file still names the original: the arm's own robot file.
+    root = model.derived_from or DerivedFrom(model.name, model.sha256)
+    corrected = dataclasses.replace(corrected, derived_from=root)
     pos1, rot1 = _pose_errors(corrected, T_b, data)
     return IdentificationResult(
         model=corrected, nominal=model, base=base, T_obs_base=T_b,
@@ -978,14 +980,14 @@ def write_corrected_robot(result: IdentificationResult, path: str | Path, *, der
     ``derived_from``: what the samples were (a recording's path or id), kept in the file.
     ``date``: of the identification (default today), ISO ``YYYY-MM-DD``.
 
-    The file keeps the source robot's ``name`` (policies and calibration files that name the
-    robot still find it) and records in ``derived_from`` the source robot's name and sha256,
-    the data, the sample count, the date and the residuals before and after; ``description``
-    says the same in a sentence, and a comment block lists the corrections. Its ``sha256``, like
-    every robot file's, is the hash of this file's text: it differs from the source's, so a
-    policy exported for the nominal robot (:meth:`policies.onnx_policy.PolicyMetadata.check_robot`
-    compares name *and* sha256) is refused with the corrected file until it is re-exported
-    against it.
+    The file keeps the source robot's ``name`` and records in ``derived_from`` the original
+    robot file's name and sha256 (the source's own ``derived_from`` when the source is itself a
+    corrected file), the data, the sample count, the date and the residuals before and after;
+    ``description`` says the same in a sentence, and a comment block lists the corrections. Its
+    ``sha256``, like every robot file's, is the hash of this file's text, so the two files are
+    told apart; a policy or a calibration made for the original file holds for the corrected
+    one (:meth:`policies.robot.RobotModel.is_or_corrects`): it is the same arm, better
+    described, and the runner's forward kinematics then use the corrected geometry.
     """
     nominal = result.nominal
     if len(nominal.sha256) != 64:
@@ -1007,8 +1009,9 @@ def write_corrected_robot(result: IdentificationResult, path: str | Path, *, der
         f"{nominal.name} (sha256 {nominal.sha256[:12]}) on {result.samples} samples of "
         f"{derived_from} ({day}): tool position residual median {b.median_mm:.2f} -> "
         f"{a.median_mm:.2f} mm, max {b.max_mm:.2f} -> {a.max_mm:.2f} mm")
+    root = result.model.derived_from or DerivedFrom(nominal.name, nominal.sha256)
     doc["derived_from"] = {
-        "robot": nominal.name, "sha256": nominal.sha256,
+        "robot": root.robot, "sha256": root.sha256,
         "by": f"calibration.kinematics_id (base {result.base})",
         "data": derived_from, "samples": result.samples, "date": day,
         "residual_mm": {"before": b.to_dict(), "after": a.to_dict()},

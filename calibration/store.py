@@ -24,7 +24,8 @@ field, so a hand edit or a truncated copy is caught. A section that was not cali
 
 Loading checks the robot: name, joint names and servo models must match the robot model the
 caller runs (a calibration for another arm, or for the same arm with other servos, is refused);
-a robot file that changed since (different ``model_sha256``) is reported in
+a robot file that changed since (different ``model_sha256``, and not a corrected copy of that
+file: :meth:`policies.robot.RobotModel.is_or_corrects`) is reported in
 :attr:`Calibration.warnings`.
 """
 
@@ -414,7 +415,7 @@ def check_matches(cal: Calibration, model: RobotModel, where: str = "<calibratio
                 raise CalibrationMismatchError(f"{where}: servo map joint {spec.joint!r} where "
                                                f"{joint!r} was expected")
     warnings = list(cal.warnings)
-    if cal.model_sha256 and model.sha256 and cal.model_sha256 != model.sha256:
+    if cal.model_sha256 and model.sha256 and not model.is_or_corrects(cal.model_sha256):
         warnings.append(f"robot file {model.source} changed since this calibration was made "
                         "(its geometry or limits may differ); re-check the calibration")
     return replace(cal, warnings=tuple(warnings))

@@ -264,7 +264,7 @@ class PolicyMetadata:
         """Refuse (``PolicyLoadError``) unless this policy was trained for ``model``."""
         if self.robot != model.name:
             raise PolicyLoadError(f"{where} was trained for robot {self.robot!r}, not {model.name!r}")
-        if self.robot_sha256 != model.sha256:
+        if not model.is_or_corrects(self.robot_sha256):
             raise PolicyLoadError(
                 f"{where} was trained for a different {model.name!r} description (robot file "
                 f"sha256 {self.robot_sha256[:12]}..., this robot {model.sha256[:12]}...): "

@@ -155,6 +155,13 @@ class RobotModel:
     def n_joints(self) -> int:
         return len(self.dh)
 
+    def is_or_corrects(self, sha256: str) -> bool:
+        """This robot file is the one whose text hashes to ``sha256``, or a corrected copy of
+        it (``derived_from``, e.g. a kinematic identification): the same arm, so a policy or
+        calibration made for that file holds for this one."""
+        return bool(sha256) and (self.sha256 == sha256 or (
+            self.derived_from is not None and self.derived_from.sha256 == sha256))
+
     @property
     def joint_names(self) -> tuple[str, ...]:
         return tuple(j.name for j in self.joints)

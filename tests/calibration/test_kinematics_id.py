@@ -491,17 +491,32 @@ def _close(a: Any, b: Any) -> bool:
     return bool(a == b)
 
 
-def test_corrected_robot_needs_a_re_exported_policy(tmp_path: Path) -> None:
-    """The sha256 tells the corrected file from the nominal one, and the ONNX loader compares
-    it: the shipped arm4 policy loads with the nominal robot and is refused with the corrected
-    one (re-export it against the corrected file)."""
+def test_a_policy_and_a_calibration_hold_for_the_corrected_robot(tmp_path: Path) -> None:
+    """A corrected file is the same arm: the shipped arm4 policy and a calibration made for the
+    nominal file load with it (its ``derived_from`` names the nominal file's sha256), while a
+    robot file that merely shares the name is still refused; a file corrected again keeps
+    naming the original."""
+    from calibration.store import Calibration, check_matches
     from policies.onnx_policy import OnnxPolicy, PolicyLoadError, shipped_policy_path
 
+    nominal = load_robot("arm4")
     _, _, _, _, result = synthetic_fit("arm4", 1)
     corrected = write_corrected_robot(result, tmp_path / "arm4.yaml", derived_from="synthetic")
-    OnnxPolicy.load(shipped_policy_path("arm4"), load_robot("arm4"))
+    assert corrected.sha256 != nominal.sha256 and corrected.is_or_corrects(nominal.sha256)
+    OnnxPolicy.load(shipped_policy_path("arm4"), corrected)
+    assert not check_matches(Calibration.empty(nominal), corrected).warnings
+    edited = tmp_path / "edited.yaml"
+    text = (tmp_path / "arm4.yaml").read_text()
+    edited.write_text(text[:text.index("derived_from:")])
+    stranger = load_robot(edited)
     with pytest.raises(PolicyLoadError, match="sha256"):
-        OnnxPolicy.load(shipped_policy_path("arm4"), corrected)
+        OnnxPolicy.load(shipped_policy_path("arm4"), stranger)
+    assert check_matches(Calibration.empty(nominal), stranger).warnings
+    rng = np.random.default_rng(3)
+    q = rng.uniform(nominal.lower, nominal.upper, size=(100, 4))
+    again = identify_kinematics(corrected, q, fk(corrected, q)[:, :3, 3])
+    twice = write_corrected_robot(again, tmp_path / "arm4-2.yaml", derived_from="synthetic")
+    assert twice.derived_from is not None and twice.derived_from.sha256 == nominal.sha256
 
 
 def test_write_refuses_a_source_without_a_hash(tmp_path: Path) -> None:
