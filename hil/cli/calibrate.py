@@ -4,7 +4,8 @@ Verbs: ``intrinsics`` (from a folder of images or a live camera), ``extrinsics``
 image at a known pose), ``hand-eye`` (a board carried by the arm: images with joint readings,
 live, or the mock world), ``check`` (has the camera moved?), ``locate`` (block pose from an
 image), ``show`` (print a calibration file), ``board`` (write a printable board image) and
-``wizard`` (everything, step by step, on hardware or ``--mock``).
+``wizard`` (everything, step by step, on hardware or ``--mock``); ``kinematics`` (a
+corrected robot file from recordings: :mod:`hil.cli.kinematics`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.bus.profiles import PROTOCOLS
-from hil.cli import SEED, CliError, float_list, integer, number, out_file, robot_arg
+from hil.cli import SEED, CliError, float_list, integer, kinematics, number, out_file, robot_arg
 
 MAX_MISSED_FRAMES = 100
 
@@ -251,6 +252,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                          "30 mm, 22 mm markers, 4X4_50);")
     p.add_argument("--poses", type=POSES, default=10, help="hand-eye: poses to take")
     p.set_defaults(func=cmd_wizard)
+
+    kinematics.register(cs)
 
 
 # --------------------------------------------------------------------------------------------
