@@ -169,6 +169,42 @@ class IdentificationError(ValueError):
         self.hints = tuple(hints)
 
 
+@dataclass(frozen=True)
+class Prior:
+    """A-priori spread (standard deviation) of the corrections, for a fit from data that do
+    not determine every parameter on their own: ``angle`` for zero offsets and twists (rad),
+    ``length`` for link lengths and offsets (m). The base parameters get none.
+
+    With a prior the fit is a maximum a posteriori one: each correction is also pulled towards
+    zero by ``correction / spread``, so a combination the poses leave undetermined stays near
+    the robot file instead of being refused, while what the poses do determine is fitted as
+    without it. Reach episodes are such data: a reach policy takes the arm through a narrow
+    family of poses, which pins down the tool position there (what matters for reaching those
+    targets) and not every parameter apart. The parameters the prior holds are reported
+    (:attr:`IdentificationResult.held_by_prior`); the corrected model is then good near the
+    recorded poses and no better than the robot file far from them.
+    """
+
+    angle: float = math.radians(1.0)
+    length: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("angle", "length"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise IdentificationError(f"prior {name} must be a positive number, got {v!r}")
+
+    def spreads(self, params: Sequence[_Param]) -> FloatArray:
+        """Per parameter: its spread, ``inf`` for the base parameters (no prior)."""
+        return np.array([math.inf if p.kind.startswith("base") else
+                         (self.length if p.unit == "m" else self.angle) for p in params])
+
+
+HELD_BY_PRIOR = 0.5
+"""A parameter whose posterior uncertainty is above this share of its prior spread is
+informed mostly by the prior, not by the data: reported in ``held_by_prior``."""
+
+
 # --------------------------------------------------------------------------------------------
 # Parameters
 # --------------------------------------------------------------------------------------------
@@ -518,6 +554,9 @@ class IdentificationResult:
     ``residual_before`` / ``residual_after``: the nominal model (identity base) and the
     corrected one over the samples. ``condition_number``: of the column-normalised weighted
     Jacobian at the solution. ``sigma0``: a-posteriori standard deviation of unit weight.
+    ``prior``: the :class:`Prior` of a MAP fit (``None``: least squares); ``held_by_prior``:
+    the parameters the data barely inform (posterior uncertainty above ``HELD_BY_PRIOR`` of
+    the prior spread), which stay near the robot file.
     """
 
     model: RobotModel
@@ -534,6 +573,8 @@ class IdentificationResult:
     samples: int
     rotation_samples: int
     iterations: int
+    prior: Prior | None = None
+    held_by_prior: tuple[str, ...] = ()
 
     def parameter(self, name: str) -> ParameterEstimate:
         for p in self.parameters:
@@ -805,7 +846,8 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
                         weights: npt.ArrayLike | None = None,
                         base: BaseMode = "estimate",
                         sigma_position: float = 1e-3,
-                        sigma_rotation: float = math.radians(0.5)) -> IdentificationResult:
+                        sigma_rotation: float = math.radians(0.5),
+                        prior: Prior | None = None) -> IdentificationResult:
     """Fit D-H corrections of ``model`` to observed tool poses by weighted least squares.
 
     ``q``: measured joint angles ``(N, n)``, rad, robot-file order. ``observed``: tool positions
@@ -815,11 +857,12 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
     ``None`` for the default set. ``weights``: relative weight per sample ``(N,)`` (0 drops a
     sample), default 1. ``base``: ``"estimate"`` or ``"known"`` (module docstring).
     ``sigma_position`` (m), ``sigma_rotation`` (rad): a-priori noise of one position coordinate
-    and one rotation component, which set their relative weight.
+    and one rotation component, which set their relative weight. ``prior``: a :class:`Prior`
+    for a MAP fit (data that do not determine every parameter are then fitted, not refused).
 
     Raises :class:`IdentificationError` for malformed input, observations far from the model
-    (wrong unit or frame), or data that do not determine every parameter (naming them, with
-    hints on what to record).
+    (wrong unit or frame), or (without a prior) data that do not determine every parameter
+    (naming them, with hints on what to record).
     """
     _check_base(base)
     data = _validate(model, q, observed, rotations, weights, sigma_position, sigma_rotation)
@@ -834,12 +877,24 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
             f"the observed tool positions are {np.median(pos0) * 1e3:.0f} mm (median) from the "
             f"positions robot {model.name!r} predicts, where millimetres are expected: are they "
             "in metres, in the base frame, and paired with the right joint readings?")
-    r, J = _residuals(model, T_b, plist, data)
-    _check_conditioning(model, plist, data, J, base)
+    spread = prior.spreads(plist) if prior is not None else None
+
+    def residuals(m_: RobotModel, T_: FloatArray, x_: FloatArray) -> tuple[FloatArray, FloatArray]:
+        r_, J_ = _residuals(m_, T_, plist, data)
+        if spread is None:
+            return r_, J_
+        # The prior as pseudo-observations: correction / spread, one row per parameter.
+        return np.concatenate([r_, x_ / spread]), np.vstack([J_, np.diag(1.0 / spread)])
+
+    x = np.zeros(len(plist))
+    r, J = residuals(model, T_b, x)
+    if prior is None:
+        _check_conditioning(model, plist, data, J, base)
+    elif N < 3:
+        raise IdentificationError(f"{N} samples are too few for any fit (3 at least)")
 
     # Levenberg-Marquardt on column-normalised steps; kinematic corrections add, the base
     # pose is updated on the left.
-    x = np.zeros(len(plist))
     current = model
     cost = float(r @ r)
     lam = 1e-6
@@ -857,7 +912,7 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
             trial_x = x + kin
             trial_model = _with_corrections(model, plist, trial_x)
             trial_T = _update_base(T_b, dbase)
-            r_new, J_new = _residuals(trial_model, trial_T, plist, data)
+            r_new, J_new = residuals(trial_model, trial_T, trial_x)
             cost_new = float(r_new @ r_new)
             if cost_new <= cost:
                 accepted = True
@@ -877,14 +932,21 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
             f"the fit of robot {model.name!r} did not converge in {MAX_ITERATIONS} iterations "
             f"(cost {cost:.6g}): the observations may hold outliers or belong to another robot")
 
-    m, P = J.shape
-    dof = m - P
-    sigma0 = math.sqrt(cost / dof)
-    cond, s, Vt = _condition(J)
-    _, norms = _normalised(J)
-    # (J^T J)^-1 through the SVD of the normalised Jacobian, scaled back to parameter units.
-    inv_n = (Vt.T / s**2) @ Vt
-    covariance = sigma0**2 * inv_n / np.outer(norms, norms)
+    P = J.shape[1]
+    m = J.shape[0] - (P if spread is not None else 0)  # the data's rows
+    r_data, J_data = r[:m], J[:m]
+    sigma0 = math.sqrt(float(r_data @ r_data) / max(m - P, 1))
+    if spread is None:
+        cond, s, Vt = _condition(J)
+        _, norms = _normalised(J)
+        # (J^T J)^-1 through the SVD of the normalised Jacobian, scaled back to parameter units.
+        inv_n = (Vt.T / s**2) @ Vt
+        covariance = sigma0**2 * inv_n / np.outer(norms, norms)
+    else:
+        # Posterior covariance: the data (scaled by their a-posteriori noise) plus the prior.
+        cond = _condition(J)[0]
+        information = J_data.T @ J_data / sigma0**2 + np.diag(1.0 / spread**2)
+        covariance = np.asarray(np.linalg.pinv(information), dtype=np.float64)
     std = np.sqrt(np.diag(covariance))
 
     base_rot = rotation_vector_from_matrix(T_b[:3, :3])
@@ -901,7 +963,12 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
         estimates.append(ParameterEstimate(p.name, parameter_meaning(model, p.name), p.unit,
                                            nominal_v, corr, float(std[k])))
 
-    _check_uncertainty(model, estimates, data, m)
+    held: tuple[str, ...] = ()
+    if spread is None:
+        _check_uncertainty(model, estimates, data, m)
+    else:
+        held = tuple(p.name for p, sp in zip(estimates, spread, strict=True)
+                     if p.std > HELD_BY_PRIOR * sp)
 
     corrected = robot_from_dict(robot_document(current), source=f"<{model.name} corrected>")
     # A correction of a corrected file still names the original: the arm's own robot file.
@@ -913,7 +980,8 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
         parameters=tuple(estimates), covariance=covariance, excluded=tuple(excluded),
         residual_before=before, residual_after=ResidualStats.of(pos1, rot1),
         condition_number=cond, sigma0=sigma0, samples=N,
-        rotation_samples=len(data.rot_index), iterations=iterations)
+        rotation_samples=len(data.rot_index), iterations=iterations, prior=prior,
+        held_by_prior=held)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1091,8 +1159,14 @@ def format_identification(result: IdentificationResult) -> str:
         ]
     lines.append(f"condition number {result.condition_number:.1f} (column-normalised Jacobian), "
                  f"sigma0 {result.sigma0:.2f} (1 when the a-priori noise is right)")
+    if result.prior is not None:
+        lines.append(f"prior: corrections spread {math.degrees(result.prior.angle):g} deg, "
+                     f"{result.prior.length * 1e3:g} mm (a MAP fit: what the poses do not "
+                     "determine stays near the robot file)")
     lines.append("correction (estimate ± standard uncertainty):")
-    lines += [f"  {_parameter_line(p)}" for p in result.parameters]
+    lines += [f"  {_parameter_line(p)}"
+              + ("  [held by the prior]" if p.name in result.held_by_prior else "")
+              for p in result.parameters]
     if result.excluded:
         lines.append("not estimated:")
         lines += [f"  {e.name:<12} {e.meaning}: {e.reason}" for e in result.excluded]

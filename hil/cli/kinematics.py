@@ -15,14 +15,16 @@ import math
 from pathlib import Path
 from typing import Any
 
-from hil.cli import CliError, number, out_file, robot_arg
+from hil.cli import CliError, float_list, number, out_file, robot_arg
 
 EPILOG = """\
 samples: every tick whose joint read succeeded and whose camera frame showed the tool
 marker (recorded by `fkdrl run` / `fkdrl demo` with a marker in the calibration file),
 one per camera frame; ticks whose marker reprojects worse than --max-reprojection are
 dropped. Spread the recorded targets over the workspace: a joint that hardly moves
-cannot have its zero offset identified, and the refusal says so.
+cannot have its zero offset identified, and the refusal says so. Reach episodes take the
+arm through a narrow family of poses: fit them with --prior, which corrects the tool
+position near those poses and keeps what they cannot separate near the robot file.
 
 base frame: by default the fit also corrects the observation frame (the camera
 extrinsics are measured too, so the base frame is known only to millimetres); the
@@ -61,8 +63,25 @@ def register(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,u
     p.add_argument("--max-reprojection", type=number(0.0, 100.0, "px", lo_open=True),
                    default=2.0, metavar="PX",
                    help="drop marker views that reproject worse than this (default 2 px)")
+    p.add_argument("--prior", type=prior_arg, default=None, metavar="DEG,MM",
+                   help="fit with a prior: corrections spread DEG (zero offsets) and MM "
+                        "(lengths), e.g. 1,1; what the poses leave undetermined then stays "
+                        "near the robot file instead of refusing the fit (default: no prior)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_kinematics)
+
+
+def prior_arg(text: str) -> Any:
+    """argparse type for ``--prior DEG,MM``: two positive numbers."""
+    from calibration.kinematics_id import IdentificationError, Prior
+
+    values = float_list(text)
+    if len(values) != 2:
+        raise argparse.ArgumentTypeError(f"expected DEG,MM (2 numbers), got {text!r}")
+    try:
+        return Prior(math.radians(values[0]), values[1] * 1e-3)
+    except IdentificationError as err:
+        raise argparse.ArgumentTypeError(f"{err} (in {text!r})") from err
 
 
 def _result_json(result: Any, out: Path, poses: Any) -> dict[str, Any]:
@@ -79,6 +98,9 @@ def _result_json(result: Any, out: Path, poses: Any) -> dict[str, Any]:
                         "correction": p.correction, "std": p.std, "meaning": p.meaning}
                        for p in result.parameters],
         "not_estimated": [{"name": e.name, "reason": e.reason} for e in result.excluded],
+        "prior": None if result.prior is None else {
+            "angle_deg": math.degrees(result.prior.angle), "length_mm": result.prior.length * 1e3},
+        "held_by_prior": list(result.held_by_prior),
     }
 
 
@@ -105,10 +127,14 @@ def cmd_kinematics(args: argparse.Namespace) -> int:
                                       max_reprojection_px=args.max_reprojection)
         rotations = poses.rotations if poses.rotation_count else None
         result = identify_kinematics(model, poses.q, poses.positions, rotations=rotations,
-                                     params=params, base=args.base)
+                                     params=params, base=args.base, prior=args.prior)
         corrected = write_corrected_robot(result, args.out, derived_from=poses.description())
-    except (RecordedPosesError, IdentificationError) as err:
+    except RecordedPosesError as err:
         raise CliError(f"kinematic identification refused: {err}") from err
+    except IdentificationError as err:
+        hint = ("; or fit with a prior (--prior 1,1) to keep what these poses cannot determine "
+                "near the robot file" if err.parameters and args.prior is None else "")
+        raise CliError(f"kinematic identification refused: {err}{hint}") from err
     if args.json:
         print(json.dumps(_result_json(result, args.out, poses), indent=2,
                          default=lambda v: None if isinstance(v, float) and math.isnan(v) else v))

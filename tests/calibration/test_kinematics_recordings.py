@@ -146,3 +146,36 @@ def test_a_recording_of_another_robot_is_refused(tmp_path: Path) -> None:
         poses_from_recordings(model, [tmp_path / "run"])
     with pytest.raises(RecordedPosesError, match=r"records 4 joints; robot 'arm7' has 7"):
         poses_from_recordings(load_robot("arm7"), [tmp_path / "run"])
+
+
+def test_a_prior_fits_what_narrow_poses_determine(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """The elbow never moved: without a prior the fit is refused (and says --prior would do);
+    with one, the tool is corrected near the recorded poses and the elbow's zero offset is
+    reported as held by the prior."""
+    model = load_robot("arm4")
+    rng = np.random.default_rng(2)
+    truth = true_arm(model, rng)
+    record(tmp_path / "run", model, truth, rng, frozen_joint=2)
+    argv = ["calibrate", "kinematics", "--robot", "arm4", "--base", "known", "--episodes",
+            str(tmp_path / "run"), "--out", str(tmp_path / "x.yaml")]
+    assert main(argv) == 2
+    assert "--prior 1,1" in capsys.readouterr().err
+    assert main([*argv, "--prior", "2,3"]) == 0
+    text = capsys.readouterr().out
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("dh[2].theta"))
+    assert "held by the prior" in line
+    corrected = load_robot(tmp_path / "x.yaml")
+    q = rng.uniform(model.lower, model.upper, size=(300, model.n_joints))
+    q[:, 2] = model.home_q[2]
+    true_p = fk(truth, q)[:, :3, 3]
+    before = np.median(np.linalg.norm(fk(model, q)[:, :3, 3] - true_p, axis=1))
+    after = np.median(np.linalg.norm(fk(corrected, q)[:, :3, 3] - true_p, axis=1))
+    assert after < 0.1 * before
+
+
+@pytest.mark.parametrize("text", ["1", "0,1", "1,-2", "nan,1"])
+def test_a_bad_prior_is_refused_by_name(text: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["calibrate", "kinematics", "--robot", "arm4", "--episodes", ".", "--out",
+                 "x.yaml", "--prior", text]) == 2
+    assert "--prior" in capsys.readouterr().err
