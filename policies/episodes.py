@@ -578,7 +578,9 @@ class Transitions:
     ``terminated``: the step reached the target (``d < eps``); ``truncated``: the last step of
     a complete episode that hit the step limit. An episode cut short (stopped, interrupted)
     gives its recorded steps, none of them ending it. ``episode``, ``step``: ``(N,)`` where
-    each transition comes from.
+    each transition comes from. ``command``: ``(N, n)`` the joint goals written (after the
+    safety filter) on the step's last tick; ``next_p_obs``: ``(N, 6)`` the last camera-observed
+    tool pose of the step (``Tick.p_obs``), NaN where the step has none.
     """
 
     obs: npt.NDArray[np.float64]
@@ -589,6 +591,8 @@ class Transitions:
     truncated: npt.NDArray[np.bool_]
     episode: npt.NDArray[np.int64]
     step: npt.NDArray[np.int64]
+    command: npt.NDArray[np.float64]
+    next_p_obs: npt.NDArray[np.float64]
 
     @property
     def done(self) -> npt.NDArray[np.bool_]:
@@ -603,7 +607,7 @@ class Transitions:
         z = np.zeros
         return Transitions(z((0, n_joints + 12)), z((0, n_joints)), z(0),
                            z((0, n_joints + 12)), z(0, bool), z(0, bool), z(0, np.int64),
-                           z(0, np.int64))
+                           z(0, np.int64), z((0, n_joints)), z((0, 6)))
 
     @staticmethod
     def concatenate(parts: Sequence[Transitions], n_joints: int) -> Transitions:
@@ -629,7 +633,7 @@ def episode_transitions(table: pa.Table, status: str = STATUS_COMPLETE) -> Trans
     tick's. ``status`` is the episode's (only a ``complete`` episode can be truncated)."""
     n = _joints_of(table.schema)
     cols = table.select(["episode", "step", "q", "p_e", "p_g", "action_raw", "reward",
-                         "step_end", "success"]).to_pydict()
+                         "step_end", "success", "command", "p_obs"]).to_pydict()
     rows = len(cols["step"])
     obs = np.full((rows, n + 12), np.nan)
     valid = np.zeros(rows, bool)
@@ -658,6 +662,10 @@ def episode_transitions(table: pa.Table, status: str = STATUS_COMPLETE) -> Trans
         parts["truncated"].append(False)
         parts["episode"].append(cols["episode"][i])
         parts["step"].append(step)
+        parts["command"].append(np.asarray(cols["command"][i], dtype=np.float64))
+        seen = [cols["p_obs"][j] for j in range(first, i + 1) if cols["p_obs"][j] is not None]
+        parts["next_p_obs"].append(np.asarray(seen[-1], dtype=np.float64) if seen
+                                   else np.full(6, np.nan))
     if not parts["reward"]:
         return Transitions.empty(n)
     if status == STATUS_COMPLETE and not parts["terminated"][-1]:
@@ -666,7 +674,8 @@ def episode_transitions(table: pa.Table, status: str = STATUS_COMPLETE) -> Trans
         obs=np.array(parts["obs"]), action=np.array(parts["action"]),
         reward=np.array(parts["reward"], dtype=np.float64), next_obs=np.array(parts["next_obs"]),
         terminated=np.array(parts["terminated"], bool), truncated=np.array(parts["truncated"], bool),
-        episode=np.array(parts["episode"], np.int64), step=np.array(parts["step"], np.int64))
+        episode=np.array(parts["episode"], np.int64), step=np.array(parts["step"], np.int64),
+        command=np.array(parts["command"]), next_p_obs=np.array(parts["next_p_obs"]))
 
 
 def load_transitions(directory: str | Path) -> Transitions:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from policies.arrival import ArrivalModel
 from policies.kinematics import FloatArray
 from policies.realism import Realism
 from policies.robot import RobotModel
@@ -53,9 +54,10 @@ def eval_episodes(task: ReachTask, episodes: int, seed: int
     return starts, blocks, goals
 
 
-def rollout_fk(task: ReachTask, policy: PolicyFn, starts: FloatArray, goals: FloatArray
-               ) -> dict[str, FloatArray]:
-    """Run all episodes at once in the FK model; per-episode arrays."""
+def rollout_fk(task: ReachTask, policy: PolicyFn, starts: FloatArray, goals: FloatArray,
+               arrival: ArrivalModel | None = None) -> dict[str, FloatArray]:
+    """Run all episodes at once in the FK model (with ``arrival``: the joints settle where
+    the arrival model says); per-episode arrays."""
     E = starts.shape[0]
     q = starts.copy()
     p_e = task.tool_pose(q)
@@ -68,6 +70,8 @@ def rollout_fk(task: ReachTask, policy: PolicyFn, starts: FloatArray, goals: Flo
     for t in range(task.config.max_steps):
         obs = task.observation(q, goals, p_e=p_e)
         q_new = np.clip(policy(obs), task.lower, task.upper)
+        if arrival is not None:
+            q_new = np.clip(arrival.arrive(task.model, q_new, q), task.lower, task.upper)
         p_new = task.tool_pose(q_new)
         d = task.distance(p_new, goals)
         r = task.reward(d, d_prev)

@@ -63,7 +63,8 @@ def onnx_bytes(graph: torch.nn.Module, obs_dim: int) -> bytes:
 
 def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorithm: str,
                   run_id: str, env: str, step: Any, versions: dict[str, str],
-                  parity_samples: int = 10_000) -> dict[str, Any]:
+                  parity_samples: int = 10_000,
+                  lineage: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write ``out`` and return ``{"bytes", "parity_max_abs_diff", "parity_samples"}``."""
     import onnx
 
@@ -77,7 +78,7 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
         action_lower=tuple(float(v) for v in task.lower),
         action_upper=tuple(float(v) for v in task.upper), task=task.config, env=env, step=step,
         algorithm=algorithm, run_id=run_id,
-        versions={**versions, "onnx": onnx.__version__},
+        versions={**versions, "onnx": onnx.__version__}, lineage=lineage,
     )
     for k, v in meta.to_props().items():
         entry = model_proto.metadata_props.add()
@@ -114,10 +115,11 @@ def export_run(run_dir: Path, out: Path, parity_samples: int = 10_000) -> dict[s
     """Export the best actor of ``run_dir`` (``actor.pt``) to ``out``."""
     from policies.algos.run_dir import load_actor, load_run_robot, read_config, run_id
     from policies.algos.trainer import versions
+    from policies.finetune import read_lineage
 
     cfg = read_config(Path(run_dir))
     task = ReachTask(load_run_robot(Path(run_dir), cfg), cfg.task)
     actor = load_actor(Path(run_dir), cfg, task)
     return export_policy(actor, task, out, algorithm=cfg.algo, run_id=run_id(Path(run_dir)),
                          env=cfg.env, step=cfg.step, versions=versions(),
-                         parity_samples=parity_samples)
+                         parity_samples=parity_samples, lineage=read_lineage(run_dir))

@@ -42,6 +42,10 @@ Metadata (ONNX ``metadata_props``; every value is a string, structured values ar
     a timestamp).
 ``fkdrl.versions``
     JSON object: torch, onnx, numpy and fkdrl-hil versions used for export (informative).
+``fkdrl.lineage`` (fine-tuned policies only)
+    JSON object, the run's ``lineage.json`` (:mod:`policies.finetune`): the parent run's id,
+    the recordings and the sha256 of every episode file it learnt from, the judge, the
+    planning robot and the arrival model.
 
 The loader refuses a model whose format, robot name, robot hash, joint order, limits,
 dimensions or graph signature do not match, with a :class:`PolicyLoadError` naming the field.
@@ -156,6 +160,7 @@ class PolicyMetadata:
     algorithm: str
     run_id: str
     versions: Mapping[str, str]
+    lineage: Mapping[str, Any] | None = None
 
     def to_props(self) -> dict[str, str]:
         """The string key/value pairs stored in the ONNX file."""
@@ -175,6 +180,8 @@ class PolicyMetadata:
             "fkdrl.algorithm": self.algorithm,
             "fkdrl.run_id": self.run_id,
             "fkdrl.versions": json.dumps(dict(self.versions), sort_keys=True),
+            **({"fkdrl.lineage": json.dumps(dict(self.lineage), sort_keys=True)}
+               if self.lineage else {}),
         }
 
     @classmethod
@@ -230,6 +237,9 @@ class PolicyMetadata:
             raise PolicyLoadError(f"{where}: metadata fkdrl.step.max_time ({step.max_time:g} s) "
                                   f"is below min_time ({step.min_time:g} s)")
         versions = js("fkdrl.versions") if "fkdrl.versions" in props else {}
+        lineage = js("fkdrl.lineage") if "fkdrl.lineage" in props else None
+        if lineage is not None and not isinstance(lineage, dict):
+            raise PolicyLoadError(f"{where}: metadata 'fkdrl.lineage' must be an object")
         meta = cls(
             robot=props["fkdrl.robot"], robot_sha256=props["fkdrl.robot_sha256"],
             joint_names=strings("fkdrl.joint_names"), obs_layout=strings("fkdrl.obs_layout"),
@@ -237,7 +247,7 @@ class PolicyMetadata:
             action_lower=floats("fkdrl.action_lower"), action_upper=floats("fkdrl.action_upper"),
             task=task, env=props["fkdrl.env"], step=step, algorithm=props["fkdrl.algorithm"],
             run_id=props["fkdrl.run_id"],
-            versions=versions if isinstance(versions, dict) else {},
+            versions=versions if isinstance(versions, dict) else {}, lineage=lineage,
         )
         n = meta.act_dim
         if n < 1:

@@ -45,6 +45,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hil.cli.demo",
     "hil.cli.episodes",
     "hil.cli.calibrate",
+    "hil.cli.finetune",
 )
 
 EXIT_BUG = 1
@@ -80,6 +81,9 @@ EXPECTED_ERRORS: tuple[tuple[str, str], ...] = (
     ("calibration.handeye", "HandEyeInputError"),
     ("calibration.wizard", "WizardError"),
     ("calibration.kinematics_id", "IdentificationError"),
+    ("calibration.recorded_poses", "RecordedPosesError"),
+    ("policies.finetune", "FinetuneError"),
+    ("policies.arrival", "ArrivalError"),
     ("policies.episodes", "RecordingError"),
     ("hil.errors", "ServoBusError"),
     ("hil.camera", "CameraError"),

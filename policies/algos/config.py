@@ -63,6 +63,7 @@ class TrainConfig:
     target_noise_clip: float = 0.5
     init_alpha: float = 0.1
     fk_weight: float = 0.0
+    arrival: bool = False
     joint_reg: float = 0.0
     table_reg: float = 0.0
     threads: int = 1

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
+from policies.arrival import ArrivalModel
 from policies.envs.fk_env import model_step
 from policies.task import ReachTask
 
@@ -55,9 +56,14 @@ class OUNoise:
 class FKPlanner:
     """Runs the planning episodes of one training episode."""
 
-    def __init__(self, task: ReachTask, config: PlanningConfig) -> None:
+    def __init__(self, task: ReachTask, config: PlanningConfig,
+                 arrival: ArrivalModel | None = None) -> None:
         self.task = task
         self.config = config
+        self.arrival = arrival
+        self.start_from: ReplayBuffer | None = None
+        """Where the planning episodes start (default: the buffer they store into); fine-tuning
+        starts them from the real transitions."""
         self.model_steps = 0
         self._update_credit = 0.0
 
@@ -66,7 +72,7 @@ class FKPlanner:
         """Plan ``P`` episodes; ``policy(obs) -> action in [-1, 1]`` is deterministic,
         ``update()`` performs one gradient update. Returns the number of updates done."""
         cfg = self.config
-        obs32, first_action = buffer.sample_unfinished(cfg.episodes, rng)
+        obs32, first_action = (self.start_from or buffer).sample_unfinished(cfg.episodes, rng)
         obs: npt.NDArray[np.float64] = obs32.astype(np.float64)
         noise = OUNoise(first_action.shape, cfg.ou_theta, cfg.ou_sigma, rng)
         active = np.ones(cfg.episodes, dtype=bool)
@@ -74,7 +80,7 @@ class FKPlanner:
         for k in range(cfg.horizon):
             base = first_action if k == 0 else policy(obs)
             action = np.clip(base + noise(), -1.0, 1.0)
-            next_obs, reward, success, _ = model_step(self.task, obs, action)
+            next_obs, reward, success, _ = model_step(self.task, obs, action, self.arrival)
             idx = np.flatnonzero(active)
             buffer.add(obs[idx], action[idx], reward[idx], next_obs[idx], success[idx])
             self.model_steps += idx.size

@@ -63,11 +63,16 @@ class FKLoss(nn.Module):
         self.n = task.n
         self.rot_weight = task.config.rot_weight
         self.eps = task.config.eps
+        self.arrival: nn.Module | None = None
+        """Set to :meth:`policies.arrival.ArrivalModel.torch_delta` to plan where a real
+        arm's joints settle rather than where they are commanded."""
         self.register_buffer("q_mid", torch.tensor((task.upper + task.lower) / 2, dtype=torch.float32))
         self.register_buffer("q_half", torch.tensor((task.upper - task.lower) / 2, dtype=torch.float32))
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         q = self.q_mid + self.q_half * action
+        if self.arrival is not None:
+            q = q - self.arrival(q, obs[..., :self.n])
         d = pose_distance_to_transform(self.fk(q), obs[..., self.n + 6:self.n + 12],
                                        self.rot_weight)
         loss = d.mean() / self.eps

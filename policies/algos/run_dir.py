@@ -30,6 +30,7 @@ import torch
 from policies.algos.config import ConfigError, TrainConfig
 from policies.algos.networks import Actor, GaussianActor
 from policies.algos.rules import RULES
+from policies.arrival import ArrivalModel
 from policies.kinematics import FloatArray
 from policies.robot import RobotModel, RobotModelError, load_robot
 from policies.task import ReachTask
@@ -78,6 +79,23 @@ def load_run_robot(run_dir: Path, cfg: TrainConfig) -> RobotModel:
         raise RunDirError(f"{run_dir}: robot file {cfg.robot!r} changed since training "
                           f"(sha256 {model.sha256[:12]}... != {cfg.robot_sha256[:12]}...)")
     return model
+
+
+def load_run_arrival(run_dir: Path, cfg: TrainConfig, model: RobotModel
+                     ) -> ArrivalModel | None:
+    """The run's arrival model (``arrival.json``) when its configuration plans with one."""
+    if not cfg.arrival:
+        return None
+    from policies.arrival import ArrivalError, load_arrival
+
+    path = Path(run_dir) / "arrival.json"
+    if not path.is_file():
+        raise RunDirError(f"{run_dir}: the run plans with an arrival model, and arrival.json "
+                          "is missing")
+    try:
+        return load_arrival(path, model)
+    except ArrivalError as err:
+        raise RunDirError(str(err)) from err
 
 
 def load_weights(path: Path) -> Any:

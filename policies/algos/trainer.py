@@ -13,6 +13,8 @@ Run directory::
     buffer.npz      the replay buffer (numpy, no pickle)
     state.json      numpy RNG states and counters for resuming
     actor.pt        the best actor's state dict (what fkdrl eval/export use)
+    arrival.json    (``arrival`` runs) where the real arm's joints settle: the FK model,
+                    the planner, the FK-gradient loss and the evaluation step through it
     summary.json    the last run's summary
 """
 
@@ -37,11 +39,13 @@ from policies.algos.rules import SACRule
 from policies.algos.run_dir import (
     actor_policy,
     load_rule_state,
+    load_run_arrival,
     load_run_robot,
     load_weights,
     make_rule,
     read_config,
 )
+from policies.arrival import ArrivalModel
 from policies.task import ReachTask
 
 METRICS = ("time_s", "env_steps", "episodes", "updates", "model_steps", "train_success",
@@ -91,11 +95,12 @@ class _SingleAsBatch:
         self.env.close()
 
 
-def make_env(cfg: TrainConfig, task: ReachTask) -> Any:
+def make_env(cfg: TrainConfig, task: ReachTask, arrival: ArrivalModel | None = None) -> Any:
     if cfg.env == "fk":
         from policies.envs.fk_env import FKReachVecEnv
 
-        return FKReachVecEnv(task.model, cfg.num_envs, task.config, seed=cfg.seed)
+        return FKReachVecEnv(task.model, cfg.num_envs, task.config, seed=cfg.seed,
+                             arrival=arrival)
     from policies.envs.pybullet_env import PyBulletReachEnv
 
     return _SingleAsBatch(PyBulletReachEnv(task.model, task.config, step=cfg.step))
@@ -110,10 +115,20 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.task = ReachTask(model, cfg.task)
-        self.env = make_env(cfg, self.task)
+        self.arrival = load_run_arrival(run_dir, cfg, model)
+        if self.arrival is not None and cfg.env != "fk":
+            raise TrainError(f"{run_dir}: an arrival model is for the FK environment, not "
+                             f"{cfg.env!r}")
+        self.env = make_env(cfg, self.task, self.arrival)
         self.rule = make_rule(cfg, self.task)
+        if self.arrival is not None and getattr(self.rule, "fk_loss", None) is not None:
+            self.rule.fk_loss.arrival = self.arrival.torch_delta(model)
         self.buffer = ReplayBuffer(cfg.buffer_size, self.task.obs_dim, self.task.act_dim)
-        self.planner = FKPlanner(self.task, cfg.planner) if cfg.planning else None
+        self.real_buffer: ReplayBuffer | None = None
+        """Fine-tuning: recorded transitions of the real arm, ``real_ratio`` of every batch."""
+        self.real_ratio = 0.0
+        self.planner = (FKPlanner(self.task, cfg.planner, self.arrival) if cfg.planning
+                        else None)
         self.rng = np.random.default_rng(cfg.seed)
         self.env_steps = 0
         self.episodes = 0
@@ -140,7 +155,14 @@ class Trainer:
     # -- pieces ------------------------------------------------------------------------------
 
     def _update(self) -> None:
-        batch = self.buffer.sample(self.cfg.batch_size, self.rng)
+        b = self.cfg.batch_size
+        if self.real_buffer is None:
+            batch = self.buffer.sample(b, self.rng)
+        else:
+            k = round(b * self.real_ratio) if self.buffer.size else b
+            parts = [p.sample(m, self.rng) for p, m in ((self.real_buffer, k),
+                                                        (self.buffer, b - k)) if m]
+            batch = {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
         for k, v in self.rule.update(batch).items():
             self._losses[k] = v
         self.updates += 1
@@ -151,7 +173,7 @@ class Trainer:
         starts, _, goals = self._eval_set
         self.rule.actor.eval()
         rep = summarize(rollout_fk(self.task, actor_policy(self.rule.actor, self.task),
-                                   starts, goals))
+                                   starts, goals, self.arrival))
         self.rule.actor.train()
         return rep
 
@@ -219,15 +241,17 @@ class Trainer:
     # -- the loop ----------------------------------------------------------------------------
 
     def run(self, steps: int | None, episodes: int | None, minutes: float | None,
-            progress: bool = True, checkpoint: bool = True) -> dict[str, Any]:
-        """Train until the first budget runs out (``None``: no limit of that kind); evaluate at
-        the end and (``checkpoint``) save a resumable checkpoint."""
+            progress: bool = True, checkpoint: bool = True,
+            updates: int | None = None) -> dict[str, Any]:
+        """Train until the first budget runs out (``None``: no limit of that kind; ``updates``:
+        gradient updates); evaluate at the end and (``checkpoint``) save a resumable
+        checkpoint."""
         cfg = self.cfg
         start = time.monotonic()
         t_last = start
         last_ckpt = start
         last_log = start
-        start_steps, start_episodes = self.env_steps, self.episodes
+        start_steps, start_episodes, start_updates = self.env_steps, self.episodes, self.updates
         next_eval = (self.env_steps // cfg.eval_every + 1) * cfg.eval_every
         obs, _ = self.env.reset(seed=int(self.rng.integers(2**31)))
         N = cfg.num_envs
@@ -239,6 +263,8 @@ class Trainer:
             if steps is not None and self.env_steps - start_steps >= steps:
                 return True
             if episodes is not None and self.episodes - start_episodes >= episodes:
+                return True
+            if updates is not None and self.updates - start_updates >= updates:
                 return True
             return minutes is not None and time.monotonic() - start >= minutes * 60
 

@@ -1,5 +1,6 @@
 """The FK model environment (the paper's model ``M``): the joints arrive exactly at the
-commanded targets and the tool pose is the forward kinematics of the new joint angles.
+commanded targets and the tool pose is the forward kinematics of the new joint angles (or,
+given an arrival model fitted to a real arm, where that arm's joints settle).
 
 :func:`model_step` is the whole transition function, a pure function of ``(s, a)``; the
 vectorised :class:`FKReachVecEnv` and the FK planning of FK-DRL both call it. The
@@ -16,18 +17,24 @@ import numpy.typing as npt
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from policies.arrival import ArrivalModel
 from policies.envs.spaces import action_space, observation_space
 from policies.kinematics import FloatArray
 from policies.robot import RobotModel
 from policies.task import ReachTask, TaskConfig
 
 
-def model_step(task: ReachTask, obs: npt.ArrayLike, action: npt.ArrayLike
+def model_step(task: ReachTask, obs: npt.ArrayLike, action: npt.ArrayLike,
+               arrival: ArrivalModel | None = None
                ) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_], FloatArray]:
     """One step of the FK model from observations ``(..., n+12)`` and normalised actions
-    ``(..., n)``: ``(next_obs, reward, success, d)``; the goal is carried over unchanged."""
-    _q_prev, p_e_prev, p_g = task.split_observation(obs)
+    ``(..., n)``: ``(next_obs, reward, success, d)``; the goal is carried over unchanged.
+    The joints arrive where commanded, or (``arrival``) where the arrival model fitted to
+    the real arm says they settle (:mod:`policies.arrival`)."""
+    q_prev, p_e_prev, p_g = task.split_observation(obs)
     q = task.joints_from_action(action)
+    if arrival is not None:
+        q = np.clip(arrival.arrive(task.model, q, q_prev), task.lower, task.upper)
     p_e = task.tool_pose(q)
     d_prev = task.distance(p_e_prev, p_g)
     d = task.distance(p_e, p_g)
@@ -47,8 +54,9 @@ class FKReachVecEnv(VectorEnv):
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}  # noqa: RUF012
 
     def __init__(self, model: RobotModel, num_envs: int, config: TaskConfig | None = None,
-                 seed: int | None = None) -> None:
+                 seed: int | None = None, arrival: ArrivalModel | None = None) -> None:
         self.task = ReachTask(model, config)
+        self.arrival = arrival
         self.num_envs = num_envs
         self.single_observation_space = observation_space(self.task)
         self.single_action_space = action_space(self.task)
@@ -72,7 +80,7 @@ class FKReachVecEnv(VectorEnv):
 
     def step(self, actions: npt.ArrayLike) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, self.task.act_dim)
-        next_obs, reward, success, d = model_step(self.task, self._obs, a)
+        next_obs, reward, success, d = model_step(self.task, self._obs, a, self.arrival)
         self._t += 1
         terminated = success
         truncated = (self._t >= self.task.config.max_steps) & ~terminated

@@ -1,0 +1,49 @@
+"""The arrival model (:mod:`policies.arrival`) in torch, for the FK-gradient actor loss."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from policies.kinematics_torch import TorchFK
+from policies.robot import RobotModel
+
+
+class TorchArrival(torch.nn.Module):
+    """``(c, p) (..., n) -> delta (..., n)``: how far short of ``c`` the joints settle when
+    they start at ``p`` (rad)."""
+
+    g_hat: torch.Tensor
+    play: torch.Tensor
+    follow: torch.Tensor
+    bias: torch.Tensor
+
+    def __init__(self, model: RobotModel, beta: Sequence[Sequence[float]],
+                 play: Sequence[float], follow: Sequence[float],
+                 bias: Sequence[float]) -> None:
+        super().__init__()
+        self.fk = TorchFK(model)
+        self.n = model.n_joints
+        self.betas = torch.nn.ParameterList(
+            [torch.nn.Parameter(torch.tensor(list(b), dtype=torch.float32), requires_grad=False)
+             for b in beta])
+        self.register_buffer("g_hat", torch.tensor([0.0, 0.0, -1.0]))
+        self.register_buffer("play", torch.tensor(list(play), dtype=torch.float32))
+        self.register_buffer("follow", torch.tensor(list(follow), dtype=torch.float32))
+        self.register_buffer("bias", torch.tensor(list(bias), dtype=torch.float32))
+
+    def forward(self, c: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        mats = self.fk.link_transforms(c)
+        frames = [mats[..., 0, :, :]]
+        for i in range(1, mats.shape[-3]):
+            frames.append(frames[-1] @ mats[..., i, :, :])
+        out = []
+        for j in range(self.n):
+            z, o = frames[j][..., :3, 2], frames[j][..., :3, 3]
+            cols = [torch.linalg.cross(z, frames[k][..., :3, 3] - o) @ self.g_hat
+                    for k in range(j + 1, self.n + 1)]
+            out.append(torch.stack(cols, -1) @ self.betas[j])
+        sag = torch.stack(out, -1)
+        return (sag + self.play * torch.sign(sag) + self.follow * torch.sign(c - p)
+                + self.bias)

@@ -1,0 +1,305 @@
+"""Fine-tuning a trained run on recorded episodes of the real arm.
+
+:func:`finetune` continues a run written by ``fkdrl train`` (its actor, critics, optimisers)
+in a new run directory, with:
+
+* the recorded steps as MDP transitions (:func:`real_transitions`): the observation at each
+  step's start from the measured joints, the policy's raw action, the next observation, and
+  reward and done recomputed with the task's reward from the judged pose (``judge="fk"``:
+  forward kinematics of the measured joints, the paper's; ``"camera"``: the tool pose the
+  camera observed, steps without an observation left out);
+* a planning model: the run's robot file (nominal), or a corrected file of the same arm from
+  kinematic identification (``robot``), optionally with an arrival model fitted to the
+  recorded steps (``arrival=True``: where the arm's joints settle when commanded,
+  :mod:`policies.arrival`); the FK environment, the FK planner and the FK-gradient actor loss
+  all step through it;
+* every update's batch drawn ``real_ratio`` from the real transitions and the rest from the
+  model's; FK planning (the paper's Algorithm 1) starts from the *real* unfinished
+  transitions and stores what it plans with the model's.
+
+The new run records its parent, the recordings (directory and sha256 of every episode file
+read) and the settings in ``lineage.json``; ``fkdrl export`` copies it into the ONNX metadata
+(``fkdrl.lineage``). Recordings are only read.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from policies.algos.config import ALGOS, TrainConfig
+from policies.algos.run_dir import (
+    RunDirError,
+    load_rule_state,
+    load_run_robot,
+    load_weights,
+    read_config,
+    run_id,
+)
+from policies.arrival import ArrivalModel, fit_arrival
+from policies.episodes import RecordingError, Transitions, episode_transitions, load_run
+from policies.robot import RobotModel
+from policies.task import ReachTask
+
+JUDGES = ("fk", "camera")
+LINEAGE_FILE = "lineage.json"
+
+
+class FinetuneError(ValueError):
+    """Fine-tuning cannot start (the message names the run, recording or setting)."""
+
+
+@dataclass(frozen=True)
+class RealData:
+    """Transitions from recordings, as the planning model sees them.
+
+    ``obs``/``next_obs``: ``(N, n + 12)`` with ``p_e`` the planning model's FK of the measured
+    joints; ``action``: ``(N, n)`` normalised policy actions; ``reward``, ``terminated``:
+    recomputed by the judge; ``command``: ``(N, n)`` written goals (rad) for the arrival model.
+    ``files``: ``(path, sha256)`` of every episode file read; ``left_out``: steps the judge
+    could not judge (camera: no observation)."""
+
+    obs: npt.NDArray[np.float64]
+    action: npt.NDArray[np.float64]
+    reward: npt.NDArray[np.float64]
+    next_obs: npt.NDArray[np.float64]
+    terminated: npt.NDArray[np.bool_]
+    command: npt.NDArray[np.float64]
+    files: tuple[tuple[str, str], ...]
+    episodes: int
+    left_out: int
+
+    def __len__(self) -> int:
+        return len(self.reward)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _judged(task: ReachTask, tr: Transitions, judge: str) -> tuple[Any, Any, Any, Any, Any]:
+    """``(obs, next_obs, reward, terminated, keep)`` of one episode's transitions."""
+    n = task.n
+    q, q_next = tr.obs[:, :n], tr.next_obs[:, :n]
+    p_g = tr.obs[:, n + 6:]
+    p_e, p_next = task.tool_pose(q), task.tool_pose(q_next)
+    obs = np.concatenate([q, p_e, p_g], axis=1)
+    next_obs = np.concatenate([q_next, p_next, p_g], axis=1)
+    if judge == "fk":
+        d_prev, d = task.distance(p_e, p_g), task.distance(p_next, p_g)
+        keep = np.ones(len(tr), bool)
+    else:
+        seen = np.all(np.isfinite(tr.next_p_obs[:, :3]), axis=1)
+        obs_pose = np.where(np.isfinite(tr.next_p_obs), tr.next_p_obs, p_next)
+        d = task.distance(obs_pose, p_g)
+        # Before the first step, or after a step the camera missed: the FK distance.
+        d_prev = task.distance(p_e, p_g)
+        for k in range(1, len(tr)):
+            if tr.episode[k] == tr.episode[k - 1] and seen[k - 1]:
+                d_prev[k] = d[k - 1]
+        keep = seen
+    reward = task.reward(d, d_prev)
+    return obs, next_obs, reward, task.success(d), keep
+
+
+def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: str = "fk"
+                     ) -> RealData:
+    """The transitions of every readable episode of the recordings (complete, stopped and
+    interrupted episodes as far as they go), as seen by ``task``'s robot and judged by
+    ``judge``. Raises :class:`FinetuneError` naming the recording when one is not a
+    recording of this robot, or holds no step at all."""
+    if judge not in JUDGES:
+        raise FinetuneError(f"judge must be one of {list(JUDGES)}, got {judge!r}")
+    n = task.n
+    parts: dict[str, list[Any]] = {k: [] for k in ("obs", "action", "reward", "next_obs",
+                                                   "terminated", "command")}
+    files: list[tuple[str, str]] = []
+    episodes = left_out = 0
+    for directory in directories:
+        d = Path(directory)
+        try:
+            rec = load_run(d)
+        except RecordingError as err:
+            raise FinetuneError(str(err)) from err
+        robot = rec.meta.get("robot")
+        name = robot.get("name") if isinstance(robot, dict) else None
+        if isinstance(name, str) and name != task.model.name:
+            raise FinetuneError(f"{str(d)!r} is a recording of robot {name!r}, not "
+                                f"{task.model.name!r}")
+        for e in rec.episodes:
+            if not e.readable:
+                continue
+            try:
+                table = e.table()
+            except RecordingError:
+                continue
+            tr = episode_transitions(table, e.status)
+            if tr.obs.shape[1] != n + 12:
+                raise FinetuneError(f"{str(e.path)!r} records {tr.obs.shape[1] - 12} joints; "
+                                    f"robot {task.model.name!r} has {n}")
+            files.append((str(e.path), _sha256(e.path)))
+            if not len(tr):
+                continue
+            episodes += 1
+            obs, next_obs, reward, term, keep = _judged(task, tr, judge)
+            left_out += int((~keep).sum())
+            parts["obs"].append(obs[keep])
+            parts["next_obs"].append(next_obs[keep])
+            parts["action"].append(task.action_from_joints(tr.action[keep]))
+            parts["reward"].append(reward[keep])
+            parts["terminated"].append(term[keep])
+            parts["command"].append(tr.command[keep])
+    if not parts["obs"] or not sum(len(r) for r in parts["reward"]):
+        raise FinetuneError(
+            f"no recorded step to learn from in {', '.join(repr(str(d)) for d in directories)}"
+            + (f" ({left_out} steps without a camera observation)" if left_out else ""))
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    return RealData(obs=cat["obs"], action=cat["action"], reward=cat["reward"],
+                    next_obs=cat["next_obs"], terminated=cat["terminated"].astype(bool),
+                    command=cat["command"], files=tuple(files), episodes=episodes,
+                    left_out=left_out)
+
+
+@dataclass(frozen=True)
+class FinetuneSettings:
+    """``judge``: how the recorded steps are rewarded; ``real_ratio``: share of each batch
+    from the real transitions (0..1); ``arrival``: fit and plan with an arrival model;
+    ``keep_model_buffer``: start the model transitions from the parent's replay buffer (only
+    when the planning model is the parent's own)."""
+
+    judge: str = "fk"
+    real_ratio: float = 0.25
+    arrival: bool = False
+    keep_model_buffer: bool = True
+
+    def __post_init__(self) -> None:
+        if self.judge not in JUDGES:
+            raise FinetuneError(f"judge must be one of {list(JUDGES)}, got {self.judge!r}")
+        if not (0.0 <= self.real_ratio <= 1.0):
+            raise FinetuneError(f"real_ratio must be within [0, 1], got {self.real_ratio!r}")
+
+
+def _check_same_arm(parent: RobotModel, robot: RobotModel) -> None:
+    if robot.name != parent.name or robot.joint_names != parent.joint_names:
+        raise FinetuneError(f"planning robot {robot.name!r} {list(robot.joint_names)} is not "
+                            f"the run's robot {parent.name!r} {list(parent.joint_names)}")
+    if not (robot.sha256 == parent.sha256 or robot.is_or_corrects(parent.sha256)):
+        raise FinetuneError(
+            f"planning robot {robot.source} is neither the run's robot file nor a corrected "
+            f"copy of it (derived_from sha256 {parent.sha256[:12]}...)")
+
+
+def _config(parent_cfg: TrainConfig, robot: RobotModel, algo: str | None,
+            arrival: bool) -> TrainConfig:
+    algo = algo or parent_cfg.algo
+    if algo not in ALGOS:
+        raise FinetuneError(f"unknown algorithm {algo!r}; choose one of {list(ALGOS)}")
+    if algo.split("-")[-1] != parent_cfg.rule:
+        raise FinetuneError(
+            f"--algo {algo}: the run was trained with {parent_cfg.algo!r}, whose critics and "
+            f"optimisers are {parent_cfg.rule.upper()}'s; fine-tune with a "
+            f"{parent_cfg.rule}-based algorithm")
+    family = algo.split("-")[0] if "-" in algo else "plain"
+    return dataclasses.replace(
+        parent_cfg, robot=robot.source.removeprefix("builtin:"), robot_sha256=robot.sha256,
+        algo=algo, planning=family == "fk", update_matched=False,
+        fk_weight=(parent_cfg.fk_weight or 1.0) if family == "fkg" else 0.0,
+        arrival=arrival, learning_starts=0)
+
+
+def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Path, *,
+             robot: RobotModel | None = None, algo: str | None = None,
+             settings: FinetuneSettings | None = None, updates: int | None = None,
+             minutes: float | None = None, progress: bool = True) -> dict[str, Any]:
+    """Fine-tune run ``parent`` on ``recordings`` into the new run directory ``out`` (see the
+    module docstring). Budget: ``updates`` gradient updates and/or ``minutes``. Returns the
+    new run's summary (with ``lineage``)."""
+    from policies.algos.buffer import ReplayBuffer
+    from policies.algos.trainer import Trainer, versions
+
+    s = settings or FinetuneSettings()
+    parent_dir, out_dir = Path(parent), Path(out)
+    if updates is None and minutes is None:
+        raise FinetuneError("give a budget: updates and/or minutes")
+    try:
+        parent_cfg = read_config(parent_dir)
+        parent_model = load_run_robot(parent_dir, parent_cfg)
+        state = load_weights(parent_dir / "checkpoint.pt")
+    except RunDirError as err:
+        raise FinetuneError(f"parent run: {err}") from err
+    model = robot or parent_model
+    _check_same_arm(parent_model, model)
+    if (out_dir / "config.json").exists():
+        raise FinetuneError(f"{out_dir} already holds a run; choose a new directory")
+    cfg = _config(parent_cfg, model, algo, s.arrival)
+    task = ReachTask(model, cfg.task)
+    real = real_transitions(task, recordings, s.judge)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    arrival_model: ArrivalModel | None = None
+    if s.arrival:
+        arrival_model = fit_arrival(model, real.command, real.next_obs[:, :task.n],
+                                    real.obs[:, :task.n])
+        arrival_model.save(out_dir / "arrival.json")
+    data = cfg.to_dict()
+    data["versions"] = versions()
+    data["run_id"] = f"{out_dir.name}-{time.strftime('%Y%m%dT%H%M%S')}"
+    (out_dir / "config.json").write_text(json.dumps(data, indent=2, sort_keys=True),
+                                         encoding="utf-8")
+    lineage = {
+        "parent": {"run_id": run_id(parent_dir), "directory": str(parent_dir),
+                   "algorithm": parent_cfg.algo, "robot_sha256": parent_cfg.robot_sha256},
+        "recordings": [str(Path(r)) for r in recordings],
+        "episode_files": [{"path": p, "sha256": h} for p, h in real.files],
+        "episodes": real.episodes, "transitions": len(real), "judge": s.judge,
+        "left_out_steps": real.left_out, "real_ratio": s.real_ratio,
+        "planning_robot": {"name": model.name, "source": model.source, "sha256": model.sha256},
+        "arrival": None if arrival_model is None else {
+            "residual_deg": [math.degrees(v) for v in arrival_model.residual_rad],
+            "samples": arrival_model.samples},
+        "algorithm": cfg.algo,
+    }
+    (out_dir / LINEAGE_FILE).write_text(json.dumps(lineage, indent=2), encoding="utf-8")
+
+    trainer = Trainer(cfg, out_dir, model)
+    try:
+        load_rule_state(trainer.rule, state, parent_dir / "checkpoint.pt")
+        if s.keep_model_buffer and model.sha256 == parent_model.sha256 and not s.arrival \
+                and (parent_dir / "buffer.npz").is_file():
+            trainer.buffer.load(parent_dir / "buffer.npz")
+        real_buf = ReplayBuffer(len(real), task.obs_dim, task.act_dim)
+        real_buf.add(real.obs, real.action, real.reward, real.next_obs, real.terminated)
+        trainer.real_buffer, trainer.real_ratio = real_buf, s.real_ratio
+        if trainer.planner is not None:
+            trainer.planner.start_from = real_buf
+        summary = trainer.run(None, None, minutes, progress, updates=updates)
+    finally:
+        trainer.env.close()
+    summary["lineage"] = lineage
+    return summary
+
+
+def read_lineage(run_dir: str | Path) -> dict[str, Any] | None:
+    """A fine-tuned run's ``lineage.json`` (``None`` for a run trained from scratch)."""
+    p = Path(run_dir) / LINEAGE_FILE
+    if not p.is_file():
+        return None
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise RunDirError(f"{p}: not readable lineage ({err})") from err
+    return data if isinstance(data, dict) else None
