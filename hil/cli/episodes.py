@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.cli import CliError
+from hil.cli.diagnose import register as register_diagnose
 from hil.cli.run import _fmt, _json_ready, print_summary
 
 
@@ -32,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     show.add_argument("episode", type=int, nargs="?", help="episode index")
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=cmd_episodes_show)
+    register_diagnose(esub)
 
 
 # -- fkdrl episodes ---------------------------------------------------------------------------
