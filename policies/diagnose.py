@@ -898,8 +898,13 @@ def _tool_figure(d: Diagnosis, path: Path) -> Path:
                    label="not observed")
     if pts:
         p = np.array(pts)
-        sc = bx.scatter(p[:, 0], p[:, 1], c=p[:, 2] * 1e3, cmap="magma", s=30)
-        fig.colorbar(sc, ax=bx, label="|p_obs - p_e| (mm)")
+        mm = p[:, 2] * 1e3
+        # Scaled to the 95th percentile, so one bad view does not wash out the rest.
+        top = float(np.percentile(mm, 95))
+        sc = bx.scatter(p[:, 0], p[:, 1], c=mm, cmap="magma_r", s=30, vmin=0.0,
+                        vmax=max(top, 1e-3), edgecolors="0.3", linewidths=0.4)
+        fig.colorbar(sc, ax=bx, label="|p_obs - p_e| (mm)",
+                     extend="max" if mm.max() > top else "neither")
         bx.set_title("tool at step ends (FK), coloured by the camera-vs-FK error")
     else:
         bx.set_title("camera vs FK: not observed")
