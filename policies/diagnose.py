@@ -345,7 +345,11 @@ def _read(rec: EpisodeRecord) -> tuple[pa.Table | None, list[str]]:
         return None, [*damage, str(err)]
     missing = [c for c in _NEEDED if c not in table.column_names]
     if missing:
-        return None, [*damage, f"{str(rec.path)!r}: columns {missing} missing: not diagnosed"]
+        named = f"{str(rec.path)!r}: "
+        if any(x.startswith(named) for x in damage):  # load_run named the columns
+            return None, [f"{x}; not diagnosed" if x.startswith(named) else x
+                          for x in damage]
+        return None, [*damage, f"{named}columns {missing} missing; not diagnosed"]
     return table, damage
 
 
@@ -777,12 +781,13 @@ def format_diagnosis(d: Diagnosis) -> str:
     several = len(d.sources) > 1
     run_head = f"{'run':24s} " if several else ""
     w(f"  {run_head}{'ep':>4s} {'status':12s} {'steps':>5s} {'success':>7s} "
-      f"{'FK-target':>9s} {'camera-FK':>9s}  cause")
+      f"{'FK-target':>9s} {'camera-FK':>9s} {'cam-target':>10s}  cause")
     for e in d.episodes:
         succ = "-" if e.success is None else ("yes" if e.success else "no")
         run = f"{Path(e.source).name[:24]:24s} " if several else ""
         w(f"  {run}{e.index:4d} {e.status:12s} {e.steps:5d} {succ:>7s} "
-          f"{_mm(e.final_fk_pos):>9s} {_mm(e.final_obs_fk):>9s}  {e.cause or ''}".rstrip())
+          f"{_mm(e.final_fk_pos):>9s} {_mm(e.final_obs_fk):>9s} {_mm(e.final_obs_target):>10s}"
+          f"  {e.cause or ''}".rstrip())
     damage = [*d.damage, *(x for e in d.episodes for x in e.damage)]
     if damage:
         w("")

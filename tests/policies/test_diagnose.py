@@ -175,6 +175,10 @@ def test_injected_faults_are_measured(recording: Path) -> None:
     assert [(e.status, e.steps, e.success) for e in d.episodes] == \
         [(STATUS_COMPLETE, len(YAW), False)] * 2
     assert all(e.final_obs_fk == pytest.approx(0.003) for e in d.episodes)
+    for e in d.episodes:  # the camera-seen error to the target, from the last step end
+        assert e.target is not None and e.final_fk_pos is not None
+        assert e.final_obs_target is not None
+        assert abs(e.final_obs_target - e.final_fk_pos) <= 0.003 + 1e-9
 
 
 def test_report_and_json_name_the_faults(recording: Path) -> None:
