@@ -86,7 +86,12 @@ def cmd_episodes_diagnose(args: argparse.Namespace) -> int:
         except DiagnosisError as err:
             raise CliError(str(err)) from err
     recordings = []
+    seen: set[Path] = set()
     for d in args.dirs:
+        if d.resolve() in seen:
+            print(f"fkdrl: warning: {str(d)!r} named twice: diagnosed once", file=sys.stderr)
+            continue
+        seen.add(d.resolve())
         why = _not_a_recording(d)
         if why is not None:
             raise CliError(why)

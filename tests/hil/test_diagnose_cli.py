@@ -145,6 +145,14 @@ def test_out_without_matplotlib_is_refused_naming_the_extra(
     assert not (tmp_path / "fig" / "joints.png").exists()
 
 
+def test_a_directory_named_twice_is_diagnosed_once(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = _record(tmp_path / "run")
+    rc, out, err = _run(capsys, str(run), str(tmp_path / "." / "run"), "--json")
+    assert rc == 0 and "named twice: diagnosed once" in err
+    assert json.loads(out)["sources"] == [str(run)]
+
+
 def test_bad_flags_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = _record(tmp_path / "run")
     rc, _, err = _run(capsys, str(run), "--motion-floor", "nan")
