@@ -54,11 +54,19 @@ SPREAD_OFFSET = math.radians(1.5)
 hobby servo's free play and deadband. The priors keep a fit from few distinct poses (a reach
 policy repeats its command) from explaining them with large, cancelling terms."""
 MIN_SAMPLES = 8
+NO_LOAD = 1e-6
+"""A predicted sag below this (rad) is no load: its sign is taken as 0 (a vertical axis, or
+a balanced pose), so float rounding does not pick a flank of the play."""
 _G_HAT = np.array([0.0, 0.0, -1.0])
 
 
 class ArrivalError(ValueError):
     """An arrival model cannot be fitted or read (the message names the file or the data)."""
+
+
+def _load_sign(sag: FloatArray) -> FloatArray:
+    out: FloatArray = np.where(np.abs(sag) > NO_LOAD, np.sign(sag), 0.0)
+    return out
 
 
 def _frames(model: RobotModel, q: FloatArray) -> FloatArray:
@@ -108,7 +116,7 @@ class ArrivalModel:
         ca = np.asarray(c, dtype=np.float64)
         feats = gravity_features(model, ca)
         out = np.stack([f @ np.asarray(b) for f, b in zip(feats, self.beta, strict=True)], -1)
-        return (out + np.asarray(self.play) * np.sign(out)
+        return (out + np.asarray(self.play) * _load_sign(out)
                 + np.asarray(self.follow) * np.sign(ca - np.asarray(p, dtype=np.float64))
                 + np.asarray(self.bias))
 
@@ -183,7 +191,7 @@ def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
         spreads = np.array([SPREAD_BETA] * m + [SPREAD_OFFSET] * 2)
         x = _ridge_fit(np.hstack([F, motion, ones]), E[:, j], spreads)
         load = F @ x[:-2]
-        A2 = np.hstack([F, np.sign(load)[:, None], motion, ones])
+        A2 = np.hstack([F, _load_sign(load)[:, None], motion, ones])
         x2 = _ridge_fit(A2, E[:, j], np.append(spreads, SPREAD_OFFSET))
         resid = E[:, j] - A2 @ x2
         betas.append(tuple(float(v) for v in x2[:-3]))

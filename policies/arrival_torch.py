@@ -6,6 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
+from policies.arrival import NO_LOAD
 from policies.kinematics_torch import TorchFK
 from policies.robot import RobotModel
 
@@ -45,5 +46,6 @@ class TorchArrival(torch.nn.Module):
                     for k in range(j + 1, self.n + 1)]
             out.append(torch.stack(cols, -1) @ self.betas[j])
         sag = torch.stack(out, -1)
-        return (sag + self.play * torch.sign(sag) + self.follow * torch.sign(c - p)
+        load = torch.where(sag.abs() > NO_LOAD, torch.sign(sag), torch.zeros_like(sag))
+        return (sag + self.play * load + self.follow * torch.sign(c - p)
                 + self.bias)

@@ -46,7 +46,7 @@ from policies.algos.run_dir import (
     read_config,
     run_id,
 )
-from policies.arrival import ArrivalModel, fit_arrival
+from policies.arrival import ArrivalError, ArrivalModel, fit_arrival
 from policies.episodes import RecordingError, Transitions, episode_transitions, load_run
 from policies.robot import RobotModel
 from policies.task import ReachTask
@@ -193,14 +193,19 @@ class FinetuneSettings:
             raise FinetuneError(f"real_ratio must be within [0, 1], got {self.real_ratio!r}")
 
 
+def _root(model: RobotModel) -> str:
+    """The sha256 of the arm's original robot file (a corrected file names it)."""
+    return model.derived_from.sha256 if model.derived_from is not None else model.sha256
+
+
 def _check_same_arm(parent: RobotModel, robot: RobotModel) -> None:
     if robot.name != parent.name or robot.joint_names != parent.joint_names:
         raise FinetuneError(f"planning robot {robot.name!r} {list(robot.joint_names)} is not "
                             f"the run's robot {parent.name!r} {list(parent.joint_names)}")
-    if not (robot.sha256 == parent.sha256 or robot.is_or_corrects(parent.sha256)):
+    if _root(robot) != _root(parent):
         raise FinetuneError(
             f"planning robot {robot.source} is neither the run's robot file nor a corrected "
-            f"copy of it (derived_from sha256 {parent.sha256[:12]}...)")
+            f"copy of the same original (sha256 {_root(parent)[:12]}...)")
 
 
 def _config(parent_cfg: TrainConfig, robot: RobotModel, algo: str | None,
@@ -249,11 +254,15 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
     task = ReachTask(model, cfg.task)
     real = real_transitions(task, recordings, s.judge)
 
-    out_dir.mkdir(parents=True, exist_ok=True)
     arrival_model: ArrivalModel | None = None
     if s.arrival:
-        arrival_model = fit_arrival(model, real.command, real.next_obs[:, :task.n],
-                                    real.obs[:, :task.n])
+        try:
+            arrival_model = fit_arrival(model, real.command, real.next_obs[:, :task.n],
+                                        real.obs[:, :task.n])
+        except ArrivalError as err:
+            raise FinetuneError(f"arrival model: {err}: record more episodes") from err
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if arrival_model is not None:
         arrival_model.save(out_dir / "arrival.json")
     data = cfg.to_dict()
     data["versions"] = versions()

@@ -46,6 +46,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hil.cli.episodes",
     "hil.cli.calibrate",
     "hil.cli.finetune",
+    "hil.cli.improve",
 )
 
 EXIT_BUG = 1

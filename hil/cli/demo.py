@@ -178,7 +178,10 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     except ValueError as err:
         raise CliError(f"--faults: {err}") from err
     task = ReachTask(model, policy.task_config)
-    mock = MockRobot(model, args.protocol, faults=faults, seed=args.seed, realtime=True,
+    # The arm itself is its robot file's (with its realism); the runner may be given a
+    # corrected file of the same arm (`fkdrl improve` after an identification).
+    body = getattr(args, "arm_robot", None) or model
+    mock = MockRobot(body, args.protocol, faults=faults, seed=args.seed, realtime=True,
                      realism=args.realism, realism_seed=args.realism_seed)
     vcam = default_virtual_camera(mock.world, lock=mock.world_lock)
     camera = ThreadedCamera(CallableSource(vcam.render), max_age=cfg.max_frame_age,
@@ -212,11 +215,13 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         with mock.world_lock:
             true_pose = mock.world.tool_pose()
         pos, rot = task.errors(true_pose, np.array(result.target))
+        true_success = bool(task.success(task.distance(true_pose, np.array(result.target))))
         bx, by, _ = blocks[result.index]
         det = result.detection or {}
         loc_err = (float(np.hypot(det["xy"][0] - bx, det["xy"][1] - by))
                    if det.get("xy") else math.nan)
         result.extra.update(true_pos_error=float(pos), true_rot_error=float(rot),
+                            true_success=true_success,
                             true_tool_pose=true_pose.tolist(), block_true=list(blocks[result.index]),
                             localization_error_m=loc_err)
         verdict = f"success in {result.steps} steps" if result.success else \
@@ -278,11 +283,14 @@ def _demo_summary(outcome: Any, runner: Any, model: Any, policy_path: Path, cal_
         "calibration_source": cal_source,
         "final_pos_error_true_m": stats("true_pos_error"),
         "final_rot_error_true_rad": stats("true_rot_error"),
+        "true_success_rate": (sum(bool(r.extra.get("true_success")) for r in outcome.results)
+                              / len(outcome.results)) if outcome.results else None,
         "localization_error_m": stats("localization_error_m"),
         "recording": str(out / "recording"),
         "per_episode": [{"index": r.index, "status": r.status, "steps": r.steps,
                          "pos_error_fk_m": r.pos_error, "rot_error_fk_rad": r.rot_error,
                          "pos_error_true_m": r.extra.get("true_pos_error"),
+                         "true_success": r.extra.get("true_success"),
                          "localization_error_m": r.extra.get("localization_error_m")}
                         for r in outcome.results],
     })

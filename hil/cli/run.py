@@ -148,6 +148,9 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
         print(f"  final error simulator (true tool pose) position mean {_fmt(pt['mean'], 1e3)} "
               f"mm, median {_fmt(pt['median'], 1e3)} mm; orientation mean "
               f"{_fmt(rt['mean'], 180 / math.pi)} deg")
+        if summary.get("true_success_rate") is not None:
+            print(f"  true success   {summary['true_success_rate'] * 100:.0f}% (the simulator's "
+                  "tool pose within the task's eps)")
     loop = summary["loop"]
     ph = loop.get("phases_s", {})
     phase_txt = ", ".join(f"{k} {_fmt(v['median'], 1e3, 2)}" for k, v in ph.items())

@@ -1,0 +1,371 @@
+"""``fkdrl improve``: rounds of run-and-record, identify and/or fine-tune, export, run again.
+
+Round ``r`` runs ``--episodes-per-round`` episodes on fresh block placements with the round's
+policy (on the mock: ``fkdrl demo``'s session, with the simulator's truth; on hardware:
+``fkdrl run``'s), then learns from every recording so far and exports the next round's
+policy; after the last round one more session measures the final policy. Every phase writes
+into its own folder and is noted in ``improve.json`` when done, so a crashed or interrupted
+``improve`` continues where it stopped (a session cut off is kept aside, renamed, and run
+again; a learning phase cut off is redone).
+
+Strategies:
+  ``identify``  fit the arm (kinematic identification from the camera-observed tool poses
+                where the recordings have them, with a prior; the arrival model of where the
+                joints settle), then fine-tune in that model only
+  ``finetune``  fine-tune with the recorded transitions beside the nominal FK model's
+  ``both``      the identified model and the recorded transitions
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from hil.cli import EXIT_SAFE_STOP, SEED, CliError, add_realism_options, integer, out_dir, robot_arg
+from policies.algos.config import ALGOS
+
+STATE_FILE = "improve.json"
+STATE_FORMAT = "fkdrl-improve/1"
+STRATEGIES = ("finetune", "identify", "both")
+# The settings a resumed improve must share with the one that started the folder.
+_SAME = ("robot", "policy", "strategy", "judge", "episodes_per_round", "mock", "port",
+         "protocol", "realism", "realism_seed", "seed", "algo", "updates")
+
+EPILOG = """\
+example (the mock, a worn arm):
+  fkdrl train --robot arm4 --algo fkg-td3 --preset fast --minutes 3 --out runs/arm4
+  fkdrl export --run runs/arm4 --out runs/arm4.onnx
+  fkdrl improve --robot arm4 --policy runs/arm4.onnx --mock --realism worn \\
+      --rounds 2 --episodes-per-round 10 --out runs/improve-arm4
+
+hardware: replace --mock and its realism with --port URL --protocol P --calibration C
+--camera CAM; every session is fkdrl run's (safe stop, torque ramp, tracking monitor).
+The run directory the policy was exported from (its fkdrl.run_id) is found under
+--runs (default runs/) or given with --run.
+"""
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
+    p = sub.add_parser(
+        "improve", help="rounds of run, record, identify/fine-tune, export, run again",
+        description="Improve a policy on the arm it runs on: each round records episodes "
+                    "with the current policy, learns from all recordings so far and exports "
+                    "the next policy; prints each round's success on fresh targets. "
+                    "Resumable: run the same command again to continue.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robot", type=robot_arg, required=True,
+                   help="the arm's robot file (built-in name or YAML)")
+    p.add_argument("--policy", type=Path, required=True, help="exported .onnx policy to start from")
+    p.add_argument("--run", type=Path, default=None,
+                   help="its training run directory (default: found by the policy's run id)")
+    p.add_argument("--runs", type=Path, default=Path("runs"),
+                   help="where to look for that run (default runs/)")
+    p.add_argument("--rounds", type=integer(1, 50), default=3,
+                   help="learning rounds (default 3)")
+    p.add_argument("--episodes-per-round", type=integer(1, 1000), default=10,
+                   help="episodes recorded per round (default 10)")
+    p.add_argument("--out", type=out_dir, required=True, help="folder of the rounds")
+    p.add_argument("--strategy", choices=STRATEGIES, default="both",
+                   help="what each round learns (default both; see fkdrl improve --help)")
+    p.add_argument("--judge", choices=("fk", "camera"), default="fk",
+                   help="how recorded steps are rewarded when fine-tuning (default fk)")
+    p.add_argument("--updates", type=integer(1, 10**7), default=2000,
+                   help="fine-tuning updates per round (default 2000)")
+    p.add_argument("--algo", choices=ALGOS, default=None,
+                   help="fine-tuning algorithm (default: the run's)")
+    p.add_argument("--seed", type=SEED, default=0,
+                   help="seed of the block placements (round r uses seed * 1000 + r)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--mock", action="store_true",
+                     help="the mock arm in this process, with its virtual camera")
+    src.add_argument("--port", help="servo bus port or URL of the real arm")
+    p.add_argument("--protocol", default=None,
+                   help="servo protocol (default: the robot's family; mock: feetech)")
+    p.add_argument("--calibration", type=Path, help="hardware: calibration file")
+    p.add_argument("--camera", help="hardware: camera index or URL")
+    p.add_argument("--max-steps", type=integer(1, 10_000), default=None,
+                   help="MDP steps per episode (default: the policy's)")
+    add_realism_options(p)
+    p.set_defaults(func=cmd_improve)
+
+
+# -- state ------------------------------------------------------------------------------------
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2), encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    return {"robot": args.robot.source, "policy": str(args.policy.resolve()),
+            "strategy": args.strategy, "judge": args.judge,
+            "episodes_per_round": args.episodes_per_round, "mock": bool(args.mock),
+            "port": args.port, "protocol": args.protocol, "realism": args.realism,
+            "realism_seed": args.realism_seed, "seed": args.seed, "algo": args.algo,
+            "updates": args.updates}
+
+
+def _load_state(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
+    path = out / STATE_FILE
+    if not path.is_file():
+        if out.exists() and any(out.iterdir()):
+            raise CliError(f"{out} is not empty and holds no {STATE_FILE}: choose a new --out")
+        out.mkdir(parents=True, exist_ok=True)
+        fresh: dict[str, Any] = {"format": STATE_FORMAT, "settings": settings, "rounds": []}
+        _write_json(path, fresh)
+        return fresh
+    try:
+        state: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as err:
+        raise CliError(f"{path}: not readable ({err})") from err
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise CliError(f"{path}: not an {STATE_FORMAT} file")
+    before: dict[str, Any] = state.get("settings") or {}
+    changed = [k for k in _SAME if before.get(k) != settings.get(k)]
+    if changed:
+        raise CliError(f"{out} holds an improve started with other settings ("
+                       + ", ".join(f"{k}: {before.get(k)!r} then, {settings.get(k)!r} now"
+                                   for k in changed) + "); continue with the same ones or "
+                       "choose a new --out")
+    return state
+
+
+def _find_run(args: argparse.Namespace) -> Path:
+    from policies.algos.run_dir import RunDirError, run_id
+    from policies.onnx_policy import OnnxPolicy, PolicyLoadError
+
+    if args.run is not None:
+        if not (args.run / "config.json").is_file():
+            raise CliError(f"--run: {args.run} is not a run directory (no config.json)")
+        return Path(args.run)
+    try:
+        wanted = OnnxPolicy.load(args.policy, args.robot).metadata.run_id
+    except PolicyLoadError as err:
+        raise CliError(f"--policy: {err}") from err
+    for cfg in sorted(args.runs.glob("*/config.json")) if args.runs.is_dir() else []:
+        try:
+            if run_id(cfg.parent) == wanted:
+                return cfg.parent
+        except RunDirError:
+            continue
+    raise CliError(f"the training run of {args.policy} (fkdrl.run_id {wanted!r}) is not under "
+                   f"{args.runs}/: fine-tuning continues that run (its checkpoint.pt); pass "
+                   "--run DIR, or train one and export it")
+
+
+# -- one session ------------------------------------------------------------------------------
+
+
+def _session(args: argparse.Namespace, robot_ref: str, policy: Path, out: Path,
+             seed: int) -> tuple[dict[str, Any], int]:
+    """Run and record one round's episodes; ``(summary, exit status)``."""
+    from hil.cli import build_parser
+
+    n = str(args.episodes_per_round)
+    common = ["--robot", robot_ref, "--policy", str(policy), "--episodes", n,
+              "--out", str(out)]
+    if args.max_steps is not None:
+        common += ["--max-steps", str(args.max_steps)]
+    if args.mock:
+        from hil.cli.demo import run_demo
+
+        argv = ["demo", *common, "--seed", str(seed), "--protocol", args.protocol or "feetech",
+                "--realism", args.realism, "--realism-seed", str(args.realism_seed)]
+        ns = build_parser().parse_args(argv)
+        ns.arm_robot = args.robot  # the arm is the robot file's; the runner's may be corrected
+        return run_demo(ns)
+    from hil.cli.run import cmd_run
+
+    argv = ["run", *common, "--port", args.port]
+    for flag, value in (("--protocol", args.protocol), ("--calibration", args.calibration),
+                        ("--camera", args.camera)):
+        if value is not None:
+            argv += [flag, str(value)]
+    ns = build_parser().parse_args(argv)
+    code = cmd_run(ns)
+    run_file = out / "run.json"
+    summary = json.loads(run_file.read_text(encoding="utf-8")).get("summary", {}) \
+        if run_file.is_file() else {}
+    return summary, code
+
+
+def _figures(summary: dict[str, Any], recording: Path) -> dict[str, Any]:
+    def median(key: str) -> float | None:
+        v = (summary.get(key) or {}).get("median")
+        return None if v is None else float(v)
+
+    return {"episodes": summary.get("episodes"), "success_rate": summary.get("success_rate"),
+            "true_success_rate": summary.get("true_success_rate"),
+            "fk_pos_median_mm": None if median("final_pos_error_fk_m") is None
+            else median("final_pos_error_fk_m") * 1e3,  # type: ignore[operator]
+            "true_pos_median_mm": None if median("final_pos_error_true_m") is None
+            else median("final_pos_error_true_m") * 1e3,  # type: ignore[operator]
+            "true_pos_mean_mm": None if (summary.get("final_pos_error_true_m") or {}).get(
+                "mean") is None else summary["final_pos_error_true_m"]["mean"] * 1e3,
+            "mean_steps": summary.get("mean_steps"), "recording": str(recording)}
+
+
+# -- learning ---------------------------------------------------------------------------------
+
+
+def _identify(args: argparse.Namespace, recordings: list[Path], rd: Path,
+              note: Any) -> tuple[Any, dict[str, Any]]:
+    """The planning robot of ``identify``/``both``: a corrected file where the recordings
+    observed the tool, else the robot file; and what was done."""
+    from calibration.kinematics_id import (
+        IdentificationError,
+        Prior,
+        identify_kinematics,
+        write_corrected_robot,
+    )
+    from calibration.recorded_poses import RecordedPosesError, poses_from_recordings
+
+    try:
+        poses = poses_from_recordings(args.robot, recordings)
+    except RecordedPosesError as err:
+        note(f"  kinematics not identified: {err}")
+        return args.robot, {"kinematics": None, "why": str(err)}
+    try:
+        rotations = poses.rotations if poses.rotation_count else None
+        result = identify_kinematics(args.robot, poses.q, poses.positions, rotations=rotations,
+                                     base="known", prior=Prior())
+    except IdentificationError as err:
+        note(f"  kinematics not identified: {err}")
+        return args.robot, {"kinematics": None, "why": str(err)}
+    robot = write_corrected_robot(result, rd / "robot.yaml", derived_from=poses.description())
+    note(f"  kinematics identified from {len(poses)} observed tool poses: residual median "
+         f"{result.residual_before.median_mm:.2f} -> {result.residual_after.median_mm:.2f} mm")
+    return robot, {"kinematics": str(rd / "robot.yaml"), "samples": len(poses),
+                   "residual_mm": {"before": result.residual_before.to_dict(),
+                                   "after": result.residual_after.to_dict()}}
+
+
+def _learn(args: argparse.Namespace, state: dict[str, Any], r: int, parent: Path,
+           note: Any) -> dict[str, Any]:
+    from policies.export import export_run
+    from policies.finetune import FinetuneSettings, finetune
+
+    out = args.out
+    rd = out / f"round-{r}"
+    recordings = [out / e["session"]["recording"] for e in state["rounds"][:r + 1]]
+    identify = args.strategy in ("identify", "both")
+    what: dict[str, Any] = {}
+    robot = args.robot
+    if identify:
+        robot, what = _identify(args, recordings, rd, note)
+    settings = FinetuneSettings(judge=args.judge, arrival=identify,
+                                real_ratio=0.0 if args.strategy == "identify" else 0.25)
+    partial = rd / "run.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    t0 = time.monotonic()
+    summary = finetune(parent, recordings, partial, robot=robot, algo=args.algo,
+                       settings=settings, updates=args.updates, progress=False)
+    run = rd / "run"
+    if run.exists():
+        shutil.rmtree(run)
+    partial.rename(run)
+    nxt = out / f"round-{r + 1}"
+    nxt.mkdir(parents=True, exist_ok=True)
+    export_run(run, nxt / "policy.onnx")
+    note(f"  fine-tuned {summary['updates']} updates on {summary['lineage']['transitions']} "
+         f"recorded steps in {time.monotonic() - t0:.0f} s -> {nxt / 'policy.onnx'}")
+    return {**what, "run": str(run.relative_to(out)),
+            "robot": robot.source.removeprefix("builtin:"),
+            "policy": str((nxt / "policy.onnx").relative_to(out)),
+            "transitions": summary["lineage"]["transitions"], "updates": summary["updates"]}
+
+
+# -- the verb ---------------------------------------------------------------------------------
+
+
+def _pct(v: Any) -> str:
+    return "   -  " if v is None else f"{v * 100:5.1f}%"
+
+
+def _mm(v: Any) -> str:
+    return "    -  " if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:6.2f}"
+
+
+def print_rounds(state: dict[str, Any]) -> None:
+    print("round  policy                        episodes  success  true success  "
+          "FK pos p50 mm  true pos p50 mm")
+    for e in state["rounds"]:
+        s = e.get("session")
+        if not s:
+            continue
+        print(f"{e['round']:5d}  {e['policy']:<28}  {s['episodes'] or 0:8d}  "
+              f"{_pct(s['success_rate'])}    {_pct(s['true_success_rate'])}       "
+              f"{_mm(s['fk_pos_median_mm'])}          {_mm(s['true_pos_median_mm'])}")
+
+
+def cmd_improve(args: argparse.Namespace) -> int:
+    from policies.finetune import FinetuneError
+
+    if args.port is not None and (args.calibration is None or args.camera is None):
+        raise CliError("--port needs --calibration and --camera (the camera locates the block)")
+    if args.port is not None and args.realism != "ideal":
+        raise CliError("--realism is the mock's: a real arm is as worn as it is")
+    if not args.policy.is_file():
+        raise CliError(f"--policy: {args.policy} is not a file")
+    parent = _find_run(args)
+    state = _load_state(args.out, _settings(args))
+
+    def note(text: str) -> None:
+        print(text, file=sys.stderr, flush=True)
+
+    def save() -> None:
+        _write_json(args.out / STATE_FILE, state)
+
+    rounds = state["rounds"]
+    for r in range(args.rounds + 1):
+        if r == len(rounds):
+            prev = rounds[r - 1]["learned"] if r else None
+            rounds.append({"round": r,
+                           "policy": prev["policy"] if prev else str(args.policy.resolve()),
+                           "robot": prev["robot"] if prev else args.robot.source.removeprefix(
+                               "builtin:"),
+                           "session": None, "learned": None})
+            save()
+        entry = rounds[r]
+        rd = args.out / f"round-{r}"
+        rd.mkdir(parents=True, exist_ok=True)
+        if entry["session"] is None:
+            session = rd / "session"
+            if session.exists():  # cut off last time: kept aside, run again
+                session.rename(rd / f"session.incomplete-{time.strftime('%Y%m%dT%H%M%S')}")
+            policy = Path(entry["policy"])
+            policy = policy if policy.is_absolute() else args.out / policy
+            note(f"round {r}: {args.episodes_per_round} episodes with {policy}")
+            summary, code = _session(args, entry["robot"], policy, session,
+                                     args.seed * 1000 + r)
+            if code != 0:
+                print_rounds(state)
+                note(f"round {r}: the session stopped (exit {code}); run the same command to "
+                     "continue")
+                return code if code == EXIT_SAFE_STOP else EXIT_SAFE_STOP
+            recording = session / "recording" if args.mock else session
+            entry["session"] = _figures(summary, recording.relative_to(args.out))
+            save()
+        if r == args.rounds:
+            break
+        if entry["learned"] is None:
+            note(f"round {r}: learning ({args.strategy}) from "
+                 f"{(r + 1) * args.episodes_per_round} recorded episodes")
+            try:
+                entry["learned"] = _learn(args, state, r, parent, note)
+            except FinetuneError as err:
+                raise CliError(f"round {r}: fine-tuning refused: {err}") from err
+            save()
+        parent = args.out / entry["learned"]["run"]
+    print_rounds(state)
+    return 0

@@ -1,0 +1,104 @@
+"""The arrival model: where a servo arm settles when commanded (``policies.arrival``)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policies.arrival import ArrivalError, ArrivalModel, fit_arrival, gravity_features, load_arrival
+from policies.kinematics import body_clearances
+from policies.robot import load_robot
+
+DEG = math.radians(1.0)
+
+
+def true_arrival(name: str) -> ArrivalModel:
+    """A known arm: sag on the loaded joints, play on the load's side and with the motion."""
+    model = load_robot(name)
+    n = model.n_joints
+    beta = tuple(tuple(0.05 * (k + 1) * (-1) ** k for k in range(n - j)) for j in range(n))
+    return ArrivalModel(robot=name, beta=beta, play=tuple([0.4 * DEG] * n),
+                        follow=tuple([0.3 * DEG] * n), bias=tuple([0.1 * DEG] * n),
+                        residual_rad=(0.0,) * n, samples=0)
+
+
+def commands(name: str, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    model = load_robot(name)
+    rng = np.random.default_rng(seed)
+    half = math.radians(40.0)
+    lo = np.maximum(model.lower, model.home_q - half)
+    hi = np.minimum(model.upper, model.home_q + half)
+    c = rng.uniform(lo, hi, size=(4 * count, model.n_joints))
+    c = c[np.min(body_clearances(model, c), axis=-1) > 0.02][:count]
+    start = np.roll(c, 1, axis=0)
+    return c, start
+
+
+@pytest.mark.parametrize("name", ["arm4", "arm7"])
+def test_the_fit_recovers_a_known_arm(name: str) -> None:
+    model = load_robot(name)
+    truth = true_arrival(name)
+    c, p = commands(name, 300, 1)
+    rng = np.random.default_rng(2)
+    q = truth.arrive(model, c, p) + rng.normal(0.0, 0.05 * DEG, c.shape)
+    fitted = fit_arrival(model, c[:200], q[:200], p[:200])
+    err = np.abs(fitted.arrive(model, c[200:], p[200:]) - truth.arrive(model, c[200:], p[200:]))
+    raw = np.abs(c[200:] - truth.arrive(model, c[200:], p[200:]))
+    assert np.median(raw) > 0.3 * DEG
+    assert np.median(err) < 0.05 * DEG
+
+
+def test_a_vertical_axis_carries_no_load() -> None:
+    model = load_robot("arm4")
+    c, _ = commands("arm4", 20, 3)
+    f = gravity_features(model, c)
+    assert np.all(f[0] == 0.0)  # base yaw turns about the vertical: gravity has no torque
+    assert np.all(np.abs(f[1]) > 0.0)
+
+
+def test_few_distinct_poses_give_modest_terms() -> None:
+    """A reach policy repeats its command: 3 poses, 40 times each, must not produce large,
+    cancelling coefficients."""
+    model = load_robot("arm4")
+    truth = true_arrival("arm4")
+    c, p = commands("arm4", 3, 4)
+    c, p = np.repeat(c, 40, axis=0), np.repeat(p, 40, axis=0)
+    fitted = fit_arrival(model, c, truth.arrive(model, c, p), p)
+    for j in range(model.n_joints):
+        assert abs(fitted.play[j]) < 2 * DEG and abs(fitted.bias[j]) < 2 * DEG
+        assert max((abs(b) for b in fitted.beta[j]), default=0.0) < 1.0
+
+
+@pytest.mark.parametrize("name", ["arm4", "arm7"])
+def test_torch_and_numpy_agree(name: str) -> None:
+    model = load_robot(name)
+    truth = true_arrival(name)
+    c, p = commands(name, 50, 5)
+    got = truth.torch_delta(model)(torch.tensor(c, dtype=torch.float32),
+                                   torch.tensor(p, dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(got, truth.delta(model, c, p), atol=2e-5)
+
+
+def test_save_and_load(tmp_path: Path) -> None:
+    model = load_robot("arm4")
+    truth = true_arrival("arm4")
+    truth.save(tmp_path / "a.json")
+    assert load_arrival(tmp_path / "a.json", model) == truth
+    with pytest.raises(ArrivalError, match="not of 'arm7'"):
+        load_arrival(tmp_path / "a.json", load_robot("arm7"))
+    (tmp_path / "b.json").write_text("{}")
+    with pytest.raises(ArrivalError, match="fkdrl-arrival/1"):
+        load_arrival(tmp_path / "b.json", model)
+
+
+def test_too_few_steps_are_refused() -> None:
+    model = load_robot("arm4")
+    c, p = commands("arm4", 5, 6)
+    with pytest.raises(ArrivalError, match="too few"):
+        fit_arrival(model, c, c, p)
+    with pytest.raises(ArrivalError, match=r"\(N, 4\)"):
+        fit_arrival(model, c[:, :3], c[:, :3], p[:, :3])

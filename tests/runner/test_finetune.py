@@ -1,0 +1,167 @@
+"""Fine-tuning on recorded episodes: ``fkdrl finetune`` and ``fkdrl improve`` on the mock.
+
+A small run of the arm4 reach task is trained once, its policy runs on a worn mock arm
+through the demo's runner and recorder, and the recordings feed the fine-tuning.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hil.cli import main
+from policies.algos.run_dir import read_config, run_id
+from policies.episodes import episode_transitions, load_run
+from policies.evaluate import rollout_fk
+from policies.finetune import FinetuneError, real_transitions
+from policies.onnx_policy import OnnxPolicy
+from policies.robot import load_robot
+from policies.task import ReachTask
+
+
+def _digest(directory: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(directory.iterdir())}
+
+
+@pytest.fixture(scope="module")
+def parent(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A briefly trained arm4 run, its exported policy, and a worn-arm recording of it."""
+    d = tmp_path_factory.mktemp("finetune")
+    run, policy = d / "runs" / "arm4", d / "arm4.onnx"
+    assert main(["train", "--robot", "arm4", "--algo", "fkg-td3", "--preset", "fast",
+                 "--steps", "12288", "--set", "eval_episodes=20", "--set", "eval_every=6144",
+                 "--set", "learning_starts=2048", "--out", str(run), "--no-progress"]) == 0
+    assert main(["export", "--run", str(run), "--out", str(policy),
+                 "--parity-samples", "200"]) == 0
+    assert main(["demo", "--policy", str(policy), "--realism", "worn", "--realism-seed", "1",
+                 "--episodes", "3", "--max-steps", "3", "--seed", "5",
+                 "--out", str(d / "worn")]) == 0
+    return {"dir": d, "run": run, "policy": policy, "recording": d / "worn" / "recording"}
+
+
+def test_recomputed_rewards_equal_the_recorded_ones(parent: dict[str, Path]) -> None:
+    model = load_robot("arm4")
+    task = ReachTask(model, read_config(parent["run"]).task)
+    real = real_transitions(task, [parent["recording"]], "fk")
+    rec = load_run(parent["recording"])
+    recorded = np.concatenate([episode_transitions(e.table(), e.status).reward
+                               for e in rec.episodes])
+    assert len(real) == len(recorded) == 9  # 3 episodes of 3 steps
+    np.testing.assert_allclose(real.reward, recorded, rtol=1e-9, atol=1e-9)
+
+
+def test_the_camera_judge_needs_observations(parent: dict[str, Path]) -> None:
+    model = load_robot("arm4")
+    task = ReachTask(model, read_config(parent["run"]).task)
+    rec = load_run(parent["recording"])
+    seen = any(e.table().column("p_obs").null_count < e.rows for e in rec.episodes)
+    if seen:
+        pytest.skip("the recording holds camera observations")
+    with pytest.raises(FinetuneError, match="9 steps without a camera observation"):
+        real_transitions(task, [parent["recording"]], "camera")
+
+
+def test_finetune_learns_the_arm_keeps_the_recording_and_names_its_lineage(
+        parent: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    before = _digest(parent["recording"])
+    out = parent["dir"] / "runs" / "arm4-ft"
+    assert main(["finetune", "--run", str(parent["run"]), "--episodes",
+                 str(parent["recording"]), "--out", str(out), "--arrival", "--updates", "300",
+                 "--no-progress"]) == 0
+    assert "on 9 recorded steps of 3 episodes" in capsys.readouterr().out
+    assert _digest(parent["recording"]) == before  # recordings are only read
+    lineage = json.loads((out / "lineage.json").read_text())
+    assert lineage["parent"]["run_id"] == run_id(parent["run"])
+    files = {Path(f["path"]).name: f["sha256"] for f in lineage["episode_files"]}
+    assert files == {k: v for k, v in before.items() if k.startswith("episode_")}
+
+    # The actor changed, and in the arrival model of the recorded arm (where its joints
+    # settle when commanded) it lands closer to the recorded targets than its parent.
+    from policies.algos.run_dir import load_actor, load_run_arrival
+
+    cfg = read_config(out)
+    task = ReachTask(load_robot("arm4"), cfg.task)
+    arrival = load_run_arrival(out, cfg, task.model)
+    real = real_transitions(task, [parent["recording"]], "fk")
+    goals = real.obs[::3, task.n + 6:]
+    starts = real.obs[::3, :task.n]
+    results = {}
+    for name, run in (("parent", parent["run"]), ("fine-tuned", out)):
+        actor = load_actor(run, read_config(run), task)
+
+        def policy(obs: np.ndarray, actor: torch.nn.Module = actor) -> np.ndarray:
+            with torch.no_grad():
+                a = actor(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            return task.joints_from_action(a.astype(np.float64))
+
+        results[name] = rollout_fk(task, policy, starts, goals, arrival)["pos_error"]
+    assert np.median(results["fine-tuned"]) < 0.5 * np.median(results["parent"])
+
+    policy_file = parent["dir"] / "ft.onnx"
+    assert main(["export", "--run", str(out), "--out", str(policy_file),
+                 "--parity-samples", "200"]) == 0
+    meta = OnnxPolicy.load(policy_file, load_robot("arm4")).metadata
+    assert meta.lineage is not None
+    assert meta.lineage["parent"]["run_id"] == run_id(parent["run"])
+    assert {Path(f["path"]).name for f in meta.lineage["episode_files"]} == set(files)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--run", "nowhere"], "not a run directory"),
+    (["--algo", "fkg-sac"], "critics and optimisers are TD3's"),
+    (["--robot", "arm7"], "planning robot 'arm7'"),
+    ([], "give a budget"),
+])
+def test_finetune_refusals_name_the_problem(parent: dict[str, Path], argv: list[str],
+                                            message: str, capsys: pytest.CaptureFixture[str]
+                                            ) -> None:
+    base = {"--run": str(parent["run"]), "--episodes": str(parent["recording"]),
+            "--out": str(parent["dir"] / "refused"), "--updates": "10"}
+    for k, v in zip(argv[::2], argv[1::2], strict=True):
+        base[k] = v
+    if not argv:
+        del base["--updates"]
+    args = ["finetune", *[x for kv in base.items() for x in kv]]
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+    assert not (parent["dir"] / "refused" / "config.json").exists()
+
+
+def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Path],
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    out = parent["dir"] / "improve"
+    argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
+            "--runs", str(parent["dir"] / "runs"), "--mock", "--realism", "worn",
+            "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "3",
+            "--max-steps", "3", "--updates", "30", "--out", str(out)]
+    assert main(argv) == 0
+    table = capsys.readouterr().out
+    state = json.loads((out / "improve.json").read_text())
+    assert [r["round"] for r in state["rounds"]] == [0, 1]
+    assert state["rounds"][0]["learned"]["transitions"] == 9
+    assert state["rounds"][1]["session"]["episodes"] == 3
+    assert (out / "round-1" / "policy.onnx").is_file()
+    assert "round-1/policy.onnx" in table
+    # Everything is done: the same command runs nothing and prints the same rounds.
+    mtime = (out / "round-1" / "session" / "recording" / "run.json").stat().st_mtime
+    assert main(argv) == 0
+    assert capsys.readouterr().out == table
+    assert (out / "round-1" / "session" / "recording" / "run.json").stat().st_mtime == mtime
+    # Other settings in the same folder are refused, naming what changed.
+    assert main([*argv[:-1], str(out), "--strategy", "finetune"]) == 2
+    assert "strategy: 'both' then, 'finetune' now" in capsys.readouterr().err
+
+
+def test_improve_needs_the_policys_run(parent: dict[str, Path],
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
+                 "--runs", str(parent["dir"] / "nothing"), "--mock", "--rounds", "1",
+                 "--out", str(parent["dir"] / "imp-none")]) == 2
+    err = capsys.readouterr().err
+    assert "fkdrl.run_id" in err and "--run DIR" in err
