@@ -13,7 +13,9 @@ File format (JSON, ``format: fkdrl-calibration``, ``version: 1``)::
                      "table_board": {"board": {...}, "T_base_board": [[4x4]]} | null} | null,
       "servos": {"map": [{"joint", "id", "family", "model", "ticks_per_rev", "direction",
                           "zero_ticks"}, ...], "report": {...}} | null,
-      "steps": {"servos": "done", "intrinsics": "skipped", ...},
+      "marker": {"dictionary": "4X4_50", "id": 42, "size": 0.03, "T_tool_marker": [[4x4]],
+                 "report": {views, rms_px, position_sigma_mm, ...}} | null | absent,
+      "steps": {"servos": "done", "intrinsics": "skipped", "marker": "done", ...},
       "checksum": "sha256:<hex>"
     }
 
@@ -21,6 +23,12 @@ Units: metres, radians, pixels; ``T_base_cam`` is the camera pose in the robot b
 ``checksum`` is the SHA-256 of the canonical JSON (sorted keys, no spaces) of every other
 field, so a hand edit or a truncated copy is caught. A section that was not calibrated is
 ``null``; nothing is filled in with a default.
+
+``marker`` is the tool marker (:class:`calibration.marker.ToolMarker`: ArUco dictionary, id,
+side of the black square in metres, and its pose on the tool), written by the wizard's
+``marker`` step. It came after the first files of version 1: a file without the key (or
+without ``steps.marker``) reads as "no marker" and keeps its checksum, so the version did not
+change; an older fkdrl reading a newer file ignores the section.
 
 Loading checks the robot: name, joint names and servo models must match the robot model the
 caller runs (a calibration for another arm, or for the same arm with other servos, is refused);
@@ -45,6 +53,7 @@ import numpy as np
 
 from calibration.boards import BoardSpec
 from calibration.camera import CameraIntrinsics, FloatArray
+from calibration.marker import MarkerError, ToolMarker
 from policies.robot import (
     RobotModel,
     RobotModelError,
@@ -56,7 +65,7 @@ from policies.robot import (
 
 CALIBRATION_FORMAT = "fkdrl-calibration"
 CALIBRATION_VERSION = 1
-STEPS = ("servos", "intrinsics", "extrinsics", "check")
+STEPS = ("servos", "intrinsics", "extrinsics", "marker", "check")
 STEP_STATUSES = ("done", "skipped", "pending")
 
 
@@ -91,7 +100,8 @@ class Calibration:
 
     ``camera``: intrinsics or ``None``; ``T_base_cam``: ``(4, 4)`` camera pose in the base
     frame or ``None``; ``servo_map``: one :class:`ServoSpec` per joint (joint order) or
-    ``None``; ``*_report``: what each step measured (JSON-able); ``steps``: step name ->
+    ``None``; ``marker``: the tool marker with its mount on the tool, or ``None``;
+    ``*_report``: what each step measured (JSON-able); ``steps``: step name ->
     ``"done" | "skipped" | "pending"``.
     """
 
@@ -106,6 +116,8 @@ class Calibration:
     table_board: TableBoard | None = None
     servo_map: tuple[ServoSpec, ...] | None = None
     servo_report: Mapping[str, Any] = field(default_factory=dict)
+    marker: ToolMarker | None = None
+    marker_report: Mapping[str, Any] = field(default_factory=dict)
     steps: Mapping[str, str] = field(default_factory=dict)
     created: str = ""
     warnings: tuple[str, ...] = ()
@@ -133,6 +145,13 @@ class Calibration:
             raise CalibrationFileError("this calibration has no camera pose (extrinsics): run "
                                        "`fkdrl calibrate extrinsics` or the wizard")
         return self.camera, self.T_base_cam
+
+    def require_marker(self) -> ToolMarker:
+        """The tool marker, or a clear error naming the missing step."""
+        if self.marker is None:
+            raise CalibrationFileError("this calibration has no tool marker: run the wizard's "
+                                       "marker step (`fkdrl calibrate wizard --redo marker`)")
+        return self.marker
 
 
 def _servo_models(servos: tuple[ServoSpec, ...]) -> tuple[str, ...]:
@@ -179,6 +198,8 @@ def calibration_to_dict(cal: Calibration) -> dict[str, Any]:
         "camera": camera, "extrinsics": extr, "servos": servos,
         "steps": dict(cal.steps),
     }
+    if cal.marker is not None:
+        body["marker"] = {**cal.marker.to_dict(), "report": dict(cal.marker_report)}
     body = json.loads(json.dumps(body, default=_json_default))  # numpy scalars -> plain
     body["checksum"] = "sha256:" + hashlib.sha256(_canonical(body)).hexdigest()
     return body
@@ -381,6 +402,18 @@ def calibration_from_dict(data: Any, where: str = "<calibration>") -> Calibratio
         servo_map = servo_map_from_list(_get(sv, "map", w), joints, f"{w}.map")
         servo_report = _report(sv, w)
 
+    marker = None
+    marker_report: Mapping[str, Any] = {}
+    mk = body.get("marker")
+    if mk is not None:
+        w = f"{where}: marker"
+        mk = _mapping(mk, w)
+        try:
+            marker = ToolMarker.from_dict({k: v for k, v in mk.items() if k != "report"})
+        except MarkerError as err:
+            raise CalibrationCorruptError(f"{w}: {err}") from err
+        marker_report = _report(mk, w)
+
     steps_d = _mapping(body.get("steps", {}), f"{where}: steps")
     for step, status in steps_d.items():
         if step not in STEPS or status not in STEP_STATUSES:
@@ -390,7 +423,8 @@ def calibration_from_dict(data: Any, where: str = "<calibration>") -> Calibratio
     return Calibration(robot=name, joints=joints, servo_models=models, model_sha256=sha,
                        camera=camera, camera_report=cam_report, T_base_cam=T_base_cam,
                        extrinsics_report=extr_report, table_board=table_board,
-                       servo_map=servo_map, servo_report=servo_report, steps=dict(steps_d),
+                       servo_map=servo_map, servo_report=servo_report, marker=marker,
+                       marker_report=marker_report, steps=dict(steps_d),
                        created=str(body.get("created", "")))
 
 

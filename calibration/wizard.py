@@ -1,12 +1,15 @@
-"""``fkdrl calibrate wizard``: servos, camera intrinsics, extrinsics and a final check, in one
-calibration file.
+"""``fkdrl calibrate wizard``: servos, camera intrinsics, extrinsics, the tool marker and a
+final check, in one calibration file.
 
 Steps run in the order of :data:`calibration.store.STEPS`. The file is written after every
 step, with each step's status (``done``, ``skipped``, ``pending``), so an interrupted wizard
 resumes where it stopped; ``skip`` leaves a step out, ``redo`` runs a finished one again.
 The extrinsics come from a board lying on the table (``extrinsics="table"``) or from a board
 carried by the arm (``extrinsics="hand-eye"``, :mod:`calibration.handeye`); after hand-eye
-extrinsics the check lays the table board down and compares, an independent test.
+extrinsics the check lays the table board down and compares, an independent test. The marker
+step learns where the tool marker sits on the last link (:mod:`calibration.marker`): the arm,
+limp, shows it to the calibrated camera at several poses, and its mount is the one that
+reprojects the marker's corners best through the forward kinematics of the readings.
 
 The wizard talks to the world only through a :class:`WizardEnv`. The application provides two:
 :class:`hil.wizard_hardware.HardwareEnv` (a real servo bus, a real camera and a person at the
@@ -37,6 +40,7 @@ from calibration.camera import FloatArray
 from calibration.extrinsics import check_extrinsics, extrinsics_from_table_boards
 from calibration.handeye import HandEyeSample, calibrate_hand_eye
 from calibration.intrinsics import calibrate_intrinsics, capture_views, detect_board
+from calibration.marker import MarkerDetector, MarkerError, ToolMarker, solve_marker_mount
 from calibration.servos import Operator, calibrate_servos
 from calibration.store import (
     STEPS,
@@ -76,6 +80,9 @@ class WizardEnv(Protocol):
     def hand_eye_samples(self, model: RobotModel, board: BoardSpec,
                          servo_map: Sequence[ServoSpec] | None) -> Iterator[HandEyeSample]: ...
 
+    def marker_samples(self, model: RobotModel, marker: ToolMarker,
+                       servo_map: Sequence[ServoSpec] | None) -> Iterator[HandEyeSample]: ...
+
     def close(self) -> None: ...
 
 
@@ -103,6 +110,8 @@ class WizardOptions:
     extrinsics: str = "table"
     tool_board: BoardSpec = field(default_factory=default_tool_board)
     hand_eye_poses: int = 10
+    tool_marker: ToolMarker = field(default_factory=ToolMarker)
+    marker_poses: int = 12
     skip: frozenset[str] = frozenset()
     redo: frozenset[str] = frozenset()
     fresh: bool = False
@@ -135,6 +144,7 @@ def run_wizard(model: RobotModel, out: str | Path, env: WizardEnv,
         "extrinsics": (lambda c: _step_hand_eye(c, env, model, opts))
         if opts.extrinsics == "hand-eye" else
         (lambda c: _step_extrinsics(c, env, opts.table_board, T_base_board)),
+        "marker": lambda c: _step_marker(c, env, model, opts),
         "check": lambda c: _step_check(c, env, model, opts.table_board, T_base_board),
     }
     for i, step in enumerate(STEPS, 1):
@@ -260,6 +270,48 @@ def _step_hand_eye(cal: Calibration, env: WizardEnv, model: RobotModel,
     env.say("  " + res.text().replace("\n", "\n  "))
     return cal.with_step("extrinsics", "done", T_base_cam=res.T_base_cam,
                          extrinsics_report=res.report())
+
+
+def _step_marker(cal: Calibration, env: WizardEnv, model: RobotModel,
+                 opts: WizardOptions) -> Calibration:
+    from policies.kinematics import fk
+
+    if cal.camera is None or cal.T_base_cam is None:
+        raise WizardError("the marker step needs the camera intrinsics and extrinsics: run "
+                          "those steps first (or --redo them)")
+    marker = opts.tool_marker
+    env.say(f"  Fix the ArUco marker {marker.dictionary} id {marker.id} ({marker.size * 1000:.0f} "
+            f"mm black square, printed with a white margin) flat on the last link, near the "
+            f"tool tip, then show it to the camera at {opts.marker_poses} poses, turning the "
+            "wrist and the other joints between them.")
+    detector = MarkerDetector(marker)
+    views: list[tuple[str, FloatArray, FloatArray]] = []
+    skipped: list[tuple[str, str]] = []
+    source = iter(env.marker_samples(model, marker, cal.servo_map))
+    try:
+        for s in source:
+            corners, why = detector.detect(s.image)
+            if corners is None:
+                skipped.append((s.name, why))
+                env.say(f"  {s.name}: skipped, {why}")
+                continue
+            views.append((s.name, fk(model, s.q), corners))
+            env.say(f"  {s.name}: marker found, joints "
+                    + " ".join(f"{math.degrees(v):+.1f}" for v in s.q) + " deg")
+            if len(views) >= opts.marker_poses:
+                break
+    finally:
+        close = getattr(source, "close", None)
+        if close is not None:
+            close()
+    try:
+        res = solve_marker_mount(views, marker, cal.camera, cal.T_base_cam)
+    except MarkerError as err:
+        raise WizardError(f"the marker's mount could not be measured: {err}") from err
+    env.say("  " + res.text().replace("\n", "\n  "))
+    report = res.report()
+    report["skipped"] += [list(x) for x in skipped]
+    return cal.with_step("marker", "done", marker=res.marker, marker_report=report)
 
 
 def _step_check(cal: Calibration, env: WizardEnv, model: RobotModel, board: BoardSpec,

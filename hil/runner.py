@@ -26,6 +26,23 @@ moved more than ``settle_velocity * window`` or two encoder ticks, whichever is 
 encoders that flicker by more than that) when the mean readings of the older and the newer half
 of the window differ by no more than ``settle_velocity * window / 2`` plus one tick.
 
+Seeing the tool: with an ``observer`` (the tool marker, :class:`calibration.marker.ToolObserver`)
+and a camera, the runner looks at the tool once the episode's first reading is in and after
+every MDP step has ended: it asks for a frame captured after that moment and keeps ticking,
+holding the arm where it is (the rows keep the step's action), until the frame arrives or
+``observe_timeout`` has passed; the tick that gets it locates the marker in its camera phase
+(so ``t_camera`` is the cost), searching near where the forward kinematics of that tick's
+reading puts it, and records the observed tool pose (``p_obs``, orientation ``NaN`` when only
+the position is known) and its reprojection error (``obs_err_px``) beside ``p_e``. A marker not
+seen is null, never a pose. That tick ends the step.
+
+Judging (``judge``): ``"fk"`` (the paper, and the default) computes the step's distance,
+reward and success from the forward kinematics of the readings; ``"camera"`` from the observed
+tool (with the orientation of the forward kinematics where the marker gave the position only).
+A step with no observation under ``"camera"`` cannot succeed; its distance and reward fall
+back to the forward kinematics, and it is counted in the episode's ``unobserved_steps``. Both
+poses are recorded whichever judges.
+
 Tracking: after every read the measured joints are compared with the range of commands sent
 over the last ``tracking_lag_s`` (:meth:`PolicyRunner.tracking_error`); a joint outside it by
 more than ``tracking_error_rad`` for ``tracking_timeout_s`` on the runner's clock has stalled.
@@ -191,6 +208,26 @@ Locator = Callable[[npt.NDArray[np.uint8]], Detection]
 """``locate(image_bgr) -> detection``; see :func:`calibration.localize.locate_block`."""
 
 
+class Observation(Protocol):
+    """What an observer returns (:class:`calibration.marker.ToolObservation`): the observed
+    tool pose ``(6,)`` in the base frame (``p_e``'s layout, orientation ``NaN`` when unknown)
+    and the reprojection error (RMS px)."""
+
+    @property
+    def pose(self) -> FloatArray: ...
+
+    @property
+    def err_px(self) -> float: ...
+
+
+Observer = Callable[[npt.NDArray[np.uint8], FloatArray | None],
+                    "tuple[Observation | None, str]"]
+"""``observe(image_bgr, T_base_tool_expected (4, 4) | None) -> (observation | None, why)``;
+see :class:`calibration.marker.ToolObserver`."""
+
+JUDGES = ("fk", "camera")
+
+
 class StopRequest:
     """A request to stop the loop safely at its next tick, and why (set by a signal handler,
     :func:`stop_on_signals`, or by another thread). Thread-safe; set once, first reason wins."""
@@ -237,6 +274,10 @@ class RunnerConfig:
     ``tracking_error_rad`` from every command sent to it in the last ``tracking_lag_s`` (the
     servo's response lag), continuously for ``tracking_timeout_s``, is a safe stop: stalled,
     blocked or overloaded. ``tracking_error_rad = None`` switches the monitor off.
+
+    ``judge``: what success and reward are computed from, ``"fk"`` (forward kinematics of the
+    readings) or ``"camera"`` (the tool marker); ``observe_timeout``: most seconds the runner
+    waits, ticking, for the frame of an observation (see the module docstring).
     """
 
     rate_hz: float = 100.0
@@ -257,6 +298,8 @@ class RunnerConfig:
     tracking_error_rad: float | None = 0.1
     tracking_timeout_s: float = 0.5
     tracking_lag_s: float = 0.1
+    judge: Literal["fk", "camera"] = "fk"
+    observe_timeout: float = 1.0
 
     FIELD_RULES: ClassVar[dict[str, Rule]] = {
         "rate_hz": Number(ge=1, le=1000),
@@ -277,6 +320,8 @@ class RunnerConfig:
         "tracking_error_rad": Number(gt=0, optional=True),
         "tracking_timeout_s": Number(gt=0),
         "tracking_lag_s": Number(ge=0),
+        "judge": Choice(JUDGES),
+        "observe_timeout": Number(gt=0),
     }
 
     def __post_init__(self) -> None:
@@ -343,7 +388,7 @@ class PolicyRunner:
                  recorder: RunRecorder | None = None, camera: ThreadedCamera | None = None,
                  locator: Locator | None = None, task: ReachTask | None = None,
                  clock: Clock = time.monotonic, sleep: Sleep = time.sleep,
-                 stop: StopRequest | None = None) -> None:
+                 stop: StopRequest | None = None, observer: Observer | None = None) -> None:
         self.bus = bus
         self.model = model
         self.policy = policy
@@ -353,6 +398,10 @@ class PolicyRunner:
         self.recorder = recorder
         self.camera = camera
         self.locator = locator
+        self.observer = observer
+        if self.config.judge == "camera" and (observer is None or camera is None):
+            raise RunnerError("judge 'camera' needs a camera and a tool marker (observer) to "
+                              "see the tool")
         self.task = task or ReachTask(model, policy.task_config)
         self.step_semantics: StepSemantics = policy.step
         self.max_steps = self.config.max_steps or self.task.config.max_steps
@@ -371,6 +420,12 @@ class PolicyRunner:
         self.health: dict[int, Any] = {}
         self.last_frame: Frame | None = None
         self.last_detection: dict[str, Any] | None = None
+        #: The last observation of the tool (``None``: not seen) and why there was none.
+        self.last_observation: Observation | None = None
+        self.last_observation_reason = ""
+        self.observations_tried = 0
+        self.observations_seen = 0
+        self._unobserved = 0
         self._consecutive_failures: dict[str, int] = {}
         self._consecutive_rejections = 0
         self._error_stopped: BaseException | None = None
@@ -750,10 +805,14 @@ class PolicyRunner:
         return bool(drift <= sem.settle_velocity * window / 2 + self._quantum + 1e-12)
 
     def _tick(self, target: FloatArray, p_g: FloatArray, writer: Any, step: int,
-              episode: int, extra: Mapping[str, Any]) -> tuple[FloatArray | None, str | None,
-                                                               Flag]:
+              episode: int, extra: Mapping[str, Any], *, hold: bool = False,
+              observe: Frame | None = None) -> tuple[FloatArray | None, str | None, Flag]:
         """One servo tick: read, FK, camera, filter, write, (health). Returns the measured
-        joint angles (``None`` if the read failed), a fault text and the filter flags."""
+        joint angles (``None`` if the read failed), a fault text and the filter flags.
+
+        ``hold``: command the present command instead of ``target`` (still recorded as the
+        action). ``observe``: locate the tool marker in this frame during the camera phase
+        (:attr:`last_observation`)."""
         assert self.q_command is not None
         self._check_stop_request()
         t_start = self.scheduler.wait()
@@ -770,15 +829,20 @@ class PolicyRunner:
         with self.phases.phase("fk"):
             p_e = self.task.tool_pose(q) if q is not None else np.full(6, np.nan)
         frame_seq, frame_age = -1, math.nan
+        p_obs: list[float] | None = None
+        obs_err = math.nan
         if self.camera is not None:
             # The target was fixed from a fresh frame at the start of the episode; each tick
-            # only notes the newest frame (the camera may be triggered and idle meanwhile).
+            # only notes the newest frame (the camera may be triggered and idle meanwhile),
+            # but the one that observes the tool.
             with self.phases.phase("camera"):
-                fr = self.camera.peek()
+                fr = observe if observe is not None else self.camera.peek()
                 if fr is not None:
                     frame_seq, frame_age = fr.seq, fr.age(self.camera.clock())
+                if observe is not None:
+                    p_obs, obs_err = self._locate_tool(observe, q)
         with self.phases.phase("filter"):
-            out = self.safety.filter(target, self.q_command)
+            out = self.safety.filter(self.q_command if hold else target, self.q_command)
         if out.flags & Flag.NOT_FINITE:
             self.safe_stop_and_raise("the policy produced a non-finite joint target")
         if out.accepted:
@@ -815,10 +879,76 @@ class PolicyRunner:
                 "d": float(self.task.distance(p_e, p_g)) if q is not None else math.nan,
                 "reward": math.nan, "step_end": False, "success": False,
                 "bus_errors": int(sum(self.faults.values())), "fault": fault,
-                "frame_seq": frame_seq, "frame_age": frame_age, **extra,
+                "frame_seq": frame_seq, "frame_age": frame_age,
+                "p_obs": p_obs, "obs_err_px": obs_err, **extra,
             }
             writer.append(row)
         return q, fault, out.flags
+
+    def _locate_tool(self, frame: Frame, q: FloatArray | None
+                     ) -> tuple[list[float] | None, float]:
+        """The observer on ``frame``, expecting the tool where the forward kinematics of ``q``
+        (else of the last reading) puts it: ``(p_obs or None, err px or NaN)``."""
+        from policies.kinematics import transform_from_pose
+
+        assert self.observer is not None
+        q_ref = q if q is not None else self.q_measured
+        expected = None if q_ref is None else transform_from_pose(self.task.tool_pose(q_ref))
+        self.observations_tried += 1
+        obs, why = self.observer(frame.image, expected)
+        self.last_observation, self.last_observation_reason = obs, why
+        if obs is None:
+            return None, math.nan
+        self.observations_seen += 1
+        return [float(v) for v in obs.pose], float(obs.err_px)
+
+    @property
+    def observing(self) -> bool:
+        return self.observer is not None and self.camera is not None
+
+    def _observe(self, target: FloatArray, goal: FloatArray, writer: Any, step: int,
+                 episode: int) -> tuple[FloatArray | None, Observation | None]:
+        """Hold the arm, ticking, until a frame captured from now on arrives (at most
+        ``observe_timeout``), and locate the tool in it on the tick that gets it. Returns the
+        last reading taken meanwhile (``None``: none) and the observation (``None``: not
+        seen, or no frame in time)."""
+        assert self.camera is not None
+        q_last: FloatArray | None = None
+        t_req = self.camera.clock()
+        self.camera.request()
+        deadline = self.clock() + self.config.observe_timeout
+        while True:
+            fr = self.camera.peek()
+            fresh = fr is not None and fr.timestamp >= t_req
+            if not fresh and self.clock() >= deadline:
+                self._count("observe_timeout")
+                self.last_observation = None
+                self.last_observation_reason = (f"no camera frame within "
+                                                f"{self.config.observe_timeout:g} s")
+                log.warning("episode %d step %d: %s", episode, step,
+                            self.last_observation_reason)
+                return q_last, None
+            q, _, _ = self._tick(target, goal, writer, step, episode, {}, hold=True,
+                                 observe=fr if fresh else None)
+            if q is not None:
+                q_last = q
+            if fresh:
+                return q_last, self.last_observation
+
+    def _judged(self, q: FloatArray, obs: Observation | None, goal: FloatArray
+                ) -> tuple[float, bool]:
+        """The step's distance by the configured judge and whether it may count as a success
+        (see the module docstring)."""
+        task = self.task
+        pe = task.tool_pose(q)
+        if self.config.judge == "fk":
+            return float(task.distance(pe, goal)), True
+        if obs is None:
+            return float(task.distance(pe, goal)), False
+        p = np.asarray(obs.pose, dtype=np.float64).copy()
+        if not np.isfinite(p[3:]).all():
+            p[3:] = pe[3:]
+        return float(task.distance(p, goal)), True
 
     def run_episode(self, index: int, p_g: npt.ArrayLike | None = None,
                     detection: Mapping[str, Any] | None = None) -> EpisodeResult:
@@ -838,7 +968,8 @@ class PolicyRunner:
             writer = self.recorder.episode(index, {
                 "target": goal.tolist(), "detection": dict(detection or {}),
                 "rate_hz": self.config.rate_hz, "max_steps": self.max_steps,
-                "eps": self.task.config.eps, "frame_seq": None if frame is None else frame.seq},
+                "eps": self.task.config.eps, "frame_seq": None if frame is None else frame.seq,
+                "judge": self.config.judge},
                 clock=self.clock)
         t0 = self.clock()
         self._episode_tick0 = self._tick_in_run
@@ -851,9 +982,16 @@ class PolicyRunner:
         d = math.nan
         q_last: FloatArray | None = None
         status = "timeout"
+        self._unobserved = 0
+        self.last_observation = None
+        self.last_observation_reason = ""
         try:
             q_last = self._settle_read(goal, writer, 0, index)
-            d_prev = float(task.distance(task.tool_pose(q_last), goal))
+            obs = None
+            if self.observing:
+                q_obs, obs = self._observe(self.q_command.copy(), goal, writer, 0, index)
+                q_last = q_obs if q_obs is not None else q_last
+            d_prev, _ = self._judged(q_last, obs, goal)
             for step in range(1, self.max_steps + 1):
                 obs = task.observation(q_last, goal)
                 with self.phases.phase("inference"):
@@ -881,10 +1019,16 @@ class PolicyRunner:
                         break
                 steps = step
                 assert q_last is not None
-                d = float(task.distance(task.tool_pose(q_last), goal))
+                obs = None
+                if self.observing:
+                    q_obs, obs = self._observe(action, goal, writer, step, index)
+                    q_last = q_obs if q_obs is not None else q_last
+                d, may_succeed = self._judged(q_last, obs, goal)
+                if not may_succeed:
+                    self._unobserved += 1
                 reward = float(task.reward(d, d_prev))
                 d_prev = d
-                success = bool(task.success(d))
+                success = bool(task.success(d)) and may_succeed
                 if writer is not None:
                     self._mark_step_end(writer, d, reward, success)
                 if success:
@@ -941,11 +1085,24 @@ class PolicyRunner:
             final_q = []
         faults = {k: v - faults_before.get(k, 0) for k, v in self.faults.items()
                   if v - faults_before.get(k, 0)}
+        extra: dict[str, Any] = {"judge": self.config.judge}
+        if self.observing:
+            obs = self.last_observation
+            extra["observed"] = obs is not None
+            extra["obs_pose"] = None if obs is None else [float(v) for v in obs.pose]
+            extra["obs_reason"] = self.last_observation_reason
+            extra["unobserved_steps"] = self._unobserved
+            if obs is not None:
+                po = np.asarray(obs.pose, dtype=np.float64)
+                extra["obs_pos_error"] = float(np.linalg.norm(po[:3] - goal[:3]))
+                extra["obs_rot_error"] = float(self.task.errors(po, goal)[1]) \
+                    if np.isfinite(po[3:]).all() else math.nan
         return EpisodeResult(index=index, status=status, success=success, steps=steps,
-                             ticks=self._tick_in_run - self._episode_tick0, distance=d, pos_error=pos, rot_error=rot,
-                             target=goal.tolist(), final_q=final_q,
-                             duration_s=self.clock() - t0, faults=faults, stop_cause=cause,
-                             detection=dict(detection) if detection else None)
+                             ticks=self._tick_in_run - self._episode_tick0, distance=d,
+                             pos_error=pos, rot_error=rot, target=goal.tolist(),
+                             final_q=final_q, duration_s=self.clock() - t0, faults=faults,
+                             stop_cause=cause, detection=dict(detection) if detection else None,
+                             extra=extra)
 
     def go_home(self) -> bool:
         """Ramp to the home pose through the safety filter; True when the joints arrived
@@ -1009,12 +1166,31 @@ def summarize(results: list[EpisodeResult], runner: PolicyRunner,
                                  "median": median([r.pos_error for r in results])},
         "final_rot_error_fk_rad": {"mean": mean([r.rot_error for r in results]),
                                    "median": median([r.rot_error for r in results])},
+        "judge": runner.config.judge,
         "loop": runner.loop_stats(),
         "faults": dict(runner.faults),
         "tracking_error_peak_rad": dict(zip(runner.model.joint_names,
                                             runner.tracking_error_peak.tolist(), strict=True)),
         "bus": bus,
         "safe_stops": list(runner.stops),
+        **_observation_summary(results, runner, mean, median),
+    }
+
+
+def _observation_summary(results: list[EpisodeResult], runner: PolicyRunner,
+                         mean: Callable[[list[float]], float | None],
+                         median: Callable[[list[float]], float | None]) -> dict[str, Any]:
+    """The camera's view of the tool over the run (nothing when nothing was observed)."""
+    if runner.observer is None or not runner.observations_tried:
+        return {}
+    pos = [r.extra.get("obs_pos_error", math.nan) for r in results]
+    rot = [r.extra.get("obs_rot_error", math.nan) for r in results]
+    return {
+        "observations": {"tried": runner.observations_tried, "seen": runner.observations_seen,
+                         "rate": runner.observations_seen / runner.observations_tried},
+        "final_pos_error_obs_m": {"mean": mean(pos), "median": median(pos),
+                                  "episodes": sum(1 for v in pos if math.isfinite(v))},
+        "final_rot_error_obs_rad": {"mean": mean(rot), "median": median(rot)},
     }
 
 

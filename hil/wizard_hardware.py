@@ -13,6 +13,7 @@ from calibration.boards import BoardSpec
 from calibration.camera import FloatArray
 from calibration.handeye import HandEyeSample
 from calibration.intrinsics import detect_board
+from calibration.marker import ToolMarker
 from calibration.servos import Operator
 from calibration.wizard import WizardError
 from policies.robot import RobotModel, ServoSpec
@@ -99,11 +100,25 @@ class HardwareEnv:
         """Torque off; at each Enter, a fresh frame and the joint readings (read before and
         after the frame: a pose whose readings differ by more than
         :data:`STILL_TOLERANCE_DEG` was not held still and is taken again). Ends on ``done``."""
+        return self._limp_samples(model, servo_map, "pose",
+                                  "Torque is off: move the arm by hand (the board fixed to the "
+                                  "tool) so that the camera sees the whole board, and hold it "
+                                  "still.")
+
+    def marker_samples(self, model: RobotModel, marker: ToolMarker,
+                       servo_map: Sequence[ServoSpec] | None) -> Iterator[HandEyeSample]:
+        """As :meth:`hand_eye_samples`, showing the tool marker instead of a board."""
+        return self._limp_samples(model, servo_map, "marker",
+                                  f"Torque is off: move the arm by hand so that the camera sees "
+                                  f"the marker (id {marker.id}) on the tool, face on or tilted "
+                                  "up to 60 degrees, and hold it still.")
+
+    def _limp_samples(self, model: RobotModel, servo_map: Sequence[ServoSpec] | None,
+                      prefix: str, intro: str) -> Iterator[HandEyeSample]:
         bus = self.open_bus(model, servo_map)
         try:
             bus.set_torque(False)
-            self.print("Torque is off: move the arm by hand (the board fixed to the tool) so "
-                       "that the camera sees the whole board, and hold it still.")
+            self.print(intro)
             k = 0
             while True:
                 answer = self.input(f"pose {k + 1}: press Enter to take it, or type done ")
@@ -117,7 +132,7 @@ class HardwareEnv:
                     self.print(f"  the arm moved {moved:.1f} deg while the view was taken: "
                                "hold it still and press Enter again")
                     continue
-                yield HandEyeSample(f"pose{k:02d}", frame, (q0 + q1) / 2.0)
+                yield HandEyeSample(f"{prefix}{k:02d}", frame, (q0 + q1) / 2.0)
                 k += 1
         finally:
             bus.close()

@@ -25,6 +25,7 @@ from hil.cli.run import (
     _json_ready,
     _load_policy,
     _make_locator,
+    _make_observer,
     _run_metadata,
     _setup_logging,
     close_port,
@@ -173,6 +174,8 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         cfg = replace(cfg, observe_pose=DEMO_OBSERVE_POSES.get(model.name))
     if "max_frame_age" not in runner_given:
         cfg = replace(cfg, max_frame_age=2.0)
+    if "observe_timeout" not in runner_given:
+        cfg = replace(cfg, observe_timeout=5.0)
     try:
         faults = FaultConfig.from_options(_parse_faults(args.faults))
     except ValueError as err:
@@ -199,7 +202,8 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
          "realism": {"profile": args.realism, "seed": args.realism_seed},
          "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path)}))
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety, recorder=recorder,
-                          camera=camera, locator=_make_locator(calib, model), task=task)
+                          camera=camera, locator=_make_locator(calib, model), task=task,
+                          observer=_make_observer(calib, cfg.judge, True))
     rng = np.random.default_rng(args.seed)
     blocks: dict[int, tuple[float, float, float]] = {}
     tiles: list[Any] = []
@@ -226,8 +230,10 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
                             localization_error_m=loc_err)
         verdict = f"success in {result.steps} steps" if result.success else \
             f"{result.status} after {result.steps} steps"
+        obs = result.extra.get("obs_pos_error", math.nan)
         note(f"episode {result.index}: {verdict}; final error FK {result.pos_error * 1e3:.1f} mm, "
-             f"simulator {pos * 1e3:.1f} mm; block located {loc_err * 1e3:.1f} mm from truth")
+             f"camera {obs * 1e3:.1f} mm, simulator {pos * 1e3:.1f} mm; block located "
+             f"{loc_err * 1e3:.1f} mm from truth")
         if runner.last_frame is not None:
             tiles.append(_draw_detection(runner.last_frame.image, runner.last_detection, ""))
             labels.append(f"ep {result.index}: block found")

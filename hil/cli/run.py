@@ -45,6 +45,13 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
                    help="what a safe stop does (default hold: keep torque, hold the measured pose)")
     p.add_argument("--max-bus-failures", type=integer(1, 1000),
                    help="consecutive failed bus calls before a safe stop (default 5)")
+    p.add_argument("--judge", choices=("fk", "camera"),
+                   help="what success and reward are judged by: fk, the forward kinematics of "
+                        "the measured joints (the paper; default), or camera, the tool pose "
+                        "the camera observes through the tool marker (needs --camera and a "
+                        "calibration with the marker; a step where the marker is not seen "
+                        "cannot succeed, and its reward comes from fk). Both are recorded "
+                        "whichever judges")
     p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
     p.add_argument("--out", type=out_dir, help="recording directory (default runs/<verb>-<time>)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -142,6 +149,14 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
     re_ = summary["final_rot_error_fk_rad"]
     print(f"  final error FK position mean {_fmt(pe['mean'], 1e3)} mm, median "
           f"{_fmt(pe['median'], 1e3)} mm; orientation mean {_fmt(re_['mean'], 180 / math.pi)} deg")
+    if summary.get("final_pos_error_obs_m"):
+        po = summary["final_pos_error_obs_m"]
+        ro = summary.get("final_rot_error_obs_rad") or {}
+        ob = summary.get("observations") or {}
+        print(f"  final error camera (tool marker) position mean {_fmt(po['mean'], 1e3)} mm, "
+              f"median {_fmt(po['median'], 1e3)} mm; orientation mean "
+              f"{_fmt(ro.get('mean'), 180 / math.pi)} deg; marker seen "
+              f"{ob.get('seen', 0)}/{ob.get('tried', 0)} times")
     if "final_pos_error_true_m" in summary:
         pt = summary["final_pos_error_true_m"]
         rt = summary["final_rot_error_true_rad"]
@@ -151,6 +166,7 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
         if summary.get("true_success_rate") is not None:
             print(f"  true success   {summary['true_success_rate'] * 100:.0f}% (the simulator's "
                   "tool pose within the task's eps)")
+    print(f"  judged by      {summary.get('judge', 'fk')}")
     loop = summary["loop"]
     ph = loop.get("phases_s", {})
     phase_txt = ", ".join(f"{k} {_fmt(v['median'], 1e3, 2)}" for k, v in ph.items())
@@ -176,7 +192,8 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
 
 # The flags that override a runner setting of the config file: flag -> RunnerConfig field.
 RUNNER_FLAGS = {"--rate": "rate_hz", "--max-steps": "max_steps", "--safe-stop": "safe_stop",
-                "--max-bus-failures": "max_bus_failures", "--observe-pose": "observe_pose"}
+                "--max-bus-failures": "max_bus_failures", "--observe-pose": "observe_pose",
+                "--judge": "judge"}
 
 
 def _configs(args: argparse.Namespace, model: Any) -> tuple[Any, Any, Any]:
@@ -277,17 +294,18 @@ def cmd_run(args: argparse.Namespace) -> int:
                        config=_bus_config(config_file, args.baud, args.protocol))
     except (ServoBusError, ValueError) as err:
         raise CliError(f"cannot open {args.port!r}: {err}") from err
-    camera = locator = None
+    camera = locator = observer = None
     try:
-        if target is None:
-            if args.camera is None:
-                raise CliError("give --target, --block, or --camera (with --calibration) to "
-                               "locate the block")
-            if calib is None:
-                raise CliError("--camera needs --calibration (camera intrinsics and "
-                               "extrinsics)")
+        if target is None and args.camera is None:
+            raise CliError("give --target, --block, or --camera (with --calibration) to "
+                           "locate the block")
+        if args.camera is not None and calib is None:
+            raise CliError("--camera needs --calibration (camera intrinsics and extrinsics)")
+        observer = _make_observer(calib, cfg.judge, args.camera is not None)
+        if args.camera is not None:
             camera = _open_camera(args.camera, bus, cfg.max_frame_age)
-            locator = _make_locator(calib, model)
+            if target is None:
+                locator = _make_locator(calib, model)
     except BaseException:
         bus.close()
         raise
@@ -299,7 +317,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     # simservo:// mock (whose world only moves while the host waits on it).
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
                           recorder=recorder, camera=camera, locator=locator,
-                          clock=bus.transport.clock, sleep=bus.transport.sleep)
+                          observer=observer, clock=bus.transport.clock,
+                          sleep=bus.transport.sleep)
     tiles: list[Any] = []
     labels: list[str] = []
 
@@ -397,6 +416,25 @@ def _load_calibration(path: Path, model: Any) -> Any:
         return load_calibration(path, model)
     except (ValueError, OSError) as err:
         raise CliError(f"calibration refused: {err}") from err
+
+
+def _make_observer(calib: Any, judge: str, camera: bool) -> Any:
+    """The tool-marker observer of the calibration (``None`` when it has no marker or there is
+    no camera); ``--judge camera`` without one of them is a :class:`CliError`."""
+    marker = getattr(calib, "marker", None)
+    if judge == "camera":
+        if not camera:
+            raise CliError("--judge camera needs --camera (and --calibration with the tool "
+                           "marker) to see the tool")
+        if marker is None:
+            raise CliError("--judge camera needs a calibration with the tool marker: run "
+                           "`fkdrl calibrate wizard --redo marker` (its marker step)")
+    if marker is None or not camera:
+        return None
+    from calibration.marker import ToolObserver
+
+    cam, T_base_cam = calib.require_camera()
+    return ToolObserver(marker, cam, T_base_cam)
 
 
 def _make_locator(calib: Any, model: Any) -> Any:

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import tempfile
 import threading
+import weakref
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import replace
@@ -39,6 +40,7 @@ import pybullet as pb
 
 from calibration.boards import BoardSpec, face_up_board_pose
 from calibration.camera import CameraIntrinsics, FloatArray, invert_transform, look_at
+from calibration.marker import ToolMarker
 from policies.robot import RobotModel
 from policies.world import SimWorld
 
@@ -91,6 +93,8 @@ class VirtualCamera:
         self.near, self.far = near, far
         self._pad = 0
         self._maps: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
+        #: Bodies that follow a link (:class:`SimToolMarker`), moved to it before each render.
+        self.attached: list[SimToolMarker] = []
         if intrinsics.dist and any(abs(v) > 0 for v in intrinsics.dist):
             self._prepare_distortion()
 
@@ -129,6 +133,8 @@ class VirtualCamera:
                               s * (cy + 0.5) - 0.5, W, H, self.near, self.far)
         view = _GL_FROM_CV @ invert_transform(self.T_world_cam)
         with _lock_context(self.lock):
+            for body in self.attached:
+                body.follow()
             _, _, rgba, _, _ = pb.getCameraImage(
                 W, H, viewMatrix=view.T.ravel().tolist(), projectionMatrix=P.T.ravel().tolist(),
                 renderer=pb.ER_TINY_RENDERER, shadow=0,
@@ -203,6 +209,80 @@ class SimBoard:
     def remove(self) -> None:
         with _lock_context(self.lock):
             pb.removeBody(self.body, physicsClientId=self.world.client)
+        self._tmp.cleanup()
+
+
+class SimToolMarker:
+    """The tool marker (:class:`calibration.marker.ToolMarker`) glued on the arm's tool: a
+    printed square (the marker in its white quiet zone) on a thin grey backing plate, moved to
+    the *true* tool link's pose (:meth:`policies.world.SimWorld.tool_transform`, the body as
+    built, which a worn arm's forward kinematics does not know) before every render of a
+    :class:`VirtualCamera` it is attached to. Visual only: no collision shape, no mass, so the
+    physics never feels it, while the arm's own links hide it from the camera as they would a
+    real one.
+    """
+
+    def __init__(self, world: SimWorld, marker: ToolMarker,
+                 lock: threading.Lock | threading.RLock | None = None,
+                 px_per_cell: int = 32, backing: float = 0.002, grid: int = 16) -> None:
+        self.world = world
+        self.marker = marker
+        self.lock = lock
+        img, h = marker.image(px_per_cell=px_per_cell)
+        half = h
+        self._tmp = tempfile.TemporaryDirectory(prefix="fkdrl-marker-")
+        tex_path = Path(self._tmp.name) / "marker.png"
+        cv2.imwrite(str(tex_path), cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+        # The printed face is the marker frame's z = 0 plane, seen from +z; image row 0 is
+        # the marker's +y edge, and PyBullet's texture v runs from the image's bottom row.
+        # A grid of small triangles, not two: the tiny renderer interpolates texture
+        # coordinates linearly in the image, which on two large triangles seen obliquely
+        # shifts the printed edges inside the square by tenths of a pixel.
+        k = grid
+        u = np.linspace(0.0, 1.0, k + 1)
+        uu, vv = np.meshgrid(u, u)
+        uvs = np.stack([uu.ravel(), vv.ravel()], axis=1)
+        verts = np.concatenate([(uvs * 2.0 - 1.0) * half, np.zeros((len(uvs), 1))], axis=1)
+        idx = []
+        for r in range(k):
+            for col in range(k):
+                a = r * (k + 1) + col
+                idx += [a, a + 1, a + k + 2, a, a + k + 2, a + k + 1]
+        c = world.client
+        with _lock_context(lock):
+            face = pb.createVisualShape(pb.GEOM_MESH, vertices=verts.tolist(), indices=idx,
+                                        uvs=uvs.tolist(), normals=[[0, 0, 1]] * len(uvs),
+                                        physicsClientId=c)
+            self.body = int(pb.createMultiBody(0, -1, face, physicsClientId=c))
+            tex = pb.loadTexture(str(tex_path), physicsClientId=c)
+            pb.changeVisualShape(self.body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1],
+                                 physicsClientId=c)
+            # Behind the print, so that from behind the camera sees a grey plate, not a
+            # mirror image of the code.
+            plate = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[h, h, backing / 2.0],
+                                         visualFramePosition=[0, 0, -backing / 2.0 - 1e-4],
+                                         rgbaColor=[0.45, 0.45, 0.45, 1], physicsClientId=c)
+            self.backing = int(pb.createMultiBody(0, -1, plate, physicsClientId=c))
+        self.follow()
+
+    def T_base_marker(self) -> FloatArray:
+        """The marker's true pose in the base frame (``(4, 4)``; read under the world lock)."""
+        return self.world.tool_transform() @ self.marker.T_tool_marker
+
+    def follow(self) -> None:
+        """Move the marker to the tool link as it is now (the caller holds the world lock)."""
+        # In the world frame, where the tool link is (the robot stands at the world origin).
+        T = self.T_base_marker()
+        quat = _quat_from_matrix(T[:3, :3])
+        pos = T[:3, 3].tolist()
+        for body in (self.body, self.backing):
+            pb.resetBasePositionAndOrientation(body, pos, quat,
+                                               physicsClientId=self.world.client)
+
+    def remove(self) -> None:
+        with _lock_context(self.lock):
+            pb.removeBody(self.body, physicsClientId=self.world.client)
+            pb.removeBody(self.backing, physicsClientId=self.world.client)
         self._tmp.cleanup()
 
 
@@ -357,9 +437,99 @@ MOCK_DISTORTION = (-0.12, 0.05, 0.0008, -0.0005, 0.0)
 
 
 def default_virtual_camera(world: SimWorld, lock: threading.Lock | threading.RLock | None = None,
-                           distortion: npt.ArrayLike | None = MOCK_DISTORTION) -> VirtualCamera:
+                           distortion: npt.ArrayLike | None = MOCK_DISTORTION,
+                           marker: ToolMarker | str | None = "mock") -> VirtualCamera:
     """The mock world's fixed camera: :func:`default_intrinsics`, :func:`default_camera_pose`
     and :data:`MOCK_DISTORTION`. ``fkdrl calibrate wizard --mock`` calibrates this camera, and
-    the shipped mock calibration (``calibration/shipped``) describes it."""
-    return VirtualCamera(world, default_intrinsics(), default_camera_pose(world.model),
-                         distortion=distortion, lock=lock)
+    the shipped mock calibration (``calibration/shipped``) describes it.
+
+    ``marker``: the tool marker it sees on the arm (``"mock"``: :func:`mock_tool_marker`;
+    ``None``: none), rendered as a :class:`SimToolMarker` (one per world: a second camera on
+    the same world sees the first one's marker)."""
+    cam = VirtualCamera(world, default_intrinsics(), default_camera_pose(world.model),
+                        distortion=distortion, lock=lock)
+    if marker is not None:
+        spec = mock_tool_marker(world.model) if isinstance(marker, str) else marker
+        cam.attached.append(tool_marker_in(world, spec, lock))
+    return cam
+
+
+_MARKERS: weakref.WeakKeyDictionary[SimWorld, SimToolMarker] = weakref.WeakKeyDictionary()
+
+
+def tool_marker_in(world: SimWorld, marker: ToolMarker,
+                   lock: threading.Lock | threading.RLock | None = None) -> SimToolMarker:
+    """The world's tool marker: one glued on the tool per world (a second camera on the same
+    world sees the same marker; another ``marker`` replaces it)."""
+    old = _MARKERS.get(world)
+    if old is not None and old.marker == marker and old.world.client == world.client:
+        return old
+    if old is not None:
+        old.remove()
+    _MARKERS[world] = new = SimToolMarker(world, marker, lock)
+    return new
+
+
+def mock_marker_mount(model: RobotModel) -> FloatArray:
+    """``T_tool_marker`` of the marker on the mock arm's tool, per the robot's tool geometry.
+
+    A tool along its ``x`` axis (arm4: the last link reaches out along ``x`` to the tip): the
+    marker lies flat on the link's ``+y`` side, the side the mock world's camera sees in reach
+    poses, its centre 35 mm behind the tip and 1.5 mm above the link's surface, its ``x``
+    along the tool's. A tool along its ``z`` axis (arm7, pointing down at the table): a flag
+    sticking out 25 mm past the link's side along the tool's ``+y``, 30 mm above the tip,
+    facing up the tool axis (``-z``), where a camera looking down on the table sees it.
+    """
+    from calibration.camera import transform_from_rt
+
+    r = model.geometry.link_radius
+    if abs(model.tool.a) >= abs(model.tool.d):
+        # columns: marker x = tool x, marker y = -tool z, marker z = tool y
+        R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = [-0.035, r + 0.0015, 0.0]
+        return T
+    return transform_from_rt([np.pi, 0.0, 0.0], [0.0, r + 0.025, -0.03])
+
+
+def mock_tool_marker(model: RobotModel) -> ToolMarker:
+    """The marker the mock arm carries: the default marker
+    (:class:`calibration.marker.ToolMarker`: ``4X4_50`` id 42, 30 mm) at
+    :func:`mock_marker_mount`. The wizard's ``marker`` step measures this mount."""
+    return ToolMarker().with_mount(mock_marker_mount(model))
+
+
+def marker_facing_poses(model: RobotModel, cam: CameraIntrinsics, T_base_cam: npt.ArrayLike,
+                        marker: ToolMarker, rng: np.random.Generator, *,
+                        joint_fraction: float = 0.6, min_facing: float = 0.6,
+                        margin_px: float = 20.0, min_height: float = 0.02,
+                        max_tries: int = 20000) -> Iterator[FloatArray]:
+    """Joint angles ``q`` (rad) at which the tool ``marker`` (at its ``T_tool_marker``) faces
+    the camera, as a person showing it for the wizard's marker step would choose them: drawn
+    like :func:`carried_board_poses`, kept when the cosine between the marker's normal and the
+    line of sight is at least ``min_facing``, its corners project ``margin_px`` inside the
+    image and the tool stays ``min_height`` above the table. Geometry only: the arm may still
+    hide the marker."""
+    from calibration.camera import project_points
+    from policies.kinematics import fk
+
+    T_bc = np.asarray(T_base_cam, dtype=np.float64)
+    corners = marker.corner_points()
+    pinhole = cam.without_distortion()
+    lo, hi = model.lower * joint_fraction, model.upper * joint_fraction
+    for _ in range(max_tries):
+        q = rng.uniform(lo, hi)
+        T_bt = fk(model, q)
+        T_bm = T_bt @ marker.T_tool_marker
+        if min(T_bt[2, 3], T_bm[2, 3]) < model.table_height + min_height:
+            continue
+        to_cam = T_bc[:3, 3] - T_bm[:3, 3]
+        if T_bm[:3, 2] @ to_cam / np.linalg.norm(to_cam) < min_facing:
+            continue
+        uv = project_points(pinhole, T_bc, corners @ T_bm[:3, :3].T + T_bm[:3, 3])
+        if not (np.isfinite(uv).all() and (uv >= margin_px).all()
+                and (uv[:, 0] <= cam.width - 1 - margin_px).all()
+                and (uv[:, 1] <= cam.height - 1 - margin_px).all()):
+            continue
+        yield q

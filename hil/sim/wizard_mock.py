@@ -15,6 +15,7 @@ import numpy.typing as npt
 from calibration.boards import BoardSpec
 from calibration.camera import FloatArray
 from calibration.handeye import HandEyeSample
+from calibration.marker import ToolMarker
 from calibration.store import Calibration
 from policies.robot import RobotModel, ServoSpec
 
@@ -80,13 +81,14 @@ class MockEnv:
     (:func:`hil.sim.camera.default_virtual_camera`). With ``servo_faults`` the servos have
     random zero offsets and the last one is mounted reversed, so the servo step has something
     to find; without, they are mounted as the robot file says (like the demo's mock robot).
+    The tool carries the mock's marker (:func:`hil.sim.camera.mock_tool_marker`).
     ``true_*`` attributes hold what the calibration should recover."""
 
     def __init__(self, model: RobotModel, protocol: str = "feetech", seed: int = 0,
                  print_fn: Callable[[str], None] = print, *, servo_faults: bool = True,
                  block_placements: int = 10) -> None:
         from hil.mock import FaultConfig, MockRobot
-        from hil.sim.camera import default_virtual_camera
+        from hil.sim.camera import default_virtual_camera, mock_tool_marker
 
         rng = np.random.default_rng(seed)
         n = model.n_joints
@@ -112,7 +114,9 @@ class MockEnv:
         self.rng = rng
         self.block_placements = block_placements
         self.operator = MockOperator(self.mock, self.say)
-        self.camera = default_virtual_camera(self.mock.world, lock=self.mock.world_lock)
+        self.true_marker = mock_tool_marker(model)
+        self.camera = default_virtual_camera(self.mock.world, lock=self.mock.world_lock,
+                                             marker=self.true_marker)
         self.true_camera = self.camera.intrinsics
         self.true_T_base_cam = self.camera.T_base_cam
         self._boards: dict[BoardSpec, Any] = {}
@@ -198,6 +202,31 @@ class MockEnv:
         finally:
             bus.close()
             sb.hide()
+            self.operator.park()
+
+    def marker_samples(self, model: RobotModel, marker: ToolMarker,
+                       servo_map: Sequence[ServoSpec] | None) -> Iterator[HandEyeSample]:
+        """The person turns the limp arm through poses that show the tool marker to the camera
+        (:func:`hil.sim.camera.marker_facing_poses`, chosen with the mount the mock's marker
+        truly has, :attr:`true_marker`, as a person sees where they glued it); the joints are
+        read through the servo bus with ``servo_map``."""
+        from hil.sim.camera import marker_facing_poses
+
+        self._hide_boards()
+        with self.mock.world_lock:
+            self.mock.world.place_block(3.0, 3.0, 0.0)  # far off the table, out of view
+        bus = self.open_bus(model, servo_map)
+        try:
+            bus.set_torque(False)
+            poses = marker_facing_poses(model, self.camera.intrinsics, self.camera.T_base_cam,
+                                        self.true_marker, self.rng)
+            for k, q in enumerate(poses):
+                self.operator.hold_pose(q)
+                image = self.camera.render()
+                yield HandEyeSample(f"marker{k:02d}", image,
+                                    np.asarray(bus.read_joint_positions(), dtype=np.float64))
+        finally:
+            bus.close()
             self.operator.park()
 
     def block_check(self, cal: Calibration, model: RobotModel) -> dict[str, Any]:
