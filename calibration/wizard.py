@@ -277,8 +277,9 @@ def _step_marker(cal: Calibration, env: WizardEnv, model: RobotModel,
     from policies.kinematics import fk
 
     if cal.camera is None or cal.T_base_cam is None:
-        raise WizardError("the marker step needs the camera intrinsics and extrinsics: run "
-                          "those steps first (or --redo them)")
+        # Not an error: a calibration without a camera has nothing to see a marker with.
+        env.say("  skipped: the marker step needs the camera intrinsics and extrinsics")
+        return cal.with_step("marker", "skipped")
     marker = opts.tool_marker
     env.say(f"  Fix the ArUco marker {marker.dictionary} id {marker.id} ({marker.size * 1000:.0f} "
             f"mm black square, printed with a white margin) flat on the last link, near the "

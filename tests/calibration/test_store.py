@@ -57,7 +57,7 @@ def test_round_trip(tmp_path: Path, arm4: RobotModel) -> None:
     assert all(isinstance(s, ServoSpec) for s in got.servo_map or ())
     assert got.table_board is not None and got.table_board.board == default_table_board()
     assert got.steps == {"servos": "done", "intrinsics": "done", "extrinsics": "done",
-                         "check": "pending"}
+                         "marker": "pending", "check": "pending"}
     assert got.warnings == ()
     data = json.loads(p.read_text())
     assert data["version"] == CALIBRATION_VERSION and data["checksum"].startswith("sha256:")
@@ -163,3 +163,40 @@ def test_round_trip_property(tmp_path_factory: pytest.TempPathFactory, fx: float
     p = save_calibration(tmp_path_factory.mktemp("h") / "c.json", cal)
     got = load_calibration(p, model)
     assert got.camera == cam and got.servo_map == servos
+
+
+def test_file_from_before_the_marker_still_loads(arm4: RobotModel, tmp_path: Path) -> None:
+    """The shipped mock calibration as it was before the marker step existed (a copy): reads
+    as no marker, its steps without one, and is written back byte-for-byte the same body."""
+    old = Path(__file__).parent / "data" / "arm4-mock-before-marker.json"
+    cal = load_calibration(old, arm4)
+    assert cal.marker is None and "marker" not in cal.steps
+    with pytest.raises(CalibrationFileError, match="no tool marker"):
+        cal.require_marker()
+    again = save_calibration(tmp_path / "again.json", cal)
+    assert "marker" not in json.loads(again.read_text())
+    assert json.loads(again.read_text())["checksum"] == json.loads(old.read_text())["checksum"]
+
+
+def test_marker_round_trip_and_bad_marker_refused(arm4: RobotModel, tmp_path: Path) -> None:
+    from calibration.marker import ToolMarker
+
+    T = look_at([0.0, 0.02, 0.0], [0.0, 0.05, 0.0], up=(1.0, 0.0, 0.0))
+    marker = ToolMarker("4X4_50", 42, 0.03, T)
+    cal = _full(arm4).with_step("marker", "done", marker=marker,
+                                marker_report={"views": 12, "rms_px": 0.2})
+    p = save_calibration(tmp_path / "m.json", cal)
+    got = load_calibration(p, arm4)
+    assert got.marker == marker and got.marker_report["views"] == 12
+    assert got.steps["marker"] == "done"
+    _rewrite(p, lambda d: d["marker"].__setitem__("id", 99))
+    data = json.loads(p.read_text())
+    body = {k: v for k, v in data.items() if k != "checksum"}
+    import hashlib
+
+    data["checksum"] = "sha256:" + hashlib.sha256(json.dumps(
+        body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    p.write_text(json.dumps(data))
+    with pytest.raises(CalibrationCorruptError, match=r"marker: marker id must be an integer "
+                                                      r"0..49 of 4X4_50, got 99"):
+        load_calibration(p, arm4)

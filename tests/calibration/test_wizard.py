@@ -23,10 +23,13 @@ pytest.importorskip("pybullet")
 def test_mock_wizard_file_is_what_the_runner_loads(wizard_file: Path, arm4: RobotModel) -> None:
     cal = load_calibration(wizard_file, arm4)
     assert cal.steps == {"servos": "done", "intrinsics": "done", "extrinsics": "done",
-                         "check": "done"}
+                         "marker": "done", "check": "done"}
     env = MockEnv(arm4, seed=0, print_fn=lambda s: None)
     try:
         truth = env.true_camera
+        # The marker's mount, through the calibrated camera and servos: within a millimetre.
+        M = cal.require_marker().T_tool_marker
+        assert np.linalg.norm(M[:3, 3] - env.true_marker.T_tool_marker[:3, 3]) < 1e-3
         assert cal.servo_map == env.true_servo_map  # zero offsets and the reversed servo found
         cam, T = cal.require_camera()
         assert abs(cam.fx / truth.fx - 1) < 0.005 and abs(cam.fy / truth.fy - 1) < 0.005
@@ -64,7 +67,7 @@ def test_skip_resume_and_redo(tmp_path: Path, arm4: RobotModel) -> None:
     finally:
         env.close()
     assert cal.steps == {"servos": "done", "intrinsics": "skipped", "extrinsics": "skipped",
-                         "check": "skipped"}
+                         "marker": "skipped", "check": "skipped"}
     assert load_calibration(out, arm4).servo_map == cal.servo_map
     # A second run resumes: the finished step is kept, the person declines the others.
     env = _Declines(arm4, seed=2, **quiet)  # type: ignore[arg-type]
