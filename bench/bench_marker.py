@@ -92,17 +92,21 @@ def measure(model: RobotModel, realism: Realism | None, qs: np.ndarray,
             np.asarray(realism.servos.zero_offset, np.float64)
         seen = vis = vis_seen = 0
         pos, rot, cost = [], [], []
+        missed: dict[str, int] = {}
         for q in qs:
             world.reset_joints(q)
             img = cam.render()
             T_true = world.tool_transform()
             reading = q + zero  # what the encoders report for the true angles q
             t0 = time.perf_counter()
-            obs, _ = observer(img, fk(model, reading))
+            obs, why = observer(img, fk(model, reading))
             cost.append(time.perf_counter() - t0)
             v = visible(cam.attached[0].marker, cam.intrinsics, cam.T_base_cam, T_true)
             vis += v
             if obs is None:
+                if v:  # in view and facing the camera, yet no observation: why
+                    key = why.split("(")[0].split(":")[0].strip()
+                    missed[key] = missed.get(key, 0) + 1
                 continue
             seen += 1
             vis_seen += v
@@ -118,7 +122,7 @@ def measure(model: RobotModel, realism: Realism | None, qs: np.ndarray,
             "max": float(p.max()), "rot_p50": float(np.median(rot)) if rot else math.nan,
             "position_only": seen - len(rot),
             "wrong": int((p > WRONG_MM).sum()) if pos else 0,
-            "cost_ms": float(np.median(cost)) * 1e3}
+            "cost_ms": float(np.median(cost)) * 1e3, "missed": missed}
 
 
 def line(label: str, r: dict[str, Any]) -> str:
@@ -126,7 +130,8 @@ def line(label: str, r: dict[str, Any]) -> str:
     return (f"{label:<24} seen {s:>3}/{n:<3} {100 * s / n:5.1f} %   visible {v:>3}, seen "
             f"{100 * vs / max(v, 1):5.1f} %   pos p50 {r['p50']:5.2f} p90 {r['p90']:5.2f} max "
             f"{r['max']:6.2f} mm   rot p50 {r['rot_p50']:4.2f} deg   position-only "
-            f"{r['position_only']:>2}   wrong {r['wrong']}   detect {r['cost_ms']:4.1f} ms")
+            f"{r['position_only']:>2}   wrong {r['wrong']}   detect {r['cost_ms']:4.1f} ms"
+            + ("".join(f"\n{'':<26}visible, not seen: {k} x{n}" for k, n in r["missed"].items())))
 
 
 def main() -> None:

@@ -53,7 +53,7 @@ DEFAULT_DICTIONARY = "4X4_50"
 that covers 20-40 pixels. Another dictionary than the boards' (the table board uses 5X5_100)."""
 DEFAULT_ID = 42
 """Not one of the ids of the ChArUco boards (the tool board of 4X4_50 uses 0-7)."""
-DEFAULT_SIZE = 0.03
+DEFAULT_SIZE = 0.04
 """Side of the black square (m): fits the top of a 25 mm servo horn or link."""
 
 
@@ -181,7 +181,8 @@ class MarkerLimits:
     not centimetres and tens of degrees. ``agree_m``: how close the two mirror-image
     solutions' tool positions must be for a position-only observation.
     ``ambiguity_px``: the second solution is ruled out when its error exceeds twice the
-    first's plus this.
+    first's plus this. ``resolve_deg``: when both fit, the expected pose picks the one nearer
+    its orientation if the other is at least this much farther.
     """
 
     max_err_px: float = 1.0
@@ -191,6 +192,7 @@ class MarkerLimits:
     max_angle_deg: float = 30.0
     agree_m: float = 0.002
     ambiguity_px: float = 0.3
+    resolve_deg: float = 8.0
 
 
 @dataclass(frozen=True)
@@ -447,6 +449,15 @@ class ToolObserver:
                            f"{rot:.0f} deg from its expected pose (limits "
                            f"{lim.max_offset_m * 1e3:.0f} mm, {lim.max_angle_deg:.0f} deg)")
             fits = plausible
+            if len(fits) == 2:
+                # Both mirror images fit the corners: the one whose orientation is nearer the
+                # expected one, if the other is clearly farther (a worn arm is a few degrees
+                # off its model; the mirror image usually tens).
+                ang = [float(rotation_angle_between(c[0][:3, :3], expected[:3, :3]))
+                       for c in fits]
+                near = int(np.argmin(ang))
+                if abs(ang[1] - ang[0]) >= math.radians(lim.resolve_deg):
+                    fits = [fits[near]]
         if not fits:
             return None, why or "no plausible marker pose"
         T_bt, err, angle = fits[0]

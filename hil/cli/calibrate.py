@@ -240,6 +240,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--skip", default="", metavar="STEPS", help="comma-separated steps to skip")
     p.add_argument("--redo", default="", metavar="STEPS", help="steps to run again")
     p.add_argument("--fresh", action="store_true", help="start over, replacing FILE")
+    p.add_argument("--marker-size", type=number(2.0, 1000.0, "mm"), default=40.0, metavar="MM",
+                   help="marker step: side of the tool marker's black square (ArUco 4X4_50 id "
+                        "42; default 40 mm, the mock's)")
     p.add_argument("--views", type=VIEWS, default=15, help="intrinsics views to capture")
     _add_board_args(p, "table-", required=False, what="table board")
     p.add_argument("--board-pose", type=board_pose, default=None, metavar="X,Y,YAW[,Z]",
@@ -651,6 +654,7 @@ def cmd_board(args: argparse.Namespace) -> int:
 
 def cmd_wizard(args: argparse.Namespace) -> int:
     from calibration.boards import default_table_board, default_tool_board
+    from calibration.marker import ToolMarker
     from calibration.store import STEPS
     from calibration.wizard import WizardError, WizardOptions, run_wizard
     from hil.errors import ServoBusError
@@ -676,7 +680,7 @@ def cmd_wizard(args: argparse.Namespace) -> int:
         intrinsics_views=args.views,
         skip=frozenset(s for s in args.skip.split(",") if s),
         redo=frozenset(s for s in args.redo.split(",") if s),
-        fresh=args.fresh)
+        fresh=args.fresh, tool_marker=ToolMarker(size=args.marker_size / 1000.0))
     if args.mock:
         env: Any = MockEnv(model, protocol, seed=args.seed,
                            servo_faults=not args.mock_nominal_servos)

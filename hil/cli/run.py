@@ -394,7 +394,7 @@ def _open_camera(spec: str, bus: Any, max_age: float) -> Any:
                            "simservo:// port (or use fkdrl demo)")
         from hil.sim.camera import default_virtual_camera
 
-        vcam = default_virtual_camera(robot.world, lock=robot.world_lock)
+        vcam = default_virtual_camera(robot.world, lock=robot.world_lock, mirror=True)
         return ThreadedCamera(CallableSource(vcam.render), max_age=max(max_age, 2.0),
                               triggered=True, name="virtual camera").start()
     try:

@@ -95,6 +95,7 @@ class VirtualCamera:
         self._maps: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
         #: Bodies that follow a link (:class:`SimToolMarker`), moved to it before each render.
         self.attached: list[SimToolMarker] = []
+        self._mirror: _Mirror | None = None
         if intrinsics.dist and any(abs(v) > 0 for v in intrinsics.dist):
             self._prepare_distortion()
 
@@ -132,17 +133,42 @@ class VirtualCamera:
         P = projection_matrix(cam.fx * s, cam.fy * s, s * (cx + 0.5) - 0.5,
                               s * (cy + 0.5) - 0.5, W, H, self.near, self.far)
         view = _GL_FROM_CV @ invert_transform(self.T_world_cam)
+        mirror = self._mirror
         with _lock_context(self.lock):
+            if mirror is not None:
+                mirror.copy_from(self.world)
+            else:
+                for body in self.attached:
+                    body.follow()
+                rgba = self._image(W, H, view, P, self.world.client)
+        if mirror is not None:
+            # Outside the world's lock: the simulated servos go on meanwhile.
             for body in self.attached:
                 body.follow()
-            _, _, rgba, _, _ = pb.getCameraImage(
-                W, H, viewMatrix=view.T.ravel().tolist(), projectionMatrix=P.T.ravel().tolist(),
-                renderer=pb.ER_TINY_RENDERER, shadow=0,
-                flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=self.world.client)
+            rgba = self._image(W, H, view, P, mirror.world.client)
         img = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)[..., 2::-1]
         if s > 1:
             img = np.asarray(cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA), np.uint8)
         return np.ascontiguousarray(img)
+
+    @staticmethod
+    def _image(W: int, H: int, view: FloatArray, P: FloatArray, client: int) -> object:
+        _, _, rgba, _, _ = pb.getCameraImage(
+            W, H, viewMatrix=view.T.ravel().tolist(), projectionMatrix=P.T.ravel().tolist(),
+            renderer=pb.ER_TINY_RENDERER, shadow=0, flags=pb.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=client)
+        return rgba
+
+    def mirror(self) -> SimWorld:
+        """Render from now on from a copy of the world (:class:`_Mirror`), so that a render
+        holds the world's lock only while the joint angles and the block pose are copied, not
+        for the whole (CPU) render: a mock robot stepping the world in another thread goes on
+        meanwhile. The copy holds the robot, the table, the block and the bodies attached to
+        this camera (the tool marker), not boards: cameras that show boards render the world
+        itself. Returns the copy's world (attach markers to it)."""
+        if self._mirror is None:
+            self._mirror = _Mirror(self.world)
+        return self._mirror.world
 
     def render(self) -> npt.NDArray[np.uint8]:
         """The camera image, ``(H, W, 3)`` uint8 BGR, lens distortion applied."""
@@ -157,6 +183,23 @@ class VirtualCamera:
 # --------------------------------------------------------------------------------------------
 # Boards in the world
 # --------------------------------------------------------------------------------------------
+
+
+class _Mirror:
+    """A second world built like ``world`` (same robot file, realism, physics settings: the
+    same body, table and block), never stepped: before each render its joints and block are
+    set to the original's (:meth:`copy_from`, under the original's lock)."""
+
+    def __init__(self, world: SimWorld) -> None:
+        self.world = SimWorld(world.model, world.config, world.realism)
+
+    def copy_from(self, world: SimWorld) -> None:
+        c, m = world.client, self.world.client
+        states = pb.getJointStates(world.robot, world.joint_indices, physicsClientId=c)
+        for j, st in zip(self.world.joint_indices, states, strict=True):
+            pb.resetJointState(self.world.robot, j, st[0], 0.0, physicsClientId=m)
+        pos, quat = pb.getBasePositionAndOrientation(world.block, physicsClientId=c)
+        pb.resetBasePositionAndOrientation(self.world.block, pos, quat, physicsClientId=m)
 
 
 class SimBoard:
@@ -438,19 +481,23 @@ MOCK_DISTORTION = (-0.12, 0.05, 0.0008, -0.0005, 0.0)
 
 def default_virtual_camera(world: SimWorld, lock: threading.Lock | threading.RLock | None = None,
                            distortion: npt.ArrayLike | None = MOCK_DISTORTION,
-                           marker: ToolMarker | str | None = "mock") -> VirtualCamera:
+                           marker: ToolMarker | str | None = "mock",
+                           mirror: bool = False) -> VirtualCamera:
     """The mock world's fixed camera: :func:`default_intrinsics`, :func:`default_camera_pose`
     and :data:`MOCK_DISTORTION`. ``fkdrl calibrate wizard --mock`` calibrates this camera, and
     the shipped mock calibration (``calibration/shipped``) describes it.
 
     ``marker``: the tool marker it sees on the arm (``"mock"``: :func:`mock_tool_marker`;
     ``None``: none), rendered as a :class:`SimToolMarker` (one per world: a second camera on
-    the same world sees the first one's marker)."""
+    the same world sees the first one's marker). ``mirror``: render from a copy of the world
+    (:meth:`VirtualCamera.mirror`), for a world a mock robot steps in another thread (the
+    demo's); boards are not copied."""
     cam = VirtualCamera(world, default_intrinsics(), default_camera_pose(world.model),
                         distortion=distortion, lock=lock)
+    scene = cam.mirror() if mirror else world
     if marker is not None:
         spec = mock_tool_marker(world.model) if isinstance(marker, str) else marker
-        cam.attached.append(tool_marker_in(world, spec, lock))
+        cam.attached.append(tool_marker_in(scene, spec, None if mirror else lock))
     return cam
 
 
@@ -488,9 +535,9 @@ def mock_marker_mount(model: RobotModel) -> FloatArray:
         R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
         T = np.eye(4)
         T[:3, :3] = R
-        T[:3, 3] = [-0.035, r + 0.0015, 0.0]
+        T[:3, 3] = [-0.04, r + 0.0015, 0.0]
         return T
-    return transform_from_rt([np.pi, 0.0, 0.0], [0.0, r + 0.025, -0.03])
+    return transform_from_rt([np.pi, 0.0, 0.0], [0.0, r + 0.03, -0.03])
 
 
 def mock_tool_marker(model: RobotModel) -> ToolMarker:
