@@ -245,7 +245,8 @@ class MarkerDetector:
                roi: tuple[int, int, int, int] | None = None) -> tuple[FloatArray | None, str]:
         """Corners ``(4, 2)`` px of the marker in a BGR or grey image, or ``None`` and why.
         ``roi = (x0, y0, x1, y1)`` (px) looks only there (much faster on a small window)."""
-        img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        img = np.asarray(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY),
+                         np.uint8)
         x0 = y0 = 0
         if roi is not None:
             h, w = img.shape[:2]
@@ -360,8 +361,9 @@ def marker_poses(corners: FloatArray, marker: ToolMarker, cam: CameraIntrinsics
     out = []
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
     for k in range(int(n)):
-        r, t = cv2.solvePnPRefineLM(obj, uv, cam.K, cam.dist_array, rvecs[k].copy(),
-                                    tvecs[k].copy(), crit)
+        r_, t_ = cv2.solvePnPRefineLM(obj, uv, cam.K, cam.dist_array, rvecs[k].copy(),
+                                      tvecs[k].copy(), crit)
+        r, t = np.asarray(r_, np.float64), np.asarray(t_, np.float64)
         out.append((transform_from_rt(r, t), _rms(cam, obj, r, t, uv)))
     return sorted(out, key=lambda s: s[1])
 

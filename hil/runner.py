@@ -987,11 +987,11 @@ class PolicyRunner:
         self.last_observation_reason = ""
         try:
             q_last = self._settle_read(goal, writer, 0, index)
-            obs = None
+            view = None
             if self.observing:
-                q_obs, obs = self._observe(self.q_command.copy(), goal, writer, 0, index)
+                q_obs, view = self._observe(self.q_command.copy(), goal, writer, 0, index)
                 q_last = q_obs if q_obs is not None else q_last
-            d_prev, _ = self._judged(q_last, obs, goal)
+            d_prev, _ = self._judged(q_last, view, goal)
             for step in range(1, self.max_steps + 1):
                 obs = task.observation(q_last, goal)
                 with self.phases.phase("inference"):
@@ -1019,11 +1019,11 @@ class PolicyRunner:
                         break
                 steps = step
                 assert q_last is not None
-                obs = None
+                view = None
                 if self.observing:
-                    q_obs, obs = self._observe(action, goal, writer, step, index)
+                    q_obs, view = self._observe(action, goal, writer, step, index)
                     q_last = q_obs if q_obs is not None else q_last
-                d, may_succeed = self._judged(q_last, obs, goal)
+                d, may_succeed = self._judged(q_last, view, goal)
                 if not may_succeed:
                     self._unobserved += 1
                 reward = float(task.reward(d, d_prev))

@@ -187,7 +187,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     mock = MockRobot(body, args.protocol, faults=faults, seed=args.seed, realtime=True,
                      realism=args.realism, realism_seed=args.realism_seed)
     vcam = default_virtual_camera(mock.world, lock=mock.world_lock, mirror=True)
-    camera = ThreadedCamera(CallableSource(vcam.render), max_age=cfg.max_frame_age,
+    camera = ThreadedCamera(CallableSource(vcam.render, vcam.close), max_age=cfg.max_frame_age,
                             triggered=True, name="virtual camera").start()
     # The mock's servos listen at the family's usual baud rate: the bus section's other
     # settings apply, its baud rate does not.

@@ -395,7 +395,7 @@ def _open_camera(spec: str, bus: Any, max_age: float) -> Any:
         from hil.sim.camera import default_virtual_camera
 
         vcam = default_virtual_camera(robot.world, lock=robot.world_lock, mirror=True)
-        return ThreadedCamera(CallableSource(vcam.render), max_age=max(max_age, 2.0),
+        return ThreadedCamera(CallableSource(vcam.render, vcam.close), max_age=max(max_age, 2.0),
                               triggered=True, name="virtual camera").start()
     try:
         return ThreadedCamera(open_source(spec), fps=15.0, max_age=max_age).start()

@@ -25,6 +25,7 @@ Pixel conventions (checked by ``tests/calibration/test_virtual_camera.py``)
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
 import threading
 import weakref
@@ -95,7 +96,7 @@ class VirtualCamera:
         self._maps: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
         #: Bodies that follow a link (:class:`SimToolMarker`), moved to it before each render.
         self.attached: list[SimToolMarker] = []
-        self._mirror: _Mirror | None = None
+        self._mirror: _RenderProcess | None = None
         if intrinsics.dist and any(abs(v) > 0 for v in intrinsics.dist):
             self._prepare_distortion()
 
@@ -136,16 +137,14 @@ class VirtualCamera:
         mirror = self._mirror
         with _lock_context(self.lock):
             if mirror is not None:
-                mirror.copy_from(self.world)
+                state = mirror.state_of(self.world)
             else:
                 for body in self.attached:
                     body.follow()
                 rgba = self._image(W, H, view, P, self.world.client)
         if mirror is not None:
-            # Outside the world's lock: the simulated servos go on meanwhile.
-            for body in self.attached:
-                body.follow()
-            rgba = self._image(W, H, view, P, mirror.world.client)
+            # Outside the world's lock, in another process: the simulated servos go on.
+            rgba = mirror.render(state, W, H, view, P)
         img = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)[..., 2::-1]
         if s > 1:
             img = np.asarray(cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA), np.uint8)
@@ -159,16 +158,22 @@ class VirtualCamera:
             physicsClientId=client)
         return rgba
 
-    def mirror(self) -> SimWorld:
-        """Render from now on from a copy of the world (:class:`_Mirror`), so that a render
-        holds the world's lock only while the joint angles and the block pose are copied, not
-        for the whole (CPU) render: a mock robot stepping the world in another thread goes on
-        meanwhile. The copy holds the robot, the table, the block and the bodies attached to
-        this camera (the tool marker), not boards: cameras that show boards render the world
-        itself. Returns the copy's world (attach markers to it)."""
+    def render_elsewhere(self, markers: list[ToolMarker]) -> None:
+        """Render from now on in a child process holding a copy of the world
+        (:class:`_RenderProcess`, with ``markers`` on its tool): a render then holds the
+        world's lock only while the joint angles and the block pose are read, and never the
+        interpreter, for PyBullet's renderer keeps Python's global lock for the whole CPU
+        render, which stalls every thread of the process (a mock robot's physics, the
+        runner's loop). The copy holds the robot, the table, the block and the markers, not
+        boards: cameras that show boards render the world itself."""
         if self._mirror is None:
-            self._mirror = _Mirror(self.world)
-        return self._mirror.world
+            self._mirror = _RenderProcess(self.world, markers)
+
+    def close(self) -> None:
+        """Stop the render process, if any."""
+        if self._mirror is not None:
+            self._mirror.close()
+            self._mirror = None
 
     def render(self) -> npt.NDArray[np.uint8]:
         """The camera image, ``(H, W, 3)`` uint8 BGR, lens distortion applied."""
@@ -185,21 +190,76 @@ class VirtualCamera:
 # --------------------------------------------------------------------------------------------
 
 
-class _Mirror:
-    """A second world built like ``world`` (same robot file, realism, physics settings: the
-    same body, table and block), never stepped: before each render its joints and block are
-    set to the original's (:meth:`copy_from`, under the original's lock)."""
+class _RenderProcess:
+    """A copy of ``world`` in a child process (same robot file, realism and physics settings:
+    the same body, table and block; ``markers`` on its tool), never stepped: each render sends
+    it the joint angles and the block pose and gets the image back."""
 
-    def __init__(self, world: SimWorld) -> None:
-        self.world = SimWorld(world.model, world.config, world.realism)
+    def __init__(self, world: SimWorld, markers: list[ToolMarker]) -> None:
+        import multiprocessing
 
-    def copy_from(self, world: SimWorld) -> None:
-        c, m = world.client, self.world.client
-        states = pb.getJointStates(world.robot, world.joint_indices, physicsClientId=c)
-        for j, st in zip(self.world.joint_indices, states, strict=True):
-            pb.resetJointState(self.world.robot, j, st[0], 0.0, physicsClientId=m)
-        pos, quat = pb.getBasePositionAndOrientation(world.block, physicsClientId=c)
-        pb.resetBasePositionAndOrientation(self.world.block, pos, quat, physicsClientId=m)
+        # spawn, not fork: the parent has threads and a PyBullet client of its own.
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_render_worker, name="fkdrl-render", daemon=True,
+                                 args=(child, world.model, world.config, world.realism,
+                                       markers))
+        self._proc.start()
+        child.close()
+
+    @staticmethod
+    def state_of(world: SimWorld) -> tuple[list[float], tuple[object, object]]:
+        """Joint angles and block pose of ``world`` (read under its lock)."""
+        c = world.client
+        q = [st[0] for st in pb.getJointStates(world.robot, world.joint_indices,
+                                               physicsClientId=c)]
+        return q, pb.getBasePositionAndOrientation(world.block, physicsClientId=c)
+
+    def render(self, state: tuple[list[float], tuple[object, object]], W: int, H: int,
+               view: FloatArray, P: FloatArray) -> object:
+        self._conn.send((state, W, H, view, P))
+        result = self._conn.recv()
+        if isinstance(result, str):
+            raise RuntimeError(f"render process failed: {result}")
+        return result
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError, EOFError, BrokenPipeError):
+            self._conn.send(None)
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._conn.close()
+
+
+def _render_worker(conn: object, model: RobotModel, config: object, realism: object,
+                   markers: list[ToolMarker]) -> None:
+    from multiprocessing.connection import Connection
+
+    assert isinstance(conn, Connection)
+    world = SimWorld(model, config, realism)  # type: ignore[arg-type]
+    bodies = [SimToolMarker(world, m) for m in markers]
+    try:
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                return
+            (q, (pos, quat)), W, H, view, P = msg
+            try:
+                for j, angle in zip(world.joint_indices, q, strict=True):
+                    pb.resetJointState(world.robot, j, angle, 0.0, physicsClientId=world.client)
+                pb.resetBasePositionAndOrientation(world.block, pos, quat,
+                                                   physicsClientId=world.client)
+                for b in bodies:
+                    b.follow()
+                conn.send(np.asarray(VirtualCamera._image(W, H, view, P, world.client),
+                                     np.uint8))
+            except Exception as err:  # the parent raises it
+                conn.send(f"{type(err).__name__}: {err}")
+    except (EOFError, OSError):
+        return  # the parent went away
+    finally:
+        world.close()
 
 
 class SimBoard:
@@ -489,15 +549,18 @@ def default_virtual_camera(world: SimWorld, lock: threading.Lock | threading.RLo
 
     ``marker``: the tool marker it sees on the arm (``"mock"``: :func:`mock_tool_marker`;
     ``None``: none), rendered as a :class:`SimToolMarker` (one per world: a second camera on
-    the same world sees the first one's marker). ``mirror``: render from a copy of the world
-    (:meth:`VirtualCamera.mirror`), for a world a mock robot steps in another thread (the
-    demo's); boards are not copied."""
+    the same world sees the first one's marker). ``mirror``: render in a child process from a
+    copy of the world (:meth:`VirtualCamera.render_elsewhere`), for a world a mock robot steps
+    in another thread (the demo's); boards are not copied. Call :meth:`VirtualCamera.close`
+    when done (the process is a daemon, and ends with this one anyway)."""
     cam = VirtualCamera(world, default_intrinsics(), default_camera_pose(world.model),
                         distortion=distortion, lock=lock)
-    scene = cam.mirror() if mirror else world
-    if marker is not None:
-        spec = mock_tool_marker(world.model) if isinstance(marker, str) else marker
-        cam.attached.append(tool_marker_in(scene, spec, None if mirror else lock))
+    spec = None if marker is None else \
+        mock_tool_marker(world.model) if isinstance(marker, str) else marker
+    if mirror:
+        cam.render_elsewhere([] if spec is None else [spec])
+    elif spec is not None:
+        cam.attached.append(tool_marker_in(world, spec, lock))
     return cam
 
 

@@ -70,7 +70,7 @@ def test_marker_found_in_rendered_frames_with_expected_accuracy(
     obs = _observer(arm4, frames["cam"])
     pos, rot = [], []
     for img, T, q in zip(frames["images"], frames["truths"], frames["q"], strict=True):
-        o, why = obs(img, fk(arm4, q))
+        o, _ = obs(img, fk(arm4, q))
         if o is None:
             continue
         pos.append(np.linalg.norm(o.position - T[:3, 3]))

@@ -183,6 +183,6 @@ def test_judge_in_the_run_config_file(tmp_path: Path) -> None:
     cfg = load_run_config(p)
     assert cfg.runner.judge == "camera" and cfg.runner.observe_timeout == 2.0
     p.write_text("runner:\n  judge: eyes\n", encoding="utf-8")
-    with pytest.raises(RunConfigError, match="runner.judge: expected one of 'fk', 'camera', "
-                                             "got 'eyes'"):
+    with pytest.raises(RunConfigError) as err:
         load_run_config(p)
+    assert "runner.judge: expected one of 'fk', 'camera', got 'eyes'" in str(err.value)
