@@ -1,0 +1,96 @@
+"""The before/after table and the success-versus-episodes plot of ``fkdrl improve`` runs.
+
+Run from the repository root after the ``fkdrl improve`` commands of docs/finetune.md::
+
+    python bench/bench_finetune_proof.py --improve runs/proof/arm4-worn0 runs/proof/arm4-worn1 \\
+        --ideal arm4=runs/proof/arm4-ideal.json --plot docs/finetune/success_vs_episodes.png
+
+Reads each improve folder's ``improve.json`` (every round's session on fresh block
+placements: success as the runner judged it, true success and the true tool position error
+from the mock's simulator) and the ideal-mock demo summaries (``fkdrl demo --json``), and
+prints, per improve folder: the shipped-to-worn gap before, the figures after, and the share
+of the gap closed, in success and in the mean true tool-position error. Nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def _ideal(spec: list[str]) -> dict[str, dict[str, float]]:
+    out = {}
+    for item in spec:
+        robot, path = item.split("=", 1)
+        s = json.loads(Path(path).read_text())
+        out[robot] = {"true_success": float(s["true_success_rate"]),
+                      "true_pos_mean_mm": float(s["final_pos_error_true_m"]["mean"]) * 1e3}
+    return out
+
+
+def _closed(before: float, after: float, ideal: float) -> float | None:
+    gap = ideal - before
+    return None if abs(gap) < 1e-12 else (after - before) / gap
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--improve", nargs="+", type=Path, required=True)
+    ap.add_argument("--ideal", nargs="+", default=[], metavar="ROBOT=SUMMARY.json")
+    ap.add_argument("--plot", type=Path, default=None)
+    args = ap.parse_args()
+    ideal = _ideal(args.ideal)
+    curves: list[tuple[str, list[int], list[float]]] = []
+    print("improve folder          strategy  robot  arm  episodes  true success  before -> "
+          "after (ideal)   closed   true pos mean mm before -> after (ideal)   closed")
+    for d in args.improve:
+        state: dict[str, Any] = json.loads((d / "improve.json").read_text())
+        st = state["settings"]
+        robot = Path(st["robot"]).stem.removeprefix("builtin:")
+        rounds = [r for r in state["rounds"] if r.get("session")]
+        if len(rounds) < 2:
+            print(f"{d}: fewer than two sessions, skipped")
+            continue
+        per = st["episodes_per_round"]
+        b, a = rounds[0]["session"], rounds[-1]["session"]
+        used = per * (len(rounds) - 1)
+        ideal_r = ideal.get(robot, {})
+        cs = _closed(b["true_success_rate"], a["true_success_rate"],
+                     ideal_r.get("true_success", 1.0))
+        ce = _closed(b["true_pos_mean_mm"], a["true_pos_mean_mm"],
+                     ideal_r.get("true_pos_mean_mm", 0.0))
+        print(f"{d.name:<22}  {st['strategy']:<8}  {robot:<5}  {st['realism_seed']:3d}  "
+              f"{used:8d}  {b['true_success_rate'] * 100:5.1f}% -> "
+              f"{a['true_success_rate'] * 100:5.1f}% ({ideal_r.get('true_success', 1.0) * 100:5.1f}%)"
+              f"  {'-' if cs is None else f'{cs * 100:5.0f}%'}   "
+              f"{b['true_pos_mean_mm']:6.2f} -> {a['true_pos_mean_mm']:6.2f} "
+              f"({ideal_r.get('true_pos_mean_mm', 0.0):5.2f})            "
+              f"{'-' if ce is None else f'{ce * 100:5.0f}%'}")
+        curves.append((f"{robot} arm {st['realism_seed']} ({st['strategy']})",
+                       [per * k for k in range(len(rounds))],
+                       [r["session"]["true_success_rate"] * 100 for r in rounds]))
+    if args.plot is not None and curves:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+        for label, x, y in curves:
+            ax.plot(x, y, marker="o", label=label)
+        ax.set_xlabel("recorded episodes used for learning")
+        ax.set_ylabel("true success on fresh blocks (%)")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_title("fkdrl improve on worn mock arms")
+        fig.tight_layout()
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.plot)
+        print(f"wrote {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
