@@ -488,6 +488,7 @@ def default_parameters(model: RobotModel, *, with_rotations: bool = False,
                        base: BaseMode = "estimate") -> tuple[list[str], list[ExcludedParameter]]:
     """The default parameter set for ``model`` (see the module docstring) and the candidates it
     excludes with the reason. ``with_rotations``: whether tool orientations are observed."""
+    _require_dh(model)
     _check_base(base)
     return _structural_selection(model, _candidates(model, base), base, with_rotations)
 
@@ -607,6 +608,13 @@ class IdentificationResult:
 def _check_base(base: str) -> None:
     if base not in ("estimate", "known"):
         raise IdentificationError(f"base is {base!r}; use 'estimate' or 'known'")
+
+
+def _require_dh(model: RobotModel) -> None:
+    if model.kinematics != "dh":
+        raise IdentificationError(f"robot {model.name!r} describes its kinematics as a URDF chain; "
+                                  "kinematic identification corrects D-H tables only (not yet "
+                                  "URDF chains)")
 
 
 def _validate(model: RobotModel, q: npt.ArrayLike, observed: npt.ArrayLike,
@@ -864,6 +872,7 @@ def identify_kinematics(model: RobotModel, q: npt.ArrayLike, observed: npt.Array
     (wrong unit or frame), or (without a prior) data that do not determine every parameter
     (naming them, with hints on what to record).
     """
+    _require_dh(model)
     _check_base(base)
     data = _validate(model, q, observed, rotations, weights, sigma_position, sigma_rotation)
     plist, excluded = _resolve_params(model, params, base, data.has_rotations)

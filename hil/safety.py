@@ -90,9 +90,7 @@ def default_workspace_margin(model: RobotModel) -> float:
     distance that grows with the arm: arm7 (0.98 m reach), going from straight up to a top-down
     reach, swings the tool ~0.16 m beyond the rectangle's far edge; arm4 stays within 0.15 m.
     """
-    _, a, d, _ = model.dh_arrays()
-    reach = float(np.sum(np.abs(a)) + np.sum(np.abs(d)))
-    return max(0.15, 0.3 * reach)
+    return max(0.15, 0.3 * model.reach)
 
 
 class Flag(enum.IntFlag):

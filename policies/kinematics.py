@@ -6,6 +6,10 @@ Conventions
 -----------
 * D-H parameters follow the modified (Craig) convention of equation (1) of the FK-DRL paper:
   ``T_{i-1,i} = Rx(alpha_{i-1}) Tx(a_{i-1}) Rz(theta_i) Tz(d_i)``.
+* A chain robot (read from a URDF, ``model.kinematics == "urdf"``) follows the URDF's:
+  ``T_{i-1,i} = T(origin_i) R(axis_i, q_i)``, the joint's fixed origin, then a turn about its
+  axis (Rodrigues); the tool row is its fixed tool origin. Everything below the per-row
+  transforms (the chain product, frame origins, link bodies) is the same for both.
 * Frames are named in variables: ``T_base_ee`` is the pose of the tool (end-effector) frame
   expressed in the base frame, a ``(..., 4, 4)`` homogeneous transform in metres.
 * Joint angles are radians; lengths are metres. Robot files may be written in degrees
@@ -45,6 +49,8 @@ def link_transforms(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
     n = model.n_joints
     if qa.shape[-1:] != (n,):
         raise ValueError(f"q must have shape (..., {n}) for robot {model.name!r}, got {qa.shape}")
+    if model.chain is not None:
+        return _chain_link_transforms(model, qa)
     theta = np.concatenate([qa, np.zeros((*qa.shape[:-1], 1))], axis=-1) + model._theta
     ct, st = np.cos(theta), np.sin(theta)
     ca, sa = np.cos(model._alpha), np.sin(model._alpha)
@@ -61,6 +67,30 @@ def link_transforms(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
     out[..., 2, 2] = ca
     out[..., 2, 3] = ca * model._d
     out[..., 3, 3] = 1.0
+    return out
+
+
+def axis_rotations(axis: FloatArray, q: FloatArray) -> FloatArray:
+    """Rotations ``(..., n, 3, 3)`` by angles ``q`` ``(..., n)`` (rad) about unit axes ``axis``
+    ``(n, 3)``: ``I + sin(q) K + (1 - cos(q)) K^2`` with ``K`` the axis' cross-product matrix."""
+    K = skew_matrix(axis)
+    K2 = K @ K
+    s, c = np.sin(q)[..., None, None], np.cos(q)[..., None, None]
+    out: FloatArray = np.eye(3) + s * K + (1.0 - c) * K2
+    return out
+
+
+def _chain_link_transforms(model: RobotModel, q: FloatArray) -> FloatArray:
+    """:func:`link_transforms` of a chain robot: ``T(origin_i) R(axis_i, q_i)``, then the tool
+    origin; ``(..., n+1, 4, 4)``."""
+    fixed, axis = model._fixed, model._axis
+    n = model.n_joints
+    turn = np.zeros((*q.shape, 4, 4))
+    turn[..., :3, :3] = axis_rotations(axis, q)
+    turn[..., 3, 3] = 1.0
+    out = np.empty((*q.shape[:-1], n + 1, 4, 4))
+    out[..., :n, :, :] = fixed[:n] @ turn
+    out[..., n, :, :] = fixed[n]
     return out
 
 
@@ -111,13 +141,14 @@ def _fk_columns(model: RobotModel, q: FloatArray) -> FloatArray:
 def fk(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
     """Forward kinematics: ``T_base_ee`` of shape ``(..., 4, 4)`` for ``q`` of shape ``(..., n)``.
 
-    Equation (1) of the paper chained over all joint rows and the fixed tool row. Small
-    batches multiply the per-row matrices pairwise; large ones use the column recurrence of
-    :func:`_fk_columns`. Both compute the same product.
+    Equation (1) of the paper (or a chain robot's URDF transforms) chained over all joint rows
+    and the fixed tool row. Small batches multiply the per-row matrices pairwise; large D-H
+    batches use the column recurrence of :func:`_fk_columns`. Both compute the same product.
     """
     qa = np.asarray(q, dtype=np.float64)
     size = qa.size // max(qa.shape[-1], 1) if qa.ndim > 1 else 1
-    if size >= _COLUMN_PATH_MIN_BATCH and qa.shape[-1:] == (model.n_joints,):
+    if (size >= _COLUMN_PATH_MIN_BATCH and qa.shape[-1:] == (model.n_joints,)
+            and model.chain is None):
         flat = _fk_columns(model, qa.reshape(-1, model.n_joints))
         return flat.reshape(*qa.shape[:-1], 4, 4)
     return _chain(link_transforms(model, qa))

@@ -1,7 +1,7 @@
 """Forward kinematics and pose distance in torch, for batched training and FK-gradient losses.
 
-Mirrors :mod:`policies.kinematics` (same conventions, same formulas) and is differentiable.
-Not on the on-robot path: only training code imports it.
+Mirrors :mod:`policies.kinematics` (same conventions, same formulas, D-H rows or a URDF
+chain) and is differentiable. Not on the on-robot path: only training code imports it.
 """
 
 from __future__ import annotations
@@ -20,11 +20,24 @@ class TorchFK(torch.nn.Module):
     a: torch.Tensor
     d: torch.Tensor
     theta0: torch.Tensor
+    fixed: torch.Tensor
+    K: torch.Tensor
+    K2: torch.Tensor
 
     def __init__(self, model: RobotModel, dtype: torch.dtype = torch.float32) -> None:
         super().__init__()
-        alpha, a, d, theta = model.dh_arrays()
         self.n = model.n_joints
+        self.is_chain = model.chain is not None
+        if model.chain is not None:
+            from policies.kinematics import skew_matrix
+
+            fixed, axis = model.chain_arrays()
+            K = skew_matrix(axis)
+            self.register_buffer("fixed", torch.as_tensor(fixed, dtype=dtype))
+            self.register_buffer("K", torch.as_tensor(K, dtype=dtype))
+            self.register_buffer("K2", torch.as_tensor(K @ K, dtype=dtype))
+            return
+        alpha, a, d, theta = model.dh_arrays()
         self.register_buffer("ca", torch.as_tensor(alpha, dtype=dtype).cos())
         self.register_buffer("sa", torch.as_tensor(alpha, dtype=dtype).sin())
         self.register_buffer("a", torch.as_tensor(a, dtype=dtype))
@@ -35,6 +48,8 @@ class TorchFK(torch.nn.Module):
         """``(..., n+1, 4, 4)``: one modified D-H transform per joint row plus the tool row."""
         if q.shape[-1] != self.n:
             raise ValueError(f"q must have shape (..., {self.n}), got {tuple(q.shape)}")
+        if self.is_chain:
+            return self._chain_link_transforms(q)
         theta = torch.cat([q, q.new_zeros((*q.shape[:-1], 1))], dim=-1) + self.theta0
         ct, st = theta.cos(), theta.sin()
         ca, sa = self.ca.expand_as(ct), self.sa.expand_as(ct)
@@ -47,6 +62,18 @@ class TorchFK(torch.nn.Module):
             torch.stack([zero, zero, zero, one], dim=-1),
         ]
         return torch.stack(rows, dim=-2)
+
+    def _chain_link_transforms(self, q: torch.Tensor) -> torch.Tensor:
+        """A URDF chain's rows: ``T(origin_i) R(axis_i, q_i)`` (Rodrigues), then the tool."""
+        s, c = q.sin()[..., None, None], q.cos()[..., None, None]
+        R = torch.eye(3, dtype=q.dtype, device=q.device) + s * self.K + (1.0 - c) * self.K2
+        turn = torch.cat([R, q.new_zeros((*q.shape, 3, 1))], dim=-1)
+        bottom = q.new_zeros((*q.shape, 1, 4))
+        bottom[..., 0, 3] = 1.0
+        turn = torch.cat([turn, bottom], dim=-2)
+        joints = self.fixed[: self.n] @ turn
+        tool = self.fixed[self.n].expand(*q.shape[:-1], 1, 4, 4)
+        return torch.cat([joints, tool], dim=-3)
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
         mats = self.link_transforms(q)

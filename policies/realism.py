@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from policies.robot import DHRow, RobotModel
+from policies.robot import RobotModel
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -335,10 +335,7 @@ class Realism:
                                f"{model.name} ({n} joints)")
         if self.links.is_ideal:
             return model
-        rows = [DHRow(r.alpha, r.a + da, r.d + dd, r.theta)
-                for r, da, dd in zip((*model.dh, model.tool), self.links.a, self.links.d,
-                                     strict=True)]
-        return replace(model, dh=tuple(rows[:n]), tool=rows[n],
+        return replace(model.with_link_errors(self.links.a, self.links.d),
                        source=f"{model.source} as built (realism {self.profile}, seed {self.seed})",
                        sha256="")
 

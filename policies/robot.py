@@ -1,11 +1,33 @@
 """The robot file: data classes of a robot model, its YAML loader and the validation that
 names the bad field (``dh[2].a``, ``servos.wrist.direction``).
 
-A robot file (``policies/robots/*.yaml``, format ``fkdrl-robot/1``) holds the modified (Craig)
-D-H table, the tool row, joint limits and speeds, the home pose, the table height, the
-workspace, the target-pose rule, link geometry and the servo map. Angles may be written in
-degrees and lengths in millimetres (``units``); they are converted once, here, to radians and
-metres. The math on a model is :mod:`policies.kinematics`.
+A robot file (``policies/robots/*.yaml``, format ``fkdrl-robot/1``) holds the kinematics,
+joint limits and speeds, the home pose, the table height, the workspace, the target-pose rule,
+link geometry and the servo map. Angles may be written in degrees and lengths in millimetres
+(``units``); they are converted once, here, to radians and metres. The math on a model is
+:mod:`policies.kinematics`.
+
+The kinematics are one of three sections:
+
+* ``dh``: the modified (Craig) D-H table, one row per joint, and the ``tool`` row;
+* ``chain``: a serial chain as a URDF describes it, one entry per revolute joint
+  (``joint`` name, ``xyz`` and ``rpy`` of its origin in the previous joint's frame, its
+  ``axis``), and ``tool``: the fixed origin (or list of origins, applied in order) from the
+  last joint's frame to the tool frame. The numbers are the URDF's, in its units: metres and
+  radians whatever ``units`` says, ``rpy`` fixed-axis roll-pitch-yaw
+  (``R = Rz(yaw) Ry(pitch) Rx(roll)``), so they can be copied from a URDF as they stand;
+* ``urdf``: ``{file, base_link, tool_link}``, the same chain read from a URDF file (a path
+  relative to the robot file) at load time: the joints from ``base_link`` to ``tool_link``,
+  fixed joints folded into the next origin (:func:`policies.urdf.chain_from_urdf`); an
+  optional ``tool`` adds origins after ``tool_link``. The robot's :attr:`RobotModel.sha256`
+  then covers the URDF text too.
+
+A chain robot's joint ``i`` turns its frame about ``axis_i`` by ``q_i`` after the fixed origin:
+``T_{i-1,i}(q_i) = T(origin_i) R(axis_i, q_i)``, the URDF's own convention, so joint zero is
+where the URDF has it.
+
+A robot file may also name servos that the reach does not move but that must hold still on
+the bus (``servos.held``: a gripper at a set opening): their id, and the angle they hold.
 
 A robot file written by a calibration (``calibration.kinematics_id``) is a full robot file with the
 source robot's name plus a ``derived_from`` entry: the source robot and the sha256 of its text
@@ -18,7 +40,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -47,6 +69,93 @@ class DHRow:
     a: float
     d: float
     theta: float = 0.0
+
+
+def matrix_from_rpy(rpy: Sequence[float]) -> FloatArray:
+    """The URDF's rotation of ``rpy = (roll, pitch, yaw)`` (rad): ``Rz(yaw) Ry(pitch) Rx(roll)``,
+    ``(3, 3)``."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def rpy_from_matrix(R: FloatArray) -> tuple[float, float, float]:
+    """``(roll, pitch, yaw)`` (rad) of a rotation ``(3, 3)``, the inverse of
+    :func:`matrix_from_rpy` (at ``pitch = +-pi/2`` roll is 0)."""
+    cp = math.hypot(float(R[0, 0]), float(R[1, 0]))
+    pitch = math.atan2(-float(R[2, 0]), cp)
+    if cp < 1e-12:
+        return 0.0, pitch, math.atan2(-float(R[0, 1]), float(R[1, 1]))
+    return (math.atan2(float(R[2, 1]), float(R[2, 2])), pitch,
+            math.atan2(float(R[1, 0]), float(R[0, 0])))
+
+
+@dataclass(frozen=True)
+class Origin:
+    """A fixed transform as a URDF ``<origin>`` writes it: ``xyz`` (m) and ``rpy`` (rad)."""
+
+    xyz: tuple[float, float, float]
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def matrix(self) -> FloatArray:
+        """The homogeneous transform ``(4, 4)``."""
+        T = np.eye(4)
+        T[:3, :3] = matrix_from_rpy(self.rpy)
+        T[:3, 3] = self.xyz
+        return T
+
+    @classmethod
+    def from_matrix(cls, T: FloatArray) -> Origin:
+        x, y, z = (float(v) for v in T[:3, 3])
+        return cls((x, y, z), rpy_from_matrix(T[:3, :3]))
+
+
+@dataclass(frozen=True)
+class ChainJoint:
+    """One revolute joint of a serial chain: its URDF ``name``, the fixed ``origin`` of its
+    frame in the previous joint's frame (fixed joints before it folded in), and its unit
+    rotation ``axis`` in its own frame."""
+
+    name: str
+    origin: Origin
+    axis: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Chain:
+    """A robot's kinematics as a serial chain read from a URDF: the joints in order, the fixed
+    ``tool`` origins from the last joint's frame to the tool frame (applied in order), and
+    where it was read from (``source``: the URDF and its links, for messages)."""
+
+    joints: tuple[ChainJoint, ...]
+    tool: tuple[Origin, ...]
+    source: str = ""
+
+    def tool_matrix(self) -> FloatArray:
+        """The tool origins folded into one transform ``(4, 4)``."""
+        T = np.eye(4)
+        for o in self.tool:
+            T = T @ o.matrix()
+        return T
+
+
+@dataclass(frozen=True)
+class HeldServo:
+    """A servo on the bus that the reach does not move (a gripper): its ``name``, ``id`` and
+    the ``angle`` (rad, its joint's convention: ``direction * (ticks - zero_ticks)`` turned
+    into radians) it holds, within ``[lower, upper]`` (rad)."""
+
+    name: str
+    id: int
+    angle: float
+    lower: float
+    upper: float
+    direction: int
+    zero_ticks: int
 
 
 @dataclass(frozen=True)
@@ -122,7 +231,13 @@ class DerivedFrom:
 
 @dataclass(frozen=True)
 class RobotModel:
-    """A robot description: kinematics, limits, workspace, target rule and servo map."""
+    """A robot description: kinematics, limits, workspace, target rule and servo map.
+
+    The kinematics are a modified D-H table (``dh`` and ``tool``) or, when ``chain`` is set,
+    a serial chain read from a URDF; a chain robot has ``dh == ()`` and a ``tool`` row of
+    zeros that nothing reads (:attr:`kinematics` says which, :meth:`dh_arrays` refuses a chain
+    robot). ``held``: servos that hold still (module docstring).
+    """
 
     name: str
     description: str
@@ -139,12 +254,22 @@ class RobotModel:
     source: str
     sha256: str
     derived_from: DerivedFrom | None = None
+    chain: Chain | None = None
+    held: tuple[HeldServo, ...] = ()
     _alpha: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _a: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _d: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _theta: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
+    _fixed: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
+    _axis: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
+        if self.chain is not None:
+            fixed = [j.origin.matrix() for j in self.chain.joints] + [self.chain.tool_matrix()]
+            object.__setattr__(self, "_fixed", np.array(fixed, dtype=np.float64))
+            object.__setattr__(self, "_axis", np.array([j.axis for j in self.chain.joints],
+                                                       dtype=np.float64).reshape(-1, 3))
+            return
         rows = (*self.dh, self.tool)
         object.__setattr__(self, "_alpha", np.array([r.alpha for r in rows], dtype=np.float64))
         object.__setattr__(self, "_a", np.array([r.a for r in rows], dtype=np.float64))
@@ -153,7 +278,59 @@ class RobotModel:
 
     @property
     def n_joints(self) -> int:
-        return len(self.dh)
+        return len(self.joints)
+
+    @property
+    def kinematics(self) -> Literal["dh", "urdf"]:
+        """``"dh"``: a modified D-H table; ``"urdf"``: a serial chain read from a URDF."""
+        return "dh" if self.chain is None else "urdf"
+
+    @property
+    def reach(self) -> float:
+        """Upper bound (m) on the distance of any frame from the base: the sum of the D-H
+        lengths ``|a|`` and ``|d|``, or of a chain's origin offsets."""
+        if self.chain is None:
+            return float(np.sum(np.abs(self._a)) + np.sum(np.abs(self._d)))
+        offsets = [o.xyz for o in (*(j.origin for j in self.chain.joints), *self.chain.tool)]
+        return float(np.sum(np.linalg.norm(np.array(offsets, dtype=np.float64), axis=-1)))
+
+    def chain_arrays(self) -> tuple[FloatArray, FloatArray]:
+        """A chain robot's fixed origins ``(n+1, 4, 4)`` (the n joints', then the folded tool
+        origin) and joint axes ``(n, 3)``. Raises :class:`RobotModelError` for a D-H robot."""
+        if self.chain is None:
+            raise RobotModelError(f"robot {self.name!r} is a D-H table, not a URDF chain")
+        return self._fixed.copy(), self._axis.copy()
+
+    def with_link_errors(self, da: Sequence[float], dd: Sequence[float]) -> RobotModel:
+        """This model with its link lengths off by ``da`` and ``dd`` (m, ``(n+1,)`` each:
+        one per joint row plus the tool row), as :class:`policies.realism.Realism` draws
+        them. D-H: ``a += da``, ``d += dd`` per row. Chain: each joint's origin moves
+        ``da`` along its own offset and ``dd`` along the joint's axis; the tool row's first
+        origin likewise, ``dd`` along its z. ``source`` and ``sha256`` are kept (the caller
+        says what the copy is)."""
+        n = self.n_joints
+        if len(da) != n + 1 or len(dd) != n + 1:
+            raise ValueError(f"link errors need {n + 1} values each for {self.name}, "
+                             f"got {len(da)} and {len(dd)}")
+        if self.chain is None:
+            rows = [DHRow(r.alpha, r.a + ea, r.d + ed, r.theta)
+                    for r, ea, ed in zip((*self.dh, self.tool), da, dd, strict=True)]
+            return replace(self, dh=tuple(rows[:n]), tool=rows[n])
+
+        def moved(origin: Origin, ea: float, ed: float, axis: Sequence[float]) -> Origin:
+            xyz = np.array(origin.xyz, dtype=np.float64)
+            length = float(np.linalg.norm(xyz))
+            along = xyz / length if length > 0 else np.zeros(3)
+            shifted = xyz + ea * along + ed * (matrix_from_rpy(origin.rpy) @ np.asarray(axis))
+            x, y, z = (float(v) for v in shifted)
+            return Origin((x, y, z), origin.rpy)
+
+        joints = tuple(replace(j, origin=moved(j.origin, float(ea), float(ed), j.axis))
+                       for j, ea, ed in zip(self.chain.joints, da[:n], dd[:n], strict=True))
+        tool = self.chain.tool
+        if tool:
+            tool = (moved(tool[0], float(da[n]), float(dd[n]), (0.0, 0.0, 1.0)), *tool[1:])
+        return replace(self, chain=replace(self.chain, joints=joints, tool=tool))
 
     def is_or_corrects(self, sha256: str) -> bool:
         """This robot file is the one whose text hashes to ``sha256``, or a corrected copy of
@@ -187,7 +364,12 @@ class RobotModel:
         return np.array(self.home, dtype=np.float64)
 
     def dh_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """``(alpha, a, d, theta_offset)`` of the n joint rows plus the tool row, each ``(n+1,)``."""
+        """``(alpha, a, d, theta_offset)`` of the n joint rows plus the tool row, each ``(n+1,)``.
+
+        Raises :class:`RobotModelError` for a chain robot (it has no D-H table)."""
+        if self.chain is not None:
+            raise RobotModelError(f"robot {self.name!r} is a URDF chain ({self.chain.source}); "
+                                  "it has no D-H table")
         return self._alpha.copy(), self._a.copy(), self._d.copy(), self._theta.copy()
 
 
@@ -196,10 +378,12 @@ class RobotModel:
 # --------------------------------------------------------------------------------------------
 
 _TOP_KEYS = {
-    "format", "name", "description", "units", "dh", "tool", "joints", "home", "table_height",
-    "workspace", "block", "target", "geometry", "servos", "derived_from",
+    "format", "name", "description", "units", "dh", "chain", "urdf", "tool", "joints", "home",
+    "table_height", "workspace", "block", "target", "geometry", "servos", "derived_from",
 }
-_REQUIRED_TOP = {"format", "name", "units", "dh", "tool", "joints", "home", "workspace"}
+_REQUIRED_TOP = {"format", "name", "units", "joints", "home", "workspace"}
+_KINEMATICS_KEYS = ("dh", "chain", "urdf")
+"""The sections that can describe a robot's kinematics; a robot file has exactly one."""
 _ANGLE_UNITS = {"deg": math.pi / 180.0, "rad": 1.0}
 _LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
 
@@ -217,6 +401,7 @@ def load_robot(name_or_path: str | Path) -> RobotModel:
     """
     text: str
     source: str
+    base_dir: Path | None = None
     candidate = Path(name_or_path)
     if str(name_or_path) in builtin_robots():
         res = resources.files("policies") / "robots" / f"{name_or_path}.yaml"
@@ -236,6 +421,7 @@ def load_robot(name_or_path: str | Path) -> RobotModel:
             raise RobotModelError(f"robot file {str(candidate)!r} cannot be read: "
                                   f"{err.strerror or err}") from err
         source = str(candidate.resolve())
+        base_dir = candidate.resolve().parent
     else:
         raise RobotModelError(
             f"unknown robot {str(name_or_path)!r}: expected one of {builtin_robots()} "
@@ -248,7 +434,8 @@ def load_robot(name_or_path: str | Path) -> RobotModel:
     if not isinstance(data, Mapping):
         raise RobotModelError(f"{source}: not a robot file (expected a YAML mapping of fields, "
                               f"got {type(data).__name__})")
-    return robot_from_dict(data, source=source, sha256=hashlib.sha256(text.encode()).hexdigest())
+    return robot_from_dict(data, source=source, sha256=hashlib.sha256(text.encode()).hexdigest(),
+                           base_dir=base_dir)
 
 
 def _field(data: Mapping[str, Any], key: str, where: str) -> Any:
@@ -297,9 +484,21 @@ def _pair(value: Any, where: str, scale: float = 1.0) -> tuple[float, float]:
     return lo, hi
 
 
-def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "") -> RobotModel:
-    """Validate a parsed robot description and build the :class:`RobotModel` (SI units)."""
+def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "",
+                    base_dir: str | Path | None = None) -> RobotModel:
+    """Validate a parsed robot description and build the :class:`RobotModel` (SI units).
+
+    ``base_dir``: where a ``urdf.file`` given as a relative path is looked for (the robot
+    file's folder; default the working directory)."""
     top = _check_keys(data, _TOP_KEYS, _REQUIRED_TOP, source)
+    given = [k for k in _KINEMATICS_KEYS if k in top]
+    if not given:
+        raise RobotModelError(f"{source}: missing field(s) ['dh'] (the kinematics: a 'dh' table, "
+                              "a 'chain' from a URDF, or a 'urdf' file to read it from)")
+    if len(given) > 1:
+        raise RobotModelError(f"{source}: {given} both describe the kinematics; keep one")
+    if given[0] == "dh" and "tool" not in top:
+        raise RobotModelError(f"{source}: missing field(s) ['tool']")
     if top["format"] != ROBOT_FORMAT:
         raise RobotModelError(
             f"{source}: format is {top['format']!r}, this version reads {ROBOT_FORMAT!r}"
@@ -319,20 +518,33 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "") -> R
     deg = _ANGLE_UNITS[units["angle"]]
     m = _LENGTH_UNITS[units["length"]]
 
-    dh_data = top["dh"]
-    if not isinstance(dh_data, list) or not dh_data:
-        raise RobotModelError(f"{source}: 'dh' must be a non-empty list of rows")
-    dh = tuple(_dh_row(r, f"{source}: dh[{i}]", deg, m, False) for i, r in enumerate(dh_data))
-    tool = _dh_row(top["tool"], f"{source}: tool", deg, m, True)
-    n = len(dh)
+    chain: Chain | None = None
+    dh: tuple[DHRow, ...] = ()
+    tool = DHRow(0.0, 0.0, 0.0, 0.0)
+    if given[0] == "dh":
+        dh_data = top["dh"]
+        if not isinstance(dh_data, list) or not dh_data:
+            raise RobotModelError(f"{source}: 'dh' must be a non-empty list of rows")
+        dh = tuple(_dh_row(r, f"{source}: dh[{i}]", deg, m, False) for i, r in enumerate(dh_data))
+        tool = _dh_row(top["tool"], f"{source}: tool", deg, m, True)
+        n, what = len(dh), f"'dh' has {len(dh)} rows"
+    elif given[0] == "chain":
+        if "tool" not in top:
+            raise RobotModelError(f"{source}: missing field(s) ['tool'] (the origin of the tool "
+                                  "frame in the last joint's frame)")
+        chain = _chain(top["chain"], top["tool"], source)
+        n, what = len(chain.joints), f"'chain' has {len(chain.joints)} joints"
+    else:
+        chain, urdf_sha = _urdf_chain(top["urdf"], top.get("tool"), source, base_dir)
+        if sha256:
+            sha256 = hashlib.sha256((sha256 + urdf_sha).encode()).hexdigest()
+        n, what = len(chain.joints), f"the URDF chain {chain.source} has {len(chain.joints)} joints"
 
     joints_data = top["joints"]
     if not isinstance(joints_data, list):
         raise RobotModelError(f"{source}: 'joints' must be a list")
     if len(joints_data) != n:
-        raise RobotModelError(
-            f"{source}: 'joints' has {len(joints_data)} entries but 'dh' has {n} rows"
-        )
+        raise RobotModelError(f"{source}: 'joints' has {len(joints_data)} entries but {what}")
     joints = []
     for i, j in enumerate(joints_data):
         where = f"{source}: joints[{i}]"
@@ -347,6 +559,11 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "") -> R
     names = [j.name for j in joints]
     if len(set(names)) != n:
         raise RobotModelError(f"{source}: joint names must be unique, got {names}")
+    if chain is not None:
+        chain_names = [j.name for j in chain.joints]
+        if names != chain_names:
+            raise RobotModelError(f"{source}: 'joints' names {names} must be the chain's joints "
+                                  f"in order, {chain_names}")
 
     home_data = top["home"]
     if not isinstance(home_data, list) or len(home_data) != n:
@@ -379,15 +596,89 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "") -> R
         if not ok:
             bound = ">= 0" if key == "servo_mass" else "positive"
             raise RobotModelError(f"{source}: geometry.{key} must be {bound}, got {value:g}")
-    servos = _servo_map(top.get("servos", {}), names, f"{source}: servos")
+    servos, held = _servo_map(top.get("servos", {}), names, f"{source}: servos", deg)
     derived = (_derived_from(top["derived_from"], f"{source}: derived_from")
                if "derived_from" in top else None)
     return RobotModel(
         name=name, description=str(top.get("description", "")), dh=dh, tool=tool,
         joints=tuple(joints), home=home, table_height=table_height, workspace=workspace,
         block_size=block_size, target=target, geometry=geometry, servos=servos,
-        source=source, sha256=sha256, derived_from=derived,
+        source=source, sha256=sha256, derived_from=derived, chain=chain, held=held,
     )
+
+
+def _vector(value: Any, where: str) -> tuple[float, float, float]:
+    if not isinstance(value, Sequence) or isinstance(value, str) or len(value) != 3:
+        raise RobotModelError(f"{where}: expected [x, y, z], got {value!r}")
+    x, y, z = (_number(v, f"{where}[{i}]") for i, v in enumerate(value))
+    return x, y, z
+
+
+def _origin_entry(data: Any, where: str, extra: frozenset[str] = frozenset()) -> Origin:
+    od = _check_keys(data, {"xyz", "rpy", *extra}, {"xyz"}, where)
+    return Origin(_vector(od["xyz"], f"{where}.xyz"), _vector(od.get("rpy", [0, 0, 0]), f"{where}.rpy"))
+
+
+def _tool_origins(data: Any, where: str) -> tuple[Origin, ...]:
+    """``tool``: one ``{xyz, rpy}`` origin or a list of them (fixed joints, folded in order);
+    ``link`` may name the URDF link it ends at."""
+    items = data if isinstance(data, list) else [data]
+    if not items:
+        raise RobotModelError(f"{where}: expected an origin {{xyz, rpy}} or a list of them")
+    return tuple(_origin_entry(o, f"{where}[{i}]" if isinstance(data, list) else where,
+                               frozenset({"link"}))
+                 for i, o in enumerate(items))
+
+
+def unit_axis(value: Any, where: str) -> tuple[float, float, float]:
+    """A joint axis ``[x, y, z]`` scaled to unit length (a zero axis is refused)."""
+    axis = np.array(_vector(value, where))
+    norm = float(np.linalg.norm(axis))
+    if norm < 1e-9:
+        raise RobotModelError(f"{where}: a revolute joint needs a non-zero axis, got {value!r}")
+    x, y, z = (float(v) for v in axis / norm)
+    return x, y, z
+
+
+def _chain(data: Any, tool: Any, source: str) -> Chain:
+    if not isinstance(data, list) or not data:
+        raise RobotModelError(f"{source}: 'chain' must be a non-empty list of joints")
+    joints = []
+    for i, entry in enumerate(data):
+        where = f"{source}: chain[{i}]"
+        jd = _check_keys(entry, {"joint", "xyz", "rpy", "axis"}, {"joint", "xyz", "axis"}, where)
+        if not isinstance(jd["joint"], str) or not jd["joint"]:
+            raise RobotModelError(f"{where}.joint must be a non-empty string, got {jd['joint']!r}")
+        origin = _origin_entry({k: v for k, v in jd.items() if k in ("xyz", "rpy")}, where)
+        joints.append(ChainJoint(jd["joint"], origin, unit_axis(jd["axis"], f"{where}.axis")))
+    return Chain(tuple(joints), _tool_origins(tool, f"{source}: tool"), f"{source}: chain")
+
+
+def _urdf_chain(data: Any, tool: Any, source: str,
+                base_dir: str | Path | None) -> tuple[Chain, str]:
+    """The chain of a robot file's ``urdf`` section and the sha256 of the URDF text."""
+    from policies.urdf import UrdfError, chain_from_urdf  # policies.urdf imports this module
+
+    ud = _check_keys(data, {"file", "base_link", "tool_link"}, {"file", "base_link", "tool_link"},
+                     f"{source}: urdf")
+    for key in ("file", "base_link", "tool_link"):
+        if not isinstance(ud[key], str) or not ud[key]:
+            raise RobotModelError(f"{source}: urdf.{key} must be a non-empty string, "
+                                  f"got {ud[key]!r}")
+    path = Path(ud["file"])
+    if not path.is_absolute():
+        path = Path(base_dir or ".") / path
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise RobotModelError(f"{source}: urdf.file {str(path)!r} cannot be read: {err}") from err
+    try:
+        chain = chain_from_urdf(text, ud["base_link"], ud["tool_link"], source=str(path))
+    except UrdfError as err:
+        raise RobotModelError(f"{source}: urdf: {err}") from err
+    if tool is not None:
+        chain = replace(chain, tool=(*chain.tool, *_tool_origins(tool, f"{source}: tool")))
+    return chain, hashlib.sha256(text.encode()).hexdigest()
 
 
 _SHA256_HEX = frozenset("0123456789abcdef")
@@ -518,8 +809,9 @@ def entry_where(where: str, index: int, entry: Any) -> str:
     return f"{where}[{index}]"
 
 
-def _servo_map(data: Any, names: list[str], where: str) -> tuple[ServoSpec, ...]:
-    sd = _check_keys(data, {"family", "model", "ticks_per_rev", "map"}, set(), where)
+def _servo_map(data: Any, names: list[str], where: str,
+               deg: float) -> tuple[tuple[ServoSpec, ...], tuple[HeldServo, ...]]:
+    sd = _check_keys(data, {"family", "model", "ticks_per_rev", "map", "held"}, set(), where)
     section = {"family": sd.get("family", "feetech"), "model": sd.get("model", "sts3215"),
                "ticks_per_rev": sd.get("ticks_per_rev", 4096)}
     tpr = section["ticks_per_rev"]
@@ -539,5 +831,41 @@ def _servo_map(data: Any, names: list[str], where: str) -> tuple[ServoSpec, ...]
         ed = _check_keys(e, {"joint", "id", "direction", "zero_ticks"}, {"joint", "id"}, w)
         full = {**section, "direction": 1, "zero_ticks": tpr // 2, **ed}
         out.append(servo_spec_from_fields(full, w, names[i]))
+    held = _held_servos(sd.get("held", []), section, where, deg)
     check_unique_ids(out, where)
+    taken = {s.id: s.joint for s in out}
+    for h in held:
+        if h.id in taken:
+            raise RobotModelError(f"{where}.held.{h.name}: id {h.id} is already the servo of joint "
+                                  f"{taken[h.id]!r}")
+        taken[h.id] = h.name
+    return tuple(out), held
+
+
+def _held_servos(data: Any, section: Mapping[str, Any], where: str,
+                 deg: float) -> tuple[HeldServo, ...]:
+    """``servos.held``: ``[{name, id, angle, lower, upper, direction?, zero_ticks?}]``, angles
+    in the file's angle unit, the servo of the map's family and model."""
+    if not isinstance(data, list):
+        raise RobotModelError(f"{where}.held must be a list of servos")
+    tpr = section["ticks_per_rev"]
+    out = []
+    for i, e in enumerate(data):
+        w = entry_where(f"{where}.held", i, {"joint": e.get("name")} if isinstance(e, Mapping)
+                        else e)
+        ed = _check_keys(e, {"name", "id", "angle", "lower", "upper", "direction", "zero_ticks"},
+                         {"name", "id", "angle", "lower", "upper"}, w)
+        if not isinstance(ed["name"], str) or not ed["name"]:
+            raise RobotModelError(f"{w}.name must be a non-empty string, got {ed['name']!r}")
+        spec = servo_spec_from_fields({**section, "joint": ed["name"], "id": ed["id"],
+                                       "direction": ed.get("direction", 1),
+                                       "zero_ticks": ed.get("zero_ticks", tpr // 2)}, w, ed["name"])
+        lo, hi = _pair([ed["lower"], ed["upper"]], f"{w}.lower/upper", deg)
+        angle = _number(ed["angle"], f"{w}.angle") * deg
+        if not lo <= angle <= hi:
+            raise RobotModelError(f"{w}.angle {angle:.4f} rad is outside [{lo:.4f}, {hi:.4f}]")
+        out.append(HeldServo(spec.joint, spec.id, angle, lo, hi, spec.direction, spec.zero_ticks))
+    names = [h.name for h in out]
+    if len(set(names)) != len(names):
+        raise RobotModelError(f"{where}.held: names must be unique, got {names}")
     return tuple(out)

@@ -1,21 +1,40 @@
-"""URDF generated from a robot's modified D-H model, for PyBullet.
+"""URDF for PyBullet generated from a robot model, and a serial chain read from a URDF.
 
-Link ``link_i`` carries D-H frame ``i``; joint ``joint_i`` places it in frame ``i-1`` with the
-fixed transform ``Rx(alpha_{i-1}) Tx(a_{i-1}) Tz(d_i) Rz(theta0_i)`` and turns about its z axis.
-The tool row becomes a fixed joint to ``tool``, so the URDF link frame of ``tool`` is exactly
-``fk(model, q)``. Each link gets a cylinder (collision, visual and inertia) from its origin to
+:func:`urdf_from_model`: link ``link_i`` carries joint frame ``i``. For a D-H robot joint
+``joint_i`` places it in frame ``i-1`` with the fixed transform
+``Rx(alpha_{i-1}) Tx(a_{i-1}) Tz(d_i) Rz(theta0_i)`` and turns about its z axis; for a chain
+robot (read from a URDF) with the joint's own origin and axis. The tool row becomes a fixed
+joint to ``tool``, so the URDF link frame of ``tool`` is exactly ``fk(model, q)``. Each link
+gets simple shapes, never meshes: a cylinder (collision, visual and inertia) from its origin to
 the next frame's origin, with the mass of the cylinder at ``geometry.density`` plus one servo.
+
+:func:`chain_from_urdf`: the joints of a URDF from a base link to a tool link, fixed joints
+folded into the origin of the next joint (or into the tool), as a robot file's ``urdf``
+section reads them.
 """
 
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
 from policies.kinematics import TOOL_TIP_RADIUS, FloatArray, euler_from_matrix
-from policies.robot import DHRow, RobotModel
+from policies.robot import (
+    Chain,
+    ChainJoint,
+    DHRow,
+    Origin,
+    RobotModel,
+    RobotModelError,
+    unit_axis,
+)
+
+
+class UrdfError(ValueError):
+    """A URDF that does not give a serial chain; the message names the link or joint."""
 
 
 def _row_transform(row: DHRow) -> FloatArray:
@@ -29,11 +48,13 @@ def _row_transform(row: DHRow) -> FloatArray:
     ])
 
 
-def _origin(T: FloatArray) -> str:
+def _origin(T: FloatArray, digits: int = 9) -> str:
     # URDF rpy is fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll), our Euler order.
     yaw, pitch, roll = euler_from_matrix(T[:3, :3])
     x, y, z = T[:3, 3]
-    return f'<origin xyz="{x:.9g} {y:.9g} {z:.9g}" rpy="{roll:.9g} {pitch:.9g} {yaw:.9g}"/>'
+    f = f".{digits}g"
+    return (f'<origin xyz="{x:{f}} {y:{f}} {z:{f}}" '
+            f'rpy="{roll:{f}} {pitch:{f}} {yaw:{f}}"/>')
 
 
 def _segment(start: FloatArray, end: FloatArray, radius: float, density: float,
@@ -68,11 +89,22 @@ def _segment(start: FloatArray, end: FloatArray, radius: float, density: float,
     )
 
 
-def urdf_from_model(model: RobotModel) -> str:
-    """URDF text for ``model``: ``base_link``, ``link_1..link_n`` (revolute), ``tool`` (fixed)."""
+def urdf_from_model(model: RobotModel, digits: int | None = None) -> str:
+    """URDF text for ``model``: ``base_link``, ``link_1..link_n`` (revolute), ``tool`` (fixed).
+
+    ``digits``: significant digits of the joint origins; default 9 for a D-H robot (the text
+    PyBullet has always been given) and 17 for a chain robot (its origins round-trip exactly).
+    """
+    if digits is None:
+        digits = 9 if model.chain is None else 17
     geo = model.geometry
-    rows = (*model.dh, model.tool)
-    transforms = [_row_transform(r) for r in rows]
+    axes = ["0 0 1"] * model.n_joints
+    if model.chain is None:
+        transforms = [_row_transform(r) for r in (*model.dh, model.tool)]
+    else:
+        fixed, axis = model.chain_arrays()
+        transforms = list(fixed)
+        axes = [" ".join(f"{v:.12g}" for v in u) for u in axis]
     parts = [f"<?xml version=\"1.0\"?>\n<robot name={quoteattr(model.name)}>",
              '<material name="grey"><color rgba="0.6 0.6 0.65 1"/></material>']
     # Base link: a column from the table to the first joint frame.
@@ -88,8 +120,8 @@ def urdf_from_model(model: RobotModel) -> str:
                      + "</link>")
         parts.append(
             f'<joint name={quoteattr(joint.name)} type="revolute">'
-            f'<parent link="{parent}"/><child link="{child}"/>{_origin(transforms[i])}'
-            f'<axis xyz="0 0 1"/>'
+            f'<parent link="{parent}"/><child link="{child}"/>{_origin(transforms[i], digits)}'
+            f'<axis xyz="{axes[i]}"/>'
             f'<limit lower="{joint.lower:.9g}" upper="{joint.upper:.9g}" '
             f'effort="{joint.max_effort:.6g}" velocity="{joint.max_speed:.6g}"/>'
             f'<dynamics damping="0.01" friction="0.0"/></joint>'
@@ -99,6 +131,100 @@ def urdf_from_model(model: RobotModel) -> str:
     parts.append('<link name="tool">'
                  + _segment(np.zeros(3), np.zeros(3), tip, geo.density, 0.0) + "</link>")
     parts.append(f'<joint name="tool_fixed" type="fixed"><parent link="{parent}"/>'
-                 f'<child link="tool"/>{_origin(transforms[-1])}</joint>')
+                 f'<child link="tool"/>{_origin(transforms[-1], digits)}</joint>')
     parts.append("</robot>\n")
     return "\n".join(parts)
+
+
+def _floats(text: str | None, where: str, default: str) -> FloatArray:
+    parts = (text if text is not None else default).split()
+    try:
+        values = np.array([float(v) for v in parts], dtype=np.float64)
+    except ValueError as err:
+        raise UrdfError(f"{where}: expected 3 numbers, got {text!r}") from err
+    if values.shape != (3,) or not np.all(np.isfinite(values)):
+        raise UrdfError(f"{where}: expected 3 finite numbers, got {text!r}")
+    return values
+
+
+def _joint_origin(joint: ET.Element, where: str) -> FloatArray:
+    el = joint.find("origin")
+    T = np.eye(4)
+    if el is None:
+        return T
+    xyz = _floats(el.get("xyz"), f"{where} origin xyz", "0 0 0")
+    rpy = _floats(el.get("rpy"), f"{where} origin rpy", "0 0 0")
+    return Origin((float(xyz[0]), float(xyz[1]), float(xyz[2])),
+                  (float(rpy[0]), float(rpy[1]), float(rpy[2]))).matrix()
+
+
+def chain_from_urdf(text: str, base_link: str, tool_link: str, *,
+                    source: str = "<urdf>") -> Chain:
+    """The serial chain of URDF ``text`` from ``base_link`` to ``tool_link``.
+
+    Revolute and continuous joints become :class:`~policies.robot.ChainJoint` entries (their
+    origin, with the fixed joints since the previous one folded in, and their unit axis; a
+    missing axis is the URDF's default ``1 0 0``); the fixed joints after the last one become
+    the tool origin. Links off the path (a gripper's jaw) are ignored. Joint limits stay in the
+    robot file. Raises :class:`UrdfError` for a malformed URDF, an unknown link, a path that
+    does not lead from ``base_link`` to ``tool_link``, or a joint type a serial revolute chain
+    cannot hold (prismatic, floating, planar), naming it.
+
+    The text is parsed with :mod:`xml.etree.ElementTree`: fine for a robot description one
+    chose to load, not for untrusted input.
+    """
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as err:
+        raise UrdfError(f"{source}: not valid XML: {err}") from err
+    if root.tag != "robot":
+        raise UrdfError(f"{source}: the root element is <{root.tag}>, a URDF's is <robot>")
+    links = {el.get("name") for el in root.findall("link")}
+    for name, what in ((base_link, "base link"), (tool_link, "tool link")):
+        if name not in links:
+            raise UrdfError(f"{source}: no link {name!r} (the {what}); links: "
+                            f"{sorted(n for n in links if n)}")
+    parent_joint: dict[str, ET.Element] = {}
+    for joint in root.findall("joint"):
+        child = joint.find("child")
+        if child is not None and child.get("link"):
+            parent_joint[str(child.get("link"))] = joint
+    path: list[ET.Element] = []
+    link = tool_link
+    while link != base_link:
+        up = parent_joint.get(link)
+        if up is None:
+            raise UrdfError(f"{source}: link {tool_link!r} does not descend from {base_link!r} "
+                            f"(link {link!r} has no parent joint)")
+        path.append(up)
+        parent = up.find("parent")
+        link = str(parent.get("link")) if parent is not None else ""
+        if len(path) > len(parent_joint):
+            raise UrdfError(f"{source}: the joints form a loop above link {tool_link!r}")
+    path.reverse()
+    joints: list[ChainJoint] = []
+    pending = np.eye(4)  # fixed joints since the last revolute one
+    for joint in path:
+        name = str(joint.get("name"))
+        kind = joint.get("type")
+        where = f"{source}: joint {name!r}"
+        origin = pending @ _joint_origin(joint, where)
+        if kind == "fixed":
+            pending = origin
+            continue
+        if kind not in ("revolute", "continuous"):
+            raise UrdfError(f"{where} is {kind!r}; a reach chain holds revolute, continuous "
+                            "and fixed joints only")
+        axis_el = joint.find("axis")
+        axis = _floats(axis_el.get("xyz") if axis_el is not None else None, f"{where} axis",
+                       "1 0 0")
+        try:
+            unit = unit_axis(axis.tolist(), f"{where} axis")
+        except RobotModelError as err:
+            raise UrdfError(str(err)) from err
+        joints.append(ChainJoint(name, Origin.from_matrix(origin), unit))
+        pending = np.eye(4)
+    if not joints:
+        raise UrdfError(f"{source}: no revolute joint between {base_link!r} and {tool_link!r}")
+    return Chain(tuple(joints), (Origin.from_matrix(pending),),
+                 f"{source}: {base_link} -> {tool_link}")

@@ -13,9 +13,9 @@ _ANGLE_BOUND = np.pi + 0.01  # rad
 
 
 def reach_radius(task: ReachTask) -> float:
-    """Upper bound (m) on the distance of any frame from the base: the sum of D-H lengths."""
-    _alpha, a, d, _ = task.model.dh_arrays()
-    return float(np.sum(np.abs(a)) + np.sum(np.abs(d))) + 0.05
+    """Upper bound (m) on the distance of any frame from the base: the sum of the link
+    lengths (:attr:`policies.robot.RobotModel.reach`) plus 5 cm."""
+    return task.model.reach + 0.05
 
 
 def observation_space(task: ReachTask) -> spaces.Box:

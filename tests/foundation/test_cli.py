@@ -52,7 +52,7 @@ def test_fk_wrong_count_names_the_joints(capsys: pytest.CaptureFixture[str]) -> 
 def test_robots_list_and_check(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["robots", "list", "--json"]) == 0
     names = [r["name"] for r in json.loads(capsys.readouterr().out)]
-    assert names == ["arm4", "arm7"]
+    assert names == ["arm4", "arm7", "so101"]
     assert main(["robots", "check", "arm4", "--grid", "4"]) == 0
     assert "reachable: 100.0%" in capsys.readouterr().out
     assert main(["robots", "check", "arm4", "--grid", "5", "--workspace", "0.2,-0.15,0.5,0.15"]) == 0

@@ -16,7 +16,7 @@ from policies.targets import target_pose_for_block
 
 
 def test_builtins() -> None:
-    assert builtin_robots() == ["arm4", "arm7"]
+    assert builtin_robots() == ["arm4", "arm7", "so101"]
     arm7, arm4 = load_robot("arm7"), load_robot("arm4")
     assert arm7.n_joints == 7 and arm4.n_joints == 4
     assert [round(math.degrees(r.alpha)) for r in arm7.dh] == [0, 90, -90, 90, -90, 90, -90]
