@@ -257,6 +257,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.set_defaults(func=cmd_wizard)
 
     kinematics.register(cs)
+    from hil.cli.lerobot import register_calibrate  # import-lerobot, export-lerobot
+    register_calibrate(cs)
 
 
 # --------------------------------------------------------------------------------------------

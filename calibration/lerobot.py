@@ -1,0 +1,254 @@
+"""LeRobot calibration files <-> the servo map of an fkdrl calibration.
+
+A LeRobot calibration file (``~/.cache/huggingface/lerobot/calibration/robots/so101_follower/
+<id>.json``, written by ``lerobot-calibrate``) is a JSON mapping of motor name to
+``{"id", "drive_mode", "homing_offset", "range_min", "range_max"}``, integers. What they mean,
+from LeRobot's Feetech bus (``lerobot/motors/feetech/feetech.py``, ``motors_bus.py``):
+
+* ``homing_offset``: the value LeRobot writes to the servo's Homing_Offset register (EEPROM,
+  sign-magnitude, +-2047 on the STS3215). The servo then reports
+  ``Present_Position = Actual_Position - Homing_Offset``; ``lerobot-calibrate`` chooses it so
+  that the arm, placed at the middle of its range, reads ``4095 // 2 = 2047``.
+* ``range_min``, ``range_max``: the extreme Present_Position ticks recorded while each joint
+  was moved through its range (already offset), written to the Min/Max_Position_Limit
+  registers, which the servo then enforces.
+* ``drive_mode``: 0, or 1 for a reversed joint (LeRobot's so101_follower always writes 0).
+* LeRobot's joint angle (``use_degrees``) is ``(Present_Position - mid) * 360 / 4095`` with
+  ``mid = (range_min + range_max) / 2``, and its default body mode maps ``[range_min,
+  range_max]`` onto ``[-100, 100]`` (the gripper onto ``[0, 100]``).
+
+The mapping to an fkdrl servo map (``q = direction * (ticks - zero_ticks) * 2 pi / 4096``, ticks
+being Present_Position as the bus reads it):
+
+* the servos keep the Homing_Offset LeRobot wrote (nothing here writes EEPROM), so fkdrl reads
+  the same Present_Position ticks LeRobot does;
+* **joint zero**: LeRobot's zero, the middle of the recorded range, is the robot file's zero
+  (for the SO-101 the URDF's ``so101_new_calib`` zero): ``zero_ticks = floor(mid + 0.5)``;
+* ``direction = -1`` where ``drive_mode`` is 1, else ``+1``;
+* ``id`` is the motor's.
+
+The two angles then agree to within half a tick of rounding ``mid`` and LeRobot's
+``360 / 4095`` per tick against fkdrl's ``360 / 4096`` (0.024 %, 0.04 degrees at 180 degrees).
+Servos the robot file holds still (``servos.held``: the SO-101's gripper) are not in the servo
+map; their LeRobot entry is kept with the others in the calibration's servo report
+(``servos.report.lerobot``), so an export gives back the very file that was imported.
+
+Export (:func:`lerobot_from_calibration`) writes each motor as imported when the calibration
+still has the imported zero and direction. Otherwise (a servo map from ``fkdrl calibrate
+servos`` or the wizard) it derives the entry: ``homing_offset`` 0 (the servo's factory value:
+fkdrl never writes it, so the ticks it calibrated are raw), the range centred on
+``zero_ticks`` wide enough for the joint's limits in the robot file (clipped to the encoder),
+``drive_mode`` 1 for ``direction = -1``; such entries are listed in :attr:`LeRobotExport.derived`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from calibration.store import Calibration, CalibrationFileError
+from policies.robot import RobotModel, ServoSpec
+
+FIELDS = ("id", "drive_mode", "homing_offset", "range_min", "range_max")
+"""The fields of one motor in a LeRobot calibration file, in its order."""
+
+MAX_RES = 4095
+"""LeRobot's ``model_resolution_table["sts3215"] - 1``: the top tick, and its degrees scale."""
+
+HOMING_OFFSET_MAX = 2047
+"""The STS3215's Homing_Offset is sign-magnitude with the sign in bit 11: +-2047."""
+
+REPORT_KEY = "lerobot"
+"""Where the imported LeRobot entries are kept in the calibration's servo report."""
+
+
+class LeRobotCalibrationError(ValueError):
+    """A LeRobot calibration file that cannot be read or mapped; the message names the motor
+    and field."""
+
+
+@dataclass(frozen=True)
+class LeRobotMotor:
+    """One motor of a LeRobot calibration file (integers, Present_Position ticks)."""
+
+    name: str
+    id: int
+    drive_mode: int
+    homing_offset: int
+    range_min: int
+    range_max: int
+
+    @property
+    def mid(self) -> float:
+        """LeRobot's joint zero: the middle of the recorded range (ticks)."""
+        return (self.range_min + self.range_max) / 2.0
+
+    def degrees(self, ticks: float) -> float:
+        """LeRobot's ``use_degrees`` angle of a Present_Position reading (``motors_bus.py``)."""
+        return (ticks - self.mid) * 360.0 / MAX_RES
+
+    def as_dict(self) -> dict[str, int]:
+        return {k: int(getattr(self, k)) for k in FIELDS}
+
+
+def _int(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise LeRobotCalibrationError(f"{where} must be an integer, got {value!r}")
+    return value
+
+
+def motors_from_dict(data: Any, where: str = "<lerobot>") -> dict[str, LeRobotMotor]:
+    """Validate a parsed LeRobot calibration (motor name -> fields) and return its motors."""
+    if not isinstance(data, Mapping) or not data:
+        raise LeRobotCalibrationError(f"{where}: expected a JSON object of motors "
+                                      "(name -> {id, drive_mode, homing_offset, range_min, "
+                                      f"range_max}}), got {type(data).__name__}")
+    out: dict[str, LeRobotMotor] = {}
+    for name, entry in data.items():
+        w = f"{where}: {name}"
+        if not isinstance(entry, Mapping):
+            raise LeRobotCalibrationError(f"{w}: expected an object, got {type(entry).__name__}")
+        missing = [k for k in FIELDS if k not in entry]
+        if missing:
+            raise LeRobotCalibrationError(f"{w}: missing field(s) {missing}")
+        unknown = sorted(set(entry) - set(FIELDS))
+        if unknown:
+            raise LeRobotCalibrationError(f"{w}: unknown field(s) {unknown}")
+        m = LeRobotMotor(str(name), *(_int(entry[k], f"{w}.{k}") for k in FIELDS))
+        if not 0 <= m.id <= 253:
+            raise LeRobotCalibrationError(f"{w}.id must be 0..253, got {m.id}")
+        if m.drive_mode not in (0, 1):
+            raise LeRobotCalibrationError(f"{w}.drive_mode must be 0 or 1, got {m.drive_mode}")
+        if abs(m.homing_offset) > HOMING_OFFSET_MAX:
+            raise LeRobotCalibrationError(f"{w}.homing_offset must be within "
+                                          f"+-{HOMING_OFFSET_MAX}, got {m.homing_offset}")
+        for key in ("range_min", "range_max"):
+            if not 0 <= getattr(m, key) <= MAX_RES:
+                raise LeRobotCalibrationError(f"{w}.{key} must be 0..{MAX_RES}, "
+                                              f"got {getattr(m, key)}")
+        if m.range_min >= m.range_max:
+            raise LeRobotCalibrationError(f"{w}: range_min {m.range_min} must be below "
+                                          f"range_max {m.range_max}")
+        out[m.name] = m
+    ids = [m.id for m in out.values()]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise LeRobotCalibrationError(f"{where}: motor ids must be unique, got id(s) {dup}")
+    return out
+
+
+def read_lerobot_file(path: str | Path) -> dict[str, LeRobotMotor]:
+    """Read and validate a LeRobot calibration file."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as err:
+        raise LeRobotCalibrationError(f"{p}: no such file") from err
+    except (OSError, UnicodeDecodeError) as err:
+        raise LeRobotCalibrationError(f"{p}: cannot be read: {err}") from err
+    except json.JSONDecodeError as err:
+        raise LeRobotCalibrationError(f"{p}: not JSON: {err}") from err
+    return motors_from_dict(data, str(p))
+
+
+def _check_names(motors: Mapping[str, LeRobotMotor], model: RobotModel, where: str) -> None:
+    expected = [*model.joint_names, *(h.name for h in model.held)]
+    missing = [n for n in expected if n not in motors]
+    extra = [n for n in motors if n not in expected]
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append(f"no motor for {missing}")
+        if extra:
+            parts.append(f"motors {extra} are not joints of {model.name}")
+        raise LeRobotCalibrationError(f"{where}: {'; '.join(parts)} (robot {model.name} has "
+                                      f"joints {list(model.joint_names)} and held servos "
+                                      f"{[h.name for h in model.held]})")
+
+
+def servo_spec_from_motor(m: LeRobotMotor, nominal: ServoSpec) -> ServoSpec:
+    """The fkdrl servo spec of a LeRobot motor (module docstring) for the joint of
+    ``nominal`` (the robot file's entry: family, model and ticks per turn)."""
+    if nominal.ticks_per_rev != MAX_RES + 1:
+        raise LeRobotCalibrationError(f"{m.name}: the robot file's servo has "
+                                      f"{nominal.ticks_per_rev} ticks per turn; LeRobot's "
+                                      f"Feetech calibration is for {MAX_RES + 1}")
+    zero = math.floor(m.mid + 0.5)
+    return ServoSpec(nominal.joint, m.id, nominal.family, nominal.model, nominal.ticks_per_rev,
+                     -1 if m.drive_mode else 1, zero)
+
+
+def calibration_from_lerobot(motors: Mapping[str, LeRobotMotor], model: RobotModel, *,
+                             source: str = "") -> Calibration:
+    """A calibration with the servo step done from LeRobot's ``motors`` (the camera steps
+    pending), for ``model``: every joint and held servo of the robot needs its motor."""
+    _check_names(motors, model, source or "LeRobot calibration")
+    specs = tuple(servo_spec_from_motor(motors[s.joint], s) for s in model.servos)
+    report = {"method": "imported from a LeRobot calibration file", "source": source,
+              REPORT_KEY: {name: m.as_dict() for name, m in motors.items()},
+              "held": {h.name: motors[h.name].as_dict() for h in model.held}}
+    return Calibration.empty(model).with_step("servos", "done", servo_map=specs,
+                                              servo_report=report)
+
+
+@dataclass(frozen=True)
+class LeRobotExport:
+    """A LeRobot calibration (``motors``, JSON-ready) and the motors whose entry was derived
+    rather than carried over from an import (``derived``)."""
+
+    motors: dict[str, dict[str, int]]
+    derived: tuple[str, ...]
+
+
+def _span(lower: float, upper: float, zero: int) -> tuple[int, int]:
+    """A range of ticks centred on ``zero`` that holds the joint limits (rad), clipped to the
+    encoder symmetrically (LeRobot's zero is the range's middle)."""
+    half = math.ceil(max(abs(lower), abs(upper)) * (MAX_RES + 1) / (2.0 * math.pi))
+    half = max(1, min(half, zero, MAX_RES - zero))
+    return zero - half, zero + half
+
+
+def lerobot_from_calibration(cal: Calibration, model: RobotModel) -> LeRobotExport:
+    """The LeRobot calibration of ``cal``'s servo map (module docstring)."""
+    if cal.servo_map is None:
+        raise CalibrationFileError("the calibration has no servo map (its servo step is "
+                                   f"{cal.steps.get('servos', 'pending')}): run `fkdrl calibrate "
+                                   "servos`, the wizard, or import-lerobot first")
+    imported = cal.servo_report.get(REPORT_KEY, {}) if isinstance(cal.servo_report, Mapping) else {}
+    out: dict[str, dict[str, int]] = {}
+    derived: list[str] = []
+    for spec, joint in zip(cal.servo_map, model.joints, strict=True):
+        raw = imported.get(spec.joint) if isinstance(imported, Mapping) else None
+        if raw is not None:
+            try:
+                m = motors_from_dict({spec.joint: raw}, "servos.report.lerobot")[spec.joint]
+            except LeRobotCalibrationError:
+                m = None
+            if m is not None and servo_spec_from_motor(m, spec) == spec:
+                out[spec.joint] = m.as_dict()
+                continue
+        if spec.ticks_per_rev != MAX_RES + 1:
+            raise LeRobotCalibrationError(f"{spec.joint}: {spec.ticks_per_rev} ticks per turn; "
+                                          f"LeRobot's Feetech calibration is for {MAX_RES + 1}")
+        lo, hi = _span(joint.lower, joint.upper, spec.zero_ticks)
+        out[spec.joint] = {"id": spec.id, "drive_mode": int(spec.direction < 0),
+                           "homing_offset": 0, "range_min": lo, "range_max": hi}
+        derived.append(spec.joint)
+    for h in model.held:
+        raw = imported.get(h.name) if isinstance(imported, Mapping) else None
+        if raw is not None:
+            try:
+                out[h.name] = motors_from_dict({h.name: raw}, "servos.report.lerobot")[h.name].as_dict()
+                continue
+            except LeRobotCalibrationError:
+                pass
+        tick = 2.0 * math.pi / (MAX_RES + 1)
+        ends = sorted(h.zero_ticks + h.direction * round(a / tick) for a in (h.lower, h.upper))
+        out[h.name] = {"id": h.id, "drive_mode": int(h.direction < 0), "homing_offset": 0,
+                       "range_min": max(0, ends[0]), "range_max": min(MAX_RES, ends[1])}
+        derived.append(h.name)
+    return LeRobotExport(out, tuple(derived))
