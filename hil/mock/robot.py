@@ -194,12 +194,22 @@ class MockRobot:
 
         present_specs = [(j, spec) for j, spec in enumerate(true_specs)
                          if spec.id not in self.faults.missing]
+        # Servos the reach does not move (a gripper) answer behind the joints' servos, with
+        # "joint" indices n, n+1, ...: ideal servos that hold their goal, outside the physics.
+        held = [(n + k, h) for k, h in enumerate(self.model.held)
+                if h.id not in self.faults.missing]
+        self._held_tick = [2.0 * math.pi / nominal.servos[0].ticks_per_rev] * len(self.model.held)
+        self._held_goal = [self._held_ticks(k, h.angle) for k, h in enumerate(self.model.held)]
+        self._held_torque = [bool(torque_on)] * len(self.model.held)
         self.chain: ServoChain | LxChain
         if self.profile.bus_kind == "command":
+            # The LX mock serves the joints' servos only.
             self.chain = LxChain(self, [LxServo(j, spec.id) for j, spec in present_specs])
         else:
             servos = [MockServo(j, factory_registers(self.profile, spec.id, self.baud))
                       for j, spec in present_specs]
+            servos += [MockServo(j, factory_registers(self.profile, h.id, self.baud))
+                       for j, h in held]
             self.chain = ServoChain(self.profile, servos, self._refresh_registers, self._on_write)
         self._parser = self.profile.protocol.parser("servo", on_error="count")
 
@@ -233,7 +243,8 @@ class MockRobot:
         self.answers: list[Answer] = []
         """Every reply sent since the list was last cleared (with ``record_answers``)."""
 
-        home_ticks = self.true_map.ticks_from_radians(self.model.home_q)
+        home_ticks = np.concatenate([self.true_map.ticks_from_radians(self.model.home_q),
+                                     np.array(self._held_goal, dtype=np.int64)])
         self.chain.power_up(home_ticks, torque_on, self.profile.supply_v, AMBIENT_C)
         with self.world_lock:
             self._apply_motors()
@@ -245,6 +256,22 @@ class MockRobot:
             self._physics = threading.Thread(target=self._physics_loop, name=f"{self.key}-physics",
                                              daemon=True)
             self._physics.start()
+
+    def _held_ticks(self, k: int, angle: float) -> int:
+        """Ticks of held servo ``k`` at ``angle`` (rad), within its limits."""
+        h = self.model.held[k]
+        a = min(max(angle, h.lower), h.upper)
+        return round(h.zero_ticks + h.direction * a / self._held_tick[k])
+
+    def held_angles(self) -> FloatArray:
+        """Angles (rad) the held servos (``model.held``) stand at: their goals, since they are
+        ideal servos outside the physics."""
+        return np.array([h.direction * (g - h.zero_ticks) * t for h, g, t in
+                         zip(self.model.held, self._held_goal, self._held_tick, strict=True)])
+
+    def held_torque(self) -> npt.NDArray[np.bool_]:
+        """Torque state of the held servos (``model.held`` order)."""
+        return np.array(self._held_torque, dtype=bool)
 
     def _zero_offsets(self, n: int) -> tuple[int, ...]:
         f = self.faults
@@ -265,7 +292,8 @@ class MockRobot:
 
     @property
     def ids(self) -> tuple[int, ...]:
-        """Ids of the servos present on the line (robot joint order)."""
+        """Ids of the servos present on the line: the joints' (robot joint order), then the held
+        servos' (``model.held``)."""
         return tuple(s.servo_id for s in self.chain.servos)
 
     def __repr__(self) -> str:
@@ -346,10 +374,18 @@ class MockRobot:
         assert isinstance(self.chain, ServoChain)
         # Plain floats and ints from here: one conversion per array, not per element.
         ticks_l, dq_l, tau_l = ticks.tolist(), dq.tolist(), tau.tolist()
+        n = len(ticks_l)
         for servo in self.chain.servos:
             j = servo.joint
-            d = self._directions[j]
             regs = servo.regs
+            if j >= n:  # a held servo: standing at its goal, unloaded
+                regs.set_register(position, self._held_goal[j - n])
+                regs.set_register(speed_reg, 0)
+                regs.set_register(load_reg, 0)
+                regs.set_register(temperature, round(AMBIENT_C))
+                regs.set_register(moving, 0)
+                continue
+            d = self._directions[j]
             regs.set_register(position, ticks_l[j])
             speed = round(d * dq_l[j] / speed_unit)
             regs.set_register(speed_reg, min(max(speed, -speed_top), speed_top))
@@ -396,6 +432,16 @@ class MockRobot:
 
     def _on_write(self, servo: MockServo, touched: list[ControlTable]) -> None:
         p = self.profile
+        k = servo.joint - self.model.n_joints
+        if k >= 0:  # a held servo: a goal within its limits, reached at once
+            if p.goal_position in touched and self._held_torque[k]:
+                h = self.model.held[k]
+                goal = servo.regs.get(p.goal_position)
+                self._held_goal[k] = self._held_ticks(
+                    k, h.direction * (goal - h.zero_ticks) * self._held_tick[k])
+            if p.torque_enable in touched:
+                self._held_torque[k] = bool(servo.regs.get(p.torque_enable) & 1)
+            return
         if p.goal_position in touched:
             self.command_goal(servo.joint, servo.regs.get(p.goal_position))
         if p.goal_speed in touched:
@@ -614,7 +660,8 @@ class MockRobot:
         with self._line, self.world_lock:
             self.world.reset_joints(qa)
             self._target = qa.copy()
-            self.chain.set_goals(self.true_map.ticks_from_radians(qa))
+            self.chain.set_goals(np.concatenate([self.true_map.ticks_from_radians(qa),
+                                                 np.array(self._held_goal, dtype=np.int64)]))
             self._apply_motors()
 
     # -- lifecycle ------------------------------------------------------------------------

@@ -1,0 +1,41 @@
+"""The SO-101 on the mock: six STS3215 servos on the line, the gripper's held at its opening."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hil.bus import BusConfig, open_bus
+from hil.mock import MockRobot
+from policies.robot import load_robot
+
+SO101 = load_robot("so101")
+STS3215_MODEL_NUMBER = 777
+
+
+def test_six_servos_answer_and_the_gripper_holds_its_opening() -> None:
+    with MockRobot(SO101, realtime=False) as mock, \
+            open_bus(mock.url, "feetech", SO101, config=BusConfig()) as bus:
+        assert mock.ids == (1, 2, 3, 4, 5, 6)
+        hits = bus.scan(range(0, 10))
+        assert [(h.servo_id, h.model_number) for h in hits] == [
+            (i, STS3215_MODEL_NUMBER) for i in range(1, 7)]
+        (grip,) = SO101.held
+        p = bus.profile
+        ticks = bus.read_register(6, p.present_position)
+        assert ticks == round(2048 + grip.angle * 4096 / (2 * math.pi))
+        assert bus.read_register(6, p.torque_enable) == 1
+        # the reach's joints move; the gripper stays where it is held
+        q0 = bus.read_joint_positions()
+        bus.write_joint_positions(q0 + 0.1)
+        bus.transport.sleep(1.0)
+        assert np.allclose(bus.read_joint_positions(), q0 + 0.1, atol=0.02)
+        assert bus.read_register(6, p.present_position) == ticks
+        # a goal written to the gripper is where it then stands, within its limits
+        bus.write_register(6, p.goal_position, 2048 + 500)
+        assert mock.held_angles()[0] == (500 * 2 * math.pi / 4096)
+        bus.write_register(6, p.goal_position, 100)  # far below its lower limit
+        assert mock.held_angles()[0] == round(grip.lower * 4096 / (2 * math.pi)) * 2 * math.pi / 4096
+        bus.write_register(6, p.torque_enable, 0)
+        assert not mock.held_torque()[0]
