@@ -62,6 +62,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 DEMO_OBSERVE_POSES: dict[str, tuple[float, ...]] = {
     "arm4": (0.0, math.pi / 2, 0.0, 0.0),
     "arm7": (0.0,) * 7,
+    "so101": (-1.57, -1.74, 0.9, 1.5, 0.0),  # turned away from the camera, folded up
 }
 
 
