@@ -87,6 +87,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     write.add_argument("--torque", choices=("on", "off"), help="torque on/off for all servos")
     write.add_argument("--yes", action="store_true", help="confirm: this moves the servos")
     write.set_defaults(func=cmd_write)
+    from hil.cli.bus_setup import register_bus_verbs  # bus ports, bus setup
+    register_bus_verbs(verbs)
 
     mock = subparsers.add_parser("mock", help="serve the PyBullet mock robot on a pseudo-terminal")
     mverbs = mock.add_subparsers(title="mock commands", metavar="VERB", dest="mock_command")
