@@ -34,6 +34,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=cmd_episodes_show)
     register_diagnose(esub)
+    from hil.cli.lerobot import register_episodes  # episodes export-lerobot
+    register_episodes(esub)
 
 
 # -- fkdrl episodes ---------------------------------------------------------------------------

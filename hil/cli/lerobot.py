@@ -130,3 +130,286 @@ def cmd_export_lerobot(args: argparse.Namespace) -> int:
         print(f"  derived (not from an import): {', '.join(export.derived)}; homing_offset 0 "
               "assumes those servos' Homing_Offset registers hold 0, as fkdrl leaves them")
     return 0
+
+
+# -- fkdrl episodes export-lerobot ------------------------------------------------------------
+#
+# The LeRobotDataset v3.0 layout (lerobot/datasets/utils.py), written with pyarrow alone:
+#
+#   meta/info.json                               codebase_version "v3.0", fps, features, totals,
+#                                                paths of the data (and video) files
+#   meta/stats.json                              per feature: min, max, mean, std, count
+#   meta/tasks.parquet                           one row per task: task_index, the task string
+#                                                as the (pandas) index
+#   meta/episodes/chunk-000/file-000.parquet     one row per episode: episode_index, tasks,
+#                                                length, dataset_from_index/to_index, where its
+#                                                data lie (data/chunk_index, data/file_index),
+#                                                its own stats (stats/<feature>/<stat>)
+#   data/chunk-000/file-000.parquet              one row per frame: the features, timestamp,
+#                                                frame_index, episode_index, index, task_index
+#
+# One frame per servo tick of the recording, at the run's loop rate: observation.state is the
+# measured joints (q; a tick whose read failed repeats the last reading), action the commanded
+# joints (after the safety filter). Timestamps are frame_index / fps, the nominal tick times
+# (LeRobot checks them against its fps to 1e-4 s; the loop's own jitter is in the recording).
+# fkdrl records no camera images, so the dataset has no videos.
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000
+DATA_FILES_SIZE_IN_MB = 100
+VIDEO_FILES_SIZE_IN_MB = 200
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+TASKS_PATH = "meta/tasks.parquet"
+DEFAULT_TASK = "reach the block"
+POSE_NAMES = ["x", "y", "z", "heading", "pitch", "roll"]
+STATS = ("min", "max", "mean", "std", "count")
+
+
+def register_episodes(esub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
+    """Add ``export-lerobot`` to the ``episodes`` verbs."""
+    p = esub.add_parser(
+        "export-lerobot", help="a recorded run as a LeRobotDataset (v3.0)",
+        description="Write a recorded run (fkdrl run or demo) as a LeRobotDataset v3.0 folder "
+                    "that LeRobot's visualiser and training scripts read: one frame per servo "
+                    "tick at the run's loop rate, observation.state = measured joints, action = "
+                    "commanded joints, observation.tool_pose and observation.goal_pose (m, rad), "
+                    "next.done and next.success. Partial episodes (stopped, interrupted) are "
+                    "left out unless --include-partial. See docs/robots.md.")
+    p.add_argument("dir", type=Path, help="the run directory (with run.json)")
+    p.add_argument("--out", type=Path, required=True, metavar="DATASET",
+                   help="dataset folder to create (must not exist)")
+    p.add_argument("--task", default=DEFAULT_TASK,
+                   help=f"task text of every episode (default {DEFAULT_TASK!r})")
+    p.add_argument("--include-partial", action="store_true",
+                   help="also export stopped and interrupted episodes (their rows are intact)")
+    p.add_argument("--json", action="store_true", help="print the dataset's info.json")
+    p.set_defaults(func=cmd_export_dataset)
+
+
+def _features(joints: list[str]) -> dict[str, dict[str, Any]]:
+    n = len(joints)
+    vec = {"dtype": "float32", "shape": [n], "names": list(joints)}
+    pose = {"dtype": "float32", "shape": [6], "names": POSE_NAMES}
+    one: dict[str, dict[str, Any]] = {
+        k: {"dtype": t, "shape": [1], "names": None}
+        for k, t in (("next.done", "bool"), ("next.success", "bool"), ("timestamp", "float32"),
+                     ("frame_index", "int64"), ("episode_index", "int64"), ("index", "int64"),
+                     ("task_index", "int64"))}
+    return {"observation.state": vec, "action": dict(vec), "observation.tool_pose": pose,
+            "observation.goal_pose": dict(pose), **one}
+
+
+def _arrow_type(ft: dict[str, Any]) -> Any:
+    import pyarrow as pa
+
+    base = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}[ft["dtype"]]
+    return base if ft["shape"] == [1] else pa.list_(base, ft["shape"][0])
+
+
+def _hf_features(features: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The features as Hugging Face ``datasets`` writes them into a Parquet file's schema
+    metadata (key ``huggingface``): a Value, or a Sequence of fixed length."""
+    out: dict[str, Any] = {}
+    for key, ft in features.items():
+        value = {"dtype": ft["dtype"], "_type": "Value"}
+        out[key] = value if ft["shape"] == [1] else {"feature": value, "length": ft["shape"][0],
+                                                     "_type": "Sequence"}
+    return out
+
+
+def _filled(rows: list[Any], what: str) -> tuple[Any, int]:
+    """``rows`` (lists or None) with each None replaced by the previous value (the first ones
+    by the first value): an array ``(T, n)`` and how many were filled."""
+    import numpy as np
+
+    first = next((r for r in rows if r is not None), None)
+    if first is None:
+        raise CliError(f"{what}: no tick of the episode has a reading")
+    out, last, filled = [], first, 0
+    for r in rows:
+        if r is None:
+            filled += 1
+        else:
+            last = r
+        out.append(last)
+    return np.asarray(out, dtype=np.float64), filled
+
+
+def _stats(values: Any) -> dict[str, list[float]]:
+    import numpy as np
+
+    v = np.asarray(values, dtype=np.float64)
+    v = v.reshape(len(v), -1)
+    return {"min": v.min(axis=0).tolist(), "max": v.max(axis=0).tolist(),
+            "mean": v.mean(axis=0).tolist(), "std": v.std(axis=0).tolist(), "count": [len(v)]}
+
+
+def _merge_stats(parts: list[dict[str, list[float]]]) -> dict[str, list[float]]:
+    """Whole-dataset stats from per-episode ones (counts weigh the means and variances, as
+    LeRobot's aggregate_stats does)."""
+    import numpy as np
+
+    counts = np.array([p["count"][0] for p in parts], dtype=np.float64)
+    means = np.array([p["mean"] for p in parts])
+    var = np.array([p["std"] for p in parts]) ** 2
+    total = counts.sum()
+    mean = (means * counts[:, None]).sum(axis=0) / total
+    second = ((var + (means - mean) ** 2) * counts[:, None]).sum(axis=0) / total
+    return {"min": np.min([p["min"] for p in parts], axis=0).tolist(),
+            "max": np.max([p["max"] for p in parts], axis=0).tolist(),
+            "mean": mean.tolist(), "std": np.sqrt(second).tolist(), "count": [int(total)]}
+
+
+def _tasks_table(task: str) -> Any:
+    """``meta/tasks.parquet`` as LeRobot writes it (``pandas.DataFrame({"task_index": ...},
+    index=tasks).to_parquet``): the task strings are the DataFrame's index, so the file carries
+    pandas' metadata naming ``__index_level_0__`` as the index column."""
+    import pyarrow as pa
+
+    table = pa.table({"task_index": pa.array([0], pa.int64()),
+                      "__index_level_0__": pa.array([task], pa.string())})
+    pandas_meta = {
+        "index_columns": ["__index_level_0__"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                     "numpy_type": "int64", "metadata": None},
+                    {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode",
+                     "numpy_type": "object", "metadata": None}],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+
+
+
+def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
+                   include_partial: bool = False) -> dict[str, Any]:
+    """Write the recording in ``run_dir`` as a LeRobotDataset v3.0 in ``out`` (created; it must
+    not exist). Returns a report: ``info`` (the info.json written), ``episodes`` (recording
+    index -> dataset index), ``skipped`` (index -> why) and ``filled`` (ticks whose failed
+    read repeats the last one)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from policies.episodes import STATUS_COMPLETE, RecordingError, load_run
+
+    if out.exists():
+        raise CliError(f"--out {out} exists; a dataset is written into a new folder")
+    try:
+        rec = load_run(run_dir)
+    except RecordingError as err:
+        raise CliError(str(err)) from err
+    robot = rec.meta.get("robot") or {}
+    joints = robot.get("joints")
+    if not isinstance(joints, list) or not joints:
+        raise CliError(f"{run_dir}: run.json names no robot joints")
+    rate = (rec.meta.get("runner") or {}).get("rate_hz")
+    if not isinstance(rate, int | float) or rate <= 0:
+        raise CliError(f"{run_dir}: run.json has no loop rate (runner.rate_hz)")
+    fps = round(float(rate))
+    if abs(fps - float(rate)) > 1e-9:
+        raise CliError(f"{run_dir}: loop rate {rate} Hz is not a whole number of frames per "
+                       "second, which a LeRobotDataset needs")
+    features = _features(joints)
+    columns: dict[str, list[Any]] = {k: [] for k in features}
+    episode_rows: list[dict[str, Any]] = []
+    report: dict[str, Any] = {"episodes": {}, "skipped": {}, "filled": 0}
+    for e in rec.episodes:
+        if e.status != STATUS_COMPLETE and not include_partial:
+            report["skipped"][e.index] = f"{e.status} (use --include-partial)"
+            continue
+        if not e.readable or e.rows == 0:
+            report["skipped"][e.index] = "no rows" if e.readable else "unreadable"
+            continue
+        try:
+            table = e.table()
+        except RecordingError as err:
+            report["skipped"][e.index] = str(err)
+            continue
+        d = table.to_pydict()
+        length = table.num_rows
+        state, filled = _filled(d["q"], f"episode {e.index}")
+        report["filled"] += filled
+        pose, _ = _filled([None if q is None else p for q, p in zip(d["q"], d["p_e"], strict=True)],
+                          f"episode {e.index}")
+        ep_index = len(episode_rows)
+        start = len(columns["index"])
+        done = [False] * length
+        done[-1] = True
+        frames = {
+            "observation.state": state, "action": np.asarray(d["command"], dtype=np.float64),
+            "observation.tool_pose": pose,
+            "observation.goal_pose": np.asarray(d["p_g"], dtype=np.float64),
+            "next.done": done, "next.success": [bool(s) for s in d["success"]],
+            "timestamp": np.arange(length) / fps, "frame_index": list(range(length)),
+            "episode_index": [ep_index] * length, "index": list(range(start, start + length)),
+            "task_index": [0] * length,
+        }
+        row: dict[str, Any] = {
+            "episode_index": ep_index, "tasks": [task], "length": length,
+            "data/chunk_index": 0, "data/file_index": 0,
+            "dataset_from_index": start, "dataset_to_index": start + length,
+            "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+        }
+        for key, values in frames.items():
+            arr = np.asarray(values)
+            columns[key].extend(arr.tolist())
+            for stat, v in _stats(arr.astype(np.float64)).items():
+                row[f"stats/{key}/{stat}"] = v
+        episode_rows.append(row)
+        report["episodes"][e.index] = ep_index
+    if not episode_rows:
+        raise CliError(f"{run_dir}: no episode to export ({report['skipped']})")
+
+    total = len(columns["index"])
+    data = pa.table({k: pa.array(v, type=_arrow_type(features[k])) for k, v in columns.items()})
+    data = data.replace_schema_metadata({b"huggingface": json.dumps(
+        {"info": {"features": _hf_features(features)}}).encode()})
+    info = {
+        "codebase_version": CODEBASE_VERSION, "robot_type": str(robot.get("name", "")),
+        "total_episodes": len(episode_rows), "total_frames": total, "total_tasks": 1,
+        "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
+        "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB, "fps": fps,
+        "splits": {"train": f"0:{len(episode_rows)}"}, "data_path": DATA_PATH,
+        "video_path": None, "features": features,
+    }
+    stats = {k: _merge_stats([{s: r[f"stats/{k}/{s}"] for s in STATS} for r in episode_rows])
+             for k in features}
+    episodes = pa.Table.from_pylist(episode_rows)
+    out.mkdir(parents=True)
+    try:
+        for rel, table in ((DATA_PATH.format(chunk_index=0, file_index=0), data),
+                           (EPISODES_PATH.format(chunk_index=0, file_index=0), episodes),
+                           (TASKS_PATH, _tasks_table(task))):
+            path = out / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(table, path)
+        (out / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n",
+                                                encoding="utf-8")
+        (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=4) + "\n",
+                                                 encoding="utf-8")
+    except OSError as err:
+        raise CliError(f"cannot write the dataset in {out}: {err}") from err
+    report["info"] = info
+    return report
+
+
+def cmd_export_dataset(args: argparse.Namespace) -> int:
+    report = export_dataset(args.dir, args.out, task=args.task,
+                            include_partial=args.include_partial)
+    if args.json:
+        print(json.dumps(report["info"], indent=2))
+        return 0
+    info = report["info"]
+    print(f"LeRobotDataset {CODEBASE_VERSION} in {args.out}: {info['total_episodes']} episodes, "
+          f"{info['total_frames']} frames at {info['fps']} fps, robot {info['robot_type']}")
+    for index, why in report["skipped"].items():
+        print(f"  left out episode {index}: {why}")
+    if report["filled"]:
+        print(f"  {report['filled']} ticks without a reading repeat the last one in "
+              "observation.state")
+    return 0

@@ -1,6 +1,7 @@
 """The SO-101 through the whole on-robot path: ``fkdrl bus scan`` finds its six STS3215
-servos on ``fkdrl mock serve``, and ``fkdrl run`` with the shipped so101 policy reaches
-blocks over the pseudo-terminal without importing torch or pybullet."""
+servos on ``fkdrl mock serve``, ``fkdrl run`` with the shipped so101 policy reaches a block
+over the pseudo-terminal without importing torch or pybullet, and the recording exports as a
+LeRobotDataset v3.0."""
 
 from __future__ import annotations
 
@@ -12,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lerobot_v3 import check_v3_layout
 from mock_serve import MockServer
 
+from hil.cli import main
 from policies.episodes import STATUS_COMPLETE, load_run
 from policies.onnx_policy import shipped_policy_path
 from policies.robot import load_robot
@@ -67,3 +70,8 @@ def test_scan_then_run_the_shipped_policy(server: MockServer, tmp_path: Path) ->
     rec = load_run(out)
     assert [e.status for e in rec.episodes] == [STATUS_COMPLETE]
     assert rec.meta["robot"]["sha256"] == SO101.sha256
+    # the recording as a LeRobotDataset v3.0: one frame per servo tick at the loop rate
+    ds = tmp_path / "dataset"
+    assert main(["episodes", "export-lerobot", str(out), "--out", str(ds)]) == 0
+    info = check_v3_layout(ds, [rec.episodes[0].rows], list(SO101.joint_names), 100)
+    assert info["robot_type"] == "so101"
