@@ -835,6 +835,9 @@ def _servo_map(data: Any, names: list[str], where: str,
     check_unique_ids(out, where)
     taken = {s.id: s.joint for s in out}
     for h in held:
+        if h.name in names:
+            raise RobotModelError(f"{where}.held.{h.name}: the name is a joint's; a held servo "
+                                  "is not one of the reach's joints")
         if h.id in taken:
             raise RobotModelError(f"{where}.held.{h.name}: id {h.id} is already the servo of joint "
                                   f"{taken[h.id]!r}")

@@ -47,7 +47,7 @@ def register_bus_verbs(verbs: argparse._SubParsersAction) -> None:  # type: igno
         "ports", help="list serial adapters (device, USB vendor:product, a udev rule)",
         description="List the serial ports pyserial finds, with the USB vendor and product ids, "
                     "serial number and a udev rule that gives the adapter a fixed name "
-                    "(/dev/fkdrl-arm) whichever order it is plugged in.")
+                    "(/dev/fkdrl-bus) whichever order it is plugged in.")
     ports.add_argument("--json", action="store_true", help="print JSON")
     ports.set_defaults(func=cmd_ports)
 
@@ -78,7 +78,7 @@ def register_bus_verbs(verbs: argparse._SubParsersAction) -> None:  # type: igno
 def _udev_rule(vid: int, pid: int, serial: str | None) -> str:
     serial_part = f', ATTRS{{serial}}=="{serial}"' if serial else ""
     return (f'SUBSYSTEM=="tty", ATTRS{{idVendor}}=="{vid:04x}", ATTRS{{idProduct}}=="{pid:04x}"'
-            f'{serial_part}, SYMLINK+="fkdrl-arm", MODE="0660", GROUP="dialout"')
+            f'{serial_part}, SYMLINK+="fkdrl-bus", MODE="0660", GROUP="dialout"')
 
 
 def port_rows(comports: Callable[[], Sequence[Any]] | None = None) -> list[dict[str, Any]]:
@@ -121,7 +121,7 @@ def cmd_ports(args: argparse.Namespace) -> int:
     if usb_rows:
         print("\nA fixed name for an adapter (Linux): put its line into "
               "/etc/udev/rules.d/99-fkdrl.rules,\nthen `sudo udevadm control --reload && sudo "
-              "udevadm trigger`, and use --port /dev/fkdrl-arm:")
+              "udevadm trigger`, and use --port /dev/fkdrl-bus:")
         for r in usb_rows:
             print(f"  {r['udev_rule']}")
         print("Without root: add yourself to the dialout group (sudo usermod -aG dialout $USER, "

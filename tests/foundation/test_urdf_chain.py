@@ -206,6 +206,8 @@ def _so101_dict() -> dict[str, Any]:
                  id="chain-short"),
     pytest.param(lambda d: d["servos"]["held"][0].update(id=3),
                  r"held\.gripper: id 3 is already the servo of joint 'elbow_flex'", id="held-id-taken"),
+    pytest.param(lambda d: d["servos"]["held"][0].update(name="wrist_roll", id=7),
+                 r"held\.wrist_roll: the name is a joint's", id="held-name-taken"),
     pytest.param(lambda d: d["servos"]["held"][0].update(angle=2.0),
                  r"held\.gripper\.angle 2\.0000 rad is outside", id="held-angle"),
     pytest.param(lambda d: d.update(urdf={"file": "missing.urdf", "base_link": "b",

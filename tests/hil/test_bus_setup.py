@@ -71,7 +71,7 @@ def test_ports_list_usb_ids_and_a_udev_rule(capsys: pytest.CaptureFixture[str],
     assert rows[0]["vid_pid"] == "1a86:55d3" and "CH343" in rows[0]["adapter"]
     assert rows[0]["udev_rule"] == (
         'SUBSYSTEM=="tty", ATTRS{idVendor}=="1a86", ATTRS{idProduct}=="55d3", '
-        'ATTRS{serial}=="5A46083062", SYMLINK+="fkdrl-arm", MODE="0660", GROUP="dialout"')
+        'ATTRS{serial}=="5A46083062", SYMLINK+="fkdrl-bus", MODE="0660", GROUP="dialout"')
     assert rows[1]["vid_pid"] is None and rows[1]["udev_rule"] is None
     from serial.tools import list_ports
 
