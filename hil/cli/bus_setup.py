@@ -12,7 +12,8 @@ one servo that answers (any id, any of the family's baud rates), checks its mode
 robot file, and writes its id and baud rate from the robot's servo map, with the EEPROM lock
 handled as the Feetech STS memory table says (address 55, ``Lock``: 0 makes the EEPROM
 writable, 1 protects it; values written while it is 1 are lost at power-off): torque off,
-unlock, id, baud rate, lock at the new id. It then scans again and checks that exactly the new
+unlock, return delay 0 (the factory's 500 us slows every reply), id, baud rate, lock at the new
+id. It then scans again and checks that exactly the new
 id answers at the new baud rate, and reads the id, baud-rate and lock registers back.
 Dynamixel has no lock register: the EEPROM is writable while torque is off. The LX family
 (command bus) is not supported here.
@@ -55,9 +56,10 @@ def register_bus_verbs(verbs: argparse._SubParsersAction) -> None:  # type: igno
         "setup", help="give each servo its id and baud rate, one servo at a time",
         description="For each servo of the robot (last joint first, as LeRobot's setup does): "
                     "connect that servo alone, press Enter, and it is found at any id and baud "
-                    "rate, checked against the robot's servo model, and given its id and the "
-                    "bus baud rate (EEPROM unlocked, written, locked), then verified by a "
-                    "re-scan. With --joint, only the named servo(s), without prompts.")
+                    "rate, checked against the robot's servo model, and given its id, the bus "
+                    "baud rate and no return delay (EEPROM unlocked, written, locked), then "
+                    "verified by a re-scan. With --joint, only the named servo(s), without "
+                    "prompts.")
     add_bus_options(setup, robot=False, baud_default=None)
     setup.add_argument("--robot", type=robot_arg, required=True,
                        help="robot whose servo map gives the ids (e.g. so101)")
@@ -183,6 +185,9 @@ def setup_one(bus: Any, name: str, new_id: int, new_baud: int, ids: Sequence[int
         bus.write_register(sid, profile.torque_enable, 0)
         if lock is not None:
             bus.write_register(sid, lock, 0)
+        # The factory return delay (STS3215: 250, i.e. 500 us) slows every reply; LeRobot's
+        # configure_motors sets it to 0 too.
+        bus.write_register(sid, profile.return_delay, 0)
         if new_id != sid:
             bus.write_register(sid, profile.id, new_id)  # acknowledged from the old id
         code = profile.baud_code(new_baud)
@@ -252,8 +257,12 @@ def cmd_setup(args: argparse.Namespace) -> int:
     with bus:
         for name, new_id in targets:
             if not args.joint:
-                input(f"Connect the controller board to the '{name}' servo only (it becomes id "
-                      f"{new_id}) and press Enter ...")
+                try:
+                    input(f"Connect the controller board to the '{name}' servo only (it becomes "
+                          f"id {new_id}) and press Enter ...")
+                except EOFError as err:
+                    raise CliError("no answer on stdin: set up one servo at a time with "
+                                   "--joint NAME instead") from err
             try:
                 res = setup_one(bus, name, new_id, new_baud, args.ids, bauds)
             except SetupError as err:

@@ -3,6 +3,7 @@ and ``fkdrl bus ports`` on a stubbed port list."""
 
 from __future__ import annotations
 
+import io
 import json
 from types import SimpleNamespace
 
@@ -26,12 +27,14 @@ def _alone(servo_id: int = 1) -> MockRobot:
 
 def test_a_lone_servo_gets_its_id_with_the_eeprom_locked() -> None:
     with _alone(1) as mock, open_bus(mock.url, "feetech", SO101, config=BusConfig()) as bus:
+        bus.write_register(1, bus.profile.return_delay, 250)  # the factory's 500 us
         res = setup_one(bus, "gripper", 6, 1_000_000, IDS, [1_000_000])
         assert (res.found_id, res.new_id, res.locked) == (1, 6, True)
         assert mock.ids == (6,)
         lock = bus.profile.table.LOCK
         assert bus.read_register(6, lock) == 1
         assert bus.read_register(6, bus.profile.baud_rate) == 0  # code 0: 1 Mbaud
+        assert bus.read_register(6, bus.profile.return_delay) == 0
         # the same servo again (already id 6): found there, left as it is, verified
         again = setup_one(bus, "gripper", 6, 1_000_000, IDS, [1_000_000])
         assert (again.found_id, again.new_id) == (6, 6)
@@ -47,7 +50,8 @@ def test_two_servos_or_none_are_refused() -> None:
             setup_one(bus, "gripper", 6, 1_000_000, [20, 21], [1_000_000])
 
 
-def test_cli_setup_one_joint(capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_setup_one_joint(capsys: pytest.CaptureFixture[str],
+                             monkeypatch: pytest.MonkeyPatch) -> None:
     with _alone(1) as mock:
         rc = main(["bus", "setup", "--robot", "so101", "--port", mock.url, "--protocol",
                    "feetech", "--joint", "wrist_roll", "--ids", "0-8", "--from-bauds", "1000000"])
@@ -55,6 +59,12 @@ def test_cli_setup_one_joint(capsys: pytest.CaptureFixture[str]) -> None:
         assert mock.ids == (5,)
     out = capsys.readouterr().out
     assert "wrist_roll: id 1 at 1000000 baud -> id 5 at 1000000 baud, EEPROM locked" in out
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+    with _alone(1) as mock:  # the walk through every servo asks first; no stdin: refused
+        assert main(["bus", "setup", "--robot", "so101", "--port", mock.url, "--protocol",
+                     "feetech", "--ids", "0-8", "--from-bauds", "1000000"]) == 2
+        assert mock.ids == (1,)
+    assert "set up one servo at a time with --joint" in capsys.readouterr().err
     assert main(["bus", "setup", "--robot", "so101", "--port", "simservo://so101",
                  "--protocol", "feetech", "--joint", "elbow"]) == 2
     assert "--joint 'elbow': robot so101 has servos" in capsys.readouterr().err
