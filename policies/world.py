@@ -1,5 +1,7 @@
 """A PyBullet world (DIRECT mode, no GUI): the robot from its generated URDF on a table, and
-a target block.
+a target block. The URDF (:func:`policies.urdf.urdf_from_model`) is written from the robot
+file's kinematics, a D-H table or a URDF chain alike, with simple shapes (a cylinder per link),
+never a vendor's meshes.
 
 The world frame is the robot's base frame; the table top is the plane
 ``z = model.table_height`` (the robot file's convention, also used by the target rule and
@@ -8,7 +10,7 @@ the block localization).
 Joints are position-controlled with each joint's torque (``max_effort``) and speed
 (``max_speed``) limits from the robot file, under gravity, so a commanded angle takes time to
 arrive. Angles are radians in the robot model's convention (the URDF is generated from the
-same D-H model, so simulator zero equals model zero).
+same model, so simulator zero equals model zero).
 
 With a :class:`~policies.realism.Realism` the world is the arm as built, not as designed: the
 body comes from :meth:`~policies.realism.Realism.true_model` (perturbed link lengths), and

@@ -86,7 +86,7 @@ class Answer:
 class MockTruth:
     """What the mock knows and its bus never says: the arm as built.
 
-    ``realism``: the profile draw asked for; ``model``: the D-H model the simulated body was
+    ``realism``: the profile draw asked for; ``model``: the robot model the simulated body was
     built from (the robot file's, with the link errors); ``servos``: every servo imperfection
     in effect, the profile's and the servo faults' combined, with the zero offsets and
     deadbands as the servos realise them (whole ticks); ``zero_offset_ticks``: those offsets
