@@ -145,7 +145,7 @@ def test_pose_errors_split_position_and_rotation() -> None:
         == pytest.approx(2e-3)
 
 
-@pytest.mark.parametrize("name", ["arm4", "arm7"])
+@pytest.mark.parametrize("name", ["arm4", "arm7", "so101"])
 def test_large_batch_path_equals_matrix_chain(name: str) -> None:
     from policies.kinematics import _chain, link_transforms
 

@@ -13,7 +13,7 @@ from policies.kinematics_torch import TorchFK, pose_distance_to_transform  # noq
 from policies.kinematics_torch import pose_from_transform as pose_from_transform_t  # noqa: E402
 
 
-@pytest.mark.parametrize("name", ["arm4", "arm7"])
+@pytest.mark.parametrize("name", ["arm4", "arm7", "so101"])
 def test_torch_matches_numpy(name: str) -> None:
     model = load_robot(name)
     rng = np.random.default_rng(6)

@@ -1,5 +1,6 @@
 """Robots whose kinematics are a serial chain read from a URDF: the so101 robot file, the
-``urdf:`` section, the chain reader, and numpy FK, torch FK, PyBullet and the IK agreeing."""
+``urdf:`` section, the chain reader, and numpy FK, torch FK and the IK agreeing (PyBullet:
+``test_urdf_pybullet.py``, which covers so101 with the D-H robots)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,6 @@ from policies.kinematics import (
     frame_positions,
     pose_errors,
     pose_from_transform,
-    rotation_angle_between,
 )
 from policies.robot import Origin, RobotModelError, load_robot, robot_from_dict
 from policies.urdf import UrdfError, chain_from_urdf, urdf_from_model
@@ -81,7 +81,8 @@ def test_so101_batches_and_frames() -> None:
     assert body_clearances(m, q[:5]).shape == (5, 6)
 
 
-def test_so101_torch_fk_matches_numpy() -> None:
+def test_so101_torch_fk_in_double_precision_and_its_gradient() -> None:
+    # float32 against numpy, and PyBullet, are in test_kinematics_torch.py / test_urdf_pybullet.py
     torch = pytest.importorskip("torch")
     from policies.kinematics_torch import TorchFK
 
@@ -102,23 +103,6 @@ def test_so101_ik_reaches_fk_poses() -> None:
     q = solve_ik(m, goals, q_true + rng.normal(0, 0.15, q_true.shape), iterations=200)
     pos, rot = pose_errors(pose_from_transform(fk(m, q)), goals)
     assert np.all(pos < 1e-4) and np.all(rot < 1e-3)
-
-
-def test_so101_pybullet_tool_frame_equals_fk() -> None:
-    pytest.importorskip("pybullet")
-    from policies.world import SimWorld
-
-    m = load_robot("so101")
-    rng = np.random.default_rng(5)
-    with SimWorld(m) as world:
-        for q in rng.uniform(m.lower, m.upper, size=(30, m.n_joints)):
-            world.reset_joints(q)
-            T_sim, T_fk = world.tool_transform(), fk(m, q)
-            assert np.linalg.norm(T_sim[:3, 3] - T_fk[:3, 3]) < 1e-6
-            assert rotation_angle_between(T_sim[:3, :3], T_fk[:3, :3]) < 1e-6
-        world.reset_joints(m.home_q)
-        world.step(240)
-        assert np.max(np.abs(world.joint_state()[0] - m.home_q)) < np.radians(2)
 
 
 def _arm4_via_urdf(tmp_path: Path, digits: int = 17) -> Any:

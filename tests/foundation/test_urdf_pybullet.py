@@ -1,4 +1,5 @@
-"""The generated URDF in PyBullet has the same tool frame as ``fk``."""
+"""The generated URDF in PyBullet has the same tool frame as ``fk``, for D-H robots and for
+URDF-chain robots (so101)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ pytest.importorskip("pybullet")
 from policies.world import SimWorld
 
 
-@pytest.mark.parametrize("name", ["arm4", "arm7"])
+@pytest.mark.parametrize("name", ["arm4", "arm7", "so101"])
 def test_pybullet_tool_frame_equals_fk(name: str) -> None:
     model = load_robot(name)
     rng = np.random.default_rng(5)
