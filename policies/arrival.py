@@ -24,7 +24,9 @@ give modest terms and a joint that holds no load keeps ``beta = 0``.
 
 Why not a neural network: the data are tens of settled steps, the physics is this linear map,
 and the model must be differentiable and cheap in torch for the FK-gradient actor loss
-(:meth:`ArrivalModel.torch_delta`). The joint axis is the z axis of each modified D-H frame.
+(:meth:`ArrivalModel.torch_delta`). Joint ``j`` turns about its axis in frame ``j`` (the z
+axis of a modified D-H frame, a chain robot's ``axis``); the turn moves neither the axis nor
+the frame's origin.
 
 Files: :meth:`ArrivalModel.save` / :func:`load_arrival` (JSON, ``fkdrl-arrival/1``).
 """
@@ -81,14 +83,23 @@ def _frames(model: RobotModel, q: FloatArray) -> FloatArray:
     return out
 
 
+def joint_axes(model: RobotModel) -> FloatArray:
+    """``(n, 3)``: each joint's axis in its own frame (``z`` of a D-H frame; a chain robot's
+    ``axis``)."""
+    if model.chain is not None:
+        return np.asarray(model.chain_arrays()[1], dtype=np.float64)
+    return np.tile([0.0, 0.0, 1.0], (model.n_joints, 1))
+
+
 def gravity_features(model: RobotModel, q: npt.ArrayLike) -> list[FloatArray]:
     """Per joint ``j``: ``(..., n - j)`` torques about its axis of unit weights at the frame
     origins beyond it (see the module docstring)."""
     F = _frames(model, np.asarray(q, dtype=np.float64))
     n = model.n_joints
+    axes = joint_axes(model)
     feats = []
     for j in range(n):
-        z = F[..., j, :3, 2]
+        z = F[..., j, :3, :3] @ axes[j]
         o = F[..., j, :3, 3]
         cols = [np.einsum("...i,i->...", np.cross(z, F[..., k, :3, 3] - o), _G_HAT)
                 for k in range(j + 1, n + 1)]

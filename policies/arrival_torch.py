@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
-from policies.arrival import NO_LOAD
+from policies.arrival import NO_LOAD, joint_axes
 from policies.kinematics_torch import TorchFK
 from policies.robot import RobotModel
 
@@ -16,6 +16,7 @@ class TorchArrival(torch.nn.Module):
     they start at ``p`` (rad)."""
 
     g_hat: torch.Tensor
+    axes: torch.Tensor
     play: torch.Tensor
     follow: torch.Tensor
     bias: torch.Tensor
@@ -30,6 +31,7 @@ class TorchArrival(torch.nn.Module):
             [torch.nn.Parameter(torch.tensor(list(b), dtype=torch.float32), requires_grad=False)
              for b in beta])
         self.register_buffer("g_hat", torch.tensor([0.0, 0.0, -1.0]))
+        self.register_buffer("axes", torch.tensor(joint_axes(model), dtype=torch.float32))
         self.register_buffer("play", torch.tensor(list(play), dtype=torch.float32))
         self.register_buffer("follow", torch.tensor(list(follow), dtype=torch.float32))
         self.register_buffer("bias", torch.tensor(list(bias), dtype=torch.float32))
@@ -41,7 +43,7 @@ class TorchArrival(torch.nn.Module):
             frames.append(frames[-1] @ mats[..., i, :, :])
         out = []
         for j in range(self.n):
-            z, o = frames[j][..., :3, 2], frames[j][..., :3, 3]
+            z, o = frames[j][..., :3, :3] @ self.axes[j], frames[j][..., :3, 3]
             cols = [torch.linalg.cross(z, frames[k][..., :3, 3] - o) @ self.g_hat
                     for k in range(j + 1, self.n + 1)]
             out.append(torch.stack(cols, -1) @ self.betas[j])

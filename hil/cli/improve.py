@@ -88,7 +88,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     src.add_argument("--port", help="servo bus port or URL of the real arm")
     p.add_argument("--protocol", default=None,
                    help="servo protocol (default: the robot's family; mock: feetech)")
-    p.add_argument("--calibration", type=Path, help="hardware: calibration file")
+    p.add_argument("--calibration", type=Path,
+                   help="calibration file (hardware: required; mock: default the shipped one, "
+                        "or the wizard's on the mock, made again for every session)")
     p.add_argument("--camera", help="hardware: camera index or URL")
     p.add_argument("--max-steps", type=integer(1, 10_000), default=None,
                    help="MDP steps per episode (default: the policy's)")
@@ -180,6 +182,8 @@ def _session(args: argparse.Namespace, robot_ref: str, policy: Path, out: Path,
 
         argv = ["demo", *common, "--seed", str(seed), "--protocol", args.protocol or "feetech",
                 "--realism", args.realism, "--realism-seed", str(args.realism_seed)]
+        if args.calibration is not None:
+            argv += ["--calibration", str(args.calibration)]
         ns = build_parser().parse_args(argv)
         ns.arm_robot = args.robot  # the arm is the robot file's; the runner's may be corrected
         return run_demo(ns)

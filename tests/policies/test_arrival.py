@@ -38,7 +38,7 @@ def commands(name: str, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return c, start
 
 
-@pytest.mark.parametrize("name", ["arm4", "arm7"])
+@pytest.mark.parametrize("name", ["arm4", "arm7", "so101"])
 def test_the_fit_recovers_a_known_arm(name: str) -> None:
     model = load_robot(name)
     truth = true_arrival(name)
@@ -52,12 +52,14 @@ def test_the_fit_recovers_a_known_arm(name: str) -> None:
     assert np.median(err) < 0.05 * DEG
 
 
-def test_a_vertical_axis_carries_no_load() -> None:
-    model = load_robot("arm4")
-    c, _ = commands("arm4", 20, 3)
+@pytest.mark.parametrize("name", ["arm4", "so101"])
+def test_a_vertical_axis_carries_no_load(name: str) -> None:
+    model = load_robot(name)
+    c, _ = commands(name, 20, 3)
     f = gravity_features(model, c)
-    assert np.all(f[0] == 0.0)  # base yaw turns about the vertical: gravity has no torque
-    assert np.all(np.abs(f[1]) > 0.0)
+    # The base turns about the vertical: gravity has no torque about it.
+    np.testing.assert_allclose(f[0], 0.0, atol=1e-5)  # (so101: 3 urad off in its URDF)
+    assert np.all(np.abs(f[1]).max(axis=-1) > 1e-3)
 
 
 def test_few_distinct_poses_give_modest_terms() -> None:
@@ -73,7 +75,7 @@ def test_few_distinct_poses_give_modest_terms() -> None:
         assert max((abs(b) for b in fitted.beta[j]), default=0.0) < 1.0
 
 
-@pytest.mark.parametrize("name", ["arm4", "arm7"])
+@pytest.mark.parametrize("name", ["arm4", "arm7", "so101"])
 def test_torch_and_numpy_agree(name: str) -> None:
     model = load_robot(name)
     truth = true_arrival(name)
