@@ -118,10 +118,11 @@ def _judged(task: ReachTask, tr: Transitions, judge: str) -> tuple[Any, Any, Any
 
 def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: str = "fk"
                      ) -> RealData:
-    """The transitions of every readable episode of the recordings (complete, stopped and
-    interrupted episodes as far as they go), as seen by ``task``'s robot and judged by
-    ``judge``. Raises :class:`FinetuneError` naming the recording when one is not a
-    recording of this robot, or holds no step at all."""
+    """The transitions of every episode of the recordings (complete, stopped and interrupted
+    episodes as far as they go), as seen by ``task``'s robot and judged by ``judge``. Raises
+    :class:`FinetuneError` naming the file for an episode file that cannot be read (garbage,
+    a Parquet file without its footer), and naming the recording when one is not a recording
+    of this robot or none holds a step."""
     if judge not in JUDGES:
         raise FinetuneError(f"judge must be one of {list(JUDGES)}, got {judge!r}")
     n = task.n
@@ -141,12 +142,16 @@ def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: 
             raise FinetuneError(f"{str(d)!r} is a recording of robot {name!r}, not "
                                 f"{task.model.name!r}")
         for e in rec.episodes:
+            if not e.readable and e.path.exists():
+                why = "; ".join(str(d) for d in e.damage) or f"{str(e.path)!r} is unreadable"
+                raise FinetuneError(f"a recorded episode cannot be read: {why}: move it out of "
+                                    "the recording (or repair it) to fine-tune on the rest")
             if not e.readable:
-                continue
+                continue  # listed in run.json but never written (the process died first)
             try:
                 table = e.table()
-            except RecordingError:
-                continue
+            except RecordingError as err:
+                raise FinetuneError(f"a recorded episode cannot be read: {err}") from err
             tr = episode_transitions(table, e.status)
             if tr.obs.shape[1] != n + 12:
                 raise FinetuneError(f"{str(e.path)!r} records {tr.obs.shape[1] - 12} joints; "

@@ -165,3 +165,56 @@ def test_improve_needs_the_policys_run(parent: dict[str, Path],
                  "--out", str(parent["dir"] / "imp-none")]) == 2
     err = capsys.readouterr().err
     assert "fkdrl.run_id" in err and "--run DIR" in err
+
+
+def _synthetic_recording(directory: Path, steps: list[int], close: list[str | None]) -> None:
+    """Episodes of ``steps[i]`` MDP steps each (4 ticks a step), closed with ``close[i]``
+    (``None``: the writer is left open, as a killed process leaves it)."""
+    from hil.recorder import RunRecorder
+    from policies.episodes import Tick
+
+    model = load_robot("arm4")
+    task = ReachTask(model)
+    rec = RunRecorder(directory, 4, {"robot": {"name": "arm4", "sha256": model.sha256}},
+                      flush_every=1)
+    goal = task.tool_pose(model.home_q + 0.3)
+    for e, (count, how) in enumerate(zip(steps, close, strict=True)):
+        w = rec.episode(e, {"target": goal.tolist()})
+        q = model.home_q.copy()
+        tick = 0
+        w.append(Tick(episode=e, step=0, tick=tick, t=0.0, ticks=[0] * 4, q=q.tolist(),
+                      action_raw=q.tolist(), command=q.tolist(), filter_flags=0,
+                      p_e=task.tool_pose(q).tolist(), p_g=goal.tolist(), d=0.1))
+        for k in range(1, count + 1):
+            target = model.home_q + 0.3 * k / count
+            for j in range(4):
+                tick += 1
+                q = q + (target - q) * 0.5
+                d = float(task.distance(task.tool_pose(q), goal))
+                w.append(Tick(episode=e, step=k, tick=tick, t=0.01 * tick, ticks=[0] * 4,
+                              q=q.tolist(), action_raw=target.tolist(),
+                              command=target.tolist(), filter_flags=0,
+                              p_e=task.tool_pose(q).tolist(), p_g=goal.tolist(), d=d,
+                              step_end=j == 3, reward=-d if j == 3 else float("nan")))
+        if how is not None:
+            w.close(how)
+        else:
+            w.flush()
+
+
+def test_partial_episodes_count_as_far_as_they_go(tmp_path: Path) -> None:
+    _synthetic_recording(tmp_path / "rec", [3, 2, 2], ["complete", "stopped", None])
+    task = ReachTask(load_robot("arm4"))
+    real = real_transitions(task, [tmp_path / "rec"], "fk")
+    assert real.episodes == 3 and len(real) == 7
+    names = {Path(p).name for p, _ in real.files}
+    assert names == {"episode_0000.parquet", "episode_0001.parquet",
+                     "episode_0002.arrows.partial"}
+
+
+def test_a_corrupt_episode_is_refused_by_name(tmp_path: Path) -> None:
+    _synthetic_recording(tmp_path / "rec", [2, 2], ["complete", "complete"])
+    (tmp_path / "rec" / "episode_0001.parquet").write_bytes(b"not parquet at all")
+    task = ReachTask(load_robot("arm4"))
+    with pytest.raises(FinetuneError, match=r"episode_0001\.parquet"):
+        real_transitions(task, [tmp_path / "rec"], "fk")
