@@ -24,6 +24,8 @@ Exit statuses and what reaches stderr
 from __future__ import annotations
 
 import argparse
+import contextlib
+import copy
 import importlib
 import math
 import os
@@ -32,7 +34,7 @@ import sys
 import tempfile
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -115,10 +117,59 @@ def one_line(text: object) -> str:
 # -- the parser -----------------------------------------------------------------------------
 
 
+def shows_default(action: argparse.Action) -> bool:
+    """Whether ``--help`` shows ``action``'s default: an option that takes a value and has
+    one (not ``None``, not an empty list); flags (``store_true``, ``--help``) have none."""
+    if action.nargs == 0 or action.default in (None, argparse.SUPPRESS, "") or \
+            action.default == []:
+        return False
+    return not isinstance(action, argparse._SubParsersAction)
+
+
+def default_text(action: argparse.Action) -> str:
+    """What ``--help`` prints as ``action``'s default (``(default: TEXT)``)."""
+    value = action.default
+    if isinstance(value, list | tuple):
+        return ",".join(str(v) for v in value)
+    return str(value)
+
+
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with ``(default: VALUE)``, taken from the parser itself, so
+    a default is written once, in ``add_argument`` (or ``set_defaults``), never in a help
+    text. Options without a help text get one saying their default."""
+
+    def _format_action(self, action: argparse.Action) -> str:
+        if not action.help and shows_default(action):
+            action = copy.copy(action)
+            action.help = "default: %(default)s"
+        return super()._format_action(action)
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "%(default)" in text or not shows_default(action):
+            return text
+        return f"{text} (default: %(default)s)"
+
+    def _expand_help(self, action: argparse.Action) -> str:
+        if shows_default(action):
+            action = copy.copy(action)
+            action.default = default_text(action)
+        return super()._expand_help(action)
+
+
 class CliParser(argparse.ArgumentParser):
     """argparse, with a parse error as one line ``fkdrl: error: --flag: ...`` (status 2)
     instead of the usage block: the message names the flag and what it accepts, and
-    ``--help`` has the usage."""
+    ``--help`` has the usage. Every parser and subparser formats its help with
+    :class:`DefaultsHelpFormatter` (combined with a verb's own formatter, if it names one)."""
+
+    def __init__(self, *args: Any, formatter_class: type[argparse.HelpFormatter] =
+                 DefaultsHelpFormatter, **kwargs: Any) -> None:
+        if not issubclass(formatter_class, DefaultsHelpFormatter):
+            formatter_class = type(f"Defaults{formatter_class.__name__}",
+                                   (DefaultsHelpFormatter, formatter_class), {})
+        super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         if message.startswith("argument "):
@@ -350,9 +401,9 @@ def add_realism_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realism", choices=sorted(PROFILES), default="ideal",
                    help="simulated arm: ideal (the robot file exactly) or worn (zero offsets, "
                         "link errors, sag, backlash, friction, encoder noise of a hobby arm; "
-                        "docs/reality-gap.md); default ideal")
+                        "docs/reality-gap.md)")
     p.add_argument("--realism-seed", type=SEED, default=0,
-                   help="which worn arm: the seed its departures are drawn from (default 0)")
+                   help="which worn arm: the seed its departures are drawn from")
 
 
 def add_bus_options(p: argparse.ArgumentParser, *, robot: bool = True,
@@ -372,16 +423,81 @@ def add_bus_options(p: argparse.ArgumentParser, *, robot: bool = True,
     p.set_defaults(check_args=check_bus_args)
 
 
+def fkdrl_version() -> str:
+    """The installed fkdrl-hil version (``unknown`` when run from a source tree that was
+    never installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("fkdrl-hil")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = CliParser(
         prog="fkdrl",
         description="fkdrl-hil: train FK-DRL reach policies, calibrate, and run them on "
                     "UART serial-bus servo arms (or on the PyBullet mock robot).",
     )
+    parser.add_argument("--version", action="version", version=f"fkdrl {fkdrl_version()}")
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", dest="command")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
+
+
+# -- optional extras ------------------------------------------------------------------------
+
+EXTRAS: dict[str, tuple[str, ...]] = {
+    "sim": ("pybullet", "gymnasium"),
+    "train": ("torch", "onnx", "gymnasium"),
+    "plot": ("matplotlib",),
+}
+"""The top-level modules each extra of pyproject.toml brings (``pip install
+'fkdrl-hil[sim]'``). The runtime alone (numpy, pyserial, OpenCV, onnxruntime) runs the robot;
+a verb that needs more names the extra to install (:func:`missing_extra`)."""
+
+
+def missing_extra(err: ModuleNotFoundError, verb: str = "this command",
+                  extra: str | None = None) -> str | None:
+    """The one-line message for a module of an extra that is not installed, or ``None`` when
+    ``err`` is about another module (a bug, not a missing extra). ``extra`` (the verb's own)
+    is named first when it brings the module (gymnasium comes with ``sim`` and ``train``)."""
+    top = (err.name or "").split(".")[0]
+    owners = [name for name, modules in EXTRAS.items() if top in modules]
+    if not owners:
+        return None
+    name = extra if extra in owners else owners[0]
+    return (f"{verb} needs {top}, which is not installed; install the {name} extra: "
+            f"pip install 'fkdrl-hil[{name}]'")
+
+
+@contextlib.contextmanager
+def needs_extra(extra: str | None, verb: str = "this command") -> Iterator[None]:
+    """``with needs_extra("sim", "fkdrl demo"): import pybullet``: a missing module of an
+    extra becomes a :class:`CliError` naming the extra to install (exit status 2, one line;
+    ``extra``, the verb's own, is named first).
+
+    :func:`main` wraps every verb's handler in it, so any lazy import of a missing extra's
+    module is refused this way; a verb may also use it to refuse before it starts work."""
+    if extra is not None and extra not in EXTRAS:
+        raise ValueError(f"unknown extra {extra!r}; known: {sorted(EXTRAS)}")
+    try:
+        yield
+    except ModuleNotFoundError as err:
+        message = missing_extra(err, verb, extra)
+        if message is None:
+            raise
+        raise CliError(message) from None
+
+
+def verb_name(args: argparse.Namespace) -> str:
+    """``fkdrl bus scan``: the command and its sub-verb, from the parsed arguments."""
+    words = [getattr(args, "command", None)]
+    words += [v for k, v in sorted(vars(args).items())
+              if k.endswith("_command") and isinstance(v, str)]
+    return " ".join(["fkdrl", *(w for w in words if w)])
 
 
 # -- the top-level handler ------------------------------------------------------------------
@@ -400,13 +516,7 @@ def write_crash_log(argv: Sequence[str], report: str) -> Path | None:
     """Write ``report`` (a traceback) with the command line and versions to a new file in
     :func:`crash_log_dir` (or, when that cannot be written, the temporary folder); returns
     its path, or ``None`` when nothing could be written."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        own = version("fkdrl-hil")
-    except PackageNotFoundError:
-        own = "unknown"
-    text = (f"fkdrl {own}, Python {platform.python_version()} on {platform.platform()}\n"
+    text = (f"fkdrl {fkdrl_version()}, Python {platform.python_version()} on {platform.platform()}\n"
             f"time: {time.strftime('%Y-%m-%dT%H:%M:%S%z')}\n"
             f"command: fkdrl {' '.join(argv)}\n\n{report}")
     prefix = f"crash-{time.strftime('%Y%m%d-%H%M%S')}-"
@@ -447,7 +557,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         check = getattr(args, "check_args", None)
         if check is not None:
             check(args)
-        return int(func(args) or 0)
+        # A verb names the extra it needs with set_defaults(extra=...); any module of an extra
+        # that is missing is named with the extra that brings it.
+        with needs_extra(getattr(args, "extra", None), verb_name(args)):
+            return int(func(args) or 0)
     except CliError as err:
         print(f"fkdrl: error: {one_line(err)}", file=sys.stderr)
         return EXIT_USAGE

@@ -59,8 +59,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
     scan = verbs.add_parser("scan", help="ping ids (at one or several baud rates)")
     add_bus_options(scan)
-    scan.add_argument("--ids", type=parse_ids, default=list(range(0, 253)),
-                      help="ids to ping, e.g. 1-20 (default 0-252)")
+    scan.add_argument("--ids", type=parse_ids, default="0-252",
+                      help="ids to ping, e.g. 1-20")
     scan.add_argument("--bauds", type=baud_list, default=None,
                       help="comma-separated baud rates to try (default: --baud)")
     scan.add_argument("--set-latency", action="store_true",
@@ -95,7 +95,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     serve = mverbs.add_parser(
         "serve", help="run the mock robot and serve it on a pty (prints the device path)")
     serve.add_argument("--robot", type=robot_name, default="arm4",
-                       help="built-in robot or robot YAML (default arm4)")
+                       help="built-in robot or robot YAML")
     serve.add_argument("--protocol", default="feetech", choices=PROTOCOLS)
     serve.add_argument("--baud", type=baud_arg, default=None,
                        help="baud rate the servos listen at (default 1000000; 115200 for lx)")

@@ -82,7 +82,7 @@ def _add_board_args(p: argparse.ArgumentParser, prefix: str = "", *, required: b
     p.add_argument(f"--{prefix}marker", dest=f"{d}marker", type=BOARD_LENGTH, default=None,
                    metavar="M", help="charuco: marker side in metres (default 0.75 x square)")
     p.add_argument(f"--{prefix}dict", dest=f"{d}dict", default="5X5_100",
-                   help="charuco: ArUco dictionary (default 5X5_100)")
+                   help="charuco: ArUco dictionary")
     p.add_argument(f"--{prefix}legacy", dest=f"{d}legacy", action="store_true",
                    help="charuco: pre-OpenCV-4.6 layout (calib.io boards), matters for even rows")
 
@@ -176,7 +176,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                    help="live/mock: servo protocol (default: the robot's servo family)")
     p.add_argument("--camera", metavar="CAM", help="live: camera index or capture URL")
     p.add_argument("--poses", type=POSES, default=10,
-                   help="live/mock: poses to take (live: or fewer, typing done; default 10)")
+                   help="live/mock: poses to take (live: or fewer, typing done)")
     p.add_argument("--seed", type=SEED, default=0, help="mock: seed of the simulated person")
     _add_board_args(p, required=False, what="board on the tool")
     p.add_argument("--out", type=out_file, required=True, metavar="FILE",
@@ -215,7 +215,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p = cs.add_parser("board", help="write a printable board image (PNG)")
     _add_board_args(p)
     p.add_argument("--dpi", type=integer(50, 2400, "dpi"), default=300,
-                   help="print resolution (default 300)")
+                   help="print resolution")
     p.add_argument("--out", type=out_file, required=True)
     p.set_defaults(func=cmd_board)
 
@@ -248,7 +248,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--board-pose", type=board_pose, default=None, metavar="X,Y,YAW[,Z]",
                    help="table board pose (default: centred on the workspace, x along base x)")
     p.add_argument("--extrinsics", choices=("table", "hand-eye"), default="table",
-                   help="extrinsics from the table board (default) or from a board carried "
+                   help="extrinsics from the table board or from a board carried "
                         "by the arm (the check then lays the table board down to test them)")
     _add_board_args(p, "tool-", required=False,
                     what="hand-eye: board on the tool (default: ChArUco 4 x 4 squares of "

@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     chk.add_argument("--workspace", type=floats(4), metavar="X0,Y0,X1,Y1",
                      help="rectangle to check instead of the robot's own (metres, base frame)")
     chk.add_argument("--grid", type=integer(2, 101), default=11,
-                     help="grid points per side, 2..101 (default 11)")
+                     help="grid points per side, 2..101")
     chk.add_argument("--json", action="store_true", help="print JSON")
     chk.set_defaults(func=cmd_check)
 

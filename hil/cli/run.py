@@ -36,7 +36,7 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
                    help="run settings: sections runner, safety, bus (see docs/runner.md); "
                         "the flags below override it")
     p.add_argument("--episodes", type=integer(1, 10_000), default=1,
-                   help="episodes to run (default 1)")
+                   help="episodes to run")
     p.add_argument("--rate", type=number(1.0, 1000.0, "Hz"),
                    help=f"servo loop rate, Hz (default {rate:g})")
     p.add_argument("--max-steps", type=integer(1, 10_000),

@@ -19,9 +19,15 @@ from hil.cli import (
     out_file,
     robot_arg,
 )
-from policies.algos.config import ALGOS
+from policies.algos.names import ALGOS
 
 MAX_MINUTES = 7 * 24 * 60.0
+
+# The recommended start (docs/policies.md, "time to success"): FK-gradient TD3 on the fast
+# preset reaches about 99.5 % eval success on arm4 within 30 s; fk-td3 on the paper preset,
+# the paper's own setting, is still 0 % then.
+DEFAULT_ALGO = "fkg-td3"
+DEFAULT_PRESET = "fast"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,12 +37,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "metrics.csv, checkpoint.pt (resumable) and actor.pt. Give a budget with "
                     "--steps, --episodes or --minutes (several: whichever ends first).")
     tr.add_argument("--robot", type=robot_arg, required=True, help="built-in robot or robot YAML")
-    tr.add_argument("--algo", choices=ALGOS, default="fk-td3")
+    tr.add_argument("--algo", choices=ALGOS, default=DEFAULT_ALGO,
+                    help="fk-*: FK planning; fkg-*: FK-gradient actor loss (docs/policies.md); "
+                         f"{DEFAULT_ALGO} with --preset {DEFAULT_PRESET} is the recommended "
+                         "start: about 99.5%% eval success on arm4 within 30 s")
     tr.add_argument("--env", choices=("fk", "pybullet"), default="fk",
                     help="FK model environment (vectorised) or the PyBullet simulation")
-    tr.add_argument("--preset", choices=("paper", "fast"), default="paper",
-                    help="paper: Table 3 hyperparameters; fast: vectorised, batched (see docs)")
-    tr.add_argument("--seed", type=SEED, default=0)
+    tr.add_argument("--preset", choices=("paper", "fast"), default=DEFAULT_PRESET,
+                    help="paper: the paper's Table 3 hyperparameters (one env, batch 32); "
+                         "fast: 32 vectorised envs, batch 256 (see docs/policies.md)")
+    tr.add_argument("--seed", type=SEED, default=0, help="seed of the networks, noise and envs")
     tr.add_argument("--steps", type=integer(1, 10**10),
                     help="budget: environment steps (all envs counted)")
     tr.add_argument("--episodes", type=integer(1, 10**9), help="budget: environment episodes")
@@ -55,7 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="baseline: give a plain algorithm as many updates per env step as its "
                          "FK variant performs (no planning)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
-    tr.set_defaults(func=cmd_train)
+    tr.set_defaults(func=cmd_train, extra="train")
 
     ev = sub.add_parser(
         "eval", help="evaluate a trained run or an exported ONNX policy",
@@ -65,23 +75,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--run", type=Path, help="run directory written by fkdrl train")
     src.add_argument("--policy", type=Path, help="exported .onnx policy (needs --robot)")
     ev.add_argument("--robot", type=robot_arg, help="robot for --policy")
-    ev.add_argument("--episodes", type=integer(1, 100_000), default=100)
-    ev.add_argument("--env", choices=("fk", "pybullet"), default="fk")
+    ev.add_argument("--episodes", type=integer(1, 100_000), default=100,
+                    help="evaluation episodes (one seeded target each)")
+    ev.add_argument("--env", choices=("fk", "pybullet"), default="fk",
+                    help="FK model or the PyBullet simulation")
     ev.add_argument("--seed", type=SEED, default=12345, help="seed of the evaluation targets")
     ev.add_argument("--block-collision", action="store_true",
                     help="pybullet: let the arm touch the block (see policies.envs.pybullet_env)")
     ev.add_argument("--json", action="store_true", help="print JSON")
     add_realism_options(ev)
-    ev.set_defaults(func=cmd_eval)
+    ev.set_defaults(func=cmd_eval, extra="train")
 
     ex = sub.add_parser("export", help="export a run's deterministic policy to ONNX",
                         description="Write the whole policy (normalisation, actor, action "
                                     "scaling) as one ONNX graph with fkdrl metadata, and check "
                                     "parity with the torch actor on 10,000 observations.")
-    ex.add_argument("--run", type=Path, required=True)
-    ex.add_argument("--out", type=out_file, required=True)
-    ex.add_argument("--parity-samples", type=integer(1, 10_000_000), default=10_000)
-    ex.set_defaults(func=cmd_export)
+    ex.add_argument("--run", type=Path, required=True, help="run directory written by fkdrl train")
+    ex.add_argument("--out", type=out_file, required=True, help="ONNX file to write")
+    ex.add_argument("--parity-samples", type=integer(1, 10_000_000), default=10_000,
+                    help="observations on which the ONNX graph must match the torch actor")
+    ex.set_defaults(func=cmd_export, extra="train")
 
 
 def cmd_train(args: argparse.Namespace) -> int:

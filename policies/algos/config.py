@@ -21,11 +21,10 @@ import json
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from policies.algos.names import ALGOS
 from policies.algos.planning import PlanningConfig
 from policies.robot import RobotModel
 from policies.task import StepSemantics, TaskConfig, TaskConfigError
-
-ALGOS = ("ddpg", "td3", "sac", "fk-ddpg", "fk-td3", "fk-sac", "fkg-ddpg", "fkg-td3", "fkg-sac")
 
 
 class ConfigError(ValueError):
