@@ -222,6 +222,31 @@ def _lx(name: str) -> FamilyProfile:
 
 
 _BUILDERS = {"feetech": _feetech, "scs": _scs, "dynamixel": _dynamixel, "lx": _lx}
+
+# The model number each servo reports (its MODEL_NUMBER register, or a Dynamixel 2.0 ping
+# reply), by protocol: what `fkdrl bus scan` prints as a name. Numbers from the vendors'
+# control tables: Feetech STS/SMS and SCS memory tables (register 3, as LeRobot's
+# motors/feetech/tables.py lists them), ROBOTIS e-Manual "Model Number" (address 0) of each
+# servo. LX servos report no model number.
+MODEL_NAMES: dict[str, dict[int, str]] = {
+    "feetech": {777: "STS3215", 2825: "STS3250", 11272: "SM8512BL"},
+    "scs": {1284: "SCS0009"},
+    "dynamixel": {
+        12: "AX-12A", 18: "AX-18A", 30: "MX-28 (2.0)", 311: "MX-64 (2.0)",
+        321: "MX-106 (2.0)", 350: "XL-320", 1020: "XM430-W350", 1030: "XM430-W210",
+        1060: "XL430-W250", 1070: "XC430-W150", 1080: "XC430-W240", 1090: "2XL430-W250",
+        1120: "XM540-W270", 1130: "XM540-W150", 1190: "XL330-M077", 1200: "XL330-M288",
+    },
+    "lx": {},
+}
+
+
+def model_name(protocol: str, model_number: int | None) -> str | None:
+    """The servo model a model number names on ``protocol`` (``"STS3215"``), or ``None``
+    when the number is unknown (or was not read)."""
+    if model_number is None:
+        return None
+    return MODEL_NAMES.get(protocol, {}).get(int(model_number))
 _CACHE: dict[str, FamilyProfile] = {}
 
 

@@ -46,6 +46,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hil.cli.run",
     "hil.cli.demo",
     "hil.cli.episodes",
+    "hil.cli.policies",
     "hil.cli.calibrate",
     "hil.cli.finetune",
     "hil.cli.improve",
@@ -164,12 +165,13 @@ class CliParser(argparse.ArgumentParser):
     ``--help`` has the usage. Every parser and subparser formats its help with
     :class:`DefaultsHelpFormatter` (combined with a verb's own formatter, if it names one)."""
 
-    def __init__(self, *args: Any, formatter_class: type[argparse.HelpFormatter] =
-                 DefaultsHelpFormatter, **kwargs: Any) -> None:
-        if not issubclass(formatter_class, DefaultsHelpFormatter):
-            formatter_class = type(f"Defaults{formatter_class.__name__}",
-                                   (DefaultsHelpFormatter, formatter_class), {})
-        super().__init__(*args, formatter_class=formatter_class, **kwargs)
+    def __init__(self, **kwargs: Any) -> None:
+        formatter: type[argparse.HelpFormatter] = kwargs.pop("formatter_class",
+                                                             DefaultsHelpFormatter)
+        if not issubclass(formatter, DefaultsHelpFormatter):
+            formatter = type(f"Defaults{formatter.__name__}", (DefaultsHelpFormatter, formatter),
+                             {})
+        super().__init__(formatter_class=formatter, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         if message.startswith("argument "):
@@ -230,6 +232,28 @@ def robot_arg(value: str) -> Any:
     try:
         return load_robot(value)
     except RobotModelError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+def policy_file(text: str) -> Path:
+    """argparse type for ``--policy``: an ONNX file, or a shipped policy by name
+    (``shipped:arm4``, or plain ``arm4`` where no such file exists; :mod:`policies.assets`)."""
+    from policies.assets import AssetError, resolve_policy
+
+    try:
+        return resolve_policy(text)
+    except AssetError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+def calibration_file(text: str) -> Path:
+    """argparse type for ``--calibration``: a calibration file, or a shipped one by name or
+    robot (``shipped:arm4`` is ``arm4-mock.json``; :mod:`policies.assets`)."""
+    from policies.assets import AssetError, resolve_calibration
+
+    try:
+        return resolve_calibration(text)
+    except AssetError as err:
         raise argparse.ArgumentTypeError(str(err)) from err
 
 
@@ -445,6 +469,77 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
+
+
+# -- progress -------------------------------------------------------------------------------
+
+
+def progress_wanted(args: argparse.Namespace | None = None) -> bool:
+    """Whether to draw progress bars: only for a person at a terminal (stdout and stderr are
+    terminals), never with ``--json`` or ``--no-progress``."""
+    if args is not None and (getattr(args, "json", False) or getattr(args, "no_progress", False)):
+        return False
+    try:
+        return sys.stdout.isatty() and sys.stderr.isatty()
+    except (AttributeError, ValueError):  # a closed or replaced stream
+        return False
+
+
+class ProgressBar:
+    """A progress bar with elapsed time and time left, on stderr, gone when done (rich);
+    every long step of the CLI draws through this one class. Disabled (``enabled=False``,
+    see :func:`progress_wanted`) or without rich installed, it draws nothing::
+
+        with ProgressBar("scanning ids", total=253, enabled=progress_wanted(args)) as bar:
+            for ...:
+                bar.advance(1, "3 found")
+    """
+
+    def __init__(self, description: str, total: float, *, enabled: bool = True) -> None:
+        self.description, self.total, self.enabled = description, float(total), enabled
+        self._progress: Any = None
+        self._task: Any = None
+
+    def __enter__(self) -> ProgressBar:
+        if not self.enabled:
+            return self
+        try:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                Progress,
+                TaskProgressColumn,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+        except ImportError:  # pragma: no cover - rich is a runtime dependency
+            return self
+        self._progress = Progress(
+            TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(),
+            TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
+            TextColumn("{task.fields[info]}"),
+            console=Console(stderr=True), transient=True)
+        self._progress.start()
+        self._task = self._progress.add_task(self.description, total=self.total, info="")
+        return self
+
+    def advance(self, amount: float = 1.0, info: str | None = None) -> None:
+        """``amount`` more done (and the text after the bar, if given)."""
+        if self._progress is not None:
+            extra = {} if info is None else {"info": info}
+            self._progress.update(self._task, advance=amount, **extra)
+
+    def update(self, completed: float, info: str | None = None) -> None:
+        """``completed`` of ``total`` done."""
+        if self._progress is not None:
+            extra = {} if info is None else {"info": info}
+            self._progress.update(self._task, completed=completed, **extra)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+            self._progress = None
 
 
 # -- optional extras ------------------------------------------------------------------------

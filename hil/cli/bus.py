@@ -22,12 +22,13 @@ import signal
 import sys
 from typing import Any
 
-from hil.bus.profiles import PROTOCOLS, default_baud
+from hil.bus.profiles import PROTOCOLS, default_baud, model_name
 from hil.cli import (
     MAX_ID,
     PROBABILITY,
     SEED,
     CliError,
+    ProgressBar,
     add_bus_options,
     add_realism_options,
     baud_arg,
@@ -39,6 +40,7 @@ from hil.cli import (
     number,
     one_line,
     parse_ids,
+    progress_wanted,
     robot_arg,
 )
 
@@ -68,7 +70,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     scan.add_argument("--json", action="store_true")
     scan.set_defaults(func=cmd_scan)
 
-    read = verbs.add_parser("read", help="positions (ticks, rad), voltage, temperature")
+    read = verbs.add_parser(
+        "read", help="positions (ticks, rad), voltage, temperature",
+        description="Read each servo's position, voltage, temperature and load. Servos that "
+                    "do not answer are named on stderr after the table of those that did "
+                    "(exit status 1).")
     add_bus_options(read)
     read.add_argument("--ids", type=parse_ids, default=None,
                       help="servo ids (default: the robot's)")
@@ -165,31 +171,70 @@ def _open(args: argparse.Namespace, model: Any = None) -> Any:
         raise CliError(str(err)) from err
 
 
+SCAN_CHUNK = 8
+"""Ids pinged per step of ``bus scan``'s progress bar."""
+
+
+def _scan(bus: Any, ids: list[int], bauds: list[int] | None, enabled: bool) -> list[Any]:
+    """``bus.scan`` in steps of :data:`SCAN_CHUNK` ids per baud rate, with a progress bar;
+    the port is left at the last rate that found a servo (or the first tried), as
+    :meth:`hil.bus.core.ServoBus.scan` leaves it."""
+    rates = bauds if bauds is not None else [bus.transport.baudrate]
+    hits: list[Any] = []
+    found_at: int | None = None
+    with ProgressBar("scanning", total=len(ids) * len(rates), enabled=enabled) as bar:
+        for baud in rates:
+            for k in range(0, len(ids), SCAN_CHUNK):
+                chunk = ids[k:k + SCAN_CHUNK]
+                found = bus.scan(chunk, [baud])
+                hits.extend(found)
+                found_at = baud if found else found_at
+                bar.advance(len(chunk), f"{len(hits)} found, id {chunk[-1]} at {baud} baud")
+    final = found_at if found_at is not None else rates[0]
+    if final != bus.transport.baudrate:
+        bus.scan([], [final])  # sets the rate, pings nothing
+    return hits
+
+
+def _model_text(protocol: str, number: int | None) -> str:
+    if number is None:
+        return "?"
+    name = model_name(protocol, number)
+    return f"{name} ({number})" if name else f"unknown model number {number}"
+
+
 def cmd_scan(args: argparse.Namespace) -> int:
     from hil.errors import ServoBusError
-    from hil.transport import read_latency_timer, set_latency_timer
+    from hil.transport import latency_timer_path, read_latency_timer, set_latency_timer
 
     latency = read_latency_timer(args.port)
-    if args.set_latency and latency is not None:
-        try:
-            set_latency_timer(args.port, 1)
-        except ServoBusError as err:
-            raise CliError(str(err)) from err
-        latency = read_latency_timer(args.port)
+    if args.set_latency:
+        if latency_timer_path(args.port) is None:
+            print(f"fkdrl: warning: --set-latency: {args.port} is not an FTDI USB adapter "
+                  "with a latency timer (Linux: /sys/bus/usb-serial/devices/TTY/latency_timer)"
+                  "; nothing was set", file=sys.stderr)
+        else:
+            try:
+                set_latency_timer(args.port, 1)
+            except ServoBusError as err:
+                raise CliError(str(err)) from err
+            latency = read_latency_timer(args.port)
     with _open(args) as bus:
         try:
-            hits = bus.scan(args.ids, args.bauds)
+            hits = _scan(bus, list(args.ids), args.bauds, progress_wanted(args))
         except ServoBusError as err:
             raise CliError(str(err)) from err
     if args.json:
         print(json.dumps({"port": args.port, "protocol": args.protocol,
                           "latency_timer_ms": latency,
                           "servos": [{"id": h.servo_id, "baud": h.baudrate,
-                                      "model_number": h.model_number} for h in hits]}))
+                                      "model_number": h.model_number,
+                                      "model": model_name(args.protocol, h.model_number)}
+                                     for h in hits]}))
     else:
         for h in hits:
-            model = "?" if h.model_number is None else str(h.model_number)
-            print(f"id {h.servo_id:3d}  baud {h.baudrate:7d}  model {model}")
+            print(f"id {h.servo_id:3d}  baud {h.baudrate:7d}  "
+                  f"model {_model_text(args.protocol, h.model_number)}")
         print(f"{len(hits)} servo(s) found on {args.port} ({args.protocol})")
         if latency is not None and latency > 1:
             print(f"note: the adapter's latency timer is {latency} ms; "
@@ -197,34 +242,60 @@ def cmd_scan(args: argparse.Namespace) -> int:
     return 0 if hits else 1
 
 
-def cmd_read(args: argparse.Namespace) -> int:
+def _read_each(bus: Any, ids: list[int]) -> tuple[dict[int, Any], dict[int, str]]:
+    """Health of ``ids`` in one sync read, or (when a servo does not answer it) servo by
+    servo: ``(answered, missing)``, missing ids with the bus's reason."""
     from hil.errors import ServoBusError
 
+    try:
+        return bus.read_health(ids), {}
+    except ServoBusError:
+        pass
+    health: dict[int, Any] = {}
+    missing: dict[int, str] = {}
+    for sid in ids:
+        try:
+            health.update(bus.read_health([sid]))
+        except ServoBusError as err:
+            missing[sid] = one_line(err)
+    return health, missing
+
+
+def cmd_read(args: argparse.Namespace) -> int:
     with _open(args) as bus:
         ids = args.ids or list(bus.ids)
-        try:
-            health = bus.read_health(ids)
-        except ServoBusError as err:
-            raise CliError(str(err)) from err
+        health, missing = _read_each(bus, ids)
         rad = bus.radians_by_id({i: h.position_ticks for i, h in health.items()})
+    if not health:
+        raise CliError(f"no servo answered on {args.port} ({args.protocol}, ids "
+                       f"{', '.join(map(str, ids))}): {next(iter(missing.values()))}")
     rows = []
     for sid in ids:
-        h = health[sid]
-        row = h.as_dict()
+        if sid not in health:
+            continue
+        row = health[sid].as_dict()
         row["position_rad"] = rad.get(sid)
         rows.append(row)
+    code = 1 if missing else 0
     if args.json:
         # Quantities a family cannot measure are NaN in Python and null in JSON.
         clean = [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()}
                  for r in rows]
-        print(json.dumps({"port": args.port, "protocol": args.protocol, "servos": clean}))
-        return 0
+        print(json.dumps({"port": args.port, "protocol": args.protocol, "servos": clean,
+                          "missing": [{"id": i, "error": e} for i, e in missing.items()]}))
+        return code
     print(f"{'id':>3} {'ticks':>6} {'rad':>8} {'volt':>6} {'temp':>5} {'load':>6}  error")
     for r in rows:
         q = "-" if r["position_rad"] is None else f"{r['position_rad']:8.4f}"
         print(f"{r['id']:3d} {r['position_ticks']:6d} {q:>8} {r['voltage_v']:6.2f} "
               f"{r['temperature_c']:5.1f} {r['load']:6.3f}  {r['error_flags']}")
-    return 0
+    if missing:
+        print(f"missing: id{'s' if len(missing) > 1 else ''} "
+              f"{', '.join(map(str, missing))} did not answer "
+              f"({len(rows)} of {len(ids)} answered)", file=sys.stderr)
+        for sid, why in missing.items():
+            print(f"  id {sid}: {why}", file=sys.stderr)
+    return code
 
 
 def cmd_write(args: argparse.Namespace) -> int:

@@ -17,7 +17,17 @@ from pathlib import Path
 from typing import Any
 
 from hil.bus.profiles import PROTOCOLS
-from hil.cli import SEED, CliError, float_list, integer, kinematics, number, out_file, robot_arg
+from hil.cli import (
+    SEED,
+    CliError,
+    calibration_file,
+    float_list,
+    integer,
+    kinematics,
+    number,
+    out_file,
+    robot_arg,
+)
 
 MAX_MISSED_FRAMES = 100
 
@@ -188,7 +198,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                       description="Re-detect the table board and compare with the stored "
                                   "camera pose (exit status 1 when the camera has moved).")
     p.add_argument("--robot", type=robot_arg, required=True)
-    p.add_argument("--calibration", type=Path, required=True, metavar="FILE")
+    p.add_argument("--calibration", type=calibration_file, required=True, metavar="FILE",
+                   help="calibration file, or a shipped one: shipped:arm4")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--image", type=Path)
     src.add_argument("--camera", metavar="CAM")
@@ -199,7 +210,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 
     p = cs.add_parser("locate", help="block pose (and the robot's target pose) from an image")
     p.add_argument("--robot", type=robot_arg, required=True)
-    p.add_argument("--calibration", type=Path, required=True, metavar="FILE")
+    p.add_argument("--calibration", type=calibration_file, required=True, metavar="FILE",
+                   help="calibration file, or a shipped one: shipped:arm4")
     p.add_argument("--image", type=Path, required=True)
     p.add_argument("--hsv", action="append", metavar="H0,H1[,S0,S1,V0,V1]",
                    help="colour range(s) in OpenCV HSV (H 0..179); default red (170,10)")
@@ -207,8 +219,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.set_defaults(func=cmd_locate)
 
     p = cs.add_parser("show", help="print a calibration file")
-    p.add_argument("file", type=Path)
-    p.add_argument("--robot", type=robot_arg, required=True)
+    p.add_argument("file", type=calibration_file,
+                   help="calibration file, or a shipped one: shipped:arm4")
+    p.add_argument("--robot", type=robot_arg, default=None,
+                   help="robot to check the file against (default: the robot the file names)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_show)
 
@@ -610,10 +624,31 @@ def cmd_locate(args: argparse.Namespace) -> int:
     return 0 if det.found else 1
 
 
+def _named_robot(path: Path) -> Any:
+    """The built-in robot a calibration file names (``robot.name``), for ``show`` without
+    ``--robot``."""
+    from calibration.store import CalibrationFileError, read_json_file
+    from policies.robot import RobotModelError, load_robot
+
+    try:
+        data = read_json_file(path, "calibration file")
+    except CalibrationFileError as err:
+        raise CliError(str(err)) from err
+    robot = data.get("robot") if isinstance(data, dict) else None
+    name = robot.get("name") if isinstance(robot, dict) else None
+    if not isinstance(name, str):
+        raise CliError(f"{path} names no robot; pass --robot NAME_OR_YAML")
+    try:
+        return load_robot(name)
+    except RobotModelError as err:
+        raise CliError(f"{path} is for robot {name!r}, which is not built in; pass --robot "
+                       f"with its YAML ({err})") from err
+
+
 def cmd_show(args: argparse.Namespace) -> int:
     from calibration.store import calibration_to_dict
 
-    cal = _load_cal(args.file, args.robot)
+    cal = _load_cal(args.file, args.robot or _named_robot(args.file))
     if args.json:
         print(json.dumps(calibration_to_dict(cal), indent=2))
         return 0

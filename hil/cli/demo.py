@@ -14,7 +14,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.cli import EXIT_SAFE_STOP, SEED, CliError, add_realism_options, robot_arg
+from hil.cli import (
+    EXIT_SAFE_STOP,
+    SEED,
+    CliError,
+    add_realism_options,
+    calibration_file,
+    policy_file,
+    robot_arg,
+)
 from hil.cli.run import (
     _add_loop_options,
     _bus_config,
@@ -43,9 +51,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                     "simulator's true tool pose, loop timing and faults; writes the recording "
                     "and a contact sheet.")
     demo.add_argument("--robot", type=robot_arg, default=None, help="robot (default arm4)")
-    demo.add_argument("--policy", type=Path, help="policy (default: the shipped one)")
-    demo.add_argument("--calibration", type=Path, help="calibration file (default: calibrate "
-                                                       "the virtual camera now)")
+    demo.add_argument("--policy", type=policy_file,
+                      help="policy file or shipped name (default: the robot's shipped policy)")
+    demo.add_argument("--calibration", type=calibration_file,
+                      help="calibration file or shipped name (default: the robot's shipped "
+                           "calibration, else calibrate the virtual camera now)")
     demo.add_argument("--protocol", default="feetech", choices=("feetech", "scs", "dynamixel"))
     demo.add_argument("--seed", type=SEED, default=0, help="seed of the block placements")
     demo.add_argument("--faults", default="", metavar="OPTS",
@@ -84,16 +94,6 @@ def _parse_faults(text: str) -> dict[str, str]:
     return out
 
 
-def _shipped_calibration(robot: str) -> Path | None:
-    from importlib import resources
-
-    for name in (f"{robot}.json", f"{robot}-mock.json", f"mock_{robot}.json"):
-        p = Path(str(resources.files("calibration") / "shipped" / name))
-        if p.is_file():
-            return p
-    return None
-
-
 def _demo_servo_map(calib: Any, model: Any, note: Any) -> Any:
     """The calibration's servo map, if it fits the demo's mock (servos mounted as the robot
     file says: same directions, zeros within 50 ticks); else the robot file's, with a note. A
@@ -123,16 +123,16 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     from hil.runner import PolicyRunner, SessionOutcome, run_lifecycle, stop_on_signals
     from hil.sim.camera import default_virtual_camera
     from hil.sim.wizard_mock import MockEnv
-    from policies.onnx_policy import shipped_policy_path
+    from policies.assets import shipped_calibration_for, shipped_policy_for
     from policies.robot import load_robot
     from policies.targets import sample_blocks
     from policies.task import ReachTask
 
     model = args.robot or load_robot("arm4")
-    policy_path = args.policy or shipped_policy_path(model.name)
-    if not Path(policy_path).is_file():
-        raise CliError(f"no policy at {policy_path}: the shipped {model.name} policy is "
-                       "missing from this installation; pass --policy FILE (an fkdrl export)")
+    policy_path = args.policy or shipped_policy_for(model.name)
+    if policy_path is None or not Path(policy_path).is_file():
+        raise CliError(f"no policy at {policy_path}: no {model.name} policy is shipped with "
+                       "this installation; pass --policy FILE (an fkdrl export)")
     policy = _load_policy(Path(policy_path), model)
     out = args.out or _default_out("demo")
     out.mkdir(parents=True, exist_ok=True)
@@ -144,7 +144,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     # mounted as the robot file says, the mock world's default camera).
     if args.calibration is not None:
         cal_path, cal_source = Path(args.calibration), "given"
-    elif (shipped := _shipped_calibration(model.name)) is not None:
+    elif (shipped := shipped_calibration_for(model.name)) is not None:
         cal_path, cal_source = shipped, "shipped"
     else:
         cal_path, cal_source = out / "calibration.json", "wizard"

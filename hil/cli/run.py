@@ -20,11 +20,13 @@ from hil.cli import (
     EXIT_SAFE_STOP,
     CliError,
     add_bus_options,
+    calibration_file,
     float_list,
     floats,
     integer,
     number,
     out_dir,
+    policy_file,
     robot_arg,
 )
 
@@ -68,8 +70,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                     "run.json). Exit status 3 after a safe stop.")
     run.add_argument("--robot", type=robot_arg, required=True, help="built-in robot or robot YAML")
     add_bus_options(run, robot=False)
-    run.add_argument("--policy", type=Path, required=True, help="exported .onnx policy")
-    run.add_argument("--calibration", type=Path,
+    run.add_argument("--policy", type=policy_file, required=True,
+                     help="exported .onnx policy, or a shipped one: shipped:arm4")
+    run.add_argument("--calibration", type=calibration_file,
                      help="calibration file (servo map; camera for block localization)")
     run.add_argument("--camera", help="camera: device index, image/folder/video path, or "
                                       "'mock' (only with an in-process simservo:// port)")

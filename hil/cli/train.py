@@ -17,6 +17,7 @@ from hil.cli import (
     number,
     out_dir,
     out_file,
+    policy_file,
     robot_arg,
 )
 from policies.algos.names import ALGOS
@@ -73,7 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "and orientation error percentiles and steps to success.")
     src = ev.add_mutually_exclusive_group(required=True)
     src.add_argument("--run", type=Path, help="run directory written by fkdrl train")
-    src.add_argument("--policy", type=Path, help="exported .onnx policy (needs --robot)")
+    src.add_argument("--policy", type=policy_file,
+                     help="exported .onnx policy, or a shipped one: shipped:arm4 (needs --robot)")
     ev.add_argument("--robot", type=robot_arg, help="robot for --policy")
     ev.add_argument("--episodes", type=integer(1, 100_000), default=100,
                     help="evaluation episodes (one seeded target each)")
