@@ -11,6 +11,7 @@ import argparse
 import contextlib
 import io
 import json
+import math
 import sys
 from collections.abc import Iterable
 from pathlib import Path
@@ -77,21 +78,34 @@ def _episode_line(e: Any) -> dict[str, Any]:
             "damage": [str(d) for d in e.damage]}
 
 
+def _runs_in(d: Path) -> list[Path]:
+    """The recordings in ``d`` and one level below (``runs/demo-X/recording``: a demo's
+    folder holds its summary and pictures beside the recording)."""
+    out = []
+    for p in sorted(x for x in d.iterdir() if x.is_dir()):
+        if _is_run(p):
+            out.append(p)
+        else:
+            out.extend(sorted(q for q in p.iterdir() if q.is_dir() and _is_run(q)))
+    return out
+
+
 def _ls_runs(d: Path, args: argparse.Namespace) -> int:
-    runs = sorted(p for p in d.iterdir() if p.is_dir() and _is_run(p))
+    runs = _runs_in(d)
     if not runs:
-        raise CliError(f"{str(d)!r} holds no recording (no run.json in it or below it)")
+        raise CliError(f"{str(d)!r} holds no recording (no run.json in it or one or two "
+                       "levels below it)")
     rows = []
     for r in runs:
         try:
             rec = _load(r)
         except CliError as err:
             print(f"fkdrl: warning: {err}", file=sys.stderr)
-            rows.append({"run": r.name, "robot": None, "episodes": 0, "successes": 0,
+            rows.append({"run": r.relative_to(d).as_posix(), "robot": None, "episodes": 0, "successes": 0,
                          "partial": 0, "damaged": 0, "finished": None, "readable": False})
             continue
         _warn(rec.all_damage())
-        rows.append({"run": r.name, "robot": _name(rec.meta, "robot", "name"),
+        rows.append({"run": r.relative_to(d).as_posix(), "robot": _name(rec.meta, "robot", "name"),
                      "episodes": len(rec.episodes),
                      "successes": sum(1 for e in rec.episodes
                                       if (e.meta.get("summary") or {}).get("success") is True),
@@ -157,12 +171,12 @@ def _show_run(rec: Any, args: argparse.Namespace) -> int:
         print(json.dumps(_json_ready(out), indent=2))
         return 0
     print(f"run {args.dir}")
-    print(f"  robot        {out['robot']}")
+    print(f"  robot        {_robot_text(out['robot'])}")
     pol = out["policy"] or {}
     print(f"  policy       {pol.get('path')} sha256 {str(pol.get('sha256'))[:16]}...")
     cal = out["calibration"] or {}
     print(f"  calibration  {cal.get('path', '-')}")
-    print(f"  versions     {out['versions']}")
+    print(f"  versions     {_mapping_text(out['versions'])}")
     if out["summary"]:
         # The summary is free-form JSON: render it aside, so a damaged one shows nothing
         # half-printed and is named in one warning.
@@ -180,11 +194,63 @@ def _show_run(rec: Any, args: argparse.Namespace) -> int:
     return 0
 
 
-def _pose(v: Any) -> Any:
+def _robot_text(robot: Any) -> str:
+    """``arm4, 4 joints (base_yaw, shoulder, elbow, wrist), builtin:arm4, sha256 291cb661...``"""
+    if not isinstance(robot, dict):
+        return "-" if robot is None else str(robot)
+    joints = robot.get("joints") or []
+    parts = [str(robot.get("name", "?"))]
+    if isinstance(joints, list) and joints:
+        parts.append(f"{len(joints)} joints ({', '.join(map(str, joints))})")
+    if robot.get("source"):
+        parts.append(str(robot["source"]))
+    if robot.get("sha256"):
+        parts.append(f"sha256 {str(robot['sha256'])[:8]}...")
+    return ", ".join(parts)
+
+
+def _mapping_text(d: Any) -> str:
+    """``{"numpy": "2.4.6", ...}`` as ``numpy 2.4.6, ...``."""
+    if not isinstance(d, dict):
+        return "-" if d is None else str(d)
+    return ", ".join(f"{k} {v}" for k, v in d.items()) or "-"
+
+
+def _pose(v: Any) -> str:
+    """A target pose ``(x, y, z, heading, pitch, roll)`` (m, rad) as readable text."""
     try:
-        return [round(float(x), 4) for x in v]
+        x, y, z, *angles = (float(c) for c in v)
     except (TypeError, ValueError):
-        return v
+        return str(v)
+    text = f"x {x:.4f} m, y {y:.4f} m, z {z:.4f} m"
+    if len(angles) == 3:
+        h, p, r = (math.degrees(a) for a in angles)
+        text += f", heading {h:.1f} deg, pitch {p:.1f} deg, roll {r:.1f} deg"
+    return text
+
+
+def _detection_text(det: Any) -> str:
+    """The block detection of an episode (``calibration.localize``'s dict) as text."""
+    if not isinstance(det, dict):
+        return str(det)
+    if not det.get("found", True) or not det.get("xy"):
+        return f"not found ({det.get('reason') or 'no reason recorded'})"
+    try:
+        x, y = (float(c) for c in det["xy"][:2])
+        text = f"found at x {x:.4f} m, y {y:.4f} m"
+        if det.get("yaw") is not None:
+            text += f", yaw {math.degrees(float(det['yaw'])):.1f} deg"
+        extra = []
+        if det.get("confidence") is not None:
+            extra.append(f"confidence {float(det['confidence']):.2f}")
+        if det.get("pixel"):
+            u, v = (float(c) for c in det["pixel"][:2])
+            extra.append(f"pixel ({u:.0f}, {v:.0f})")
+        if isinstance(det.get("count"), int) and det["count"] != 1:
+            extra.append(f"{det['count']} candidates")
+    except (TypeError, ValueError, IndexError):
+        return str(det)
+    return text + (f" ({', '.join(extra)})" if extra else "")
 
 
 def _int(v: Any, width: int) -> str:
@@ -245,7 +311,7 @@ def cmd_episodes_show(args: argparse.Namespace) -> int:
     target = ep.meta.get("target") or (ep.meta.get("summary") or {}).get("target")
     print(f"  target  {_pose(target) if target is not None else '-'}")
     if ep.meta.get("detection"):
-        print(f"  block   {ep.meta['detection']}")
+        print(f"  block   {_detection_text(ep.meta['detection'])}")
     if table is None:
         return 0
     if n == 0:

@@ -356,6 +356,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             cv2.imwrite(str(sheet), contact_sheet(tiles, labels, columns=4))
             summary["picture"] = str(sheet)
         recorder.finish(summary)
+    if outcome.refusal is not None and args.out is None:
+        _drop_unused_folder(out, recorder)
     if isinstance(outcome.refusal, SafetyError):
         raise CliError(f"not enabling torque: {outcome.refusal}")
     if outcome.refusal is not None:
@@ -365,6 +367,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         print_summary(summary, f"fkdrl run: {model.name}, policy {args.policy}")
     return EXIT_SAFE_STOP if outcome.stop is not None or not port_ok else 0
+
+
+def _drop_unused_folder(out: Path, recorder: Any) -> None:
+    """Remove the default recording folder (``runs/run-TIME``, not one the user named) of a
+    run refused before its first episode: it would hold only a ``run.json`` with no
+    episode, one more empty folder per refused try."""
+    from policies.episodes import RUN_FILE
+
+    if recorder.meta.get("episodes") or sorted(p.name for p in out.iterdir()) != [RUN_FILE]:
+        return
+    (out / RUN_FILE).unlink()
+    out.rmdir()
 
 
 def close_port(bus: Any, runner: Any) -> bool:
