@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -64,12 +65,16 @@ def onnx_bytes(graph: torch.nn.Module, obs_dim: int) -> bytes:
 def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorithm: str,
                   run_id: str, env: str, step: Any, versions: dict[str, str],
                   parity_samples: int = 10_000,
-                  lineage: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Write ``out`` and return ``{"bytes", "parity_max_abs_diff", "parity_samples"}``."""
+                  lineage: dict[str, Any] | None = None,
+                  stage: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Write ``out`` and return ``{"bytes", "parity_max_abs_diff", "parity_samples"}``;
+    ``stage(name)`` is told each step as it starts (``graph``, ``parity``)."""
     import onnx
 
     from policies.algos.networks import PolicyGraph
 
+    if stage is not None:
+        stage("graph")
     graph = PolicyGraph(actor, task).eval()
     model_proto = onnx.load_from_string(onnx_bytes(graph, task.obs_dim))
     meta = PolicyMetadata(
@@ -92,6 +97,8 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
     onnx.save(model_proto, str(tmp))
 
     # Parity: the file as the robot will load it, against the torch graph.
+    if stage is not None:
+        stage("parity")
     obs = parity_observations(task, parity_samples)
     with torch.no_grad():
         ref = graph(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
@@ -111,8 +118,16 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
             "parity_samples": parity_samples}
 
 
-def export_run(run_dir: Path, out: Path, parity_samples: int = 10_000) -> dict[str, Any]:
-    """Export the best actor of ``run_dir`` (``actor.pt``) to ``out``."""
+EXPORT_STAGES = ("load", "graph", "parity")
+"""The steps of :func:`export_run`, in order, as its ``stage`` callback names them."""
+
+
+def export_run(run_dir: Path, out: Path, parity_samples: int = 10_000,
+               stage: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Export the best actor of ``run_dir`` (``actor.pt``) to ``out``; ``stage(name)`` is
+    told each of :data:`EXPORT_STAGES` as it starts."""
+    if stage is not None:
+        stage("load")
     from policies.algos.run_dir import load_actor, load_run_robot, read_config, run_id
     from policies.algos.trainer import versions
     from policies.finetune import read_lineage
@@ -122,4 +137,5 @@ def export_run(run_dir: Path, out: Path, parity_samples: int = 10_000) -> dict[s
     actor = load_actor(Path(run_dir), cfg, task)
     return export_policy(actor, task, out, algorithm=cfg.algo, run_id=run_id(Path(run_dir)),
                          env=cfg.env, step=cfg.step, versions=versions(),
-                         parity_samples=parity_samples, lineage=read_lineage(run_dir))
+                         parity_samples=parity_samples, lineage=read_lineage(run_dir),
+                         stage=stage)

@@ -9,6 +9,7 @@ it is not a controller.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,10 +84,12 @@ class ReachReport:
 
 def check_workspace(model: RobotModel, workspace: Workspace | None = None, grid: int = 11,
                     seeds: int = 8, pos_tol: float = 2e-3, rot_tol: float = np.radians(1.0),
-                    rng_seed: int = 0) -> ReachReport:
+                    rng_seed: int = 0,
+                    progress: Callable[[int, int], None] | None = None) -> ReachReport:
     """Which block placements on a ``grid x grid`` lattice over ``workspace`` (default: the
     robot's) give a target pose the arm reaches within its limits, with no frame origin below
-    the table. Uses several IK starts per cell (home plus random)."""
+    the table. Uses several IK starts per cell (home plus random); ``progress(done, total)``
+    is called after each start's batch of solves."""
     ws = workspace or model.workspace
     xs = np.linspace(*ws.x, grid)
     ys = np.linspace(*ws.y, grid)
@@ -98,7 +101,7 @@ def check_workspace(model: RobotModel, workspace: Workspace | None = None, grid:
     best_score = np.full((grid, grid), np.inf)
     best_pos = np.full((grid, grid), np.inf)
     best_rot = np.full((grid, grid), np.inf)
-    for q0 in starts:
+    for k, q0 in enumerate(starts):
         q = solve_ik(model, goals, q0)
         pos, rot = pose_errors(pose_from_transform(fk(model, q)), goals)
         above = np.all(frame_positions(model, q)[..., 2] >= model.table_height - 1e-9, axis=-1)
@@ -108,5 +111,7 @@ def check_workspace(model: RobotModel, workspace: Workspace | None = None, grid:
         best_pos = np.where(better, pos, best_pos)
         best_rot = np.where(better, rot, best_rot)
         best_q = np.where(better[..., None], q, best_q)
+        if progress is not None:
+            progress(k + 1, len(starts))
     reachable = (best_pos <= pos_tol) & (best_rot <= rot_tol)
     return ReachReport(xs, ys, reachable, best_pos, best_rot, best_q)

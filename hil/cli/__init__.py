@@ -46,6 +46,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hil.cli.run",
     "hil.cli.demo",
     "hil.cli.episodes",
+    "hil.cli.plot",
     "hil.cli.policies",
     "hil.cli.calibrate",
     "hil.cli.finetune",
@@ -516,9 +517,9 @@ class ProgressBar:
         except ImportError:  # pragma: no cover - rich is a runtime dependency
             return self
         self._progress = Progress(
-            TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(),
-            TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
-            TextColumn("{task.fields[info]}"),
+            TextColumn("{task.description}"), BarColumn(bar_width=24), TaskProgressColumn(),
+            TimeElapsedColumn(), TextColumn("elapsed,"), TimeRemainingColumn(),
+            TextColumn("left  {task.fields[info]}"),
             console=Console(stderr=True), transient=True)
         self._progress.start()
         self._task = self._progress.add_task(self.description, total=self.total, info="")

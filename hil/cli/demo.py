@@ -94,6 +94,44 @@ def _parse_faults(text: str) -> dict[str, str]:
     return out
 
 
+TILE_WIDTH = 480
+"""Width (px) of a contact-sheet picture; its caption is drawn at this size, readable."""
+
+
+def _caption(image: Any, lines: list[str]) -> Any:
+    """``image`` scaled to :data:`TILE_WIDTH` with ``lines`` of text in a band below it (at
+    about 14 px letters, not squeezed over the picture)."""
+    import cv2
+    import numpy as np
+
+    h = round(image.shape[0] * TILE_WIDTH / image.shape[1])
+    tile = cv2.resize(image, (TILE_WIDTH, h), interpolation=cv2.INTER_AREA)
+    line_h = 24
+    band = np.full((line_h * len(lines) + 8, TILE_WIDTH, 3), 255, dtype=np.uint8)
+    for i, text in enumerate(lines):
+        cv2.putText(band, text, (8, line_h * (i + 1) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    return np.vstack([tile, band])
+
+
+def _mark_target(image: Any, calib: Any, target_m: Any, tool_m: Any) -> Any:
+    """``image`` with the target position (magenta ring and cross) and the simulator's true
+    tool position (cyan dot) drawn where the calibrated camera sees them (base frame, m)."""
+    import cv2
+
+    from calibration.camera import project_points
+
+    img = image.copy()
+    uv = project_points(calib.camera, calib.T_base_cam, [target_m, tool_m])
+    (tu, tv), (pu, pv) = uv
+    if all(map(math.isfinite, (tu, tv))):
+        cv2.circle(img, (round(tu), round(tv)), 12, (255, 0, 255), 2, cv2.LINE_AA)
+        cv2.drawMarker(img, (round(tu), round(tv)), (255, 0, 255), cv2.MARKER_CROSS, 30, 1)
+    if all(map(math.isfinite, (pu, pv))):
+        cv2.circle(img, (round(pu), round(pv)), 4, (255, 255, 0), -1, cv2.LINE_AA)
+    return img
+
+
 def _demo_servo_map(calib: Any, model: Any, note: Any) -> Any:
     """The calibration's servo map, if it fits the demo's mock (servos mounted as the robot
     file says: same directions, zeros within 50 ticks); else the robot file's, with a note. A
@@ -208,7 +246,6 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     rng = np.random.default_rng(args.seed)
     blocks: dict[int, tuple[float, float, float]] = {}
     tiles: list[Any] = []
-    labels: list[str] = []
 
     def place(i: int) -> None:
         xy, yaw = sample_blocks(model, rng)
@@ -236,13 +273,19 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
              f"camera {obs * 1e3:.1f} mm, simulator {pos * 1e3:.1f} mm; block located "
              f"{loc_err * 1e3:.1f} mm from truth")
         if runner.last_frame is not None:
-            tiles.append(_draw_detection(runner.last_frame.image, runner.last_detection, ""))
-            labels.append(f"ep {result.index}: block found")
+            tiles.append(_caption(
+                _draw_detection(runner.last_frame.image, runner.last_detection, ""),
+                [f"episode {result.index}: the camera's view",
+                 f"block found {loc_err * 1e3:.1f} mm from the truth (green cross)"]))
         try:
             final = camera.wait_for_frame(after=time.monotonic(), timeout=10.0)
-            tiles.append(final.image)
-            labels.append(f"ep {result.index}: {'success' if result.success else 'fail'} "
-                          f"{result.steps} st, {pos * 1e3:.1f} mm")
+            image = _mark_target(final.image, calib, np.array(result.target[:3]),
+                                 np.array(true_pose[:3]))
+            verdict = "success" if result.success else result.status
+            tiles.append(_caption(image, [
+                f"episode {result.index}: {verdict} in {result.steps} step"
+                f"{'s' if result.steps != 1 else ''}",
+                f"tool {pos * 1e3:.1f} mm from target (magenta: target, cyan: tool)"]))
         except Exception as err:  # the picture is a by-product; never lose the run over it
             note(f"  (no final frame: {err})")
 
@@ -259,7 +302,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         port_ok = close_port(bus, runner)
         mock.close()
         summary = _demo_summary(outcome, runner, model, policy_path, cal_path, cal_source, out,
-                                tiles, labels)
+                                tiles)
         recorder.finish(summary)
         with open(out / "summary.json", "w", encoding="utf-8") as f:
             json.dump(_json_ready(summary), f, indent=2)
@@ -269,7 +312,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
 
 
 def _demo_summary(outcome: Any, runner: Any, model: Any, policy_path: Path, cal_path: Path,
-                  cal_source: str, out: Path, tiles: list[Any], labels: list[str]
+                  cal_source: str, out: Path, tiles: list[Any]
                   ) -> dict[str, Any]:
     """The run summary plus the demo's own figures (simulator truth, localization)."""
     import numpy as np
@@ -305,7 +348,8 @@ def _demo_summary(outcome: Any, runner: Any, model: Any, policy_path: Path, cal_
         import cv2
 
         sheet_path = out / "contact_sheet.png"
-        cv2.imwrite(str(sheet_path), contact_sheet(tiles, labels, columns=4))
+        # Each tile carries its caption below the picture (_caption); none drawn over it.
+        cv2.imwrite(str(sheet_path), contact_sheet(tiles, [], columns=4, width=TILE_WIDTH))
         summary["picture"] = str(sheet_path)
     return summary
 

@@ -19,6 +19,7 @@ from typing import Any
 
 from hil.cli import CliError
 from hil.cli.diagnose import register as register_diagnose
+from hil.cli.plot import add_episodes_plot
 from hil.cli.run import _fmt, _json_ready, print_summary
 
 
@@ -35,6 +36,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=cmd_episodes_show)
     register_diagnose(esub)
+    add_episodes_plot(esub)
     from hil.cli.lerobot import register_episodes  # episodes export-lerobot
     register_episodes(esub)
 

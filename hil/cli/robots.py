@@ -8,7 +8,15 @@ from typing import Any
 
 import numpy as np
 
-from hil.cli import CliError, float_list, floats, integer, robot_arg
+from hil.cli import (
+    CliError,
+    ProgressBar,
+    float_list,
+    floats,
+    integer,
+    progress_wanted,
+    robot_arg,
+)
 from policies.kinematics import fk, in_limits, pose_from_transform
 from policies.robot import RobotModel, Workspace, builtin_robots, load_robot
 
@@ -71,7 +79,11 @@ def cmd_check(args: argparse.Namespace) -> int:
     if args.workspace is not None:
         x0, y0, x1, y1 = args.workspace
         ws = Workspace((min(x0, x1), max(x0, x1)), (min(y0, y1), max(y0, y1)))
-    rep = check_workspace(model, ws, grid=args.grid)
+    with ProgressBar(f"solving IK on {args.grid}x{args.grid} points", total=1.0,
+                     enabled=progress_wanted(args)) as bar:
+        rep = check_workspace(model, ws, grid=args.grid,
+                              progress=lambda done, total: bar.update(done / total,
+                                                                      f"start {done}/{total}"))
     if args.json:
         print(json.dumps({
             "robot": model.name, "workspace": {"x": ws.x, "y": ws.y},

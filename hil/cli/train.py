@@ -7,17 +7,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
+from typing import Any
 
 from hil.cli import (
     SEED,
     CliError,
+    ProgressBar,
     add_realism_options,
     integer,
     number,
     out_dir,
     out_file,
     policy_file,
+    progress_wanted,
     robot_arg,
 )
 from policies.algos.names import ALGOS
@@ -31,6 +35,20 @@ DEFAULT_ALGO = "fkg-td3"
 DEFAULT_PRESET = "fast"
 
 
+class _Given(argparse._StoreAction):
+    """A stored option that also notes it was given (``args.given``): ``--resume`` takes the
+    run's own algorithm, env, preset and seed for those that were not."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        super().__call__(parser, namespace, values, option_string)
+        namespace.given = {*getattr(namespace, "given", ()), self.dest}
+
+
+RESUMED_FIELDS = ("algo", "env", "preset", "seed")
+"""The choices ``fkdrl train --resume`` takes from the run's config.json unless given."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser(
         "train", help="train a reach policy (DDPG/TD3/SAC, FK-planning and FK-gradient variants)",
@@ -38,16 +56,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "metrics.csv, checkpoint.pt (resumable) and actor.pt. Give a budget with "
                     "--steps, --episodes or --minutes (several: whichever ends first).")
     tr.add_argument("--robot", type=robot_arg, required=True, help="built-in robot or robot YAML")
-    tr.add_argument("--algo", choices=ALGOS, default=DEFAULT_ALGO,
+    tr.add_argument("--algo", choices=ALGOS, default=DEFAULT_ALGO, action=_Given,
                     help="fk-*: FK planning; fkg-*: FK-gradient actor loss (docs/policies.md); "
                          f"{DEFAULT_ALGO} with --preset {DEFAULT_PRESET} is the recommended "
                          "start: about 99.5%% eval success on arm4 within 30 s")
-    tr.add_argument("--env", choices=("fk", "pybullet"), default="fk",
+    tr.add_argument("--env", choices=("fk", "pybullet"), default="fk", action=_Given,
                     help="FK model environment (vectorised) or the PyBullet simulation")
-    tr.add_argument("--preset", choices=("paper", "fast"), default=DEFAULT_PRESET,
+    tr.add_argument("--preset", choices=("paper", "fast"), default=DEFAULT_PRESET, action=_Given,
                     help="paper: the paper's Table 3 hyperparameters (one env, batch 32); "
                          "fast: 32 vectorised envs, batch 256 (see docs/policies.md)")
-    tr.add_argument("--seed", type=SEED, default=0, help="seed of the networks, noise and envs")
+    tr.add_argument("--seed", type=SEED, default=0, action=_Given,
+                    help="seed of the networks, noise and envs")
     tr.add_argument("--steps", type=integer(1, 10**10),
                     help="budget: environment steps (all envs counted)")
     tr.add_argument("--episodes", type=integer(1, 10**9), help="budget: environment episodes")
@@ -55,7 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="budget: wall-clock minutes of this invocation (at most a week)")
     tr.add_argument("--out", type=out_dir, required=True, help="run directory (e.g. runs/NAME)")
     tr.add_argument("--resume", action="store_true",
-                    help="continue the run in --out from its checkpoint (same configuration)")
+                    help="continue the run in --out from its checkpoint (same configuration; "
+                         "--algo, --env, --preset and --seed not given are the run's)")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a preset field, e.g. --set batch_size=256 --set fk_weight=5; "
                          "task fields as task.eps=0.01 (repeatable)")
@@ -112,10 +132,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CliError(f"{args.out} already holds a run; pass --resume or choose another --out")
     if args.steps is None and args.episodes is None and args.minutes is None:
         raise CliError("give a budget: --steps N, --episodes N or --minutes M")
+    choice = {name: getattr(args, name) for name in RESUMED_FIELDS}
+    if args.resume:
+        from policies.algos.run_dir import read_config
+
+        try:
+            saved = read_config(args.out)
+        except RunDirError as err:
+            raise CliError(str(err)) from err
+        given: set[str] = getattr(args, "given", set())
+        choice.update({name: getattr(saved, name) for name in RESUMED_FIELDS
+                       if name not in given})
     try:
-        cfg = build_config(robot=args.robot, algo=args.algo, env=args.env, preset=args.preset,
-                           seed=args.seed, overrides=args.set, planning=args.planning,
-                           update_matched=args.update_matched)
+        cfg = build_config(robot=args.robot, overrides=args.set, planning=args.planning,
+                           update_matched=args.update_matched, **choice)
     except ConfigError as err:
         raise CliError(str(err)) from err
     try:
@@ -124,13 +154,44 @@ def cmd_train(args: argparse.Namespace) -> int:
         check_fields(cfg.task.to_dict(), TASK_BOUNDS, "task")
     except PolicyLoadError as err:
         raise CliError(f"--set {err}") from err
+    bar = ProgressBar("training", total=1.0, enabled=progress_wanted(args))
+    progress: Any = not args.no_progress
+
+    def report(info: dict[str, Any]) -> None:
+        ev, best = info["eval_success"], info["best_eval_success"]
+        bar.update(info["fraction"] or 0.0,
+                   f"eval {'pending' if ev is None else f'{ev * 100:.1f}%'}"
+                   + (f" (best {best * 100:.1f}%)" if ev is not None and best >= 0 else "")
+                   + f" | {info['env_steps']:,} steps | reward {info['episode_reward']:.2f}")
+
+    if bar.enabled:  # a person at a terminal: a bar with the time left, else log lines
+        progress = report
     try:
-        summary = train(cfg, args.out, steps=args.steps, episodes=args.episodes,
-                        minutes=args.minutes, resume=args.resume, progress=not args.no_progress)
+        with bar:
+            summary = train(cfg, args.out, steps=args.steps, episodes=args.episodes,
+                            minutes=args.minutes, resume=args.resume, progress=progress)
     except (TrainError, RunDirError) as err:
         raise CliError(str(err)) from err
+    curves = _write_curves(args.out)
+    if curves is not None:
+        summary["curves"] = str(curves)
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def _write_curves(run_dir: Path) -> Path | None:
+    """``curves.png`` of the run, or ``None`` (with a note) without the plot extra."""
+    from hil.cli import missing_extra
+    from hil.cli.plot import write_curves
+
+    try:
+        return write_curves(run_dir)
+    except ModuleNotFoundError as err:
+        message = missing_extra(err, "curves.png", "plot")
+        if message is None:
+            raise
+        print(f"fkdrl: note: no {message}", file=sys.stderr)
+        return None
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -157,12 +218,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from policies.algos.run_dir import RunDirError
-    from policies.export import ExportError, export_run
+    from policies.export import EXPORT_STAGES, ExportError, export_run
 
-    try:
-        info = export_run(args.run, args.out, parity_samples=args.parity_samples)
-    except (ExportError, RunDirError) as err:
-        raise CliError(str(err)) from err
+    steps = {"load": "loading the run", "graph": "tracing the ONNX graph",
+             "parity": f"checking parity on {args.parity_samples:,} observations"}
+
+    with ProgressBar("exporting", total=len(EXPORT_STAGES),
+                     enabled=progress_wanted(args)) as bar:
+        def stage(name: str) -> None:
+            bar.update(EXPORT_STAGES.index(name), steps.get(name, name))
+
+        try:
+            info = export_run(args.run, args.out, parity_samples=args.parity_samples,
+                              stage=stage)
+        except (ExportError, RunDirError) as err:
+            raise CliError(str(err)) from err
+        bar.update(len(EXPORT_STAGES), "done")
     print(f"wrote {args.out} ({info['bytes']} bytes); parity max |diff| = "
           f"{info['parity_max_abs_diff']:.2e} rad over {info['parity_samples']} observations")
     return 0

@@ -26,6 +26,7 @@ import platform
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,10 @@ from policies.task import ReachTask
 METRICS = ("time_s", "env_steps", "episodes", "updates", "model_steps", "train_success",
            "train_reward", "eval_success", "eval_reward", "eval_pos_p50_mm", "eval_rot_p50_deg",
            "critic_loss", "actor_loss", "fk_loss")
+
+
+Progress = Callable[[dict[str, Any]], None]
+"""What :meth:`Trainer.run` reports its progress to, instead of printing a line."""
 
 
 class TrainError(RuntimeError):
@@ -241,11 +246,16 @@ class Trainer:
     # -- the loop ----------------------------------------------------------------------------
 
     def run(self, steps: int | None, episodes: int | None, minutes: float | None,
-            progress: bool = True, checkpoint: bool = True,
+            progress: bool | Progress = True, checkpoint: bool = True,
             updates: int | None = None) -> dict[str, Any]:
         """Train until the first budget runs out (``None``: no limit of that kind; ``updates``:
         gradient updates); evaluate at the end and (``checkpoint``) save a resumable
-        checkpoint."""
+        checkpoint.
+
+        ``progress``: ``True`` prints a progress line (with the time left) every
+        ``log_seconds``; a callable is given ``{"fraction", "seconds_left", "text", "env_steps",
+        "episode_reward", "train_success", "eval_success", "best_eval_success"}`` instead
+        (``fraction`` of the budget done, ``None`` without one; successes in [0, 1])."""
         cfg = self.cfg
         start = time.monotonic()
         t_last = start
@@ -257,7 +267,20 @@ class Trainer:
         N = cfg.num_envs
         ep_ret = np.zeros(N)
         per_step = cfg.env_updates_per_step()
-        tty = progress and sys.stdout.isatty()
+        tty = progress is True and sys.stdout.isatty()
+
+        def budget_spent() -> float | None:
+            """The fraction of the first budget to run out that is spent."""
+            parts = []
+            if steps is not None:
+                parts.append((self.env_steps - start_steps) / steps)
+            if episodes is not None:
+                parts.append((self.episodes - start_episodes) / episodes)
+            if updates is not None:
+                parts.append((self.updates - start_updates) / updates)
+            if minutes is not None:
+                parts.append((time.monotonic() - start) / (minutes * 60))
+            return min(1.0, max(parts)) if parts else None
 
         def out_of_budget() -> bool:
             if steps is not None and self.env_steps - start_steps >= steps:
@@ -321,7 +344,19 @@ class Trainer:
                 line = (f"[{self.elapsed / 60:6.1f} min] steps {self.env_steps:>9,} "
                         f"episodes {self.episodes:>7,} updates {self.updates:>8,} | "
                         f"episode reward {rw:7.2f} success {tr:5.1f}% | {ev}")
-                print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
+                frac = budget_spent()
+                left = ((now - start) * (1 - frac) / frac) if frac else None
+                if callable(progress):
+                    progress({"fraction": frac, "seconds_left": left, "text": line,
+                              "env_steps": self.env_steps, "episode_reward": float(rw),
+                              "train_success": float(tr) / 100,
+                              "eval_success": (self.last_eval["success_rate"]
+                                               if self.last_eval else None),
+                              "best_eval_success": self.best_success})
+                else:
+                    if left is not None:
+                        line += f" | {left / 60:5.1f} min left"
+                    print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
             if checkpoint and now - last_ckpt >= cfg.checkpoint_minutes * 60:
                 self._save()
                 last_ckpt = now
@@ -340,7 +375,7 @@ class Trainer:
 
 def train(cfg: TrainConfig, run_dir: Path, *, steps: int | None = None,
           episodes: int | None = None, minutes: float | None = None, resume: bool = False,
-          progress: bool = True) -> dict[str, Any]:
+          progress: bool | Progress = True) -> dict[str, Any]:
     """Train (or resume) the run in ``run_dir`` within the given budget; returns a summary."""
     run_dir = Path(run_dir)
     if resume:

@@ -46,6 +46,10 @@ def _verbs(tmp: Path) -> dict[str, tuple[list[str], str, Path | None]]:
         "eval --run": (["eval", "--run", str(tmp / "run")], "train", None),
         "export": (["export", "--run", str(tmp / "run"), "--out", str(tmp / "p.onnx")],
                    "train", tmp / "p.onnx"),
+        "plot": (["plot", str(tmp / "run"), "--out", str(tmp / "c.png")], "plot",
+                 tmp / "c.png"),
+        "episodes plot": (["episodes", "plot", str(tmp / "rec"), "--out", str(tmp / "pics")],
+                          "plot", tmp / "pics"),
     }
 
 

@@ -59,3 +59,28 @@ def test_episodes_show_prints_text(runs: Path, capsys: pytest.CaptureFixture[str
     out = capsys.readouterr().out
     assert "{'" not in out and "[0." not in out, out
     assert "  target  x 0.1" in out and "heading " in out
+
+
+def test_demo_tiles_have_captions_below_and_mark_the_target() -> None:
+    import numpy as np
+
+    from calibration.camera import project_points
+    from calibration.store import load_calibration
+    from hil.cli.demo import TILE_WIDTH, _caption, _mark_target
+    from policies.assets import resolve_calibration
+    from policies.robot import load_robot
+
+    image = np.full((480, 640, 3), 128, dtype=np.uint8)
+    tile = _caption(image, ["episode 0: success in 1 step", "tool 0.5 mm from target"])
+    assert tile.shape == (360 + 2 * 24 + 8, TILE_WIDTH, 3)
+    assert (tile[:360] == 128).all()  # nothing drawn over the picture
+    band = tile[360:]
+    rows_with_ink = np.flatnonzero((band < 100).any(axis=(1, 2)))
+    assert rows_with_ink.size and np.ptp(rows_with_ink) >= 26  # two lines of ~14 px letters
+
+    cal = load_calibration(resolve_calibration("shipped:arm4"), load_robot("arm4"))
+    target, tool = np.array([0.17, 0.02, 0.03]), np.array([0.15, -0.05, 0.03])
+    marked = _mark_target(image, cal, target, tool)
+    (tu, tv), (pu, pv) = np.rint(project_points(cal.camera, cal.T_base_cam, [target, tool]))
+    assert (marked[int(tv), int(tu)] == (255, 0, 255)).all()  # the cross at the target
+    assert (marked[int(pv), int(pu)] == (255, 255, 0)).all()  # the tool's dot

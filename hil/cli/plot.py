@@ -1,0 +1,289 @@
+"""Pictures: training curves (``fkdrl train`` writes ``curves.png``; ``fkdrl plot runs/A
+runs/B`` overlays runs) and recorded episodes (``fkdrl episodes plot DIR``).
+
+matplotlib comes with the ``plot`` extra (``pip install 'fkdrl-hil[plot]'``) and is imported
+inside the functions, never at import time. Figures are built without pyplot (no global state,
+no display): each function returns a :class:`matplotlib.figure.Figure` whose lines carry the
+data drawn, so that what a picture shows can be checked against its source.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from hil.cli import CliError, out_file
+
+CURVES_FILE = "curves.png"
+"""What ``fkdrl train`` writes into the run directory."""
+
+
+# -- training curves --------------------------------------------------------------------------
+
+
+def read_metrics(run_dir: Path) -> dict[str, list[float]]:
+    """The columns of a run's ``metrics.csv`` (one row per evaluation) as floats, ``nan``
+    where a cell is empty; :class:`CliError` when the run has none."""
+    path = Path(run_dir) / "metrics.csv"
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except FileNotFoundError:
+        raise CliError(f"{run_dir} has no metrics.csv (not a run of fkdrl train, or it has "
+                       "not evaluated yet)") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise CliError(f"{path}: cannot be read ({err})") from err
+    if not rows:
+        raise CliError(f"{path} holds no evaluation yet")
+
+    def num(text: str | None) -> float:
+        try:
+            return float(text) if text not in (None, "") else math.nan
+        except ValueError:
+            return math.nan
+
+    return {key: [num(r.get(key)) for r in rows] for key in rows[0]}
+
+
+def _run_label(run_dir: Path) -> str:
+    try:
+        cfg = json.loads((Path(run_dir) / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return Path(run_dir).name
+    bits = [str(cfg.get(k)) for k in ("algo", "preset") if cfg.get(k)]
+    return f"{Path(run_dir).name} ({', '.join(bits)})" if bits else Path(run_dir).name
+
+
+# The panels of a curves figure: (metrics column, axis label, scale, drawn dashed).
+_CURVE_PANELS: tuple[tuple[str, str, tuple[tuple[str, float, bool], ...]], ...] = (
+    ("success", "success (%)", (("eval_success", 100.0, False), ("train_success", 100.0, True))),
+    ("reward", "episode reward", (("eval_reward", 1.0, False), ("train_reward", 1.0, True))),
+    ("error", "eval median error (mm, deg)", (("eval_pos_p50_mm", 1.0, False),
+                                              ("eval_rot_p50_deg", 1.0, True))),
+)
+
+
+def curves_figure(runs: Sequence[Path]) -> Any:
+    """Training curves of ``runs`` overlaid: eval success, reward and median errors against
+    environment steps (top row) and wall-clock minutes (bottom row); dashed lines are the
+    training figures (with exploration noise) and the rotation error."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(15, 8.5), layout="constrained")
+    axes = fig.subplots(2, 3)
+    colors = [f"C{i}" for i in range(10)]
+    for k, run in enumerate(runs):
+        m = read_metrics(run)
+        label = _run_label(run)
+        x_rows = (("env_steps", 1.0, "environment steps"), ("time_s", 1 / 60, "minutes"))
+        for row, (xkey, xscale, xlabel) in enumerate(x_rows):
+            xs = [v * xscale for v in m.get(xkey, [])]
+            for col, (_, ylabel, series) in enumerate(_CURVE_PANELS):
+                ax = axes[row][col]
+                for key, scale, dashed in series:
+                    if key not in m:
+                        continue
+                    what = {"train_success": "train", "train_reward": "train",
+                            "eval_pos_p50_mm": "position (mm)",
+                            "eval_rot_p50_deg": "rotation (deg)"}.get(key, "eval")
+                    ax.plot(xs, [v * scale for v in m[key]], color=colors[k % 10],
+                            linestyle="--" if dashed else "-", marker="." if not dashed else "",
+                            label=f"{label}: {what}", gid=f"{run}:{key}:{xkey}")
+                ax.set_xlabel(xlabel)
+                ax.set_ylabel(ylabel)
+                ax.grid(True, alpha=0.3)
+    axes[0][0].set_ylim(-2, 102)
+    axes[1][0].set_ylim(-2, 102)
+    for ax in axes[0]:
+        ax.legend(fontsize=8, loc="best")
+    title = "training curves" if len(runs) > 1 else f"training curves of {_run_label(runs[0])}"
+    fig.suptitle(f"{title} (solid: deterministic eval; dashed: training, or rotation)")
+    return fig
+
+
+def write_curves(run_dir: Path) -> Path:
+    """Draw ``run_dir``'s curves into ``run_dir/curves.png``; returns the path."""
+    out = Path(run_dir) / CURVES_FILE
+    curves_figure([Path(run_dir)]).savefig(out, dpi=100)
+    return out
+
+
+# -- recorded episodes ------------------------------------------------------------------------
+
+
+def _column(table: Any, name: str) -> list[Any]:
+    return table.column(name).to_pylist() if name in table.column_names else \
+        [None] * table.num_rows
+
+
+def episode_figure(ep: Any, meta: dict[str, Any]) -> Any:
+    """One recorded episode (:class:`policies.episodes.EpisodeFile` with a readable table):
+    commanded (dashed) against measured joint angles, the tool's position and rotation error
+    to the target, the loop period against the requested one, and the time each phase of a
+    tick took (stacked). Dotted verticals mark the ticks that end an MDP step; red ones a
+    fault."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    from policies.episodes import Tick
+
+    table = ep.table()
+    t0 = _column(table, "t")
+    if not t0:
+        raise CliError(f"episode {ep.index} has no ticks to plot")
+    t = np.array(t0, dtype=float) - float(t0[0])
+    n = len(t)
+    joints = (meta.get("robot") or {}).get("joints") or []
+
+    def matrix(name: str, width: int) -> Any:
+        rows = _column(table, name)
+        return np.array([r if r is not None else [np.nan] * width for r in rows], dtype=float)
+
+    width = len(next((r for r in _column(table, "command") if r is not None), []))
+    q = matrix("q", width)
+    cmd = matrix("command", width)
+    p_e = matrix("p_e", 6)
+    p_g = matrix("p_g", 6)
+    pos_mm = np.linalg.norm(p_e[:, :3] - p_g[:, :3], axis=1) * 1e3
+    d_rot = np.abs((p_e[:, 3:] - p_g[:, 3:] + np.pi) % (2 * np.pi) - np.pi)
+    rot_deg = np.degrees(np.linalg.norm(d_rot, axis=1))
+
+    fig = Figure(figsize=(13, 11), layout="constrained")
+    ax_q, ax_err, ax_dt, ax_ph = fig.subplots(4, 1, sharex=True)
+    for j in range(width):
+        name = joints[j] if j < len(joints) else f"joint {j}"
+        ax_q.plot(t, np.degrees(q[:, j]), color=f"C{j}", label=f"{name} measured",
+                  gid=f"q:{j}")
+        ax_q.plot(t, np.degrees(cmd[:, j]), color=f"C{j}", linestyle="--",
+                  label=f"{name} commanded", gid=f"command:{j}")
+    ax_q.set_ylabel("joint angle (deg)")
+    ax_q.legend(fontsize=8, ncol=max(1, width), loc="best")
+    ax_err.plot(t, pos_mm, color="C0", label="position error (mm)", gid="pos_error_mm")
+    ax_err.plot(t, rot_deg, color="C1", label="rotation error (deg)", gid="rot_error_deg")
+    ax_err.set_ylabel("tool error to target")
+    ax_err.set_yscale("symlog", linthresh=1.0)
+    ax_err.legend(fontsize=8, loc="best")
+    if n > 1:
+        period_ms = np.diff(t) * 1e3
+        ax_dt.plot(t[1:], period_ms, color="C2", label="tick period", gid="period_ms")
+    rate = (meta.get("runner") or {}).get("rate_hz")
+    if isinstance(rate, int | float) and rate > 0:
+        ax_dt.axhline(1e3 / rate, color="k", linestyle=":", label=f"requested ({rate:g} Hz)")
+    ax_dt.set_ylabel("loop period (ms)")
+    ax_dt.legend(fontsize=8, loc="best")
+    phases = [c for c in Tick.COLUMNS if c.startswith("t_")]
+    stack = [np.nan_to_num(np.array(_column(table, c), dtype=float)) * 1e3 for c in phases]
+    ax_ph.stackplot(t, *stack, labels=[c[2:] for c in phases], gid="phases")
+    ax_ph.set_ylabel("tick phases (ms, stacked)")
+    ax_ph.set_xlabel("time in episode (s)")
+    ax_ph.legend(fontsize=8, ncol=len(phases), loc="upper right")
+    step_end = _column(table, "step_end")
+    faults = _column(table, "fault")
+    for ax in (ax_q, ax_err, ax_dt, ax_ph):
+        for i in range(n):
+            if step_end[i]:
+                ax.axvline(t[i], color="0.5", linestyle=":", linewidth=0.8)
+            if faults[i]:
+                ax.axvline(t[i], color="r", linewidth=0.8)
+        ax.grid(True, alpha=0.3)
+    summary = ep.meta.get("summary") or {}
+    verdict = "success" if summary.get("success") else ep.status
+    final = summary.get("pos_error")
+    fig.suptitle(f"episode {ep.index}: {verdict}, {n} ticks"
+                 + (f", final error {final * 1e3:.1f} mm" if isinstance(final, float) else "")
+                 + f" ({(meta.get('robot') or {}).get('name', '?')})")
+    return fig
+
+
+def write_episode_plots(recording: Path, out: Path, episodes: Sequence[int] | None = None
+                        ) -> list[Path]:
+    """``episode_NNN.png`` in ``out`` for each readable episode of ``recording`` (or only
+    ``episodes``); damaged files are named on stderr and skipped."""
+    import sys
+
+    from policies.episodes import RecordingError, load_run
+
+    try:
+        rec = load_run(recording)
+    except RecordingError as err:
+        raise CliError(str(err)) from err
+    chosen = [e for e in rec.episodes if episodes is None or e.index in episodes]
+    if episodes is not None and len(chosen) != len(set(episodes)):
+        have = [e.index for e in rec.episodes]
+        raise CliError(f"no episode {sorted(set(episodes) - set(have))} in {recording} "
+                       f"(have {have})")
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for ep in chosen:
+        try:
+            fig = episode_figure(ep, rec.meta)
+        except (RecordingError, CliError) as err:
+            print(f"fkdrl: warning: episode {ep.index} not plotted: {err}", file=sys.stderr)
+            continue
+        path = out / f"episode_{ep.index:03d}.png"
+        fig.savefig(path, dpi=90)
+        written.append(path)
+    if not written:
+        raise CliError(f"no episode of {recording} could be plotted")
+    return written
+
+
+# -- the verbs --------------------------------------------------------------------------------
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("plot", help="training curves of one or more runs, overlaid (PNG)",
+                       description="Eval success, reward and median errors of fkdrl train "
+                                   "runs against environment steps and wall-clock time, "
+                                   "from each run's metrics.csv, in one picture.")
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="run directories")
+    p.add_argument("--out", type=out_file, default=Path("curves.png"),
+                   help="PNG file to write")
+    p.set_defaults(func=cmd_plot, extra="plot")
+
+
+def add_episodes_plot(esub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``fkdrl episodes plot DIR [--out FOLDER] [--episode N]`` (registered by
+    :mod:`hil.cli.episodes`)."""
+    p = esub.add_parser(
+        "plot", help="pictures of recorded episodes (joints, errors, loop timing, phases)",
+        description="One PNG per episode: commanded against measured joints, the tool's "
+                    "error to the target over time, the loop period and the time of each "
+                    "tick phase, with the MDP steps and faults marked.")
+    p.add_argument("dir", type=Path, help="a recording (folder with run.json)")
+    p.add_argument("--out", type=Path, default=None, metavar="FOLDER",
+                   help="folder for the pictures (default: DIR/plots)")
+    p.add_argument("--episode", type=int, action="append", default=None, metavar="N",
+                   help="only episode N (repeatable; default: every episode)")
+    p.set_defaults(func=cmd_episodes_plot, extra="plot")
+
+
+def _need_matplotlib() -> None:
+    """Import matplotlib before any work: without the plot extra, :func:`hil.cli.main` names
+    it (``pip install 'fkdrl-hil[plot]'``)."""
+    import matplotlib
+
+    del matplotlib
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    _need_matplotlib()
+    fig = curves_figure(args.runs)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=100)
+    print(f"wrote {args.out} ({len(args.runs)} run{'s' if len(args.runs) > 1 else ''})")
+    return 0
+
+
+def cmd_episodes_plot(args: argparse.Namespace) -> int:
+    _need_matplotlib()
+    out = args.out or (args.dir / "plots")
+    written = write_episode_plots(args.dir, out, args.episode)
+    for path in written:
+        print(f"wrote {path}")
+    return 0
