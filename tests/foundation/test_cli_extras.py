@@ -53,13 +53,17 @@ def _verbs(tmp: Path) -> dict[str, tuple[list[str], str, Path | None]]:
     }
 
 
+ROBOT_COMPUTER = ("robots list", "--help", "fk", "policies list", "calibrate show")
+"""Verbs that run on the runtime alone (after the verbs of _verbs, in this order)."""
+
+
 @pytest.fixture(scope="module")
 def runtime_only(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict]]:
     tmp = tmp_path_factory.mktemp("runtime-only")
     verbs = _verbs(tmp)
-    argvs = [argv for argv, _, _ in verbs.values()] + [["robots", "list"], ["--help"],
-                                                        ["fk", "--robot", "arm4", "--q",
-                                                         "0,0,0,0"]]
+    argvs = [argv for argv, _, _ in verbs.values()] + [
+        ["robots", "list"], ["--help"], ["fk", "--robot", "arm4", "--q", "0,0,0,0"],
+        ["policies", "list"], ["calibrate", "show", "shipped:arm4"]]
     missing = sorted({m for modules in EXTRAS.values() for m in modules})
     proc = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(missing), json.dumps(argvs)],
                           capture_output=True, text=True, timeout=120, check=False, cwd=tmp,
@@ -67,7 +71,7 @@ def runtime_only(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[s
                                "PATH": "/usr/bin:/bin"})
     assert proc.returncode == 0, proc.stderr
     results = json.loads(proc.stdout)
-    names = [*verbs, "robots list", "--help", "fk"]
+    names = [*verbs, *ROBOT_COMPUTER]
     return tmp, dict(zip(names, results, strict=True))
 
 
@@ -91,10 +95,12 @@ def test_each_verb_names_its_extra(verb: str, runtime_only: tuple[Path, dict[str
 def test_the_robot_computer_verbs_need_no_extra(runtime_only: tuple[Path, dict[str, dict]]
                                                 ) -> None:
     _, results = runtime_only
-    for verb in ("robots list", "--help", "fk"):
+    for verb in ROBOT_COMPUTER:
         assert results[verb]["code"] == 0, results[verb]
     assert "arm4" in results["robots list"]["out"]
     assert "pose: x=" in results["fk"]["out"]
+    assert "arm4       arm4   fkg-td3" in results["policies list"]["out"]
+    assert results["calibrate show"]["out"].startswith("calibration for arm4")
 
 
 def test_extras_table_matches_pyproject() -> None:
