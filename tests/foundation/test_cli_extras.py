@@ -109,3 +109,28 @@ def test_extras_table_matches_pyproject() -> None:
     for extra, modules in EXTRAS.items():
         dists = {re.split(r"[<>=!~\[ ]", req, maxsplit=1)[0].lower() for req in extras[extra]}
         assert set(modules) <= dists, (extra, modules, dists)
+
+
+def test_runtime_only_runs_the_shipped_policy_against_mock_serve(tmp_path: Path) -> None:
+    """The acceptance of a robot computer: with no extra importable, ``fkdrl run --policy
+    shipped:arm4`` drives ``fkdrl mock serve`` (another process, with the sim extra)."""
+    from mock_serve import MockServer
+
+    server = MockServer("arm4", "feetech")
+    try:
+        missing = sorted({m for modules in EXTRAS.values() for m in modules})
+        argv = ["run", "--robot", "arm4", "--port", server.path, "--protocol", "feetech",
+                "--policy", "shipped:arm4", "--block", "0.17,0.02,0.3", "--episodes", "1",
+                "--no-home", "--out", str(tmp_path / "run"), "--json"]
+        proc = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(missing),
+                               json.dumps([argv])], capture_output=True, text=True,
+                              timeout=120, check=False, cwd=tmp_path,
+                              env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    finally:
+        server.stop()
+    assert proc.returncode == 0, proc.stderr
+    (result,) = json.loads(proc.stdout)
+    assert result["code"] == 0, result["err"]
+    summary = json.loads(result["out"])
+    assert summary["successes"] == 1
+    assert (tmp_path / "run" / "run.json").is_file()
