@@ -180,7 +180,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _write_curves(run_dir: Path) -> Path | None:
-    """``curves.png`` of the run, or ``None`` (with a note) without the plot extra."""
+    """``curves.png`` of the run, or ``None`` with a note (no plot extra, no metrics): the
+    picture is a by-product, the trained run is never refused over it."""
     from hil.cli import missing_extra
     from hil.cli.plot import write_curves
 
@@ -190,8 +191,10 @@ def _write_curves(run_dir: Path) -> Path | None:
         message = missing_extra(err, "curves.png", "plot")
         if message is None:
             raise
-        print(f"fkdrl: note: no {message}", file=sys.stderr)
-        return None
+        print(f"fkdrl: note: {message}", file=sys.stderr)
+    except CliError as err:
+        print(f"fkdrl: note: no curves.png: {err}", file=sys.stderr)
+    return None
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
