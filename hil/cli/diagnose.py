@@ -46,7 +46,7 @@ def register(episodes_subparsers: argparse._SubParsersAction[argparse.ArgumentPa
                         "(default: 1.5 encoder ticks, or 0.057 deg when the resolution is "
                         "unknown)")
     p.add_argument("--max-episodes", type=integer(1, 100), default=8, metavar="N",
-                   help="episodes overlaid in joints.png (the first N; default 8)")
+                   help="episodes overlaid in joints.png (the first N)")
     p.set_defaults(func=cmd_episodes_diagnose)
 
 

@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 from hil.cli import CliError, integer, number, out_dir, robot_arg
-from policies.algos.config import ALGOS
+from policies.algos.names import ALGOS
 
 EPILOG = """\
 what it does: the recorded steps become MDP transitions (observation from the measured
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--minutes", type=number(0, 7 * 24 * 60, "min", lo_open=True),
                    default=None, help="budget: wall-clock minutes")
     p.add_argument("--judge", choices=("fk", "camera"), default="fk",
-                   help="how recorded steps are rewarded (default fk)")
+                   help="how recorded steps are rewarded")
     p.add_argument("--robot", type=robot_arg, default=None,
                    help="planning model: a corrected robot file of the run's arm (default: the "
                         "run's robot file)")
@@ -59,8 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                    help="algorithm to continue with (same update rule as the run's; default: "
                         "the run's)")
     p.add_argument("--real-ratio", type=number(0.0, 1.0), default=0.25,
-                   help="share of every batch drawn from the recorded transitions "
-                        "(default 0.25)")
+                   help="share of every batch drawn from the recorded transitions")
     p.add_argument("--no-progress", action="store_true", help="log lines only")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_finetune)

@@ -55,7 +55,7 @@ def register(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,u
     p.add_argument("--out", type=out_file, required=True, metavar="FILE",
                    help="corrected robot YAML to write")
     p.add_argument("--base", choices=("estimate", "known"), default="estimate",
-                   help="estimate the observation frame too (default), or trust the camera "
+                   help="estimate the observation frame too, or trust the camera "
                         "extrinsics exactly")
     p.add_argument("--params", default=None, metavar="NAMES",
                    help="comma-separated parameters to fit, e.g. dh[1].theta,dh[2].a "
