@@ -1,4 +1,5 @@
-"""``fkdrl episodes ls|show``: read recorded runs back, summarised or step by step.
+"""``fkdrl episodes ls|show``: read recorded runs back, summarised or step by step (``plot``:
+:mod:`hil.cli.plot`; ``diagnose``: :mod:`hil.cli.diagnose`).
 
 A damaged recording is read as far as it can be (:func:`policies.episodes.load_run`): each
 damaged file is named on one ``fkdrl: warning:`` line on stderr and the rest is shown (exit
@@ -24,7 +25,7 @@ from hil.cli.run import _fmt, _json_ready, print_summary
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    eps = subparsers.add_parser("episodes", help="summarize recorded runs")
+    eps = subparsers.add_parser("episodes", help="list, show, plot and diagnose recorded runs")
     esub = eps.add_subparsers(title="episodes commands", metavar="VERB", dest="episodes_command")
     ls = esub.add_parser("ls", help="list the episodes of a run (or the runs in a folder)")
     ls.add_argument("dir", type=Path)
