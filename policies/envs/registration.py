@@ -50,11 +50,12 @@ ENV_IDS = ("fkdrl/Reach-v0", "fkdrl/ReachPyBullet-v0")
 """The robot-generic ids (``robot=`` keyword, default arm4)."""
 
 
-def _robot(robot: RobotModel | str) -> RobotModel:
+def robot_model(robot: RobotModel | str) -> RobotModel:
+    """``robot`` as a model: a built-in name or a robot YAML path is loaded."""
     return robot if isinstance(robot, RobotModel) else load_robot(robot)
 
 
-class _WorkspaceCamera:
+class WorkspaceCamera:
     """A fixed pinhole camera over ``model``'s workspace in a PyBullet client, drawing a
     visual-only marker (no collision shape: the physics never sees it) at the target."""
 
@@ -102,13 +103,11 @@ class FKReachRenderEnv(FKReachEnv):
 
     def __init__(self, robot: RobotModel | str = "arm4", render_mode: str | None = None,
                  **kwargs: Any) -> None:
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, got "
-                             f"{render_mode!r}")
-        super().__init__(_robot(robot), **kwargs)
+        check_render_mode(render_mode)
+        super().__init__(robot_model(robot), **kwargs)
         self.render_mode = render_mode
         self._world: Any = None
-        self._camera: _WorkspaceCamera | None = None
+        self._camera: WorkspaceCamera | None = None
 
     def render(self) -> npt.NDArray[np.uint8] | None:
         if self.render_mode is None:
@@ -118,7 +117,7 @@ class FKReachRenderEnv(FKReachEnv):
         if self._world is None:
             self._world = SimWorld(self.task.model)
             self._world.place_block(100.0, 100.0, 0.0)  # out of view: the FK task has none
-            self._camera = _WorkspaceCamera(self.task.model, self._world.client)
+            self._camera = WorkspaceCamera(self.task.model, self._world.client)
         assert self._camera is not None
         n = self.task.n
         self._world.reset_joints(self._obs[:n])
@@ -131,42 +130,24 @@ class FKReachRenderEnv(FKReachEnv):
         super().close()
 
 
-def _pybullet_env_class() -> type[Any]:
-    from policies.envs.pybullet_env import PyBulletReachEnv
-
-    class PyBulletReachRenderEnv(PyBulletReachEnv):
-        """:class:`PyBulletReachEnv` by robot name, with ``render_mode="rgb_array"``."""
-
-        metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES),  # noqa: RUF012
-                                    "render_fps": RENDER_FPS}
-
-        def __init__(self, robot: RobotModel | str = "arm4", render_mode: str | None = None,
-                     **kwargs: Any) -> None:
-            if render_mode is not None and render_mode not in RENDER_MODES:
-                raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, "
-                                 f"got {render_mode!r}")
-            super().__init__(_robot(robot), **kwargs)
-            self.render_mode = render_mode
-            self._camera: _WorkspaceCamera | None = None
-
-        def render(self) -> npt.NDArray[np.uint8] | None:
-            if self.render_mode is None:
-                return None
-            if self._camera is None:
-                self._camera = _WorkspaceCamera(self.task.model, self.world.client)
-            return self._camera.render(self._goal[:3])
-
-    return PyBulletReachRenderEnv
-
-
 def make_fk(**kwargs: Any) -> FKReachRenderEnv:
     """Entry point of ``fkdrl/Reach-*``."""
     return FKReachRenderEnv(**kwargs)
 
 
 def make_pybullet(**kwargs: Any) -> Any:
-    """Entry point of ``fkdrl/ReachPyBullet-*`` (imports pybullet only now)."""
-    return _pybullet_env_class()(**kwargs)
+    """Entry point of ``fkdrl/ReachPyBullet-*`` (imports pybullet only now):
+    :class:`policies.envs.pybullet_render.PyBulletReachRenderEnv`."""
+    from policies.envs.pybullet_render import PyBulletReachRenderEnv
+
+    return PyBulletReachRenderEnv(**kwargs)
+
+
+def check_render_mode(render_mode: str | None) -> None:
+    """Refuse a render mode the environments do not have, naming those they have."""
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, got "
+                         f"{render_mode!r}")
 
 
 def env_ids() -> list[str]:
@@ -193,5 +174,14 @@ def register_envs() -> None:
             gymnasium.register(env_id, entry_point=entry, kwargs=kwargs)
 
 
-__all__ = ["ENV_IDS", "FKReachRenderEnv", "env_ids", "make_fk", "make_pybullet",
-           "register_envs"]
+__all__ = [
+    "ENV_IDS",
+    "FKReachRenderEnv",
+    "WorkspaceCamera",
+    "check_render_mode",
+    "env_ids",
+    "make_fk",
+    "make_pybullet",
+    "register_envs",
+    "robot_model",
+]
