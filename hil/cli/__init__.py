@@ -6,7 +6,10 @@ handlers so that ``fkdrl --help`` stays fast and the on-robot verbs never load a
 
 This module also holds what the verbs share: :class:`CliError`, the exit statuses, the
 argument types (``--robot``, range-checked numbers, finite number lists, id lists, baud
-rates, output paths), the bus options, and the one top-level error handler of :func:`main`.
+rates, output paths, ``--policy``/``--calibration`` files or shipped names), the bus options,
+the help formatter that shows every default (:class:`DefaultsHelpFormatter`), the progress
+bar of long steps (:class:`ProgressBar`), the optional extras and the message naming a missing
+one (:data:`EXTRAS`, :func:`needs_extra`), and the one top-level error handler of :func:`main`.
 
 Exit statuses and what reaches stderr
 -------------------------------------
@@ -14,7 +17,8 @@ Exit statuses and what reaches stderr
   the camera moved), or a bug (below);
 * ``2`` a refusal: a bad flag (refused while parsing, before anything runs, with the accepted
   range: ``fkdrl: error: --rate: expected a number in [1, 1000] Hz, got inf``), a bad or
-  damaged file, a servo bus that does not answer, a path that cannot be written. One line
+  damaged file, a servo bus that does not answer, a path that cannot be written, an optional
+  extra that is not installed (``pip install 'fkdrl-hil[sim]'``). One line
   ``fkdrl: error: ...``;
 * ``3`` a safe stop of the runner (``fkdrl run`` and ``fkdrl demo`` return it themselves);
 * any other exception is a bug: one line saying so and where its traceback was written
