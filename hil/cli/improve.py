@@ -28,8 +28,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.cli import EXIT_SAFE_STOP, SEED, CliError, add_realism_options, integer, out_dir, robot_arg
-from policies.algos.config import ALGOS
+from hil.cli import (
+    EXIT_SAFE_STOP,
+    SEED,
+    CliError,
+    add_realism_options,
+    calibration_file,
+    integer,
+    out_dir,
+    policy_file,
+    robot_arg,
+)
+from policies.algos.names import ALGOS
 
 STATE_FILE = "improve.json"
 STATE_FORMAT = "fkdrl-improve/1"
@@ -62,22 +72,24 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robot", type=robot_arg, required=True,
                    help="the arm's robot file (built-in name or YAML)")
-    p.add_argument("--policy", type=Path, required=True, help="exported .onnx policy to start from")
+    p.add_argument("--policy", type=policy_file, required=True,
+                   help="exported .onnx policy to start from (or shipped:arm4)")
     p.add_argument("--run", type=Path, default=None,
                    help="its training run directory (default: found by the policy's run id)")
     p.add_argument("--runs", type=Path, default=Path("runs"),
-                   help="where to look for that run (default runs/)")
+                   help="where to look for that run")
     p.add_argument("--rounds", type=integer(1, 50), default=3,
-                   help="learning rounds (default 3)")
+                   help="learning rounds")
     p.add_argument("--episodes-per-round", type=integer(1, 1000), default=10,
-                   help="episodes recorded per round (default 10)")
+                   help="episodes recorded per round")
     p.add_argument("--out", type=out_dir, required=True, help="folder of the rounds")
     p.add_argument("--strategy", choices=STRATEGIES, default="both",
-                   help="what each round learns (default both; see fkdrl improve --help)")
+                   help="what each round learns: identify (fit the arm, then fine-tune in that "
+                        "model), finetune (with the recorded transitions) or both")
     p.add_argument("--judge", choices=("fk", "camera"), default="fk",
-                   help="how recorded steps are rewarded when fine-tuning (default fk)")
+                   help="how recorded steps are rewarded when fine-tuning")
     p.add_argument("--updates", type=integer(1, 10**7), default=2000,
-                   help="fine-tuning updates per round (default 2000)")
+                   help="fine-tuning updates per round")
     p.add_argument("--algo", choices=ALGOS, default=None,
                    help="fine-tuning algorithm (default: the run's)")
     p.add_argument("--seed", type=SEED, default=0,
@@ -88,9 +100,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     src.add_argument("--port", help="servo bus port or URL of the real arm")
     p.add_argument("--protocol", default=None,
                    help="servo protocol (default: the robot's family; mock: feetech)")
-    p.add_argument("--calibration", type=Path,
-                   help="calibration file (hardware: required; mock: default the shipped one, "
-                        "or the wizard's on the mock, made again for every session)")
+    p.add_argument("--calibration", type=calibration_file,
+                   help="calibration file or shipped name, shipped:arm4 (hardware: required; "
+                        "mock: default the shipped one, or the wizard's on the mock, made "
+                        "again for every session)")
     p.add_argument("--camera", help="hardware: camera index or URL")
     p.add_argument("--max-steps", type=integer(1, 10_000), default=None,
                    help="MDP steps per episode (default: the policy's)")
