@@ -132,10 +132,27 @@ def shows_default(action: argparse.Action) -> bool:
     return not isinstance(action, argparse._SubParsersAction)
 
 
+def _int_ranges(values: Sequence[int]) -> str:
+    """``[0, 1, 2, 3, 7]`` -> ``"0-3,7"`` (the id-list syntax of :func:`parse_ids`)."""
+    parts: list[str] = []
+    start = prev = values[0]
+    for v in [*values[1:], None]:
+        if v is not None and v == prev + 1:
+            prev = v
+            continue
+        parts.append(str(start) if start == prev else f"{start}-{prev}")
+        if v is not None:
+            start = prev = v
+    return ",".join(parts)
+
+
 def default_text(action: argparse.Action) -> str:
-    """What ``--help`` prints as ``action``'s default (``(default: TEXT)``)."""
+    """What ``--help`` prints as ``action``'s default (``(default: TEXT)``); a list of
+    consecutive integers (servo ids) as ranges, ``0-253``."""
     value = action.default
     if isinstance(value, list | tuple):
+        if value and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            return _int_ranges(list(value))
         return ",".join(str(v) for v in value)
     return str(value)
 

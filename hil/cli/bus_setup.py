@@ -70,7 +70,7 @@ def register_bus_verbs(verbs: argparse._SubParsersAction) -> None:  # type: igno
                        help="baud rates to look for the servo at (default: every rate of "
                             "the family, the bus rate first)")
     setup.add_argument("--ids", type=parse_ids, default=list(range(0, 254)),
-                       help="ids to look for the servo at (default 0-253)")
+                       help="ids to look for the servo at")
     setup.set_defaults(func=cmd_setup)
 
 

@@ -66,3 +66,9 @@ def test_defaults_set_by_the_verb_are_the_ones_shown(capsys: pytest.CaptureFixtu
 def test_version(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--version"]) == 0
     assert re.fullmatch(r"fkdrl \S+\n", capsys.readouterr().out)
+
+
+def test_a_default_id_list_reads_as_ranges() -> None:
+    action = argparse.Action(["--ids"], "ids", default=[*range(0, 254), 300, 302, 303])
+    assert default_text(action) == "0-253,300,302-303"
+    assert default_text(argparse.Action(["--x"], "x", default=[0.5, 1.0])) == "0.5,1.0"
