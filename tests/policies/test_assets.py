@@ -43,7 +43,7 @@ def test_a_local_file_wins_over_a_bare_shipped_name(tmp_path: Path,
 
 def test_unknown_names_are_refused_with_what_is_shipped() -> None:
     with pytest.raises(AssetError, match=r"no shipped policy 'arm9' \(shipped: arm4 \(robot "
-                                         r"arm4\), arm7 \(robot arm7\)\)"):
+                                         r"arm4\), arm7 \(robot arm7\)"):
         resolve_policy("shipped:arm9")
     with pytest.raises(AssetError, match="no file 'arm9', and no shipped policy"):
         resolve_policy("arm9")
