@@ -107,6 +107,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--camera", help="hardware: camera index or URL")
     p.add_argument("--max-steps", type=integer(1, 10_000), default=None,
                    help="MDP steps per episode (default: the policy's)")
+    p.add_argument("--go-on-after-stop", action="store_true",
+                   help="when a session ends in a safe stop (a fault, or the safety filter "
+                        "refusing the policy's commands), learn from what it recorded and go on "
+                        "instead of stopping improve; the stop is noted in the round")
     add_realism_options(p)
     p.set_defaults(func=cmd_improve)
 
@@ -365,13 +369,19 @@ def cmd_improve(args: argparse.Namespace) -> int:
             note(f"round {r}: {args.episodes_per_round} episodes with {policy}")
             summary, code = _session(args, entry["robot"], policy, session,
                                      args.seed * 1000 + r)
-            if code != 0:
+            stops = [st.get("cause") for st in summary.get("safe_stops", [])]
+            if code != 0 and not (args.go_on_after_stop and code == EXIT_SAFE_STOP):
                 print_rounds(state)
                 note(f"round {r}: the session stopped (exit {code}); run the same command to "
-                     "continue")
+                     "run it again, or add --go-on-after-stop to learn from what it recorded")
                 return code if code == EXIT_SAFE_STOP else EXIT_SAFE_STOP
             recording = session / "recording" if args.mock else session
-            entry["session"] = _figures(summary, recording.relative_to(args.out))
+            figures = _figures(summary, recording.relative_to(args.out))
+            entry["session"] = figures
+            if code != 0:
+                figures["safe_stops"] = stops
+                note(f"round {r}: the session stopped safely ({'; '.join(map(str, stops))}); "
+                     "learning from what it recorded (--go-on-after-stop)")
             save()
         if r == args.rounds:
             break
