@@ -218,3 +218,39 @@ def test_a_corrupt_episode_is_refused_by_name(tmp_path: Path) -> None:
     task = ReachTask(load_robot("arm4"))
     with pytest.raises(FinetuneError, match=r"episode_0001\.parquet"):
         real_transitions(task, [tmp_path / "rec"], "fk")
+
+
+def test_improve_after_a_safe_stop(parent: dict[str, Path], monkeypatch: pytest.MonkeyPatch,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """A session that ends in a safe stop stops improve (exit 3) unless --go-on-after-stop,
+    which learns from what the session recorded and notes the stop."""
+    import shutil
+
+    import hil.cli.improve as improve
+
+    summary = json.loads((parent["dir"] / "worn" / "summary.json").read_text())
+    calls: list[int] = []
+
+    def session(args: object, robot: str, policy: Path, out: Path, seed: int
+                ) -> tuple[dict[str, object], int]:
+        calls.append(seed)
+        shutil.copytree(parent["dir"] / "worn", out)
+        if len(calls) == 1:
+            return {**summary, "safe_stops": [{"cause": "safety filter refused"}]}, 3
+        return summary, 0
+
+    monkeypatch.setattr(improve, "_session", session)
+    out = parent["dir"] / "improve-stop"
+    argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]), "--run",
+            str(parent["run"]), "--mock", "--rounds", "1", "--episodes-per-round", "3",
+            "--updates", "20", "--out", str(out)]
+    assert main(argv) == 3
+    assert "--go-on-after-stop" in capsys.readouterr().err
+    state = json.loads((out / "improve.json").read_text())
+    assert state["rounds"][0]["session"] is None
+    calls.clear()
+    assert main([*argv, "--go-on-after-stop"]) == 0
+    state = json.loads((out / "improve.json").read_text())
+    assert state["rounds"][0]["session"]["safe_stops"] == ["safety filter refused"]
+    assert state["rounds"][0]["learned"]["transitions"] == 9
+    assert list((out / "round-0").glob("session.incomplete-*"))  # the cut-off one, kept aside
