@@ -20,8 +20,11 @@ expected pose. Printed per arm, profile and pose set:
 
 * *seen*: detection rate over all poses; *visible*: the poses where the marker's printed face
   turns towards the camera (normal within 75 degrees of the line of sight) with its corners in
-  the image, and the rate among those (misses there are the arm's links in the way, or a
-  marker too small or too oblique to trust);
+  the image and no link of the arm on the line from the camera to any of its corners (a ray
+  test), and the rate among those (misses there: a marker too small, too oblique or too
+  ambiguous to trust, each reason counted); *behind links*: facing the camera, in the image,
+  but a link in the way of at least one corner, and how many of those were still seen (only
+  a marker whose outline stays whole, the ray passing a link's edge, can be);
 * observed-vs-true tool position error p50 / p90 / max (mm) and orientation error p50 (deg)
   over the poses seen (against the simulator's true tool pose), and *wrong*: observations
   more than 10 mm off (a pose that should have been no observation);
@@ -82,6 +85,22 @@ def visible(marker: ToolMarker, cam: Any, T_base_cam: np.ndarray, T_bt: np.ndarr
                 and (uv[:, 1] < cam.height).all())
 
 
+def hidden_by_links(world: SimWorld, marker: ToolMarker, T_base_cam: np.ndarray,
+                    T_bt: np.ndarray) -> bool:
+    """Whether a ray from the camera to any marker corner hits the arm first (the marker
+    itself has no collision shape; the arm's links do)."""
+    import pybullet as pb
+
+    T = T_bt @ marker.T_tool_marker
+    corners = marker.corner_points() @ T[:3, :3].T + T[:3, 3]
+    eye = T_base_cam[:3, 3]
+    # Stop just short of the corner: the marker sits 1.5 mm off the link's surface.
+    ends = [eye + (c - eye) * (1.0 - 0.004 / np.linalg.norm(c - eye)) for c in corners]
+    hits = pb.rayTestBatch([eye.tolist()] * 4, [e.tolist() for e in ends],
+                           physicsClientId=world.client)
+    return any(h[0] == world.robot for h in hits)
+
+
 def measure(model: RobotModel, realism: Realism | None, qs: np.ndarray,
             observer: ToolObserver) -> dict[str, Any]:
     world = SimWorld(model, realism=realism)
@@ -90,7 +109,7 @@ def measure(model: RobotModel, realism: Realism | None, qs: np.ndarray,
         world.place_block(3.0, 3.0, 0.0)  # off the table: the block is not what is measured
         zero = np.zeros(model.n_joints) if realism is None else \
             np.asarray(realism.servos.zero_offset, np.float64)
-        seen = vis = vis_seen = 0
+        seen = vis = vis_seen = hid = hid_seen = 0
         pos, rot, cost = [], [], []
         missed: dict[str, int] = {}
         for q in qs:
@@ -102,7 +121,10 @@ def measure(model: RobotModel, realism: Realism | None, qs: np.ndarray,
             obs, why = observer(img, fk(model, reading))
             cost.append(time.perf_counter() - t0)
             v = visible(cam.attached[0].marker, cam.intrinsics, cam.T_base_cam, T_true)
+            h = v and hidden_by_links(world, cam.attached[0].marker, cam.T_base_cam, T_true)
+            v = v and not h
             vis += v
+            hid += h
             if obs is None:
                 if v:  # in view and facing the camera, yet no observation: why
                     key = why.split("(")[0].split(":")[0].strip()
@@ -110,6 +132,7 @@ def measure(model: RobotModel, realism: Realism | None, qs: np.ndarray,
                 continue
             seen += 1
             vis_seen += v
+            hid_seen += h
             pos.append(float(np.linalg.norm(obs.position - T_true[:3, 3])) * 1e3)
             if obs.orientation_known:
                 rot.append(float(np.degrees(rotation_angle_between(obs.T_base_tool[:3, :3],
@@ -118,6 +141,7 @@ def measure(model: RobotModel, realism: Realism | None, qs: np.ndarray,
         world.close()
     p = np.array(pos) if pos else np.full(1, np.nan)
     return {"poses": len(qs), "seen": seen, "visible": vis, "visible_seen": vis_seen,
+            "hidden": hid, "hidden_seen": hid_seen,
             "p50": float(np.median(p)), "p90": float(np.percentile(p, 90)),
             "max": float(p.max()), "rot_p50": float(np.median(rot)) if rot else math.nan,
             "position_only": seen - len(rot),
@@ -128,7 +152,8 @@ def measure(model: RobotModel, realism: Realism | None, qs: np.ndarray,
 def line(label: str, r: dict[str, Any]) -> str:
     n, s, v, vs = r["poses"], r["seen"], r["visible"], r["visible_seen"]
     return (f"{label:<24} seen {s:>3}/{n:<3} {100 * s / n:5.1f} %   visible {v:>3}, seen "
-            f"{100 * vs / max(v, 1):5.1f} %   pos p50 {r['p50']:5.2f} p90 {r['p90']:5.2f} max "
+            f"{100 * vs / max(v, 1):5.1f} %   behind links {r['hidden']:>2} (seen "
+            f"{r['hidden_seen']})   pos p50 {r['p50']:5.2f} p90 {r['p90']:5.2f} max "
             f"{r['max']:6.2f} mm   rot p50 {r['rot_p50']:4.2f} deg   position-only "
             f"{r['position_only']:>2}   wrong {r['wrong']}   detect {r['cost_ms']:4.1f} ms"
             + ("".join(f"\n{'':<26}visible, not seen: {k} x{n}" for k, n in r["missed"].items())))

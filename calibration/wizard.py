@@ -166,6 +166,9 @@ def run_wizard(model: RobotModel, out: str | Path, env: WizardEnv,
             continue
         env.say(f"{title}")
         cal = runners[step](cal)
+        if step in ("intrinsics", "extrinsics") and cal.steps.get("marker") == "done":
+            # The marker's mount was measured through the camera just replaced: again.
+            cal = cal.with_step("marker", "pending")
         save_calibration(path, cal)
         env.say(f"{title}: done, saved to {path}")
     return cal

@@ -276,8 +276,9 @@ class RunnerConfig:
     blocked or overloaded. ``tracking_error_rad = None`` switches the monitor off.
 
     ``judge``: what success and reward are computed from, ``"fk"`` (forward kinematics of the
-    readings) or ``"camera"`` (the tool marker); ``observe_timeout``: most seconds the runner
-    waits, ticking, for the frame of an observation (see the module docstring).
+    readings) or ``"camera"`` (the tool marker); ``observe_timeout``: most seconds (of the
+    camera's clock) the runner waits, ticking, for the frame of an observation (see the module
+    docstring).
     """
 
     rate_hz: float = 100.0
@@ -914,13 +915,15 @@ class PolicyRunner:
         seen, or no frame in time)."""
         assert self.camera is not None
         q_last: FloatArray | None = None
+        # On the camera's clock, like the frames' times: a lock-stepped mock's loop clock runs
+        # ahead of the wall time a render takes.
         t_req = self.camera.clock()
         self.camera.request()
-        deadline = self.clock() + self.config.observe_timeout
+        deadline = t_req + self.config.observe_timeout
         while True:
             fr = self.camera.peek()
             fresh = fr is not None and fr.timestamp >= t_req
-            if not fresh and self.clock() >= deadline:
+            if not fresh and self.camera.clock() >= deadline:
                 self._count("observe_timeout")
                 self.last_observation = None
                 self.last_observation_reason = (f"no camera frame within "

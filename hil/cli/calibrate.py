@@ -528,6 +528,8 @@ def cmd_hand_eye(args: argparse.Namespace) -> int:
                         extrinsics_report=res.report())
     if cal.steps.get("check") == "done":
         cal = cal.with_step("check", "pending")  # it checked the extrinsics replaced here
+    if cal.steps.get("marker") == "done":  # its mount was measured through the camera pose
+        cal = cal.with_step("marker", "pending")  # replaced here: the wizard measures it again
     save_calibration_or_fail(args.out, cal)
     if args.json:
         print(json.dumps({"T_base_cam": res.T_base_cam.tolist(), **res.report()}, indent=2))

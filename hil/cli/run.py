@@ -281,6 +281,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     model = args.robot
     policy = _load_policy(args.policy, model)
     cfg, safety, config_file = _configs(args, model)
+    if args.camera == "mock" and "observe_timeout" not in config_file.given.get("runner", ()):
+        from dataclasses import replace
+
+        cfg = replace(cfg, observe_timeout=5.0)  # the mock's CPU renderer: up to seconds a frame
     servo_map = None
     calib = None
     if args.calibration is not None:

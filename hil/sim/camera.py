@@ -206,6 +206,11 @@ class _RenderProcess:
                                        markers))
         self._proc.start()
         child.close()
+        # Wait until the copy is built (an import of PyBullet and a world: seconds), so that
+        # the first frame asked for is not late by that much.
+        if not self._conn.poll(120.0) or self._conn.recv() != "ready":
+            self.close()
+            raise RuntimeError("the render process did not start")
 
     @staticmethod
     def state_of(world: SimWorld) -> tuple[list[float], tuple[object, object]]:
@@ -239,6 +244,7 @@ def _render_worker(conn: object, model: RobotModel, config: object, realism: obj
     assert isinstance(conn, Connection)
     world = SimWorld(model, config, realism)  # type: ignore[arg-type]
     bodies = [SimToolMarker(world, m) for m in markers]
+    conn.send("ready")
     try:
         while True:
             msg = conn.recv()
