@@ -11,8 +11,9 @@ camera renders the arm with its marker (:func:`hil.sim.camera.mock_tool_marker`)
 
 * *reach* poses: the joint solutions of reach targets drawn uniformly over the robot's
   workspace (where episodes end), and
-* *random* poses: joints drawn uniformly within 60 % of their limits, tool above the table
-  (where the arm's own links, and the marker's back, get in the way);
+* *turned* poses: each reach pose with every joint turned by up to 45 degrees either way,
+  tool above the table (the arm around the workspace with its tool turned every way: the
+  marker's back, and the arm's own links, get in the way);
 
 and :class:`calibration.marker.ToolObserver` looks for the tool, given the forward kinematics
 of the readings (joints plus the worn arm's zero offsets, as its encoders report them) as the
@@ -64,12 +65,19 @@ def reach_poses(model: RobotModel, n: int, rng: np.random.Generator) -> np.ndarr
     return solve_ik(model, targets, starts)
 
 
-def random_poses(model: RobotModel, n: int, rng: np.random.Generator) -> np.ndarray:
+def turned_poses(model: RobotModel, reach: np.ndarray, rng: np.random.Generator,
+                 turn_deg: float = 45.0) -> np.ndarray:
+    """Each reach pose with every joint turned by up to ``turn_deg`` either way (within its
+    limits), the tool kept 3 cm above the table: the arm anywhere around the workspace, its
+    tool turned every way, its links between the camera and the marker where they may be."""
     out = []
-    while len(out) < n:
-        q = rng.uniform(model.lower * 0.6, model.upper * 0.6)
-        if fk(model, q)[2, 3] > model.table_height + 0.03:
-            out.append(q)
+    for q0 in reach:
+        while True:
+            q = np.clip(q0 + rng.uniform(-1.0, 1.0, q0.shape) * math.radians(turn_deg),
+                        model.lower, model.upper)
+            if fk(model, q)[2, 3] > model.table_height + 0.03:
+                out.append(q)
+                break
     return np.array(out)
 
 
@@ -171,8 +179,8 @@ def main() -> None:
     for name in args.robots.split(","):
         model = load_robot(name)
         rng = np.random.default_rng(12345)
-        sets = {"reach": reach_poses(model, args.poses, rng),
-                "random": random_poses(model, args.poses, rng)}
+        reach = reach_poses(model, args.poses, rng)
+        sets = {"reach": reach, "turned": turned_poses(model, reach, rng)}
         world = SimWorld(model)
         cam = default_virtual_camera(world, marker=None)
         truth = ToolObserver(mock_tool_marker(model), cam.intrinsics, cam.T_base_cam)

@@ -269,9 +269,9 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
         verdict = f"success in {result.steps} steps" if result.success else \
             f"{result.status} after {result.steps} steps"
         obs = result.extra.get("obs_pos_error", math.nan)
+        seen = f"camera {obs * 1e3:.1f} mm, " if math.isfinite(obs) else ""
         note(f"episode {result.index}: {verdict}; final error FK {result.pos_error * 1e3:.1f} mm, "
-             f"camera {obs * 1e3:.1f} mm, simulator {pos * 1e3:.1f} mm; block located "
-             f"{loc_err * 1e3:.1f} mm from truth")
+             f"{seen}simulator {pos * 1e3:.1f} mm; block located {loc_err * 1e3:.1f} mm from truth")
         if runner.last_frame is not None:
             tiles.append(_caption(
                 _draw_detection(runner.last_frame.image, runner.last_detection, ""),
