@@ -245,16 +245,16 @@ class MarkerDetector:
                roi: tuple[int, int, int, int] | None = None) -> tuple[FloatArray | None, str]:
         """Corners ``(4, 2)`` px of the marker in a BGR or grey image, or ``None`` and why.
         ``roi = (x0, y0, x1, y1)`` (px) looks only there (much faster on a small window)."""
-        img = np.asarray(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY),
-                         np.uint8)
         x0 = y0 = 0
         if roi is not None:
-            h, w = img.shape[:2]
+            h, w = image.shape[:2]
             x0, y0 = max(0, int(roi[0])), max(0, int(roi[1]))
             x1, y1 = min(w, int(roi[2])), min(h, int(roi[3]))
             if x1 - x0 < 8 or y1 - y0 < 8:
                 return None, "marker expected outside the image"
-            img = img[y0:y1, x0:x1]
+            image = image[y0:y1, x0:x1]
+        img = np.asarray(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY),
+                         np.uint8)
         corners, ids, _ = self._detector.detectMarkers(img)
         if ids is None:
             return None, "marker not found"
@@ -315,20 +315,17 @@ def refine_corners(gray: npt.NDArray[np.uint8], corners: FloatArray, cells: int 
         half_n = len(offs) // 2
         lo = prof[:, :half_n].min(axis=1)
         hi = prof[:, -half_n:].max(axis=1)
-        pts = []
-        for i in range(len(ts)):
-            if hi[i] - lo[i] < min_contrast:
-                continue
-            mid = (lo[i] + hi[i]) / 2.0
-            cross = np.nonzero((prof[i, :-1] < mid) & (prof[i, 1:] >= mid))[0]
-            if len(cross) == 0:
-                continue
-            j = int(cross[0])
-            f = (mid - prof[i, j]) / (prof[i, j + 1] - prof[i, j])
-            pts.append(base[i] + (offs[j] + f * step) * n)
-        if len(pts) < 3:
+        mid = ((lo + hi) / 2.0)[:, None]
+        up = (prof[:, :-1] < mid) & (prof[:, 1:] >= mid)  # dark to bright, going out
+        ok = up.any(axis=1) & (hi - lo >= min_contrast)
+        if ok.sum() < 3:
             return None
-        vx, vy, x0, y0 = cv2.fitLine(np.array(pts, np.float32), cv2.DIST_L2, 0, 0.01,
+        rows = np.nonzero(ok)[0]
+        j = up[rows].argmax(axis=1)  # the first crossing from inside
+        p0, p1 = prof[rows, j], prof[rows, j + 1]
+        f = (mid[rows, 0] - p0) / (p1 - p0)
+        pts = base[rows] + ((offs[j] + f * step)[:, None]) * n
+        vx, vy, x0, y0 = cv2.fitLine(pts.astype(np.float32), cv2.DIST_L2, 0, 0.01,
                                      0.01).ravel()
         lines.append((np.array([x0, y0], np.float64), np.array([vx, vy], np.float64)))
     out = np.empty((4, 2))
