@@ -234,9 +234,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.set_defaults(func=cmd_board)
 
     p = cs.add_parser(
-        "wizard", help="step-by-step calibration: servos, intrinsics, extrinsics, check",
-        description="Walks through servo calibration, camera intrinsics, extrinsics and a "
-                    "final check; every step can be skipped, and a stopped wizard resumes. "
+        "wizard", help="step-by-step calibration: servos, intrinsics, extrinsics, marker, check",
+        description="Walks through servo calibration, camera intrinsics, extrinsics, the tool "
+                    "marker's mount and a final check; every step can be skipped, and a "
+                    "stopped wizard resumes. "
                     "With --mock the PyBullet mock world plays the person.")
     p.add_argument("--robot", type=robot_arg, required=True)
     p.add_argument("--port", help="servo bus port or URL")

@@ -75,7 +75,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     run.add_argument("--calibration", type=calibration_file,
                      help="calibration file (servo map; camera for block localization)")
     run.add_argument("--camera", help="camera: device index, image/folder/video path, or "
-                                      "'mock' (only with an in-process simservo:// port)")
+                                      "'mock' (only with an in-process simservo:// port); "
+                                      "locates the block, and, when the calibration holds "
+                                      "the tool marker, sees the tool after every step "
+                                      "(also with --target)")
     run.add_argument("--target", type=floats(6), metavar="X,Y,Z,HEADING,PITCH,ROLL",
                      help="fixed target pose in the base frame (m, rad) instead of the camera")
     run.add_argument("--block", type=floats(3), metavar="X,Y,YAW",
