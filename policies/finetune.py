@@ -92,7 +92,9 @@ def _sha256(path: Path) -> str:
 
 
 def _judged(task: ReachTask, tr: Transitions, judge: str) -> tuple[Any, Any, Any, Any, Any]:
-    """``(obs, next_obs, reward, terminated, keep)`` of one episode's transitions."""
+    """``(obs, next_obs, reward, terminated, keep)`` of one episode's transitions: the
+    observations with the planning model's FK, the judged reward and success, and which
+    steps the judge could judge (``camera``: the steps with an observation)."""
     n = task.n
     q, q_next = tr.obs[:, :n], tr.next_obs[:, :n]
     p_g = tr.obs[:, n + 6:]

@@ -56,15 +56,24 @@ def test_recomputed_rewards_equal_the_recorded_ones(parent: dict[str, Path]) -> 
     np.testing.assert_allclose(real.reward, recorded, rtol=1e-9, atol=1e-9)
 
 
-def test_the_camera_judge_needs_observations(parent: dict[str, Path]) -> None:
+def test_the_camera_judge_rewards_the_observed_tool(parent: dict[str, Path],
+                                                     tmp_path: Path) -> None:
+    """Judged by camera, a step's reward comes from the tool pose the marker gave; a
+    recording without a single observation is refused, saying so."""
     model = load_robot("arm4")
     task = ReachTask(model, read_config(parent["run"]).task)
+    fk_judged = real_transitions(task, [parent["recording"]], "fk")
+    cam = real_transitions(task, [parent["recording"]], "camera")
+    assert len(cam) == len(fk_judged) == 9  # the marker was seen after every step
+    assert not np.allclose(cam.reward, fk_judged.reward)  # a worn arm: FK is not the tool
     rec = load_run(parent["recording"])
-    seen = any(e.table().column("p_obs").null_count < e.rows for e in rec.episodes)
-    if seen:
-        pytest.skip("the recording holds camera observations")
-    with pytest.raises(FinetuneError, match="9 steps without a camera observation"):
-        real_transitions(task, [parent["recording"]], "camera")
+    seen = np.concatenate([episode_transitions(e.table(), e.status).next_p_obs
+                           for e in rec.episodes])
+    d = task.distance(seen, cam.obs[:, task.n + 6:])
+    np.testing.assert_array_equal(cam.terminated, task.success(d))
+    _synthetic_recording(tmp_path / "blind", [2], ["complete"])
+    with pytest.raises(FinetuneError, match="2 steps without a camera observation"):
+        real_transitions(ReachTask(model), [tmp_path / "blind"], "camera")
 
 
 def test_finetune_learns_the_arm_keeps_the_recording_and_names_its_lineage(
