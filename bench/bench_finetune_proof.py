@@ -43,7 +43,7 @@ def main() -> None:
     args = ap.parse_args()
     ideal = _ideal(args.ideal)
     curves: list[tuple[str, list[int], list[float]]] = []
-    print("improve folder          strategy  robot  arm  episodes  true success  before -> "
+    print("improve folder          strategy  algo      robot  arm  episodes  true success  before -> "
           "after (ideal)   closed   true pos mean mm before -> after (ideal)   closed")
     for d in args.improve:
         state: dict[str, Any] = json.loads((d / "improve.json").read_text())
@@ -61,14 +61,16 @@ def main() -> None:
                      ideal_r.get("true_success", 1.0))
         ce = _closed(b["true_pos_mean_mm"], a["true_pos_mean_mm"],
                      ideal_r.get("true_pos_mean_mm", 0.0))
-        print(f"{d.name:<22}  {st['strategy']:<8}  {robot:<5}  {st['realism_seed']:3d}  "
+        algo = st.get("algo") or "the run's"
+        print(f"{d.name:<22}  {st['strategy']:<8}  {algo:<9} {robot:<5}  {st['realism_seed']:3d}  "
               f"{used:8d}  {b['true_success_rate'] * 100:5.1f}% -> "
               f"{a['true_success_rate'] * 100:5.1f}% ({ideal_r.get('true_success', 1.0) * 100:5.1f}%)"
               f"  {'-' if cs is None else f'{cs * 100:5.0f}%'}   "
               f"{b['true_pos_mean_mm']:6.2f} -> {a['true_pos_mean_mm']:6.2f} "
               f"({ideal_r.get('true_pos_mean_mm', 0.0):5.2f})            "
               f"{'-' if ce is None else f'{ce * 100:5.0f}%'}")
-        curves.append((f"{robot} arm {st['realism_seed']} ({st['strategy']})",
+        curves.append((f"{robot} arm {st['realism_seed']} ({st['strategy']}, "
+                       f"{st.get('algo') or 'fkg-td3'})",
                        [per * k for k in range(len(rounds))],
                        [r["session"]["true_success_rate"] * 100 for r in rounds]))
     if args.plot is not None and curves:
