@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from policies.episodes import RecordingError, load_run
+from policies.episodes import RecordingError, episode_tables
 from policies.kinematics import matrix_from_euler
 from policies.robot import RobotModel
 
@@ -74,14 +74,6 @@ class RecordedPoses:
         return "recordings " + ", ".join(parts)
 
 
-def _check_robot(directory: Path, meta: dict[str, object], model: RobotModel) -> None:
-    robot = meta.get("robot")
-    name = robot.get("name") if isinstance(robot, dict) else None
-    if isinstance(name, str) and name != model.name:
-        raise RecordedPosesError(f"{str(directory)!r} is a recording of robot {name!r}, not "
-                                 f"{model.name!r}")
-
-
 def poses_from_recordings(model: RobotModel, directories: Sequence[str | Path], *,
                           max_reprojection_px: float = MAX_REPROJECTION_PX) -> RecordedPoses:
     """Gather identification samples from the run directories ``directories`` (see the
@@ -103,19 +95,12 @@ def poses_from_recordings(model: RobotModel, directories: Sequence[str | Path], 
     too_blurred = f"reprojection error above {max_reprojection_px:g} px"
     for directory in directories:
         d = Path(directory)
+        episodes = samples = 0
         try:
-            rec = load_run(d)
+            tables = list(episode_tables(d, robot=model.name))
         except RecordingError as err:
             raise RecordedPosesError(str(err)) from err
-        _check_robot(d, rec.meta, model)
-        episodes = samples = 0
-        for e in rec.episodes:
-            if not e.readable:
-                continue
-            try:
-                table = e.table()
-            except RecordingError:
-                continue
+        for e, table in tables:
             q_type = table.schema.field("q").type
             if getattr(q_type, "list_size", n) != n:
                 raise RecordedPosesError(

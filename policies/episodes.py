@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
@@ -678,19 +678,41 @@ def episode_transitions(table: pa.Table, status: str = STATUS_COMPLETE) -> Trans
         command=np.array(parts["command"]), next_p_obs=np.array(parts["next_p_obs"]))
 
 
+def episode_tables(directory: str | Path, *, robot: str | None = None, strict: bool = False
+                   ) -> Iterator[tuple[EpisodeRecord, pa.Table]]:
+    """The episodes of a run directory with their tables, in episode order; a damaged episode
+    gives what it still holds. ``robot``: refuse (:class:`RecordingError`) a recording that
+    ``run.json`` says is of another robot. ``strict``: refuse an episode file that exists and
+    cannot be read, naming it (by default it is skipped, as is an episode that ``run.json``
+    lists and the process never wrote)."""
+    d = Path(directory)
+    rec = load_run(d)
+    meta_robot = rec.meta.get("robot")
+    name = meta_robot.get("name") if isinstance(meta_robot, dict) else None
+    if robot is not None and isinstance(name, str) and name != robot:
+        raise RecordingError(f"{str(d)!r} is a recording of robot {name!r}, not {robot!r}")
+    for e in rec.episodes:
+        if not e.readable:
+            if strict and e.path.exists():
+                why = "; ".join(str(x) for x in e.damage) or f"{str(e.path)!r} is unreadable"
+                raise RecordingError(f"a recorded episode cannot be read: {why}")
+            continue
+        try:
+            table = e.table()
+        except RecordingError:
+            if strict:
+                raise
+            continue
+        yield e, table
+
+
 def load_transitions(directory: str | Path) -> Transitions:
     """The transitions of every readable episode of a run, in episode order (a damaged
     episode gives what it still holds; an unreadable one nothing)."""
     rec = load_run(directory)
     parts = []
     n: int | None = None
-    for e in rec.episodes:
-        if not e.readable:
-            continue
-        try:
-            table = e.table()
-        except RecordingError:
-            continue
+    for e, table in episode_tables(directory):
         n = _joints_of(table.schema)
         parts.append(episode_transitions(table, e.status))
     if n is None:

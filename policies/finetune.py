@@ -47,7 +47,7 @@ from policies.algos.run_dir import (
     run_id,
 )
 from policies.arrival import ArrivalError, ArrivalModel, fit_arrival
-from policies.episodes import RecordingError, Transitions, episode_transitions, load_run
+from policies.episodes import RecordingError, Transitions, episode_tables, episode_transitions
 from policies.robot import RobotModel
 from policies.task import ReachTask
 
@@ -133,27 +133,13 @@ def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: 
     files: list[tuple[str, str]] = []
     episodes = left_out = 0
     for directory in directories:
-        d = Path(directory)
         try:
-            rec = load_run(d)
+            tables = list(episode_tables(directory, robot=task.model.name, strict=True))
         except RecordingError as err:
-            raise FinetuneError(str(err)) from err
-        robot = rec.meta.get("robot")
-        name = robot.get("name") if isinstance(robot, dict) else None
-        if isinstance(name, str) and name != task.model.name:
-            raise FinetuneError(f"{str(d)!r} is a recording of robot {name!r}, not "
-                                f"{task.model.name!r}")
-        for e in rec.episodes:
-            if not e.readable and e.path.exists():
-                why = "; ".join(str(d) for d in e.damage) or f"{str(e.path)!r} is unreadable"
-                raise FinetuneError(f"a recorded episode cannot be read: {why}: move it out of "
-                                    "the recording (or repair it) to fine-tune on the rest")
-            if not e.readable:
-                continue  # listed in run.json but never written (the process died first)
-            try:
-                table = e.table()
-            except RecordingError as err:
-                raise FinetuneError(f"a recorded episode cannot be read: {err}") from err
+            raise FinetuneError(f"{err}: move it out of the recording (or repair it) to "
+                                "fine-tune on the rest" if "cannot be read" in str(err)
+                                else str(err)) from err
+        for e, table in tables:
             tr = episode_transitions(table, e.status)
             if tr.obs.shape[1] != n + 12:
                 raise FinetuneError(f"{str(e.path)!r} records {tr.obs.shape[1] - 12} joints; "
