@@ -46,6 +46,7 @@ from typing import Any, NoReturn
 COMMAND_MODULES: tuple[str, ...] = (
     "hil.cli.robots",
     "hil.cli.train",
+    "hil.cli.study",
     "hil.cli.bus",
     "hil.cli.run",
     "hil.cli.demo",

@@ -1,0 +1,700 @@
+"""A study: many independent training runs of ``fkdrl train``, one per (robot, algorithm, seed).
+
+A study measures the paper's comparison (DDPG/TD3/SAC against FK-DDPG/FK-TD3/FK-SAC on the
+4-DOF and 7-DOF arms, averaged over seeds) together with the baselines that separate its
+ingredients: the *update-matched* plain algorithm (as many gradient updates per environment
+step as the FK variant performs, no planning) and the *FK-gradient* variant (``fkg-*``).
+Every run is the code path of ``fkdrl train``: :func:`policies.algos.config.build_config`
+then :func:`policies.algos.trainer.train` with its deterministic evaluation on the run's fixed
+seeded target set; after training, the best actor is tested on ``test_episodes`` episodes of
+the fixed seeded test set of ``fkdrl eval`` (seed 12345, the paper's "100 trials"), which is
+not the set the best actor was selected on.
+
+Layout of a study directory::
+
+    study.json                       the manifest (below), rewritten atomically
+    study.lock                       held (flock) while an invocation runs
+    runs/ROBOT/LABEL/seedS/          a finished run: config.json, metrics.csv, actor.pt,
+                                     summary.json, result.json (what the report reads)
+    work/ROBOT/LABEL/seedS/          a run in progress (or killed); never read by the report
+
+``LABEL`` is the algorithm, or ``ALGO-um`` for the update-matched baseline of a plain one.
+
+Resuming. A run is finished when ``runs/.../result.json`` exists: the run trains in
+``work/``, writes ``result.json`` there (atomically), drops its checkpoint and replay buffer
+(tens of MB each, useless once the run is over) and is moved into ``runs/`` by one directory
+rename. A study that is killed leaves finished runs in ``runs/`` and at most ``workers``
+directories in ``work/``; the next invocation skips the finished ones and restarts the
+others from scratch, so a killed run can never be half counted. (Restarting rather than
+resuming from the last checkpoint keeps a run's result independent of when it was killed:
+a ``--minutes`` budget is wall-clock of one invocation, and the metrics written after the
+last checkpoint would be duplicated.)
+
+Engines. Local worker processes by default (``concurrent.futures`` with the ``spawn`` start
+method: no fork of a process that holds torch threads), each limited to one torch thread;
+or a Ray cluster (:func:`run_study` with ``ray_address``). A Ray task trains into a temporary
+directory on its node and returns the finished run's files, so the driver writes the same
+``runs/`` layout whether or not the nodes share a filesystem. Scheduling is the pool's or
+Ray's; this module only lists the runs and collects their results.
+
+This module imports no torch at module level: the spawn workers import it inside
+:func:`train_one`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+STUDY_FORMAT = "fkdrl-study/1"
+TEST_SEED = 12345
+"""Seed of the test episodes: that of ``fkdrl eval``, so a run's test figure can be re-measured
+with ``fkdrl eval --run DIR``."""
+PLAIN = ("ddpg", "td3", "sac")
+UM_SUFFIX = "-um"
+KEEP_FILES = ("config.json", "metrics.csv", "actor.pt", "summary.json", "result.json")
+"""What a finished run keeps (its checkpoint, buffer and state are dropped)."""
+
+
+class StudyError(ValueError):
+    """A study cannot be run as asked (bad option, a directory holding another study)."""
+
+
+# -- what a study is ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Budget:
+    """The budget of each run, as in ``fkdrl train`` (several: whichever ends first)."""
+
+    steps: int | None = None
+    episodes: int | None = None
+    minutes: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.steps is None and self.episodes is None and self.minutes is None:
+            raise StudyError("give a budget per run: steps, episodes or minutes")
+        for name in ("steps", "episodes", "minutes"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise StudyError(f"budget {name} must be > 0, got {v}")
+
+    def describe(self) -> str:
+        parts = []
+        if self.steps is not None:
+            parts.append(f"{self.steps:,} env steps")
+        if self.episodes is not None:
+            parts.append(f"{self.episodes:,} episodes")
+        if self.minutes is not None:
+            parts.append(f"{self.minutes:g} min")
+        return " or ".join(parts) + " per run"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One training run of a study."""
+
+    robot: str
+    algo: str
+    seed: int
+    update_matched: bool = False
+
+    @property
+    def label(self) -> str:
+        """The algorithm as the study names it: ``td3``, ``fk-td3``, ``td3-um``."""
+        return self.algo + (UM_SUFFIX if self.update_matched else "")
+
+    @property
+    def key(self) -> str:
+        """The run's place in the study: ``arm4/td3-um/seed0``."""
+        return f"{self.robot}/{self.label}/seed{self.seed}"
+
+
+def parse_label(label: str) -> tuple[str, bool]:
+    """``td3-um`` -> ``("td3", True)``; ``fk-td3`` -> ``("fk-td3", False)``."""
+    from policies.algos.config import ALGOS
+
+    um = label.endswith(UM_SUFFIX)
+    algo = label[: -len(UM_SUFFIX)] if um else label
+    if algo not in ALGOS:
+        raise StudyError(f"unknown algorithm {label!r}; choose from {list(ALGOS)} or a plain "
+                         f"one with {UM_SUFFIX!r} (update-matched), e.g. td3{UM_SUFFIX}")
+    if um and algo not in PLAIN:
+        raise StudyError(f"{label!r}: the update-matched baseline exists for the plain "
+                         f"algorithms {list(PLAIN)} only")
+    return algo, um
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    """The runs of a study and how each is trained (written to ``study.json``)."""
+
+    robots: tuple[str, ...]
+    labels: tuple[str, ...]
+    seeds: tuple[int, ...]
+    budget: Budget
+    env: str = "fk"
+    preset: str = "fast"
+    overrides: tuple[str, ...] = ()
+    test_episodes: int = 100
+
+    def __post_init__(self) -> None:
+        for name in ("robots", "labels", "seeds"):
+            values = getattr(self, name)
+            if not values:
+                raise StudyError(f"a study needs at least one of {name}")
+            if len(set(values)) != len(values):
+                raise StudyError(f"{name} lists a value twice: {list(values)}")
+        for label in self.labels:
+            parse_label(label)
+        if self.env not in ("fk", "pybullet"):
+            raise StudyError(f"unknown env {self.env!r}; choose 'fk' or 'pybullet'")
+        if self.test_episodes < 1:
+            raise StudyError(f"test_episodes must be >= 1, got {self.test_episodes}")
+
+    def runs(self) -> list[RunSpec]:
+        """Every run, seed-major (the first seed of every algorithm first), so that a study
+        stopped early holds whole seeds of the comparison rather than whole algorithms."""
+        out = []
+        for seed in self.seeds:
+            for robot in self.robots:
+                for label in self.labels:
+                    algo, um = parse_label(label)
+                    out.append(RunSpec(robot, algo, seed, um))
+        return out
+
+    def training(self) -> dict[str, Any]:
+        """What must match between invocations of one study (the runs may grow)."""
+        return {"budget": asdict(self.budget), "env": self.env, "preset": self.preset,
+                "overrides": list(self.overrides), "test_episodes": self.test_episodes}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"robots": list(self.robots), "algorithms": list(self.labels),
+                "seeds": list(self.seeds), **self.training()}
+
+
+def with_update_matched(labels: Iterable[str]) -> tuple[str, ...]:
+    """``labels`` plus the update-matched baseline of each plain algorithm among them, each
+    placed after its algorithm: ``td3, fk-td3`` -> ``td3, td3-um, fk-td3``."""
+    labels = list(labels)
+    out: list[str] = []
+    for label in labels:
+        if label not in out:
+            out.append(label)
+        if label in PLAIN and label + UM_SUFFIX not in labels:
+            out.append(label + UM_SUFFIX)
+    return tuple(out)
+
+
+def build_run_config(study: StudySpec, run: RunSpec) -> Any:
+    """The :class:`~policies.algos.config.TrainConfig` of one run (as ``fkdrl train`` builds
+    it); raises :class:`StudyError` naming the run on a bad setting."""
+    from policies.algos.config import ConfigError, build_config
+    from policies.onnx_policy import TASK_BOUNDS, PolicyLoadError, check_fields
+    from policies.robot import RobotModelError, load_robot
+
+    try:
+        model = load_robot(run.robot)
+        cfg = build_config(robot=model, algo=run.algo, env=study.env, preset=study.preset,
+                           seed=run.seed, overrides=list(study.overrides),
+                           update_matched=run.update_matched)
+        check_fields(cfg.task.to_dict(), TASK_BOUNDS, "task")
+    except (ConfigError, RobotModelError, PolicyLoadError) as err:
+        raise StudyError(f"{run.key}: {err}") from err
+    return cfg
+
+
+# -- one run (runs in a worker process) -----------------------------------------------------
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``data`` as JSON to ``path`` so that a reader sees the old file or the new one,
+    never half of one (a temporary file in the same folder, flushed, then renamed)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=2)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def limit_threads() -> None:
+    """Worker initializer: one thread for every math library, set before torch is imported
+    (training sets torch's own count from the run configuration, one by default)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+
+
+def train_one(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[str, Any]:
+    """Train one run into ``run_dir`` (which must not hold a run), test its best actor and
+    write ``result.json``; drops the checkpoint and buffer. Returns the result.
+
+    Arguments are plain dicts so the call pickles for a process pool and for Ray alike."""
+    from policies.algos.trainer import train
+    from policies.evaluate import evaluate_run
+
+    spec = study_from_dict(study)
+    rs = RunSpec(**run)
+    cfg = build_run_config(spec, rs)
+    out = Path(run_dir)
+    out.mkdir(parents=True, exist_ok=False)
+    t0 = time.monotonic()
+    b = spec.budget
+    summary = train(cfg, out, steps=b.steps, episodes=b.episodes, minutes=b.minutes,
+                    progress=False)
+    train_wall = time.monotonic() - t0
+    test = evaluate_run(out, episodes=spec.test_episodes, env=spec.env, seed=TEST_SEED)
+    test.pop("run", None)
+    summary.pop("run", None)
+    result = {"run": asdict(rs), "key": rs.key, "label": rs.label, "summary": summary,
+              "test": test, "train_wall_s": round(train_wall, 2),
+              "wall_s": round(time.monotonic() - t0, 2), "host": platform.node(),
+              "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    for name in ("checkpoint.pt", "buffer.npz", "state.json"):
+        with contextlib.suppress(FileNotFoundError):
+            (out / name).unlink()
+    write_json_atomic(out / "result.json", result)
+    return result
+
+
+def _collect_files(run_dir: Path) -> dict[str, bytes]:
+    files: dict[str, bytes] = {}
+    for path in sorted(run_dir.rglob("*")):
+        if path.is_file():
+            files[path.relative_to(run_dir).as_posix()] = path.read_bytes()
+    return files
+
+
+def train_one_remote(study: dict[str, Any], run: dict[str, Any]) -> dict[str, Any]:
+    """Ray task: :func:`train_one` in a temporary directory of the node; returns the result
+    and the finished run's files (a few hundred kB), so no shared filesystem is needed."""
+    limit_threads()
+    with tempfile.TemporaryDirectory(prefix="fkdrl-study-") as tmp:
+        run_dir = Path(tmp) / "run"
+        result = train_one(study, run, str(run_dir))
+        return {"result": result, "files": _collect_files(run_dir)}
+
+
+# -- the study directory --------------------------------------------------------------------
+
+
+def study_from_dict(data: dict[str, Any]) -> StudySpec:
+    try:
+        return StudySpec(robots=tuple(data["robots"]), labels=tuple(data["algorithms"]),
+                         seeds=tuple(int(s) for s in data["seeds"]),
+                         budget=Budget(**data["budget"]), env=data["env"],
+                         preset=data["preset"], overrides=tuple(data["overrides"]),
+                         test_episodes=int(data["test_episodes"]))
+    except (KeyError, TypeError, ValueError) as err:
+        if isinstance(err, StudyError):
+            raise
+        raise StudyError(f"study definition: missing or bad field ({err})") from err
+
+
+def machine() -> dict[str, Any]:
+    """The computer a study ran on: what its timings mean."""
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    mem_gib = None
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        for line in Path("/proc/meminfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("MemTotal:"):
+                mem_gib = round(int(line.split()[1]) / 2**20, 1)
+    return {"host": platform.node(), "cpu_count": os.cpu_count(), "cpu_model": model,
+            "memory_gib": mem_gib, "system": f"{platform.system()} {platform.release()}",
+            "python": platform.python_version()}
+
+
+def versions() -> dict[str, str]:
+    from policies.algos.trainer import versions as train_versions
+
+    return train_versions()
+
+
+class StudyDir:
+    """A study directory: its manifest, finished runs and runs in progress."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / "study.json"
+
+    def run_dir(self, run: RunSpec) -> Path:
+        return self.root / "runs" / run.key
+
+    def work_dir(self, run: RunSpec) -> Path:
+        return self.root / "work" / run.key
+
+    def finished(self, run: RunSpec) -> bool:
+        return (self.run_dir(run) / "result.json").is_file()
+
+    def read_manifest(self) -> dict[str, Any] | None:
+        if not self.manifest_path.exists():
+            return None
+        try:
+            data = json.loads(self.manifest_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise StudyError(f"{self.manifest_path}: not a readable study manifest "
+                             f"({err})") from err
+        if not isinstance(data, dict) or data.get("format") != STUDY_FORMAT:
+            raise StudyError(f"{self.manifest_path}: not a study manifest (format "
+                             f"{data.get('format') if isinstance(data, dict) else None!r}, "
+                             f"expected {STUDY_FORMAT!r})")
+        return data
+
+    def spec(self) -> StudySpec:
+        data = self.read_manifest()
+        if data is None:
+            raise StudyError(f"{self.root} is not a study (no study.json)")
+        return study_from_dict(data["study"])
+
+    def begin(self, study: StudySpec, invocation: dict[str, Any]) -> dict[str, Any]:
+        """Create or extend the manifest for this invocation. The training settings (budget,
+        env, preset, overrides) must equal the recorded ones; robots, algorithms and seeds
+        may grow (the manifest keeps the union)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        data = self.read_manifest()
+        if data is None:
+            data = {"format": STUDY_FORMAT, "study": study.to_dict(),
+                    "created": invocation["started"], "invocations": []}
+        else:
+            old = study_from_dict(data["study"])
+            if old.training() != study.training():
+                diff = sorted(k for k, v in study.training().items() if old.training()[k] != v)
+                raise StudyError(f"{self.root} holds a study trained with other settings "
+                                 f"({', '.join(diff)} differ from study.json); use another "
+                                 f"--out or the original settings")
+            merged = StudySpec(
+                robots=_union(old.robots, study.robots), labels=_union(old.labels, study.labels),
+                seeds=_union(old.seeds, study.seeds), budget=old.budget, env=old.env,
+                preset=old.preset, overrides=old.overrides, test_episodes=old.test_episodes)
+            data["study"] = merged.to_dict()
+        data["invocations"].append(invocation)
+        write_json_atomic(self.manifest_path, data)
+        return data
+
+    def end(self, status: str, counts: dict[str, int]) -> None:
+        data = self.read_manifest()
+        if data is None:
+            return
+        data["invocations"][-1].update(
+            ended=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), status=status, **counts)
+        write_json_atomic(self.manifest_path, data)
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold ``study.lock`` (released by the kernel if the process dies)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        fh = (self.root / "study.lock").open("a+")
+        try:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise StudyError(f"{self.root} is in use by another fkdrl study") from None
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"{os.getpid()}\n")
+            fh.flush()
+            yield
+        finally:
+            fh.close()
+
+    def prepare(self, run: RunSpec) -> Path:
+        """An empty work directory for ``run`` (a killed attempt's leftovers removed)."""
+        work = self.work_dir(run)
+        if work.exists():
+            shutil.rmtree(work)
+        work.parent.mkdir(parents=True, exist_ok=True)
+        return work
+
+    def commit(self, run: RunSpec) -> None:
+        """Move a finished work directory into ``runs/`` (one rename)."""
+        work, final = self.work_dir(run), self.run_dir(run)
+        if not (work / "result.json").is_file():
+            raise StudyError(f"{work}: run ended without result.json")
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():  # an unfinished leftover (no result.json): replace it
+            shutil.rmtree(final)
+        work.rename(final)
+
+    def write_remote(self, run: RunSpec, files: dict[str, bytes]) -> None:
+        """Write a Ray task's returned files as the finished run."""
+        work = self.prepare(run)
+        work.mkdir()
+        for rel, data in files.items():
+            path = work / rel
+            if path.resolve().parent != work.resolve() and work.resolve() not in \
+                    path.resolve().parents:
+                raise StudyError(f"{run.key}: refusing file outside the run: {rel!r}")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
+        self.commit(run)
+
+    def results(self) -> list[dict[str, Any]]:
+        """``result.json`` of every finished run, in a stable order."""
+        out = []
+        for path in sorted((self.root / "runs").glob("*/*/seed*/result.json")):
+            try:
+                out.append(json.loads(path.read_text(encoding="utf-8")))
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+                raise StudyError(f"{path}: damaged run result ({err})") from err
+        return out
+
+
+def _union(a: Sequence[Any], b: Sequence[Any]) -> tuple[Any, ...]:
+    return tuple(list(a) + [x for x in b if x not in a])
+
+
+# -- progress -------------------------------------------------------------------------------
+
+
+@dataclass
+class Progress:
+    """Runs done / running / left and an estimate of the time left.
+
+    On a terminal one line is redrawn; otherwise one line per finished or failed run (a log
+    that reads well in a file). The estimate is the mean duration of the runs finished in
+    this invocation times the runs still to do, over the number of workers."""
+
+    total: int
+    skipped: int
+    workers: int
+    stream: TextIO = field(default_factory=lambda: sys.stderr)
+    clock: Callable[[], float] = time.monotonic
+    done: int = 0
+    failed: int = 0
+    running: int = 0
+    durations: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.start = self.clock()
+
+    @property
+    def left(self) -> int:
+        return self.total - self.skipped - self.done - self.failed - self.running
+
+    def eta_s(self) -> float | None:
+        if not self.durations:
+            return None
+        mean = sum(self.durations) / len(self.durations)
+        return mean * (self.left + 0.5 * self.running) / max(1, self.workers)
+
+    def line(self) -> str:
+        eta = self.eta_s()
+        left = "estimating" if eta is None else f"~{_hms(eta)} left"
+        parts = [f"runs {self.skipped + self.done}/{self.total} done"]
+        if self.skipped:
+            parts[0] += f" ({self.skipped} before)"
+        parts.append(f"{self.running} running")
+        parts.append(f"{self.left} to start")
+        if self.failed:
+            parts.append(f"{self.failed} FAILED")
+        return ", ".join(parts) + f" | {_hms(self.clock() - self.start)} elapsed, {left}"
+
+    def draw(self) -> None:
+        if self.tty:
+            self.stream.write("\r\x1b[2K" + self.line())
+            self.stream.flush()
+
+    def event(self, text: str) -> None:
+        if self.tty:
+            self.stream.write("\r\x1b[2K" + text + "\n" + self.line())
+        else:
+            self.stream.write(f"{text} | {self.line()}\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _hms(seconds: float) -> str:
+    s = round(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def describe_result(res: dict[str, Any]) -> str:
+    t, s = res["test"], res["summary"]
+    return (f"{res['key']}: test success {t['success_rate'] * 100:.0f}%, reward "
+            f"{t['average_reward']:.2f} ({s['env_steps']:,} steps, {s['updates']:,} updates, "
+            f"{res['train_wall_s'] / 60:.1f} min)")
+
+
+# -- running a study ------------------------------------------------------------------------
+
+
+Submit = Callable[[RunSpec], Any]
+
+
+def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: str | None = None,
+              command: Sequence[str] = (), stream: TextIO | None = None,
+              stop_after: int | None = None) -> dict[str, int]:
+    """Run every unfinished run of ``study`` in ``root``; returns the counts
+    ``{"total", "skipped", "done", "failed"}``.
+
+    ``workers``: local processes (or, with Ray, the CPUs of a ``local`` cluster).
+    ``ray_address``: ``None`` for local workers, ``"local"`` to start a Ray instance here,
+    otherwise the address of a running cluster (``ray.init(address=...)``).
+    ``stop_after``: stop starting runs after that many have finished in this invocation
+    (the test of resuming uses it as a controlled interruption)."""
+    if workers < 1:
+        raise StudyError(f"workers must be >= 1, got {workers}")
+    sd = StudyDir(root)
+    runs = study.runs()
+    for run in runs:  # refuse a bad setting before anything trains
+        build_run_config(study, run)
+    with sd.lock():
+        todo = [r for r in runs if not sd.finished(r)]
+        invocation = {"command": list(command), "started": _now(), "workers": workers,
+                      "engine": "local" if ray_address is None else f"ray:{ray_address}",
+                      "machine": machine(), "versions": versions(),
+                      "runs_total": len(runs), "runs_skipped": len(runs) - len(todo)}
+        sd.begin(study, invocation)
+        progress = Progress(len(runs), len(runs) - len(todo), workers,
+                            stream=stream or sys.stderr)
+        status = "interrupted"
+        try:
+            if todo:
+                if ray_address is None:
+                    _run_local(sd, study, todo, workers, progress, stop_after)
+                else:
+                    _run_ray(sd, study, todo, workers, ray_address, progress, stop_after)
+            status = "failed" if progress.failed else (
+                "complete" if progress.done + progress.skipped == progress.total else "stopped")
+        finally:
+            progress.close()
+            sd.end(status, {"runs_done": progress.done, "runs_failed": progress.failed})
+    return {"total": progress.total, "skipped": progress.skipped, "done": progress.done,
+            "failed": progress.failed}
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def _finish(progress: Progress, run: RunSpec, started: float, outcome: Callable[[], Any]
+            ) -> None:
+    progress.running -= 1
+    try:
+        res = outcome()
+    except Exception as err:  # a run's failure is reported, the other runs go on
+        progress.failed += 1
+        progress.event(f"{run.key}: FAILED: {type(err).__name__}: {err}")
+        return
+    progress.done += 1
+    progress.durations.append(progress.clock() - started)
+    progress.event(describe_result(res["result"] if "files" in res else res))
+
+
+def _run_local(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int,
+               progress: Progress, stop_after: int | None) -> None:
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+
+    study_d = study.to_dict()
+    pending = list(todo)
+    active: dict[Future[Any], tuple[RunSpec, float]] = {}
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                             initializer=limit_threads) as pool:
+        try:
+            while pending or active:
+                stopping = stop_after is not None and progress.done + progress.failed >= \
+                    stop_after
+                while pending and len(active) < workers and not stopping:
+                    run = pending.pop(0)
+                    work = sd.prepare(run)
+                    fut = pool.submit(train_one, study_d, asdict(run), str(work))
+                    active[fut] = (run, progress.clock())
+                    progress.running += 1
+                if not active:
+                    break
+                progress.draw()
+                finished, _ = wait(active, timeout=1.0, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    run, started = active.pop(fut)
+
+                    def outcome(fut: Future[Any] = fut, run: RunSpec = run) -> Any:
+                        res = fut.result()
+                        sd.commit(run)
+                        return res
+
+                    _finish(progress, run, started, outcome)
+        except BaseException:
+            for fut in active:
+                fut.cancel()
+            raise
+
+
+def _run_ray(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int, address: str,
+             progress: Progress, stop_after: int | None) -> None:
+    try:
+        import ray
+    except ImportError as err:
+        raise StudyError("--ray needs Ray: pip install 'fkdrl-hil[cluster]'") from err
+    started_here = not ray.is_initialized()
+    if started_here:
+        if address == "local":
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(train_one_remote)
+        study_d = study.to_dict()
+        pending = list(todo)
+        active: dict[Any, tuple[RunSpec, float]] = {}
+        # Ray schedules; keeping at most `workers` tasks in flight lets the study stop
+        # cleanly (stop_after, Ctrl-C) without a queue of tasks to cancel.
+        limit = workers if address == "local" else max(workers, 1)
+        while pending or active:
+            stopping = stop_after is not None and progress.done + progress.failed >= stop_after
+            while pending and len(active) < limit and not stopping:
+                run = pending.pop(0)
+                active[remote.remote(study_d, asdict(run))] = (run, progress.clock())
+                progress.running += 1
+            if not active:
+                break
+            progress.draw()
+            ready, _ = ray.wait(list(active), num_returns=1, timeout=1.0)
+            for ref in ready:
+                run, started = active.pop(ref)
+
+                def outcome(ref: Any = ref, run: RunSpec = run) -> Any:
+                    out = ray.get(ref)
+                    sd.write_remote(run, out["files"])
+                    return out
+
+                _finish(progress, run, started, outcome)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+__all__ = ["Budget", "Progress", "RunSpec", "StudyDir", "StudyError", "StudySpec",
+           "build_run_config", "machine", "parse_label", "run_study", "train_one",
+           "train_one_remote", "with_update_matched", "write_json_atomic"]
