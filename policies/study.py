@@ -116,9 +116,20 @@ class RunSpec:
         return self.algo + (UM_SUFFIX if self.update_matched else "")
 
     @property
+    def robot_name(self) -> str:
+        """The robot as the study names it: a built-in name, or a robot file's stem."""
+        return robot_name(self.robot)
+
+    @property
     def key(self) -> str:
         """The run's place in the study: ``arm4/td3-um/seed0``."""
-        return f"{self.robot}/{self.label}/seed{self.seed}"
+        return f"{self.robot_name}/{self.label}/seed{self.seed}"
+
+
+def robot_name(robot: str) -> str:
+    """``arm4`` -> ``arm4``; ``robots/my_arm.yaml`` -> ``my_arm``."""
+    return Path(robot).stem if Path(robot).suffix in (".yaml", ".yml") or "/" in robot \
+        else robot
 
 
 def parse_label(label: str) -> tuple[str, bool]:
@@ -158,6 +169,10 @@ class StudySpec:
                 raise StudyError(f"{name} lists a value twice: {list(values)}")
         for label in self.labels:
             parse_label(label)
+        names = [robot_name(r) for r in self.robots]
+        if len(set(names)) != len(names):
+            raise StudyError(f"robots {list(self.robots)} share a name ({names}); a study "
+                             f"keys its runs by robot name")
         if self.env not in ("fk", "pybullet"):
             raise StudyError(f"unknown env {self.env!r}; choose 'fk' or 'pybullet'")
         if self.test_episodes < 1:
@@ -616,12 +631,16 @@ def _run_local(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int
                progress: Progress, stop_after: int | None) -> None:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     study_d = study.to_dict()
     pending = list(todo)
-    active: dict[Future[Any], tuple[RunSpec, float]] = {}
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=limit_threads) as pool:
+    while pending:
+        # A worker that dies (killed, out of memory) breaks the whole pool: its runs are
+        # reported failed and the study goes on in a new pool.
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                   initializer=limit_threads)
+        active: dict[Future[Any], tuple[RunSpec, float]] = {}
         try:
             while pending or active:
                 stopping = stop_after is not None and progress.done + progress.failed >= \
@@ -629,15 +648,17 @@ def _run_local(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int
                 while pending and len(active) < workers and not stopping:
                     run = pending.pop(0)
                     work = sd.prepare(run)
-                    fut = pool.submit(train_one, study_d, asdict(run), str(work))
-                    active[fut] = (run, progress.clock())
+                    active[pool.submit(train_one, study_d, asdict(run), str(work))] = (
+                        run, progress.clock())
                     progress.running += 1
                 if not active:
-                    break
+                    return
                 progress.draw()
                 finished, _ = wait(active, timeout=1.0, return_when=FIRST_COMPLETED)
+                broken = False
                 for fut in finished:
                     run, started = active.pop(fut)
+                    broken = broken or isinstance(fut.exception(), BrokenProcessPool)
 
                     def outcome(fut: Future[Any] = fut, run: RunSpec = run) -> Any:
                         res = fut.result()
@@ -645,10 +666,16 @@ def _run_local(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int
                         return res
 
                     _finish(progress, run, started, outcome)
-        except BaseException:
+                if broken:
+                    for run, _ in active.values():  # their worker may be alive: run again
+                        progress.running -= 1
+                        pending.insert(0, run)
+                    active.clear()
+                    break
+        finally:
             for fut in active:
                 fut.cancel()
-            raise
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_ray(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int, address: str,

@@ -1,0 +1,200 @@
+"""``fkdrl study``: a tiny study end to end with local workers, resumed after an interruption,
+a failing run, the Ray path (a stand-in module, and the real one with --run-slow), the CLI's
+refusals."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import policies.study as study_mod
+from hil.cli import main
+from policies.study import Budget, StudyDir, StudyError, StudySpec, run_study
+
+# Seconds per run, not minutes: a 4-step episode, 8 envs, tiny networks, few evaluations.
+TINY_SET = ("task.targets=joints", "task.eps=0.05", "task.max_steps=4", "num_envs=8",
+            "batch_size=32", "buffer_size=2000", "learning_starts=64", "eval_every=64",
+            "eval_episodes=16", "hidden=32,32", "planner.episodes=4")
+
+
+def tiny_study(robots: list[str], seeds: tuple[int, ...] = (0, 1),
+               labels: tuple[str, ...] = ("td3", "fk-td3")) -> StudySpec:
+    return StudySpec(robots=tuple(robots), labels=labels, seeds=seeds,
+                     budget=Budget(steps=192), env="fk", preset="fast", overrides=TINY_SET,
+                     test_episodes=20)
+
+
+@pytest.fixture(scope="module")
+def two_robots(tmp_path_factory: pytest.TempPathFactory, tiny_robot_path: str) -> list[str]:
+    # A second robot file: the tiny arm under another name (a study keys runs by robot).
+    text = Path(tiny_robot_path).read_text(encoding="utf-8").replace("tiny2", "tiny2b")
+    other = tmp_path_factory.mktemp("robots2") / "tiny2b.yaml"
+    other.write_text(text, encoding="utf-8")
+    return [tiny_robot_path, str(other)]
+
+
+def results_by_key(root: Path) -> dict[str, dict[str, Any]]:
+    return {r["key"]: r for r in StudyDir(root).results()}
+
+
+def test_study_local_workers_then_skips_finished_runs(two_robots: list[str], tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    root = tmp_path / "study"
+    spec = tiny_study(two_robots)
+    runs = spec.runs()
+    assert len(runs) == 8  # 2 robots x 2 algorithms x 2 seeds
+    assert [r.key for r in runs[:4]] == ["tiny2/td3/seed0", "tiny2/fk-td3/seed0",
+                                         "tiny2b/td3/seed0", "tiny2b/fk-td3/seed0"]
+    # A killed attempt's leftover: half a run in work/.
+    killed = StudyDir(root).work_dir(runs[-1])
+    killed.mkdir(parents=True)
+    (killed / "metrics.csv").write_text("half a row", encoding="utf-8")
+
+    counts = run_study(root, spec, workers=1, command=["fkdrl", "study", "..."])
+    assert counts == {"total": 8, "skipped": 0, "done": 8, "failed": 0}
+    first = results_by_key(root)
+    assert sorted(first) == sorted(r.key for r in runs)
+    for key, res in first.items():
+        run_dir = root / "runs" / key
+        assert {p.name for p in run_dir.iterdir()} == set(study_mod.KEEP_FILES)
+        assert res["summary"]["env_steps"] >= 192
+        assert res["test"]["episodes"] == 20 and res["test"]["seed"] == study_mod.TEST_SEED
+        cfg = json.loads((run_dir / "config.json").read_text())
+        assert cfg["seed"] == res["run"]["seed"] and cfg["algo"] == res["run"]["algo"]
+        assert cfg["planning"] == (res["run"]["algo"] == "fk-td3")
+    assert "half a row" not in (root / "runs" / runs[-1].key / "metrics.csv").read_text()
+    manifest = json.loads((root / "study.json").read_text())
+    inv = manifest["invocations"][0]
+    assert inv["status"] == "complete" and inv["runs_done"] == 8
+    assert inv["command"] == ["fkdrl", "study", "..."] and inv["engine"] == "local"
+    assert inv["machine"]["cpu_count"] >= 1 and "torch" in inv["versions"]
+    assert manifest["study"]["budget"]["steps"] == 192
+    assert "runs 8/8 done" in capsys.readouterr().err  # not a terminal: a line per run
+
+    # Again: every run is skipped, none retrained; other training settings are refused.
+    assert run_study(root, spec) == {"total": 8, "skipped": 8, "done": 0, "failed": 0}
+    assert {k: r["finished"] for k, r in results_by_key(root).items()} == \
+        {k: r["finished"] for k, r in first.items()}
+    other = StudySpec(robots=spec.robots, labels=spec.labels, seeds=spec.seeds,
+                      budget=Budget(steps=256), overrides=TINY_SET, test_episodes=20)
+    with pytest.raises(StudyError, match="budget"):
+        run_study(root, other)
+
+
+class FakeRef:
+    def __init__(self, fn: Any, args: tuple[Any, ...]) -> None:
+        self.fn, self.args = fn, args
+
+
+class FakeRay(types.ModuleType):
+    """The part of Ray's API the study uses, run in this process: tasks run when waited on."""
+
+    def __init__(self) -> None:
+        super().__init__("ray")
+        self.initialized = False
+        self.init_args: dict[str, Any] = {}
+        self.submitted = 0
+
+    def is_initialized(self) -> bool:
+        return self.initialized
+
+    def init(self, **kwargs: Any) -> None:
+        self.initialized, self.init_args = True, kwargs
+
+    def shutdown(self) -> None:
+        self.initialized = False
+
+    def remote(self, **opts: Any) -> Any:
+        assert opts["num_cpus"] == 1
+        ray = self
+
+        def wrap(fn: Any) -> Any:
+            class Remote:
+                @staticmethod
+                def remote(*args: Any) -> Any:
+                    ray.submitted += 1
+                    return FakeRef(fn, args)
+            return Remote()
+        return wrap
+
+    def wait(self, refs: list[Any], num_returns: int, timeout: float) -> tuple[list[Any], list[Any]]:
+        return refs[:num_returns], refs[num_returns:]
+
+    def get(self, ref: Any) -> Any:
+        return ref.fn(*ref.args)
+
+
+def test_study_interrupted_and_failing_runs_resume_through_ray(
+        tiny_robot_path: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    fake = FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        monkeypatch.setenv(var, "1")  # the task's thread limit, undone after the test
+    spec = tiny_study([tiny_robot_path], seeds=(0, 1), labels=("td3", "td3-um"))
+    runs = spec.runs()
+    real_train_one = study_mod.train_one
+
+    def flaky(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[str, Any]:
+        if run["update_matched"] and run["seed"] == 0:
+            raise RuntimeError("simulated crash in the middle of a run")
+        return real_train_one(study, run, run_dir)
+
+    monkeypatch.setattr(study_mod, "train_one", flaky)
+    root = tmp_path / "study"
+    # Interrupted after two runs ended (one finished, one crashed).
+    counts = run_study(root, spec, workers=1, ray_address="local", stop_after=2)
+    assert counts == {"total": 4, "skipped": 0, "done": 1, "failed": 1}
+    assert fake.init_args["num_cpus"] == 1 and not fake.initialized  # started, shut down
+    assert [r["key"] for r in StudyDir(root).results()] == [runs[0].key]
+    inv = json.loads((root / "study.json").read_text())["invocations"][-1]
+    assert inv["status"] == "failed" and inv["engine"] == "ray:local"
+    finished = StudyDir(root).results()[0]["finished"]
+
+    monkeypatch.setattr(study_mod, "train_one", real_train_one)
+    counts = run_study(root, spec, workers=1, ray_address="local")
+    assert counts == {"total": 4, "skipped": 1, "done": 3, "failed": 0}
+    assert fake.submitted == 5  # the finished run was not submitted again
+    assert StudyDir(root).results()[0]["finished"] == finished
+    for run in runs:  # the local workers' layout, written from the task's returned files
+        run_dir = root / "runs" / run.key
+        assert {p.name for p in run_dir.iterdir()} == set(study_mod.KEEP_FILES)
+    res = json.loads((root / "runs" / runs[1].key / "result.json").read_text())
+    assert res["label"] == "td3-um" and res["summary"]["updates"] > 0
+
+
+@pytest.mark.slow
+def test_study_real_ray_local(tiny_robot_path: str, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    spec = tiny_study([tiny_robot_path], seeds=(0,), labels=("td3",))
+    counts = run_study(tmp_path / "s", spec, workers=1, ray_address="local")
+    assert counts["done"] == 1
+    assert {p.name for p in (tmp_path / "s" / "runs" / spec.runs()[0].key).iterdir()} == \
+        set(study_mod.KEEP_FILES)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--algos", "td3"], "give a budget per run"),
+    (["--algos", "td4", "--steps", "10"], "unknown algorithm 'td4'"),
+    (["--algos", "fk-td3-um", "--steps", "10"], "update-matched baseline exists for"),
+    (["--algos", "td3", "--seeds", "0,0", "--steps", "10"], "lists a seed twice"),
+    (["--algos", "td3", "--steps", "10", "--set", "batch_size=x"], "batch_size=x"),
+    (["--algos", "td3", "--steps", "10", "--workers", "0"], "--workers"),
+], ids=["no-budget", "unknown-algo", "um-of-fk", "seed-twice", "bad-set", "workers-0"])
+def test_study_cli_refusals(args: list[str], message: str, tmp_path: Path,
+                            capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "s"
+    assert main(["study", "--robots", "arm4", *args, "--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (out / "runs").exists()
+
+
+def test_update_matched_labels_follow_their_algorithm() -> None:
+    assert study_mod.with_update_matched(["ddpg", "fk-ddpg", "td3", "fkg-td3"]) == (
+        "ddpg", "ddpg-um", "fk-ddpg", "td3", "td3-um", "fkg-td3")
+    assert study_mod.parse_label("sac-um") == ("sac", True)
