@@ -4,7 +4,8 @@ Reads a study directory written by :mod:`policies.study` (``study.json``, and fo
 finished run its ``result.json`` and ``metrics.csv``) and writes, per robot:
 
 * ``curves_ROBOT_steps.png``, ``curves_ROBOT_updates.png``, ``curves_ROBOT_time.png``: the
-  deterministic evaluation success and average reward during training (the run's fixed seeded
+  deterministic evaluation success, average reward and median final position error during
+  training (the run's fixed seeded
   evaluation set, 200 episodes unless overridden), mean and a band of one standard deviation
   over seeds, one panel per algorithm family (DDPG, TD3, SAC: the paper's pairs, with the
   update-matched baseline and the FK-gradient variant beside them), against environment steps,
@@ -51,11 +52,11 @@ ROBOT_DOF = {"arm4": "4-DOF", "arm7": "7-DOF"}
 PAPER: dict[str, dict[str, dict[str, Any]]] = {
     "arm7": {
         "ddpg": {"success_gain_pts": 21, "time_change_pct": -21,
-                 "reward": (4.45, 9.96), "converged_episodes": (110_000, 80_000)},
+                 "reward": (4.45, 9.96), "converged": ("110,000 episodes", "80,000 episodes")},
         "td3": {"success_gain_pts": 87, "time_change_pct": -18, "success": (12, 99),
-                "converged_episodes": (None, 85_000)},
+                "converged": ("not within the episodes", "85,000 episodes")},
         "sac": {"success_gain_pts": 64, "time_change_pct": -68,
-                "converged_episodes": (None, 90_000)},
+                "converged": ("only a trend at 120,000 episodes", "90,000 episodes")},
     },
     "arm4": {
         "ddpg": {"success_gain_pts": 6, "time_change_pct": -20},
@@ -115,7 +116,7 @@ class RunData:
 
 
 def read_curve(path: Path) -> dict[str, np.ndarray]:
-    cols = ("time_s", "env_steps", "updates", "eval_success", "eval_reward")
+    cols = ("time_s", "env_steps", "updates", "eval_success", "eval_reward", "eval_pos_p50_mm")
     try:
         with path.open(newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh))
@@ -194,14 +195,15 @@ def curves_figure(robot: str, by_label: dict[str, list[RunData]], axis: str, pat
 
     xkey, xname, xscale = X_AXES[axis]
     fams = [f for f in FAMILIES if any(family_kind(lb)[0] == f for lb in by_label)]
-    fig = Figure(figsize=(4.2 * len(fams), 6.4), layout="constrained")
+    rows = (("eval_success", 100.0), ("eval_reward", 1.0), ("eval_pos_p50_mm", 1.0))
+    fig = Figure(figsize=(4.2 * len(fams), 8.6), layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(2, len(fams), squeeze=False, sharex="col")
+    axes = fig.subplots(len(rows), len(fams), squeeze=False, sharex="col")
     for j, fam in enumerate(fams):
         for label in _ordered([lb for lb in by_label if family_kind(lb)[0] == fam]):
             runs = by_label[label]
             color, ls = KIND_STYLE[family_kind(label)[1]]
-            for i, (ykey, yscale) in enumerate((("eval_success", 100.0), ("eval_reward", 1.0))):
+            for i, (ykey, yscale) in enumerate(rows):
                 grid, mean, std = band(runs, xkey, ykey)
                 ax = axes[i][j]
                 ax.plot(grid * xscale, mean * yscale, color=color, ls=ls, lw=1.6,
@@ -211,11 +213,13 @@ def curves_figure(robot: str, by_label: dict[str, list[RunData]], axis: str, pat
         axes[0][j].set_title(fam.upper())
         axes[0][j].set_ylim(-3, 103)
         axes[0][j].legend(fontsize=7, loc="upper left")
-        axes[1][j].set_xlabel(xname)
-        for ax in (axes[0][j], axes[1][j]):
-            ax.grid(alpha=0.3)
+        axes[2][j].set_yscale("log")
+        axes[2][j].set_xlabel(xname)
+        for i in range(len(rows)):
+            axes[i][j].grid(alpha=0.3, which="both")
     axes[0][0].set_ylabel("eval success (%)")
     axes[1][0].set_ylabel("eval average reward")
+    axes[2][0].set_ylabel("eval median position error (mm)")
     fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=110, metadata={"Software": None})
 
@@ -226,7 +230,7 @@ def bars_figure(robot: str, by_label: dict[str, list[RunData]], criterion: float
     from matplotlib.figure import Figure
 
     labels = _ordered(list(by_label))
-    fig = Figure(figsize=(max(7.0, 0.75 * len(labels) * 3), 4.2), layout="constrained")
+    fig = Figure(figsize=(max(7.0, 1.3 * len(labels) + 1.5), 4.4), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 3)
     panels = (
@@ -250,6 +254,8 @@ def bars_figure(robot: str, by_label: dict[str, list[RunData]], criterion: float
                       fontsize=7)
         ax.set_title(name, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
+        if name.startswith("test success"):
+            ax.set_ylim(0, 105)
     axes[0].set_title(f"training time (min): to {criterion * 100:g}% eval success,\n"
                       "or the whole budget; k/n seeds reached", fontsize=8)
     fig.suptitle(title, fontsize=10)
@@ -351,22 +357,55 @@ def robot_tables(robot: str, rows: list[dict[str, Any]], criterion: float) -> li
     return lines
 
 
-def build_report(root: Path, out: Path, *, criterion: float = 0.95) -> list[Path]:
+def paper_lines() -> list[str]:
+    """The paper's own figures, as it states them (for the reader beside the tables)."""
+    out = ["The paper (simulation, CoppeliaSim, 10 training runs per algorithm, at most "
+           f"{PAPER_EPISODES:,} episodes):", ""]
+    for robot, fams in PAPER.items():
+        dof = ROBOT_DOF.get(robot, robot)
+        gains = ", ".join(f"FK-{f.upper()} {v['success_gain_pts']:+d} pts" for f, v in
+                          fams.items())
+        times = ", ".join(f"FK-{f.upper()} {v['time_change_pct']:+d}%" for f, v in
+                          fams.items())
+        out.append(f"* {dof}: test success over the plain algorithm {gains}; training time "
+                   f"{times}.")
+        for f, v in fams.items():
+            name = f.upper()
+            if "success" in v:
+                out.append(f"  - {name} {v['success'][0]}% vs FK-{name} {v['success'][1]}% "
+                           "test success.")
+            if "reward" in v:
+                out.append(f"  - {name} {v['reward'][0]} vs FK-{name} {v['reward'][1]} "
+                           "average test reward (the paper's reward scale).")
+            if "converged" in v:
+                out.append(f"  - converged: {name} {v['converged'][0]}, FK-{name} "
+                           f"{v['converged'][1]}.")
+    return out
+
+
+def build_report(root: Path, out: Path, *, criterion: float = 0.95,
+                 seeds: Sequence[int] | None = None) -> list[Path]:
     """Write the figures and ``report.md`` of the study in ``root`` into ``out``; returns the
-    paths written."""
+    paths written. ``seeds``: only those seeds' runs (for example the seeds every algorithm
+    finished, when a study was stopped part-way)."""
     if not 0 < criterion <= 1:
         raise ReportError(f"criterion must be in (0, 1], got {criterion}")
     try:
         manifest, runs = load_runs(Path(root))
     except StudyError as err:
         raise ReportError(str(err)) from err
+    if seeds is not None:
+        runs = [r for r in runs if r.seed in set(seeds)]
+        if not runs:
+            raise ReportError(f"{root}: no finished runs with seeds {list(seeds)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     study = manifest["study"]
     budget = study["budget"]
     grouped = _group(runs)
     written: list[Path] = []
-    total = len(study["robots"]) * len(study["algorithms"]) * len(study["seeds"])
+    n_seeds_total = len(study["seeds"]) if seeds is None else len(set(seeds))
+    total = len(study["robots"]) * len(study["algorithms"]) * n_seeds_total
     budget_text = ", ".join(f"{v:,} {k}" if isinstance(v, int) else f"{v:g} {k}"
                             for k, v in budget.items() if v is not None)
     for robot, by_label in grouped.items():
@@ -382,8 +421,11 @@ def build_report(root: Path, out: Path, *, criterion: float = 0.95) -> list[Path
                     f"{study['test_episodes']} episodes")
         written.append(path)
     path = out / "report.md"
-    path.write_text("\n".join(report_markdown(manifest, grouped, criterion, len(runs), total,
-                                              budget_text)) + "\n", encoding="utf-8")
+    lines = report_markdown(manifest, grouped, criterion, len(runs), total, budget_text)
+    if seeds is not None:
+        lines.insert(2, f"* Seeds reported: {', '.join(map(str, sorted(set(seeds))))} (of "
+                        f"{', '.join(map(str, study['seeds']))} in the study).")
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     written.append(path)
     return written
 
@@ -424,6 +466,8 @@ def report_markdown(manifest: dict[str, Any], grouped: dict[str, dict[str, list[
     lines.append("")
     lines.append("Tables: mean ± sample standard deviation over seeds. `pts`: percentage "
                  "points of test success. The paper's numbers: simulation, 10 runs each.")
+    lines.append("")
+    lines += paper_lines()
     lines.append("")
     for robot in grouped:
         lines += robot_tables(robot, summary_rows(grouped[robot], criterion), criterion)

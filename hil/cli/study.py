@@ -11,9 +11,13 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil.cli import SEED, CliError, integer, number, out_dir
 from hil.cli.train import MAX_MINUTES
+
+if TYPE_CHECKING:
+    from policies.study import StudySpec
 
 PAPER_ALGOS = "ddpg,fk-ddpg,td3,fk-td3,sac,fk-sac"
 
@@ -109,7 +113,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     rp.add_argument("--criterion", type=number(0, 1, lo_open=True), default=0.95,
                     help="convergence criterion: the first evaluation with deterministic "
                          "eval success at or above this fraction (default 0.95)")
+    rp.add_argument("--seeds", type=_seeds,
+                    help="only these seeds' runs, e.g. the ones every algorithm finished "
+                         "(a count, a range or a list, as in fkdrl study; default all)")
     rp.set_defaults(func=cmd_report)
+
+
+def canonical_command(args: argparse.Namespace, study: StudySpec) -> list[str]:
+    """The command that reproduces this study, every setting spelled out (defaults too)."""
+    cmd = ["fkdrl", "study", "--robots", ",".join(study.robots), "--algos",
+           ",".join(study.labels), "--seeds", ",".join(map(str, study.seeds))]
+    for flag in ("steps", "episodes", "minutes"):
+        value = getattr(args, flag)
+        if value is not None:
+            cmd += [f"--{flag}", f"{value:g}" if isinstance(value, float) else str(value)]
+    cmd += ["--env", study.env, "--preset", study.preset]
+    for item in study.overrides:
+        cmd += ["--set", item]
+    cmd += ["--test-episodes", str(study.test_episodes), "--out", os.fspath(args.out),
+            "--workers", str(args.workers)]
+    if args.ray is not None:
+        cmd += ["--ray", args.ray]
+    return cmd
 
 
 def cmd_study(args: argparse.Namespace) -> int:
@@ -126,7 +151,7 @@ def cmd_study(args: argparse.Namespace) -> int:
                           preset=args.preset, overrides=tuple(args.set),
                           test_episodes=args.test_episodes)
         counts = run_study(args.out, study, workers=args.workers, ray_address=args.ray,
-                           command=["fkdrl", *sys.argv[1:]], stream=sys.stderr)
+                           command=canonical_command(args, study), stream=sys.stderr)
     except StudyError as err:
         raise CliError(str(err)) from err
     finished = counts["skipped"] + counts["done"]
@@ -142,7 +167,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     out = args.out if args.out is not None else args.study / "report"
     try:
-        written = build_report(args.study, out, criterion=args.criterion)
+        written = build_report(args.study, out, criterion=args.criterion, seeds=args.seeds)
     except (ReportError, StudyError) as err:
         raise CliError(str(err)) from err
     for path in written:

@@ -26,13 +26,15 @@ def write_run(root: Path, robot: str, label: str, seed: int, success: list[float
     key = f"{robot}/{label}/seed{seed}"
     run_dir = root / "runs" / key
     run_dir.mkdir(parents=True)
-    fields = ["time_s", "env_steps", "episodes", "updates", "eval_success", "eval_reward"]
+    fields = ["time_s", "env_steps", "episodes", "updates", "eval_success", "eval_reward",
+              "eval_pos_p50_mm"]
     with (run_dir / "metrics.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=fields)
         w.writeheader()
         for i, s in enumerate(success, 1):
             w.writerow({"time_s": 30.0 * i, "env_steps": 1000 * i, "episodes": 60 * i,
-                        "updates": 100 * i, "eval_success": s, "eval_reward": 20 * s})
+                        "updates": 100 * i, "eval_success": s, "eval_reward": 20 * s,
+                        "eval_pos_p50_mm": 50 * (1.01 - s)})
     algo, um = (label[:-3], True) if label.endswith("-um") else (label, False)
     write_json_atomic(run_dir / "result.json", {
         "run": {"robot": robot, "algo": algo, "seed": seed, "update_matched": um},
@@ -90,6 +92,15 @@ def test_report_figures_and_table(study_dir: Path, capsys: pytest.CaptureFixture
     pair = rows["FK-TD3 vs TD3"]
     assert f"| +{PAPER['arm7']['td3']['success_gain_pts']} | +75.0 |" in pair
     assert pair.endswith("| -18% | -38% |")
+
+
+def test_report_of_chosen_seeds(study_dir: Path) -> None:
+    build_report(study_dir, study_dir / "r", seeds=[1])
+    md = (study_dir / "r" / "report.md").read_text()
+    assert "Runs finished: 2 of 2" in md and "Seeds reported: 1 (of 0, 1" in md
+    assert "| FK-TD3 | 1 | 100.0 ± 0.0 | 100-100 | 1/1 |" in md
+    with pytest.raises(ReportError, match="no finished runs with seeds"):
+        build_report(study_dir, study_dir / "r", seeds=[7])
 
 
 def test_report_refuses_a_study_without_finished_runs(tmp_path: Path,

@@ -56,8 +56,14 @@ def test_study_local_workers_then_skips_finished_runs(two_robots: list[str], tmp
     killed.mkdir(parents=True)
     (killed / "metrics.csv").write_text("half a row", encoding="utf-8")
 
-    counts = run_study(root, spec, workers=1, command=["fkdrl", "study", "..."])
-    assert counts == {"total": 8, "skipped": 0, "done": 8, "failed": 0}
+    cli = ["study", "--robots", ",".join(two_robots), "--algos", "td3,fk-td3", "--seeds", "2",
+           "--steps", "192", "--test-episodes", "20", "--out", str(root), "--workers", "1"]
+    for item in TINY_SET:
+        cli += ["--set", item]
+    assert main(cli) == 0
+    out, err = capsys.readouterr()
+    assert "8 of 8 runs finished (8 now, 0 before)" in out
+    assert "runs 8/8 done" in err  # not a terminal: one line per finished run
     first = results_by_key(root)
     assert sorted(first) == sorted(r.key for r in runs)
     for key, res in first.items():
@@ -72,10 +78,11 @@ def test_study_local_workers_then_skips_finished_runs(two_robots: list[str], tmp
     manifest = json.loads((root / "study.json").read_text())
     inv = manifest["invocations"][0]
     assert inv["status"] == "complete" and inv["runs_done"] == 8
-    assert inv["command"] == ["fkdrl", "study", "..."] and inv["engine"] == "local"
+    assert inv["command"][:9] == ["fkdrl", "study", "--robots", ",".join(two_robots),
+                                  "--algos", "td3,fk-td3", "--seeds", "0,1", "--steps"]
+    assert inv["engine"] == "local"
     assert inv["machine"]["cpu_count"] >= 1 and "torch" in inv["versions"]
     assert manifest["study"]["budget"]["steps"] == 192
-    assert "runs 8/8 done" in capsys.readouterr().err  # not a terminal: a line per run
 
     # Again: every run is skipped, none retrained; other training settings are refused.
     assert run_study(root, spec) == {"total": 8, "skipped": 8, "done": 0, "failed": 0}
