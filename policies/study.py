@@ -672,6 +672,13 @@ def _run_local(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int
                         pending.insert(0, run)
                     active.clear()
                     break
+        except BaseException:
+            # Interrupted (Ctrl-C, SIGTERM): stop the workers too, so that no run goes on
+            # writing into work/ after the study has stopped (the next invocation restarts
+            # it). concurrent.futures has no public call for this before Python 3.14.
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            raise
         finally:
             for fut in active:
                 fut.cancel()

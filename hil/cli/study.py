@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -137,13 +138,27 @@ def canonical_command(args: argparse.Namespace, study: StudySpec) -> list[str]:
     return cmd
 
 
-def cmd_study(args: argparse.Namespace) -> int:
-    from policies.study import Budget, StudyError, StudySpec, run_study, with_update_matched
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
+
+def cmd_study(args: argparse.Namespace) -> int:
     if args.steps is None and args.episodes is None and args.minutes is None:
         raise CliError("give a budget per run: --steps N, --episodes N or --minutes M")
     if args.ray is not None and not args.ray.strip():
         raise CliError("--ray: expected 'local' or a cluster address, got ''")
+    # SIGTERM (kill, a batch system's stop) ends the study like Ctrl-C: workers stopped,
+    # study.json told, finished runs kept.
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        return _study(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _study(args: argparse.Namespace) -> int:
+    from policies.study import Budget, StudyError, StudySpec, run_study, with_update_matched
+
     labels = with_update_matched(args.algos) if args.update_matched else tuple(args.algos)
     try:
         study = StudySpec(robots=tuple(args.robots), labels=labels, seeds=tuple(args.seeds),
