@@ -339,18 +339,27 @@ def robot_tables(robot: str, rows: list[dict[str, Any]], criterion: float) -> li
         change = (t_fk / t_plain - 1) * 100 if t_plain > 0 else math.nan
         um = by.get(f"{fam}-um")
         fkg = by.get(f"fkg-{fam}")
+        measured_change = f"{change:+.0f}%" if math.isfinite(change) else "-"
+        if plain["reached"] == 0 and fk["reached"] == 0 and math.isfinite(change):
+            measured_change += f" (neither reached {crit}: the cost of the budget)"
+        reward_gain = fk["reward"][0] - plain["reward"][0]
         pair_rows.append([
             f"FK-{fam.upper()} vs {fam.upper()}",
             f"{p['success_gain_pts']:+d}" if "success_gain_pts" in p else "-",
             f"{gain:+.1f}",
             f"{fk['success'][0] - um['success'][0]:+.1f}" if um else "-",
             f"{fkg['success'][0] - plain['success'][0]:+.1f}" if fkg else "-",
+            f"{p['reward'][1] - p['reward'][0]:+.2f}" if "reward" in p else "-",
+            f"{reward_gain:+.2f}",
+            f"{fk['reward'][0] - um['reward'][0]:+.2f}" if um else "-",
             f"{p['time_change_pct']:+d}%" if "time_change_pct" in p else "-",
-            f"{change:+.0f}%" if math.isfinite(change) else "-",
+            measured_change,
         ])
     if pair_rows:
         lines += _table(["pair", "paper: success gain (pts)", "measured: FK minus plain (pts)",
                          "FK minus update-matched (pts)", "FK-grad minus plain (pts)",
+                         "paper: reward gain", "measured: reward FK minus plain",
+                         "reward FK minus update-matched",
                          "paper: training time change", "measured: training time change"],
                         pair_rows)
         lines.append("")

@@ -89,8 +89,9 @@ def test_report_figures_and_table(study_dir: Path, capsys: pytest.CaptureFixture
     assert "| 2/2 | 1.25 ± 0.35 | 2,500 ± 707 | 250 ± 71 |" in rows["FK-TD3"]
     assert "| 0/2 | - | - | - | 2.00 ± 0.00 |" in rows["TD3"]
     # the pair against the paper: +87 pts and -18% claimed; measured +75 pts, -38%
+    # (rewards 5 and 20: +15.00; the paper gives a reward only for DDPG)
     pair = rows["FK-TD3 vs TD3"]
-    assert f"| +{PAPER['arm7']['td3']['success_gain_pts']} | +75.0 |" in pair
+    assert f"| +{PAPER['arm7']['td3']['success_gain_pts']} | +75.0 | - | - | - | +15.00 |" in pair
     assert pair.endswith("| -18% | -38% |")
 
 
