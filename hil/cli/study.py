@@ -62,8 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "from scratch. OUT/study.json records the command, budget, machine and "
                     "versions. Give a budget per run with --steps, --episodes or --minutes "
                     "(several: whichever ends first).",
-        epilog="example: fkdrl study --robots arm4,arm7 --algos " + PAPER_ALGOS + ",fkg-td3 "
-               "--update-matched --seeds 5 --steps 40960 --out studies/paper")
+        epilog="docs/results.md shows a whole study: its command, figures and tables.")
     st.add_argument("--robots", type=_csv, default=["arm4", "arm7"],
                     help="comma-separated built-in robots or robot YAML files "
                          "(default arm4,arm7)")
