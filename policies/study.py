@@ -455,6 +455,9 @@ class StudyDir:
         if final.exists():  # an unfinished leftover (no result.json): replace it
             shutil.rmtree(final)
         work.rename(final)
+        for folder in (work.parent, work.parent.parent):  # work/ROBOT/LABEL, work/ROBOT
+            with contextlib.suppress(OSError):  # not empty: another run is in it
+                folder.rmdir()
 
     def write_remote(self, run: RunSpec, files: dict[str, bytes]) -> None:
         """Write a Ray task's returned files as the finished run."""

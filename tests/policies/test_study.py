@@ -75,6 +75,7 @@ def test_study_local_workers_then_skips_finished_runs(two_robots: list[str], tmp
         assert cfg["seed"] == res["run"]["seed"] and cfg["algo"] == res["run"]["algo"]
         assert cfg["planning"] == (res["run"]["algo"] == "fk-td3")
     assert "half a row" not in (root / "runs" / runs[-1].key / "metrics.csv").read_text()
+    assert list((root / "work").iterdir()) == []  # nothing left in progress
     manifest = json.loads((root / "study.json").read_text())
     inv = manifest["invocations"][0]
     assert inv["status"] == "complete" and inv["runs_done"] == 8
