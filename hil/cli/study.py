@@ -64,36 +64,34 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "(several: whichever ends first).",
         epilog="docs/results.md shows a whole study: its command, figures and tables.")
     st.add_argument("--robots", type=_csv, default=["arm4", "arm7"],
-                    help="comma-separated built-in robots or robot YAML files "
-                         "(default arm4,arm7)")
+                    help="comma-separated built-in robots or robot YAML files")
     st.add_argument("--algos", type=_csv, default=_csv(PAPER_ALGOS),
                     help="comma-separated algorithms of `fkdrl train --algo`, or a plain one "
-                         "with -um for its update-matched baseline (td3-um) "
-                         f"(default {PAPER_ALGOS})")
+                         "with -um for its update-matched baseline (td3-um)")
     st.add_argument("--update-matched", action="store_true",
                     help="add the update-matched baseline of every plain algorithm in --algos "
                          "(as many updates per env step as its FK variant, no planning)")
     st.add_argument("--seeds", type=_seeds, default=list(range(5)),
-                    help="a count (5: seeds 0-4), a range (2-6) or a list (0,3,7) (default 5)")
+                    help="a count (5: seeds 0-4), a range (2-6) or a list (0,3,7)")
     st.add_argument("--steps", type=integer(1, 10**10),
                     help="budget per run: environment steps (all envs counted)")
     st.add_argument("--episodes", type=integer(1, 10**9), help="budget per run: episodes")
     st.add_argument("--minutes", type=number(0, MAX_MINUTES, "min", lo_open=True),
                     help="budget per run: wall-clock minutes (depends on the machine's load)")
     st.add_argument("--env", choices=("fk", "pybullet"), default="fk",
-                    help="training environment of every run (default fk)")
+                    help="training environment of every run")
     st.add_argument("--preset", choices=("paper", "fast"), default="fast",
-                    help="hyperparameters of every run, as in fkdrl train (default fast)")
+                    help="hyperparameters of every run, as in fkdrl train")
     st.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a preset field in every run, as in fkdrl train (repeatable)")
     st.add_argument("--test-episodes", type=integer(1, 100_000), default=100,
-                    help="test episodes per run after training (default 100, the paper's)")
+                    help="test episodes per run after training (the paper's: 100)")
     st.add_argument("--out", type=out_dir, required=True,
                     help="study directory (e.g. studies/NAME); rerun with the same settings "
                          "to continue it")
     st.add_argument("--workers", type=integer(1, 512), default=1,
                     help="runs trained at once: local processes, one torch thread each, or "
-                         "Ray tasks in flight with --ray (default 1)")
+                         "Ray tasks in flight with --ray")
     st.add_argument("--ray", metavar="ADDRESS",
                     help="run on Ray instead of local processes: 'local' starts a Ray "
                          "instance here with --workers CPUs, otherwise the address of a "
@@ -109,13 +107,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "a table beside the paper's numbers.")
     rp.add_argument("study", type=Path, help="study directory written by fkdrl study")
     rp.add_argument("--out", type=out_dir,
-                    help="where the figures and report.md go (default STUDY/report)")
+                    help="where the figures and report.md go (when not given: STUDY/report)")
     rp.add_argument("--criterion", type=number(0, 1, lo_open=True), default=0.95,
                     help="convergence criterion: the first evaluation with deterministic "
-                         "eval success at or above this fraction (default 0.95)")
+                         "eval success at or above this fraction")
     rp.add_argument("--seeds", type=_seeds,
                     help="only these seeds' runs, e.g. the ones every algorithm finished "
-                         "(a count, a range or a list, as in fkdrl study; default all)")
+                         "(a count, a range or a list, as in fkdrl study; all when not given)")
     rp.set_defaults(func=cmd_report)
 
 
