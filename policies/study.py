@@ -64,7 +64,8 @@ with ``fkdrl eval --run DIR``."""
 PLAIN = ("ddpg", "td3", "sac")
 UM_SUFFIX = "-um"
 KEEP_FILES = ("config.json", "metrics.csv", "actor.pt", "summary.json", "result.json")
-"""What a finished run keeps (its checkpoint, buffer and state are dropped)."""
+"""What a finished run keeps (its checkpoint, buffer and state are dropped), besides the
+TensorBoard scalars (``tb/``) that training writes when TensorBoard is installed."""
 
 
 class StudyError(ValueError):

@@ -68,7 +68,7 @@ def test_study_local_workers_then_skips_finished_runs(two_robots: list[str], tmp
     assert sorted(first) == sorted(r.key for r in runs)
     for key, res in first.items():
         run_dir = root / "runs" / key
-        assert {p.name for p in run_dir.iterdir()} == set(study_mod.KEEP_FILES)
+        assert {p.name for p in run_dir.iterdir()} - {"tb"} == set(study_mod.KEEP_FILES)
         assert res["summary"]["env_steps"] >= 192
         assert res["test"]["episodes"] == 20 and res["test"]["seed"] == study_mod.TEST_SEED
         cfg = json.loads((run_dir / "config.json").read_text())
@@ -171,7 +171,7 @@ def test_study_interrupted_and_failing_runs_resume_through_ray(
     assert StudyDir(root).results()[0]["finished"] == finished
     for run in runs:  # the local workers' layout, written from the task's returned files
         run_dir = root / "runs" / run.key
-        assert {p.name for p in run_dir.iterdir()} == set(study_mod.KEEP_FILES)
+        assert {p.name for p in run_dir.iterdir()} - {"tb"} == set(study_mod.KEEP_FILES)
     res = json.loads((root / "runs" / runs[1].key / "result.json").read_text())
     assert res["label"] == "td3-um" and res["summary"]["updates"] > 0
 
