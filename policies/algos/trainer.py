@@ -150,12 +150,7 @@ class Trainer:
 
         self._eval_set = eval_episodes(self.task, cfg.eval_episodes, seed=cfg.seed + 10_000)
         self._tb: Any = None
-        try:  # TensorBoard is optional: metrics.csv is always written
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._tb = SummaryWriter(str(run_dir / "tb"))
-        except ImportError:
-            pass
+        self._tb_opened = False
 
     # -- pieces ------------------------------------------------------------------------------
 
@@ -237,6 +232,16 @@ class Trainer:
             if new:
                 w.writeheader()
             w.writerow(row)
+        if not self._tb_opened:
+            # Opened at the first evaluation, not before: a run refused while loading (a bad
+            # checkpoint) leaves no file behind. TensorBoard is optional (the train extra).
+            self._tb_opened = True
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self._tb = SummaryWriter(str(self.dir / "tb"))
+            except ImportError:
+                pass
         if self._tb is not None:
             for k, v in row.items():
                 if k != "env_steps" and isinstance(v, int | float | np.floating):
