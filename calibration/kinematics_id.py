@@ -99,7 +99,7 @@ import yaml
 
 from policies.kinematics import (
     fk,
-    link_transforms,
+    joint_frames,
     matrix_from_rotation_vector,
     rotation_vector_from_matrix,
     skew_matrix,
@@ -308,16 +308,6 @@ def _with_corrections(model: RobotModel, params: Sequence[_Param], x: FloatArray
     return dataclasses.replace(model, dh=rows[:-1], tool=rows[-1])
 
 
-def _frames(model: RobotModel, q: FloatArray) -> FloatArray:
-    """Frames after each D-H row (joints, then tool) in the base frame, ``(N, n+1, 4, 4)``."""
-    links = link_transforms(model, q)
-    frames = np.empty_like(links)
-    frames[:, 0] = links[:, 0]
-    for i in range(1, links.shape[1]):
-        frames[:, i] = frames[:, i - 1] @ links[:, i]
-    return frames
-
-
 def _tool_jacobian(model: RobotModel, T_obs_base: FloatArray, params: Sequence[_Param],
                    q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Tool pose in the observation frame and its derivatives with respect to ``params``.
@@ -330,7 +320,7 @@ def _tool_jacobian(model: RobotModel, T_obs_base: FloatArray, params: Sequence[_
     along that axis. Base parameters perturb ``T_obs_base`` on the left (about the observation
     origin).
     """
-    frames = _frames(model, q)
+    frames = joint_frames(model, q)
     R_b, t_b = T_obs_base[:3, :3], T_obs_base[:3, 3]
     T_base_ee = frames[:, -1]
     p_base = T_base_ee[:, :3, 3]

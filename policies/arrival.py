@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from policies.kinematics import FloatArray, link_transforms
+from policies.kinematics import FloatArray, joint_frames
 from policies.robot import RobotModel
 
 ARRIVAL_FORMAT = "fkdrl-arrival/1"
@@ -71,18 +71,6 @@ def _load_sign(sag: FloatArray) -> FloatArray:
     return out
 
 
-def _frames(model: RobotModel, q: FloatArray) -> FloatArray:
-    """Cumulative frames ``(..., n+1, 4, 4)``: frame ``j`` (joint ``j``'s, 0-based) ... tool."""
-    mats = link_transforms(model, q)
-    out = np.empty_like(mats)
-    acc = mats[..., 0, :, :]
-    out[..., 0, :, :] = acc
-    for i in range(1, mats.shape[-3]):
-        acc = acc @ mats[..., i, :, :]
-        out[..., i, :, :] = acc
-    return out
-
-
 def joint_axes(model: RobotModel) -> FloatArray:
     """``(n, 3)``: each joint's axis in its own frame (``z`` of a D-H frame; a chain robot's
     ``axis``)."""
@@ -94,7 +82,7 @@ def joint_axes(model: RobotModel) -> FloatArray:
 def gravity_features(model: RobotModel, q: npt.ArrayLike) -> list[FloatArray]:
     """Per joint ``j``: ``(..., n - j)`` torques about its axis of unit weights at the frame
     origins beyond it (see the module docstring)."""
-    F = _frames(model, np.asarray(q, dtype=np.float64))
+    F = joint_frames(model, np.asarray(q, dtype=np.float64))
     n = model.n_joints
     axes = joint_axes(model)
     feats = []

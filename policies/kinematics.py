@@ -154,18 +154,26 @@ def fk(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
     return _chain(link_transforms(model, qa))
 
 
+def joint_frames(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
+    """Frames 1..n (joint ``i``'s frame, 0-based ``i - 1``) and the tool frame in the base
+    frame, shape ``(..., n+1, 4, 4)``: the running product of :func:`link_transforms`."""
+    mats = link_transforms(model, q)
+    out = np.empty_like(mats)
+    acc = mats[..., 0, :, :]
+    out[..., 0, :, :] = acc
+    for i in range(1, mats.shape[-3]):
+        acc = acc @ mats[..., i, :, :]
+        out[..., i, :, :] = acc
+    return out
+
+
 def frame_positions(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
     """Origins of frames 1..n and the tool frame in the base frame, shape ``(..., n+1, 3)``.
 
     Used by the safety filter (no link below the table) and the URDF test.
     """
-    mats = link_transforms(model, q)
-    acc = mats[..., 0, :, :]
-    pts = [acc[..., :3, 3]]
-    for i in range(1, mats.shape[-3]):
-        acc = acc @ mats[..., i, :, :]
-        pts.append(acc[..., :3, 3])
-    return np.stack(pts, axis=-2)
+    out: FloatArray = joint_frames(model, q)[..., :3, 3]
+    return out
 
 
 TOOL_TIP_RADIUS = 0.6
