@@ -149,8 +149,10 @@ def _demo_servo_map(calib: Any, model: Any, note: Any) -> Any:
     return cal_map
 
 
-def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
-    """The demo end to end; returns the summary and the exit status."""
+def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any], int]:
+    """The demo end to end; returns the summary and the exit status. ``arm``: the robot the
+    mock is built from (default ``args.robot``), when the runner is given a corrected robot
+    file of the same arm."""
     import numpy as np
 
     from calibration.store import CalibrationFileError, load_calibration
@@ -222,7 +224,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict[str, Any], int]:
     task = ReachTask(model, policy.task_config)
     # The arm itself is its robot file's (with its realism); the runner may be given a
     # corrected file of the same arm (`fkdrl improve` after an identification).
-    body = getattr(args, "arm_robot", None) or model
+    body = arm or model
     mock = MockRobot(body, args.protocol, faults=faults, seed=args.seed, realtime=True,
                      realism=args.realism, realism_seed=args.realism_seed)
     vcam = default_virtual_camera(mock.world, lock=mock.world_lock, mirror=True)

@@ -202,8 +202,7 @@ def _session(args: argparse.Namespace, robot_ref: str, policy: Path, out: Path,
         if args.calibration is not None:
             argv += ["--calibration", str(args.calibration)]
         ns = build_parser().parse_args(argv)
-        ns.arm_robot = args.robot  # the arm is the robot file's; the runner's may be corrected
-        return run_demo(ns)
+        return run_demo(ns, arm=args.robot)  # the runner's robot file may be a corrected one
     from hil.cli.run import cmd_run
 
     argv = ["run", *common, "--port", args.port]
@@ -220,18 +219,15 @@ def _session(args: argparse.Namespace, robot_ref: str, policy: Path, out: Path,
 
 
 def _figures(summary: dict[str, Any], recording: Path) -> dict[str, Any]:
-    def median(key: str) -> float | None:
-        v = (summary.get(key) or {}).get("median")
-        return None if v is None else float(v)
+    def mm(key: str, stat: str) -> float | None:
+        v = (summary.get(key) or {}).get(stat)
+        return None if v is None else float(v) * 1e3
 
     return {"episodes": summary.get("episodes"), "success_rate": summary.get("success_rate"),
             "true_success_rate": summary.get("true_success_rate"),
-            "fk_pos_median_mm": None if median("final_pos_error_fk_m") is None
-            else median("final_pos_error_fk_m") * 1e3,  # type: ignore[operator]
-            "true_pos_median_mm": None if median("final_pos_error_true_m") is None
-            else median("final_pos_error_true_m") * 1e3,  # type: ignore[operator]
-            "true_pos_mean_mm": None if (summary.get("final_pos_error_true_m") or {}).get(
-                "mean") is None else summary["final_pos_error_true_m"]["mean"] * 1e3,
+            "fk_pos_median_mm": mm("final_pos_error_fk_m", "median"),
+            "true_pos_median_mm": mm("final_pos_error_true_m", "median"),
+            "true_pos_mean_mm": mm("final_pos_error_true_m", "mean"),
             "mean_steps": summary.get("mean_steps"), "recording": str(recording)}
 
 
