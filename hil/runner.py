@@ -177,7 +177,13 @@ class Bus(Protocol):
         """Goal joint angles ``(n,)`` rad (every filtered command)."""
         ...
 
-    def set_torque(self, enabled: bool) -> None: ...
+    def set_torque(self, enabled: bool) -> None:
+        """Torque on for the joints' servos, or off for every servo (the held ones too)."""
+        ...
+
+    def hold(self) -> None:
+        """The servos the reach does not move (a gripper) to their set angles, torque on."""
+        ...
 
     def read_health(self) -> Mapping[int, ServoHealth]:
         """Voltage, temperature and error flags by servo id."""
@@ -651,7 +657,8 @@ class PolicyRunner:
         :meth:`connect`) and checked; the encoder reading itself is written as the goal, in
         ticks, so whatever the servo map says (a wrong direction or zero makes the measured
         angles wrong, not the ticks) each servo's first goal is where it stands. Then torque
-        goes on, and a pose outside the filter's margined limits is ramped inside them within
+        goes on, the servos the reach does not move (a gripper) go to their set angles
+        (:meth:`hil.bus.ServoBus.hold`), and a pose outside the filter's margined limits is ramped inside them within
         the per-tick step limit. A bus failure is a :class:`SafeStop`; a pose outside the
         limits is refused (:class:`SafetyError`) before torque goes on.
         """
@@ -671,6 +678,7 @@ class PolicyRunner:
         self.enabled = True
         self.q_command = q.copy()
         self._retry("torque on", lambda: self.bus.set_torque(True))
+        self._retry("hold the held servos", self.bus.hold)
         self._start_tracking()
         if np.any(q_in != q):
             self._ramp_in(q_in)

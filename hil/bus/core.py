@@ -27,7 +27,7 @@ from firmware_protocol.lx import LxReply
 from firmware_protocol.packets import BROADCAST_ID, Echo, Status
 from firmware_protocol.tables import ControlTable
 from hil.bus.config import BusConfig, BusStats
-from hil.bus.profiles import FamilyProfile, joint_map_for
+from hil.bus.profiles import FamilyProfile, held_goal_ticks, joint_map_for
 from hil.errors import (
     BusTimeoutError,
     ChecksumError,
@@ -44,6 +44,9 @@ from policies.robot import RobotModel, ServoSpec
 Reply = Status | LxReply
 REPLY_TYPES = (Status, LxReply)
 """What servos send back: a status packet, or an LX read reply (``servo_id`` on both)."""
+
+HOLD_SPEED_RAD_S = 1.0
+"""Speed (rad/s) at which :meth:`ServoBus.hold` moves a held servo to its set angle."""
 
 _CACHE_LIMIT = 256
 """Entries kept in a bus's request-frame and reply-spec caches before they start over."""
@@ -633,6 +636,11 @@ class ServoBus:
         ids = self.ids
         t = np.asarray(ticks, dtype=np.int64).tolist()
         s = [0] * len(ids) if speeds is None else np.asarray(speeds, dtype=np.int64).tolist()
+        self._write_goals(ids, t, s, "write goals")
+
+    def _write_goals(self, ids: Sequence[int], ticks: Sequence[int], speeds: Sequence[int],
+                     what: str) -> None:
+        """Goal position and goal speed of each of ``ids``, one sync write."""
         if self._goal_layout is None:
             self._goal_layout = self._layout(self.profile.goal_position, self.profile.goal_speed)
         start, length, ((p_off, p_size, p_reg), (s_off, s_size, s_reg)) = self._goal_layout
@@ -640,10 +648,10 @@ class ServoBus:
         items: dict[int, bytes] = {}
         for k, sid in enumerate(ids):
             buf = bytearray(length)
-            buf[p_off:p_off + p_size] = p_reg.encode(t[k], endian)
-            buf[s_off:s_off + s_size] = s_reg.encode(s[k], endian)
+            buf[p_off:p_off + p_size] = p_reg.encode(ticks[k], endian)
+            buf[s_off:s_off + s_size] = s_reg.encode(speeds[k], endian)
             items[sid] = bytes(buf)
-        self._write_block(start, items, "write goals")
+        self._write_block(start, items, what)
 
     def write_joint_positions(self, q_rad: npt.ArrayLike, move_time: float | None = None) -> None:
         """Command joint angles ``q_rad`` ``(n,)`` rad, clipped to the robot's joint limits.
@@ -672,9 +680,35 @@ class ServoBus:
         self.write_ticks(ticks, speeds)
 
     def set_torque(self, enabled: bool) -> None:
-        """Torque on (hold position) or off (limp) for every servo, one sync write."""
+        """Torque on (hold position) for the joints' servos, or off (limp) for every servo
+        on the bus, the held ones (:meth:`hold`) included: one sync write."""
         reg = self.profile.torque_enable
-        self.sync_write_register(reg, {i: int(bool(enabled)) for i in self.ids})
+        ids = self.ids if enabled else self.ids + self.held_ids
+        self.sync_write_register(reg, {i: int(bool(enabled)) for i in ids})
+
+    @property
+    def held_ids(self) -> tuple[int, ...]:
+        """Ids of the servos the reach does not move (``model.held``, a gripper)."""
+        return tuple(h.id for h in self.model.held)
+
+    def hold(self) -> None:
+        """The held servos (``model.held``) to their set angles, with torque on.
+
+        As the joints are enabled: each held servo's present position is written as its
+        goal before torque goes on, whatever the family does with a stale goal register at
+        torque-on; then the set angle is written at :data:`HOLD_SPEED_RAD_S`, so a gripper
+        left open or shut by hand moves there gently. Nothing is sent without held servos.
+        """
+        goals = held_goal_ticks(self.model, self.profile)
+        if not goals:
+            return
+        ids = list(goals)
+        p = self.profile
+        present = self.sync_read_register(p.present_position, ids)
+        self._write_goals(ids, [present[i] for i in ids], [0] * len(ids), "hold: goals")
+        self.sync_write_register(p.torque_enable, {i: 1 for i in ids})
+        speed = max(1, round(HOLD_SPEED_RAD_S / p.speed_unit_rad_s))
+        self._write_goals(ids, [goals[i] for i in ids], [speed] * len(ids), "hold: set angles")
 
     def read_health(self, ids: Sequence[int] | None = None) -> dict[int, ServoHealth]:
         """Voltage, temperature, load, position, speed and error flags of every servo (or

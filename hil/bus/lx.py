@@ -23,7 +23,8 @@ import numpy.typing as npt
 from firmware_protocol.errors import ProtocolError
 from firmware_protocol.lx import COMMANDS, LxCommand, LxFault, LxReply
 from firmware_protocol.packets import BROADCAST_ID
-from hil.bus.core import ServoBus, ServoHealth
+from hil.bus.core import HOLD_SPEED_RAD_S, ServoBus, ServoHealth
+from hil.bus.profiles import held_goal_ticks
 from hil.errors import MalformedReplyError, UnsupportedOperationError
 from hil.joint_map import IntArray
 
@@ -123,8 +124,22 @@ class LxServoBus(ServoBus):
         self.write_ticks(self.joint_map.ticks_from_radians(q), time_ms=ms)
 
     def set_torque(self, enabled: bool) -> None:
-        for sid in self.ids:
+        """Load the joints' servos, or unload every servo, the held ones included."""
+        for sid in (self.ids if enabled else self.ids + self.held_ids):
             self._command(sid, LxCommand.LOAD_OR_UNLOAD_WRITE, int(bool(enabled)))
+
+    def hold(self) -> None:
+        """The held servos (``model.held``) to their set angles, loaded: each is read, held
+        where it stands, then moved to its set angle at :data:`HOLD_SPEED_RAD_S`."""
+        lo, hi = self.profile.position_range
+        rad_per_tick = 2.0 * math.pi / self.profile.ticks_per_rev
+        for sid, goal in held_goal_ticks(self.model, self.profile).items():
+            present = self._command(sid, LxCommand.POS_READ)[0]
+            held = int(np.clip(present, lo, hi))
+            self._command(sid, LxCommand.MOVE_TIME_WRITE, held, 0)
+            self._command(sid, LxCommand.LOAD_OR_UNLOAD_WRITE, 1)
+            ms = round(abs(goal - held) * rad_per_tick / HOLD_SPEED_RAD_S * 1000)
+            self._command(sid, LxCommand.MOVE_TIME_WRITE, goal, min(ms, MAX_MOVE_TIME_MS))
 
     def read_health(self, ids: Sequence[int] | None = None) -> dict[int, ServoHealth]:
         """Voltage, temperature and position per servo (three reads each); LX servos report

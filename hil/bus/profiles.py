@@ -282,6 +282,25 @@ def adapt_servo_map(servos: tuple[ServoSpec, ...], profile: FamilyProfile,
     return tuple(out)
 
 
+def held_goal_ticks(model: RobotModel, profile: FamilyProfile) -> dict[int, int]:
+    """Each held servo's goal (``model.held``, a gripper at a set opening): id -> ticks of
+    its set angle, within its limits. Held servos share the robot's servo family; opened as
+    another family they get its resolution and centre zero, as :func:`adapt_servo_map` does."""
+    if not model.held:
+        return {}
+    same = model.servos[0].family == profile.family
+    tpr = model.servos[0].ticks_per_rev if same else profile.ticks_per_rev
+    lo, hi = profile.position_range
+    wraps = hi - lo + 1 == tpr
+    out: dict[int, int] = {}
+    for h in model.held:
+        zero = h.zero_ticks if same else profile.zero_ticks
+        a = min(max(h.angle, h.lower), h.upper)
+        ticks = round(zero + h.direction * a * tpr / (2.0 * math.pi))
+        out[h.id] = ticks % tpr if wraps else min(max(ticks, lo), hi)
+    return out
+
+
 def joint_map_for(model: RobotModel, profile: FamilyProfile,
                   servo_map: Sequence[ServoSpec] | None = None) -> JointMap:
     """The joint map of ``model``'s servos speaking ``profile``'s family, with the servo

@@ -1,4 +1,5 @@
-"""The SO-101 on the mock: six STS3215 servos on the line, the gripper's held at its opening."""
+"""The SO-101 on the mock: six STS3215 servos on the line, the gripper's held at its opening
+(its goal in every family's ticks)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import math
 import numpy as np
 
 from hil.bus import BusConfig, open_bus
+from hil.bus.profiles import held_goal_ticks, profile_for
 from hil.mock import MockRobot
 from policies.robot import load_robot
 
@@ -39,3 +41,12 @@ def test_six_servos_answer_and_the_gripper_holds_its_opening() -> None:
         assert mock.held_angles()[0] == round(grip.lower * 4096 / (2 * math.pi)) * 2 * math.pi / 4096
         bus.write_register(6, p.torque_enable, 0)
         assert not mock.held_torque()[0]
+
+
+def test_held_goals_in_another_family_take_its_resolution_and_centre() -> None:
+    assert held_goal_ticks(SO101, profile_for("feetech")) == {
+        6: round(2048 + 0.17 * 4096 / (2 * math.pi))}
+    lx = profile_for("lx")
+    assert held_goal_ticks(SO101, lx) == {
+        6: round(lx.zero_ticks + 0.17 * lx.ticks_per_rev / (2 * math.pi))}
+    assert held_goal_ticks(load_robot("arm4"), lx) == {}

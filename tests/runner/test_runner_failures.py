@@ -82,6 +82,10 @@ class FailingBus:
         self._maybe_fail("set_torque", enabled)
         self.inner.set_torque(enabled)
 
+    def hold(self) -> None:
+        self._maybe_fail("hold")
+        self.inner.hold()
+
     def read_health(self) -> Mapping[int, ServoHealth]:
         self._maybe_fail("read_health")
         return self.inner.read_health()
@@ -104,6 +108,7 @@ ERRORS: dict[str, Callable[[], Exception]] = {
 POINTS: dict[str, tuple[str, bool | None, str | None]] = {
     "connect": ("read_ticks", None, None),
     "enable": ("set_torque", True, None),
+    "hold": ("hold", None, None),
     "episode": ("read_ticks", None, "run_episode"),
     "go-home": ("write_joint_positions", None, "go_home"),
     "close": ("set_torque", False, "close"),
