@@ -50,10 +50,13 @@ def onnx_bytes(graph: torch.nn.Module, obs_dim: int) -> bytes:
     buf = io.BytesIO()
     dummy = torch.zeros(1, obs_dim, dtype=torch.float32)
     # The dynamo exporter needs onnxscript, which the train extra does not install; the
-    # TorchScript exporter warns that it is deprecated but handles these plain MLP graphs.
+    # TorchScript exporter warns that it is deprecated but handles these graphs.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.simplefilter("ignore", FutureWarning)
+        # An actor with several heads carries the forward kinematics, whose loops run over
+        # the (fixed) number of links: the tracer's "might not generalize" does not apply.
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
         torch.onnx.export(graph, (dummy,), buf,  # type: ignore[arg-type]  # BytesIO works
                           input_names=[INPUT_NAME],
                           output_names=[OUTPUT_NAME],

@@ -12,6 +12,9 @@ thread: at these network sizes a second thread buys little and the machine is sh
 
 The ``fkg-*`` algorithms add the FK-gradient actor term with ``fk_weight`` (default 1) and
 plan only when ``--planning`` is given; ``fk-*`` plan; the plain ones do neither.
+``heads`` (fkg-ddpg, fkg-td3) trains that many actors in one, and acts with the one whose
+joints reach the goal best in the forward kinematics
+(:class:`~policies.algos.networks.Actor`).
 """
 
 from __future__ import annotations
@@ -65,6 +68,7 @@ class TrainConfig:
     arrival: bool = False
     joint_reg: float = 0.0
     table_reg: float = 0.0
+    heads: int = 1
     threads: int = 1
     eval_every: int = 2_000
     eval_episodes: int = 200
@@ -194,6 +198,11 @@ def build_config(*, robot: RobotModel, algo: str, env: str = "fk", preset: str =
         raise ConfigError("num_envs, batch_size must be >= 1 and buffer_size >= batch_size")
     if cfg.fk_weight > 0 and family != "fkg":
         raise ConfigError(f"fk_weight > 0 needs an fkg-* algorithm, not {algo!r}")
+    if cfg.heads < 1:
+        raise ConfigError(f"--set heads={cfg.heads}: expected at least 1")
+    if cfg.heads > 1 and (family != "fkg" or cfg.rule == "sac"):
+        raise ConfigError(f"--set heads={cfg.heads}: several actor heads, chosen by the forward "
+                          f"kinematics, need fkg-ddpg or fkg-td3, not {algo!r}")
     return cfg
 
 

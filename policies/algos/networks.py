@@ -14,13 +14,17 @@ position, and replaces each Euler triple by its rotation matrix: Euler angles ju
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from policies.envs.spaces import reach_radius
-from policies.kinematics_torch import matrix_from_euler
+from policies.kinematics_torch import TorchFK, matrix_from_euler, pose_distance_to_transform
 from policies.task import ReachTask
 
 DP_SCALE = 0.05  # m: goal-minus-tool offsets are mostly a few centimetres near the end
+TIE_MARGIN = 1e-3
+"""How much better (in units of ``eps``: 10 micrometres at 1 cm) a later actor head must
+reach the goal than an earlier one to be chosen over it (:class:`Actor`)."""
 
 
 class ObsFeatures(nn.Module):
@@ -65,20 +69,95 @@ def mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class Actor(nn.Module):
-    """Deterministic actor: observation -> normalised action in ``[-1, 1]^n`` (tanh)."""
+class PoseScore(nn.Module):
+    """What joint angles ``q`` ``(..., n)`` cost for the goal of ``obs`` ``(..., n + 12)``, per
+    sample, in units of ``eps``: the pose distance of FK(q) to the goal, plus ``table_weight``
+    times how far the origins of frames 1..n dip below ``table_height + link_radius + 1 cm``
+    (a solution through the table is no solution on a real table, and the runner's safety
+    filter refuses it)."""
 
-    def __init__(self, task: ReachTask, hidden: tuple[int, ...]) -> None:
+    def __init__(self, task: ReachTask, table_weight: float = 0.0) -> None:
         super().__init__()
+        m = task.model
+        self.fk = TorchFK(m)
+        self.n = task.n
+        self.rot_weight = task.config.rot_weight
+        self.eps = task.config.eps
+        self.table_weight = table_weight
+        self.clearance = m.table_height + m.geometry.link_radius + 0.01
+
+    def forward(self, obs: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        d = pose_distance_to_transform(self.fk(q), obs[..., self.n + 6:self.n + 12],
+                                       self.rot_weight)
+        if self.table_weight > 0:
+            mats = self.fk.link_transforms(q)
+            acc = mats[..., 0, :, :]
+            dips = [torch.relu(self.clearance - acc[..., 2, 3])]
+            for i in range(1, self.n):
+                acc = acc @ mats[..., i, :, :]
+                dips.append(torch.relu(self.clearance - acc[..., 2, 3]))
+            d = d + self.table_weight * torch.stack(dips, -1).sum(-1)
+        return d / self.eps
+
+
+class Actor(nn.Module):
+    """Deterministic actor: observation -> normalised action in ``[-1, 1]^n`` (tanh).
+
+    With ``heads > 1`` it is several actors in one (each its own MLP) and the action is the
+    head whose joint angles reach the goal best in the robot's forward kinematics
+    (:class:`PoseScore` with ``table_weight``). Each head is trained as a whole actor, so each
+    settles on an inverse-kinematics branch of its own; where one head's branch runs into a
+    joint limit or the table, another's takes over. The selection is part of the exported
+    graph, so the ONNX policy chooses the same way.
+    """
+
+    q_mid: torch.Tensor
+    q_half: torch.Tensor
+    tie_break: torch.Tensor
+
+    def __init__(self, task: ReachTask, hidden: tuple[int, ...], heads: int = 1,
+                 table_weight: float = 0.0) -> None:
+        super().__init__()
+        if heads < 1:
+            raise ValueError(f"heads must be >= 1, got {heads}")
         self.features = ObsFeatures(task)
-        self.net = mlp([self.features.dim, *hidden, task.act_dim])
+        self.heads = heads
+        sizes = [self.features.dim, *hidden, task.act_dim]
+        if heads == 1:
+            self.net = mlp(sizes)
+        else:
+            self.nets = nn.ModuleList([mlp(sizes) for _ in range(heads)])
+            self.score = PoseScore(task, table_weight)
+            # Heads that reach the goal equally well (saturated alike, or a joint the pose
+            # does not depend on) would be chosen by rounding, which differs between torch
+            # and onnxruntime: the earlier head wins unless a later one is better by more.
+            self.register_buffer("tie_break", TIE_MARGIN * torch.arange(heads, dtype=torch.float32))
+            self.register_buffer("q_mid", torch.tensor((task.upper + task.lower) / 2, dtype=torch.float32))
+            self.register_buffer("q_half", torch.tensor((task.upper - task.lower) / 2, dtype=torch.float32))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.from_features(self.features(obs))
+        return self.from_features(self.features(obs), obs)
 
-    def from_features(self, f: torch.Tensor) -> torch.Tensor:
-        """The action from precomputed :class:`ObsFeatures` (shared within an update)."""
-        return torch.tanh(self.net(f))
+    def from_features(self, f: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """The action from precomputed :class:`ObsFeatures` ``f`` of ``obs`` (shared within
+        an update; ``obs`` gives the goal the heads are chosen by)."""
+        if self.heads == 1:
+            return torch.tanh(self.net(f))
+        return self.select(obs, self.all_heads(f))
+
+    def all_heads(self, f: torch.Tensor) -> torch.Tensor:
+        """Every head's action ``(..., heads, n)`` from the features ``f`` ``(..., F)``."""
+        if self.heads == 1:
+            return torch.tanh(self.net(f)).unsqueeze(-2)
+        return torch.stack([torch.tanh(net(f)) for net in self.nets], dim=-2)
+
+    def select(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The action ``(..., n)`` of the best head of ``actions`` ``(..., heads, n)`` for the
+        goal of ``obs`` (gradients reach the chosen head only)."""
+        obs_k = obs.unsqueeze(-2).expand(*actions.shape[:-1], obs.shape[-1])
+        cost = self.score(obs_k, self.q_mid + self.q_half * actions) + self.tie_break
+        pick = F.one_hot(cost.argmin(-1), self.heads).to(actions.dtype)
+        return (pick.unsqueeze(-1) * actions).sum(-2)
 
 
 class GaussianActor(nn.Module):

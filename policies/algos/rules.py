@@ -20,8 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from policies.algos.networks import Actor, Critic, GaussianActor, ObsFeatures
-from policies.kinematics_torch import TorchFK, pose_distance_to_transform
+from policies.algos.networks import Actor, Critic, GaussianActor, ObsFeatures, PoseScore
 from policies.task import ReachTask
 
 
@@ -37,17 +36,14 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
 
 
 class FKLoss(nn.Module):
-    """Mean pose distance (in units of ``eps``) between FK(action) and the goal of ``obs``,
-    plus ``joint_reg`` times the mean squared normalised action.
+    """Mean :class:`~policies.algos.networks.PoseScore` (pose distance to the goal of
+    ``obs`` in units of ``eps``, plus ``table_reg`` times the table dips) of FK(action), plus
+    ``joint_reg`` times the mean squared normalised action.
 
-    The second term resolves redundancy (arm7): it prefers joints near the middle of their
+    The joint term resolves redundancy (arm7): it prefers joints near the middle of their
     ranges, which keeps the learned inverse kinematics on one continuous branch instead of
     one that runs into a joint limit inside the workspace. Because the pose distance is a
     norm (not squared) its minimum is sharp, so a small weight does not bias the reach.
-
-    ``table_reg`` adds, in units of ``eps``, how far the origins of frames 1..n dip below
-    ``table_height + link_radius + 1 cm``: a solution that reaches the pose through the table
-    is no solution on a real table (and the runner's safety filter refuses it).
     """
 
     q_mid: torch.Tensor
@@ -57,12 +53,8 @@ class FKLoss(nn.Module):
         super().__init__()
         self.joint_reg = joint_reg
         self.table_reg = table_reg
-        m = task.model
-        self.clearance = m.table_height + m.geometry.link_radius + 0.01
-        self.fk = TorchFK(task.model)
+        self.score = PoseScore(task, table_reg)
         self.n = task.n
-        self.rot_weight = task.config.rot_weight
-        self.eps = task.config.eps
         self.arrival: nn.Module | None = None
         """Set to :meth:`policies.arrival.ArrivalModel.torch_delta` to plan where a real
         arm's joints settle rather than where they are commanded."""
@@ -73,19 +65,9 @@ class FKLoss(nn.Module):
         q = self.q_mid + self.q_half * action
         if self.arrival is not None:
             q = q - self.arrival(q, obs[..., :self.n])
-        d = pose_distance_to_transform(self.fk(q), obs[..., self.n + 6:self.n + 12],
-                                       self.rot_weight)
-        loss = d.mean() / self.eps
+        loss = self.score(obs, q).mean()
         if self.joint_reg > 0:
             loss = loss + self.joint_reg * action.pow(2).mean()
-        if self.table_reg > 0:
-            mats = self.fk.link_transforms(q)
-            acc = mats[..., 0, :, :]
-            dips = [torch.relu(self.clearance - acc[..., 2, 3])]
-            for i in range(1, self.n):
-                acc = acc @ mats[..., i, :, :]
-                dips.append(torch.relu(self.clearance - acc[..., 2, 3]))
-            loss = loss + self.table_reg * torch.stack(dips, -1).sum(-1).mean() / self.eps
         return loss
 
 
@@ -98,14 +80,14 @@ class TD3Rule:
                  critic_lr: float, gamma: float, tau: float, explore_noise: float,
                  fk_weight: float = 0.0, policy_delay: int = 2, target_noise: float = 0.2,
                  target_noise_clip: float = 0.5, n_critics: int = 2, joint_reg: float = 0.0,
-                 table_reg: float = 0.0, **_: Any) -> None:
+                 table_reg: float = 0.0, heads: int = 1, **_: Any) -> None:
         self.gamma, self.tau = gamma, tau
         self.explore_noise = explore_noise
         self.policy_delay = policy_delay
         self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
         self.fk_weight = fk_weight
         self.features = ObsFeatures(task)
-        self.actor = Actor(task, hidden)
+        self.actor = Actor(task, hidden, heads, table_reg)
         self.actor_target = copy.deepcopy(self.actor)
         self.critics = nn.ModuleList([Critic(task, hidden) for _ in range(n_critics)])
         self.critics_target = copy.deepcopy(self.critics)
@@ -130,7 +112,7 @@ class TD3Rule:
             f, f_next = self.features(b["obs"]), self.features(b["next_obs"])
         # Critic: regress every Q_i(s, a) on r + gamma * min_i Q_i'(s', pi'(s') + clipped noise).
         with torch.no_grad():
-            next_a = self.actor_target.from_features(f_next)
+            next_a = self.actor_target.from_features(f_next, b["next_obs"])
             if self.target_noise > 0:
                 noise = (torch.randn_like(next_a) * self.target_noise).clamp(
                     -self.target_noise_clip, self.target_noise_clip)
@@ -146,12 +128,18 @@ class TD3Rule:
         self.updates += 1
         out = {"critic_loss": float(critic_loss.detach())}
 
-        # Actor (every policy_delay updates): ascend Q_1(s, pi(s)), plus the FK pose term.
+        # Actor (every policy_delay updates): ascend Q_1(s, pi(s)), plus the FK pose term;
+        # with several heads every head is trained so, each as a whole actor.
         if self.updates % self.policy_delay == 0:
-            a = self.actor.from_features(f)
+            if self.actor.heads == 1:
+                obs, a = b["obs"], self.actor.from_features(f, b["obs"])
+            else:
+                a = self.actor.all_heads(f)
+                obs = b["obs"].unsqueeze(-2).expand(*a.shape[:-1], b["obs"].shape[-1])
+                f = f.unsqueeze(-2).expand(*a.shape[:-1], f.shape[-1])
             q = q_value(self.critics[0], f, a)
             if self.fk_loss is not None:
-                fk_term = self.fk_loss(b["obs"], a)
+                fk_term = self.fk_loss(obs, a)
                 actor_loss = -(q / q.abs().mean().detach().clamp_min(1e-6)).mean() \
                     + self.fk_weight * fk_term
                 out["fk_loss"] = float(fk_term.detach())

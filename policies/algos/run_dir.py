@@ -121,7 +121,8 @@ def make_rule(cfg: TrainConfig, task: ReachTask) -> Any:
                gamma=cfg.gamma, tau=cfg.tau, explore_noise=cfg.explore_noise,
                fk_weight=cfg.fk_weight, policy_delay=cfg.policy_delay,
                target_noise=cfg.target_noise, target_noise_clip=cfg.target_noise_clip,
-               init_alpha=cfg.init_alpha, joint_reg=cfg.joint_reg, table_reg=cfg.table_reg)
+               init_alpha=cfg.init_alpha, joint_reg=cfg.joint_reg, table_reg=cfg.table_reg,
+               heads=cfg.heads)
 
 
 def load_rule_state(rule: Any, state: dict[str, Any], where: Path) -> None:
@@ -149,7 +150,8 @@ def load_actor(run_dir: Path, cfg: TrainConfig, task: ReachTask) -> torch.nn.Mod
     path = Path(run_dir) / "actor.pt"
     if not path.is_file():
         raise RunDirError(f"{run_dir} has no actor.pt (no evaluation finished yet?)")
-    actor: torch.nn.Module = (GaussianActor if cfg.rule == "sac" else Actor)(task, cfg.hidden)
+    actor: torch.nn.Module = (GaussianActor(task, cfg.hidden) if cfg.rule == "sac"
+                              else Actor(task, cfg.hidden, cfg.heads, cfg.table_reg))
     try:
         actor.load_state_dict(load_weights(path))
     except (RuntimeError, KeyError) as err:

@@ -117,6 +117,21 @@ def test_checkpoint_resume_and_weights_only(tiny_robot: RobotModel, tmp_path: Pa
     assert t2.env_steps > t1.env_steps
 
 
+def test_a_run_with_heads_trains_checkpoints_and_resumes(tiny_robot: RobotModel,
+                                                         tmp_path: Path) -> None:
+    cfg = build_config(robot=tiny_robot, algo="fkg-td3", preset="fast",
+                       overrides=[*TINY, "heads=3"])
+    t1 = Trainer(cfg, tmp_path, tiny_robot)
+    t1.run(steps=1_024, episodes=None, minutes=None, progress=False)
+    assert len(t1.rule.actor.nets) == 3
+    t2 = Trainer(cfg, tmp_path, tiny_robot)
+    t2._load()
+    for a, b in zip(t1.rule.actor.parameters(), t2.rule.actor.parameters(), strict=True):
+        assert torch.equal(a, b)
+    t2.run(steps=256, episodes=None, minutes=None, progress=False)
+    assert t2.env_steps > t1.env_steps
+
+
 def test_fk_gradient_term_matches_numpy_distance() -> None:
     from policies.algos.rules import FKLoss
 
