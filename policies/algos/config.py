@@ -11,10 +11,10 @@ learning rates 1e-3, a 200,000-transition buffer, one update per batched environ
 thread: at these network sizes a second thread buys little and the machine is shared.
 
 The ``fkg-*`` algorithms add the FK-gradient actor term with ``fk_weight`` (default 1) and
-plan only when ``--planning`` is given; ``fk-*`` plan; the plain ones do neither.
-``heads`` (fkg-ddpg, fkg-td3) trains that many actors in one, and acts with the one whose
-joints reach the goal best in the forward kinematics
-(:class:`~policies.algos.networks.Actor`).
+the table clearance term ``table_reg`` (default 1), and plan only when ``--planning`` is
+given; ``fk-*`` plan; the plain ones do neither. ``heads`` (fkg-ddpg and fkg-td3: default 3)
+trains that many actors in one, and acts with the one whose joints reach the goal best in the
+forward kinematics (:class:`~policies.algos.networks.Actor`).
 """
 
 from __future__ import annotations
@@ -171,6 +171,14 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
     return cfg
 
 
+def fkg_defaults(algo: str) -> dict[str, Any]:
+    """What an ``fkg-*`` algorithm sets beyond its preset: the FK-gradient term, the table
+    clearance term, and, for the deterministic actors, three heads. With one head and no
+    table term, arm7's FK-gradient TD3 reached 95 % test success on 2 of 5 seeds at 81,920
+    environment steps; with these, on 5 of 5 (docs/results.md, "Robustness over seeds")."""
+    return {"fk_weight": 1.0, "table_reg": 1.0, "heads": 1 if algo.endswith("sac") else 3}
+
+
 def build_config(*, robot: RobotModel, algo: str, env: str = "fk", preset: str = "paper",
                  seed: int = 0, overrides: list[str] | None = None, planning: bool | None = None,
                  update_matched: bool = False) -> TrainConfig:
@@ -189,7 +197,7 @@ def build_config(*, robot: RobotModel, algo: str, env: str = "fk", preset: str =
     source = robot.source.removeprefix("builtin:")
     cfg = TrainConfig(robot=source, robot_sha256=robot.sha256, algo=algo, env=env, preset=preset,
                       seed=seed, planning=planning, update_matched=update_matched,
-                      fk_weight=1.0 if family == "fkg" else 0.0, **PRESETS[preset])
+                      **(fkg_defaults(algo) if family == "fkg" else {}), **PRESETS[preset])
     if env == "pybullet":
         # One simulated robot; the environment is the slow part, so each step gets one update.
         cfg = replace(cfg, num_envs=1)

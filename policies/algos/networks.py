@@ -22,8 +22,8 @@ from policies.kinematics_torch import TorchFK, matrix_from_euler, pose_distance_
 from policies.task import ReachTask
 
 DP_SCALE = 0.05  # m: goal-minus-tool offsets are mostly a few centimetres near the end
-TIE_MARGIN = 1e-3
-"""How much better (in units of ``eps``: 10 micrometres at 1 cm) a later actor head must
+TIE_MARGIN = 1e-5
+"""How much better (in :class:`PoseScore` units, m: 10 micrometres) a later actor head must
 reach the goal than an earlier one to be chosen over it (:class:`Actor`)."""
 
 
@@ -71,10 +71,10 @@ def mlp(sizes: list[int]) -> nn.Sequential:
 
 class PoseScore(nn.Module):
     """What joint angles ``q`` ``(..., n)`` cost for the goal of ``obs`` ``(..., n + 12)``, per
-    sample, in units of ``eps``: the pose distance of FK(q) to the goal, plus ``table_weight``
-    times how far the origins of frames 1..n dip below ``table_height + link_radius + 1 cm``
-    (a solution through the table is no solution on a real table, and the runner's safety
-    filter refuses it)."""
+    sample: the pose distance of FK(q) to the goal (m, the rotation weighted in), plus
+    ``table_weight`` times how far the origins of frames 1..n dip below ``table_height +
+    link_radius + 1 cm`` (m; a solution through the table is no solution on a real table, and
+    the runner's safety filter refuses it)."""
 
     def __init__(self, task: ReachTask, table_weight: float = 0.0) -> None:
         super().__init__()
@@ -82,7 +82,6 @@ class PoseScore(nn.Module):
         self.fk = TorchFK(m)
         self.n = task.n
         self.rot_weight = task.config.rot_weight
-        self.eps = task.config.eps
         self.table_weight = table_weight
         self.clearance = m.table_height + m.geometry.link_radius + 0.01
 
@@ -97,7 +96,7 @@ class PoseScore(nn.Module):
                 acc = acc @ mats[..., i, :, :]
                 dips.append(torch.relu(self.clearance - acc[..., 2, 3]))
             d = d + self.table_weight * torch.stack(dips, -1).sum(-1)
-        return d / self.eps
+        return d
 
 
 class Actor(nn.Module):

@@ -37,7 +37,7 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
 
 class FKLoss(nn.Module):
     """Mean :class:`~policies.algos.networks.PoseScore` (pose distance to the goal of
-    ``obs`` in units of ``eps``, plus ``table_reg`` times the table dips) of FK(action), plus
+    ``obs``, plus ``table_reg`` times the table dips) of FK(action) in units of ``eps``, plus
     ``joint_reg`` times the mean squared normalised action.
 
     The joint term resolves redundancy (arm7): it prefers joints near the middle of their
@@ -55,6 +55,7 @@ class FKLoss(nn.Module):
         self.table_reg = table_reg
         self.score = PoseScore(task, table_reg)
         self.n = task.n
+        self.eps = task.config.eps
         self.arrival: nn.Module | None = None
         """Set to :meth:`policies.arrival.ArrivalModel.torch_delta` to plan where a real
         arm's joints settle rather than where they are commanded."""
@@ -65,7 +66,7 @@ class FKLoss(nn.Module):
         q = self.q_mid + self.q_half * action
         if self.arrival is not None:
             q = q - self.arrival(q, obs[..., :self.n])
-        loss = self.score(obs, q).mean()
+        loss = self.score(obs, q).mean() / self.eps
         if self.joint_reg > 0:
             loss = loss + self.joint_reg * action.pow(2).mean()
         return loss
