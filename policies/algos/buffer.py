@@ -1,4 +1,6 @@
-"""Replay buffer: a ring of transitions ``(s, a, r, s', terminated)`` in float32 numpy."""
+"""Replay buffer: a ring of transitions ``(s, a, r, s', terminated)`` in float32 numpy, with
+the joint offset each was drawn with where the FK environment randomises the arm
+(``arrival_noise``; zeros otherwise)."""
 
 from __future__ import annotations
 
@@ -21,13 +23,18 @@ class ReplayBuffer:
         self.rew = np.zeros(capacity, dtype=np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), dtype=np.float32)
         self.term = np.zeros(capacity, dtype=np.float32)
+        self.offset = np.zeros((capacity, act_dim), dtype=np.float32)
         self.pos = 0
         self.size = 0
 
     def add(self, obs: npt.ArrayLike, act: npt.ArrayLike, rew: npt.ArrayLike,
-            next_obs: npt.ArrayLike, term: npt.ArrayLike) -> None:
+            next_obs: npt.ArrayLike, term: npt.ArrayLike, offset: npt.ArrayLike | None = None
+            ) -> None:
+        """Add a batch; ``offset`` ``(B, n)`` rad: how far each transition's joints settled
+        short of the command in a randomised FK environment (``None``: not randomised)."""
         o = np.asarray(obs, dtype=np.float32)
         idx = (self.pos + np.arange(o.shape[0])) % self.capacity
+        self.offset[idx] = 0.0 if offset is None else np.asarray(offset, dtype=np.float32)
         self.obs[idx] = o
         self.act[idx] = np.asarray(act, dtype=np.float32)
         self.rew[idx] = np.asarray(rew, dtype=np.float32)
@@ -41,7 +48,7 @@ class ReplayBuffer:
         return {
             "obs": torch.from_numpy(self.obs[idx]), "act": torch.from_numpy(self.act[idx]),
             "rew": torch.from_numpy(self.rew[idx]), "next_obs": torch.from_numpy(self.next_obs[idx]),
-            "term": torch.from_numpy(self.term[idx]),
+            "term": torch.from_numpy(self.term[idx]), "offset": torch.from_numpy(self.offset[idx]),
         }
 
     def sample_unfinished(self, count: int, rng: np.random.Generator
@@ -56,12 +63,15 @@ class ReplayBuffer:
     def save(self, path: Path) -> None:
         n = self.size
         np.savez(path, obs=self.obs[:n], act=self.act[:n], rew=self.rew[:n],
-                 next_obs=self.next_obs[:n], term=self.term[:n], pos=np.array(self.pos))
+                 next_obs=self.next_obs[:n], term=self.term[:n], offset=self.offset[:n],
+                 pos=np.array(self.pos))
 
     def load(self, path: Path) -> None:
         with np.load(path, allow_pickle=False) as data:
             n = data["obs"].shape[0]
             for name in ("obs", "act", "rew", "next_obs", "term"):
                 getattr(self, name)[:n] = data[name]
+            # Buffers saved before the offsets were kept come from unrandomised runs.
+            self.offset[:n] = data["offset"] if "offset" in data.files else 0.0
             self.size = n
             self.pos = int(data["pos"])

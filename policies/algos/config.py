@@ -14,7 +14,10 @@ The ``fkg-*`` algorithms add the FK-gradient actor term with ``fk_weight`` (defa
 the table clearance term ``table_reg`` (default 1), and plan only when ``--planning`` is
 given; ``fk-*`` plan; the plain ones do neither. ``heads`` (fkg-ddpg and fkg-td3: default 3)
 trains that many actors in one, and acts with the one whose joints reach the goal best in the
-forward kinematics (:class:`~policies.algos.networks.Actor`).
+forward kinematics (:class:`~policies.algos.networks.Actor`). ``arrival_noise`` (rad) randomises
+the FK environment's arm: each episode's joints settle short of every command by an offset
+drawn per joint, so the policy learns to correct from what it measures
+(:class:`~policies.envs.fk_env.FKReachVecEnv`).
 """
 
 from __future__ import annotations
@@ -69,6 +72,7 @@ class TrainConfig:
     joint_reg: float = 0.0
     table_reg: float = 0.0
     heads: int = 1
+    arrival_noise: float = 0.0
     threads: int = 1
     eval_every: int = 2_000
     eval_episodes: int = 200
@@ -206,6 +210,12 @@ def build_config(*, robot: RobotModel, algo: str, env: str = "fk", preset: str =
         raise ConfigError("num_envs, batch_size must be >= 1 and buffer_size >= batch_size")
     if cfg.fk_weight > 0 and family != "fkg":
         raise ConfigError(f"fk_weight > 0 needs an fkg-* algorithm, not {algo!r}")
+    if cfg.arrival_noise < 0 or cfg.arrival_noise > 0.2:
+        raise ConfigError(f"--set arrival_noise={cfg.arrival_noise}: expected 0 to 0.2 rad "
+                          "(the standard deviation of a joint's offset per episode)")
+    if cfg.arrival_noise > 0 and cfg.env != "fk":
+        raise ConfigError("--set arrival_noise randomises the FK environment's arm; the "
+                          "pybullet environment has its own (--env fk)")
     if cfg.heads < 1:
         raise ConfigError(f"--set heads={cfg.heads}: expected at least 1")
     if cfg.heads > 1 and (family != "fkg" or cfg.rule == "sac"):

@@ -7,7 +7,9 @@ smoothing (as in Stable-Baselines3).
 FK gradient (``fk_weight > 0``): the actor's deterministic action is turned into joint angles
 and pushed through the differentiable forward kinematics; its pose distance to the goal
 ``p_g`` (in units of ``eps``) is added to the actor loss. The critic term is then divided by
-the batch's mean ``|Q|`` (detached, as in TD3+BC) so that ``fk_weight`` is scale-free.
+the batch's mean ``|Q|`` (detached, as in TD3+BC) so that ``fk_weight`` is scale-free. In a
+randomised FK environment (``arrival_noise``) each sample's joints settle short of the action
+by the offset it was drawn with, and the FK term says so.
 """
 
 from __future__ import annotations
@@ -62,10 +64,15 @@ class FKLoss(nn.Module):
         self.register_buffer("q_mid", torch.tensor((task.upper + task.lower) / 2, dtype=torch.float32))
         self.register_buffer("q_half", torch.tensor((task.upper - task.lower) / 2, dtype=torch.float32))
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, action: torch.Tensor,
+                offset: torch.Tensor | None = None) -> torch.Tensor:
+        """``offset`` ``(..., n)`` rad: how far short of the command each sample's joints
+        settle (a randomised FK environment's arm, ``arrival_noise``)."""
         q = self.q_mid + self.q_half * action
         if self.arrival is not None:
             q = q - self.arrival(q, obs[..., :self.n])
+        if offset is not None:
+            q = q - offset
         loss = self.score(obs, q).mean() / self.eps
         if self.joint_reg > 0:
             loss = loss + self.joint_reg * action.pow(2).mean()
@@ -81,8 +88,10 @@ class TD3Rule:
                  critic_lr: float, gamma: float, tau: float, explore_noise: float,
                  fk_weight: float = 0.0, policy_delay: int = 2, target_noise: float = 0.2,
                  target_noise_clip: float = 0.5, n_critics: int = 2, joint_reg: float = 0.0,
-                 table_reg: float = 0.0, heads: int = 1, **_: Any) -> None:
+                 table_reg: float = 0.0, heads: int = 1, arrival_noise: float = 0.0,
+                 **_: Any) -> None:
         self.gamma, self.tau = gamma, tau
+        self.noisy = arrival_noise > 0
         self.explore_noise = explore_noise
         self.policy_delay = policy_delay
         self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
@@ -132,15 +141,18 @@ class TD3Rule:
         # Actor (every policy_delay updates): ascend Q_1(s, pi(s)), plus the FK pose term;
         # with several heads every head is trained so, each as a whole actor.
         if self.updates % self.policy_delay == 0:
+            offset = b.get("offset") if self.noisy else None
             if self.actor.heads == 1:
                 obs, a = b["obs"], self.actor.from_features(f, b["obs"])
             else:
                 a = self.actor.all_heads(f)
                 obs = b["obs"].unsqueeze(-2).expand(*a.shape[:-1], b["obs"].shape[-1])
                 f = f.unsqueeze(-2).expand(*a.shape[:-1], f.shape[-1])
+                if offset is not None:
+                    offset = offset.unsqueeze(-2)
             q = q_value(self.critics[0], f, a)
             if self.fk_loss is not None:
-                fk_term = self.fk_loss(obs, a)
+                fk_term = self.fk_loss(obs, a, offset)
                 actor_loss = -(q / q.abs().mean().detach().clamp_min(1e-6)).mean() \
                     + self.fk_weight * fk_term
                 out["fk_loss"] = float(fk_term.detach())
@@ -178,8 +190,9 @@ class SACRule:
     def __init__(self, task: ReachTask, *, hidden: tuple[int, ...], actor_lr: float,
                  critic_lr: float, gamma: float, tau: float, fk_weight: float = 0.0,
                  init_alpha: float = 0.1, joint_reg: float = 0.0, table_reg: float = 0.0,
-                 **_: Any) -> None:
+                 arrival_noise: float = 0.0, **_: Any) -> None:
         self.gamma, self.tau = gamma, tau
+        self.noisy = arrival_noise > 0
         self.fk_weight = fk_weight
         self.features = ObsFeatures(task)
         self.actor = GaussianActor(task, hidden)
@@ -222,7 +235,7 @@ class SACRule:
         q = torch.stack([q_value(c, f, a) for c in self.critics]).min(0).values
         out = {"critic_loss": float(critic_loss.detach())}
         if self.fk_loss is not None:
-            fk_term = self.fk_loss(b["obs"], mean_a)
+            fk_term = self.fk_loss(b["obs"], mean_a, b.get("offset") if self.noisy else None)
             soft_q = q - alpha * logp
             actor_loss = -(soft_q / soft_q.abs().mean().detach().clamp_min(1e-6)).mean() \
                 + self.fk_weight * fk_term

@@ -122,7 +122,7 @@ def make_rule(cfg: TrainConfig, task: ReachTask) -> Any:
                fk_weight=cfg.fk_weight, policy_delay=cfg.policy_delay,
                target_noise=cfg.target_noise, target_noise_clip=cfg.target_noise_clip,
                init_alpha=cfg.init_alpha, joint_reg=cfg.joint_reg, table_reg=cfg.table_reg,
-               heads=cfg.heads)
+               heads=cfg.heads, arrival_noise=cfg.arrival_noise)
 
 
 def load_rule_state(rule: Any, state: dict[str, Any], where: Path) -> None:

@@ -105,7 +105,7 @@ def make_env(cfg: TrainConfig, task: ReachTask, arrival: ArrivalModel | None = N
         from policies.envs.fk_env import FKReachVecEnv
 
         return FKReachVecEnv(task.model, cfg.num_envs, task.config, seed=cfg.seed,
-                             arrival=arrival)
+                             arrival=arrival, arrival_noise=cfg.arrival_noise)
     from policies.envs.pybullet_env import PyBulletReachEnv
 
     return _SingleAsBatch(PyBulletReachEnv(task.model, task.config, step=cfg.step))
@@ -307,7 +307,7 @@ class Trainer:
                 done = np.asarray(term) | np.asarray(trunc)
                 if done.any():
                     real_next[done] = info["final_obs"][done]
-                self.buffer.add(obs, action, r, real_next, term)
+                self.buffer.add(obs, action, r, real_next, term, info.get("offset"))
                 ep_ret += r
                 for i in np.flatnonzero(done):
                     self._recent_reward.append(float(ep_ret[i]))

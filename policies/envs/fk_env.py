@@ -25,16 +25,21 @@ from policies.task import ReachTask, TaskConfig
 
 
 def model_step(task: ReachTask, obs: npt.ArrayLike, action: npt.ArrayLike,
-               arrival: ArrivalModel | None = None
+               arrival: ArrivalModel | None = None, offset: npt.ArrayLike | None = None
                ) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_], FloatArray]:
     """One step of the FK model from observations ``(..., n+12)`` and normalised actions
     ``(..., n)``: ``(next_obs, reward, success, d)``; the goal is carried over unchanged.
     The joints arrive where commanded, or (``arrival``) where the arrival model fitted to
-    the real arm says they settle (:mod:`policies.arrival`)."""
+    the real arm says they settle (:mod:`policies.arrival`), less ``offset`` ``(..., n)``
+    rad (a randomised arm's, :class:`FKReachVecEnv`), within the limits."""
     q_prev, p_e_prev, p_g = task.split_observation(obs)
     q = task.joints_from_action(action)
     if arrival is not None:
-        q = np.clip(arrival.arrive(task.model, q, q_prev), task.lower, task.upper)
+        q = arrival.arrive(task.model, q, q_prev)
+    if offset is not None:
+        q = q - np.asarray(offset, dtype=np.float64)
+    if arrival is not None or offset is not None:
+        q = np.clip(q, task.lower, task.upper)
     p_e = task.tool_pose(q)
     d_prev = task.distance(p_e_prev, p_g)
     d = task.distance(p_e, p_g)
@@ -49,14 +54,24 @@ class FKReachVecEnv(VectorEnv):
 
     ``info`` also carries per-env ``distance``, ``success``, ``pos_error`` (m) and
     ``rot_error`` (rad) after the step.
+
+    ``arrival_noise`` (rad): each episode draws a joint offset per joint, normal with that
+    standard deviation (cut at three), and its joints settle that far short of every command,
+    as an arm's sag, play and deadband leave them; ``info["offset"]`` holds the offsets the
+    step was taken with. A policy trained so must correct from what it measures: the first
+    command of an episode cannot know the offset, the next ones see where the joints went.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}  # noqa: RUF012
 
     def __init__(self, model: RobotModel, num_envs: int, config: TaskConfig | None = None,
-                 seed: int | None = None, arrival: ArrivalModel | None = None) -> None:
+                 seed: int | None = None, arrival: ArrivalModel | None = None,
+                 arrival_noise: float = 0.0) -> None:
+        if not arrival_noise >= 0.0:
+            raise ValueError(f"arrival_noise must be >= 0 rad, got {arrival_noise!r}")
         self.task = ReachTask(model, config)
         self.arrival = arrival
+        self.arrival_noise = float(arrival_noise)
         self.num_envs = num_envs
         self.single_observation_space = observation_space(self.task)
         self.single_action_space = action_space(self.task)
@@ -65,6 +80,11 @@ class FKReachVecEnv(VectorEnv):
         self._rng = np.random.default_rng(seed)
         self._obs = np.zeros((num_envs, self.task.obs_dim))
         self._t = np.zeros(num_envs, dtype=np.int64)
+        self._offset = np.zeros((num_envs, self.task.n))
+
+    def _draw_offsets(self, count: int) -> FloatArray:
+        z = self._rng.standard_normal((count, self.task.n)).clip(-3.0, 3.0)
+        return self.arrival_noise * z  # type: ignore[no-any-return]
 
     def _fresh(self, count: int) -> FloatArray:
         q = self.task.sample_start(self._rng, count)
@@ -76,11 +96,14 @@ class FKReachVecEnv(VectorEnv):
             self._rng = np.random.default_rng(seed)
         self._obs = self._fresh(self.num_envs)
         self._t[:] = 0
+        if self.arrival_noise > 0:
+            self._offset = self._draw_offsets(self.num_envs)
         return self._obs.astype(np.float32), {}
 
     def step(self, actions: npt.ArrayLike) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, self.task.act_dim)
-        next_obs, reward, success, d = model_step(self.task, self._obs, a, self.arrival)
+        offset = self._offset if self.arrival_noise > 0 else None
+        next_obs, reward, success, d = model_step(self.task, self._obs, a, self.arrival, offset)
         self._t += 1
         terminated = success
         truncated = (self._t >= self.task.config.max_steps) & ~terminated
@@ -88,6 +111,8 @@ class FKReachVecEnv(VectorEnv):
                                     next_obs[:, self.task.n + 6:])
         info: dict[str, Any] = {"distance": d, "success": success, "pos_error": pos,
                                 "rot_error": rot, "steps": self._t.copy()}
+        if offset is not None:
+            info["offset"] = offset.copy()
         done = terminated | truncated
         self._obs = next_obs
         if done.any():
@@ -96,6 +121,9 @@ class FKReachVecEnv(VectorEnv):
             self._obs = next_obs.copy()
             self._obs[done] = self._fresh(int(done.sum()))
             self._t[done] = 0
+            if offset is not None:
+                self._offset = offset.copy()
+                self._offset[done] = self._draw_offsets(int(done.sum()))
         return (self._obs.astype(np.float32), reward.astype(np.float32), terminated, truncated,
                 info)
 
