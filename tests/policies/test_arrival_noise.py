@@ -47,6 +47,7 @@ def test_without_noise_the_environment_is_unchanged() -> None:
     b = FKReachVecEnv(ARM4, 8, seed=3, arrival_noise=0.0)
     oa, _ = a.reset(seed=4)
     ob, _ = b.reset(seed=4)
+    assert np.array_equal(oa, ob)
     act = np.random.default_rng(0).uniform(-1, 1, (8, 4))
     ra, rb = a.step(act), b.step(act)
     assert np.array_equal(ra[0], rb[0]) and "offset" not in rb[4]

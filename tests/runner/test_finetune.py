@@ -31,12 +31,15 @@ def _digest(directory: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def parent(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """A briefly trained arm4 run, its exported policy, and a worn-arm recording of it."""
+    """A briefly trained arm4 run, its exported policy, and a worn-arm recording of it. One
+    actor head and no table term, as the parents of docs/finetune.md's proof (with the
+    three-head default, 300 updates halved the error less: 5.6 -> 3.1 mm)."""
     d = tmp_path_factory.mktemp("finetune")
     run, policy = d / "runs" / "arm4", d / "arm4.onnx"
     assert main(["train", "--robot", "arm4", "--algo", "fkg-td3", "--preset", "fast",
                  "--steps", "12288", "--set", "eval_episodes=20", "--set", "eval_every=6144",
-                 "--set", "learning_starts=2048", "--out", str(run), "--no-progress"]) == 0
+                 "--set", "learning_starts=2048", "--set", "heads=1", "--set", "table_reg=0",
+                 "--out", str(run), "--no-progress"]) == 0
     assert main(["export", "--run", str(run), "--out", str(policy),
                  "--parity-samples", "200"]) == 0
     assert main(["demo", "--policy", str(policy), "--realism", "worn", "--realism-seed", "1",
