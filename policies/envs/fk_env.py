@@ -84,7 +84,7 @@ class FKReachVecEnv(VectorEnv):
 
     def _draw_offsets(self, count: int) -> FloatArray:
         z = self._rng.standard_normal((count, self.task.n)).clip(-3.0, 3.0)
-        return self.arrival_noise * z  # type: ignore[no-any-return]
+        return self.arrival_noise * z
 
     def _fresh(self, count: int) -> FloatArray:
         q = self.task.sample_start(self._rng, count)
