@@ -17,6 +17,7 @@ pose (``true_pos_error_mm``, ``true_rot_error_deg``) at the end of each episode.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -55,9 +56,11 @@ def eval_episodes(task: ReachTask, episodes: int, seed: int
 
 
 def rollout_fk(task: ReachTask, policy: PolicyFn, starts: FloatArray, goals: FloatArray,
-               arrival: ArrivalModel | None = None) -> dict[str, FloatArray]:
+               arrival: ArrivalModel | None = None, offsets: FloatArray | None = None
+               ) -> dict[str, FloatArray]:
     """Run all episodes at once in the FK model (with ``arrival``: the joints settle where
-    the arrival model says); per-episode arrays."""
+    the arrival model says; with ``offsets`` ``(E, n)`` rad: each episode's joints settle
+    that much short of every command); per-episode arrays."""
     E = starts.shape[0]
     q = starts.copy()
     p_e = task.tool_pose(q)
@@ -72,6 +75,8 @@ def rollout_fk(task: ReachTask, policy: PolicyFn, starts: FloatArray, goals: Flo
         q_new = np.clip(policy(obs), task.lower, task.upper)
         if arrival is not None:
             q_new = np.clip(arrival.arrive(task.model, q_new, q), task.lower, task.upper)
+        if offsets is not None:
+            q_new = np.clip(q_new - offsets, task.lower, task.upper)
         p_new = task.tool_pose(q_new)
         d = task.distance(p_new, goals)
         r = task.reward(d, d_prev)
@@ -161,17 +166,34 @@ def summarize(res: dict[str, FloatArray]) -> dict[str, Any]:
     return rep
 
 
+def episode_offsets(task: ReachTask, episodes: int, sigma: float, seed: int) -> FloatArray:
+    """Joint offsets ``(episodes, n)`` rad of a randomised FK arm: normal with standard
+    deviation ``sigma``, cut at three, as :class:`policies.envs.fk_env.FKReachVecEnv` draws
+    them in training; seeded apart from the targets."""
+    rng = np.random.default_rng([seed, 1])
+    return sigma * rng.standard_normal((episodes, task.n)).clip(-3.0, 3.0)
+
+
 def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: int,
              step: StepSemantics | None = None, block_collision: bool = False,
-             realism: Realism | str | None = None, realism_seed: int = 0) -> dict[str, Any]:
+             realism: Realism | str | None = None, realism_seed: int = 0,
+             arrival_noise: float = 0.0) -> dict[str, Any]:
     """Evaluate ``policy`` on the seeded episode set; ``realism`` (PyBullet only) names the
-    simulated arm's departures from its robot file."""
+    simulated arm's departures from its robot file; ``arrival_noise`` (FK only, rad) makes
+    each episode's joints settle short of every command by offsets of that spread."""
     starts, blocks, goals = eval_episodes(task, episodes, seed)
+    if arrival_noise and env != "fk":
+        raise EvalError("arrival noise randomises the FK model env's arm; the pybullet env's "
+                        "departures are --realism")
+    if not 0.0 <= arrival_noise <= 0.2:
+        raise EvalError(f"arrival noise must be 0 to 0.2 rad, got {arrival_noise!r}")
     if env == "fk":
         if realism not in (None, "ideal"):
             raise EvalError("the FK model env is the robot file itself: realism needs "
                             "env 'pybullet'")
-        res = rollout_fk(task, policy, starts, goals)
+        offsets = (episode_offsets(task, episodes, arrival_noise, seed) if arrival_noise
+                   else None)
+        res = rollout_fk(task, policy, starts, goals, offsets=offsets)
     elif env == "pybullet":
         res = rollout_pybullet(task, policy, starts, blocks, goals, step, block_collision,
                                realism, realism_seed)
@@ -180,6 +202,8 @@ def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: i
     rep = summarize(res)
     rep.update(env=env, seed=seed, robot=task.model.name, eps=task.config.eps,
                max_steps=task.config.max_steps)
+    if arrival_noise:
+        rep["arrival_noise_rad"] = arrival_noise
     if env == "pybullet":
         rep["block_collision"] = block_collision
         if realism is not None:
@@ -191,21 +215,21 @@ def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: i
 
 def evaluate_run(run_dir: Path, episodes: int, env: str, seed: int,
                  block_collision: bool = False, realism: Realism | str | None = None,
-                 realism_seed: int = 0) -> dict[str, Any]:
+                 realism_seed: int = 0, arrival_noise: float = 0.0) -> dict[str, Any]:
     """Evaluate the best actor of a training run (``actor.pt``; ``realism``: see
     :func:`evaluate`)."""
     from policies.algos.run_dir import load_policy
 
     cfg, task, policy = load_policy(run_dir)
     rep = evaluate(task, policy, episodes, env, seed, cfg.step, block_collision, realism,
-                   realism_seed)
+                   realism_seed, arrival_noise)
     rep.update(run=str(run_dir), algorithm=cfg.algo)
     return rep
 
 
 def evaluate_onnx(path: Path, model: RobotModel, episodes: int, env: str, seed: int,
                   block_collision: bool = False, realism: Realism | str | None = None,
-                  realism_seed: int = 0) -> dict[str, Any]:
+                  realism_seed: int = 0, arrival_noise: float = 0.0) -> dict[str, Any]:
     """Evaluate an exported ONNX policy with the task and step semantics of its metadata
     (``realism``: see :func:`evaluate`)."""
     from policies.onnx_policy import OnnxPolicy, PolicyLoadError
@@ -216,7 +240,7 @@ def evaluate_onnx(path: Path, model: RobotModel, episodes: int, env: str, seed: 
         raise EvalError(str(err)) from err
     task = ReachTask(model, pol.task_config)
     rep = evaluate(task, pol.act_batch, episodes, env, seed, pol.step, block_collision,
-                   realism, realism_seed)
+                   realism, realism_seed, arrival_noise)
     rep.update(policy=str(path), algorithm=pol.metadata.algorithm, run_id=pol.metadata.run_id)
     return rep
 
@@ -229,7 +253,9 @@ def format_report(rep: dict[str, Any]) -> str:
         f"episodes (seed {rep['seed']}, eps {rep['eps']}, T1 {rep['max_steps']}"
         + (", block contact on" if rep.get("block_collision") else "")
         + (f", realism {rep['realism']['profile']} seed {rep['realism']['seed']}"
-           if rep.get("realism") else "") + ")",
+           if rep.get("realism") else "")
+        + (f", arrival noise {math.degrees(rep['arrival_noise_rad']):.2f} deg"
+           if rep.get("arrival_noise_rad") else "") + ")",
         f"  success rate    {rep['success_rate'] * 100:.1f} %",
         f"  average reward  {rep['average_reward']:.3f}",
         f"  position error  p50 {pe['p50']:.2f}  p90 {pe['p90']:.2f}  p99 {pe['p99']:.2f}  "

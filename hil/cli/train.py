@@ -104,6 +104,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--seed", type=SEED, default=12345, help="seed of the evaluation targets")
     ev.add_argument("--block-collision", action="store_true",
                     help="pybullet: let the arm touch the block (see policies.envs.pybullet_env)")
+    ev.add_argument("--arrival-noise", type=float, default=0.0, metavar="RAD",
+                    help="fk env: each episode's joints settle short of every command by "
+                         "offsets drawn per joint with this standard deviation (rad), as a "
+                         "worn arm's do; shows whether the policy corrects from what it "
+                         "measures (default 0: they arrive exactly)")
     ev.add_argument("--json", action="store_true", help="print JSON")
     add_realism_options(ev)
     ev.set_defaults(func=cmd_eval, extra="train")
@@ -205,14 +210,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.run is not None:
             report = evaluate_run(args.run, episodes=args.episodes, env=args.env, seed=args.seed,
                                   block_collision=args.block_collision, realism=args.realism,
-                                  realism_seed=args.realism_seed)
+                                  realism_seed=args.realism_seed,
+                                  arrival_noise=args.arrival_noise)
         else:
             if args.robot is None:
                 raise CliError("--policy needs --robot")
             report = evaluate_onnx(args.policy, args.robot, episodes=args.episodes,
                                    env=args.env, seed=args.seed,
                                    block_collision=args.block_collision, realism=args.realism,
-                                   realism_seed=args.realism_seed)
+                                   realism_seed=args.realism_seed,
+                                   arrival_noise=args.arrival_noise)
     except (EvalError, RunDirError) as err:
         raise CliError(str(err)) from err
     print(json.dumps(report, indent=2) if args.json else format_report(report))

@@ -90,3 +90,28 @@ def test_bad_noise_is_refused(sets: list[str], why: str) -> None:
 def test_noise_in_pybullet_is_refused() -> None:
     with pytest.raises(ConfigError, match="--env fk"):
         build_config(robot=ARM4, algo="fkg-td3", env="pybullet", overrides=["arrival_noise=0.01"])
+
+
+def test_the_evaluation_arm_settles_short_by_its_offsets() -> None:
+    from policies.evaluate import EvalError, episode_offsets, evaluate, rollout_fk
+
+    task = ReachTask(ARM4, TaskConfig(max_steps=2))
+    rng = np.random.default_rng(0)
+    starts = task.sample_start(rng, 32)
+    goals = task.sample_targets(rng, 32)
+    c = (task.lower + task.upper) / 2
+
+    def constant(obs: np.ndarray) -> np.ndarray:
+        return np.tile(c, (obs.shape[0], 1))
+
+    off = episode_offsets(task, 32, 0.02, seed=5)
+    assert np.array_equal(off, episode_offsets(task, 32, 0.02, seed=5))
+    res = rollout_fk(task, constant, starts, goals, offsets=off)
+    expected, _ = task.errors(task.tool_pose(np.clip(c - off, task.lower, task.upper)), goals)
+    assert np.allclose(res["pos_error"], expected)
+    plain = evaluate(task, constant, 32, "fk", 7)
+    assert evaluate(task, constant, 32, "fk", 7, arrival_noise=0.0) == plain
+    noisy = evaluate(task, constant, 32, "fk", 7, arrival_noise=0.02)
+    assert noisy["arrival_noise_rad"] == 0.02 and noisy != plain
+    with pytest.raises(EvalError, match="--realism"):
+        evaluate(task, constant, 4, "pybullet", 7, arrival_noise=0.02)
