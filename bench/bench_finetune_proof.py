@@ -53,9 +53,13 @@ def main() -> None:
         if len(rounds) < 2:
             print(f"{d}: fewer than two sessions, skipped")
             continue
-        per = st["episodes_per_round"]
+        # Episodes recorded before each session (a session cut short by a safe stop under
+        # --go-on-after-stop recorded fewer than --episodes-per-round).
+        before = [0]
+        for r in rounds[:-1]:
+            before.append(before[-1] + int(r["session"].get("episodes") or 0))
         b, a = rounds[0]["session"], rounds[-1]["session"]
-        used = per * (len(rounds) - 1)
+        used = before[-1]
         ideal_r = ideal.get(robot, {})
         cs = _closed(b["true_success_rate"], a["true_success_rate"],
                      ideal_r.get("true_success", 1.0))
@@ -71,7 +75,7 @@ def main() -> None:
               f"{'-' if ce is None else f'{ce * 100:5.0f}%'}")
         curves.append((f"{robot} arm {st['realism_seed']} ({st['strategy']}, "
                        f"{st.get('algo') or 'fkg-td3'})",
-                       [per * k for k in range(len(rounds))],
+                       before,
                        [r["session"]["true_success_rate"] * 100 for r in rounds]))
     if args.plot is not None and curves:
         import matplotlib

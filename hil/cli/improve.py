@@ -382,8 +382,8 @@ def cmd_improve(args: argparse.Namespace) -> int:
         if r == args.rounds:
             break
         if entry["learned"] is None:
-            note(f"round {r}: learning ({args.strategy}) from "
-                 f"{(r + 1) * args.episodes_per_round} recorded episodes")
+            recorded = sum(int(e["session"].get("episodes") or 0) for e in rounds[:r + 1])
+            note(f"round {r}: learning ({args.strategy}) from {recorded} recorded episodes")
             try:
                 entry["learned"] = _learn(args, state, r, parent, note)
             except FinetuneError as err:
