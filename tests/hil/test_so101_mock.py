@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from hil.bus import BusConfig, open_bus
 from hil.bus.profiles import held_goal_ticks, profile_for
@@ -50,3 +51,35 @@ def test_held_goals_in_another_family_take_its_resolution_and_centre() -> None:
     assert held_goal_ticks(SO101, lx) == {
         6: round(lx.zero_ticks + 0.17 * lx.ticks_per_rev / (2 * math.pi))}
     assert held_goal_ticks(load_robot("arm4"), lx) == {}
+
+
+def test_lx_holds_a_held_servo_read_loaded_then_moved_at_the_hold_speed(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # The LX mock serves the joints' servos only: servo 6's side of the line is played here.
+    from firmware_protocol.lx import LxCommand
+    from hil.bus.core import HOLD_SPEED_RAD_S
+    from hil.bus.lx import LxServoBus
+
+    with MockRobot(SO101, "lx", realtime=False) as mock, \
+            open_bus(mock.url, "lx", SO101, config=BusConfig()) as bus:
+        assert isinstance(bus, LxServoBus)
+        sent: list[tuple[int, LxCommand, tuple[int, ...]]] = []
+        real = bus._command
+
+        def command(servo_id: int, cmd: LxCommand, *values: int) -> tuple[int, ...]:
+            if servo_id != 6:
+                return real(servo_id, cmd, *values)
+            sent.append((servo_id, cmd, values))
+            return (800,) if cmd is LxCommand.POS_READ else ()
+
+        monkeypatch.setattr(bus, "_command", command)
+        bus.hold()
+        lx = bus.profile
+        goal = held_goal_ticks(SO101, lx)[6]
+        ms = round(abs(goal - 800) * 2 * math.pi / lx.ticks_per_rev / HOLD_SPEED_RAD_S * 1000)
+        assert sent == [(6, LxCommand.POS_READ, ()), (6, LxCommand.MOVE_TIME_WRITE, (800, 0)),
+                        (6, LxCommand.LOAD_OR_UNLOAD_WRITE, (1,)),
+                        (6, LxCommand.MOVE_TIME_WRITE, (goal, ms))]
+        sent.clear()
+        bus.set_torque(False)  # unloads the joints' servos and the held one
+        assert sent == [(6, LxCommand.LOAD_OR_UNLOAD_WRITE, (0,))]
