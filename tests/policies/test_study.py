@@ -182,8 +182,9 @@ def test_study_real_ray_local(tiny_robot_path: str, tmp_path: Path) -> None:
     spec = tiny_study([tiny_robot_path], seeds=(0,), labels=("td3",))
     counts = run_study(tmp_path / "s", spec, workers=1, ray_address="local")
     assert counts["done"] == 1
-    assert {p.name for p in (tmp_path / "s" / "runs" / spec.runs()[0].key).iterdir()} == \
-        set(study_mod.KEEP_FILES)
+    # The local workers' layout: the kept files, and the TensorBoard scalars when installed.
+    assert {p.name for p in (tmp_path / "s" / "runs" / spec.runs()[0].key).iterdir()} - \
+        {"tb"} == set(study_mod.KEEP_FILES)
 
 
 @pytest.mark.parametrize(("args", "message"), [
