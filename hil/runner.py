@@ -658,8 +658,8 @@ class PolicyRunner:
         ticks, so whatever the servo map says (a wrong direction or zero makes the measured
         angles wrong, not the ticks) each servo's first goal is where it stands. Then torque
         goes on, the servos the reach does not move (a gripper) go to their set angles
-        (:meth:`hil.bus.ServoBus.hold`), and a pose outside the filter's margined limits is ramped inside them within
-        the per-tick step limit. A bus failure is a :class:`SafeStop`; a pose outside the
+        (:meth:`hil.bus.ServoBus.hold`), and a pose outside the filter's margined limits is
+        ramped inside them within the per-tick step limit. A bus failure is a :class:`SafeStop`; a pose outside the
         limits is refused (:class:`SafetyError`) before torque goes on.
         """
         ticks = np.asarray(self._retry("read positions", self.bus.read_ticks), dtype=np.int64)

@@ -170,8 +170,9 @@ def episode_offsets(task: ReachTask, episodes: int, sigma: float, seed: int) -> 
     """Joint offsets ``(episodes, n)`` rad of a randomised FK arm: normal with standard
     deviation ``sigma``, cut at three, as :class:`policies.envs.fk_env.FKReachVecEnv` draws
     them in training; seeded apart from the targets."""
-    rng = np.random.default_rng([seed, 1])
-    return sigma * rng.standard_normal((episodes, task.n)).clip(-3.0, 3.0)
+    from policies.envs.fk_env import draw_joint_offsets
+
+    return draw_joint_offsets(np.random.default_rng([seed, 1]), episodes, task.n, sigma)
 
 
 def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: int,
@@ -185,8 +186,11 @@ def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: i
     if arrival_noise and env != "fk":
         raise EvalError("arrival noise randomises the FK model env's arm; the pybullet env's "
                         "departures are --realism")
-    if not 0.0 <= arrival_noise <= 0.2:
-        raise EvalError(f"arrival noise must be 0 to 0.2 rad, got {arrival_noise!r}")
+    from policies.envs.fk_env import MAX_ARRIVAL_NOISE
+
+    if not 0.0 <= arrival_noise <= MAX_ARRIVAL_NOISE:
+        raise EvalError(f"arrival noise must be 0 to {MAX_ARRIVAL_NOISE} rad, got "
+                        f"{arrival_noise!r}")
     if env == "fk":
         if realism not in (None, "ideal"):
             raise EvalError("the FK model env is the robot file itself: realism needs "

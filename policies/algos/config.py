@@ -29,6 +29,7 @@ from typing import Any
 
 from policies.algos.names import ALGOS
 from policies.algos.planning import PlanningConfig
+from policies.envs.fk_env import MAX_ARRIVAL_NOISE
 from policies.robot import RobotModel
 from policies.task import StepSemantics, TaskConfig, TaskConfigError
 
@@ -210,9 +211,10 @@ def build_config(*, robot: RobotModel, algo: str, env: str = "fk", preset: str =
         raise ConfigError("num_envs, batch_size must be >= 1 and buffer_size >= batch_size")
     if cfg.fk_weight > 0 and family != "fkg":
         raise ConfigError(f"fk_weight > 0 needs an fkg-* algorithm, not {algo!r}")
-    if cfg.arrival_noise < 0 or cfg.arrival_noise > 0.2:
-        raise ConfigError(f"--set arrival_noise={cfg.arrival_noise}: expected 0 to 0.2 rad "
-                          "(the standard deviation of a joint's offset per episode)")
+    if not 0.0 <= cfg.arrival_noise <= MAX_ARRIVAL_NOISE:
+        raise ConfigError(f"--set arrival_noise={cfg.arrival_noise}: expected 0 to "
+                          f"{MAX_ARRIVAL_NOISE} rad (the standard deviation of a joint's offset "
+                          "per episode)")
     if cfg.arrival_noise > 0 and cfg.env != "fk":
         raise ConfigError("--set arrival_noise randomises the FK environment's arm; the "
                           "pybullet environment has its own (--env fk)")

@@ -145,9 +145,8 @@ class Actor(nn.Module):
         return self.select(obs, self.all_heads(f))
 
     def all_heads(self, f: torch.Tensor) -> torch.Tensor:
-        """Every head's action ``(..., heads, n)`` from the features ``f`` ``(..., F)``."""
-        if self.heads == 1:
-            return torch.tanh(self.net(f)).unsqueeze(-2)
+        """Every head's action ``(..., heads, n)`` from the features ``f`` ``(..., F)`` of an
+        actor with several heads."""
         return torch.stack([torch.tanh(net(f)) for net in self.nets], dim=-2)
 
     def select(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

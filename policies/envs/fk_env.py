@@ -23,6 +23,15 @@ from policies.kinematics import FloatArray
 from policies.robot import RobotModel
 from policies.task import ReachTask, TaskConfig
 
+MAX_ARRIVAL_NOISE = 0.2
+"""rad: the largest ``arrival_noise`` (standard deviation of a joint's offset) accepted."""
+
+
+def draw_joint_offsets(rng: np.random.Generator, count: int, n: int, sigma: float) -> FloatArray:
+    """``(count, n)`` joint offsets (rad) of a randomised arm: normal with standard deviation
+    ``sigma``, cut at three."""
+    return sigma * rng.standard_normal((count, n)).clip(-3.0, 3.0)
+
 
 def model_step(task: ReachTask, obs: npt.ArrayLike, action: npt.ArrayLike,
                arrival: ArrivalModel | None = None, offset: npt.ArrayLike | None = None
@@ -67,8 +76,9 @@ class FKReachVecEnv(VectorEnv):
     def __init__(self, model: RobotModel, num_envs: int, config: TaskConfig | None = None,
                  seed: int | None = None, arrival: ArrivalModel | None = None,
                  arrival_noise: float = 0.0) -> None:
-        if not arrival_noise >= 0.0:
-            raise ValueError(f"arrival_noise must be >= 0 rad, got {arrival_noise!r}")
+        if not 0.0 <= arrival_noise <= MAX_ARRIVAL_NOISE:
+            raise ValueError(f"arrival_noise must be 0 to {MAX_ARRIVAL_NOISE} rad, got "
+                             f"{arrival_noise!r}")
         self.task = ReachTask(model, config)
         self.arrival = arrival
         self.arrival_noise = float(arrival_noise)
@@ -82,10 +92,6 @@ class FKReachVecEnv(VectorEnv):
         self._t = np.zeros(num_envs, dtype=np.int64)
         self._offset = np.zeros((num_envs, self.task.n))
 
-    def _draw_offsets(self, count: int) -> FloatArray:
-        z = self._rng.standard_normal((count, self.task.n)).clip(-3.0, 3.0)
-        return self.arrival_noise * z
-
     def _fresh(self, count: int) -> FloatArray:
         q = self.task.sample_start(self._rng, count)
         return self.task.observation(q, self.task.sample_targets(self._rng, count))
@@ -97,7 +103,8 @@ class FKReachVecEnv(VectorEnv):
         self._obs = self._fresh(self.num_envs)
         self._t[:] = 0
         if self.arrival_noise > 0:
-            self._offset = self._draw_offsets(self.num_envs)
+            self._offset = draw_joint_offsets(self._rng, self.num_envs, self.task.n,
+                                              self.arrival_noise)
         return self._obs.astype(np.float32), {}
 
     def step(self, actions: npt.ArrayLike) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
@@ -123,7 +130,8 @@ class FKReachVecEnv(VectorEnv):
             self._t[done] = 0
             if offset is not None:
                 self._offset = offset.copy()
-                self._offset[done] = self._draw_offsets(int(done.sum()))
+                self._offset[done] = draw_joint_offsets(self._rng, int(done.sum()), self.task.n,
+                                                        self.arrival_noise)
         return (self._obs.astype(np.float32), reward.astype(np.float32), terminated, truncated,
                 info)
 
