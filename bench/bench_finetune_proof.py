@@ -30,9 +30,16 @@ def _ideal(spec: list[str]) -> dict[str, dict[str, float]]:
     return out
 
 
-def _closed(before: float, after: float, ideal: float) -> float | None:
-    gap = ideal - before
-    return None if abs(gap) < 1e-12 else (after - before) / gap
+def _closed(before: float | None, after: float | None, ideal: float) -> float | None:
+    """The share of the gap from ``before`` to ``ideal`` that ``after`` closed; ``None`` when
+    there is no gap or a session measured nothing (it stopped before its first step)."""
+    if before is None or after is None or abs(ideal - before) < 1e-12:
+        return None
+    return (after - before) / (ideal - before)
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return "-".rjust(int(spec.split(".")[0])) if v is None else format(v, spec)
 
 
 def main() -> None:
@@ -70,7 +77,7 @@ def main() -> None:
               f"{used:8d}  {b['true_success_rate'] * 100:5.1f}% -> "
               f"{a['true_success_rate'] * 100:5.1f}% ({ideal_r.get('true_success', 1.0) * 100:5.1f}%)"
               f"  {'-' if cs is None else f'{cs * 100:5.0f}%'}   "
-              f"{b['true_pos_mean_mm']:6.2f} -> {a['true_pos_mean_mm']:6.2f} "
+              f"{_fmt(b['true_pos_mean_mm'], '6.2f')} -> {_fmt(a['true_pos_mean_mm'], '6.2f')} "
               f"({ideal_r.get('true_pos_mean_mm', 0.0):5.2f})            "
               f"{'-' if ce is None else f'{ce * 100:5.0f}%'}")
         curves.append((f"{robot} arm {st['realism_seed']} ({st['strategy']}, "
