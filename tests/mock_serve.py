@@ -1,4 +1,5 @@
-"""``fkdrl mock serve`` in a subprocess, for tests that talk to it over its pseudo-terminal."""
+"""``fkdrl mock serve`` in a subprocess, for tests that talk to it over its pseudo-terminal,
+and the CLI runner those tests start against it."""
 
 from __future__ import annotations
 
@@ -8,6 +9,17 @@ import subprocess
 import sys
 
 STARTUP_TIMEOUT_S = 60.0
+
+CLI_REPORTING_IMPORTS = (
+    "import sys\n"
+    "from hil.cli import main\n"
+    "rc = main(sys.argv[1:])\n"
+    "bad = sorted(m for m in ('torch', 'pybullet') if m in sys.modules)\n"
+    "print('FORBIDDEN_MODULES=' + ','.join(bad), file=sys.stderr)\n"
+    "sys.exit(rc)\n"
+)
+"""``python -c`` source that runs the fkdrl CLI on its arguments, then reports on stderr which
+modules the on-robot path must not load (torch, pybullet) the process had loaded."""
 
 
 class MockServer:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pytest
-from mock_serve import MockServer
+from mock_serve import CLI_REPORTING_IMPORTS, MockServer
 
 from hil.cli import main
 from policies.episodes import (
@@ -46,15 +46,6 @@ TARGET_ARG = ",".join(f"{v:.6f}" for v in GOAL)
 # Joints a constant policy can command that never reach GOAL: every episode runs 16 steps.
 Q_OTHER = solve_ik(ARM4, target_pose_for_block(ARM4, np.array([0.14, -0.08]), 0.0), ARM4.home_q)
 
-# Runs the fkdrl CLI, then reports which forbidden modules the process had loaded.
-RUNNER = (
-    "import sys\n"
-    "from hil.cli import main\n"
-    "rc = main(sys.argv[1:])\n"
-    "bad = sorted(m for m in ('torch', 'pybullet') if m in sys.modules)\n"
-    "print('FORBIDDEN_MODULES=' + ','.join(bad), file=sys.stderr)\n"
-    "sys.exit(rc)\n"
-)
 
 
 SERVE_ARGS: dict[str, tuple[str, ...]] = {
@@ -71,7 +62,7 @@ def server(request: pytest.FixtureRequest) -> Iterator[MockServer]:
 
 
 def _run_args(port: str, policy: Path, out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-c", RUNNER, "run", "--robot", "arm4", "--port", port,
+    return [sys.executable, "-c", CLI_REPORTING_IMPORTS, "run", "--robot", "arm4", "--port", port,
             "--protocol", "feetech", "--policy", str(policy), "--out", str(out), *extra]
 
 

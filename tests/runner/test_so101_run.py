@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from lerobot_v3 import check_v3_layout
-from mock_serve import MockServer
+from mock_serve import CLI_REPORTING_IMPORTS, MockServer
 
 from hil.cli import main
 from policies.episodes import STATUS_COMPLETE, load_run
@@ -26,14 +26,6 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="pseudo-terminals of fkdrl mock serve")
 
 SO101 = load_robot("so101")
-RUNNER = (
-    "import sys\n"
-    "from hil.cli import main\n"
-    "rc = main(sys.argv[1:])\n"
-    "bad = sorted(m for m in ('torch', 'pybullet') if m in sys.modules)\n"
-    "print('FORBIDDEN_MODULES=' + ','.join(bad), file=sys.stderr)\n"
-    "sys.exit(rc)\n"
-)
 
 
 @pytest.fixture
@@ -44,7 +36,7 @@ def server() -> Iterator[MockServer]:
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-c", RUNNER, *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-c", CLI_REPORTING_IMPORTS, *args], capture_output=True, text=True,
                           timeout=180)
 
 
