@@ -60,11 +60,14 @@ def main() -> None:
         if len(rounds) < 2:
             print(f"{d}: fewer than two sessions, skipped")
             continue
-        # Episodes recorded before each session (a session cut short by a safe stop under
-        # --go-on-after-stop recorded fewer than --episodes-per-round).
+        # Episodes learnt from before each session (a session cut short by a safe stop under
+        # --go-on-after-stop recorded fewer than --episodes-per-round); a probe session's,
+        # recorded before round 0's, count from the first learning on.
+        probe = sum(int((r.get("probe") or {}).get("episodes") or 0) for r in state["rounds"])
         before = [0]
         for r in rounds[:-1]:
-            before.append(before[-1] + int(r["session"].get("episodes") or 0))
+            before.append(before[-1] + int(r["session"].get("episodes") or 0)
+                          + (probe if len(before) == 1 else 0))
         b, a = rounds[0]["session"], rounds[-1]["session"]
         used = before[-1]
         ideal_r = ideal.get(robot, {})

@@ -47,7 +47,13 @@ from policies.algos.run_dir import (
     run_id,
 )
 from policies.arrival import ArrivalError, ArrivalModel, fit_arrival
-from policies.episodes import RecordingError, Transitions, episode_tables, episode_transitions
+from policies.episodes import (
+    RecordingError,
+    Transitions,
+    episode_tables,
+    episode_transitions,
+    load_run,
+)
 from policies.robot import RobotModel
 from policies.task import ReachTask
 
@@ -118,15 +124,32 @@ def _judged(task: ReachTask, tr: Transitions, judge: str) -> tuple[Any, Any, Any
     return obs, next_obs, reward, task.success(d), keep
 
 
-def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: str = "fk"
-                     ) -> RealData:
+def is_probe_recording(directory: str | Path) -> bool:
+    """Whether a recording is of a probe session (``fkdrl run/demo --probe``): its steps
+    identify the arm; they are not the policy's."""
+    try:
+        return load_run(directory).meta.get("probe") is not None
+    except RecordingError:
+        return False
+
+
+def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: str = "fk",
+                     *, probes: bool = False) -> RealData:
     """The transitions of every episode of the recordings (complete, stopped and interrupted
     episodes as far as they go), as seen by ``task``'s robot and judged by ``judge``. Raises
     :class:`FinetuneError` naming the file for an episode file that cannot be read (garbage,
     a Parquet file without its footer), and naming the recording when one is not a recording
-    of this robot or none holds a step."""
+    of this robot, none holds a step, or it is a probe recording and ``probes`` is not set
+    (or the other way round)."""
     if judge not in JUDGES:
         raise FinetuneError(f"judge must be one of {list(JUDGES)}, got {judge!r}")
+    for directory in directories:
+        if is_probe_recording(directory) != probes:
+            raise FinetuneError(
+                f"{str(directory)!r} is a probe recording (fkdrl run --probe): its steps "
+                "identify the arm, they are not the policy's; pass it as a probe (--probes)"
+                if not probes else f"{str(directory)!r} is not a probe recording: pass it "
+                "with the episodes")
     n = task.n
     parts: dict[str, list[Any]] = {k: [] for k in ("obs", "action", "reward", "next_obs",
                                                    "terminated", "command")}
@@ -222,10 +245,13 @@ def _config(parent_cfg: TrainConfig, robot: RobotModel, algo: str | None,
 def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Path, *,
              robot: RobotModel | None = None, algo: str | None = None,
              settings: FinetuneSettings | None = None, updates: int | None = None,
-             minutes: float | None = None, progress: bool = True) -> dict[str, Any]:
+             minutes: float | None = None, progress: bool = True,
+             probes: Sequence[str | Path] = ()) -> dict[str, Any]:
     """Fine-tune run ``parent`` on ``recordings`` into the new run directory ``out`` (see the
-    module docstring). Budget: ``updates`` gradient updates and/or ``minutes``. Returns the
-    new run's summary (with ``lineage``)."""
+    module docstring). ``probes``: probe recordings (``fkdrl run --probe``), fitted by the
+    arrival model beside the recorded steps and not learnt from as transitions. Budget:
+    ``updates`` gradient updates and/or ``minutes``. Returns the new run's summary (with
+    ``lineage``)."""
     from policies.algos.buffer import ReplayBuffer
     from policies.algos.trainer import Trainer, versions
 
@@ -246,12 +272,19 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
     cfg = _config(parent_cfg, model, algo, s.arrival)
     task = ReachTask(model, cfg.task)
     real = real_transitions(task, recordings, s.judge)
+    if probes and not s.arrival:
+        raise FinetuneError("probe recordings serve the arrival model only: fit one "
+                            "(arrival=True, --arrival) or leave them out")
+    probe = real_transitions(task, probes, "fk", probes=True) if probes else None
 
     arrival_model: ArrivalModel | None = None
     if s.arrival:
+        fitted = [real] if probe is None else [real, probe]
         try:
-            arrival_model = fit_arrival(model, real.command, real.next_obs[:, :task.n],
-                                        real.obs[:, :task.n])
+            arrival_model = fit_arrival(
+                model, np.concatenate([d.command for d in fitted]),
+                np.concatenate([d.next_obs[:, :task.n] for d in fitted]),
+                np.concatenate([d.obs[:, :task.n] for d in fitted]))
         except ArrivalError as err:
             raise FinetuneError(f"arrival model: {err}: record more episodes") from err
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -269,6 +302,10 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
         "episode_files": [{"path": p, "sha256": h} for p, h in real.files],
         "episodes": real.episodes, "transitions": len(real), "judge": s.judge,
         "left_out_steps": real.left_out, "real_ratio": s.real_ratio,
+        "probes": None if probe is None else {
+            "recordings": [str(Path(r)) for r in probes],
+            "episode_files": [{"path": p, "sha256": h} for p, h in probe.files],
+            "episodes": probe.episodes, "steps": len(probe)},
         "planning_robot": {"name": model.name, "source": model.source, "sha256": model.sha256},
         "arrival": None if arrival_model is None else {
             "residual_deg": [math.degrees(v) for v in arrival_model.residual_rad],

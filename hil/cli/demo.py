@@ -25,6 +25,7 @@ from hil.cli import (
 )
 from hil.cli.run import (
     _add_loop_options,
+    _add_probe_option,
     _bus_config,
     _configs,
     _default_out,
@@ -34,6 +35,7 @@ from hil.cli.run import (
     _load_policy,
     _make_locator,
     _make_observer,
+    _probe_policy,
     _run_metadata,
     _setup_logging,
     close_port,
@@ -62,6 +64,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                       help="mock fault options, e.g. 'drop=0.02,corrupt=0.05'")
     add_realism_options(demo)
     _add_loop_options(demo, 100.0)
+    _add_probe_option(demo)
     demo.set_defaults(func=cmd_demo, episodes=10)
 
 
@@ -236,12 +239,14 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
                    config=_bus_config(config_file, default_baud(args.protocol), args.protocol))
     from hil.recorder import RunRecorder
 
+    policy, probe_meta = _probe_policy(policy, model, cfg, safety, args)
     recorder = RunRecorder(out / "recording", model.n_joints, _run_metadata(
         model, policy, cal_path, cfg, safety,
         {"verb": "demo", "protocol": args.protocol, "seed": args.seed,
          "faults": faults.as_dict(), "calibration_source": cal_source,
          "realism": {"profile": args.realism, "seed": args.realism_seed},
-         "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path)}))
+         "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path),
+         **probe_meta}))
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety, recorder=recorder,
                           camera=camera, locator=_make_locator(calib, model), task=task,
                           observer=_make_observer(calib, cfg.judge, True))

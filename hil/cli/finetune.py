@@ -19,7 +19,8 @@ critics and optimisers continue training with every batch drawn --real-ratio fro
 transitions and the rest from the FK model; FK planning (fk-* algorithms) starts from the
 real unfinished transitions. The model is the run's robot file, or --robot (a corrected
 file from `fkdrl calibrate kinematics`), and with --arrival the arrival model fitted to
-the recorded steps (where the arm's joints settle when commanded: sag, backlash).
+the recorded steps (where the arm's joints settle when commanded: sag, backlash), and of
+--probes recordings beside them (poses spread around the policy's: a better fit).
 
 judges: fk (forward kinematics of the measured joints, the paper's) or camera (the tool
 pose the camera observed through the tool marker; steps without one are left out).
@@ -55,6 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                         "run's robot file)")
     p.add_argument("--arrival", action="store_true",
                    help="fit an arrival model to the recorded steps and plan with it")
+    p.add_argument("--probes", type=Path, nargs="+", default=[], metavar="DIR",
+                   help="probe recordings (fkdrl run --probe): fitted by the arrival model "
+                        "beside the recorded steps, not learnt from as transitions (needs "
+                        "--arrival)")
     p.add_argument("--algo", choices=ALGOS, default=None,
                    help="algorithm to continue with (same update rule as the run's; default: "
                         "the run's)")
@@ -70,9 +75,10 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 
     if args.updates is None and args.minutes is None:
         raise CliError("give a budget: --updates N and/or --minutes M")
-    for d in args.episodes:
-        if not d.is_dir():
-            raise CliError(f"--episodes: {str(d)!r} is not a directory")
+    for flag, dirs in (("--episodes", args.episodes), ("--probes", args.probes)):
+        for d in dirs:
+            if not d.is_dir():
+                raise CliError(f"{flag}: {str(d)!r} is not a directory")
     if not (args.run / "config.json").is_file():
         raise CliError(f"--run: {args.run} is not a run directory (no config.json); an "
                        "exported policy names its run in its metadata (fkdrl.run_id): "
@@ -84,7 +90,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                                                      real_ratio=args.real_ratio,
                                                      arrival=args.arrival),
                            updates=args.updates, minutes=args.minutes,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, probes=args.probes)
     except FinetuneError as err:
         raise CliError(f"fine-tuning refused: {err}") from err
     if args.json:

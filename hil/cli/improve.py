@@ -14,6 +14,11 @@ Strategies:
                 joints settle), then fine-tune in that model only
   ``finetune``  fine-tune with the recorded transitions beside the nominal FK model's
   ``both``      the identified model and the recorded transitions
+
+``--probe-episodes N`` starts round 0 with a probe session (``fkdrl run --probe``): N
+episodes of random safe poses around the starting policy's commands, recorded, and used by
+every round's identification (the arrival model, the kinematics) beside the reach episodes,
+never as transitions. They count among the recorded episodes.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from hil.cli import (
     add_realism_options,
     calibration_file,
     integer,
+    number,
     out_dir,
     policy_file,
     robot_arg,
@@ -46,7 +52,12 @@ STATE_FORMAT = "fkdrl-improve/1"
 STRATEGIES = ("finetune", "identify", "both")
 # The settings a resumed improve must share with the one that started the folder.
 _SAME = ("robot", "policy", "strategy", "judge", "episodes_per_round", "mock", "port",
-         "protocol", "realism", "realism_seed", "seed", "algo", "updates")
+         "protocol", "realism", "realism_seed", "seed", "algo", "updates", "probe_episodes",
+         "probe_spread")
+# Settings added since the first improve folders were written: what those folders ran with.
+_BEFORE_DEFAULTS = {"probe_episodes": 0, "probe_spread": 10.0}
+PROBE_SEED = 500
+"""The probe session's seed: ``seed * 1000 + PROBE_SEED`` (rounds use ``seed * 1000 + r``)."""
 
 EPILOG = """\
 example (the mock, a worn arm):
@@ -107,6 +118,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--camera", help="hardware: camera index or URL")
     p.add_argument("--max-steps", type=integer(1, 10_000), default=None,
                    help="MDP steps per episode (default: the policy's)")
+    p.add_argument("--probe-episodes", type=integer(0, 1000), default=0,
+                   help="start with a probe session of this many episodes: random safe poses "
+                        "around the policy's commands, for identifying the arm (not with "
+                        "--strategy finetune); they count among the recorded episodes")
+    p.add_argument("--probe-spread", type=number(0.1, 45.0, "deg"), default=10.0,
+                   metavar="DEG", help="how far from the policy's command a probe pose may "
+                                       "lie, per joint (default 10)")
     p.add_argument("--go-on-after-stop", action="store_true",
                    help="when a session ends in a safe stop (a fault, or the safety filter "
                         "refusing the policy's commands), learn from what it recorded and go on "
@@ -130,7 +148,8 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
             "episodes_per_round": args.episodes_per_round, "mock": bool(args.mock),
             "port": args.port, "protocol": args.protocol, "realism": args.realism,
             "realism_seed": args.realism_seed, "seed": args.seed, "algo": args.algo,
-            "updates": args.updates}
+            "updates": args.updates, "probe_episodes": args.probe_episodes,
+            "probe_spread": args.probe_spread}
 
 
 def _load_state(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
@@ -149,6 +168,7 @@ def _load_state(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise CliError(f"{path}: not an {STATE_FORMAT} file")
     before: dict[str, Any] = state.get("settings") or {}
+    before = {**_BEFORE_DEFAULTS, **before}
     changed = [k for k in _SAME if before.get(k) != settings.get(k)]
     if changed:
         raise CliError(f"{out} holds an improve started with other settings ("
@@ -185,15 +205,18 @@ def _find_run(args: argparse.Namespace) -> Path:
 
 
 def _session(args: argparse.Namespace, robot_ref: str, policy: Path, out: Path,
-             seed: int) -> tuple[dict[str, Any], int]:
-    """Run and record one round's episodes; ``(summary, exit status)``."""
+             seed: int, *, probe: bool = False) -> tuple[dict[str, Any], int]:
+    """Run and record one round's episodes, or the probe session; ``(summary, exit
+    status)``."""
     from hil.cli import build_parser
 
-    n = str(args.episodes_per_round)
+    n = str(args.probe_episodes if probe else args.episodes_per_round)
     common = ["--robot", robot_ref, "--policy", str(policy), "--episodes", n,
               "--out", str(out)]
     if args.max_steps is not None:
         common += ["--max-steps", str(args.max_steps)]
+    if probe:
+        common += ["--probe", str(args.probe_spread)]
     if args.mock:
         from hil.cli.demo import run_demo
 
@@ -206,6 +229,8 @@ def _session(args: argparse.Namespace, robot_ref: str, policy: Path, out: Path,
     from hil.cli.run import cmd_run
 
     argv = ["run", *common, "--port", args.port]
+    if probe:
+        argv += ["--seed", str(seed)]
     for flag, value in (("--protocol", args.protocol), ("--calibration", args.calibration),
                         ("--camera", args.camera)):
         if value is not None:
@@ -274,11 +299,12 @@ def _learn(args: argparse.Namespace, state: dict[str, Any], r: int, parent: Path
     out = args.out
     rd = out / f"round-{r}"
     recordings = [out / e["session"]["recording"] for e in state["rounds"][:r + 1]]
+    probes = [out / e["probe"]["recording"] for e in state["rounds"][:r + 1] if e.get("probe")]
     identify = args.strategy in ("identify", "both")
     what: dict[str, Any] = {}
     robot = args.robot
     if identify:
-        robot, what = _identify(args, recordings, rd, note)
+        robot, what = _identify(args, recordings + probes, rd, note)
     settings = FinetuneSettings(judge=args.judge, arrival=identify,
                                 real_ratio=0.0 if args.strategy == "identify" else 0.25)
     partial = rd / "run.partial"
@@ -286,7 +312,7 @@ def _learn(args: argparse.Namespace, state: dict[str, Any], r: int, parent: Path
         shutil.rmtree(partial)
     t0 = time.monotonic()
     summary = finetune(parent, recordings, partial, robot=robot, algo=args.algo,
-                       settings=settings, updates=args.updates, progress=False)
+                       settings=settings, updates=args.updates, progress=False, probes=probes)
     run = rd / "run"
     if run.exists():
         shutil.rmtree(run)
@@ -317,6 +343,9 @@ def print_rounds(state: dict[str, Any]) -> None:
     print("round  policy                        episodes  success  true success  "
           "FK pos p50 mm  true pos p50 mm")
     for e in state["rounds"]:
+        if e.get("probe"):
+            print(f"{e['round']:5d}  {'(probe: for identification)':<28}  "
+                  f"{e['probe']['episodes'] or 0:8d}")
         s = e.get("session")
         if not s:
             continue
@@ -334,6 +363,9 @@ def cmd_improve(args: argparse.Namespace) -> int:
         raise CliError("--realism is the mock's: a real arm is as worn as it is")
     if not args.policy.is_file():
         raise CliError(f"--policy: {args.policy} is not a file")
+    if args.probe_episodes and args.strategy == "finetune":
+        raise CliError("--probe-episodes identifies the arm; --strategy finetune does not "
+                       "identify it: choose identify or both, or leave out the probe")
     parent = _find_run(args)
     state = _load_state(args.out, _settings(args))
 
@@ -356,33 +388,38 @@ def cmd_improve(args: argparse.Namespace) -> int:
         entry = rounds[r]
         rd = args.out / f"round-{r}"
         rd.mkdir(parents=True, exist_ok=True)
-        if entry["session"] is None:
-            session = rd / "session"
-            if session.exists():  # cut off last time: kept aside, run again
-                session.rename(rd / f"session.incomplete-{time.strftime('%Y%m%dT%H%M%S')}")
-            policy = Path(entry["policy"])
-            policy = policy if policy.is_absolute() else args.out / policy
-            note(f"round {r}: {args.episodes_per_round} episodes with {policy}")
-            summary, code = _session(args, entry["robot"], policy, session,
-                                     args.seed * 1000 + r)
+        policy = Path(entry["policy"])
+        policy = policy if policy.is_absolute() else args.out / policy
+        phases = [("probe", True)] if r == 0 and args.probe_episodes else []
+        for key, probe in [*phases, ("session", False)]:
+            if entry.get(key) is not None:
+                continue
+            folder = rd / key
+            if folder.exists():  # cut off last time: kept aside, run again
+                folder.rename(rd / f"{key}.incomplete-{time.strftime('%Y%m%dT%H%M%S')}")
+            count = args.probe_episodes if probe else args.episodes_per_round
+            note(f"round {r}: {count} {'probe ' if probe else ''}episodes with {policy}")
+            seed = args.seed * 1000 + (PROBE_SEED if probe else r)
+            summary, code = _session(args, entry["robot"], policy, folder, seed, probe=probe)
             stops = [st.get("cause") for st in summary.get("safe_stops", [])]
             if code != 0 and not (args.go_on_after_stop and code == EXIT_SAFE_STOP):
                 print_rounds(state)
-                note(f"round {r}: the session stopped (exit {code}); run the same command to "
+                note(f"round {r}: the {key} stopped (exit {code}); run the same command to "
                      "run it again, or add --go-on-after-stop to learn from what it recorded")
                 return code if code == EXIT_SAFE_STOP else EXIT_SAFE_STOP
-            recording = session / "recording" if args.mock else session
+            recording = folder / "recording" if args.mock else folder
             figures = _figures(summary, recording.relative_to(args.out))
-            entry["session"] = figures
+            entry[key] = figures
             if code != 0:
                 figures["safe_stops"] = stops
-                note(f"round {r}: the session stopped safely ({'; '.join(map(str, stops))}); "
+                note(f"round {r}: the {key} stopped safely ({'; '.join(map(str, stops))}); "
                      "learning from what it recorded (--go-on-after-stop)")
             save()
         if r == args.rounds:
             break
         if entry["learned"] is None:
-            recorded = sum(int(e["session"].get("episodes") or 0) for e in rounds[:r + 1])
+            recorded = sum(int(e[k].get("episodes") or 0) for e in rounds[:r + 1]
+                           for k in ("probe", "session") if e.get(k))
             note(f"round {r}: learning ({args.strategy}) from {recorded} recorded episodes")
             try:
                 entry["learned"] = _learn(args, state, r, parent, note)

@@ -18,6 +18,7 @@ from typing import Any
 
 from hil.cli import (
     EXIT_SAFE_STOP,
+    SEED,
     CliError,
     add_bus_options,
     calibration_file,
@@ -89,6 +90,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     run.add_argument("--torque-off-at-end", action="store_true",
                      help="turn torque off when the run ends (the arm goes limp)")
     _add_loop_options(run, 100.0)
+    _add_probe_option(run)
+    run.add_argument("--seed", type=SEED, default=0, help="with --probe: seed of its poses")
     run.set_defaults(func=cmd_run)
 
 
@@ -102,6 +105,28 @@ def _setup_logging(verbose: bool) -> None:
 
 def _default_out(verb: str) -> Path:
     return Path("runs") / f"{verb}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _add_probe_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--probe", type=number(0.1, 45.0, "deg"), metavar="DEG",
+                   help="probe the arm instead of reaching: every step commands a random safe "
+                        "pose within DEG degrees per joint of the policy's command for a "
+                        "random block placement (e.g. 10); the recording is for identifying "
+                        "the arm (fkdrl finetune --probes, fkdrl improve --probe-episodes), "
+                        "not for fine-tuning")
+
+
+def _probe_policy(policy: Any, model: Any, cfg: Any, safety: Any,
+                  args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """``policy``, or with ``--probe`` the probe around it; and what the recording notes."""
+    if getattr(args, "probe", None) is None:
+        return policy, {}
+    from hil.probe import ProbePolicy
+    from hil.safety import SafetyFilter
+
+    probe = ProbePolicy(policy, SafetyFilter(model, safety, 1.0 / cfg.rate_hz),
+                        spread=math.radians(args.probe), seed=getattr(args, "seed", 0))
+    return probe, {"probe": probe.describe()}
 
 
 def _load_policy(path: Path, model: Any) -> Any:
@@ -319,10 +344,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     except BaseException:
         bus.close()
         raise
+    policy, probe_meta = _probe_policy(policy, model, cfg, safety, args)
     recorder = RunRecorder(out, model.n_joints, _run_metadata(
         model, policy, args.calibration, cfg, safety,
         {"port": args.port, "protocol": args.protocol, "verb": "run",
-         "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path)}))
+         "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path),
+         **probe_meta}))
     # The transport's clock: wall time on a real port, simulated time on a lock-stepped
     # simservo:// mock (whose world only moves while the host waits on it).
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,

@@ -165,6 +165,12 @@ def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Path],
     assert main(argv) == 0
     assert capsys.readouterr().out == table
     assert (out / "round-1" / "session" / "recording" / "run.json").stat().st_mtime == mtime
+    # A folder written before the probe settings existed resumes as one without a probe.
+    state["settings"] = {k: v for k, v in state["settings"].items()
+                         if not k.startswith("probe_")}
+    (out / "improve.json").write_text(json.dumps(state))
+    assert main(argv) == 0
+    assert capsys.readouterr().out == table
     # Other settings in the same folder are refused, naming what changed.
     assert main([*argv[:-1], str(out), "--strategy", "finetune"]) == 2
     assert "strategy: 'both' then, 'finetune' now" in capsys.readouterr().err
@@ -243,8 +249,8 @@ def test_improve_after_a_safe_stop(parent: dict[str, Path], monkeypatch: pytest.
     summary = json.loads((parent["dir"] / "worn" / "summary.json").read_text())
     calls: list[int] = []
 
-    def session(args: object, robot: str, policy: Path, out: Path, seed: int
-                ) -> tuple[dict[str, object], int]:
+    def session(args: object, robot: str, policy: Path, out: Path, seed: int, *,
+                probe: bool = False) -> tuple[dict[str, object], int]:
         calls.append(seed)
         shutil.copytree(parent["dir"] / "worn", out)
         if len(calls) == 1:
@@ -266,3 +272,62 @@ def test_improve_after_a_safe_stop(parent: dict[str, Path], monkeypatch: pytest.
     assert state["rounds"][0]["session"]["safe_stops"] == ["safety filter refused"]
     assert state["rounds"][0]["learned"]["transitions"] == 9
     assert list((out / "round-0").glob("session.incomplete-*"))  # the cut-off one, kept aside
+
+
+def test_probe_recordings_serve_identification_only(parent: dict[str, Path],
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """A probe session's recording (``demo --probe``) notes the probe; it is refused as
+    episodes to learn from, fitted by the arrival model beside them, and named in the
+    lineage."""
+    probe = parent["dir"] / "probe"
+    assert main(["demo", "--policy", str(parent["policy"]), "--realism", "worn",
+                 "--realism-seed", "1", "--episodes", "2", "--max-steps", "4", "--seed", "6",
+                 "--probe", "10", "--out", str(probe)]) == 0
+    recording = probe / "recording"
+    assert load_run(recording).meta["probe"]["spread_deg"] == pytest.approx(10.0)
+    task = ReachTask(load_robot("arm4"), read_config(parent["run"]).task)
+    with pytest.raises(FinetuneError, match="is a probe recording"):
+        real_transitions(task, [parent["recording"], recording], "fk")
+    with pytest.raises(FinetuneError, match="is not a probe recording"):
+        real_transitions(task, [parent["recording"]], "fk", probes=True)
+    steps = len(real_transitions(task, [recording], "fk", probes=True))
+    assert steps == 8  # 2 episodes of 4 steps: a probe never succeeds early
+
+    base = ["finetune", "--run", str(parent["run"]), "--episodes", str(parent["recording"]),
+            "--probes", str(recording), "--updates", "20", "--no-progress"]
+    capsys.readouterr()
+    assert main([*base, "--out", str(parent["dir"] / "ft-noarrival")]) == 2
+    assert "probe recordings serve the arrival model only" in capsys.readouterr().err
+    before = _digest(recording)
+    out = parent["dir"] / "runs" / "arm4-ft-probe"
+    assert main([*base, "--arrival", "--out", str(out)]) == 0
+    assert _digest(recording) == before
+    lineage = json.loads((out / "lineage.json").read_text())
+    assert lineage["transitions"] == 9  # the reach steps only are transitions
+    assert lineage["probes"]["steps"] == steps and lineage["probes"]["episodes"] == 2
+    assert {Path(f["path"]).name: f["sha256"] for f in lineage["probes"]["episode_files"]} \
+        == {k: v for k, v in before.items() if k.startswith("episode_")}
+    assert lineage["arrival"]["samples"] == 9 + steps
+
+
+def test_improve_starts_with_a_probe_session(parent: dict[str, Path],
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    out = parent["dir"] / "improve-probe"
+    argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
+            "--run", str(parent["run"]), "--mock", "--realism", "worn", "--realism-seed", "1",
+            "--rounds", "1", "--episodes-per-round", "2", "--max-steps", "3",
+            "--probe-episodes", "2", "--updates", "20", "--out", str(out)]
+    assert main(argv) == 0
+    table = capsys.readouterr().out
+    state = json.loads((out / "improve.json").read_text())
+    r0 = state["rounds"][0]
+    assert r0["probe"]["episodes"] == 2 and r0["session"]["episodes"] == 2
+    assert load_run(out / r0["probe"]["recording"]).meta["probe"]["seed"] == 500
+    assert r0["learned"]["transitions"] <= 6  # the session's steps; the probe's are not
+    lineage = json.loads((out / "round-0" / "run" / "lineage.json").read_text())
+    assert lineage["probes"]["episodes"] == 2
+    assert "(probe: for identification)" in table
+    assert "probe" not in state["rounds"][1]  # one probe session, before round 0
+    assert main(argv) == 0 and capsys.readouterr().out == table
+    assert main([*argv[:-2], "--strategy", "finetune", "--out", str(out) + "-ft"]) == 2
+    assert "--strategy finetune does not identify" in capsys.readouterr().err
