@@ -4,12 +4,15 @@ Run from the repository root::
 
     python bench/bench_arrival.py [--robots arm4,arm7] [--seeds 3]
 
-On each ``worn`` arm (``policies.realism``), 300 random commands within 40 degrees of home
-(poses whose links stay 2 cm above the table), each from where the last one settled: the
-arrival model (``policies.arrival.fit_arrival``) is fitted to the first 150 settled readings
-and tested on the other 150. Printed per joint: the median |command - settled reading| (deg)
-without a model, and the median |predicted - settled reading| with it; and the largest
-difference between the numpy and torch models. Nothing is asserted.
+On each ``worn`` arm (``policies.realism``), 300 commands, each from where the last one
+settled: random ones within 40 degrees of home (poses whose links stay 2 cm above the table),
+every other one followed by a small move within 2 degrees of it (a policy's correction, as a
+probe session records them). The arrival model (``policies.arrival.fit_arrival``) is fitted to
+the first 150 settled readings and tested on the other 150. Printed per joint: the median
+|command - settled reading| (deg) without a model, the median |predicted - settled reading|
+of the loaded model (``free_play=False``) and of the model with free play, on the large and
+on the small moves; and the largest difference between the numpy and torch models. Nothing
+is asserted.
 """
 
 from __future__ import annotations
@@ -42,10 +45,14 @@ def main() -> None:
             hi = np.minimum(model.upper, model.home_q + half)
             C, Q, S = [], [], []
             prev = env._read_joints()
+            small: list[bool] = []
             while len(C) < 300:
-                c = rng.uniform(lo, hi)
+                fine = bool(C) and not small[-1] and rng.random() < 0.5
+                c = (np.clip(C[-1] + rng.uniform(-1, 1, model.n_joints) * math.radians(2),
+                             lo, hi) if fine else rng.uniform(lo, hi))
                 if np.min(body_clearances(model, c)) < 0.02:
                     continue
+                small.append(fine)
                 env._q_read = prev
                 env._command(c)
                 env._settle()
@@ -56,15 +63,23 @@ def main() -> None:
                 prev = q
             env.close()
             C_, Q_, S_ = map(np.array, (C, Q, S))
+            fine_ = np.array(small)[150:]
             m = fit_arrival(model, C_[:150], Q_[:150], S_[:150])
-            raw = np.degrees(np.median(np.abs(C_[150:] - Q_[150:]), axis=0))
-            fit = np.degrees(np.median(np.abs(m.arrive(model, C_[150:], S_[150:]) - Q_[150:]),
-                                       axis=0))
-            d_t = m.torch_delta(model)(torch.tensor(C_[150:], dtype=torch.float32),
-                                       torch.tensor(S_[150:], dtype=torch.float32)).numpy()
-            gap = np.abs(d_t - m.delta(model, C_[150:], S_[150:])).max()
-            print(f"{name} worn {seed}: |command - reading| deg {np.round(raw, 2).tolist()}; "
-                  f"model {np.round(fit, 2).tolist()}; torch vs numpy {gap:.1e} rad")
+            loaded = fit_arrival(model, C_[:150], Q_[:150], S_[:150], free_play=False)
+
+            def med(x: np.ndarray) -> list[float]:
+                return np.round(np.degrees(np.median(np.abs(x), axis=0)), 2).tolist()
+
+            held = (C_[150:], S_[150:])
+            d_t = m.torch_delta(model)(*(torch.tensor(a, dtype=torch.float32)
+                                         for a in held)).numpy()
+            gap = np.abs(d_t - m.delta(model, *held)).max()
+            print(f"{name} worn {seed}: torch vs numpy {gap:.1e} rad; median |error| deg")
+            for label, sel in (("large moves", ~fine_), ("small moves", fine_)):
+                c_, s_, q_ = C_[150:][sel], S_[150:][sel], Q_[150:][sel]
+                print(f"  {label} ({sel.sum():3d}): no model {med(c_ - q_)}; loaded "
+                      f"{med(loaded.arrive(model, c_, s_) - q_)}; with free play "
+                      f"{med(m.arrive(model, c_, s_) - q_)}")
 
 
 if __name__ == "__main__":

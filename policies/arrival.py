@@ -22,13 +22,26 @@ bias). The fit is linear least squares (the load's sign in a second pass, on the
 pass predicts), with priors on the coefficients (``SPREAD_BETA``, ``SPREAD_OFFSET``) so that few distinct poses
 give modest terms and a joint that holds no load keeps ``beta = 0``.
 
+A lightly loaded joint does not sit on a flank: gravity holds it there only where its torque
+beats the gears' friction. Below a sag of ``t_j`` (``free``) the link stays wherever the last
+motion left it within the free play, a *play operator*:
+
+    ``q_j = clip(p_j, m_j - h_j, m_j + h_j)``, ``m_j = c_j - beta_j . f_j(c) - b_j``,
+
+so a small reversal leaves the link where it was and a large move leaves it ``h_j`` behind
+the motor. ``t_j = 0`` is the loaded model above everywhere (a heavy joint), ``FREE_ALWAYS``
+the play operator everywhere (a vertical axis, a light wrist). ``t_j`` and ``h_j`` are chosen
+from a grid by the fit's penalised residual, the rest by least squares on the steps each
+regime predicts (an active set: which free steps were moved by the motor's flank), iterated.
+
 Why not a neural network: the data are tens of settled steps, the physics is this linear map,
 and the model must be differentiable and cheap in torch for the FK-gradient actor loss
 (:meth:`ArrivalModel.torch_delta`). Joint ``j`` turns about its axis in frame ``j`` (the z
 axis of a modified D-H frame, a chain robot's ``axis``); the turn moves neither the axis nor
 the frame's origin.
 
-Files: :meth:`ArrivalModel.save` / :func:`load_arrival` (JSON, ``fkdrl-arrival/1``).
+Files: :meth:`ArrivalModel.save` / :func:`load_arrival` (JSON, ``fkdrl-arrival/2``; a
+``fkdrl-arrival/1`` file is read as the loaded model everywhere, ``t = 0``).
 """
 
 from __future__ import annotations
@@ -45,7 +58,8 @@ import numpy.typing as npt
 from policies.kinematics import FloatArray, joint_frames
 from policies.robot import RobotModel
 
-ARRIVAL_FORMAT = "fkdrl-arrival/1"
+ARRIVAL_FORMAT = "fkdrl-arrival/2"
+_FORMATS = ("fkdrl-arrival/1", ARRIVAL_FORMAT)
 NOISE = 2e-3
 """A-priori scatter (rad) of a settled reading about the model: a few encoder steps."""
 SPREAD_BETA = 0.3
@@ -59,6 +73,14 @@ MIN_SAMPLES = 8
 NO_LOAD = 1e-6
 """A predicted sag below this (rad) is no load: its sign is taken as 0 (a vertical axis, or
 a balanced pose), so float rounding does not pick a flank of the play."""
+FREE_ALWAYS = math.pi
+"""A ``free`` threshold above any sag (rad): the joint is always in its free play."""
+PLAY_GRID = np.radians(np.arange(0.05, 1.5001, 0.05))
+"""Free-play half-widths (rad) the fit tries for a joint in its free play."""
+FREE_QUANTILES = (0.25, 0.5, 0.75)
+"""Quantiles of the steps' predicted sags the fit tries as ``free`` thresholds, beside 0 and
+``FREE_ALWAYS``."""
+ACTIVE_SET_PASSES = 4
 _G_HAT = np.array([0.0, 0.0, -1.0])
 
 
@@ -99,7 +121,9 @@ def gravity_features(model: RobotModel, q: npt.ArrayLike) -> list[FloatArray]:
 class ArrivalModel:
     """``q = c - delta(c, p)`` per joint (module docstring). ``beta[j]``: ``(n - j,)`` rad per
     unit feature; ``play[j]`` (``h_j``), ``follow[j]`` (``k_j``), ``bias[j]`` (``b_j``): rad.
-    ``residual_rad``: RMS per joint of the fit; ``samples``: steps it was fitted to."""
+    ``residual_rad``: RMS per joint of the fit; ``samples``: steps it was fitted to;
+    ``free[j]`` (``t_j``): the sag (rad) below which the joint is in its free play (empty:
+    never, ``t = 0`` for every joint)."""
 
     robot: str
     beta: tuple[tuple[float, ...], ...]
@@ -108,16 +132,20 @@ class ArrivalModel:
     bias: tuple[float, ...]
     residual_rad: tuple[float, ...]
     samples: int
+    free: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.free:
+            object.__setattr__(self, "free", (0.0,) * len(self.beta))
 
     def delta(self, model: RobotModel, c: npt.ArrayLike, p: npt.ArrayLike) -> FloatArray:
         """How far short of ``c`` ``(..., n)`` the joints settle when they start at ``p``,
         ``(..., n)`` rad."""
         ca = np.asarray(c, dtype=np.float64)
         feats = gravity_features(model, ca)
-        out = np.stack([f @ np.asarray(b) for f, b in zip(feats, self.beta, strict=True)], -1)
-        return (out + np.asarray(self.play) * _load_sign(out)
-                + np.asarray(self.follow) * np.sign(ca - np.asarray(p, dtype=np.float64))
-                + np.asarray(self.bias))
+        sag = np.stack([f @ np.asarray(b) for f, b in zip(feats, self.beta, strict=True)], -1)
+        return _delta(sag, ca - np.asarray(p, dtype=np.float64), np.asarray(self.play),
+                      np.asarray(self.follow), np.asarray(self.bias), np.asarray(self.free))
 
     def arrive(self, model: RobotModel, c: npt.ArrayLike, p: npt.ArrayLike) -> FloatArray:
         """Where the joints settle when commanded ``c`` from ``p`` (rad)."""
@@ -128,13 +156,13 @@ class ArrivalModel:
         """A torch module ``c (..., n) -> delta (..., n)`` (float32, differentiable)."""
         from policies.arrival_torch import TorchArrival
 
-        return TorchArrival(model, self.beta, self.play, self.follow, self.bias)
+        return TorchArrival(model, self.beta, self.play, self.follow, self.bias, self.free)
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": ARRIVAL_FORMAT, "robot": self.robot,
                 "beta": [list(b) for b in self.beta], "play": list(self.play),
-                "follow": list(self.follow), "bias": list(self.bias), "residual_rad": list(self.residual_rad),
-                "samples": self.samples}
+                "follow": list(self.follow), "bias": list(self.bias), "free": list(self.free),
+                "residual_rad": list(self.residual_rad), "samples": self.samples}
 
     def save(self, path: str | Path) -> None:
         p = Path(path)
@@ -145,11 +173,23 @@ class ArrivalModel:
     def describe(self, model: RobotModel) -> str:
         lines = [f"arrival model of {self.robot}: {self.samples} settled steps"]
         for j, name in enumerate(model.joint_names):
+            t = self.free[j]
+            regime = ("always free" if t >= FREE_ALWAYS else "loaded" if t <= 0.0
+                      else f"free below a sag of {math.degrees(t):.2f} deg")
             lines.append(f"  {name:<12} play with the load {math.degrees(self.play[j]):+5.2f} "
                          f"deg, with the motion {math.degrees(self.follow[j]):+5.2f} deg, bias "
-                         f"{math.degrees(self.bias[j]):+5.2f} deg, residual "
+                         f"{math.degrees(self.bias[j]):+5.2f} deg ({regime}), residual "
                          f"{math.degrees(self.residual_rad[j]):5.3f} deg")
         return "\n".join(lines)
+
+
+def _delta(sag: FloatArray, move: FloatArray, play: FloatArray, follow: FloatArray,
+           bias: FloatArray, free: FloatArray) -> FloatArray:
+    """The model's ``delta`` from the predicted sag and the commanded move ``c - p``: the
+    loaded model where ``|sag| >= free``, else the play operator (module docstring)."""
+    loaded = sag + play * _load_sign(sag) + follow * np.sign(move) + bias
+    h = np.abs(play)
+    return np.where(np.abs(sag) < free, np.clip(move, sag + bias - h, sag + bias + h), loaded)
 
 
 def _ridge_fit(A: FloatArray, y: FloatArray, spreads: FloatArray) -> FloatArray:
@@ -163,10 +203,11 @@ def _ridge_fit(A: FloatArray, y: FloatArray, spreads: FloatArray) -> FloatArray:
 
 
 def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
-                start: npt.ArrayLike) -> ArrivalModel:
+                start: npt.ArrayLike, *, free_play: bool = True) -> ArrivalModel:
     """Fit the arrival model to settled steps: ``command`` ``(N, n)`` written goals, ``q``
     ``(N, n)`` the joints read once settled and ``start`` ``(N, n)`` the joints read before
-    the step (rad). Raises :class:`ArrivalError` for too few or malformed samples."""
+    the step (rad). ``free_play=False``: the loaded model everywhere (``t = 0``). Raises
+    :class:`ArrivalError` for too few or malformed samples."""
     C = np.asarray(command, dtype=np.float64)
     Q = np.asarray(q, dtype=np.float64)
     S = np.asarray(start, dtype=np.float64)
@@ -179,27 +220,87 @@ def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
     if C.shape[0] < MIN_SAMPLES:
         raise ArrivalError(f"{C.shape[0]} settled steps are too few for an arrival model "
                            f"(at least {MIN_SAMPLES})")
-    E = C - Q
     feats = gravity_features(model, C)
-    betas, plays, follows, biases, residuals = [], [], [], [], []
-    for j in range(n):
-        F = feats[j]
-        ones = np.ones((len(C), 1))
-        motion = np.sign(C[:, j] - S[:, j])[:, None]
-        m = F.shape[1]
-        spreads = np.array([SPREAD_BETA] * m + [SPREAD_OFFSET] * 2)
-        x = _ridge_fit(np.hstack([F, motion, ones]), E[:, j], spreads)
-        load = F @ x[:-2]
-        A2 = np.hstack([F, _load_sign(load)[:, None], motion, ones])
-        x2 = _ridge_fit(A2, E[:, j], np.append(spreads, SPREAD_OFFSET))
-        resid = E[:, j] - A2 @ x2
-        betas.append(tuple(float(v) for v in x2[:-3]))
-        plays.append(float(x2[-3]))
-        follows.append(float(x2[-2]))
-        biases.append(float(x2[-1]))
-        residuals.append(float(np.sqrt(np.mean(resid**2))))
-    return ArrivalModel(robot=model.name, beta=tuple(betas), play=tuple(plays),
-                        follow=tuple(follows), bias=tuple(biases), residual_rad=tuple(residuals), samples=len(C))
+    fits = [_fit_joint(feats[j], C[:, j] - Q[:, j], C[:, j] - S[:, j], free_play)
+            for j in range(n)]
+    return ArrivalModel(robot=model.name, beta=tuple(f.beta for f in fits),
+                        play=tuple(f.play for f in fits), follow=tuple(f.follow for f in fits),
+                        bias=tuple(f.bias for f in fits),
+                        residual_rad=tuple(f.residual for f in fits), samples=len(C),
+                        free=tuple(f.free for f in fits))
+
+
+@dataclass(frozen=True)
+class _JointFit:
+    beta: tuple[float, ...]
+    play: float
+    follow: float
+    bias: float
+    free: float
+    residual: float
+    cost: float
+
+
+def _penalised(resid: FloatArray, x: FloatArray, spreads: FloatArray) -> float:
+    return float(np.sum((resid / NOISE) ** 2) + np.sum((x / spreads) ** 2))
+
+
+def _fit_joint(F: FloatArray, e: FloatArray, move: FloatArray, free_play: bool) -> _JointFit:
+    """One joint's terms from its gravity features ``F`` ``(N, m)``, its shortfalls ``e =
+    c - q`` and commanded moves ``c - p`` (rad): the loaded model, then every ``(free, play)``
+    of the grid, the least penalised residual kept."""
+    m = F.shape[1]
+    ones = np.ones((len(e), 1))
+    motion = np.sign(move)[:, None]
+    spreads = np.array([SPREAD_BETA] * m + [SPREAD_OFFSET] * 2)
+    x = _ridge_fit(np.hstack([F, motion, ones]), e, spreads)
+    sag0 = F @ x[:-2]
+    A2 = np.hstack([F, _load_sign(sag0)[:, None], motion, ones])
+    spreads2 = np.append(spreads, SPREAD_OFFSET)
+    x2 = _ridge_fit(A2, e, spreads2)
+    resid = e - A2 @ x2
+    best = _JointFit(tuple(float(v) for v in x2[:-3]), float(x2[-3]), float(x2[-2]),
+                     float(x2[-1]), 0.0, float(np.sqrt(np.mean(resid**2))),
+                     _penalised(resid, x2, spreads2))
+    if not free_play:
+        return best
+    levels = np.quantile(np.abs(sag0), FREE_QUANTILES) if m else np.zeros(0)
+    thresholds = sorted({float(t) for t in levels if t > NO_LOAD} | {FREE_ALWAYS})
+    spreads_free = spreads  # beta, follow, bias; the play is the grid's
+    for t in thresholds:
+        for h in PLAY_GRID:
+            fit = _fit_free(F, e, move, sag0, t, float(h), spreads_free)
+            if fit.cost < best.cost:
+                best = fit
+    return best
+
+
+def _fit_free(F: FloatArray, e: FloatArray, move: FloatArray, sag: FloatArray, t: float,
+              h: float, spreads: FloatArray) -> _JointFit:
+    """The fit at threshold ``t`` and play ``h``: the loaded steps' rows as in the loaded
+    model with ``h`` fixed; a free step whose start lay outside the play band about the motor
+    (clipped) is a row ``delta = sag + b +- h``, one inside it (the link stays) fits nothing.
+    Which is which follows the fit: recomputed ``ACTIVE_SET_PASSES`` times."""
+    m = F.shape[1]
+    motion = np.sign(move)
+    zero = np.zeros(len(e))
+    x = np.zeros(m + 2)  # beta, follow, bias
+    for _ in range(ACTIVE_SET_PASSES):
+        beta, k, b = x[:m], x[m], x[m + 1]
+        free = np.abs(sag) < t
+        centre = sag + b
+        side = np.where(move > centre + h, 1.0, np.where(move < centre - h, -1.0, 0.0))
+        rows = ~free | (side != 0)
+        offset = np.where(free, h * side, h * _load_sign(sag))
+        A = np.hstack([F, np.where(free, zero, motion)[:, None], np.ones((len(e), 1))])
+        x = _ridge_fit(A[rows], (e - offset)[rows], spreads)
+        sag = F @ x[:m]
+    beta, k, b = x[:m], x[m], x[m + 1]
+    resid = e - _delta(sag, move, np.full(len(e), h), np.full(len(e), k), np.full(len(e), b),
+                       np.full(len(e), t))
+    cost = _penalised(resid, x, spreads) + (h / SPREAD_OFFSET) ** 2
+    return _JointFit(tuple(float(v) for v in beta), h, float(k), float(b), t,
+                     float(np.sqrt(np.mean(resid**2))), cost)
 
 
 def load_arrival(path: str | Path, model: RobotModel) -> ArrivalModel:
@@ -209,7 +310,7 @@ def load_arrival(path: str | Path, model: RobotModel) -> ArrivalModel:
         data = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ArrivalError(f"{p}: not a readable arrival model ({err})") from err
-    if not isinstance(data, dict) or data.get("format") != ARRIVAL_FORMAT:
+    if not isinstance(data, dict) or data.get("format") not in _FORMATS:
         raise ArrivalError(f"{p}: not an {ARRIVAL_FORMAT} file")
     n = model.n_joints
     try:
@@ -219,11 +320,13 @@ def load_arrival(path: str | Path, model: RobotModel) -> ArrivalModel:
                          follow=tuple(float(v) for v in data["follow"]),
                          bias=tuple(float(v) for v in data["bias"]),
                          residual_rad=tuple(float(v) for v in data["residual_rad"]),
-                         samples=int(data["samples"]))
+                         samples=int(data["samples"]),
+                         free=tuple(float(v) for v in data.get("free", ())))
     except (KeyError, TypeError, ValueError) as err:
         raise ArrivalError(f"{p}: malformed arrival model ({err})") from err
     if m.robot != model.name or len(m.beta) != n or any(
-            len(b) != n - j for j, b in enumerate(m.beta)) or len(m.play) != n:
+            len(b) != n - j for j, b in enumerate(m.beta)) or len(m.play) != n \
+            or len(m.free) != n:
         raise ArrivalError(f"{p}: an arrival model of {m.robot!r} with {len(m.beta)} joints, "
                            f"not of {model.name!r} ({n} joints)")
     return m

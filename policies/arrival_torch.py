@@ -20,10 +20,11 @@ class TorchArrival(torch.nn.Module):
     play: torch.Tensor
     follow: torch.Tensor
     bias: torch.Tensor
+    free: torch.Tensor
 
     def __init__(self, model: RobotModel, beta: Sequence[Sequence[float]],
                  play: Sequence[float], follow: Sequence[float],
-                 bias: Sequence[float]) -> None:
+                 bias: Sequence[float], free: Sequence[float]) -> None:
         super().__init__()
         self.fk = TorchFK(model)
         self.n = model.n_joints
@@ -35,6 +36,7 @@ class TorchArrival(torch.nn.Module):
         self.register_buffer("play", torch.tensor(list(play), dtype=torch.float32))
         self.register_buffer("follow", torch.tensor(list(follow), dtype=torch.float32))
         self.register_buffer("bias", torch.tensor(list(bias), dtype=torch.float32))
+        self.register_buffer("free", torch.tensor(list(free), dtype=torch.float32))
 
     def forward(self, c: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         mats = self.fk.link_transforms(c)
@@ -49,5 +51,9 @@ class TorchArrival(torch.nn.Module):
             out.append(torch.stack(cols, -1) @ self.betas[j])
         sag = torch.stack(out, -1)
         load = torch.where(sag.abs() > NO_LOAD, torch.sign(sag), torch.zeros_like(sag))
-        return (sag + self.play * load + self.follow * torch.sign(c - p)
-                + self.bias)
+        move = c - p
+        loaded = sag + self.play * load + self.follow * torch.sign(move) + self.bias
+        h = self.play.abs()
+        centre = sag + self.bias
+        in_play = torch.minimum(torch.maximum(move, centre - h), centre + h)
+        return torch.where(sag.abs() < self.free, in_play, loaded)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -9,7 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from policies.arrival import ArrivalError, ArrivalModel, fit_arrival, gravity_features, load_arrival
+from policies.arrival import (
+    FREE_ALWAYS,
+    ArrivalError,
+    ArrivalModel,
+    fit_arrival,
+    gravity_features,
+    load_arrival,
+)
 from policies.kinematics import body_clearances
 from policies.robot import load_robot
 
@@ -24,6 +32,37 @@ def true_arrival(name: str) -> ArrivalModel:
     return ArrivalModel(robot=name, beta=beta, play=tuple([0.4 * DEG] * n),
                         follow=tuple([0.3 * DEG] * n), bias=tuple([0.1 * DEG] * n),
                         residual_rad=(0.0,) * n, samples=0)
+
+
+def free_arrival(name: str) -> ArrivalModel:
+    """A known arm whose light joints sit in their free play: the base and the last joint
+    always, the middle ones below a sag of 0.5 deg."""
+    truth = true_arrival(name)
+    n = len(truth.beta)
+    free = (FREE_ALWAYS, *([0.5 * DEG] * (n - 2)), FREE_ALWAYS)
+    return ArrivalModel(robot=name, beta=truth.beta, play=tuple([0.6 * DEG] * n),
+                        follow=truth.follow, bias=truth.bias, residual_rad=(0.0,) * n,
+                        samples=0, free=free)
+
+
+def probed(name: str, truth: ArrivalModel, count: int, seed: int
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A probe session on ``truth``'s arm: large moves, each followed by a small one (within
+    2 deg, as a policy's corrections); ``(command, settled q, q before)``, each reading where
+    the previous step left the link."""
+    model = load_robot(name)
+    rng = np.random.default_rng(seed)
+    big, _ = commands(name, count, seed)
+    c = np.repeat(big, 2, axis=0)
+    c[1::2] += rng.uniform(-2 * DEG, 2 * DEG, big.shape)
+    c = np.clip(c, model.lower, model.upper)
+    q = np.empty_like(c)
+    p = np.empty_like(c)
+    prev = model.home_q.copy()
+    for i in range(len(c)):
+        p[i] = prev
+        q[i] = prev = truth.arrive(model, c[i], prev)
+    return c, q, p
 
 
 def commands(name: str, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -52,6 +91,37 @@ def test_the_fit_recovers_a_known_arm(name: str) -> None:
     assert np.median(err) < 0.05 * DEG
 
 
+@pytest.mark.parametrize("name", ["arm4", "arm7"])
+def test_the_fit_recovers_joints_in_their_free_play(name: str) -> None:
+    """Where a joint's link stays put on a small reversal (the play operator), the fit finds
+    it from probe steps, and predicts held-out ones; the loaded model alone cannot."""
+    model = load_robot(name)
+    truth = free_arrival(name)
+    c, q, p = probed(name, truth, 200, 7)
+    rng = np.random.default_rng(8)
+    noisy = q + rng.normal(0.0, 0.05 * DEG, q.shape)
+    fitted = fit_arrival(model, c[:300], noisy[:300], p[:300])
+    assert fitted.free[0] == FREE_ALWAYS and fitted.free[-1] == FREE_ALWAYS
+    loaded = ArrivalModel(**{**fitted.__dict__, "free": (0.0,) * model.n_joints})
+    err = np.abs(fitted.arrive(model, c[300:], p[300:]) - q[300:])
+    assert np.median(err) < 0.05 * DEG
+    # The small moves: the loaded model puts the link on a flank it is not on.
+    small = slice(301, None, 2)
+    err_loaded = np.abs(loaded.arrive(model, c[small], p[small]) - q[small])
+    assert np.max(np.median(err_loaded, axis=0)) > 3 * np.max(np.median(err[1::2], axis=0))
+
+
+def test_a_small_reversal_leaves_a_free_link_where_it_was() -> None:
+    model = load_robot("arm4")
+    truth = free_arrival("arm4")
+    up = model.home_q + 10 * DEG
+    q1 = truth.arrive(model, up, model.home_q)
+    back = truth.arrive(model, up - 0.5 * DEG, q1)  # within the play: the link stays
+    assert back[0] == pytest.approx(q1[0], abs=1e-12)
+    further = truth.arrive(model, up + 0.5 * DEG, q1)  # the motor pushes it along
+    assert further[0] == pytest.approx(q1[0] + 0.5 * DEG, abs=1e-9)
+
+
 @pytest.mark.parametrize("name", ["arm4", "so101"])
 def test_a_vertical_axis_carries_no_load(name: str) -> None:
     model = load_robot(name)
@@ -78,11 +148,11 @@ def test_few_distinct_poses_give_modest_terms() -> None:
 @pytest.mark.parametrize("name", ["arm4", "arm7", "so101"])
 def test_torch_and_numpy_agree(name: str) -> None:
     model = load_robot(name)
-    truth = true_arrival(name)
-    c, p = commands(name, 50, 5)
-    got = truth.torch_delta(model)(torch.tensor(c, dtype=torch.float32),
-                                   torch.tensor(p, dtype=torch.float32)).numpy()
-    np.testing.assert_allclose(got, truth.delta(model, c, p), atol=2e-5)
+    for truth in (true_arrival(name), free_arrival(name)):
+        c, _, p = probed(name, truth, 25, 5)
+        got = truth.torch_delta(model)(torch.tensor(c, dtype=torch.float32),
+                                       torch.tensor(p, dtype=torch.float32)).numpy()
+        np.testing.assert_allclose(got, truth.delta(model, c, p), atol=2e-5)
 
 
 def test_save_and_load(tmp_path: Path) -> None:
@@ -92,8 +162,15 @@ def test_save_and_load(tmp_path: Path) -> None:
     assert load_arrival(tmp_path / "a.json", model) == truth
     with pytest.raises(ArrivalError, match="not of 'arm7'"):
         load_arrival(tmp_path / "a.json", load_robot("arm7"))
+    free = free_arrival("arm4")
+    free.save(tmp_path / "f.json")
+    assert load_arrival(tmp_path / "f.json", model) == free
+    # A file of the first format (no free play) reads as the loaded model everywhere.
+    old = {k: v for k, v in truth.to_dict().items() if k != "free"}
+    (tmp_path / "old.json").write_text(json.dumps({**old, "format": "fkdrl-arrival/1"}))
+    assert load_arrival(tmp_path / "old.json", model) == truth
     (tmp_path / "b.json").write_text("{}")
-    with pytest.raises(ArrivalError, match="fkdrl-arrival/1"):
+    with pytest.raises(ArrivalError, match="fkdrl-arrival/2"):
         load_arrival(tmp_path / "b.json", model)
 
 
