@@ -118,13 +118,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--camera", help="hardware: camera index or URL")
     p.add_argument("--max-steps", type=integer(1, 10_000), default=None,
                    help="MDP steps per episode (default: the policy's)")
-    p.add_argument("--probe-episodes", type=integer(0, 1000), default=0,
+    p.add_argument("--probe-episodes", type=integer(0, 1000), default=0, metavar="N",
                    help="start with a probe session of this many episodes: random safe poses "
                         "around the policy's commands, for identifying the arm (not with "
                         "--strategy finetune); they count among the recorded episodes")
     p.add_argument("--probe-spread", type=number(0.1, 45.0, "deg"), default=10.0,
                    metavar="DEG", help="how far from the policy's command a probe pose may "
-                                       "lie, per joint (default 10)")
+                                       "lie, per joint")
     p.add_argument("--go-on-after-stop", action="store_true",
                    help="when a session ends in a safe stop (a fault, or the safety filter "
                         "refusing the policy's commands), learn from what it recorded and go on "

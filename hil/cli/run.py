@@ -109,11 +109,12 @@ def _default_out(verb: str) -> Path:
 
 def _add_probe_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--probe", type=number(0.1, 45.0, "deg"), metavar="DEG",
-                   help="probe the arm instead of reaching: every step commands a random safe "
-                        "pose within DEG degrees per joint of the policy's command for a "
-                        "random block placement (e.g. 10); the recording is for identifying "
-                        "the arm (fkdrl finetune --probes, fkdrl improve --probe-episodes), "
-                        "not for fine-tuning")
+                   help="probe the arm instead of reaching: the first step of an episode and "
+                        "half the later ones command a random safe pose within DEG degrees "
+                        "per joint of the policy's command for a random block placement (e.g. "
+                        "10), the others small moves within 2 degrees of the last pose; the "
+                        "recording is for identifying the arm (fkdrl finetune --probes, fkdrl "
+                        "improve --probe-episodes), not for fine-tuning")
 
 
 def _probe_policy(policy: Any, model: Any, cfg: Any, safety: Any,
