@@ -34,6 +34,13 @@ the play operator everywhere (a vertical axis, a light wrist). ``t_j`` and ``h_j
 from a grid by the fit's penalised residual, the rest by least squares on the steps each
 regime predicts (an active set: which free steps were moved by the motor's flank), iterated.
 
+What the fit is given matters as much: a step that repeats the step before (same command,
+from where it settled) measures nothing new and is counted once, so that an episode whose
+policy repeats its command until it times out (often one whose tool is pressed against the
+table or the block, its joints held by the contact) does not outweigh the rest; and per
+joint, steps the first fit cannot explain (beyond ``OUTLIER_SPREADS`` robust standard
+deviations) are left out of a second.
+
 Why not a neural network: the data are tens of settled steps, the physics is this linear map,
 and the model must be differentiable and cheap in torch for the FK-gradient actor loss
 (:meth:`ArrivalModel.torch_delta`). Joint ``j`` turns about its axis in frame ``j`` (the z
@@ -81,6 +88,13 @@ FREE_QUANTILES = (0.25, 0.5, 0.75)
 """Quantiles of the steps' predicted sags the fit tries as ``free`` thresholds, beside 0 and
 ``FREE_ALWAYS``."""
 ACTIVE_SET_PASSES = 4
+REPEAT_TOLERANCE = math.radians(0.05)
+"""rad: a step whose command and start are within this of the step before's command and
+settled joints repeats it (counted once)."""
+OUTLIER_SPREADS = 4.0
+OUTLIER_FLOOR = math.radians(0.3)
+"""A step whose residual exceeds ``OUTLIER_SPREADS`` robust standard deviations (and this,
+rad) is left out of the second fit."""
 _G_HAT = np.array([0.0, 0.0, -1.0])
 
 
@@ -217,17 +231,39 @@ def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
                            f"{C.shape}, {Q.shape} and {S.shape}")
     ok = np.all(np.isfinite(C) & np.isfinite(Q) & np.isfinite(S), axis=1)
     C, Q, S = C[ok], Q[ok], S[ok]
+    keep = ~_repeats(C, Q, S)
+    C, Q, S = C[keep], Q[keep], S[keep]
     if C.shape[0] < MIN_SAMPLES:
-        raise ArrivalError(f"{C.shape[0]} settled steps are too few for an arrival model "
-                           f"(at least {MIN_SAMPLES})")
+        raise ArrivalError(f"{C.shape[0]} settled steps (repeated commands counted once) are "
+                           f"too few for an arrival model (at least {MIN_SAMPLES})")
     feats = gravity_features(model, C)
-    fits = [_fit_joint(feats[j], C[:, j] - Q[:, j], C[:, j] - S[:, j], free_play)
-            for j in range(n)]
+    E, M = C - Q, C - S
+    fits = [_fit_joint(feats[j], E[:, j], M[:, j], free_play) for j in range(n)]
+    # Robust: steps the model cannot explain (a link pressed against something, a stall)
+    # are left out of a second fit.
+    for j, f in enumerate(fits):
+        r = E[:, j] - _delta(feats[j] @ np.asarray(f.beta), M[:, j],
+                             *(np.asarray(v) for v in (f.play, f.follow, f.bias, f.free)))
+        spread = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        inlier = np.abs(r) <= max(OUTLIER_SPREADS * spread, OUTLIER_FLOOR)
+        if not inlier.all() and inlier.sum() >= MIN_SAMPLES:
+            fits[j] = _fit_joint(feats[j][inlier], E[inlier, j], M[inlier, j], free_play)
     return ArrivalModel(robot=model.name, beta=tuple(f.beta for f in fits),
                         play=tuple(f.play for f in fits), follow=tuple(f.follow for f in fits),
                         bias=tuple(f.bias for f in fits),
                         residual_rad=tuple(f.residual for f in fits), samples=len(C),
                         free=tuple(f.free for f in fits))
+
+
+def _repeats(C: FloatArray, Q: FloatArray, S: FloatArray) -> npt.NDArray[np.bool_]:
+    """Steps that command what the step before commanded, starting where it settled: the
+    same settled state measured again (a policy that repeats its command until the episode
+    times out would otherwise weigh that one pose many times over)."""
+    out = np.zeros(len(C), dtype=bool)
+    if len(C) > 1:
+        out[1:] = ((np.max(np.abs(C[1:] - C[:-1]), axis=1) < REPEAT_TOLERANCE)
+                   & (np.max(np.abs(S[1:] - Q[:-1]), axis=1) < REPEAT_TOLERANCE))
+    return out
 
 
 @dataclass(frozen=True)

@@ -181,3 +181,20 @@ def test_too_few_steps_are_refused() -> None:
         fit_arrival(model, c, c, p)
     with pytest.raises(ArrivalError, match=r"\(N, 4\)"):
         fit_arrival(model, c[:, :3], c[:, :3], p[:, :3])
+
+
+def test_repeated_steps_count_once_and_unexplained_ones_are_left_out() -> None:
+    """A timed-out episode repeats one command, its joints held off their arrival by a
+    contact: counted once and left out as an outlier, it does not bend the fit."""
+    model = load_robot("arm7")
+    truth = free_arrival("arm7")
+    c, q, p = probed("arm7", truth, 100, 9)
+    held = c[0] + 0.1
+    stuck = truth.arrive(model, held, q[-1]) + np.radians([0.0, 1.5, 2.5, -2.0, 0, 0, 0])
+    C = np.vstack([c[:150], np.tile(held, (40, 1))])
+    Q = np.vstack([q[:150], np.tile(stuck, (40, 1))])
+    S = np.vstack([p[:150], q[149], np.tile(stuck, (39, 1))])
+    fitted = fit_arrival(model, C, Q, S)
+    assert fitted.samples == 151
+    err = np.abs(fitted.arrive(model, c[150:], p[150:]) - q[150:])
+    assert np.median(err) < 0.05 * DEG

@@ -150,14 +150,14 @@ def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Path],
     out = parent["dir"] / "improve"
     argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
             "--runs", str(parent["dir"] / "runs"), "--mock", "--realism", "worn",
-            "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "3",
+            "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "4",
             "--max-steps", "3", "--updates", "30", "--out", str(out)]
     assert main(argv) == 0
     table = capsys.readouterr().out
     state = json.loads((out / "improve.json").read_text())
     assert [r["round"] for r in state["rounds"]] == [0, 1]
-    assert state["rounds"][0]["learned"]["transitions"] == 9
-    assert state["rounds"][1]["session"]["episodes"] == 3
+    assert state["rounds"][0]["learned"]["transitions"] == 12
+    assert state["rounds"][1]["session"]["episodes"] == 4
     assert (out / "round-1" / "policy.onnx").is_file()
     assert "round-1/policy.onnx" in table
     # Everything is done: the same command runs nothing and prints the same rounds.
@@ -307,7 +307,7 @@ def test_probe_recordings_serve_identification_only(parent: dict[str, Path],
     assert lineage["probes"]["steps"] == steps and lineage["probes"]["episodes"] == 2
     assert {Path(f["path"]).name: f["sha256"] for f in lineage["probes"]["episode_files"]} \
         == {k: v for k, v in before.items() if k.startswith("episode_")}
-    assert lineage["arrival"]["samples"] == 9 + steps
+    assert steps <= lineage["arrival"]["samples"] <= 9 + steps  # repeated steps count once
 
 
 def test_improve_starts_with_a_probe_session(parent: dict[str, Path],
