@@ -217,10 +217,12 @@ def _ridge_fit(A: FloatArray, y: FloatArray, spreads: FloatArray) -> FloatArray:
 
 
 def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
-                start: npt.ArrayLike, *, free_play: bool = True) -> ArrivalModel:
+                start: npt.ArrayLike, *, free_play: bool = True,
+                robust: bool = True) -> ArrivalModel:
     """Fit the arrival model to settled steps: ``command`` ``(N, n)`` written goals, ``q``
     ``(N, n)`` the joints read once settled and ``start`` ``(N, n)`` the joints read before
-    the step (rad). ``free_play=False``: the loaded model everywhere (``t = 0``). Raises
+    the step (rad). ``free_play=False``: the loaded model everywhere (``t = 0``);
+    ``robust=False``: every step weighs alike (repeats and outliers kept). Raises
     :class:`ArrivalError` for too few or malformed samples."""
     C = np.asarray(command, dtype=np.float64)
     Q = np.asarray(q, dtype=np.float64)
@@ -231,8 +233,9 @@ def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
                            f"{C.shape}, {Q.shape} and {S.shape}")
     ok = np.all(np.isfinite(C) & np.isfinite(Q) & np.isfinite(S), axis=1)
     C, Q, S = C[ok], Q[ok], S[ok]
-    keep = ~_repeats(C, Q, S)
-    C, Q, S = C[keep], Q[keep], S[keep]
+    if robust:
+        keep = ~_repeats(C, Q, S)
+        C, Q, S = C[keep], Q[keep], S[keep]
     if C.shape[0] < MIN_SAMPLES:
         raise ArrivalError(f"{C.shape[0]} settled steps (repeated commands counted once) are "
                            f"too few for an arrival model (at least {MIN_SAMPLES})")
@@ -241,7 +244,7 @@ def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
     fits = [_fit_joint(feats[j], E[:, j], M[:, j], free_play) for j in range(n)]
     # Robust: steps the model cannot explain (a link pressed against something, a stall)
     # are left out of a second fit.
-    for j, f in enumerate(fits):
+    for j, f in enumerate(fits if robust else ()):
         r = E[:, j] - _delta(feats[j] @ np.asarray(f.beta), M[:, j],
                              *(np.asarray(v) for v in (f.play, f.follow, f.bias, f.free)))
         spread = 1.4826 * float(np.median(np.abs(r - np.median(r))))
