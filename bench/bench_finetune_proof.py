@@ -9,7 +9,8 @@ Reads each improve folder's ``improve.json`` (every round's session on fresh blo
 placements: success as the runner judged it, true success and the true tool position error
 from the mock's simulator) and the ideal-mock demo summaries (``fkdrl demo --json``), and
 prints, per improve folder: the shipped-to-worn gap before, the figures after, and the share
-of the gap closed, in success and in the mean true tool-position error. Nothing is asserted.
+of the gap closed, in success and in the mean true tool-position error; then each folder's
+rounds against the episodes learnt from. Nothing is asserted.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ def main() -> None:
     args = ap.parse_args()
     ideal = _ideal(args.ideal)
     curves: list[tuple[str, list[int], list[float]]] = []
+    per_round: list[str] = []
     print("improve folder          strategy  algo      robot  arm  episodes  true success  before -> "
           "after (ideal)   closed   true pos mean mm before -> after (ideal)   closed")
     for d in args.improve:
@@ -83,10 +85,17 @@ def main() -> None:
               f"{_fmt(b['true_pos_mean_mm'], '6.2f')} -> {_fmt(a['true_pos_mean_mm'], '6.2f')} "
               f"({ideal_r.get('true_pos_mean_mm', 0.0):5.2f})            "
               f"{'-' if ce is None else f'{ce * 100:5.0f}%'}")
+        per_round.append(f"{d.name} " + " | ".join(
+            f"{x}: {r['session']['true_success_rate'] * 100:.0f}% "
+            f"{_fmt(r['session']['true_pos_mean_mm'], '.2f')} mm"
+            for x, r in zip(before, rounds, strict=True)))
         curves.append((f"{robot} arm {st['realism_seed']} ({st['strategy']}, "
                        f"{st.get('algo') or 'fkg-td3'})",
                        before,
                        [r["session"]["true_success_rate"] * 100 for r in rounds]))
+    print("\nper round (episodes learnt from: true success, mean true tool-position error):")
+    for line in per_round:
+        print(line)
     if args.plot is not None and curves:
         import matplotlib
 
