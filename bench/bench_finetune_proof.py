@@ -50,7 +50,7 @@ def main() -> None:
     ap.add_argument("--plot", type=Path, default=None)
     args = ap.parse_args()
     ideal = _ideal(args.ideal)
-    curves: list[tuple[str, list[int], list[float]]] = []
+    curves: list[tuple[str, list[int], list[float], list[float | None]]] = []
     per_round: list[str] = []
     print("improve folder          strategy  algo      robot  arm  episodes  true success  before -> "
           "after (ideal)   closed   true pos mean mm before -> after (ideal)   closed")
@@ -92,7 +92,8 @@ def main() -> None:
         curves.append((f"{robot} arm {st['realism_seed']} ({st['strategy']}, "
                        f"{st.get('algo') or 'fkg-td3'})",
                        before,
-                       [r["session"]["true_success_rate"] * 100 for r in rounds]))
+                       [r["session"]["true_success_rate"] * 100 for r in rounds],
+                       [r["session"]["true_pos_mean_mm"] for r in rounds]))
     print("\nper round (episodes learnt from: true success, mean true tool-position error):")
     for line in per_round:
         print(line)
@@ -102,15 +103,28 @@ def main() -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
-        for label, x, y in curves:
-            ax.plot(x, y, marker="o", label=label)
+        fig, (ax, ax_e) = plt.subplots(1, 2, figsize=(12, 4.6), dpi=120)
+        for label, x, y, err in curves:
+            line, = ax.plot(x, y, marker="o", label=label)
+            pts = [(a, b) for a, b in zip(x, err, strict=True) if b is not None]
+            ax_e.plot([a for a, _ in pts], [b for _, b in pts], marker="o",
+                      color=line.get_color(), label=label)
+        for robot_name, fig_ideal in ideal.items():
+            if "true_pos_mean_mm" in fig_ideal:
+                ax_e.axhline(fig_ideal["true_pos_mean_mm"], ls="--", lw=0.8, color="grey")
+                ax_e.annotate(f"ideal {robot_name}", (0, fig_ideal["true_pos_mean_mm"]),
+                              fontsize=7, color="grey", va="bottom")
         ax.set_xlabel("recorded episodes used for learning")
         ax.set_ylabel("true success on fresh blocks (%)")
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        ax.set_title("fkdrl improve on worn mock arms")
+        ax.set_title("fkdrl improve on worn mock arms: success")
+        ax_e.set_xlabel("recorded episodes used for learning")
+        ax_e.set_ylabel("mean true tool-position error (mm)")
+        ax_e.set_yscale("log")
+        ax_e.grid(alpha=0.3, which="both")
+        ax_e.legend(fontsize=7)
+        ax_e.set_title("error (dashed: the ideal mock)")
         fig.tight_layout()
         args.plot.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(args.plot)
