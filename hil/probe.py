@@ -63,14 +63,14 @@ class ProbePolicy:
         if not (0.0 < spread <= MAX_SPREAD):
             raise ValueError(f"probe spread must be within (0, {math.degrees(MAX_SPREAD):.0f}] "
                              f"deg, got {math.degrees(spread):.3g} deg")
+        if not (0.0 < fine <= spread):
+            raise ValueError(f"probe fine moves must be within (0, spread], got "
+                             f"{math.degrees(fine):.3g} deg")
         if not (0.0 <= margin <= 0.1):
             raise ValueError(f"probe margin must be within [0, 0.1] m, got {margin!r}")
         self.policy = policy
         self.safety = safety
         self.model = safety.model
-        if not (0.0 < fine <= spread):
-            raise ValueError(f"probe fine moves must be within (0, spread], got "
-                             f"{math.degrees(fine):.3g} deg")
         self.spread = float(spread)
         self.fine = float(fine)
         self.margin = float(margin)

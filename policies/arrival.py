@@ -305,10 +305,9 @@ def _fit_joint(F: FloatArray, e: FloatArray, move: FloatArray, free_play: bool) 
         return best
     levels = np.quantile(np.abs(sag0), FREE_QUANTILES) if m else np.zeros(0)
     thresholds = sorted({float(t) for t in levels if t > NO_LOAD} | {FREE_ALWAYS})
-    spreads_free = spreads  # beta, follow, bias; the play is the grid's
-    for t in thresholds:
+    for t in thresholds:  # beta, follow and bias fitted; the play is the grid's
         for h in PLAY_GRID:
-            fit = _fit_free(F, e, move, sag0, t, float(h), spreads_free)
+            fit = _fit_free(F, e, move, sag0, t, float(h), spreads)
             if fit.cost < best.cost:
                 best = fit
     return best
@@ -325,9 +324,8 @@ def _fit_free(F: FloatArray, e: FloatArray, move: FloatArray, sag: FloatArray, t
     zero = np.zeros(len(e))
     x = np.zeros(m + 2)  # beta, follow, bias
     for _ in range(ACTIVE_SET_PASSES):
-        beta, k, b = x[:m], x[m], x[m + 1]
         free = np.abs(sag) < t
-        centre = sag + b
+        centre = sag + x[m + 1]
         side = np.where(move > centre + h, 1.0, np.where(move < centre - h, -1.0, 0.0))
         rows = ~free | (side != 0)
         offset = np.where(free, h * side, h * _load_sign(sag))
@@ -335,8 +333,7 @@ def _fit_free(F: FloatArray, e: FloatArray, move: FloatArray, sag: FloatArray, t
         x = _ridge_fit(A[rows], (e - offset)[rows], spreads)
         sag = F @ x[:m]
     beta, k, b = x[:m], x[m], x[m + 1]
-    resid = e - _delta(sag, move, np.full(len(e), h), np.full(len(e), k), np.full(len(e), b),
-                       np.full(len(e), t))
+    resid = e - _delta(sag, move, *(np.asarray(v) for v in (h, k, b, t)))
     cost = _penalised(resid, x, spreads) + (h / SPREAD_OFFSET) ** 2
     return _JointFit(tuple(float(v) for v in beta), h, float(k), float(b), t,
                      float(np.sqrt(np.mean(resid**2))), cost)

@@ -144,12 +144,14 @@ def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: 
     if judge not in JUDGES:
         raise FinetuneError(f"judge must be one of {list(JUDGES)}, got {judge!r}")
     for directory in directories:
-        if is_probe_recording(directory) != probes:
-            raise FinetuneError(
-                f"{str(directory)!r} is a probe recording (fkdrl run --probe): its steps "
-                "identify the arm, they are not the policy's; pass it as a probe (--probes)"
-                if not probes else f"{str(directory)!r} is not a probe recording: pass it "
-                "with the episodes")
+        is_probe = is_probe_recording(directory)
+        if is_probe and not probes:
+            raise FinetuneError(f"{str(directory)!r} is a probe recording (fkdrl run --probe): "
+                                "its steps identify the arm, they are not the policy's; pass "
+                                "it as a probe (--probes)")
+        if probes and not is_probe:
+            raise FinetuneError(f"{str(directory)!r} is not a probe recording: pass it with "
+                                "the episodes")
     n = task.n
     parts: dict[str, list[Any]] = {k: [] for k in ("obs", "action", "reward", "next_obs",
                                                    "terminated", "command")}
