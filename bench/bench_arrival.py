@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 from policies.arrival import fit_arrival
+from policies.collision import CollisionModel
 from policies.envs.pybullet_env import PyBulletReachEnv
-from policies.kinematics import body_clearances
 from policies.robot import load_robot
 
 
@@ -36,6 +36,7 @@ def main() -> None:
     args = ap.parse_args()
     for name in args.robots.split(","):
         model = load_robot(name)
+        bodies = CollisionModel(model)
         for seed in range(args.seeds):
             env = PyBulletReachEnv(model, realism="worn", realism_seed=seed)
             env.reset(seed=0)
@@ -50,7 +51,7 @@ def main() -> None:
                 fine = bool(C) and not small[-1] and rng.random() < 0.5
                 c = (np.clip(C[-1] + rng.uniform(-1, 1, model.n_joints) * math.radians(2),
                              lo, hi) if fine else rng.uniform(lo, hi))
-                if np.min(body_clearances(model, c)) < 0.02:
+                if np.min(bodies.table_clearances(c)) < 0.02:
                     continue
                 small.append(fine)
                 env._q_read = prev

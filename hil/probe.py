@@ -32,7 +32,6 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.safety import SafetyFilter
-from policies.kinematics import body_clearances
 from policies.targets import sample_blocks, target_pose_for_block
 from policies.task import ReachTask, StepSemantics, TaskConfig
 
@@ -116,7 +115,7 @@ class ProbePolicy:
         ticks = int(np.ceil(np.max(np.abs(goal - prev) / self.safety.step_limit)))
         for _ in range(ticks + 1):
             out = self.safety.filter(goal, prev)
-            if out.flags.rejected or np.min(body_clearances(self.model, out.q)) < floor:
+            if out.flags.rejected or np.min(self.safety.collision.table_clearances(out.q)) < floor:
                 return False
             prev = out.q
         return bool(np.allclose(prev, goal, rtol=0.0, atol=1e-9))

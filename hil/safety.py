@@ -7,12 +7,13 @@ Every joint command goes through :meth:`SafetyFilter.filter` before it is writte
 3. the change from the previous command is limited per tick, by ``max_step`` and by the
    joint speed limit (``speed_fraction * max_speed * dt``, and ``max_speed_rad_s * dt``), so
    the servos never see a jump;
-4. forward kinematics of the limited command must keep every body of the arm at least
-   ``table_clearance`` above the table plane: the links as capsules of the robot file's link
-   radius between consecutive frame origins, the link carrying the tool flat at the tool tip,
-   and the tip (:func:`policies.kinematics.body_clearances`), and the tool inside the
-   workspace rectangle grown by ``workspace_margin`` (and under ``max_tool_height``); a command
-   that fails is rejected and the previous command is held.
+4. the arm's collision capsules (:mod:`policies.collision`: the robot file's ``collision:``
+   list, or capsules of its link geometry) must keep ``table_clearance`` above the table plane
+   and ``self_clearance`` from each other, over the whole path from the previous command to
+   this one, not only at its end (:meth:`SafetyFilter.path_violations`), and the tool must stay
+   inside the workspace rectangle grown by ``workspace_margin`` (and under
+   ``max_tool_height``); a command that fails is rejected, the previous command is held, and
+   :attr:`Filtered.detail` names the bodies that would meet.
 
 The filter only ever outputs the previous command or a command that passed every check, so if
 the previous command was safe, so is everything that comes out (property-tested in
@@ -31,13 +32,8 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.fields import Number, Rule, check_fields
-from policies.kinematics import (
-    FloatArray,
-    body_clearances,
-    body_names,
-    clearances_of_frames,
-    frame_positions,
-)
+from policies.collision import CollisionModel
+from policies.kinematics import FloatArray, frame_positions
 from policies.robot import RobotModel
 
 
@@ -53,7 +49,9 @@ class SafetyConfig:
     joint's ``max_speed`` a command may ask for. ``max_speed_rad_s``: a joint speed no command
     may exceed whatever the servos could do (rad/s; ``None``: only ``speed_fraction``).
     ``limit_margin``: how far inside the joint limits commands are clamped (rad).
-    ``table_clearance``: minimum height of every link body's lowest point above the table (m).
+    ``table_clearance``: minimum height of every collision capsule's lowest point above the
+    table (m). ``self_clearance``: minimum gap between two of the arm's own capsules that are
+    checked against each other (m; :attr:`policies.collision.CollisionModel.pairs`).
     ``workspace_margin``: how far outside the robot file's workspace rectangle the tool may go
     (m); home poses and the approach to a block pass through points beside the rectangle, so
     this is a margin, not the rectangle itself. ``None`` (default) takes 0.15 m or 30 % of the
@@ -66,6 +64,7 @@ class SafetyConfig:
     max_speed_rad_s: float | None = None
     limit_margin: float = 0.0
     table_clearance: float = 0.0
+    self_clearance: float = 0.0
     workspace_margin: float | None = None
     max_tool_height: float | None = None
 
@@ -75,6 +74,7 @@ class SafetyConfig:
         "max_speed_rad_s": Number(gt=0, optional=True),
         "limit_margin": Number(ge=0),
         "table_clearance": Number(ge=0),
+        "self_clearance": Number(ge=0),
         "workspace_margin": Number(ge=0, optional=True),
         "max_tool_height": Number(gt=0, optional=True),
     }
@@ -103,20 +103,23 @@ class Flag(enum.IntFlag):
     BELOW_TABLE = 8
     OUTSIDE_WORKSPACE = 16
     WRONG_SHAPE = 32
+    SELF_COLLISION = 64
 
     @property
     def rejected(self) -> bool:
         return bool(self & (Flag.NOT_FINITE | Flag.BELOW_TABLE | Flag.OUTSIDE_WORKSPACE
-                            | Flag.WRONG_SHAPE))
+                            | Flag.WRONG_SHAPE | Flag.SELF_COLLISION))
 
 
 @dataclass(frozen=True)
 class Filtered:
     """One filtered command: ``q`` (``(n,)``, rad) is what may be sent; ``flags`` says why it
-    differs from the request; ``accepted`` is False when the previous command was held."""
+    differs from the request; ``accepted`` is False when the previous command was held;
+    ``detail`` says what a collision refusal was between (``""`` otherwise)."""
 
     q: FloatArray
     flags: Flag
+    detail: str = ""
 
     @property
     def accepted(self) -> bool:
@@ -124,7 +127,8 @@ class Filtered:
 
     def describe(self) -> str:
         names = [f.name.lower() for f in Flag if f and f in self.flags and f.name]
-        return ",".join(names) or "ok"
+        text = ",".join(names) or "ok"
+        return f"{text}: {self.detail}" if self.detail else text
 
 
 class SafetyFilter:
@@ -147,6 +151,18 @@ class SafetyFilter:
         if c.max_speed_rad_s is not None:
             speed = np.minimum(speed, c.max_speed_rad_s)
         self.step_limit = np.minimum(c.max_step, speed * dt)
+        self.collision = CollisionModel(model)
+        n_table = len(self.collision.moving)
+        #: The least each clearance of :meth:`CollisionModel.clearances` may be (m).
+        self._floor = np.concatenate([np.full(n_table, c.table_clearance),
+                                      np.full(len(self.collision.pairs), c.self_clearance)])
+        self._n_table = n_table
+        # Per clearance, how far it can change per radian of each joint (m/rad): a table
+        # clearance by its capsule's motion, a pair's by the motion of both.
+        bounds = self.collision.motion_bounds()
+        pairs = np.array(self.collision.pairs, dtype=np.int64).reshape(-1, 2)
+        self._lipschitz = np.vstack([bounds[self.collision.moving],
+                                     bounds[pairs[:, 0]] + bounds[pairs[:, 1]]])
         # The tool box: the workspace rectangle and the home tool position (so the arm may
         # always go home), grown by the margin; (x range, y range) in the base frame, m.
         ws = model.workspace
@@ -159,23 +175,89 @@ class SafetyFilter:
 
     # -- checks --------------------------------------------------------------------------
 
-    def pose_violations(self, q: npt.ArrayLike) -> Flag:
-        """FK checks of a joint vector ``q`` (``(n,)``, rad): a link body nearer the table
-        than ``table_clearance`` (:func:`policies.kinematics.body_clearances`) / the tool
-        outside the workspace."""
-        frames = frame_positions(self.model, np.asarray(q, dtype=np.float64))
+    def _margins(self, q: FloatArray) -> FloatArray:
+        """Every clearance less its floor, ``(M + P,)`` m: negative where one is violated."""
+        out: FloatArray = self.collision.clearances(q) - self._floor
+        return out
+
+    def _collision_flags(self, margins: FloatArray) -> tuple[Flag, str]:
+        """Flags and the words for the worst violated clearance among ``margins``."""
+        bad = margins < -1e-12
+        if not bad.any():
+            return Flag.NONE, ""
         flags = Flag.NONE
-        if np.min(clearances_of_frames(self.model, frames)) < self.config.table_clearance - 1e-12:
+        if bad[:self._n_table].any():
             flags |= Flag.BELOW_TABLE
-        tool = frames[-1]
+        if bad[self._n_table:].any():
+            flags |= Flag.SELF_COLLISION
+        k = int(np.argmin(margins))
+        col = self.collision
+        if k < self._n_table:
+            what = f"{col.capsule_label(int(col.moving[k]))} and the table"
+            floor = self.config.table_clearance
+        else:
+            what = col.pair_label(k - self._n_table)
+            floor = self.config.self_clearance
+        gap = margins[k] + floor
+        return flags, f"{what} would come within {gap * 1e3:.1f} mm (the least is {floor * 1e3:.1f} mm)"
+
+    def collisions(self, q: npt.ArrayLike) -> tuple[Flag, str]:
+        """The collision checks of one joint vector ``q`` (``(n,)``, rad): ``BELOW_TABLE`` /
+        ``SELF_COLLISION`` and the words naming the worst pair (``(NONE, "")`` when clear)."""
+        return self._collision_flags(self._margins(np.asarray(q, dtype=np.float64)))
+
+    def _tool_flags(self, q: FloatArray) -> Flag:
+        tool = frame_positions(self.model, q)[-1]
         (x0, x1), (y0, y1) = self.tool_box_xy
         outside = not (x0 <= tool[0] <= x1 and y0 <= tool[1] <= y1)
         ceiling = self.config.max_tool_height
         if ceiling is not None and tool[2] > self.model.table_height + ceiling:
             outside = True
-        if outside:
-            flags |= Flag.OUTSIDE_WORKSPACE
-        return flags
+        return Flag.OUTSIDE_WORKSPACE if outside else Flag.NONE
+
+    def pose_violations(self, q: npt.ArrayLike) -> Flag:
+        """FK checks of a joint vector ``q`` (``(n,)``, rad): a capsule nearer the table than
+        ``table_clearance``, two nearer each other than ``self_clearance``, the tool outside
+        the workspace."""
+        qa = np.asarray(q, dtype=np.float64)
+        return self.collisions(qa)[0] | self._tool_flags(qa)
+
+    def path_violations(self, q_from: npt.ArrayLike, q_to: npt.ArrayLike) -> tuple[Flag, str]:
+        """The collision checks over the straight joint-space path ``q_from -> q_to`` (rad),
+        with the words for a refusal. ``q_from`` is taken as checked already.
+
+        Each clearance changes along the path by at most its Lipschitz bound times ``|dq|``
+        (:meth:`policies.collision.CollisionModel.motion_bounds`), so the ends' margins prove a
+        stretch clear when their sum exceeds that bound; a stretch they cannot prove is halved,
+        down to 1/64 of the step, and one still unproven there counts as a collision (the
+        filter errs toward refusing)."""
+        a = np.asarray(q_from, dtype=np.float64)
+        b = np.asarray(q_to, dtype=np.float64)
+        m_b = self._margins(b)
+        flags, words = self._collision_flags(m_b)
+        if flags:
+            return flags, words
+        return self._stretch(a, b, self._margins(a), m_b, depth=6)
+
+    def _stretch(self, a: FloatArray, b: FloatArray, m_a: FloatArray, m_b: FloatArray,
+                 depth: int) -> tuple[Flag, str]:
+        reach = self._lipschitz @ np.abs(b - a)
+        if np.all(m_a + m_b >= reach):
+            return Flag.NONE, ""
+        mid = 0.5 * (a + b)
+        m_mid = self._margins(mid)
+        flags, words = self._collision_flags(m_mid)
+        if flags:
+            return flags, f"{words}, on the way"
+        if depth == 0:
+            unproven = np.minimum(m_a, m_b) - reach  # the worst the stretch might reach
+            flags, words = self._collision_flags(unproven)
+            return flags, f"{words}, on the way (not provably clear)"
+        for lo, hi, m_lo, m_hi in ((a, mid, m_a, m_mid), (mid, b, m_mid, m_b)):
+            flags, words = self._stretch(lo, hi, m_lo, m_hi, depth - 1)
+            if flags:
+                return flags, words
+        return Flag.NONE, ""
 
     def is_safe(self, q: npt.ArrayLike) -> bool:
         """Whether ``q`` (rad) is within the (margined) limits and passes the FK checks."""
@@ -208,9 +290,10 @@ class SafetyFilter:
         # Clip again: stepping from a previous command outside the margined limits must not
         # leave them either (the step then moves toward the limit, never past it).
         q = np.clip(prev + limited, self.lower, self.upper)
-        violations = self.pose_violations(q)
+        violations, detail = self.path_violations(prev, q)
+        violations |= self._tool_flags(q)
         if violations:
-            return Filtered(prev.copy(), flags | violations)
+            return Filtered(prev.copy(), flags | violations, detail)
         return Filtered(q, flags)
 
     def ramp(self, q_from: npt.ArrayLike, q_to: npt.ArrayLike) -> list[FloatArray]:
@@ -227,8 +310,9 @@ def check_measured_pose(safety: SafetyFilter, q_measured: npt.ArrayLike,
                         tolerance: float = np.radians(2.0)) -> None:
     """Refuse to enable torque from a measured pose ``q_measured`` (``(n,)``, rad) that is not
     finite, lies outside the joint limits by more than ``tolerance`` (rad, encoder noise), or
-    puts a link body (its radius included) nearer the table than ``table_clearance``. Raises
-    :class:`SafetyError` naming the joint or the link."""
+    puts a collision capsule nearer the table than ``table_clearance`` or two of them nearer
+    each other than ``self_clearance``. Raises :class:`SafetyError` naming the joint or the
+    bodies."""
     model = safety.model
     q = np.asarray(q_measured, dtype=np.float64)
     if q.shape != (model.n_joints,) or not np.all(np.isfinite(q)):
@@ -240,15 +324,12 @@ def check_measured_pose(safety: SafetyFilter, q_measured: npt.ArrayLike,
                 f"[{np.degrees(lo):.1f}, {np.degrees(hi):.1f}] deg: move it back by hand "
                 "(torque off) before enabling")
     q_in = np.clip(q, model.lower, model.upper)
-    flags = safety.pose_violations(q_in)
-    if flags & Flag.BELOW_TABLE:
-        heights = body_clearances(model, q_in)
-        worst = int(np.argmin(heights))
+    collision, words = safety.collisions(q_in)
+    if collision:
         raise SafetyError(
-            f"the measured pose puts {body_names(model)[worst]} {heights[worst] * 1e3:.1f} mm "
-            f"from the table plane (it must stay {safety.config.table_clearance * 1e3:.1f} mm "
-            "above it, link radius included): check the servo calibration (zero offsets and "
-            "directions)")
+            f"the measured pose is not clear: {words}: check the servo calibration (zero "
+            "offsets and directions), or move the arm apart by hand (torque off)")
+    flags = safety._tool_flags(q_in)
     if flags & Flag.OUTSIDE_WORKSPACE:
         (x0, x1), (y0, y1) = safety.tool_box_xy
         raise SafetyError(

@@ -170,74 +170,15 @@ def joint_frames(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
 def frame_positions(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
     """Origins of frames 1..n and the tool frame in the base frame, shape ``(..., n+1, 3)``.
 
-    Used by the safety filter (no link below the table) and the URDF test.
+    Used by the safety filter (the tool's box) and the URDF test.
     """
     out: FloatArray = joint_frames(model, q)[..., :3, 3]
     return out
 
 
 TOOL_TIP_RADIUS = 0.6
-"""Radius of the tool tip's sphere, in link radii (the URDF's ``tool`` link)."""
-
-_MIN_LINK_LENGTH = 1e-4
-"""A link shorter than this (m) is a sphere of the link radius (the URDF's servo body)."""
-
-
-def link_segments(model: RobotModel, q: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """The axes of the ``n`` link bodies: link ``i`` (1..n) runs from the origin of frame ``i``
-    to that of frame ``i+1``, the last one to the tool frame, as :mod:`policies.urdf` builds
-    them. Returns ``(start, end)``, each ``(..., n, 3)``, metres, base frame."""
-    pts = frame_positions(model, q)
-    return pts[..., :-1, :], pts[..., 1:, :]
-
-
-def body_names(model: RobotModel) -> tuple[str, ...]:
-    """Names of the ``n + 1`` bodies of :func:`body_clearances`, for messages."""
-    j = model.joint_names
-    links = [f"link {i + 1} ({j[i]} to {j[i + 1]})" for i in range(len(j) - 1)]
-    return (*links, f"link {len(j)} ({j[-1]} to the tool)", "the tool tip")
-
-
-def body_clearances(model: RobotModel, q: npt.ArrayLike) -> FloatArray:
-    """Height (m) of the lowest point of each body of the arm above the table plane, for
-    joint angles ``q`` (``(..., n)``, rad); shape ``(..., n + 1)``, negative where a body
-    goes into the table. The bodies (radius ``r = geometry.link_radius``):
-
-    * links ``1 .. n-1`` (between two joints): capsules of radius ``r`` around their axis
-      (:func:`link_segments`); a capsule's lowest point is its lower end less ``r``. The
-      round caps stand for the servo bodies at the joints; a zero-length link is a sphere;
-    * link ``n``, which carries the tool: a cylinder of radius ``r``, round at the joint and
-      flat at the tool tip, as in the URDF. The tip is what touches a block: a round cap
-      there would put a body ``r`` below the tip, and arm7's top-down targets (tip 3 cm
-      above the table, ``r`` = 4 cm) would all be refused. The flat end's lowest point is the
-      tip less ``r`` times the horizontal part of the link's direction;
-    * the tool tip: a sphere of ``TOOL_TIP_RADIUS * r``.
-
-    The base column below frame 1 is fixed to the table and not included.
-    """
-    return clearances_of_frames(model, frame_positions(model, q))
-
-
-def clearances_of_frames(model: RobotModel, frames: FloatArray) -> FloatArray:
-    """:func:`body_clearances` from the frame origins ``(..., n+1, 3)`` of
-    :func:`frame_positions` (for a caller that needs them too)."""
-    r = model.geometry.link_radius
-    start, end = frames[..., :-1, :], frames[..., 1:, :]
-    z0, z1 = start[..., 2], end[..., 2]
-    lowest_axis = np.minimum(z0, z1)
-    axis = end[..., -1, :] - start[..., -1, :]
-    length = np.linalg.norm(axis, axis=-1)
-    # |horizontal part| of the tool link's unit direction: sqrt(1 - u_z^2); a zero-length
-    # tool link is a sphere (1).
-    horizontal = np.where(length > _MIN_LINK_LENGTH,
-                          np.hypot(axis[..., 0], axis[..., 1]) / np.maximum(length, 1e-300),
-                          1.0)
-    tool_link = np.minimum(z0[..., -1] - r, z1[..., -1] - r * horizontal)
-    tip = z1[..., -1] - TOOL_TIP_RADIUS * r
-    out: FloatArray = np.concatenate(
-        [lowest_axis[..., :-1] - r, tool_link[..., None], tip[..., None]], axis=-1)
-    return out - model.table_height
-
+"""Radius of the tool tip's sphere, in link radii (the URDF's ``tool`` link, drawn only:
+the finger of :mod:`policies.collision` is what collides)."""
 
 # --------------------------------------------------------------------------------------------
 # Pose vectors and distances

@@ -212,11 +212,29 @@ class Workspace:
 
 @dataclass(frozen=True)
 class Geometry:
-    """Simple link shapes used for the generated URDF (metres, kg/m^3, kg)."""
+    """Simple link shapes used for the generated URDF (metres, kg/m^3, kg).
+
+    ``finger_length`` and ``finger_radius``: the tool's finger, the last part of the tool link,
+    a capsule whose round end is the tool point (:mod:`policies.collision`); by default a
+    third of the link radius, over a third of the tool link's length."""
 
     link_radius: float
     density: float
     servo_mass: float
+    finger_length: float = 0.0
+    finger_radius: float = 0.0
+
+
+@dataclass(frozen=True)
+class Capsule:
+    """A collision body: the segment ``a -> b`` (``(3,)``, m, in the frame of link ``frame``:
+    0 the base, ``i`` joint ``i``'s frame) swept by a sphere of ``radius`` (m)."""
+
+    name: str
+    frame: int
+    a: tuple[float, float, float]
+    b: tuple[float, float, float]
+    radius: float
 
 
 @dataclass(frozen=True)
@@ -256,6 +274,10 @@ class RobotModel:
     derived_from: DerivedFrom | None = None
     chain: Chain | None = None
     held: tuple[HeldServo, ...] = ()
+    collision: tuple[Capsule, ...] = ()
+    """The file's ``collision:`` capsules; empty: derived from ``geometry`` (:mod:`policies.collision`)."""
+    sources: tuple[tuple[str, str], ...] = ()
+    """The file's ``sources:``: where a section's values come from, ``(section, text)``."""
     _alpha: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _a: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _d: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
@@ -380,6 +402,7 @@ class RobotModel:
 _TOP_KEYS = {
     "format", "name", "description", "units", "dh", "chain", "urdf", "tool", "joints", "home",
     "table_height", "workspace", "block", "target", "geometry", "servos", "derived_from",
+    "collision", "sources",
 }
 _REQUIRED_TOP = {"format", "name", "units", "joints", "home", "workspace"}
 _KINEMATICS_KEYS = ("dh", "chain", "urdf")
@@ -585,17 +608,25 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "",
     target = _target_rule(top.get("target", {"rule": "top_down", "tip_height": block_size}),
                           f"{source}: target", deg, m)
     geo = _check_keys(top.get("geometry", {"link_radius": 0.02, "density": 1200, "servo_mass": 0.1}),
-                      {"link_radius", "density", "servo_mass"},
+                      {"link_radius", "density", "servo_mass", "finger"},
                       {"link_radius", "density", "servo_mass"}, f"{source}: geometry")
+    finger = _check_keys(geo.get("finger", {"length": 0, "radius": 0}), {"length", "radius"},
+                         {"length", "radius"}, f"{source}: geometry.finger")
     geometry = Geometry(_number(geo["link_radius"], f"{source}: geometry.link_radius") * m,
                         _number(geo["density"], f"{source}: geometry.density"),
-                        _number(geo["servo_mass"], f"{source}: geometry.servo_mass"))
+                        _number(geo["servo_mass"], f"{source}: geometry.servo_mass"),
+                        _number(finger["length"], f"{source}: geometry.finger.length") * m,
+                        _number(finger["radius"], f"{source}: geometry.finger.radius") * m)
     for key, value, ok in (("link_radius", geometry.link_radius, geometry.link_radius > 0),
                            ("density", geometry.density, geometry.density > 0),
-                           ("servo_mass", geometry.servo_mass, geometry.servo_mass >= 0)):
+                           ("servo_mass", geometry.servo_mass, geometry.servo_mass >= 0),
+                           ("finger.length", geometry.finger_length, geometry.finger_length >= 0),
+                           ("finger.radius", geometry.finger_radius, geometry.finger_radius >= 0)):
         if not ok:
-            bound = ">= 0" if key == "servo_mass" else "positive"
+            bound = ">= 0" if key in ("servo_mass", "finger.length", "finger.radius") else "positive"
             raise RobotModelError(f"{source}: geometry.{key} must be {bound}, got {value:g}")
+    collision = _collision(top.get("collision", []), names, f"{source}: collision", m)
+    sources = _sources(top.get("sources", {}), f"{source}: sources")
     servos, held = _servo_map(top.get("servos", {}), names, f"{source}: servos", deg)
     derived = (_derived_from(top["derived_from"], f"{source}: derived_from")
                if "derived_from" in top else None)
@@ -604,7 +635,49 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "",
         joints=tuple(joints), home=home, table_height=table_height, workspace=workspace,
         block_size=block_size, target=target, geometry=geometry, servos=servos,
         source=source, sha256=sha256, derived_from=derived, chain=chain, held=held,
+        collision=collision, sources=sources,
     )
+
+
+def _collision(data: Any, joint_names: Sequence[str], where: str, m: float) -> tuple[Capsule, ...]:
+    """``collision:``: capsules ``{link, a, b, radius[, name]}``; ``link`` is ``base`` or the
+    joint whose frame carries the capsule; ``a``, ``b`` and ``radius`` in the file's length unit."""
+    if not isinstance(data, list):
+        raise RobotModelError(f"{where}: expected a list of capsules {{link, a, b, radius}}")
+    out = []
+    for k, item in enumerate(data):
+        at = f"{where}[{k}]"
+        d = _check_keys(item, {"link", "a", "b", "radius", "name"}, {"link", "a", "b", "radius"}, at)
+        link = d["link"]
+        if link == "base":
+            frame = 0
+        elif link in joint_names:
+            frame = list(joint_names).index(link) + 1
+        else:
+            raise RobotModelError(f"{at}.link: {link!r} is neither 'base' nor a joint "
+                                  f"({', '.join(joint_names)})")
+        a = tuple(v * m for v in _vector(d["a"], f"{at}.a"))
+        b = tuple(v * m for v in _vector(d["b"], f"{at}.b"))
+        radius = _number(d["radius"], f"{at}.radius") * m
+        if not radius > 0:
+            raise RobotModelError(f"{at}.radius must be positive, got {radius:g}")
+        name = str(d.get("name", f"capsule {k}"))
+        out.append(Capsule(name, frame, a, b, radius))  # type: ignore[arg-type]
+    return tuple(out)
+
+
+def _sources(data: Any, where: str) -> tuple[tuple[str, str], ...]:
+    """``sources:``: a mapping from a section of the file to where its values come from."""
+    if not isinstance(data, dict):
+        raise RobotModelError(f"{where}: expected a mapping of section: text")
+    out = []
+    for key, text in data.items():
+        if key not in _TOP_KEYS:
+            raise RobotModelError(f"{where}: {key!r} is not a section of a robot file")
+        if not isinstance(text, str):
+            raise RobotModelError(f"{where}.{key}: expected text, got {type(text).__name__}")
+        out.append((str(key), text))
+    return tuple(out)
 
 
 def _vector(value: Any, where: str) -> tuple[float, float, float]:

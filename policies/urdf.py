@@ -5,8 +5,10 @@
 ``Rx(alpha_{i-1}) Tx(a_{i-1}) Tz(d_i) Rz(theta0_i)`` and turns about its z axis; for a chain
 robot (read from a URDF) with the joint's own origin and axis. The tool row becomes a fixed
 joint to ``tool``, so the URDF link frame of ``tool`` is exactly ``fk(model, q)``. Each link
-gets simple shapes, never meshes: a cylinder (collision, visual and inertia) from its origin to
-the next frame's origin, with the mass of the cylinder at ``geometry.density`` plus one servo.
+gets simple shapes, never meshes: a cylinder (visual and inertia) from its origin to the next
+frame's origin, with the mass of the cylinder at ``geometry.density`` plus one servo, and as
+collision shapes the robot's capsules (:func:`policies.collision.capsules_of`), so the
+simulator's contacts are those the safety filter checks.
 
 :func:`chain_from_urdf`: the joints of a URDF from a base link to a tool link, fixed joints
 folded into the origin of the next joint (or into the tool), as a robot file's ``urdf``
@@ -21,8 +23,10 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from policies.collision import capsules_of
 from policies.kinematics import TOOL_TIP_RADIUS, FloatArray, euler_from_matrix
 from policies.robot import (
+    Capsule,
     Chain,
     ChainJoint,
     DHRow,
@@ -59,7 +63,7 @@ def _origin(T: FloatArray, digits: int = 9) -> str:
 
 def _segment(start: FloatArray, end: FloatArray, radius: float, density: float,
              extra_mass: float) -> str:
-    """Collision, visual and inertial blocks of a cylinder from ``start`` to ``end`` (link frame)."""
+    """Visual and inertial blocks of a cylinder from ``start`` to ``end`` (link frame)."""
     vec = end - start
     length = float(np.linalg.norm(vec))
     if length < 1e-4:
@@ -85,8 +89,29 @@ def _segment(start: FloatArray, end: FloatArray, radius: float, density: float,
         f'<inertia ixx="{ixx:.6g}" ixy="0" ixz="0" iyy="{iyy:.6g}" iyz="0" izz="{izz:.6g}"/>'
         f"</inertial>"
         f"<visual>{origin}{shape}<material name=\"grey\"/></visual>"
-        f"<collision>{origin}{shape}</collision>"
     )
+
+
+def _capsule_collision(capsule: Capsule) -> str:
+    """A collision block of one capsule (link frame): PyBullet's capsule lies along its z."""
+    a, b = np.array(capsule.a), np.array(capsule.b)
+    vec = b - a
+    length = float(np.linalg.norm(vec))
+    r = capsule.radius
+    if length < 1e-6:
+        return (f'<collision><origin xyz="{a[0]:.9g} {a[1]:.9g} {a[2]:.9g}" rpy="0 0 0"/>'
+                f'<geometry><sphere radius="{r:.9g}"/></geometry></collision>')
+    z = vec / length
+    pitch = math.atan2(math.hypot(z[0], z[1]), z[2])
+    yaw = math.atan2(z[1], z[0])
+    mid = (a + b) / 2.0
+    return (f'<collision><origin xyz="{mid[0]:.9g} {mid[1]:.9g} {mid[2]:.9g}" '
+            f'rpy="0 {pitch:.9g} {yaw:.9g}"/>'
+            f'<geometry><capsule radius="{r:.9g}" length="{length:.9g}"/></geometry></collision>')
+
+
+def _collisions(capsules: tuple[Capsule, ...], frame: int) -> str:
+    return "".join(_capsule_collision(c) for c in capsules if c.frame == frame)
 
 
 def urdf_from_model(model: RobotModel, digits: int | None = None) -> str:
@@ -108,16 +133,17 @@ def urdf_from_model(model: RobotModel, digits: int | None = None) -> str:
     parts = [f"<?xml version=\"1.0\"?>\n<robot name={quoteattr(model.name)}>",
              '<material name="grey"><color rgba="0.6 0.6 0.65 1"/></material>']
     # Base link: a column from the table to the first joint frame.
+    capsules = capsules_of(model)
     parts.append('<link name="base_link">'
                  + _segment(np.zeros(3), transforms[0][:3, 3], geo.link_radius * 1.3,
-                            geo.density, geo.servo_mass) + "</link>")
+                            geo.density, geo.servo_mass) + _collisions(capsules, 0) + "</link>")
     parent = "base_link"
     for i, joint in enumerate(model.joints):
         child = f"link_{i + 1}"
         nxt = transforms[i + 1][:3, 3]
         parts.append(f'<link name="{child}">'
                      + _segment(np.zeros(3), nxt, geo.link_radius, geo.density, geo.servo_mass)
-                     + "</link>")
+                     + _collisions(capsules, i + 1) + "</link>")
         parts.append(
             f'<joint name={quoteattr(joint.name)} type="revolute">'
             f'<parent link="{parent}"/><child link="{child}"/>{_origin(transforms[i], digits)}'

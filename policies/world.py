@@ -32,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 import pybullet as pb
 
+from policies.collision import CollisionModel
 from policies.kinematics import FloatArray, euler_from_matrix
 from policies.realism import Realism, ServoLoop
 from policies.robot import RobotModel
@@ -47,11 +48,12 @@ class WorldConfig:
     position_gain: float = 0.3
     velocity_gain: float = 1.0
     block_mass: float = 0.05
-    block_contact: bool = False
-    """Whether the arm collides with the block. Off by default: the reach task puts the tool
-    tip on the block's top face and has no contact model (the paper's block only marks the
-    target pose), while the last link's cylinder around the tool axis would rest on the
-    block's edge and shove it. The block always rests on the table."""
+    block_contact: bool = True
+    """Whether the arm collides with the block (on by default: a real block is solid). The
+    target rule puts the tool point just above the block's top face, and the tool link ends
+    in a slim finger (:mod:`policies.collision`), so a reach touches nothing; a reach that
+    sweeps through the block shoves it. Off, the block only marks the target. The block
+    always rests on the table, and the arm always collides with the table and itself."""
 
 
 class SimWorld:
@@ -83,8 +85,11 @@ class SimWorld:
         pb.setGravity(0, 0, -self.config.gravity, physicsClientId=c)
         pb.setTimeStep(self.config.time_step, physicsClientId=c)
         self.robot = pb.loadURDF(str(urdf_path), basePosition=[0, 0, 0],
-                                 useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                                 useFixedBase=True,
+                                 flags=(pb.URDF_USE_INERTIA_FROM_FILE | pb.URDF_USE_SELF_COLLISION
+                                        | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT),
                                  physicsClientId=c)
+        self._exclude_structural_pairs()
         self.joint_indices = list(range(model.n_joints))
         self.tool_link = model.n_joints  # the fixed tool joint comes after the n revolute ones
         self.table = self._add_table()
@@ -96,6 +101,24 @@ class SimWorld:
         self.reset_joints(model.home_q)
 
     # -- scene -------------------------------------------------------------------------------
+
+    def _exclude_structural_pairs(self) -> None:
+        """Self-collision as the safety filter sees it: links one joint apart never collide
+        (PyBullet's parent exclusion, and here for a link and its grandchild through a
+        zero-length link), nor links whose capsules touch in every configuration
+        (:attr:`policies.collision.CollisionModel.excluded`)."""
+        cm = CollisionModel(self.body_model)
+        checked = {(cm.capsules[i].frame, cm.capsules[j].frame) for i, j in cm.pairs}
+        n = self.model.n_joints
+        for fa in range(n + 1):
+            for fb in range(fa + 1, n + 1):
+                if (fa, fb) not in checked:
+                    pb.setCollisionFilterPair(self.robot, self.robot, fa - 1, fb - 1, 0,
+                                              physicsClientId=self.client)
+        # The tool link carries no collision shape (the finger is on link n); keep it out.
+        for f in range(n + 1):
+            pb.setCollisionFilterPair(self.robot, self.robot, f - 1, n, 0,
+                                      physicsClientId=self.client)
 
     def _add_table(self) -> int:
         c = self.client

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import yaml
 
+from policies.collision import CollisionModel
 from policies.ik import solve_ik
 from policies.kinematics import (
-    body_clearances,
     fk,
     frame_positions,
     pose_errors,
@@ -78,7 +78,7 @@ def test_so101_batches_and_frames() -> None:
     pts = frame_positions(m, q[:5])
     assert pts.shape == (5, 6, 3)
     np.testing.assert_allclose(pts[:, -1], big[:5, :3, 3], atol=1e-15)
-    assert body_clearances(m, q[:5]).shape == (5, 6)
+    assert CollisionModel(m).table_clearances(q[:5]).shape[:-1] == (5,)
 
 
 def test_so101_torch_fk_in_double_precision_and_its_gradient() -> None:
@@ -122,7 +122,8 @@ def test_arm4_from_its_urdf_gives_arm4s_fk(tmp_path: Path) -> None:
     q = np.random.default_rng(4).uniform(arm4.lower, arm4.upper, size=(500, 4))
     np.testing.assert_allclose(fk(chain, q), fk(arm4, q), atol=1e-12)
     np.testing.assert_allclose(frame_positions(chain, q), frame_positions(arm4, q), atol=1e-12)
-    np.testing.assert_allclose(body_clearances(chain, q), body_clearances(arm4, q), atol=1e-12)
+    np.testing.assert_allclose(CollisionModel(chain).clearances(q), CollisionModel(arm4).clearances(q),
+                               atol=1e-12)
     assert chain.reach == pytest.approx(arm4.reach, abs=0.03)
     # the sha256 covers the URDF: another URDF text, another robot
     before = chain.sha256

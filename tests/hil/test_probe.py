@@ -10,7 +10,6 @@ import pytest
 
 from hil.probe import DEFAULT_FINE, ProbePolicy
 from hil.safety import SafetyConfig, SafetyFilter
-from policies.kinematics import body_clearances
 from policies.robot import load_robot
 from policies.task import ReachTask, TaskConfig
 
@@ -62,7 +61,7 @@ def test_probe_poses_are_safe_spread_and_mixed_with_small_moves(robot: str) -> N
     floor = safety.config.table_clearance + probe.margin
     for how, q, c in steps:
         assert safety.is_safe(c)
-        assert np.min(body_clearances(model, c)) >= floor - 1e-9
+        assert np.min(safety.collision.table_clearances(c)) >= floor - 1e-9
         assert probe.reachable(q, c)  # the runner's ramp there passes every tick
         if how == "fine":
             assert np.max(np.abs(c - q)) <= DEFAULT_FINE + 1e-12

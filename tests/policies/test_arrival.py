@@ -18,7 +18,7 @@ from policies.arrival import (
     gravity_features,
     load_arrival,
 )
-from policies.kinematics import body_clearances
+from policies.collision import CollisionModel
 from policies.robot import load_robot
 
 DEG = math.radians(1.0)
@@ -72,7 +72,7 @@ def commands(name: str, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     lo = np.maximum(model.lower, model.home_q - half)
     hi = np.minimum(model.upper, model.home_q + half)
     c = rng.uniform(lo, hi, size=(4 * count, model.n_joints))
-    c = c[np.min(body_clearances(model, c), axis=-1) > 0.02][:count]
+    c = c[np.min(CollisionModel(model).table_clearances(c), axis=-1) > 0.02][:count]
     start = np.roll(c, 1, axis=0)
     return c, start
 
