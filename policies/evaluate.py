@@ -95,7 +95,7 @@ def rollout_fk(task: ReachTask, policy: PolicyFn, starts: FloatArray, goals: Flo
 
 def rollout_pybullet(task: ReachTask, policy: PolicyFn, starts: FloatArray, blocks: FloatArray,
                      goals: FloatArray, step: StepSemantics | None = None,
-                     block_collision: bool = False, realism: Realism | str | None = None,
+                     block_collision: bool = True, realism: Realism | str | None = None,
                      realism_seed: int = 0) -> dict[str, FloatArray]:
     """Run the episodes one after another in the PyBullet environment (block on the table),
     on the arm ``realism`` describes (default: the robot file's)."""
@@ -176,7 +176,7 @@ def episode_offsets(task: ReachTask, episodes: int, sigma: float, seed: int) -> 
 
 
 def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: int,
-             step: StepSemantics | None = None, block_collision: bool = False,
+             step: StepSemantics | None = None, block_collision: bool = True,
              realism: Realism | str | None = None, realism_seed: int = 0,
              arrival_noise: float = 0.0) -> dict[str, Any]:
     """Evaluate ``policy`` on the seeded episode set; ``realism`` (PyBullet only) names the
@@ -218,7 +218,7 @@ def evaluate(task: ReachTask, policy: PolicyFn, episodes: int, env: str, seed: i
 
 
 def evaluate_run(run_dir: Path, episodes: int, env: str, seed: int,
-                 block_collision: bool = False, realism: Realism | str | None = None,
+                 block_collision: bool = True, realism: Realism | str | None = None,
                  realism_seed: int = 0, arrival_noise: float = 0.0) -> dict[str, Any]:
     """Evaluate the best actor of a training run (``actor.pt``; ``realism``: see
     :func:`evaluate`)."""
@@ -232,7 +232,7 @@ def evaluate_run(run_dir: Path, episodes: int, env: str, seed: int,
 
 
 def evaluate_onnx(path: Path, model: RobotModel, episodes: int, env: str, seed: int,
-                  block_collision: bool = False, realism: Realism | str | None = None,
+                  block_collision: bool = True, realism: Realism | str | None = None,
                   realism_seed: int = 0, arrival_noise: float = 0.0) -> dict[str, Any]:
     """Evaluate an exported ONNX policy with the task and step semantics of its metadata
     (``realism``: see :func:`evaluate`)."""
@@ -255,7 +255,8 @@ def format_report(rep: dict[str, Any]) -> str:
     lines = [
         f"{rep['robot']} {rep.get('algorithm', '')} in {rep['env']} env, {rep['episodes']} "
         f"episodes (seed {rep['seed']}, eps {rep['eps']}, T1 {rep['max_steps']}"
-        + (", block contact on" if rep.get("block_collision") else "")
+        + (", block contact on" if rep.get("block_collision")
+           else ", block contact off" if rep.get("env") == "pybullet" else "")
         + (f", realism {rep['realism']['profile']} seed {rep['realism']['seed']}"
            if rep.get("realism") else "")
         + (f", arrival noise {math.degrees(rep['arrival_noise_rad']):.2f} deg"

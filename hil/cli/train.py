@@ -102,8 +102,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--env", choices=("fk", "pybullet"), default="fk",
                     help="FK model or the PyBullet simulation")
     ev.add_argument("--seed", type=SEED, default=12345, help="seed of the evaluation targets")
-    ev.add_argument("--block-collision", action="store_true",
-                    help="pybullet: let the arm touch the block (see policies.envs.pybullet_env)")
+    ev.add_argument("--block-collision", action=argparse.BooleanOptionalAction, default=True,
+                    help="pybullet: the block is solid, as a real one is (--no-block-collision: "
+                         "a marker the arm passes through; the table and the arm's own links "
+                         "are always solid)")
     ev.add_argument("--arrival-noise", type=float, default=0.0, metavar="RAD",
                     help="fk env: each episode's joints settle short of every command by "
                          "offsets drawn per joint with this standard deviation (rad), as a "

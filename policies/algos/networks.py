@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from policies.collision import CollisionModel
 from policies.envs.spaces import reach_radius
 from policies.kinematics_torch import TorchFK, matrix_from_euler, pose_distance_to_transform
 from policies.task import ReachTask
@@ -69,12 +70,48 @@ def mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+TABLE_MARGIN = 0.01
+"""m: how far above the table :class:`PoseScore` wants every collision capsule."""
+SELF_MARGIN = 0.005
+"""m: the gap :class:`PoseScore` wants between two checked capsules of the arm."""
+
+
+def segment_distances_torch(p0: torch.Tensor, p1: torch.Tensor, q0: torch.Tensor,
+                            q1: torch.Tensor) -> torch.Tensor:
+    """:func:`policies.collision.segment_distances` in torch (``(..., 3)`` each -> ``(...)``),
+    differentiable and exportable to ONNX."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = (d1 * d1).sum(-1)
+    e = (d2 * d2).sum(-1)
+    f = (d2 * r).sum(-1)
+    c = (d1 * r).sum(-1)
+    b = (d1 * d2).sum(-1)
+    tiny = 1e-12
+    a_safe, e_safe = a.clamp_min(tiny), e.clamp_min(tiny)
+    denom = a * e - b * b
+    s = torch.where(denom > tiny, ((b * f - c * e) / denom.clamp_min(tiny)).clamp(0.0, 1.0),
+                    torch.zeros_like(a))
+    s = torch.where(e > tiny, s, (-c / a_safe).clamp(0.0, 1.0))
+    t = torch.where(e > tiny, (b * s + f) / e_safe, torch.zeros_like(a))
+    t_c = t.clamp(0.0, 1.0)
+    s = torch.where(t != t_c, ((t_c * b - c) / a_safe).clamp(0.0, 1.0), s)
+    s = torch.where(a > tiny, s, torch.zeros_like(s))
+    t = torch.where(a > tiny, t_c, (f / e_safe).clamp(0.0, 1.0))
+    diff = (p0 + s.unsqueeze(-1) * d1) - (q0 + t.unsqueeze(-1) * d2)
+    return torch.sqrt((diff * diff).sum(-1) + 1e-12)
+
+
 class PoseScore(nn.Module):
     """What joint angles ``q`` ``(..., n)`` cost for the goal of ``obs`` ``(..., n + 12)``, per
     sample: the pose distance of FK(q) to the goal (m, the rotation weighted in), plus
-    ``table_weight`` times how far the origins of frames 1..n dip below ``table_height +
-    link_radius + 1 cm`` (m; a solution through the table is no solution on a real table, and
-    the runner's safety filter refuses it)."""
+    ``table_weight`` times how far the arm's collision capsules (:mod:`policies.collision`,
+    those the safety filter checks) dip below ``TABLE_MARGIN`` above the table and come
+    within ``SELF_MARGIN`` of each other (m, summed; a solution through the table or through
+    the arm itself is no solution on a real arm, and the runner's safety filter refuses it)."""
+
+    cap_a: torch.Tensor
+    cap_b: torch.Tensor
+    cap_r: torch.Tensor
 
     def __init__(self, task: ReachTask, table_weight: float = 0.0) -> None:
         super().__init__()
@@ -83,19 +120,46 @@ class PoseScore(nn.Module):
         self.n = task.n
         self.rot_weight = task.config.rot_weight
         self.table_weight = table_weight
-        self.clearance = m.table_height + m.geometry.link_radius + 0.01
+        self.table_floor = m.table_height + TABLE_MARGIN
+        col = CollisionModel(m)
+        self.cap_frame = [c.frame for c in col.capsules]
+        self.moving = [int(k) for k in col.moving]
+        self.pairs = [tuple(p) for p in col.pairs]
+        self.register_buffer("cap_a", torch.tensor([c.a for c in col.capsules], dtype=torch.float32))
+        self.register_buffer("cap_b", torch.tensor([c.b for c in col.capsules], dtype=torch.float32))
+        self.register_buffer("cap_r", torch.tensor([c.radius for c in col.capsules], dtype=torch.float32))
+
+    def _capsule_points(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Capsule ends in the base frame, ``(..., K, 3)`` each."""
+        mats = self.fk.link_transforms(q)
+        frames = [torch.eye(4, dtype=q.dtype).expand(*q.shape[:-1], 4, 4)]
+        acc = mats[..., 0, :, :]
+        frames.append(acc)
+        for i in range(1, self.n):
+            acc = acc @ mats[..., i, :, :]
+            frames.append(acc)
+        F = torch.stack([frames[f] for f in self.cap_frame], dim=-3)  # (..., K, 4, 4)
+        R, t = F[..., :3, :3], F[..., :3, 3]
+        a = (R @ self.cap_a.to(q.dtype).unsqueeze(-1)).squeeze(-1) + t
+        b = (R @ self.cap_b.to(q.dtype).unsqueeze(-1)).squeeze(-1) + t
+        return a, b
 
     def forward(self, obs: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         d = pose_distance_to_transform(self.fk(q), obs[..., self.n + 6:self.n + 12],
                                        self.rot_weight)
         if self.table_weight > 0:
-            mats = self.fk.link_transforms(q)
-            acc = mats[..., 0, :, :]
-            dips = [torch.relu(self.clearance - acc[..., 2, 3])]
-            for i in range(1, self.n):
-                acc = acc @ mats[..., i, :, :]
-                dips.append(torch.relu(self.clearance - acc[..., 2, 3]))
-            d = d + self.table_weight * torch.stack(dips, -1).sum(-1)
+            a, b = self._capsule_points(q)
+            r = self.cap_r.to(q.dtype)
+            mv = self.moving
+            low = torch.minimum(a[..., mv, 2], b[..., mv, 2]) - r[mv]
+            cost = torch.relu(self.table_floor - low).sum(-1)
+            if self.pairs:
+                i = [p[0] for p in self.pairs]
+                j = [p[1] for p in self.pairs]
+                gap = segment_distances_torch(a[..., i, :], b[..., i, :], a[..., j, :],
+                                              b[..., j, :]) - r[i] - r[j]
+                cost = cost + torch.relu(SELF_MARGIN - gap).sum(-1)
+            d = d + self.table_weight * cost
         return d
 
 

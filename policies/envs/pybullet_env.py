@@ -17,10 +17,9 @@ truth: ``true_pos_error``, ``true_rot_error``, ``true_distance`` and ``true_succ
 the simulator's tool pose. Without one (or with ``"ideal"``) the environment is what it always
 was.
 
-Block contact is off by default (``block_collision=False``): the target rule puts the tool
-tip on the block's top face, where the last link's collision cylinder would already
-penetrate the block, so with contact on the arm stalls about a centimetre short of every
-target the block sits under. The block is still placed (for cameras and rendering).
+Block contact is on by default (``block_collision=True``): the block is solid, as a real one
+is, and the arm collides with the table and with itself (:class:`policies.world.SimWorld`).
+``block_collision=False`` makes the block a marker the arm passes through.
 """
 
 from __future__ import annotations
@@ -53,7 +52,7 @@ class PyBulletReachEnv(gym.Env):
 
     def __init__(self, model: RobotModel, config: TaskConfig | None = None,
                  step: StepSemantics | None = None, world: WorldConfig | None = None,
-                 place_block: bool = True, block_collision: bool = False,
+                 place_block: bool = True, block_collision: bool = True,
                  realism: Realism | str | None = None, realism_seed: int = 0) -> None:
         self.task = ReachTask(model, config)
         self.step_semantics = step or StepSemantics()

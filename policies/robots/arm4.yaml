@@ -24,12 +24,15 @@ table_height: 0.0
 # reachable with the target rule below.
 workspace: {x: [0.12, 0.22], y: [-0.12, 0.12]}
 block: {size: 0.03}
-# Target pose rule: the tool tip at the block's top face, heading toward the block
+# Target pose rule: the tool tip 5 mm above the block's top face (the block is solid: the
+# finger below stops short of it, whatever the approach's tilt), heading toward the block
 # (atan2(y, x), the only heading joint 1 can give), roll fixed at 90 deg by the geometry,
 # and a pitch (tool x axis below horizontal) interpolated over the radial distance: steep
 # near the base, shallower far out, so the pose stays inside the arm's reach.
-target: {rule: toward_block, tip_height: 0.03, roll: 90, pitch_table: [[0.10, 60], [0.26, 20]]}
-geometry: {link_radius: 0.012, density: 1200, servo_mass: 0.06}
+target: {rule: toward_block, tip_height: 0.035, roll: 90, pitch_table: [[0.10, 60], [0.26, 20]]}
+# The tool link ends in a finger: its last 40 mm a capsule of 4 mm radius whose round end is the
+# tool point (policies/collision.py); the rest of the arm, capsules of the link radius.
+geometry: {link_radius: 0.012, density: 1200, servo_mass: 0.06, finger: {length: 0.04, radius: 0.004}}
 servos:
   family: feetech
   model: sts3215

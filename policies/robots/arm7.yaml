@@ -28,8 +28,11 @@ workspace: {x: [0.3, 0.5], y: [-0.1, 0.1]}
 block: {size: 0.03}
 # Target pose rule for a detected block: the tool tip at the block's top face, approaching
 # straight down (tool z axis pointing at the table), heading along the block's yaw.
-target: {rule: top_down, tip_height: 0.03}
-geometry: {link_radius: 0.04, density: 1200, servo_mass: 0.5}
+# The tool point 5 mm above the block's top face, pointing down (the block is solid).
+target: {rule: top_down, tip_height: 0.035}
+# The tool link ends in a finger, its last 50 mm a capsule of 8 mm radius whose round end is
+# the tool point (policies/collision.py).
+geometry: {link_radius: 0.04, density: 1200, servo_mass: 0.5, finger: {length: 0.05, radius: 0.008}}
 servos:
   family: dynamixel
   model: xl430
