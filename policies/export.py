@@ -21,6 +21,7 @@ import torch
 
 from policies.kinematics import FloatArray
 from policies.onnx_policy import INPUT_NAME, OUTPUT_NAME, OnnxPolicy, PolicyMetadata
+from policies.robot import RobotModel
 from policies.task import ReachTask
 
 PARITY_TOL = 1e-5
@@ -65,6 +66,12 @@ def onnx_bytes(graph: torch.nn.Module, obs_dim: int) -> bytes:
     return buf.getvalue()
 
 
+def tool_point_metadata(model: RobotModel) -> dict[str, Any]:
+    """``fkdrl.tool_point``: the robot's tool point and its height at a target."""
+    return {"name": model.tool_point.name, "offset_m": list(model.tool_point.offset),
+            "table_height_m": model.table_height, "tip_height_m": model.target.tip_height}
+
+
 def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorithm: str,
                   run_id: str, env: str, step: Any, versions: dict[str, str],
                   parity_samples: int = 10_000,
@@ -87,6 +94,7 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
         action_upper=tuple(float(v) for v in task.upper), task=task.config, env=env, step=step,
         algorithm=algorithm, run_id=run_id,
         versions={**versions, "onnx": onnx.__version__}, lineage=lineage,
+        tool_point=tool_point_metadata(task.model),
     )
     for k, v in meta.to_props().items():
         entry = model_proto.metadata_props.add()

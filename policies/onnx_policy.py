@@ -42,6 +42,11 @@ Metadata (ONNX ``metadata_props``; every value is a string, structured values ar
     a timestamp).
 ``fkdrl.versions``
     JSON object: torch, onnx, numpy and fkdrl-hil versions used for export (informative).
+``fkdrl.tool_point`` (policies exported since the tool point became part of the robot file)
+    JSON object: ``name`` (what on the arm the task places at the target, the robot file's
+    ``tool_point``), ``offset_m`` (its offset in the frame the ``tool`` origins end at),
+    ``table_height_m`` and ``tip_height_m`` (the tool point's height above the table at a
+    target). Informative: the robot hash already pins them.
 ``fkdrl.lineage`` (fine-tuned policies only)
     JSON object, the run's ``lineage.json`` (:mod:`policies.finetune`): the parent run's id,
     the recordings and the sha256 of every episode file it learnt from, the judge, the
@@ -161,6 +166,7 @@ class PolicyMetadata:
     run_id: str
     versions: Mapping[str, str]
     lineage: Mapping[str, Any] | None = None
+    tool_point: Mapping[str, Any] | None = None
 
     def to_props(self) -> dict[str, str]:
         """The string key/value pairs stored in the ONNX file."""
@@ -182,6 +188,8 @@ class PolicyMetadata:
             "fkdrl.versions": json.dumps(dict(self.versions), sort_keys=True),
             **({"fkdrl.lineage": json.dumps(dict(self.lineage), sort_keys=True)}
                if self.lineage else {}),
+            **({"fkdrl.tool_point": json.dumps(dict(self.tool_point), sort_keys=True)}
+               if self.tool_point else {}),
         }
 
     @classmethod
@@ -240,6 +248,9 @@ class PolicyMetadata:
         lineage = js("fkdrl.lineage") if "fkdrl.lineage" in props else None
         if lineage is not None and not isinstance(lineage, dict):
             raise PolicyLoadError(f"{where}: metadata 'fkdrl.lineage' must be an object")
+        tool_point = js("fkdrl.tool_point") if "fkdrl.tool_point" in props else None
+        if tool_point is not None and not isinstance(tool_point, dict):
+            raise PolicyLoadError(f"{where}: metadata 'fkdrl.tool_point' must be an object")
         meta = cls(
             robot=props["fkdrl.robot"], robot_sha256=props["fkdrl.robot_sha256"],
             joint_names=strings("fkdrl.joint_names"), obs_layout=strings("fkdrl.obs_layout"),
@@ -248,6 +259,7 @@ class PolicyMetadata:
             task=task, env=props["fkdrl.env"], step=step, algorithm=props["fkdrl.algorithm"],
             run_id=props["fkdrl.run_id"],
             versions=versions if isinstance(versions, dict) else {}, lineage=lineage,
+            tool_point=tool_point,
         )
         n = meta.act_dim
         if n < 1:

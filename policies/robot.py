@@ -189,7 +189,9 @@ class ServoSpec:
 class TargetRule:
     """How a block pose on the table becomes the target tool pose handed to a policy.
 
-    ``top_down``: tool z axis pointing at the table, heading along the block's yaw.
+    ``top_down``: tool z axis pointing at the table, heading along the block's yaw (a square
+    block's four headings folded into the quarter turn around ``heading_offset``, rad: the one
+    that keeps a wrist camera beside the jaws off the arm).
     ``toward_block``: heading ``atan2(y, x)``, pitch interpolated from ``pitch_table``
     (radial distance in m -> pitch in rad), and the fixed ``roll`` (rad) that the arm's
     geometry imposes (for arm4, whose pitch joints are parallel, 90 degrees).
@@ -200,6 +202,7 @@ class TargetRule:
     tip_height: float
     pitch_table: tuple[tuple[float, float], ...] = ()
     roll: float = 0.0
+    heading_offset: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -235,6 +238,16 @@ class Capsule:
     a: tuple[float, float, float]
     b: tuple[float, float, float]
     radius: float
+
+
+@dataclass(frozen=True)
+class ToolPoint:
+    """The point of the tool the task places at the target: its ``name`` (what on the arm it
+    is), and its ``offset`` ``(3,)`` (m) in the frame the ``tool`` origins end at. The robot's
+    tool frame is that frame moved by ``offset`` (same axes)."""
+
+    name: str = "tool frame origin"
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -278,6 +291,8 @@ class RobotModel:
     """The file's ``collision:`` capsules; empty: derived from ``geometry`` (:mod:`policies.collision`)."""
     sources: tuple[tuple[str, str], ...] = ()
     """The file's ``sources:``: where a section's values come from, ``(section, text)``."""
+    tool_point: ToolPoint = ToolPoint()
+    """The file's ``tool_point:`` (already folded into the kinematics' tool frame)."""
     _alpha: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _a: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
     _d: FloatArray = field(repr=False, compare=False, default_factory=lambda: np.zeros(0))
@@ -402,7 +417,7 @@ class RobotModel:
 _TOP_KEYS = {
     "format", "name", "description", "units", "dh", "chain", "urdf", "tool", "joints", "home",
     "table_height", "workspace", "block", "target", "geometry", "servos", "derived_from",
-    "collision", "sources",
+    "collision", "sources", "tool_point",
 }
 _REQUIRED_TOP = {"format", "name", "units", "joints", "home", "workspace"}
 _KINEMATICS_KEYS = ("dh", "chain", "urdf")
@@ -626,6 +641,16 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "",
             bound = ">= 0" if key in ("servo_mass", "finger.length", "finger.radius") else "positive"
             raise RobotModelError(f"{source}: geometry.{key} must be {bound}, got {value:g}")
     collision = _collision(top.get("collision", []), names, f"{source}: collision", m)
+    tool_point = _tool_point(top.get("tool_point", {}), f"{source}: tool_point", m)
+    if tool_point.offset != (0.0, 0.0, 0.0):
+        ox, oy, oz = tool_point.offset
+        if chain is not None:
+            chain = replace(chain, tool=(*chain.tool, Origin((ox, oy, oz), (0.0, 0.0, 0.0))))
+        elif ox or oy:
+            raise RobotModelError(f"{source}: tool_point.offset {list(tool_point.offset)}: a D-H "
+                                  "robot's tool point moves along the tool's z only ([0, 0, d])")
+        else:
+            tool = replace(tool, d=tool.d + oz)
     sources = _sources(top.get("sources", {}), f"{source}: sources")
     servos, held = _servo_map(top.get("servos", {}), names, f"{source}: servos", deg)
     derived = (_derived_from(top["derived_from"], f"{source}: derived_from")
@@ -635,7 +660,7 @@ def robot_from_dict(data: Any, *, source: str = "<dict>", sha256: str = "",
         joints=tuple(joints), home=home, table_height=table_height, workspace=workspace,
         block_size=block_size, target=target, geometry=geometry, servos=servos,
         source=source, sha256=sha256, derived_from=derived, chain=chain, held=held,
-        collision=collision, sources=sources,
+        collision=collision, sources=sources, tool_point=tool_point,
     )
 
 
@@ -664,6 +689,13 @@ def _collision(data: Any, joint_names: Sequence[str], where: str, m: float) -> t
         name = str(d.get("name", f"capsule {k}"))
         out.append(Capsule(name, frame, a, b, radius))  # type: ignore[arg-type]
     return tuple(out)
+
+
+def _tool_point(data: Any, where: str, m: float) -> ToolPoint:
+    """``tool_point:``: ``{name, offset}``, the offset (file length unit) in the tool frame."""
+    d = _check_keys(data, {"name", "offset"}, set(), where)
+    offset = tuple(v * m for v in _vector(d.get("offset", [0, 0, 0]), f"{where}.offset"))
+    return ToolPoint(str(d.get("name", ToolPoint.name)), offset)  # type: ignore[arg-type]
 
 
 def _sources(data: Any, where: str) -> tuple[tuple[str, str], ...]:
@@ -777,7 +809,8 @@ def _derived_from(data: Any, where: str) -> DerivedFrom:
 
 
 def _target_rule(data: Any, where: str, deg: float, m: float) -> TargetRule:
-    td = _check_keys(data, {"rule", "tip_height", "pitch_table", "roll"}, {"rule", "tip_height"},
+    td = _check_keys(data, {"rule", "tip_height", "pitch_table", "roll", "heading_offset"},
+                     {"rule", "tip_height"},
                      where)
     rule = td["rule"]
     if rule not in ("top_down", "toward_block"):
@@ -796,8 +829,11 @@ def _target_rule(data: Any, where: str, deg: float, m: float) -> TargetRule:
         radii = [r for r, _ in table]
         if radii != sorted(radii):
             raise RobotModelError(f"{where}.pitch_table: radii must increase")
+    if "heading_offset" in td and rule != "top_down":
+        raise RobotModelError(f"{where}.heading_offset: only the 'top_down' rule has a free heading")
     return TargetRule(rule, _number(td["tip_height"], f"{where}.tip_height") * m, tuple(table),
-                      _number(td.get("roll", 0.0), f"{where}.roll") * deg)
+                      _number(td.get("roll", 0.0), f"{where}.roll") * deg,
+                      _number(td.get("heading_offset", 0.0), f"{where}.heading_offset") * deg)
 
 
 SERVO_ID_MAX: Mapping[str, int] = {

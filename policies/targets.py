@@ -38,7 +38,9 @@ def target_pose_for_block(model: RobotModel, xy: npt.ArrayLike,
     rule = model.target
     z = np.full(p.shape[:-1], model.table_height + rule.tip_height)
     if rule.rule == "top_down":
-        heading = fold_quarter_turn(yaw_arr)
+        off = rule.heading_offset
+        heading = fold_quarter_turn(yaw_arr - off) + off
+        heading = (heading + np.pi) % (2 * np.pi) - np.pi
         pitch = np.zeros_like(z)
         roll = np.full_like(z, np.pi)
     else:

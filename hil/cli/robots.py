@@ -29,9 +29,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ls.add_argument("--json", action="store_true", help="print JSON instead of a table")
     ls.set_defaults(func=cmd_list)
     chk = rsub.add_parser(
-        "check", help="report which part of a workspace the arm reaches",
-        description="Solve IK for the target pose of a block at each point of a grid over the "
-                    "workspace (within joint limits, no link below the table) and print a map.")
+        "check", help="print the arm's table, tool point, ranges and collision geometry, and "
+                      "which part of a workspace it reaches",
+        description="Print the table plane, the tool point, the joint ranges and the collision "
+                    "capsules (and where the robot file says each comes from), then solve IK for "
+                    "the target pose of a block at each point of a grid over the workspace "
+                    "(within joint limits, no link below the table) and print a map.")
     chk.add_argument("robot", type=robot_arg, help="built-in robot name or path to a robot YAML")
     chk.add_argument("--workspace", type=floats(4), metavar="X0,Y0,X1,Y1",
                      help="rectangle to check instead of the robot's own (metres, base frame)")
@@ -79,6 +82,9 @@ def cmd_check(args: argparse.Namespace) -> int:
     if args.workspace is not None:
         x0, y0, x1, y1 = args.workspace
         ws = Workspace((min(x0, x1), max(x0, x1)), (min(y0, y1), max(y0, y1)))
+    geo = geometry_report(model)
+    if not args.json:
+        print_geometry(geo)
     with ProgressBar(f"solving IK on {args.grid}x{args.grid} points", total=1.0,
                      enabled=progress_wanted(args)) as bar:
         rep = check_workspace(model, ws, grid=args.grid,
@@ -86,7 +92,7 @@ def cmd_check(args: argparse.Namespace) -> int:
                                                                       f"start {done}/{total}"))
     if args.json:
         print(json.dumps({
-            "robot": model.name, "workspace": {"x": ws.x, "y": ws.y},
+            "robot": model.name, **geo, "workspace": {"x": ws.x, "y": ws.y},
             "fraction_reachable": rep.fraction, "xs": rep.xs.tolist(), "ys": rep.ys.tolist(),
             "reachable": rep.reachable.tolist(),
             "position_error_m": rep.position_error.tolist(),
@@ -104,6 +110,66 @@ def cmd_check(args: argparse.Namespace) -> int:
         worst = float(np.max(rep.position_error[~rep.reachable]))
         print(f"unreachable points miss by up to {worst * 1000:.1f} mm")
     return 0
+
+
+def geometry_report(model: RobotModel) -> dict[str, Any]:
+    """What the safety filter and the task take from the robot file: the table plane, the
+    tool point, the joint ranges and the collision capsules, each with its source."""
+    from policies.collision import CollisionModel
+
+    stated = dict(model.sources)
+
+    def source(*sections: str, default: str) -> str:
+        return next((stated[s] for s in sections if s in stated), default)
+
+    col = CollisionModel(model)
+    capsules = [{"name": c.name, "link": "base" if c.frame == 0 else model.joint_names[c.frame - 1],
+                 "length_m": float(np.linalg.norm(np.subtract(c.b, c.a))), "radius_m": c.radius}
+                for c in col.capsules]
+    return {
+        "table_height_m": model.table_height,
+        "table_source": source("table_height", default="stated in the robot file (no source given)"),
+        "tool_point": {"name": model.tool_point.name, "offset_m": list(model.tool_point.offset),
+                       "tip_height_m": model.target.tip_height,
+                       "source": source("tool_point", "tool", default="the robot file's tool frame")},
+        "joints": [{"name": j.name, "lower_rad": j.lower, "upper_rad": j.upper}
+                   for j in model.joints],
+        "joints_source": source("joints", default="stated in the robot file (no source given)"),
+        "collision": {"capsules": capsules, "checked_pairs": len(col.pairs),
+                      "always_touching_pairs": [f"{col.capsule_label(a)} / {col.capsule_label(b)}"
+                                                for a, b in col.excluded],
+                      "source": source("collision", default=(
+                          "the robot file's collision: list" if model.collision else
+                          "derived from geometry (link radius and finger, policies/collision.py)"))},
+        "sources": dict(model.sources),
+    }
+
+
+def print_geometry(geo: dict[str, Any]) -> None:
+    print(f"table plane: z = {geo['table_height_m'] * 1000:.1f} mm in the base frame "
+          f"({geo['table_source']})")
+    tp = geo["tool_point"]
+    off = ", ".join(f"{v * 1000:.1f}" for v in tp["offset_m"])
+    print(f"tool point: {tp['name']} (offset [{off}] mm in the tool frame; "
+          f"{tp['tip_height_m'] * 1000:.1f} mm above the table at a target) ({tp['source']})")
+    print(f"joint ranges ({geo['joints_source']}):")
+    for j in geo["joints"]:
+        print(f"  {j['name']:16s} [{np.degrees(j['lower_rad']):+7.1f}, "
+              f"{np.degrees(j['upper_rad']):+7.1f}] deg")
+    c = geo["collision"]
+    print(f"collision geometry: {len(c['capsules'])} capsules ({c['source']}); "
+          f"{c['checked_pairs']} pairs checked against each other, every moving one against "
+          "the table")
+    for cap in c["capsules"]:
+        print(f"  {cap['name']!r:36s} on {cap['link']:14s} length {cap['length_m'] * 1000:5.1f} mm, "
+              f"radius {cap['radius_m'] * 1000:4.1f} mm")
+    if c["always_touching_pairs"]:
+        print(f"  not checked (touching in every pose: parts on one servo): "
+              f"{len(c['always_touching_pairs'])} pairs")
+    shown = {"table_height", "tool_point", "tool", "joints", "collision"}
+    for section, text in geo["sources"].items():
+        if section not in shown:
+            print(f"source of {section}: {text}")
 
 
 def cmd_fk(args: argparse.Namespace) -> int:

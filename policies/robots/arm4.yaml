@@ -37,3 +37,8 @@ servos:
   family: feetech
   model: sts3215
   ticks_per_rev: 4096
+sources:
+  dh: "Chen et al., Machines 2024, 12(10), 667, Table 2 (modified D-H)"
+  joints: "chosen for this arm model: the paper gives no joint ranges"
+  table_height: "stated: the base frame's origin on the table (a D-H arm has no base mesh)"
+  collision: "derived from geometry: capsules of the link radius along the D-H links and the finger (policies/collision.py)"

@@ -60,6 +60,22 @@ def test_robots_list_and_check(capsys: pytest.CaptureFixture[str]) -> None:
     assert "reachable: 100.0%" not in out and "miss by up to" in out
 
 
+def test_robots_check_says_what_the_filter_and_task_use(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["robots", "check", "so101", "--grid", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "table plane: z = 30.1 mm in the base frame (the lowest point of the base link's" in out
+    assert "tool point: fixed jaw's end (offset [0.0, -2.2, 6.3] mm" in out
+    assert "elbow_flex       [  -96.8,   +96.8] deg" in out
+    assert "'wrist camera'" in out and "on wrist_roll" in out
+    assert "source of chain: TheRobotStudio/SO-ARM100" in out
+    assert main(["robots", "check", "arm4", "--grid", "2", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["table_height_m"] == 0.0
+    names = [c["name"] for c in data["collision"]["capsules"]]
+    assert names[0] == "base column" and names[-1] == "finger"
+    assert data["collision"]["source"].startswith("derived from geometry")
+
+
 def test_unknown_robot_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["fk", "--robot", "arm5", "--q", "0"]) == 2
     assert "unknown robot 'arm5'" in capsys.readouterr().err

@@ -126,3 +126,47 @@ def test_target_rules() -> None:
     np.testing.assert_allclose(p7[:, 3], [0.2, 0.1])  # yaw folded by quarter turns
     np.testing.assert_allclose(p7[:, 4:], [[0, math.pi], [0, math.pi]])
     assert p7[0, 2] == pytest.approx(arm7.table_height + arm7.target.tip_height)
+
+
+def test_tool_point_moves_the_tool_frame_and_is_named() -> None:
+    from policies.kinematics import fk
+
+    so101 = load_robot("so101")
+    assert so101.tool_point.name == "fixed jaw's end"
+    data = yaml.safe_load((Path(__file__).parents[2] / "policies/robots/so101.yaml").read_text())
+    bare = copy.deepcopy(data)
+    bare.pop("tool_point")
+    plain = robot_from_dict(bare, source="so101.yaml")
+    q = np.array([0.3, -0.5, 0.8, 1.2, -0.4])
+    T0, T1 = fk(plain, q), fk(so101, q)
+    # Same axes; the origin moved by the offset along the tool's own axes.
+    np.testing.assert_allclose(T1[:3, :3], T0[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(T1[:3, 3], T0[:3, 3] + T0[:3, :3] @ np.array(so101.tool_point.offset),
+                               atol=1e-12)
+    assert plain.sha256 != so101.sha256
+
+    # A D-H arm's tool point moves along its tool z only, and says so when asked for more.
+    arm4 = _arm4_dict()
+    arm4["tool_point"] = {"name": "finger tip", "offset": [0, 0, 0.01]}
+    moved = robot_from_dict(arm4, source="arm4.yaml")
+    assert moved.tool.d == pytest.approx(load_robot("arm4").tool.d + 0.01)
+    arm4["tool_point"] = {"offset": [0.01, 0, 0]}
+    with pytest.raises(RobotModelError, match=r"tool_point\.offset .*along the tool's z only"):
+        robot_from_dict(arm4, source="arm4.yaml")
+
+
+def test_so101_table_is_under_its_base_and_targets_on_it() -> None:
+    so101 = load_robot("so101")
+    assert so101.table_height == pytest.approx(0.0301)
+    p = target_pose_for_block(so101, [[0.0, -0.18], [0.05, -0.2]], [0.0, 1.2])
+    np.testing.assert_allclose(p[:, 2], 0.0301 + 0.035)
+    # The heading folded into the quarter turn around the rule's offset (90 degrees).
+    assert np.all(np.abs(p[:, 3] - math.pi / 2) <= math.pi / 4 + 1e-12)
+    np.testing.assert_allclose(np.cos(4 * (p[:, 3] - [0.0, 1.2])), 1.0, atol=1e-12)
+
+
+def test_heading_offset_only_where_the_heading_is_free() -> None:
+    arm4 = _arm4_dict()
+    arm4["target"]["heading_offset"] = 90
+    with pytest.raises(RobotModelError, match=r"heading_offset: only the 'top_down' rule"):
+        robot_from_dict(arm4, source="arm4.yaml")

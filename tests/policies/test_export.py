@@ -52,6 +52,8 @@ def test_metadata_carries_what_the_runner_needs(tmp_path: Path) -> None:
     assert meta.task == task.config and meta.task.max_steps == 16
     assert meta.step == StepSemantics() and meta.env == "fk"
     assert meta.algorithm == "fkg-td3" and meta.run_id == "test-run"
+    assert meta.tool_point == {"name": task.model.tool_point.name, "offset_m": [0.0, 0.0, 0.0],
+                               "table_height_m": 0.0, "tip_height_m": 0.035}
     np.testing.assert_allclose(meta.action_lower, task.lower)
 
 
