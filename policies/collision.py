@@ -164,6 +164,32 @@ class CollisionModel:
         out: FloatArray = low - self.model.table_height
         return out
 
+    def block_clearances(self, q: npt.ArrayLike, xy: npt.ArrayLike, yaw: npt.ArrayLike,
+                         points: int = 17) -> FloatArray:
+        """Gap (m, negative: inside) between the moving capsules and a block of the robot's
+        ``block_size`` standing on the table at ``xy`` (``(..., 2)``) turned by ``yaw``
+        (``(...)``), for joints ``q`` ``(..., n)``: the least over ``points`` points along each
+        capsule's axis of their distance to the box, less the radius, ``(...)``. (The points
+        make it an upper bound by at most ``r - sqrt(r^2 - (l / 2 (points - 1))^2)`` for a
+        capsule of length ``l``.)"""
+        a, b = self.endpoints(q)
+        mv = self.moving
+        u = np.linspace(0.0, 1.0, points)[:, None]
+        pts = a[..., mv, None, :] + u * (b[..., mv, None, :] - a[..., mv, None, :])  # (..., M, P, 3)
+        p = np.asarray(xy, dtype=np.float64)
+        yw = np.asarray(yaw, dtype=np.float64)
+        half = self.model.block_size / 2.0
+        centre = np.concatenate([p, np.full((*p.shape[:-1], 1), self.model.table_height + half)],
+                                axis=-1)[..., None, None, :]
+        rel = pts - centre
+        c, s = np.cos(yw)[..., None, None], np.sin(yw)[..., None, None]
+        local = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1],
+                          rel[..., 2]], axis=-1)
+        out = np.maximum(np.abs(local) - half, 0.0)
+        gap = np.linalg.norm(out, axis=-1) - self.radius[mv][:, None]
+        result: FloatArray = gap.min(axis=(-1, -2))
+        return result
+
     def _gaps(self, q: npt.ArrayLike, pairs: npt.NDArray[np.int64]) -> FloatArray:
         a, b = self.endpoints(q)
         i, j = pairs[:, 0], pairs[:, 1]

@@ -12,6 +12,11 @@ profile name drawn with ``realism_seed``, or a :class:`~policies.realism.Realism
 forward kinematics of the encoder readings, as on a real arm), and the report adds the
 truth: ``true_success_rate`` and the position and orientation errors of the simulator's tool
 pose (``true_pos_error_mm``, ``true_rot_error_deg``) at the end of each episode.
+
+In the PyBullet environment the report also says how far the arm pushed the block
+(``block_moved_mm``) and how often it knocked it more than :data:`BLOCK_KNOCKED` off its place
+(``block_knocked_rate``); with block contact on, such an episode is no success, whatever the
+pose at its end.
 """
 
 from __future__ import annotations
@@ -49,6 +54,8 @@ def eval_episodes(task: ReachTask, episodes: int, seed: int
         xy, yaw = sample_blocks(task.model, rng, episodes)
         blocks = np.concatenate([xy, yaw[:, None]], axis=1)
         goals = target_pose_for_block(task.model, xy, yaw)
+        # The arm starts clear of its block (drawn again where it would stand in it).
+        starts = task.sample_start_clear_of(np.random.default_rng([seed, 2]), xy, yaw, starts)
     else:
         goals = task.sample_targets(rng, episodes)
         blocks = np.full((episodes, 3), np.nan)
@@ -93,6 +100,11 @@ def rollout_fk(task: ReachTask, policy: PolicyFn, starts: FloatArray, goals: Flo
     return {"success": success, "return": ret, "steps": steps, "pos_error": pos, "rot_error": rot}
 
 
+BLOCK_KNOCKED = 0.003
+"""How far (m) the block may be pushed from where it was placed before the episode counts as
+knocking it (and, with block contact on, as no success)."""
+
+
 def rollout_pybullet(task: ReachTask, policy: PolicyFn, starts: FloatArray, blocks: FloatArray,
                      goals: FloatArray, step: StepSemantics | None = None,
                      block_collision: bool = True, realism: Realism | str | None = None,
@@ -106,7 +118,7 @@ def rollout_pybullet(task: ReachTask, policy: PolicyFn, starts: FloatArray, bloc
     E = starts.shape[0]
     out = {k: np.zeros(E) for k in ("success", "return", "steps", "pos_error", "rot_error",
                                     "sim_time", "true_success", "true_pos_error",
-                                    "true_rot_error")}
+                                    "true_rot_error", "block_moved")}
     try:
         for i in range(E):
             opts: dict[str, Any] = {"q0": starts[i]}
@@ -115,6 +127,7 @@ def rollout_pybullet(task: ReachTask, policy: PolicyFn, starts: FloatArray, bloc
             else:
                 opts["target"] = goals[i]
             obs, _ = env.reset(seed=i, options=opts)
+            placed = env.world.block_pose()[0] if "block" in opts else None
             ret, t = 0.0, 0
             info: dict[str, Any] = {}
             sim_time = 0.0
@@ -126,7 +139,12 @@ def rollout_pybullet(task: ReachTask, policy: PolicyFn, starts: FloatArray, bloc
                 sim_time += info["step_time"]
                 if term or trunc:
                     break
-            out["success"][i] = float(info["success"])
+            moved = (0.0 if placed is None
+                     else float(np.linalg.norm(env.world.block_pose()[0] - placed)))
+            out["block_moved"][i] = moved
+            # With the block solid, knocking it off its place is no reach: the block is gone.
+            knocked = block_collision and moved > BLOCK_KNOCKED
+            out["success"][i] = float(info["success"] and not knocked)
             out["return"][i] = ret
             out["steps"][i] = t
             out["pos_error"][i] = info["pos_error"]
@@ -157,6 +175,10 @@ def summarize(res: dict[str, FloatArray]) -> dict[str, Any]:
     }
     if "sim_time" in res:
         rep["sim_seconds_per_episode"] = float(np.mean(res["sim_time"]))
+    if "block_moved" in res:
+        rep["block_knocked_rate"] = float(np.mean(res["block_moved"] > BLOCK_KNOCKED))
+        rep["block_moved_mm"] = {f"p{p}": float(np.percentile(res["block_moved"], p) * 1e3)
+                                 for p in pct}
     if "true_success" in res:
         rep["true_success_rate"] = float(np.mean(res["true_success"]))
         rep["true_pos_error_mm"] = {f"p{p}": float(np.percentile(res["true_pos_error"], p) * 1e3)

@@ -136,6 +136,10 @@ class StepSemantics:
         return cls(**{k: float(v) for k, v in data.items()})
 
 
+START_BLOCK_CLEARANCE = 0.01
+"""m: how far every collision capsule of a start pose stands from the episode's block."""
+
+
 class ReachTask:
     """The reach MDP for one robot model; every method is batched over leading axes."""
 
@@ -239,3 +243,27 @@ class ReachTask:
         q = self.model.home_q + rng.uniform(-s, s, size=(count, self.n))
         out: FloatArray = np.clip(q, self.lower, self.upper)
         return out
+
+    def sample_start_clear_of(self, rng: np.random.Generator, xy: npt.ArrayLike,
+                              yaw: npt.ArrayLike, q: FloatArray | None = None,
+                              tries: int = 100) -> FloatArray:
+        """Start joints ``(count, n)`` as :meth:`sample_start` (or ``q``, already drawn), one
+        per block (``xy`` ``(count, 2)``, ``yaw`` ``(count,)``), each drawn again until the arm
+        stands :data:`START_BLOCK_CLEARANCE` clear of its block: a person puts the block down
+        beside the arm, not through it."""
+        from policies.collision import CollisionModel
+
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        y = np.asarray(yaw, dtype=np.float64).reshape(-1)
+        col = self.__dict__.get("_collision")
+        if col is None:
+            col = self._collision = CollisionModel(self.model)
+        q = self.sample_start(rng, len(p)) if q is None else np.array(q, dtype=np.float64)
+        for _ in range(tries):
+            bad = np.flatnonzero(col.block_clearances(q, p, y) < START_BLOCK_CLEARANCE)
+            if bad.size == 0:
+                return q
+            q[bad] = self.sample_start(rng, bad.size)
+        raise ValueError(f"no start pose within start_noise {self.config.start_noise} rad of home "
+                         f"stands clear of the block at {p[bad[0]].round(3).tolist()} after "
+                         f"{tries} draws")

@@ -74,6 +74,12 @@ TABLE_MARGIN = 0.01
 """m: how far above the table :class:`PoseScore` wants every collision capsule."""
 SELF_MARGIN = 0.005
 """m: the gap :class:`PoseScore` wants between two checked capsules of the arm."""
+BLOCK_MARGIN = 0.003
+"""m: the gap :class:`PoseScore` wants between the arm and the block on the way to the goal."""
+PATH_SAMPLES = 8
+"""Points of each step's path (its end excluded) where :class:`PoseScore` checks the block."""
+AXIS_POINTS = 9
+"""Points along each capsule's axis that :class:`PoseScore` keeps off the block."""
 
 
 def segment_distances_torch(p0: torch.Tensor, p1: torch.Tensor, q0: torch.Tensor,
@@ -107,11 +113,22 @@ class PoseScore(nn.Module):
     ``table_weight`` times how far the arm's collision capsules (:mod:`policies.collision`,
     those the safety filter checks) dip below ``TABLE_MARGIN`` above the table and come
     within ``SELF_MARGIN`` of each other (m, summed; a solution through the table or through
-    the arm itself is no solution on a real arm, and the runner's safety filter refuses it)."""
+    the arm itself is no solution on a real arm, and the runner's safety filter refuses it).
+
+    With block targets, ``table_weight`` also weighs how far the arm would push into the block
+    on its way from the observed joints to ``q``: the servos each run at their joint's
+    ``max_speed`` until they arrive (the simulator's position control and the safety filter's
+    per-tick step limit both move so), and at :data:`PATH_SAMPLES` points of that path every
+    moving capsule's axis points must stay :data:`BLOCK_MARGIN` beyond their radius outside
+    the block (a box under the goal's tool point, its half-width the block's circumscribed
+    one, since the goal does not say the block's yaw). The goal itself is 5 mm above the
+    block, so the term only shapes the approach: a step that would sweep the block off its
+    place costs what it pushes in."""
 
     cap_a: torch.Tensor
     cap_b: torch.Tensor
     cap_r: torch.Tensor
+    speed: torch.Tensor
 
     def __init__(self, task: ReachTask, table_weight: float = 0.0) -> None:
         super().__init__()
@@ -125,9 +142,18 @@ class PoseScore(nn.Module):
         self.cap_frame = [c.frame for c in col.capsules]
         self.moving = [int(k) for k in col.moving]
         self.pairs = [tuple(p) for p in col.pairs]
-        self.register_buffer("cap_a", torch.tensor([c.a for c in col.capsules], dtype=torch.float32))
-        self.register_buffer("cap_b", torch.tensor([c.b for c in col.capsules], dtype=torch.float32))
-        self.register_buffer("cap_r", torch.tensor([c.radius for c in col.capsules], dtype=torch.float32))
+        self.register_buffer("cap_a", torch.tensor([c.a for c in col.capsules], dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("cap_b", torch.tensor([c.b for c in col.capsules], dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("cap_r", torch.tensor([c.radius for c in col.capsules], dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("speed", torch.tensor(m.max_speed, dtype=torch.float32),
+                             persistent=False)
+        self.block = task.config.targets == "blocks"
+        self.block_half = m.block_size / 2.0 * 2.0 ** 0.5
+        self.block_size = m.block_size
+        self.tip_height = m.target.tip_height
 
     def _capsule_points(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Capsule ends in the base frame, ``(..., K, 3)`` each."""
@@ -159,8 +185,38 @@ class PoseScore(nn.Module):
                 gap = segment_distances_torch(a[..., i, :], b[..., i, :], a[..., j, :],
                                               b[..., j, :]) - r[i] - r[j]
                 cost = cost + torch.relu(SELF_MARGIN - gap).sum(-1)
+            if self.block:
+                cost = cost + self.block_cost(obs, q)
             d = d + self.table_weight * cost
         return d
+
+    def path(self, q0: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Joint angles ``(..., S, n)`` at :data:`PATH_SAMPLES` times of the move from ``q0`` to
+        ``q`` (ends excluded), every joint at its ``max_speed`` until it arrives."""
+        delta = q - q0
+        v = self.speed.to(q.dtype)
+        T = (delta.abs() / v).amax(-1, keepdim=True)  # (..., 1) s
+        t = torch.arange(1, PATH_SAMPLES, dtype=q.dtype) / PATH_SAMPLES  # (S,)
+        reach = (T.unsqueeze(-2) * t.unsqueeze(-1)) * v  # (..., S, n) rad
+        step = torch.maximum(torch.minimum(delta.unsqueeze(-2), reach), -reach)
+        return q0.unsqueeze(-2) + step
+
+    def block_cost(self, obs: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """How far (m, summed) the capsules push into the block along the path to ``q``."""
+        qs = self.path(obs[..., :self.n], q)  # (..., S, n)
+        a, b = self._capsule_points(qs)  # (..., S, K, 3)
+        mv = self.moving
+        u = torch.linspace(0.0, 1.0, AXIS_POINTS, dtype=q.dtype).view(-1, 1)
+        pts = a[..., mv, None, :] + u * (b[..., mv, None, :] - a[..., mv, None, :])  # (..., S, M, P, 3)
+        goal = obs[..., self.n + 6:self.n + 9]
+        top = goal[..., 2] - self.tip_height
+        centre = torch.stack([goal[..., 0], goal[..., 1], top - self.block_size / 2.0], dim=-1)
+        half = torch.tensor([self.block_half, self.block_half, self.block_size / 2.0], dtype=q.dtype)
+        c = centre[..., None, None, None, :]
+        out = torch.relu((pts - c).abs() - half)
+        dist = torch.sqrt((out * out).sum(-1) + 1e-12)
+        r = self.cap_r.to(q.dtype)[mv].unsqueeze(-1)
+        return torch.relu(BLOCK_MARGIN - (dist - r)).sum(dim=(-1, -2, -3))
 
 
 class Actor(nn.Module):

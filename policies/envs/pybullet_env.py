@@ -148,6 +148,8 @@ class PyBulletReachEnv(gym.Env):
             xy, yaw = self._goal[:2], 0.0
         if self.place_block:
             self.world.place_block(float(xy[0]), float(xy[1]), float(yaw))
+            if "q0" not in options:  # the arm starts clear of the block it is to reach
+                q0 = self.task.sample_start_clear_of(rng, xy[None], np.array([yaw]))[0]
         # ``q0`` is a reading: the links start where the encoders would read it.
         self.world.reset_joints(np.clip(q0 - self._zero, self.task.lower, self.task.upper)
                                 if self._real else q0)
