@@ -76,7 +76,7 @@ SELF_MARGIN = 0.005
 """m: the gap :class:`PoseScore` wants between two checked capsules of the arm."""
 BLOCK_MARGIN = 0.003
 """m: the gap :class:`PoseScore` wants between the arm and the block on the way to the goal."""
-PATH_SAMPLES = 8
+PATH_SAMPLES = 5
 """Points of each step's path (its end excluded) where :class:`PoseScore` checks the block."""
 AXIS_POINTS = 9
 """Points along each capsule's axis that :class:`PoseScore` keeps off the block."""
@@ -118,10 +118,10 @@ class PoseScore(nn.Module):
     With block targets, ``table_weight`` also weighs how far the arm would push into the block
     on its way from the observed joints to ``q``: the servos each run at their joint's
     ``max_speed`` until they arrive (the simulator's position control and the safety filter's
-    per-tick step limit both move so), and at :data:`PATH_SAMPLES` points of that path every
-    moving capsule's axis points must stay :data:`BLOCK_MARGIN` beyond their radius outside
-    the block (a box under the goal's tool point, its half-width the block's circumscribed
-    one, since the goal does not say the block's yaw). The goal itself is 5 mm above the
+    per-tick step limit both move so), and at :data:`PATH_SAMPLES` points of that path the
+    axis points of every capsule on the last two links must stay :data:`BLOCK_MARGIN` beyond their radius outside
+    the block (a box on the table under the goal's tool point, its half-width the block's
+    circumscribed one, since the goal does not say the block's yaw). The goal itself is 5 mm above the
     block, so the term only shapes the approach: a step that would sweep the block off its
     place costs what it pushes in."""
 
@@ -151,12 +151,18 @@ class PoseScore(nn.Module):
         self.register_buffer("speed", torch.tensor(m.max_speed, dtype=torch.float32),
                              persistent=False)
         self.block = task.config.targets == "blocks"
+        # The capsules of the last two links: those that come down to a block on the table
+        # (the others stay above the links that carry the tool).
+        self.near = [k for k in self.moving if self.cap_frame[k] >= self.n - 1]
         self.block_half = m.block_size / 2.0 * 2.0 ** 0.5
         self.block_size = m.block_size
-        self.tip_height = m.target.tip_height
+        self.table_height = m.table_height
 
-    def _capsule_points(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Capsule ends in the base frame, ``(..., K, 3)`` each."""
+    def _capsule_points(self, q: torch.Tensor, which: list[int] | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Capsule ends in the base frame, ``(..., K, 3)`` each (of the capsules ``which``,
+        default all)."""
+        which = list(range(len(self.cap_frame))) if which is None else which
         mats = self.fk.link_transforms(q)
         frames = [torch.eye(4, dtype=q.dtype).expand(*q.shape[:-1], 4, 4)]
         acc = mats[..., 0, :, :]
@@ -164,10 +170,10 @@ class PoseScore(nn.Module):
         for i in range(1, self.n):
             acc = acc @ mats[..., i, :, :]
             frames.append(acc)
-        F = torch.stack([frames[f] for f in self.cap_frame], dim=-3)  # (..., K, 4, 4)
+        F = torch.stack([frames[self.cap_frame[k]] for k in which], dim=-3)  # (..., K, 4, 4)
         R, t = F[..., :3, :3], F[..., :3, 3]
-        a = (R @ self.cap_a.to(q.dtype).unsqueeze(-1)).squeeze(-1) + t
-        b = (R @ self.cap_b.to(q.dtype).unsqueeze(-1)).squeeze(-1) + t
+        a = (R @ self.cap_a[which].to(q.dtype).unsqueeze(-1)).squeeze(-1) + t
+        b = (R @ self.cap_b[which].to(q.dtype).unsqueeze(-1)).squeeze(-1) + t
         return a, b
 
     def forward(self, obs: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -204,18 +210,17 @@ class PoseScore(nn.Module):
     def block_cost(self, obs: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """How far (m, summed) the capsules push into the block along the path to ``q``."""
         qs = self.path(obs[..., :self.n], q)  # (..., S, n)
-        a, b = self._capsule_points(qs)  # (..., S, K, 3)
-        mv = self.moving
+        a, b = self._capsule_points(qs, self.near)  # (..., S, M, 3)
         u = torch.linspace(0.0, 1.0, AXIS_POINTS, dtype=q.dtype).view(-1, 1)
-        pts = a[..., mv, None, :] + u * (b[..., mv, None, :] - a[..., mv, None, :])  # (..., S, M, P, 3)
+        pts = a[..., None, :] + u * (b[..., None, :] - a[..., None, :])  # (..., S, M, P, 3)
         goal = obs[..., self.n + 6:self.n + 9]
-        top = goal[..., 2] - self.tip_height
-        centre = torch.stack([goal[..., 0], goal[..., 1], top - self.block_size / 2.0], dim=-1)
+        z = torch.full_like(goal[..., 2], self.table_height + self.block_size / 2.0)
+        centre = torch.stack([goal[..., 0], goal[..., 1], z], dim=-1)
         half = torch.tensor([self.block_half, self.block_half, self.block_size / 2.0], dtype=q.dtype)
         c = centre[..., None, None, None, :]
         out = torch.relu((pts - c).abs() - half)
         dist = torch.sqrt((out * out).sum(-1) + 1e-12)
-        r = self.cap_r.to(q.dtype)[mv].unsqueeze(-1)
+        r = self.cap_r.to(q.dtype)[self.near].unsqueeze(-1)
         return torch.relu(BLOCK_MARGIN - (dist - r)).sum(dim=(-1, -2, -3))
 
 

@@ -181,3 +181,48 @@ def test_default_capsules_cover_every_link() -> None:
     caps = default_capsules(model)
     assert {c.frame for c in caps} == set(range(model.n_joints + 1))
     assert caps[-1].name == "finger" and caps[-1].radius == pytest.approx(0.004)
+
+
+@pytest.mark.parametrize("robot", ["arm4", "so101"])
+def test_block_clearance_and_the_path_cost_see_the_block(robot: str) -> None:
+    import torch
+
+    from policies.algos.networks import PoseScore
+    from policies.ik import solve_ik
+    from policies.targets import target_pose_for_block
+    from policies.task import START_BLOCK_CLEARANCE, ReachTask
+
+    model = load_robot(robot)
+    task = ReachTask(model)
+    col = CollisionModel(model)
+    ws = model.workspace
+    xy = np.array([sum(ws.x) / 2, sum(ws.y) / 2])
+    goal = target_pose_for_block(model, xy, 0.3)
+    q_goal = solve_ik(model, goal, model.home_q)
+    # At the goal the tool point is 5 mm above the top face: clear, by less than 5 mm.
+    gap = float(col.block_clearances(q_goal, xy, 0.3))
+    assert 0.0 < gap < 0.005
+    lower = goal.copy()
+    lower[2] -= 0.02  # the tool point 15 mm into the block
+    q_in = solve_ik(model, lower, q_goal)
+    assert float(col.block_clearances(q_in, xy, 0.3)) < 0.0
+    above = goal.copy()
+    above[2] += 0.05
+    q_above = solve_ik(model, above, q_goal)
+
+    score = PoseScore(task, table_weight=1.0)
+
+    def cost(q_from: np.ndarray, q_to: np.ndarray) -> float:
+        obs = np.concatenate([q_from, np.zeros(6), goal])[None]
+        return float(score.block_cost(torch.tensor(obs, dtype=torch.float32),
+                                      torch.tensor(q_to[None], dtype=torch.float32))[0])
+
+    assert cost(q_above, q_goal) == 0.0  # straight down from above: nothing in the way
+    assert cost(q_goal, q_in) > 0.005  # on down into the block
+
+    # Start poses stand clear of their blocks.
+    rng = np.random.default_rng(0)
+    xys = np.repeat(xy[None], 64, axis=0)
+    yaws = rng.uniform(-np.pi, np.pi, 64)
+    starts = task.sample_start_clear_of(rng, xys, yaws)
+    assert np.all(col.block_clearances(starts, xys, yaws) >= START_BLOCK_CLEARANCE)
