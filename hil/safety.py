@@ -12,7 +12,8 @@ Every joint command goes through :meth:`SafetyFilter.filter` before it is writte
    and ``self_clearance`` from each other, over the whole path from the previous command to
    this one, not only at its end (:meth:`SafetyFilter.path_violations`), and the tool must stay
    inside the workspace rectangle grown by ``workspace_margin`` (and under
-   ``max_tool_height``); a command that fails is rejected, the previous command is held, and
+   ``max_tool_height``; from a pose already outside, it may not go further out); a command
+   that fails is rejected, the previous command is held, and
    :attr:`Filtered.detail` names the bodies that would meet.
 
 The filter only ever outputs the previous command or a command that passed every check, so if
@@ -51,10 +52,12 @@ class SafetyConfig:
     ``limit_margin``: how far inside the joint limits commands are clamped (rad).
     ``table_clearance``: minimum height of every collision capsule's lowest point above the
     table (m). ``self_clearance``: minimum gap between two of the arm's own capsules that are
-    checked against each other (m; :attr:`policies.collision.CollisionModel.pairs`).
+    checked against each other (m; :attr:`policies.collision.CollisionModel.pairs`). Both
+    default to 2 mm: the capsules hold every vertex of the meshes, and pybullet's contact check
+    on the meshes' convex hulls adds a margin of about 0.7 mm (``bench/bench_collision.py``).
     ``workspace_margin``: how far outside the robot file's workspace rectangle the tool may go
     (m); home poses and the approach to a block pass through points beside the rectangle, so
-    this is a margin, not the rectangle itself. ``None`` (default) takes 0.15 m or 30 % of the
+    this is a margin, not the rectangle itself. ``None`` (default) takes 0.15 m or half the
     arm's reach, whichever is larger (see :func:`default_workspace_margin`).
     ``max_tool_height``: highest tool position above the table (m), ``None`` for no ceiling.
     """
@@ -63,8 +66,8 @@ class SafetyConfig:
     speed_fraction: float = 0.8
     max_speed_rad_s: float | None = None
     limit_margin: float = 0.0
-    table_clearance: float = 0.0
-    self_clearance: float = 0.0
+    table_clearance: float = 0.002
+    self_clearance: float = 0.002
     workspace_margin: float | None = None
     max_tool_height: float | None = None
 
@@ -84,13 +87,16 @@ class SafetyConfig:
 
 
 def default_workspace_margin(model: RobotModel) -> float:
-    """0.15 m, or 30 % of the arm's reach (sum of its D-H lengths) for larger arms (m).
+    """0.15 m, or half the arm's reach (sum of its D-H lengths) for larger arms (m).
 
     Joint-space moves between home and a reach pass beside the workspace rectangle by a
     distance that grows with the arm: arm7 (0.98 m reach), going from straight up to a top-down
-    reach, swings the tool ~0.16 m beyond the rectangle's far edge; arm4 stays within 0.15 m.
+    reach, swings the tool ~0.16 m beyond the rectangle's far edge, and its shipped policy, from
+    the start poses of its test set (home with 0.3 rad of noise), up to 0.488 m (median 0.31 m;
+    the step-limited path, ``bench/bench_collision.py --policies``): half the reach, 0.49 m, was
+    chosen to admit that; arm4 stays within 0.15 m.
     """
-    return max(0.15, 0.3 * model.reach)
+    return max(0.15, 0.5 * model.reach)
 
 
 class Flag(enum.IntFlag):
@@ -206,14 +212,26 @@ class SafetyFilter:
         ``SELF_COLLISION`` and the words naming the worst pair (``(NONE, "")`` when clear)."""
         return self._collision_flags(self._margins(np.asarray(q, dtype=np.float64)))
 
-    def _tool_flags(self, q: FloatArray) -> Flag:
+    def _outside(self, q: FloatArray) -> float:
+        """How far (m) the tool of ``q`` is outside the tool box (and over the ceiling)."""
         tool = frame_positions(self.model, q)[-1]
         (x0, x1), (y0, y1) = self.tool_box_xy
-        outside = not (x0 <= tool[0] <= x1 and y0 <= tool[1] <= y1)
+        dx = max(x0 - tool[0], tool[0] - x1, 0.0)
+        dy = max(y0 - tool[1], tool[1] - y1, 0.0)
         ceiling = self.config.max_tool_height
-        if ceiling is not None and tool[2] > self.model.table_height + ceiling:
-            outside = True
-        return Flag.OUTSIDE_WORKSPACE if outside else Flag.NONE
+        dz = 0.0 if ceiling is None else max(tool[2] - self.model.table_height - ceiling, 0.0)
+        return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+    def _tool_flags(self, q: FloatArray, q_from: FloatArray | None = None) -> Flag:
+        """``OUTSIDE_WORKSPACE`` when the tool of ``q`` is outside the tool box; from a
+        ``q_from`` already outside it, only when the step takes the tool further out (so an
+        arm that starts beside the box may come back into it)."""
+        out = self._outside(q)
+        if out == 0.0:
+            return Flag.NONE
+        if q_from is not None and out <= self._outside(q_from) + 1e-12:
+            return Flag.NONE
+        return Flag.OUTSIDE_WORKSPACE
 
     def pose_violations(self, q: npt.ArrayLike) -> Flag:
         """FK checks of a joint vector ``q`` (``(n,)``, rad): a capsule nearer the table than
@@ -291,7 +309,7 @@ class SafetyFilter:
         # leave them either (the step then moves toward the limit, never past it).
         q = np.clip(prev + limited, self.lower, self.upper)
         violations, detail = self.path_violations(prev, q)
-        violations |= self._tool_flags(q)
+        violations |= self._tool_flags(q, prev)
         if violations:
             return Filtered(prev.copy(), flags | violations, detail)
         return Filtered(q, flags)

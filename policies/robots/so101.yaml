@@ -60,33 +60,31 @@ block: {size: 0.03}
 # sits beside the arm, not between the jaws and the shoulder (bench/so101_geometry.py).
 target: {rule: top_down, tip_height: 0.035, heading_offset: 1.5707963267948966}
 geometry: {link_radius: 0.018, density: 300, servo_mass: 0.055}
-# Collision capsules, one or two per printed part and servo of the URDF's links, each holding
-# every vertex of its mesh (bench/so101_geometry.py fits them; `link` is the joint whose frame
+# Collision capsules, one per printed part and servo of the URDF's links, each holding every
+# vertex of its mesh, so the mesh's convex hull too (bench/so101_geometry.py --capsules 1 fits them; `link` is the joint whose frame
 # carries the capsule, a and b in that frame, m). The gripper's jaw (held at 0.17 rad) and the
 # wrist camera are on wrist_roll's frame. The camera: the optional wrist mount
 # (Optional/SO101_Wrist_Cam_Hex-Nut_Mount_32x32_UVC_Module, 66 x 43 x 35 mm) with its 32 mm
 # camera board on the fixed jaw's outer face; the repository gives its mesh but no placement,
 # so its capsule is placed by the mount's description and sized by its mesh.
 collision:
-  - {link: base, name: base_motor_holder_so101_v1, a: [0.0207, -0.0139, 0.0792], b: [0.0207, 0.0339, 0.0845], radius: 0.0285}
-  - {link: base, name: base_so101_v2, a: [0.0217, 0.0109, 0.0541], b: [0.0209, -0.0036, 0.0374], radius: 0.0563}
-  - {link: base, name: sts3215_03a_v1, a: [0.0208, -0.0102, 0.0765], b: [0.0208, -0.0102, 0.0765], radius: 0.0295}
-  - {link: base, name: waveshare_mounting_plate_so101_v2, a: [0.0352, 0.0447, 0.0799], b: [0.006, 0.0447, 0.0799], radius: 0.0217}
-  - {link: shoulder_pan, name: sts3215_03a_v1, a: [-0.0303, 0.0003, -0.0414], b: [-0.0303, 0.0003, -0.0414], radius: 0.0295}
-  - {link: shoulder_pan, name: motor_holder_so101_base_v1, a: [-0.033, 0.0143, -0.024], b: [-0.0326, -0.0144, -0.024], radius: 0.0231}
-  - {link: shoulder_pan, name: rotation_pitch_so101_v1, a: [-0.0173, 0.0001, 0.0213], b: [-0.0288, 0.0009, -0.0119], radius: 0.0374}
-  - {link: shoulder_lift, name: sts3215_03a_v1, a: [-0.1126, -0.015, 0.0183], b: [-0.1126, -0.015, 0.0183], radius: 0.0295}
-  - {link: shoulder_lift, name: upper_arm_so101_v1, a: [-0.0005, -0, 0.02], b: [-0.1077, -0.0001, 0.0191], radius: 0.0346}
-  - {link: elbow_flex, name: under_arm_so101_v1, a: [-0.0002, -0, 0.02], b: [-0.0957, 0, 0.0193], radius: 0.0331}
+  - {link: base, name: base_motor_holder_so101_v1, a: [0.0207, -0.0165, 0.0825], b: [0.0207, 0.0352, 0.0841], radius: 0.0280}
+  - {link: base, name: base_so101_v2, a: [0.0218, 0.0111, 0.054], b: [0.0209, -0.0036, 0.0374], radius: 0.0563}
+  - {link: base, name: sts3215_03a_v1, a: [0.0208, -0.0102, 0.0764], b: [0.0208, -0.0102, 0.0764], radius: 0.0295}
+  - {link: base, name: waveshare_mounting_plate_so101_v2, a: [0.0352, 0.0447, 0.0799], b: [0.006, 0.0448, 0.0799], radius: 0.0217}
+  - {link: shoulder_pan, name: sts3215_03a_v1, a: [-0.0305, 0.0003, -0.0414], b: [-0.0305, 0.0003, -0.0414], radius: 0.0295}
+  - {link: shoulder_pan, name: motor_holder_so101_base_v1, a: [-0.0329, 0.0151, -0.024], b: [-0.0327, -0.0145, -0.024], radius: 0.0230}
+  - {link: shoulder_pan, name: rotation_pitch_so101_v1, a: [-0.018, -0, 0.0254], b: [-0.0257, 0.0007, -0.0174], radius: 0.0356}
+  - {link: shoulder_lift, name: sts3215_03a_v1, a: [-0.1125, -0.0152, 0.0186], b: [-0.1125, -0.0152, 0.0186], radius: 0.0295}
+  - {link: shoulder_lift, name: upper_arm_so101_v1, a: [-0.0005, 0, 0.0199], b: [-0.1084, -0.0003, 0.0197], radius: 0.0345}
+  - {link: elbow_flex, name: under_arm_so101_v1, a: [-0.0003, -0, 0.0199], b: [-0.0966, -0, 0.02], radius: 0.0330}
   - {link: elbow_flex, name: motor_holder_so101_wrist_v1, a: [-0.1047, 0.0028, 0.0056], b: [-0.1049, 0.0035, 0.0345], radius: 0.0236}
-  - {link: elbow_flex, name: sts3215_03a_v1, a: [-0.122, 0.0052, 0.0185], b: [-0.122, 0.0052, 0.0185], radius: 0.0295}
-  - {link: wrist_flex, name: sts3215_03a_no_horn_v1, a: [-0, -0.0421, 0.0446], b: [-0, -0.0426, 0.0182], radius: 0.0212}
-  - {link: wrist_flex, name: wrist_roll_pitch_so101_v2 1, a: [-0.0001, -0.0158, 0.0109], b: [0, -0.0414, 0.033], radius: 0.0324}
-  - {link: wrist_flex, name: wrist_roll_pitch_so101_v2 2, a: [0.0017, -0.0264, 0.045], b: [-0.0007, -0.003, 0.0389], radius: 0.0155}
-  - {link: wrist_roll, name: sts3215_03a_v1, a: [0.0074, 0.0003, -0.0234], b: [0.0074, 0.0003, -0.0234], radius: 0.0295}
-  - {link: wrist_roll, name: wrist_roll_follower_so101_v1 1, a: [0.0079, -0.0002, -0.0104], b: [-0.0202, -0.0002, -0.0268], radius: 0.0288}
-  - {link: wrist_roll, name: wrist_roll_follower_so101_v1 2, a: [-0.0101, -0.0002, -0.0894], b: [-0.0246, -0.0002, -0.0423], radius: 0.0152}
-  - {link: wrist_roll, name: moving_jaw_so101_v1, a: [0.0213, 0.0013, -0.0803], b: [0.0206, -0.0002, -0.0234], radius: 0.0260}
+  - {link: elbow_flex, name: sts3215_03a_v1, a: [-0.1221, 0.0052, 0.0145], b: [-0.122, 0.0052, 0.0231], radius: 0.0271}
+  - {link: wrist_flex, name: sts3215_03a_no_horn_v1, a: [0, -0.0421, 0.0444], b: [-0, -0.0425, 0.0182], radius: 0.0213}
+  - {link: wrist_flex, name: wrist_roll_pitch_so101_v2, a: [-0, -0.0249, 0.0256], b: [-0, -0.0249, 0.0256], radius: 0.0486}
+  - {link: wrist_roll, name: sts3215_03a_v1, a: [0.0073, 0.0004, -0.0234], b: [0.0073, 0.0004, -0.0234], radius: 0.0295}
+  - {link: wrist_roll, name: wrist_roll_follower_so101_v1, a: [-0.0019, -0, -0.0099], b: [-0.006, -0.0013, -0.0688], radius: 0.0361}
+  - {link: wrist_roll, name: moving_jaw_so101_v1, a: [0.0219, -0.0001, -0.0803], b: [0.0207, -0.0001, -0.0234], radius: 0.0260}
   - {link: wrist_roll, name: wrist camera, a: [-0.0464, -0.0004, -0.0396], b: [-0.0464, -0.0004, -0.0631], radius: 0.0214}
 sources:
   chain: "TheRobotStudio/SO-ARM100 Simulation/SO101/so101_new_calib.urdf at 0c8e2892f2196d97376ee2a4c0844d4b08e137b1, link base to gripperframe"

@@ -72,7 +72,8 @@ def commands(name: str, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     lo = np.maximum(model.lower, model.home_q - half)
     hi = np.minimum(model.upper, model.home_q + half)
     c = rng.uniform(lo, hi, size=(4 * count, model.n_joints))
-    c = c[np.min(CollisionModel(model).table_clearances(c), axis=-1) > 0.02][:count]
+    # Clear of the table (the SO-101's shoulder part turns 3.8 mm above it whatever the pose).
+    c = c[np.min(CollisionModel(model).table_clearances(c), axis=-1) > 0.003][:count]
     start = np.roll(c, 1, axis=0)
     return c, start
 

@@ -155,11 +155,11 @@ def test_config_validation() -> None:
 
 def test_default_margin_lets_arm7_go_home_from_a_top_down_reach() -> None:
     # A joint-space move from a top-down reach back to arm7's straight-up home swings the tool
-    # beyond the workspace rectangle's far edge; the default margin (30 % of the reach for a
+    # beyond the workspace rectangle's far edge; the default margin (half the reach for a
     # large arm) admits it, while the tool box still refuses a tool far off to the side.
     model = load_robot("arm7")
     assert default_workspace_margin(load_robot("arm4")) == pytest.approx(0.15)
-    assert default_workspace_margin(model) == pytest.approx(0.3 * 0.9799)
+    assert default_workspace_margin(model) == pytest.approx(0.5 * 0.9799)
     filt = SafetyFilter(model)
     q_reach = solve_ik(model, target_pose_for_block(model, np.array([0.4, 0.0]), 0.3), model.home_q)
     for s in np.linspace(0.0, 1.0, 41):
