@@ -21,6 +21,9 @@ Run from the repository root::
     python bench/bench_collision.py [--robots arm4 arm7 so101] [--commands 100000]
                                     [--so101-urdf /tmp/so101/so101_new_calib.urdf]
 
+``--policies`` instead sends each shipped policy's commands on its own 100 test episodes
+through the filter tick by tick (in the FK model) and counts the refusals.
+
 Prints, per robot, the commands accepted and refused (by reason), the collisions found, the
 worst penetration and the closest approach the filter allowed; ``--json`` writes them too.
 Nothing is asserted; ``tests/policies/test_collision.py`` holds the fast checks.
@@ -166,6 +169,41 @@ def run_robot(name: str, commands: int, substeps: int, chase: int, urdf: Path | 
             "seconds": time.perf_counter() - t0}
 
 
+def run_policy(name: str, episodes: int, seed: int = 12345) -> dict[str, Any]:
+    """The shipped policy on its own evaluation set (``fkdrl eval``'s episodes), in the FK
+    model, each step's command sent through the filter one tick at a time from the joints it
+    starts at until it arrives: the refusals it meets."""
+    from policies.evaluate import eval_episodes
+    from policies.onnx_policy import OnnxPolicy
+    from policies.task import ReachTask
+
+    model = load_robot(name)
+    pol = OnnxPolicy.load(Path(__file__).resolve().parents[1] / "policies" / "shipped"
+                          / f"{name}.onnx", model)
+    task = ReachTask(model, pol.task_config)
+    starts, _, goals = eval_episodes(task, episodes, seed)
+    safety = SafetyFilter(model)
+    refused: Counter[str] = Counter()
+    ticks = 0
+    for q0, goal in zip(starts, goals, strict=True):
+        q = q0.copy()
+        for _ in range(task.config.max_steps):
+            obs = task.observation(q, goal)
+            target = pol.act(obs)
+            for _ in range(10_000):
+                out = safety.filter(target, q)
+                ticks += 1
+                if out.flags.rejected:
+                    refused[out.describe()] += 1
+                    break
+                q = out.q
+                if np.allclose(q, np.clip(target, safety.lower, safety.upper)):
+                    break
+            if task.success(task.distance(task.observation(q, goal)[task.n:task.n + 6], goal)):
+                break
+    return {"robot": name, "episodes": episodes, "ticks": ticks, "refused": dict(refused)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robots", nargs="+", default=["arm4", "arm7", "so101"])
@@ -174,9 +212,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chase", type=int, default=200, help="most ticks spent on one goal")
     ap.add_argument("--so101-urdf", type=Path, default=Path("/tmp/so101/so101_new_calib.urdf"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--policies", action="store_true",
+                    help="instead: the shipped policies on their own test sets (100 episodes)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     results = []
+    if args.policies:
+        for name in args.robots:
+            r = run_policy(name, 100)
+            results.append(r)
+            print(f"{name} policy: {r['episodes']} test episodes, {r['ticks']} filtered ticks, "
+                  f"refused {r['refused'] or 'none'}", flush=True)
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=1))
+        return 0
     for name in args.robots:
         urdf = None
         if name == "so101":

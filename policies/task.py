@@ -138,6 +138,9 @@ class StepSemantics:
 
 START_BLOCK_CLEARANCE = 0.01
 """m: how far every collision capsule of a start pose stands from the episode's block."""
+START_CLEARANCE = 0.003
+"""m: how far every collision capsule of a start pose stands above the table and from the
+capsules it is checked against (the safety filter's default 2 mm, and a millimetre)."""
 
 
 class ReachTask:
@@ -249,8 +252,9 @@ class ReachTask:
                               tries: int = 100) -> FloatArray:
         """Start joints ``(count, n)`` as :meth:`sample_start` (or ``q``, already drawn), one
         per block (``xy`` ``(count, 2)``, ``yaw`` ``(count,)``), each drawn again until the arm
-        stands :data:`START_BLOCK_CLEARANCE` clear of its block: a person puts the block down
-        beside the arm, not through it."""
+        stands :data:`START_BLOCK_CLEARANCE` clear of its block (a person puts the block down
+        beside the arm, not through it) and :data:`START_CLEARANCE` clear of the table and of
+        itself (a pose the arm can stand in, and the runner start from)."""
         from policies.collision import CollisionModel
 
         p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
@@ -260,7 +264,8 @@ class ReachTask:
             col = self._collision = CollisionModel(self.model)
         q = self.sample_start(rng, len(p)) if q is None else np.array(q, dtype=np.float64)
         for _ in range(tries):
-            bad = np.flatnonzero(col.block_clearances(q, p, y) < START_BLOCK_CLEARANCE)
+            bad = np.flatnonzero((col.block_clearances(q, p, y) < START_BLOCK_CLEARANCE)
+                                 | (col.clearances(q).min(axis=-1) < START_CLEARANCE))
             if bad.size == 0:
                 return q
             q[bad] = self.sample_start(rng, bad.size)

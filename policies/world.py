@@ -105,10 +105,13 @@ class SimWorld:
     def _exclude_structural_pairs(self) -> None:
         """Self-collision as the safety filter sees it: links one joint apart never collide
         (PyBullet's parent exclusion, and here for a link and its grandchild through a
-        zero-length link), nor links whose capsules touch in every configuration
-        (:attr:`policies.collision.CollisionModel.excluded`)."""
+        zero-length link), nor links two of whose capsules touch in every configuration
+        (:attr:`policies.collision.CollisionModel.excluded`: PyBullet filters whole links, and
+        such a pair would lock the joints between them; the safety filter still checks the
+        link's other capsule pairs)."""
         cm = CollisionModel(self.body_model)
-        checked = {(cm.capsules[i].frame, cm.capsules[j].frame) for i, j in cm.pairs}
+        always = {(cm.capsules[i].frame, cm.capsules[j].frame) for i, j in cm.excluded}
+        checked = {(cm.capsules[i].frame, cm.capsules[j].frame) for i, j in cm.pairs} - always
         n = self.model.n_joints
         for fa in range(n + 1):
             for fb in range(fa + 1, n + 1):

@@ -13,6 +13,7 @@ position, and replaces each Euler triple by its rotation matrix: Euler angles ju
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -76,8 +77,13 @@ SELF_MARGIN = 0.005
 """m: the gap :class:`PoseScore` wants between two checked capsules of the arm."""
 BLOCK_MARGIN = 0.003
 """m: the gap :class:`PoseScore` wants between the arm and the block on the way to the goal."""
-PATH_SAMPLES = 5
-"""Points of each step's path (its end excluded) where :class:`PoseScore` checks the block."""
+PATH_TIMES = (0.2, 0.4, 0.6, 0.8, 0.9, 0.95)
+"""Where on each step's path (fractions of its duration; its end is the pose itself)
+:class:`PoseScore` checks the block, the table and the arm's own capsules: denser near the end,
+where the tool settles beside the block."""
+PATH_PAIR_GAP = 0.02
+"""m: the self-collision pairs :class:`PoseScore` checks along the path are those of a capsule
+on the last two links that come within this of each other somewhere in the joint ranges."""
 AXIS_POINTS = 9
 """Points along each capsule's axis that :class:`PoseScore` keeps off the block."""
 
@@ -118,12 +124,15 @@ class PoseScore(nn.Module):
     With block targets, ``table_weight`` also weighs how far the arm would push into the block
     on its way from the observed joints to ``q``: the servos each run at their joint's
     ``max_speed`` until they arrive (the simulator's position control and the safety filter's
-    per-tick step limit both move so), and at :data:`PATH_SAMPLES` points of that path the
-    axis points of every capsule on the last two links must stay :data:`BLOCK_MARGIN` beyond their radius outside
-    the block (a box on the table under the goal's tool point, its half-width the block's
-    circumscribed one, since the goal does not say the block's yaw). The goal itself is 5 mm above the
-    block, so the term only shapes the approach: a step that would sweep the block off its
-    place costs what it pushes in."""
+    per-tick step limit both move so), and at the :data:`PATH_TIMES` of that path the axis
+    points of every capsule on the last two links must stay :data:`BLOCK_MARGIN` beyond their
+    radius outside the block (a box on the table under the goal's tool point, its half-width
+    the block's circumscribed one, since the goal does not say the block's yaw). The goal
+    itself is 5 mm above the block, so the term only shapes the approach: a step that would
+    sweep the block off its place costs what it pushes in. At the same points those capsules
+    must keep ``TABLE_MARGIN`` above the table and ``SELF_MARGIN`` from the capsules they can
+    meet (:data:`PATH_PAIR_GAP`): the safety filter checks the whole path, and refuses a step
+    that passes through the table or the arm on its way to a clear pose."""
 
     cap_a: torch.Tensor
     cap_b: torch.Tensor
@@ -154,6 +163,20 @@ class PoseScore(nn.Module):
         # The capsules of the last two links: those that come down to a block on the table
         # (the others stay above the links that carry the tool).
         self.near = [k for k in self.moving if self.cap_frame[k] >= self.n - 1]
+        near = set(self.near)
+        candidates = [(int(p[0]), int(p[1])) for p in self.pairs if p[0] in near or p[1] in near]
+        self.path_pairs: list[tuple[int, int]] = []
+        if candidates:
+            rng = np.random.default_rng(0)
+            qs = rng.uniform(m.lower, m.upper, size=(2000, m.n_joints))
+            least = col.pair_clearances(qs).min(axis=0)
+            index = {(int(a), int(b)): i for i, (a, b) in enumerate(col.pairs)}
+            self.path_pairs = [p for p in candidates if float(least[index[p]]) < PATH_PAIR_GAP]
+        # The capsules the path cost places, and where the near ones and the pairs are among them.
+        self.path_caps = sorted(near | {k for p in self.path_pairs for k in p})
+        at = {k: i for i, k in enumerate(self.path_caps)}
+        self._path_near = [at[k] for k in self.near]
+        self._path_pairs = [(at[i], at[j]) for i, j in self.path_pairs]
         self.block_half = m.block_size / 2.0 * 2.0 ** 0.5
         self.block_size = m.block_size
         self.table_height = m.table_height
@@ -191,36 +214,54 @@ class PoseScore(nn.Module):
                 gap = segment_distances_torch(a[..., i, :], b[..., i, :], a[..., j, :],
                                               b[..., j, :]) - r[i] - r[j]
                 cost = cost + torch.relu(SELF_MARGIN - gap).sum(-1)
-            if self.block:
-                cost = cost + self.block_cost(obs, q)
+            cost = cost + self.path_cost(obs, q)
             d = d + self.table_weight * cost
         return d
 
     def path(self, q0: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        """Joint angles ``(..., S, n)`` at :data:`PATH_SAMPLES` times of the move from ``q0`` to
-        ``q`` (ends excluded), every joint at its ``max_speed`` until it arrives."""
+        """Joint angles ``(..., S, n)`` at the :data:`PATH_TIMES` of the move from ``q0`` to
+        ``q``, every joint at its ``max_speed`` until it arrives."""
         delta = q - q0
         v = self.speed.to(q.dtype)
         T = (delta.abs() / v).amax(-1, keepdim=True)  # (..., 1) s
-        t = torch.arange(1, PATH_SAMPLES, dtype=q.dtype) / PATH_SAMPLES  # (S,)
+        t = torch.tensor(PATH_TIMES, dtype=q.dtype)  # (S,)
         reach = (T.unsqueeze(-2) * t.unsqueeze(-1)) * v  # (..., S, n) rad
         step = torch.maximum(torch.minimum(delta.unsqueeze(-2), reach), -reach)
         return q0.unsqueeze(-2) + step
 
-    def block_cost(self, obs: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        """How far (m, summed) the capsules push into the block along the path to ``q``."""
+    def path_cost(self, obs: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """What the move from the observed joints to ``q`` costs on its way (m, summed): the
+        last two links' capsules into the block (block targets), below ``TABLE_MARGIN``, and
+        within ``SELF_MARGIN`` of the capsules they can meet."""
         qs = self.path(obs[..., :self.n], q)  # (..., S, n)
-        a, b = self._capsule_points(qs, self.near)  # (..., S, M, 3)
-        u = torch.linspace(0.0, 1.0, AXIS_POINTS, dtype=q.dtype).view(-1, 1)
+        a, b = self._capsule_points(qs, self.path_caps)  # (..., S, C, 3)
+        r = self.cap_r.to(q.dtype)[self.path_caps]
+        near = self._path_near
+        low = torch.minimum(a[..., near, 2], b[..., near, 2]) - r[near]
+        cost = torch.relu(self.table_floor - low).sum(dim=(-1, -2))
+        if self._path_pairs:
+            i = [p[0] for p in self._path_pairs]
+            j = [p[1] for p in self._path_pairs]
+            gap = segment_distances_torch(a[..., i, :], b[..., i, :], a[..., j, :],
+                                          b[..., j, :]) - r[i] - r[j]
+            cost = cost + torch.relu(SELF_MARGIN - gap).sum(dim=(-1, -2))
+        if self.block:
+            cost = cost + self.block_cost(obs, a[..., near, :], b[..., near, :])
+        return cost
+
+    def block_cost(self, obs: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """How far (m, summed) the last two links' capsules (ends ``a``, ``b``,
+        ``(..., S, M, 3)``) push into the block."""
+        u = torch.linspace(0.0, 1.0, AXIS_POINTS, dtype=a.dtype).view(-1, 1)
         pts = a[..., None, :] + u * (b[..., None, :] - a[..., None, :])  # (..., S, M, P, 3)
         goal = obs[..., self.n + 6:self.n + 9]
         z = torch.full_like(goal[..., 2], self.table_height + self.block_size / 2.0)
         centre = torch.stack([goal[..., 0], goal[..., 1], z], dim=-1)
-        half = torch.tensor([self.block_half, self.block_half, self.block_size / 2.0], dtype=q.dtype)
+        half = torch.tensor([self.block_half, self.block_half, self.block_size / 2.0], dtype=a.dtype)
         c = centre[..., None, None, None, :]
         out = torch.relu((pts - c).abs() - half)
         dist = torch.sqrt((out * out).sum(-1) + 1e-12)
-        r = self.cap_r.to(q.dtype)[self.near].unsqueeze(-1)
+        r = self.cap_r.to(a.dtype)[self.near].unsqueeze(-1)
         return torch.relu(BLOCK_MARGIN - (dist - r)).sum(dim=(-1, -2, -3))
 
 

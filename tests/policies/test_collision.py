@@ -152,13 +152,13 @@ def test_filter_refuses_a_step_whose_path_crosses_the_table() -> None:
     col = flt.collision
     rng = np.random.default_rng(1)
     found = None
-    for _ in range(4000):
+    for _ in range(20000):
         a, b = rng.uniform(model.lower, model.upper, size=(2, model.n_joints))
         if flt.collisions(a)[0] or flt.collisions(b)[0]:
             continue
         t = np.linspace(0, 1, 201)[:, None]
         path = a + t * (b - a)
-        if col.clearances(path).min() < -0.005:
+        if col.clearances(path).min() < -0.001:
             found = (a, b)
             break
     assert found is not None
@@ -190,7 +190,7 @@ def test_block_clearance_and_the_path_cost_see_the_block(robot: str) -> None:
     from policies.algos.networks import PoseScore
     from policies.ik import solve_ik
     from policies.targets import target_pose_for_block
-    from policies.task import START_BLOCK_CLEARANCE, ReachTask
+    from policies.task import START_BLOCK_CLEARANCE, START_CLEARANCE, ReachTask
 
     model = load_robot(robot)
     task = ReachTask(model)
@@ -214,8 +214,8 @@ def test_block_clearance_and_the_path_cost_see_the_block(robot: str) -> None:
 
     def cost(q_from: np.ndarray, q_to: np.ndarray) -> float:
         obs = np.concatenate([q_from, np.zeros(6), goal])[None]
-        return float(score.block_cost(torch.tensor(obs, dtype=torch.float32),
-                                      torch.tensor(q_to[None], dtype=torch.float32))[0])
+        return float(score.path_cost(torch.tensor(obs, dtype=torch.float32),
+                                     torch.tensor(q_to[None], dtype=torch.float32))[0])
 
     assert cost(q_above, q_goal) == 0.0  # straight down from above: nothing in the way
     assert cost(q_goal, q_in) > 0.005  # on down into the block
@@ -226,3 +226,4 @@ def test_block_clearance_and_the_path_cost_see_the_block(robot: str) -> None:
     yaws = rng.uniform(-np.pi, np.pi, 64)
     starts = task.sample_start_clear_of(rng, xys, yaws)
     assert np.all(col.block_clearances(starts, xys, yaws) >= START_BLOCK_CLEARANCE)
+    assert np.all(col.clearances(starts).min(axis=-1) >= START_CLEARANCE)
