@@ -109,6 +109,7 @@ from policies.robot import (
     DerivedFrom,
     DHRow,
     RobotModel,
+    ToolPoint,
     load_robot,
     robot_from_dict,
 )
@@ -1007,14 +1008,25 @@ def robot_document(model: RobotModel) -> dict[str, Any]:
                               "roll": _deg(model.target.roll)}
     if model.target.pitch_table:
         target["pitch_table"] = [[_m(r), _deg(p)] for r, p in model.target.pitch_table]
+    if model.target.heading_offset:
+        target["heading_offset"] = _deg(model.target.heading_offset)
     s0 = model.servos[0]
+    # The tool point's offset is folded into the tool row when the file is read: take it out
+    # again, so the written file states it as the original does.
+    oz = model.tool_point.offset[2]
+    geometry: dict[str, Any] = {"link_radius": _m(model.geometry.link_radius),
+                                "density": model.geometry.density,
+                                "servo_mass": model.geometry.servo_mass}
+    if model.geometry.finger_length or model.geometry.finger_radius:
+        geometry["finger"] = {"length": _m(model.geometry.finger_length),
+                              "radius": _m(model.geometry.finger_radius)}
     doc: dict[str, Any] = {
         "format": ROBOT_FORMAT,
         "name": model.name,
         "description": model.description,
         "units": {"angle": "deg", "length": "m"},
         "dh": rows,
-        "tool": {"alpha": _deg(t.alpha), "a": _m(t.a), "d": _m(t.d), "theta": _deg(t.theta)},
+        "tool": {"alpha": _deg(t.alpha), "a": _m(t.a), "d": _m(t.d - oz), "theta": _deg(t.theta)},
         "joints": [{"name": j.name, "lower": _deg(j.lower), "upper": _deg(j.upper),
                     "max_speed": _deg(j.max_speed), "max_effort": j.max_effort}
                    for j in model.joints],
@@ -1024,13 +1036,22 @@ def robot_document(model: RobotModel) -> dict[str, Any]:
                       "y": [_m(v) for v in model.workspace.y]},
         "block": {"size": _m(model.block_size)},
         "target": target,
-        "geometry": {"link_radius": _m(model.geometry.link_radius),
-                     "density": model.geometry.density,
-                     "servo_mass": model.geometry.servo_mass},
+        "geometry": geometry,
         "servos": {"family": s0.family, "model": s0.model, "ticks_per_rev": s0.ticks_per_rev,
                    "map": [{"joint": s.joint, "id": s.id, "direction": s.direction,
                             "zero_ticks": s.zero_ticks} for s in model.servos]},
     }
+    if model.tool_point != ToolPoint():
+        doc["tool_point"] = {"name": model.tool_point.name,
+                             "offset": [_m(v) for v in model.tool_point.offset]}
+    if model.collision:
+        names = model.joint_names
+        doc["collision"] = [{"link": "base" if c.frame == 0 else names[c.frame - 1],
+                             "name": c.name, "a": [_m(v) for v in c.a],
+                             "b": [_m(v) for v in c.b], "radius": _m(c.radius)}
+                            for c in model.collision]
+    if model.sources:
+        doc["sources"] = dict(model.sources)
     return doc
 
 

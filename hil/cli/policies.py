@@ -30,7 +30,9 @@ def _evals(p: Shipped) -> list[dict[str, Any]]:
         r = e.get("result") if isinstance(e, dict) else None
         if not isinstance(r, dict):
             continue
-        env = str(r.get("env", "?")) + (" (block collides)" if r.get("block_collision") else "")
+        env = str(r.get("env", "?"))
+        if env == "pybullet":
+            env += " (block solid)" if r.get("block_collision") else " (block a marker)"
         rows.append({"env": env, "episodes": r.get("episodes"),
                      "success_rate": r.get("success_rate"),
                      "pos_error_mm_p50": (r.get("pos_error_mm") or {}).get("p50"),

@@ -48,7 +48,8 @@ def test_so101_robot_file() -> None:
 
 def test_so101_fk_is_the_urdf_chain_product() -> None:
     """FK against the URDF's own recipe, written out by hand: origin, then Rz(q) per joint
-    (every SO-101 axis is z), then gripperframe_frame and the tool's quarter turn."""
+    (every SO-101 axis is z), then gripperframe_frame, the tool's quarter turn and the tool
+    point's offset (the fixed jaw's end)."""
     m = load_robot("so101")
     origins = [((0.0207909, -0.0230745, 0.0948817), (-3.14159, 6.03684e-16, 1.5708)),
                ((-0.0303992, -0.0182778, -0.0542), (-1.5708, -1.5708, 0.0)),
@@ -56,7 +57,8 @@ def test_so101_fk_is_the_urdf_chain_product() -> None:
                ((-0.1349, 0.0052, 1.65232e-16), (3.2474e-15, 2.86219e-15, -1.5708)),
                ((0.0, -0.0611, 0.0181), (1.5708, -9.38083e-08, 3.14159))]
     tool = (Origin((-0.0079, -0.000218121, -0.0981274), (1.5708, 1.22465e-16, 1.5708)).matrix()
-            @ Origin((0.0, 0.0, 0.0), (math.pi / 2, 0.0, 0.0)).matrix())
+            @ Origin((0.0, 0.0, 0.0), (math.pi / 2, 0.0, 0.0)).matrix()
+            @ Origin((0.0, -0.0022, 0.0063), (0.0, 0.0, 0.0)).matrix())
     rng = np.random.default_rng(3)
     for q in rng.uniform(m.lower, m.upper, size=(20, 5)):
         T = np.eye(4)

@@ -1,6 +1,6 @@
 """The mock and the PyBullet environment before any realism model: digests of their behaviour
-for a fixed seed and fixed traffic, taken on the code as it was before the realism model
-existed. The ``ideal`` realism profile must reproduce them exactly (same wire bytes, same
+for a fixed seed and fixed traffic, taken on the code without a realism model (retaken when
+the simulated arm gained its collision capsules, a solid block and start poses clear of it). The ``ideal`` realism profile must reproduce them exactly (same wire bytes, same
 readings, same simulated time), so adding the model changed nothing for anyone not asking
 for it.
 
@@ -29,13 +29,13 @@ ARM4 = load_robot("arm4")
 # (faults, digest of the readings, digest of the reply frames, simulated clock at the end)
 MOCK_GOLDEN = [
     (FaultConfig(),
-     "6fada08d75135f4d518960477f8992c0b9d6dedfc91faf151108198918669daf",
-     "4cb0da044f29a4a372b4db1f831d4c2343b7683cfb086952d1d96dc3a891b19d", 2.408040000000005),
+     "94dbb0bd364d82c3ae697972223aab9695bdacff958e0bbd1594902ef9b6c8df",
+     "30761dbc45592276f8515b13fc47bb360a4430b63d5c47dc2b1d6e9f45932662", 2.408040000000005),
     (FaultConfig(drop=0.05, corrupt=0.05, encoder_noise=1.5),
-     "2f47dbd46b314258961654624f44bf2d8930f89350d770008632de3073b5cdf2",
-     "d3c209859d8f8365ca5afcb535a896f2505f9235501a1c327b58a7496e5b8d3b", 2.6567900000000026),
+     "30e8b3d262bef413fda6c0022c0d2c35d44d8ec16c1704a4cebc303548a2e391",
+     "b6f85cb6b6b57f63cbec9ad08bb278e09c4b1cf10d221ff131988a1ea0dead05", 2.6567900000000026),
 ]
-ENV_GOLDEN = "2c13ad1d869a004cfad2bff78598f581b469b3eb99e005a195a41129ede646ab"
+ENV_GOLDEN = "7bca88bc1010bea7e47b906fab2154d5c07d32851de981bfb672613f4bc630a5"
 
 
 def _traffic(mock: MockRobot) -> str:

@@ -107,4 +107,8 @@ def test_policies_list_shows_the_sidecar_figures(capsys: pytest.CaptureFixture[s
     assert [c["name"] for c in listed["calibrations"]] == ["arm4-mock"]
     assert main(["policies", "list"]) == 0
     text = capsys.readouterr().out
-    assert "arm4       arm4   fkg-td3" in text and "100.0%   0.47 mm" in text
+    first = sidecar["evals"][0]["result"]
+    assert "arm4       arm4   fkg-td3" in text
+    assert (f"{first['success_rate'] * 100:5.1f}%   {first['pos_error_mm']['p50']:.2f} mm"
+            in text)
+    assert "pybullet (block solid)" in text and "pybullet (block a marker)" in text

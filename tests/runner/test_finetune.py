@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -30,7 +31,7 @@ def _digest(directory: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def parent(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def parent(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """A briefly trained arm4 run, its exported policy, and a worn-arm recording of it. One
     actor head and no table term, as the parents of docs/finetune.md's proof (with the
     three-head default, 300 updates halved the error less: 5.6 -> 3.1 mm)."""
@@ -43,23 +44,28 @@ def parent(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     assert main(["export", "--run", str(run), "--out", str(policy),
                  "--parity-samples", "200"]) == 0
     assert main(["demo", "--policy", str(policy), "--realism", "worn", "--realism-seed", "1",
-                 "--episodes", "3", "--max-steps", "3", "--seed", "5",
+                 "--episodes", "6", "--max-steps", "3", "--seed", "5",
                  "--out", str(d / "worn")]) == 0
-    return {"dir": d, "run": run, "policy": policy, "recording": d / "worn" / "recording"}
+    recording = d / "worn" / "recording"
+    rec = load_run(recording)
+    steps = sum(len(episode_transitions(e.table(), e.status).reward) for e in rec.episodes)
+    # Episodes that time out give 3 steps each; the worn arm lets some succeed sooner.
+    assert len(rec.episodes) == 6 and 12 <= steps <= 18
+    return {"dir": d, "run": run, "policy": policy, "recording": recording, "steps": steps}
 
 
-def test_recomputed_rewards_equal_the_recorded_ones(parent: dict[str, Path]) -> None:
+def test_recomputed_rewards_equal_the_recorded_ones(parent: dict[str, Any]) -> None:
     model = load_robot("arm4")
     task = ReachTask(model, read_config(parent["run"]).task)
     real = real_transitions(task, [parent["recording"]], "fk")
     rec = load_run(parent["recording"])
     recorded = np.concatenate([episode_transitions(e.table(), e.status).reward
                                for e in rec.episodes])
-    assert len(real) == len(recorded) == 9  # 3 episodes of 3 steps
+    assert len(real) == len(recorded) == parent["steps"]
     np.testing.assert_allclose(real.reward, recorded, rtol=1e-9, atol=1e-9)
 
 
-def test_the_camera_judge_rewards_the_observed_tool(parent: dict[str, Path],
+def test_the_camera_judge_rewards_the_observed_tool(parent: dict[str, Any],
                                                      tmp_path: Path) -> None:
     """Judged by camera, a step's reward comes from the tool pose the marker gave; a
     recording without a single observation is refused, saying so."""
@@ -67,7 +73,7 @@ def test_the_camera_judge_rewards_the_observed_tool(parent: dict[str, Path],
     task = ReachTask(model, read_config(parent["run"]).task)
     fk_judged = real_transitions(task, [parent["recording"]], "fk")
     cam = real_transitions(task, [parent["recording"]], "camera")
-    assert len(cam) == len(fk_judged) == 9  # the marker was seen after every step
+    assert len(cam) == len(fk_judged) == parent["steps"]  # the marker was seen after every step
     assert not np.allclose(cam.reward, fk_judged.reward)  # a worn arm: FK is not the tool
     rec = load_run(parent["recording"])
     seen = np.concatenate([episode_transitions(e.table(), e.status).next_p_obs
@@ -80,13 +86,13 @@ def test_the_camera_judge_rewards_the_observed_tool(parent: dict[str, Path],
 
 
 def test_finetune_learns_the_arm_keeps_the_recording_and_names_its_lineage(
-        parent: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+        parent: dict[str, Any], capsys: pytest.CaptureFixture[str]) -> None:
     before = _digest(parent["recording"])
     out = parent["dir"] / "runs" / "arm4-ft"
     assert main(["finetune", "--run", str(parent["run"]), "--episodes",
                  str(parent["recording"]), "--out", str(out), "--arrival", "--updates", "300",
                  "--no-progress"]) == 0
-    assert "on 9 recorded steps of 3 episodes" in capsys.readouterr().out
+    assert f"on {parent['steps']} recorded steps of 6 episodes" in capsys.readouterr().out
     assert _digest(parent["recording"]) == before  # recordings are only read
     lineage = json.loads((out / "lineage.json").read_text())
     assert lineage["parent"]["run_id"] == run_id(parent["run"])
@@ -130,7 +136,7 @@ def test_finetune_learns_the_arm_keeps_the_recording_and_names_its_lineage(
     (["--robot", "arm7"], "planning robot 'arm7'"),
     ([], "give a budget"),
 ])
-def test_finetune_refusals_name_the_problem(parent: dict[str, Path], argv: list[str],
+def test_finetune_refusals_name_the_problem(parent: dict[str, Any], argv: list[str],
                                             message: str, capsys: pytest.CaptureFixture[str]
                                             ) -> None:
     base = {"--run": str(parent["run"]), "--episodes": str(parent["recording"]),
@@ -145,19 +151,22 @@ def test_finetune_refusals_name_the_problem(parent: dict[str, Path], argv: list[
     assert not (parent["dir"] / "refused" / "config.json").exists()
 
 
-def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Path],
+def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Any],
                                              capsys: pytest.CaptureFixture[str]) -> None:
     out = parent["dir"] / "improve"
     argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
             "--runs", str(parent["dir"] / "runs"), "--mock", "--realism", "worn",
-            "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "4",
+            "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "6",
             "--max-steps", "3", "--updates", "30", "--out", str(out)]
     assert main(argv) == 0
     table = capsys.readouterr().out
     state = json.loads((out / "improve.json").read_text())
     assert [r["round"] for r in state["rounds"]] == [0, 1]
-    assert state["rounds"][0]["learned"]["transitions"] == 12
-    assert state["rounds"][1]["session"]["episodes"] == 4
+    session = state["rounds"][0]["session"]
+    assert session["episodes"] == 6
+    assert state["rounds"][0]["learned"]["transitions"] == round(session["episodes"]
+                                                                 * session["mean_steps"])
+    assert state["rounds"][1]["session"]["episodes"] == 6
     assert (out / "round-1" / "policy.onnx").is_file()
     assert "round-1/policy.onnx" in table
     # Everything is done: the same command runs nothing and prints the same rounds.
@@ -176,7 +185,7 @@ def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Path],
     assert "strategy: 'both' then, 'finetune' now" in capsys.readouterr().err
 
 
-def test_improve_needs_the_policys_run(parent: dict[str, Path],
+def test_improve_needs_the_policys_run(parent: dict[str, Any],
                                        capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
                  "--runs", str(parent["dir"] / "nothing"), "--mock", "--rounds", "1",
@@ -238,7 +247,7 @@ def test_a_corrupt_episode_is_refused_by_name(tmp_path: Path) -> None:
         real_transitions(task, [tmp_path / "rec"], "fk")
 
 
-def test_improve_after_a_safe_stop(parent: dict[str, Path], monkeypatch: pytest.MonkeyPatch,
+def test_improve_after_a_safe_stop(parent: dict[str, Any], monkeypatch: pytest.MonkeyPatch,
                                    capsys: pytest.CaptureFixture[str]) -> None:
     """A session that ends in a safe stop stops improve (exit 3) unless --go-on-after-stop,
     which learns from what the session recorded and notes the stop."""
@@ -260,7 +269,7 @@ def test_improve_after_a_safe_stop(parent: dict[str, Path], monkeypatch: pytest.
     monkeypatch.setattr(improve, "_session", session)
     out = parent["dir"] / "improve-stop"
     argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]), "--run",
-            str(parent["run"]), "--mock", "--rounds", "1", "--episodes-per-round", "3",
+            str(parent["run"]), "--mock", "--rounds", "1", "--episodes-per-round", "6",
             "--updates", "20", "--out", str(out)]
     assert main(argv) == 3
     assert "--go-on-after-stop" in capsys.readouterr().err
@@ -269,12 +278,14 @@ def test_improve_after_a_safe_stop(parent: dict[str, Path], monkeypatch: pytest.
     calls.clear()
     assert main([*argv, "--go-on-after-stop"]) == 0
     state = json.loads((out / "improve.json").read_text())
-    assert state["rounds"][0]["session"]["safe_stops"] == ["safety filter refused"]
-    assert state["rounds"][0]["learned"]["transitions"] == 9
+    session = state["rounds"][0]["session"]
+    assert session["safe_stops"] == ["safety filter refused"]
+    assert state["rounds"][0]["learned"]["transitions"] == round(session["episodes"]
+                                                                 * session["mean_steps"])
     assert list((out / "round-0").glob("session.incomplete-*"))  # the cut-off one, kept aside
 
 
-def test_probe_recordings_serve_identification_only(parent: dict[str, Path],
+def test_probe_recordings_serve_identification_only(parent: dict[str, Any],
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     """A probe session's recording (``demo --probe``) notes the probe; it is refused as
     episodes to learn from, fitted by the arrival model beside them, and named in the
@@ -303,14 +314,14 @@ def test_probe_recordings_serve_identification_only(parent: dict[str, Path],
     assert main([*base, "--arrival", "--out", str(out)]) == 0
     assert _digest(recording) == before
     lineage = json.loads((out / "lineage.json").read_text())
-    assert lineage["transitions"] == 9  # the reach steps only are transitions
+    assert lineage["transitions"] == parent["steps"]  # the reach steps only are transitions
     assert lineage["probes"]["steps"] == steps and lineage["probes"]["episodes"] == 2
     assert {Path(f["path"]).name: f["sha256"] for f in lineage["probes"]["episode_files"]} \
         == {k: v for k, v in before.items() if k.startswith("episode_")}
-    assert steps <= lineage["arrival"]["samples"] <= 9 + steps  # repeated steps count once
+    assert steps <= lineage["arrival"]["samples"] <= parent["steps"] + steps  # repeats once
 
 
-def test_improve_starts_with_a_probe_session(parent: dict[str, Path],
+def test_improve_starts_with_a_probe_session(parent: dict[str, Any],
                                              capsys: pytest.CaptureFixture[str]) -> None:
     out = parent["dir"] / "improve-probe"
     argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
