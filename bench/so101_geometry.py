@@ -15,8 +15,9 @@ meshes (the commit ``policies/robots/so101.yaml`` was copied from):
    link's solid, voxelized at ``--voxel`` m);
 5. the wrist camera mount (``Optional/SO101_Wrist_Cam_Hex-Nut_Mount_32x32_UVC_Module``): its
    size, and the capsule that stands for it;
-6. bounding capsules of every link (each contains every vertex of its part: radius = largest
-   vertex distance to the segment), printed as the robot file's ``collision:`` block;
+6. bounding capsules of every part (each contains every vertex of its part: radius = largest
+   vertex distance to the segment; one per part by default), printed as the robot file's
+   ``collision:`` block;
 7. a summary for the docs.
 
 Get the meshes (a clone of https://github.com/TheRobotStudio/SO-ARM100, Apache-2.0)::
@@ -787,7 +788,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--urdf-dir", type=Path, default=Path("/tmp/so101"))
     ap.add_argument("--stops", action="store_true", help="sweep the hard stops (slow)")
     ap.add_argument("--voxel", type=float, default=0.0005)
-    ap.add_argument("--capsules", type=int, default=3, help="most capsules per link")
+    ap.add_argument("--capsules", type=int, default=1,
+                    help="most capsules per part (1, as so101.yaml: a capsule around the whole "
+                         "mesh holds its convex hull, which pybullet collides; more are tighter "
+                         "but their union misses the hull between them)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
