@@ -1,9 +1,10 @@
 """The safety filter against pybullet's contact check: random commands, judged on the meshes.
 
 For each robot, ``--commands`` random commands go through :class:`hil.safety.SafetyFilter`
-the way the runner sends them: a random goal within the joint limits is chased one filtered
-tick at a time (step-limited), a new goal drawn when it is reached, when the filter refuses a
-tick, or after ``--chase`` ticks. Every path the filter lets through (from the previous
+the way the runner sends them: a random goal within the joint limits (one whose own pose is
+clear of the table and the arm, so the walk does not sit at the table refusing most goals) is
+chased one filtered tick at a time (step-limited), a new goal drawn when it is reached, when
+the filter refuses a tick, or after ``--chase`` ticks. Every path the filter lets through (from the previous
 command to the new one, at ``--substeps`` points) is set in a PyBullet DIRECT world holding the
 robot's URDF and the table plane, and judged by pybullet's own contact check: any point where
 two links that are not joined by a joint (nor in contact in every pose: the printed parts that
@@ -117,6 +118,17 @@ class Judge:
         pb.disconnect(physicsClientId=self.c)
 
 
+def clear_goal(safety: SafetyFilter, rng: np.random.Generator, tries: int = 200) -> np.ndarray:
+    """A random joint vector within the limits whose pose is itself clear (where an arm may
+    be sent): the way there is what the filter has to judge."""
+    model = safety.model
+    for _ in range(tries):
+        goal = rng.uniform(model.lower, model.upper)
+        if not safety.collisions(goal)[0]:
+            return goal
+    return goal
+
+
 def run_robot(name: str, commands: int, substeps: int, chase: int, urdf: Path | None,
               seed: int) -> dict[str, Any]:
     model = load_robot(name)
@@ -137,7 +149,7 @@ def run_robot(name: str, commands: int, substeps: int, chase: int, urdf: Path | 
     t0 = time.perf_counter()
     for k in range(commands):
         if left == 0 or np.allclose(q, goal):
-            goal = rng.uniform(model.lower, model.upper)
+            goal = clear_goal(safety, rng)
             left = chase
         out = safety.filter(goal, q)
         left -= 1

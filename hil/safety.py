@@ -94,7 +94,7 @@ def default_workspace_margin(model: RobotModel) -> float:
     reach, swings the tool ~0.16 m beyond the rectangle's far edge, and its shipped policy, from
     the start poses of its test set (home with 0.3 rad of noise), up to 0.488 m (median 0.31 m;
     the step-limited path, ``bench/bench_collision.py --policies``): half the reach, 0.49 m, was
-    chosen to admit that; arm4 stays within 0.15 m.
+    chosen to admit that (arm4: 0.166 m; it stays within 0.15 m).
     """
     return max(0.15, 0.5 * model.reach)
 

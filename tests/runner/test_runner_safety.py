@@ -158,7 +158,7 @@ def test_default_margin_lets_arm7_go_home_from_a_top_down_reach() -> None:
     # beyond the workspace rectangle's far edge; the default margin (half the reach for a
     # large arm) admits it, while the tool box still refuses a tool far off to the side.
     model = load_robot("arm7")
-    assert default_workspace_margin(load_robot("arm4")) == pytest.approx(0.15)
+    assert default_workspace_margin(load_robot("arm4")) == pytest.approx(0.5 * 0.3315)
     assert default_workspace_margin(model) == pytest.approx(0.5 * 0.9799)
     filt = SafetyFilter(model)
     q_reach = solve_ik(model, target_pose_for_block(model, np.array([0.4, 0.0]), 0.3), model.home_q)
