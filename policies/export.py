@@ -72,17 +72,50 @@ def tool_point_metadata(model: RobotModel) -> dict[str, Any]:
             "table_height_m": model.table_height, "tip_height_m": model.target.tip_height}
 
 
+MAX_PARITY_SAMPLES = 1_000_000
+"""The most observations a parity check may take (a million: about 0.2 GB for arm7)."""
+
+
+def check_out(out: Path) -> None:
+    """Refuse an ``out`` an export must not write: not an ``.onnx`` name, or an existing file
+    that is not an fkdrl policy (a run's checkpoint, a recording, anything else): an export
+    replaces only an earlier export."""
+    out = Path(out)
+    if out.suffix != ".onnx":
+        raise ExportError(f"--out {out}: an export writes one ONNX graph; name a file ending in "
+                          f".onnx (got {out.suffix or 'no suffix'!r})")
+    if out.is_dir():
+        raise ExportError(f"--out {out} is a folder; name the .onnx file to write")
+    if out.exists():
+        import onnx
+
+        try:
+            props = {p.key: p.value for p in onnx.load(str(out), load_external_data=False)
+                     .metadata_props}
+        except Exception:  # any unreadable file is "not a policy"
+            props = {}
+        if "fkdrl.format" not in props:
+            raise ExportError(f"--out {out} exists and is not an fkdrl policy: an export "
+                              "replaces only an earlier export; move it away or name another "
+                              "file")
+
+
 def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorithm: str,
                   run_id: str, env: str, step: Any, versions: dict[str, str],
                   parity_samples: int = 10_000,
                   lineage: dict[str, Any] | None = None,
                   stage: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Write ``out`` and return ``{"bytes", "parity_max_abs_diff", "parity_samples"}``;
+    """Write ``out`` (checked by :func:`check_out`; nothing is left behind if it fails or is
+    interrupted) and return ``{"bytes", "parity_max_abs_diff", "parity_samples"}``;
     ``stage(name)`` is told each step as it starts (``graph``, ``parity``)."""
     import onnx
 
     from policies.algos.networks import PolicyGraph
 
+    check_out(out)
+    if not 1 <= parity_samples <= MAX_PARITY_SAMPLES:
+        raise ExportError(f"parity samples must be 1 to {MAX_PARITY_SAMPLES:,}, "
+                          f"got {parity_samples:,}")
     if stage is not None:
         stage("graph")
     graph = PolicyGraph(actor, task).eval()
@@ -105,26 +138,22 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(out.suffix + ".tmp")
-    onnx.save(model_proto, str(tmp))
-
-    # Parity: the file as the robot will load it, against the torch graph.
-    if stage is not None:
-        stage("parity")
-    obs = parity_observations(task, parity_samples)
-    with torch.no_grad():
-        ref = graph(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
-    try:
-        loaded = OnnxPolicy.load(tmp, task.model)
-        got = loaded.act_batch(obs)
-    except Exception:
+    try:  # whatever ends it (an error, Ctrl-C), no half-written file stays behind
+        onnx.save(model_proto, str(tmp))
+        # Parity: the file as the robot will load it, against the torch graph.
+        if stage is not None:
+            stage("parity")
+        obs = parity_observations(task, parity_samples)
+        with torch.no_grad():
+            ref = graph(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
+        got = OnnxPolicy.load(tmp, task.model).act_batch(obs)
+        diff = float(np.max(np.abs(got - ref)))
+        if not diff < PARITY_TOL:
+            raise ExportError(f"parity check failed: max |onnx - torch| = {diff:.3e} rad "
+                              f"(tolerance {PARITY_TOL:g})")
+        tmp.replace(out)
+    finally:
         tmp.unlink(missing_ok=True)
-        raise
-    diff = float(np.max(np.abs(got - ref)))
-    if not diff < PARITY_TOL:
-        tmp.unlink(missing_ok=True)
-        raise ExportError(f"parity check failed: max |onnx - torch| = {diff:.3e} rad "
-                          f"(tolerance {PARITY_TOL:g})")
-    tmp.replace(out)
     return {"bytes": out.stat().st_size, "parity_max_abs_diff": diff,
             "parity_samples": parity_samples}
 
@@ -137,6 +166,7 @@ def export_run(run_dir: Path, out: Path, parity_samples: int = 10_000,
                stage: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Export the best actor of ``run_dir`` (``actor.pt``) to ``out``; ``stage(name)`` is
     told each of :data:`EXPORT_STAGES` as it starts."""
+    check_out(out)  # before anything is loaded: a refused --out costs nothing
     if stage is not None:
         stage("load")
     from policies.algos.run_dir import load_actor, load_run_robot, read_config, run_id

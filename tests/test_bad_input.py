@@ -364,6 +364,11 @@ CASES: dict[str, Case] = {
                         "not a weights-only file, refused"),
     "export-parity": Case(_args("export", "--run", "{evil_run}", "--out", "{root}/x.onnx",
                                 "--parity-samples", "0"), "--parity-samples"),
+    "export-parity-huge": Case(_args("export", "--run", "{evil_run}", "--out", "{root}/x.onnx",
+                                     "--parity-samples", "10000000"), "--parity-samples"),
+    "export-over-checkpoint": Case(_args("export", "--run", "{evil_run}", "--out",
+                                         "{evil_run}/actor.pt"),
+                                   "an export writes one ONNX graph; name a file ending in .onnx"),
     # run and demo
     "run-rate-inf": Case(_run("--rate", "inf"),
                          "--rate: expected a number in [1, 1000] Hz, got inf"),

@@ -120,8 +120,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                                     "scaling) as one ONNX graph with fkdrl metadata, and check "
                                     "parity with the torch actor on 10,000 observations.")
     ex.add_argument("--run", type=Path, required=True, help="run directory written by fkdrl train")
-    ex.add_argument("--out", type=out_file, required=True, help="ONNX file to write")
-    ex.add_argument("--parity-samples", type=integer(1, 10_000_000), default=10_000,
+    ex.add_argument("--out", type=out_file, required=True,
+                    help="ONNX file to write (.onnx); an existing file is replaced only if it "
+                         "is an earlier fkdrl export")
+    ex.add_argument("--parity-samples", type=integer(1, 1_000_000), default=10_000,
                     help="observations on which the ONNX graph must match the torch actor")
     ex.set_defaults(func=cmd_export, extra="train")
 

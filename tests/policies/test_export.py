@@ -121,3 +121,32 @@ def test_act_checks_its_input(tmp_path: Path) -> None:
     bad[3] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         pol.act(bad)
+
+
+def test_export_replaces_only_an_earlier_export(tmp_path: Path) -> None:
+    """Nothing but an fkdrl policy is overwritten, the name must say .onnx, and a failed or
+    interrupted export leaves nothing behind."""
+    from policies.export import ExportError, export_policy
+
+    path, actor, task = _export(tmp_path, "arm4")
+    kw = {"algorithm": "fkg-td3", "run_id": "again", "env": "fk", "step": StepSemantics(),
+          "versions": {}, "parity_samples": 100}
+    export_policy(actor, task, path, **kw)  # an earlier export: replaced
+    assert OnnxPolicy.load(path, task.model).metadata.run_id == "again"
+    checkpoint = tmp_path / "checkpoint.onnx"
+    checkpoint.write_bytes(b"torch checkpoint bytes")
+    with pytest.raises(ExportError, match=r"exists and is not an fkdrl policy"):
+        export_policy(actor, task, checkpoint, **kw)
+    assert checkpoint.read_bytes() == b"torch checkpoint bytes"
+    with pytest.raises(ExportError, match=r"ending in \.onnx \(got '\.pt'\)"):
+        export_policy(actor, task, tmp_path / "checkpoint.pt", **kw)
+    with pytest.raises(ExportError, match=r"parity samples must be 1 to 1,000,000"):
+        export_policy(actor, task, tmp_path / "big.onnx", **{**kw, "parity_samples": 10**7})
+
+    def interrupted(name: str) -> None:
+        if name == "parity":
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        export_policy(actor, task, tmp_path / "cut.onnx", stage=interrupted, **kw)
+    assert not list(tmp_path.glob("cut.onnx*"))
