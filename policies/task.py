@@ -34,7 +34,8 @@ rewards (``r_b <= 1``, ``|r_a| ~ 0.1``) so that finishing at once beats lingerin
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Literal
+from functools import cached_property
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -50,6 +51,9 @@ from policies.kinematics import (
 )
 from policies.robot import RobotModel
 from policies.targets import sample_blocks, target_pose_for_block
+
+if TYPE_CHECKING:
+    from policies.collision import CollisionModel
 
 POSE_FIELDS = ("x", "y", "z", "heading", "pitch", "roll")
 DistanceVariant = Literal["geodesic", "raw_euler"]
@@ -247,6 +251,14 @@ class ReachTask:
         out: FloatArray = np.clip(q, self.lower, self.upper)
         return out
 
+    @cached_property
+    def collision(self) -> CollisionModel:
+        """The robot's collision capsules (:class:`policies.collision.CollisionModel`), built
+        once per task."""
+        from policies.collision import CollisionModel
+
+        return CollisionModel(self.model)
+
     def sample_start_clear_of(self, rng: np.random.Generator, xy: npt.ArrayLike,
                               yaw: npt.ArrayLike, q: FloatArray | None = None,
                               tries: int = 100) -> FloatArray:
@@ -255,13 +267,9 @@ class ReachTask:
         stands :data:`START_BLOCK_CLEARANCE` clear of its block (a person puts the block down
         beside the arm, not through it) and :data:`START_CLEARANCE` clear of the table and of
         itself (a pose the arm can stand in, and the runner start from)."""
-        from policies.collision import CollisionModel
-
         p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         y = np.asarray(yaw, dtype=np.float64).reshape(-1)
-        col = self.__dict__.get("_collision")
-        if col is None:
-            col = self._collision = CollisionModel(self.model)
+        col = self.collision
         q = self.sample_start(rng, len(p)) if q is None else np.array(q, dtype=np.float64)
         for _ in range(tries):
             bad = np.flatnonzero((col.block_clearances(q, p, y) < START_BLOCK_CLEARANCE)
