@@ -779,8 +779,8 @@ def camera_capsule(mount: FloatArray, tips: JawTips) -> Fit:
 
 
 def _fmt(v: FloatArray) -> str:
-    return "[" + ", ".join(f"{x:.4f}".rstrip("0").rstrip(".").replace("-0", "-0") or "0"
-                           for x in v) + "]"
+    """A vector as the robot file writes it: 4 decimals, trailing zeros dropped."""
+    return "[" + ", ".join(f"{x:.4f}".rstrip("0").rstrip(".") or "0" for x in v) + "]"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
