@@ -106,7 +106,8 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
                   lineage: dict[str, Any] | None = None,
                   stage: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Write ``out`` (checked by :func:`check_out`; nothing is left behind if it fails or is
-    interrupted) and return ``{"bytes", "parity_max_abs_diff", "parity_samples"}``;
+    interrupted) and return ``{"bytes", "parity_max_abs_diff", "parity_samples",
+    "parity_head_ties"}`` (:func:`parity`);
     ``stage(name)`` is told each step as it starts (``graph``, ``parity``)."""
     import onnx
 
@@ -147,15 +148,57 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
         with torch.no_grad():
             ref = graph(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
         got = OnnxPolicy.load(tmp, task.model).act_batch(obs)
-        diff = float(np.max(np.abs(got - ref)))
-        if not diff < PARITY_TOL:
-            raise ExportError(f"parity check failed: max |onnx - torch| = {diff:.3e} rad "
-                              f"(tolerance {PARITY_TOL:g})")
+        diff, ties = parity(graph, obs, ref, got)
         tmp.replace(out)
     finally:
         tmp.unlink(missing_ok=True)
     return {"bytes": out.stat().st_size, "parity_max_abs_diff": diff,
-            "parity_samples": parity_samples}
+            "parity_samples": parity_samples, "parity_head_ties": ties}
+
+
+HEAD_TIE_TOL = 1e-6
+"""m: how close two heads of a several-headed actor must score for the exported graph to
+choose either (:func:`parity`). Their scores are sums of float32 terms of up to a metre, whose
+rounding (a few 1e-8) torch and onnxruntime order differently."""
+
+
+def parity(graph: torch.nn.Module, obs: FloatArray, ref: FloatArray, got: FloatArray
+           ) -> tuple[float, int]:
+    """Check the ONNX actions ``got`` against the torch graph's ``ref`` on ``obs``; return
+    ``(max |got - ref| over the observations where the two chose the same head, how many
+    chose another head equally good)``, or raise :class:`ExportError`.
+
+    An actor with several heads chooses the head whose joints reach the goal best (an
+    argmin): where two heads score within :data:`HEAD_TIE_TOL` of each other, onnxruntime may
+    choose the other one, and its action is that head's, to the tolerance. Anything else is a
+    parity failure."""
+    err = np.max(np.abs(got - ref), axis=-1)
+    off = np.flatnonzero(~(err < PARITY_TOL))
+    ties = 0
+    actor = getattr(graph, "actor", None)
+    if off.size and getattr(actor, "heads", 1) > 1:
+        from policies.algos.networks import Actor
+
+        assert isinstance(actor, Actor)
+        o = torch.as_tensor(obs[off], dtype=torch.float32)
+        with torch.no_grad():
+            heads = actor.all_heads(actor.features(o))  # (k, heads, n) in [-1, 1]
+            costs = actor.head_costs(o, heads).numpy().astype(np.float64)
+            q = (actor.q_mid + actor.q_half * heads.clamp(-1.0, 1.0)).numpy()  # (k, heads, n) rad
+        match = np.max(np.abs(q - got[off][:, None, :]), axis=-1) < PARITY_TOL  # (k, heads)
+        close = costs - costs.min(axis=-1, keepdims=True) < HEAD_TIE_TOL
+        tie = (match & close).any(axis=-1)
+        ties = int(tie.sum())
+        off = off[~tie]
+    if off.size:
+        i = int(off[np.argmax(err[off])])
+        raise ExportError(f"parity check failed: max |onnx - torch| = {err[i]:.3e} rad "
+                          f"(tolerance {PARITY_TOL:g}) at {off.size} of {len(obs):,} "
+                          f"observations, the worst number {i}")
+    same = np.ones(len(obs), dtype=bool)
+    if ties:
+        same[np.flatnonzero(~(err < PARITY_TOL))] = False
+    return float(np.max(err[same])) if same.any() else 0.0, ties
 
 
 EXPORT_STAGES = ("load", "graph", "parity")

@@ -32,7 +32,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -56,6 +56,9 @@ from policies.episodes import (
 )
 from policies.robot import RobotModel
 from policies.task import ReachTask
+
+if TYPE_CHECKING:
+    from policies.algos.trainer import Progress
 
 JUDGES = ("fk", "camera")
 LINEAGE_FILE = "lineage.json"
@@ -247,12 +250,13 @@ def _config(parent_cfg: TrainConfig, robot: RobotModel, algo: str | None,
 def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Path, *,
              robot: RobotModel | None = None, algo: str | None = None,
              settings: FinetuneSettings | None = None, updates: int | None = None,
-             minutes: float | None = None, progress: bool = True,
+             minutes: float | None = None, progress: bool | Progress = True,
              probes: Sequence[str | Path] = ()) -> dict[str, Any]:
     """Fine-tune run ``parent`` on ``recordings`` into the new run directory ``out`` (see the
     module docstring). ``probes``: probe recordings (``fkdrl run --probe``), fitted by the
     arrival model beside the recorded steps and not learnt from as transitions. Budget:
-    ``updates`` gradient updates and/or ``minutes``. Returns the new run's summary (with
+    ``updates`` gradient updates and/or ``minutes``; ``progress`` as
+    :meth:`policies.algos.trainer.Trainer.run` takes it. Returns the new run's summary (with
     ``lineage``)."""
     from policies.algos.buffer import ReplayBuffer
     from policies.algos.trainer import Trainer, versions

@@ -88,7 +88,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--run", type=Path, default=None,
                    help="its training run directory (default: found by the policy's run id)")
     p.add_argument("--runs", type=Path, default=Path("runs"),
-                   help="where to look for that run")
+                   help="where to look for that run; where it is not found (a shipped "
+                        "policy), round 0 starts from a run made from the policy file: its "
+                        "actor, with critics warmed up in the planning model")
+    p.add_argument("--warmup-updates", type=integer(1, 10**6), default=2000,
+                   help="critic updates of that warm-up")
     p.add_argument("--rounds", type=integer(1, 50), default=3,
                    help="learning rounds")
     p.add_argument("--episodes-per-round", type=integer(1, 1000), default=10,
@@ -178,7 +182,7 @@ def _load_state(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
     return state
 
 
-def _find_run(args: argparse.Namespace) -> Path:
+def _find_run(args: argparse.Namespace) -> Path | None:
     from policies.algos.run_dir import RunDirError, run_id
     from policies.onnx_policy import OnnxPolicy, PolicyLoadError
 
@@ -196,9 +200,48 @@ def _find_run(args: argparse.Namespace) -> Path:
                 return cfg.parent
         except RunDirError:
             continue
-    raise CliError(f"the training run of {args.policy} (fkdrl.run_id {wanted!r}) is not under "
-                   f"{args.runs}/: fine-tuning continues that run (its checkpoint.pt); pass "
-                   "--run DIR, or train one and export it")
+    return None
+
+
+def _start_run(args: argparse.Namespace, state: dict[str, Any], note: Any, save: Any) -> Path:
+    """The run round 0 fine-tunes: the policy's own training run where it is at hand
+    (``--run``, or found under ``--runs`` by its run id), else one made from the policy file
+    (:mod:`policies.from_policy`), once, in ``start/run``."""
+    found = _find_run(args)
+    if found is not None:
+        return found
+    from policies.from_policy import FromPolicyError, run_from_policy
+
+    run = args.out / "start" / "run"
+    if state.get("start") is not None and (run / "checkpoint.pt").is_file():
+        return run
+    partial = args.out / "start" / "run.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    note(f"start: {args.policy}'s training run is not under {args.runs}/: making one from the "
+         f"policy (its actor; critics warmed up in the planning model, "
+         f"{args.warmup_updates} updates)")
+    t0 = time.monotonic()
+
+    def progress(p: dict[str, Any]) -> None:
+        frac, left = p.get("fraction"), p.get("seconds_left")
+        note(f"  warming up the critics {0 if frac is None else frac * 100:3.0f}%"
+             + ("" if left is None else f", {left / 60:.1f} min left"))
+
+    try:
+        summary = run_from_policy(args.policy, args.robot, partial,
+                                  warmup_updates=args.warmup_updates, progress=progress)
+    except FromPolicyError as err:
+        raise CliError(f"--policy: {err}; or pass its training run with --run DIR") from err
+    if run.exists():
+        shutil.rmtree(run)
+    partial.rename(run)
+    note(f"  made {run} in {time.monotonic() - t0:.0f} s (the policy's actor: "
+         f"{summary['lineage']['from_policy']['parity_max_abs_diff']:.1e} rad from the file)")
+    state["start"] = {"run": str(run.relative_to(args.out)), "policy": str(args.policy),
+                      "warmup_updates": args.warmup_updates}
+    save()
+    return run
 
 
 # -- one session ------------------------------------------------------------------------------
@@ -292,40 +335,64 @@ def _identify(args: argparse.Namespace, recordings: list[Path], rd: Path,
 
 
 def _learn(args: argparse.Namespace, state: dict[str, Any], r: int, parent: Path,
-           note: Any) -> dict[str, Any]:
-    from policies.export import export_run
+           note: Any, save: Any) -> dict[str, Any]:
+    """Round ``r``'s learning, in two phases each noted in the round when done (so a failure
+    in the second keeps the first): identify and fine-tune (``tuned``), then export."""
+    from policies.export import ExportError, export_run
     from policies.finetune import FinetuneSettings, finetune
 
     out = args.out
+    entry = state["rounds"][r]
     rd = out / f"round-{r}"
-    recordings = [out / e["session"]["recording"] for e in state["rounds"][:r + 1]]
-    probes = [out / e["probe"]["recording"] for e in state["rounds"][:r + 1] if e.get("probe")]
-    identify = args.strategy in ("identify", "both")
-    what: dict[str, Any] = {}
-    robot = args.robot
-    if identify:
-        robot, what = _identify(args, recordings + probes, rd, note)
-    settings = FinetuneSettings(judge=args.judge, arrival=identify,
-                                real_ratio=0.0 if args.strategy == "identify" else 0.25)
-    partial = rd / "run.partial"
-    if partial.exists():
-        shutil.rmtree(partial)
-    t0 = time.monotonic()
-    summary = finetune(parent, recordings, partial, robot=robot, algo=args.algo,
-                       settings=settings, updates=args.updates, progress=False, probes=probes)
     run = rd / "run"
-    if run.exists():
-        shutil.rmtree(run)
-    partial.rename(run)
+    tuned = entry.get("tuned")
+    if tuned is None or not (run / "actor.pt").is_file():
+        recordings = [out / e["session"]["recording"] for e in state["rounds"][:r + 1]]
+        probes = [out / e["probe"]["recording"] for e in state["rounds"][:r + 1]
+                  if e.get("probe")]
+        identify = args.strategy in ("identify", "both")
+        what: dict[str, Any] = {}
+        robot = args.robot
+        if identify:
+            robot, what = _identify(args, recordings + probes, rd, note)
+        settings = FinetuneSettings(judge=args.judge, arrival=identify,
+                                    real_ratio=0.0 if args.strategy == "identify" else 0.25)
+        partial = rd / "run.partial"
+        if partial.exists():
+            shutil.rmtree(partial)
+        t0 = time.monotonic()
+
+        def progress(p: dict[str, Any]) -> None:
+            # A line every log_seconds, also when the output goes to a file.
+            frac, left = p.get("fraction"), p.get("seconds_left")
+            note(f"  fine-tuning {0 if frac is None else frac * 100:3.0f}%"
+                 + ("" if left is None else f", {left / 60:.1f} min left"))
+
+        summary = finetune(parent, recordings, partial, robot=robot, algo=args.algo,
+                           settings=settings, updates=args.updates, progress=progress,
+                           probes=probes)
+        if run.exists():
+            shutil.rmtree(run)
+        partial.rename(run)
+        note(f"  fine-tuned {summary['updates']} updates on {summary['lineage']['transitions']} "
+             f"recorded steps in {time.monotonic() - t0:.0f} s -> {run}")
+        tuned = {**what, "run": str(run.relative_to(out)),
+                 "robot": robot.source.removeprefix("builtin:"),
+                 "transitions": summary["lineage"]["transitions"], "updates": summary["updates"]}
+        entry["tuned"] = tuned
+        save()
     nxt = out / f"round-{r + 1}"
     nxt.mkdir(parents=True, exist_ok=True)
-    export_run(run, nxt / "policy.onnx")
-    note(f"  fine-tuned {summary['updates']} updates on {summary['lineage']['transitions']} "
-         f"recorded steps in {time.monotonic() - t0:.0f} s -> {nxt / 'policy.onnx'}")
-    return {**what, "run": str(run.relative_to(out)),
-            "robot": robot.source.removeprefix("builtin:"),
-            "policy": str((nxt / "policy.onnx").relative_to(out)),
-            "transitions": summary["lineage"]["transitions"], "updates": summary["updates"]}
+    try:
+        export_run(run, nxt / "policy.onnx")
+    except ExportError as err:
+        raise CliError(f"round {r}: the fine-tuned run {run} did not export: {err}. The "
+                       "recordings and that run are kept: run the same command to export it "
+                       "again, or export it yourself (fkdrl export --run "
+                       f"{run} --out FILE.onnx) and start a new improve from that file"
+                       ) from err
+    note(f"  exported -> {nxt / 'policy.onnx'}")
+    return {**tuned, "policy": str((nxt / "policy.onnx").relative_to(out))}
 
 
 # -- the verb ---------------------------------------------------------------------------------
@@ -366,7 +433,7 @@ def cmd_improve(args: argparse.Namespace) -> int:
     if args.probe_episodes and args.strategy == "finetune":
         raise CliError("--probe-episodes identifies the arm; --strategy finetune does not "
                        "identify it: choose identify or both, or leave out the probe")
-    parent = _find_run(args)
+    _find_run(args)  # a bad --run is refused before anything is written
     state = _load_state(args.out, _settings(args))
 
     def note(text: str) -> None:
@@ -374,6 +441,9 @@ def cmd_improve(args: argparse.Namespace) -> int:
 
     def save() -> None:
         _write_json(args.out / STATE_FILE, state)
+
+    parent = None if state["rounds"] and state["rounds"][0].get("learned") else \
+        _start_run(args, state, note, save)
 
     rounds = state["rounds"]
     for r in range(args.rounds + 1):
@@ -421,8 +491,9 @@ def cmd_improve(args: argparse.Namespace) -> int:
             recorded = sum(int(e[k].get("episodes") or 0) for e in rounds[:r + 1]
                            for k in ("probe", "session") if e.get(k))
             note(f"round {r}: learning ({args.strategy}) from {recorded} recorded episodes")
+            assert parent is not None  # round 0: the start run; later: the last round's
             try:
-                entry["learned"] = _learn(args, state, r, parent, note)
+                entry["learned"] = _learn(args, state, r, parent, note, save)
             except FinetuneError as err:
                 raise CliError(f"round {r}: fine-tuning refused: {err}") from err
             save()

@@ -249,5 +249,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise CliError(str(err)) from err
         bar.update(len(EXPORT_STAGES), "done")
     print(f"wrote {args.out} ({info['bytes']} bytes); parity max |diff| = "
-          f"{info['parity_max_abs_diff']:.2e} rad over {info['parity_samples']} observations")
+          f"{info['parity_max_abs_diff']:.2e} rad over {info['parity_samples']} observations"
+          + (f" ({info['parity_head_ties']} where two heads reach the goal alike to 1 um chose "
+             "the other one)" if info["parity_head_ties"] else ""))
     return 0

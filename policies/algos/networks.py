@@ -315,12 +315,18 @@ class Actor(nn.Module):
         actor with several heads."""
         return torch.stack([torch.tanh(net(f)) for net in self.nets], dim=-2)
 
+    def head_costs(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """What each head's action of ``actions`` ``(..., heads, n)`` costs for the goal of
+        ``obs`` (:class:`PoseScore`, m, with the tie break), ``(..., heads)``. The choice is
+        an argmin, so no gradient flows through it and none is kept."""
+        with torch.no_grad():
+            obs_k = obs.unsqueeze(-2).expand(*actions.shape[:-1], obs.shape[-1])
+            return self.score(obs_k, self.q_mid + self.q_half * actions.detach()) + self.tie_break
+
     def select(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The action ``(..., n)`` of the best head of ``actions`` ``(..., heads, n)`` for the
         goal of ``obs`` (gradients reach the chosen head only)."""
-        obs_k = obs.unsqueeze(-2).expand(*actions.shape[:-1], obs.shape[-1])
-        cost = self.score(obs_k, self.q_mid + self.q_half * actions) + self.tie_break
-        pick = F.one_hot(cost.argmin(-1), self.heads).to(actions.dtype)
+        pick = F.one_hot(self.head_costs(obs, actions).argmin(-1), self.heads).to(actions.dtype)
         return (pick.unsqueeze(-1) * actions).sum(-2)
 
 

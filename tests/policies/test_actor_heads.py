@@ -94,3 +94,50 @@ def test_heads_are_refused_where_they_do_not_apply(algo: str, heads: int, why: s
     with pytest.raises(ConfigError, match=why):
         build_config(robot=ARM7.model, algo=algo, preset="fast", overrides=[f"heads={heads}"])
 
+
+
+def test_parity_accepts_the_other_head_only_where_the_two_score_alike(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where two heads reach the goal alike (within float32 rounding), onnxruntime may choose
+    the other one: the export's parity check accepts that head's action there, and nowhere
+    else (the regression: an export refused at 4.6e-2 rad on a newly fine-tuned policy)."""
+    from policies.export import HEAD_TIE_TOL, ExportError, parity
+
+    torch.manual_seed(3)
+    task = ReachTask(load_robot("arm4"))
+    actor = Actor(task, (16,), heads=2).eval()
+    graph = PolicyGraph(actor, task).eval()
+    obs = parity_observations(task, 8)
+    o = torch.as_tensor(obs, dtype=torch.float32)
+    with torch.no_grad():
+        ref = graph(o).numpy().astype(np.float64)
+        heads = actor.all_heads(actor.features(o))
+        costs = actor.head_costs(o, heads)
+        q = (actor.q_mid + actor.q_half * heads).numpy().astype(np.float64)
+    chosen = costs.argmin(-1).numpy()
+    got = ref.copy()
+    got[5] = q[5, 1 - chosen[5]]  # sample 5: onnxruntime chose the other head
+    assert np.max(np.abs(got[5] - ref[5])) > 1e-3
+    real = actor.head_costs
+
+    def scored(gap: float):  # sample 5's two heads score `gap` apart
+        def fake(obs_: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+            c = real(obs_, actions).clone()
+            if len(c) == len(obs):
+                c[5, 1 - chosen[5]] = c[5, chosen[5]] + gap
+            else:  # the parity check rescores only the observations that differ
+                c[0, 1 - chosen[5]] = c[0, chosen[5]] + gap
+            return c
+        return fake
+
+    monkeypatch.setattr(actor, "head_costs", scored(HEAD_TIE_TOL / 10))
+    diff, ties = parity(graph, obs, ref, got)
+    assert ties == 1 and diff < 1e-6
+    monkeypatch.setattr(actor, "head_costs", scored(HEAD_TIE_TOL * 10))
+    with pytest.raises(ExportError, match=r"parity check failed: .* at 1 of 8 observations, "
+                                          r"the worst number 5"):
+        parity(graph, obs, ref, got)
+    got[5] += 0.01  # not any head's action: refused even where the heads tie
+    monkeypatch.setattr(actor, "head_costs", scored(0.0))
+    with pytest.raises(ExportError, match="parity check failed"):
+        parity(graph, obs, ref, got)

@@ -185,13 +185,55 @@ def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Any],
     assert "strategy: 'both' then, 'finetune' now" in capsys.readouterr().err
 
 
-def test_improve_needs_the_policys_run(parent: dict[str, Any],
-                                       capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
-                 "--runs", str(parent["dir"] / "nothing"), "--mock", "--rounds", "1",
-                 "--out", str(parent["dir"] / "imp-none")]) == 2
+def test_improve_starts_from_a_policy_whose_run_is_not_at_hand(
+        parent: dict[str, Any], monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """A policy whose run is not under --runs (a shipped one, a file someone was given):
+    round 0 fine-tunes a run made from the file. An export that fails keeps the recordings
+    and the fine-tuned run, says how to go on, and the same command exports it without
+    fine-tuning again; the newcomer's last step (export the round's run) works."""
+    import policies.export
+    import policies.finetune
+    from policies.export import ExportError
+
+    out = parent["dir"] / "imp-from-file"
+    argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
+            "--runs", str(parent["dir"] / "nothing"), "--mock", "--realism", "worn",
+            "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "2",
+            "--max-steps", "2", "--updates", "10", "--warmup-updates", "20", "--strategy",
+            "finetune", "--out", str(out)]
+    real_export = policies.export.export_run
+
+    def failing(*a: Any, **k: Any) -> Any:
+        raise ExportError("parity check failed: (a test)")
+
+    monkeypatch.setattr(policies.export, "export_run", failing)
+    assert main(argv) == 2
     err = capsys.readouterr().err
-    assert "fkdrl.run_id" in err and "--run DIR" in err
+    assert "making one from the policy" in err and "fine-tuning 100%" in err
+    assert "did not export: parity check failed: (a test)" in err and "are kept" in err
+    state = json.loads((out / "improve.json").read_text())
+    start = json.loads((out / "start" / "run" / "lineage.json").read_text())
+    assert start["parent"]["sha256"] == hashlib.sha256(parent["policy"].read_bytes()).hexdigest()
+    assert state["rounds"][0]["tuned"]["run"] == "round-0/run"
+    assert state["rounds"][0]["learned"] is None
+    assert (out / "round-0" / "session" / "recording" / "run.json").is_file()
+    tuned = (out / "round-0" / "run" / "checkpoint.pt").read_bytes()
+
+    def no_finetune(*a: Any, **k: Any) -> Any:
+        raise AssertionError("fine-tuned again")
+
+    monkeypatch.setattr(policies.export, "export_run", real_export)
+    monkeypatch.setattr(policies.finetune, "finetune", no_finetune)
+    assert main(argv) == 0
+    assert (out / "round-0" / "run" / "checkpoint.pt").read_bytes() == tuned
+    state = json.loads((out / "improve.json").read_text())
+    assert state["rounds"][1]["session"]["episodes"] == 2
+    child = json.loads((out / "round-0" / "run" / "lineage.json").read_text())
+    assert child["parent"]["directory"] == str(out / "start" / "run")
+    assert main(["export", "--run", str(out / "round-0" / "run"),
+                 "--out", str(parent["dir"] / "newcomer.onnx")]) == 0
+    assert OnnxPolicy.load(parent["dir"] / "newcomer.onnx", load_robot("arm4")).metadata.lineage
 
 
 def _synthetic_recording(directory: Path, steps: list[int], close: list[str | None]) -> None:
