@@ -13,8 +13,10 @@ Pixel conventions (checked by ``tests/calibration/test_virtual_camera.py``)
   bias below 0.05 px, see the tests).
 * The camera frame is OpenCV's (``x`` right, ``y`` down, ``z`` forward); OpenGL's eye frame is
   ``diag(1, -1, -1)`` of it, which the view matrix applies.
-* The world frame of :class:`~policies.world.SimWorld` is the robot base frame raised by
-  ``model.table_height``; ``T_base_cam`` is given in the base frame.
+* The world frame of :class:`~policies.world.SimWorld` is the robot base frame, the table top
+  the plane ``z = model.table_height`` in it; ``T_base_cam`` is given in that frame. (A robot
+  whose table lies off its base's origin, the SO-101 at 30.1 mm, sees its arm, its block and
+  its boards where the base frame puts them.)
 * Lens distortion (OpenCV's model) is applied to the rendered pinhole image by remapping:
   output pixel ``p`` takes the ideal image at ``undistort(p)``. The ideal image is rendered with
   a margin so that barrel distortion does not pull in black corners.
@@ -104,9 +106,9 @@ class VirtualCamera:
 
     @property
     def T_world_cam(self) -> FloatArray:
-        T_world_base = np.eye(4)
-        T_world_base[2, 3] = self.world.model.table_height
-        return T_world_base @ self.T_base_cam
+        # The world frame is the robot's base frame (policies.world); the table top lies at
+        # z = table_height in both.
+        return self.T_base_cam
 
     def _prepare_distortion(self) -> None:
         cam = self.intrinsics
@@ -304,7 +306,7 @@ class SimBoard:
         T = np.asarray(T_base_board, dtype=np.float64).copy()
         self.T_base_board = T
         quat = _quat_from_matrix(T[:3, :3])
-        pos = T[:3, 3] + [0.0, 0.0, self.world.model.table_height]
+        pos = T[:3, 3]
         with _lock_context(self.lock):
             pb.resetBasePositionAndOrientation(self.body, pos.tolist(), quat,
                                                physicsClientId=self.world.client)

@@ -179,20 +179,25 @@ def test_mount_solved_from_synthetic_views(arm4: RobotModel) -> None:
         solve_marker_mount(views[:3], ToolMarker(), cam, T_bc)
 
 
-def test_wizard_marker_step_recovers_the_mock_mount(arm4: RobotModel, tmp_path: Path) -> None:
+@pytest.mark.parametrize("robot", ["arm4", "so101"])
+def test_wizard_marker_step_recovers_the_mock_mount(robot: str, tmp_path: Path) -> None:
     """The wizard's marker step on the mock (camera calibration given as its truth): the
     mount it writes is the mock's within half a millimetre and a quarter of a degree, and the
-    file reads back with it."""
+    file reads back with it. The SO-101's table lies 30.1 mm above its base's origin: the
+    camera renders the arm where the base frame puts it (the step failed at 7-53 px while the
+    virtual camera stood that much higher than its stated pose)."""
     from calibration.wizard import WizardOptions, run_wizard
     from hil.sim.wizard_mock import MockEnv
+    from policies.robot import load_robot
 
-    env = MockEnv(arm4, servo_faults=False, print_fn=lambda _t: None)
+    model = load_robot(robot)
+    env = MockEnv(model, servo_faults=False, print_fn=lambda _t: None)
     try:
-        cal = Calibration.empty(arm4)
+        cal = Calibration.empty(model)
         cal = cal.with_step("intrinsics", "done", camera=env.true_camera)
         cal = cal.with_step("extrinsics", "done", T_base_cam=env.true_T_base_cam)
         path = save_calibration(tmp_path / "cal.json", cal)
-        got = run_wizard(arm4, path, env, WizardOptions(skip=frozenset({"servos", "check"}),
+        got = run_wizard(model, path, env, WizardOptions(skip=frozenset({"servos", "check"}),
                                                         marker_poses=4))
     finally:
         env.close()
@@ -200,5 +205,5 @@ def test_wizard_marker_step_recovers_the_mock_mount(arm4: RobotModel, tmp_path: 
     M, truth = got.require_marker().T_tool_marker, env.true_marker.T_tool_marker
     assert np.linalg.norm(M[:3, 3] - truth[:3, 3]) < 5e-4
     assert np.degrees(rotation_angle_between(M[:3, :3], truth[:3, :3])) < 0.25
-    back = load_calibration(path, arm4)
+    back = load_calibration(path, model)
     assert back.marker == got.marker and back.marker_report["views"] == 4
