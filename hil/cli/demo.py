@@ -75,7 +75,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 DEMO_OBSERVE_POSES: dict[str, tuple[float, ...]] = {
     "arm4": (0.0, math.pi / 2, 0.0, 0.0),
     "arm7": (0.0,) * 7,
-    "so101": (-1.57, -1.74, 0.9, 1.5, 0.0),  # turned away from the camera, folded up
+    # Turned away from the workspace, the upper arm back and the forearm up: clear of the
+    # table and of itself (the wrist camera meets the upper arm in a tighter fold), and
+    # 29 px or more outside the image of the workspace.
+    "so101": (-1.57, -1.49, 0.0, 0.0, 0.0),
 }
 
 

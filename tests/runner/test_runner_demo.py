@@ -77,3 +77,19 @@ def test_demo_with_bus_faults_counts_them(tmp_path: Path, true_calibration: Path
                        "--faults", "drop=0.02,corrupt=0.05")
     assert summary["episodes"] == 2 and summary["successes"] >= 1
     assert summary["bus"]["retries"] > 0
+
+
+@pytest.mark.parametrize("robot", ["arm4", "arm7", "so101"])
+def test_the_demos_observation_pose_is_one_the_filter_lets_the_arm_reach(robot: str) -> None:
+    """Where the demo moves the arm before the camera looks for the block: a pose the safety
+    filter accepts (the SO-101's earlier fold put the wrist camera into the upper arm, and
+    every episode was refused)."""
+    import numpy as np
+
+    from hil.cli.demo import DEMO_OBSERVE_POSES
+    from hil.safety import SafetyFilter
+
+    model = load_robot(robot)
+    safety = SafetyFilter(model, None, 0.01)
+    q = np.clip(np.array(DEMO_OBSERVE_POSES[robot]), safety.lower, safety.upper)
+    assert safety.is_safe(q)
