@@ -88,6 +88,7 @@ from hil.joint_map import JointMap
 from hil.recorder import RunRecorder
 from hil.safety import Flag, SafetyConfig, SafetyError, SafetyFilter, check_measured_pose
 from hil.timing import Clock, PhaseTimer, RateScheduler, Sleep
+from policies.closed_loop import CORRECTIONS, Correction, correct, measured_pose
 from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED
 from policies.ik import solve_ik
 from policies.kinematics import FloatArray
@@ -285,6 +286,11 @@ class RunnerConfig:
     readings) or ``"camera"`` (the tool marker); ``observe_timeout``: most seconds (of the
     camera's clock) the runner waits, ticking, for the frame of an observation (see the module
     docstring).
+
+    ``correction``: ``"none"`` sends the policy's command every step; ``"dls"`` closes the loop
+    (:mod:`policies.closed_loop`): from the second step on, the last command moved by a
+    damped-least-squares step from the measured tool pose (the camera's where it saw the
+    tool, else the forward kinematics of the readings) to the goal.
     """
 
     rate_hz: float = 100.0
@@ -307,6 +313,7 @@ class RunnerConfig:
     tracking_lag_s: float = 0.1
     judge: Literal["fk", "camera"] = "fk"
     observe_timeout: float = 1.0
+    correction: Literal["none", "dls"] = "none"
 
     FIELD_RULES: ClassVar[dict[str, Rule]] = {
         "rate_hz": Number(ge=1, le=1000),
@@ -329,6 +336,7 @@ class RunnerConfig:
         "tracking_lag_s": Number(ge=0),
         "judge": Choice(JUDGES),
         "observe_timeout": Number(gt=0),
+        "correction": Choice(CORRECTIONS),
     }
 
     def __post_init__(self) -> None:
@@ -412,6 +420,9 @@ class PolicyRunner:
         self.task = task or ReachTask(model, policy.task_config)
         self.step_semantics: StepSemantics = policy.step
         self.max_steps = self.config.max_steps or self.task.config.max_steps
+        self.correction = Correction(self.config.correction)
+        #: Corrected steps of the episode in progress, by the pose they followed.
+        self.corrections: dict[str, int] = {"camera": 0, "fk": 0}
         self.clock = clock
         self.sleep = sleep
         self.stop = stop or StopRequest()
@@ -1003,10 +1014,18 @@ class PolicyRunner:
                 q_obs, view = self._observe(self.q_command.copy(), goal, writer, 0, index)
                 q_last = q_obs if q_obs is not None else q_last
             d_prev, _ = self._judged(q_last, view, goal)
+            self.corrections = {"camera": 0, "fk": 0}
             for step in range(1, self.max_steps + 1):
                 obs = task.observation(q_last, goal)
                 with self.phases.phase("inference"):
                     action = np.asarray(self.policy.act(obs), dtype=np.float64)
+                    if step > 1 and self.correction.active:
+                        pose, source = measured_pose(
+                            task.model, q_last, None if view is None else view.pose,
+                            self.correction.camera_gate)
+                        action = correct(task.model, self.correction, self.q_command, q_last,
+                                         goal, pose, task.config.rot_weight)
+                        self.corrections[source] += 1
                 infer_t = self.phases.last["inference"]
                 t_step = self.clock()
                 history: list[tuple[float, FloatArray]] = []
@@ -1097,6 +1116,8 @@ class PolicyRunner:
         faults = {k: v - faults_before.get(k, 0) for k, v in self.faults.items()
                   if v - faults_before.get(k, 0)}
         extra: dict[str, Any] = {"judge": self.config.judge}
+        if self.correction.active:
+            extra["corrected_steps"] = dict(self.corrections)
         if self.observing:
             obs = self.last_observation
             extra["observed"] = obs is not None

@@ -37,6 +37,37 @@ def _pose_residual(model: RobotModel, q: FloatArray, T_goal: FloatArray,
     return np.concatenate([dp, rot_weight * rotation_vector_from_matrix(R_err)], axis=-1)
 
 
+def pose_jacobian(model: RobotModel, q: npt.ArrayLike, rot_weight: float = DEFAULT_ROT_WEIGHT,
+                  T_ref: FloatArray | None = None, err: FloatArray | None = None) -> FloatArray:
+    """``(..., 6, n)``: how the tool pose moves per radian of each joint at ``q`` (position
+    rows in m, rotation rows as an axis-angle vector in the base frame weighted by
+    ``rot_weight`` m/rad), by forward differences. ``T_ref`` (``(..., 4, 4)``, default the
+    tool at ``q``) and its residual ``err`` at ``q`` only save recomputing them."""
+    q = np.asarray(q, dtype=np.float64)
+    if T_ref is None:
+        T_ref = fk(model, q)
+    if err is None:
+        err = _pose_residual(model, q, T_ref, rot_weight)
+    h = 1e-6
+    J = np.empty((*q.shape[:-1], 6, q.shape[-1]))
+    for j in range(q.shape[-1]):
+        qp = q.copy()
+        qp[..., j] += h
+        J[..., :, j] = (err - _pose_residual(model, qp, T_ref, rot_weight)) / h
+    return J
+
+
+def pose_residual(pose_goal: npt.ArrayLike, pose: npt.ArrayLike,
+                  rot_weight: float = DEFAULT_ROT_WEIGHT) -> FloatArray:
+    """``(..., 6)``: what is left from ``pose`` to ``pose_goal`` (pose vectors): the position
+    difference (m) and the rotation from one to the other as an axis-angle vector in the base
+    frame times ``rot_weight`` (m/rad), the units of :func:`pose_jacobian`."""
+    g, p = np.asarray(pose_goal, dtype=np.float64), np.asarray(pose, dtype=np.float64)
+    R_err = matrix_from_euler(g[..., 3:]) @ np.swapaxes(matrix_from_euler(p[..., 3:]), -1, -2)
+    return np.concatenate([g[..., :3] - p[..., :3],
+                           rot_weight * rotation_vector_from_matrix(R_err)], axis=-1)
+
+
 def solve_ik(model: RobotModel, target_pose: npt.ArrayLike, q0: npt.ArrayLike,
              iterations: int = 150, rot_weight: float = DEFAULT_ROT_WEIGHT,
              damping: float = 1e-3) -> FloatArray:
@@ -50,15 +81,10 @@ def solve_ik(model: RobotModel, target_pose: npt.ArrayLike, q0: npt.ArrayLike,
     n = model.n_joints
     q = np.array(np.broadcast_to(np.asarray(q0, dtype=np.float64), (*goal.shape[:-1], n)))
     lo, hi = model.lower, model.upper
-    h = 1e-6
     eye = np.eye(n)
     for _ in range(iterations):
         err = _pose_residual(model, q, T_goal, rot_weight)
-        J = np.empty((*q.shape[:-1], 6, n))
-        for j in range(n):
-            qp = q.copy()
-            qp[..., j] += h
-            J[..., :, j] = (err - _pose_residual(model, qp, T_goal, rot_weight)) / h
+        J = pose_jacobian(model, q, rot_weight, T_goal, err)
         JT = np.swapaxes(J, -1, -2)
         lam = damping + 0.1 * np.linalg.norm(err, axis=-1)[..., None, None] ** 2
         step = np.linalg.solve(JT @ J + lam * eye, (JT @ err[..., None]))[..., 0]

@@ -139,8 +139,25 @@ WORN = RealismProfile(
     quantise=True,
 )
 
-PROFILES: dict[str, RealismProfile] = {p.name: p for p in (IDEAL, WORN)}
-"""The named profiles: ``ideal`` (the robot file exactly) and ``worn`` (a real hobby arm)."""
+def scaled(profile: RealismProfile, factor: float, name: str) -> RealismProfile:
+    """``profile`` with every magnitude times ``factor`` (zero offsets, link errors, free
+    play, sag, friction band, deadband, encoder noise; the torque limit, a rating, stays)."""
+    def times(r: tuple[float, float]) -> tuple[float, float]:
+        return (r[0] * factor, r[1] * factor)
+
+    return replace(profile, name=name, zero_offset=profile.zero_offset * factor,
+                   link_error=profile.link_error * factor, backlash=times(profile.backlash),
+                   error_at_torque_limit=times(profile.error_at_torque_limit),
+                   stop_band=times(profile.stop_band), deadband=times(profile.deadband),
+                   encoder_noise=times(profile.encoder_noise))
+
+
+WORN_X2 = scaled(WORN, 2.0, "worn-x2")
+"""``worn`` with every magnitude doubled: an arm worse than any the measurements describe."""
+
+PROFILES: dict[str, RealismProfile] = {p.name: p for p in (IDEAL, WORN, WORN_X2)}
+"""The named profiles: ``ideal`` (the robot file exactly), ``worn`` (a real hobby arm) and
+``worn-x2`` (its magnitudes doubled)."""
 
 
 def _tuple(values: npt.ArrayLike) -> tuple[float, ...]:

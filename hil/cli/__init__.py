@@ -446,9 +446,9 @@ def add_realism_options(p: argparse.ArgumentParser) -> None:
     from policies.realism import PROFILES
 
     p.add_argument("--realism", choices=sorted(PROFILES), default="ideal",
-                   help="simulated arm: ideal (the robot file exactly) or worn (zero offsets, "
+                   help="simulated arm: ideal (the robot file exactly), worn (zero offsets, "
                         "link errors, sag, backlash, friction, encoder noise of a hobby arm; "
-                        "docs/reality-gap.md)")
+                        "docs/reality-gap.md) or worn-x2 (every worn magnitude doubled)")
     p.add_argument("--realism-seed", type=SEED, default=0,
                    help="which worn arm: the seed its departures are drawn from")
 

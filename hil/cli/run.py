@@ -55,6 +55,12 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
                         "calibration with the marker; a step where the marker is not seen "
                         "cannot succeed, and its reward comes from fk). Both are recorded "
                         "whichever judges")
+    p.add_argument("--correction", choices=("none", "dls"),
+                   help="close the loop: dls moves each later step's command by a damped-"
+                        "least-squares step from where the tool was measured (the camera's "
+                        "tool marker where seen, else the forward kinematics of the readings) "
+                        "to the goal; none (default) sends the policy's command every step "
+                        "(docs/finetune.md)")
     p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
     p.add_argument("--out", type=out_dir, help="recording directory (default runs/<verb>-<time>)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -225,7 +231,7 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
 # The flags that override a runner setting of the config file: flag -> RunnerConfig field.
 RUNNER_FLAGS = {"--rate": "rate_hz", "--max-steps": "max_steps", "--safe-stop": "safe_stop",
                 "--max-bus-failures": "max_bus_failures", "--observe-pose": "observe_pose",
-                "--judge": "judge"}
+                "--judge": "judge", "--correction": "correction"}
 
 
 def _configs(args: argparse.Namespace, model: Any) -> tuple[Any, Any, Any]:

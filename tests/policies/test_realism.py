@@ -72,7 +72,18 @@ def test_unknown_profiles_and_mismatched_arms_are_refused() -> None:
         RealismProfile("bad", torque_limit=(0.5, 1.5))
     with pytest.raises(RealismError, match="unknown realism part"):
         Realism.ideal(ARM4).only("gearbox")
-    assert set(PROFILES) == {"ideal", "worn"}
+    assert set(PROFILES) == {"ideal", "worn", "worn-x2"}
+
+
+def test_the_doubled_profile_draws_the_same_arm_twice_as_far_off() -> None:
+    """``worn-x2`` is ``worn`` with every magnitude doubled: the same seed gives the same arm
+    with every departure twice as large (the torque limit, a rating, alike)."""
+    worn, doubled = Realism.draw(ARM4, "worn", 5), Realism.draw(ARM4, "worn-x2", 5)
+    for name in ("zero_offset", "backlash", "sag", "deadband", "encoder_noise"):
+        assert np.allclose(doubled.servos.array(name), 2 * worn.servos.array(name)), name
+    assert np.allclose(doubled.servos.array("friction"), worn.servos.array("friction"))
+    assert np.allclose(doubled.servos.array("torque_limit"), worn.servos.array("torque_limit"))
+    assert np.allclose(doubled.links.a, 2 * np.array(worn.links.a))
 
 
 def test_true_model_changes_only_the_link_lengths() -> None:

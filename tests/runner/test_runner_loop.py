@@ -283,3 +283,26 @@ def test_frozen_camera_is_refused(mock: MockRobot, policy: OnnxPolicy) -> None:
         with pytest.raises(RunnerError, match="no new frame"):
             runner.locate_target(after=time.monotonic(), timeout=0.3)
         assert runner.faults["stale_frame"] == 1
+
+
+def test_the_closed_loop_correction_reaches_a_target_the_policy_misses(
+        mock: MockRobot, constant_policy: Callable[..., Path]) -> None:
+    """A policy whose command misses the target (a one-shot map on a worn arm repeats it):
+    without a correction every step lands where the first did; with ``correction="dls"``
+    the runner moves the command by what the readings show is left, and the episode
+    succeeds within a few steps."""
+    off = np.clip(Q_STAR + np.array([0.06, -0.06, 0.05, 0.04]), ARM4.lower, ARM4.upper)
+    assert TASK.distance(TASK.tool_pose(off), GOAL) > 1.5 * TASK.config.eps
+    missing = OnnxPolicy.load(constant_policy(ARM4, off, name="off.onnx"), ARM4)
+    results = {}
+    for correction in ("none", "dls"):
+        runner = _runner(mock, missing, max_steps=5, correction=correction)
+        runner.connect()
+        runner.enable()
+        results[correction] = run_session(runner, 1, target=GOAL).results[0]
+        runner.go_home()
+    assert not results["none"].success and results["none"].steps == 5
+    assert "corrected_steps" not in results["none"].extra
+    won = results["dls"]
+    assert won.success and won.steps <= 3 and won.pos_error < 0.004
+    assert won.extra["corrected_steps"] == {"camera": 0, "fk": won.steps - 1}

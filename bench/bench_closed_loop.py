@@ -1,0 +1,119 @@
+"""The shipped policies on worn mock arms, first session, no identification: with and without
+the closed-loop correction (``--correction``, :mod:`policies.closed_loop`).
+
+Each cell is one ``fkdrl demo`` session: a robot, a realism profile (``worn``, ``worn-x2``),
+a realism seed (one arm), a correction and a judge, ``--episodes`` episodes on fresh block
+placements. Success is the simulator's: the true tool pose within the task's ``eps`` at the
+end of the episode. Cells are appended to ``--out`` (JSON lines) as they finish and skipped
+when it holds them already, so an interrupted run continues where it stopped.
+
+    python bench/bench_closed_loop.py --out bench/results/closed_loop.jsonl
+    python bench/bench_closed_loop.py --robots arm4 --profiles worn --corrections none dls
+
+The table at the end gives, per robot, profile, correction and judge, the true success over
+every episode of its cells, the median steps of every episode and of the successful ones,
+and the median true position error at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SEEDS = (2301, 2302, 2303, 2304, 2305)
+"""Realism seeds no figure in the repository used before this benchmark: five worn arms."""
+
+
+def run_cell(robot: str, profile: str, seed: int, correction: str, judge: str,
+             episodes: int, block_seed: int) -> dict[str, Any]:
+    from hil.cli import build_parser
+    from hil.cli.demo import run_demo
+
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = ["demo", "--robot", robot, "--episodes", str(episodes), "--seed", str(block_seed),
+                "--realism", profile, "--realism-seed", str(seed), "--correction", correction,
+                "--judge", judge, "--out", str(Path(tmp) / "demo")]
+        ns = build_parser().parse_args(argv)
+        t0 = time.monotonic()
+        with contextlib.redirect_stderr(io.StringIO()):
+            summary, code = run_demo(ns)
+        seconds = time.monotonic() - t0
+    per = summary.get("per_episode", [])
+    return {"robot": robot, "profile": profile, "seed": seed, "correction": correction,
+            "judge": judge, "episodes": len(per), "exit": code, "seconds": round(seconds, 1),
+            "steps": [int(e["steps"]) for e in per],
+            "true_success": [bool(e["true_success"]) for e in per],
+            "true_pos_mm": [None if e["pos_error_true_m"] is None
+                            else round(float(e["pos_error_true_m"]) * 1e3, 2) for e in per]}
+
+
+def table(cells: list[dict[str, Any]]) -> str:
+    groups: dict[tuple[str, str, str, str], list[dict[str, Any]]] = {}
+    for c in cells:
+        groups.setdefault((c["robot"], c["profile"], c["correction"], c["judge"]), []).append(c)
+    lines = [f"{'robot':6} {'profile':8} {'correction':10} {'judge':6} {'arms':>4} {'episodes':>8} "
+             f"{'true success':>12} {'median steps':>12} {'(successes)':>11} {'true pos p50':>12}"]
+    for (robot, profile, corr, judge), cs in sorted(groups.items()):
+        ok = [s for c in cs for s in c["true_success"]]
+        steps = [s for c in cs for s in c["steps"]]
+        won = [s for c in cs for s, t in zip(c["steps"], c["true_success"], strict=True) if t]
+        pos = [p for c in cs for p in c["true_pos_mm"] if p is not None]
+        lines.append(f"{robot:6} {profile:8} {corr:10} {judge:6} {len(cs):4d} {len(ok):8d} "
+                     f"{100 * np.mean(ok):11.1f}% {np.median(steps):12.1f} "
+                     f"{np.median(won) if won else float('nan'):11.1f} "
+                     f"{np.median(pos) if pos else float('nan'):9.2f} mm")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--robots", nargs="+", default=["arm4", "so101", "arm7"])
+    p.add_argument("--profiles", nargs="+", default=["worn", "worn-x2"])
+    p.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
+    p.add_argument("--corrections", nargs="+", default=["none", "dls"])
+    p.add_argument("--judges", nargs="+", default=["camera"])
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--block-seed", type=int, default=23)
+    p.add_argument("--out", type=Path, default=Path("bench/results/closed_loop.jsonl"))
+    p.add_argument("--table-only", action="store_true", help="print the table of --out")
+    args = p.parse_args(argv)
+    cells: list[dict[str, Any]] = []
+    if args.out.is_file():
+        cells = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]
+    done = {(c["robot"], c["profile"], c["seed"], c["correction"], c["judge"]) for c in cells}
+    if not args.table_only:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        for robot in args.robots:
+            for profile in args.profiles:
+                for corr in args.corrections:
+                    for judge in args.judges:
+                        for seed in args.seeds:
+                            key = (robot, profile, seed, corr, judge)
+                            if key in done:
+                                continue
+                            cell = run_cell(robot, profile, seed, corr, judge, args.episodes,
+                                            args.block_seed)
+                            cells.append(cell)
+                            with args.out.open("a", encoding="utf-8") as fh:
+                                fh.write(json.dumps(cell) + "\n")
+                            print(f"{robot} {profile} seed {seed} {corr} {judge}: true success "
+                                  f"{sum(cell['true_success'])}/{cell['episodes']}, steps "
+                                  f"{cell['steps']} ({cell['seconds']:.0f} s)", flush=True)
+    wanted = [c for c in cells if c["robot"] in args.robots and c["profile"] in args.profiles
+              and c["correction"] in args.corrections and c["judge"] in args.judges
+              and c["seed"] in args.seeds]
+    print(table(wanted))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

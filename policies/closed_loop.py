@@ -1,0 +1,118 @@
+"""Closed-loop correction of a policy's command from what the arm did.
+
+A reach policy trained in the forward-kinematics model is a one-shot map from target to
+joints: in training its first step always lands, so on a built arm whose joints settle short
+(sag under load, the gears' free play, a friction band) or whose zero and links differ from
+the robot file, it commands the same joints step after step and the episode runs out beside
+the block (docs/finetune.md). A correction closes the loop: after each step it measures where
+the tool got to and moves the command by what is left,
+
+    c_{k+1} = c_k + clip(gain * (J^T J + damping I)^-1 J^T r_k, -max_step, max_step)
+
+with ``c_k`` the command the servos were given, ``J`` the tool's pose Jacobian of the robot
+file at the measured joints (:func:`policies.ik.pose_jacobian`) and ``r_k`` the pose residual
+from the measured tool pose to the goal (:func:`policies.ik.pose_residual`, position in m and
+rotation weighted by the task's ``rot_weight``). Adding the step to the *command*, not to the
+reading, is what removes a steady miss: a joint that settles 0.8 deg short of its command is
+commanded 0.8 deg further (an integrator, one step per MDP step).
+
+The measured tool pose is the camera's (the tool marker) where it saw the tool this step and
+its observation lies within ``camera_gate`` of the forward kinematics of the readings (a
+misdetection is not followed), else the forward kinematics of the readings. Only the camera
+sees what the joint readings cannot show (a servo's zero offset, a link's length); the
+readings show the rest, since the STS3215's encoder sits on the output shaft.
+
+This is classical closed-loop inverse kinematics (damped least squares), the baseline a
+learnt closed-loop policy has to beat. It is pure numpy: the on-robot path runs it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from policies.ik import pose_jacobian, pose_residual
+from policies.kinematics import DEFAULT_ROT_WEIGHT, FloatArray, fk, pose_from_transform
+from policies.robot import RobotModel
+
+CORRECTIONS = ("none", "dls")
+"""``none``: the policy's command every step; ``dls``: the policy's first command, then the
+damped-least-squares correction of the module docstring."""
+
+Source = Literal["camera", "fk"]
+
+
+class CorrectionError(ValueError):
+    """A correction setting out of range; the message names it."""
+
+
+@dataclass(frozen=True)
+class Correction:
+    """How the command is corrected after each step (units: m, rad).
+
+    ``damping`` (m^2) keeps a step finite near a singular pose (about 3 mm of reach);
+    ``gain`` is the share of the measured miss corrected per step; ``max_step`` bounds any
+    joint's correction per step; ``camera_gate`` is how far an observed tool position may lie
+    from the forward kinematics of the readings and still be followed (a worn arm's
+    departures stay within a centimetre; a misdetection is further)."""
+
+    mode: Literal["none", "dls"] = "dls"
+    gain: float = 1.0
+    damping: float = 1e-5
+    max_step: float = 0.1
+    camera_gate: float = 0.02
+
+    RANGES: ClassVar[dict[str, tuple[float, float]]] = {
+        "gain": (0.0, 1.5), "damping": (0.0, 1.0), "max_step": (0.0, 1.0),
+        "camera_gate": (0.0, 0.2)}
+
+    def __post_init__(self) -> None:
+        if self.mode not in CORRECTIONS:
+            raise CorrectionError(f"correction {self.mode!r}: choose one of {list(CORRECTIONS)}")
+        for name, (lo, hi) in self.RANGES.items():
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and lo < v <= hi) and not (
+                    name == "damping" and v == 0.0):
+                raise CorrectionError(f"correction {name}={v!r}: expected {lo} < value <= {hi}")
+
+    @property
+    def active(self) -> bool:
+        return self.mode != "none"
+
+
+def measured_pose(model: RobotModel, q_meas: npt.ArrayLike, observed: npt.ArrayLike | None,
+                  gate: float) -> tuple[FloatArray, Source]:
+    """The tool pose a correction follows: the camera's ``observed`` pose (``(6,)``; its
+    rotation, where unknown (NaN), from the readings) where it lies within ``gate`` m of the
+    forward kinematics of ``q_meas``, else that forward kinematics; and which it was."""
+    p_fk = pose_from_transform(fk(model, np.asarray(q_meas, dtype=np.float64)))
+    if observed is None:
+        return p_fk, "fk"
+    p = np.asarray(observed, dtype=np.float64).copy()
+    if p.shape != (6,) or not np.isfinite(p[:3]).all():
+        return p_fk, "fk"
+    if not np.isfinite(p[3:]).all():
+        p[3:] = p_fk[3:]
+    if float(np.linalg.norm(p[:3] - p_fk[:3])) > gate:
+        return p_fk, "fk"
+    return p, "camera"
+
+
+def correct(model: RobotModel, correction: Correction, command: npt.ArrayLike,
+            q_meas: npt.ArrayLike, goal: npt.ArrayLike, pose: npt.ArrayLike,
+            rot_weight: float = DEFAULT_ROT_WEIGHT) -> FloatArray:
+    """The next command (``(n,)`` rad, within the joint limits): ``command`` (the one the
+    servos were given) moved by the damped-least-squares step from the measured tool
+    ``pose`` to ``goal`` at the measured joints ``q_meas`` (module docstring)."""
+    c = np.asarray(command, dtype=np.float64)
+    if not correction.active:
+        return c.copy()
+    q = np.asarray(q_meas, dtype=np.float64)
+    r = pose_residual(goal, pose, rot_weight)
+    J = pose_jacobian(model, q, rot_weight)
+    step = np.linalg.solve(J.T @ J + correction.damping * np.eye(q.shape[-1]), J.T @ r)
+    step = np.clip(correction.gain * step, -correction.max_step, correction.max_step)
+    return np.clip(c + step, model.lower, model.upper)
