@@ -62,6 +62,17 @@ MAX_RES = 4095
 HOMING_OFFSET_MAX = 2047
 """The STS3215's Homing_Offset is sign-magnitude with the sign in bit 11: +-2047."""
 
+MIN_RANGE_TICKS = 114
+"""The narrowest recorded range (ticks, 10 degrees) taken for a joint's: ``lerobot-calibrate``
+records each joint's extremes while the person moves it, so a narrower one is a joint that was
+not moved (a few ticks of encoder flicker), not a joint's range."""
+
+MAX_FILE_BYTES = 1 << 20
+"""The largest LeRobot calibration file read (1 MiB): one holds a few hundred bytes a motor."""
+
+MAX_DEPTH = 32
+"""The deepest nesting of JSON arrays and objects read (a calibration file nests 2 deep)."""
+
 REPORT_KEY = "lerobot"
 """Where the imported LeRobot entries are kept in the calibration's servo report."""
 
@@ -133,6 +144,14 @@ def motors_from_dict(data: Any, where: str = "<lerobot>") -> dict[str, LeRobotMo
         if m.range_min >= m.range_max:
             raise LeRobotCalibrationError(f"{w}: range_min {m.range_min} must be below "
                                           f"range_max {m.range_max}")
+        span = m.range_max - m.range_min
+        if span < MIN_RANGE_TICKS:
+            raise LeRobotCalibrationError(
+                f"{w}: range_min {m.range_min} .. range_max {m.range_max} spans {span} "
+                f"tick{'s' if span != 1 else ''} ({span * 360.0 / MAX_RES:.1f} deg); a joint's "
+                f"recorded range spans at least {MIN_RANGE_TICKS} ticks "
+                f"({MIN_RANGE_TICKS * 360.0 / MAX_RES:.0f} deg): calibrate again, moving this "
+                "joint through its whole range when lerobot-calibrate asks")
         out[m.name] = m
     ids = [m.id for m in out.values()]
     dup = sorted({i for i in ids if ids.count(i) > 1})
@@ -141,17 +160,72 @@ def motors_from_dict(data: Any, where: str = "<lerobot>") -> dict[str, LeRobotMo
     return out
 
 
+def _no_duplicate_keys(where: str) -> Any:
+    """A ``json`` ``object_pairs_hook`` that refuses an object naming one key twice (``json``
+    would keep the last silently: a motor's second entry would replace its first)."""
+
+    def hook(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in pairs:
+            if key in out:
+                raise LeRobotCalibrationError(f"{where}: {key!r} is given twice; a calibration "
+                                              "names each motor (and each field) once")
+            out[key] = value
+        return out
+
+    return hook
+
+
+def _depth(text: str) -> int:
+    """The deepest nesting of arrays and objects in JSON ``text`` (brackets inside strings
+    not counted), found without parsing it, so a file nested too deep for ``json``'s
+    recursion is refused by name rather than by a RecursionError."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
 def read_lerobot_file(path: str | Path) -> dict[str, LeRobotMotor]:
-    """Read and validate a LeRobot calibration file."""
+    """Read and validate a LeRobot calibration file: at most :data:`MAX_FILE_BYTES`, nested at
+    most :data:`MAX_DEPTH` deep, each key once per object (:class:`LeRobotCalibrationError`
+    names the file and what is wrong)."""
     p = Path(path)
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
+        with open(p, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+        text = raw.decode("utf-8")
     except FileNotFoundError as err:
         raise LeRobotCalibrationError(f"{p}: no such file") from err
     except (OSError, UnicodeDecodeError) as err:
         raise LeRobotCalibrationError(f"{p}: cannot be read: {err}") from err
+    if len(raw) > MAX_FILE_BYTES:
+        raise LeRobotCalibrationError(f"{p}: larger than {MAX_FILE_BYTES} bytes; a LeRobot "
+                                      "calibration file holds a few hundred bytes a motor")
+    depth = _depth(text)
+    if depth > MAX_DEPTH:
+        raise LeRobotCalibrationError(f"{p}: JSON nested {depth} deep (at most {MAX_DEPTH}); "
+                                      "a LeRobot calibration file nests 2 deep")
+    try:
+        data = json.loads(text, object_pairs_hook=_no_duplicate_keys(str(p)))
     except json.JSONDecodeError as err:
         raise LeRobotCalibrationError(f"{p}: not JSON: {err}") from err
+    except RecursionError as err:  # not reached after the depth check; kept as a backstop
+        raise LeRobotCalibrationError(f"{p}: JSON nested too deep to read") from err
     return motors_from_dict(data, str(p))
 
 

@@ -136,3 +136,57 @@ def test_cli_import_then_export(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert main(["calibrate", "import-lerobot", str(src), "--robot", "so101",
                  "--out", str(cal_path)]) == 2
     assert "wrist_flex.drive_mode must be 0 or 1" in capsys.readouterr().err
+
+
+def _import(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str | bytes
+            ) -> tuple[int, list[str], Path]:
+    src, cal_path = tmp_path / "follower.json", tmp_path / "cal.json"
+    src.write_bytes(text.encode() if isinstance(text, str) else text)
+    rc = main(["calibrate", "import-lerobot", str(src), "--robot", "so101",
+               "--out", str(cal_path)])
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.out + cap.err
+    return rc, cap.err.splitlines(), cal_path
+
+
+def test_a_motor_named_twice_is_refused_not_the_last_kept(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The second elbow_flex, reversed, would silently replace the first (json keeps the last).
+    body = json.dumps(LEROBOT_FILE, indent=4)[:-2]
+    second = json.dumps({**LEROBOT_FILE["elbow_flex"], "drive_mode": 1})
+    rc, err, cal_path = _import(tmp_path, capsys, f'{body},\n    "elbow_flex": {second}\n}}')
+    assert rc == 2 and len(err) == 1
+    assert "'elbow_flex' is given twice" in err[0] and "follower.json" in err[0]
+    assert not cal_path.exists()
+    # a field named twice inside one motor too
+    rc, err, _ = _import(tmp_path, capsys, json.dumps(LEROBOT_FILE).replace(
+        '"drive_mode": 0,', '"drive_mode": 0, "drive_mode": 1,', 1))
+    assert rc == 2 and len(err) == 1 and "'drive_mode' is given twice" in err[0]
+
+
+@pytest.mark.parametrize(("lo", "hi", "ticks", "deg"), [(2000, 2001, "1 tick", "0.1 deg"),
+                                                        (1900, 2013, "113 ticks", "9.9 deg")])
+def test_a_range_too_small_for_a_joint_is_refused_with_the_numbers(
+        lo: int, hi: int, ticks: str, deg: str) -> None:
+    with pytest.raises(LeRobotCalibrationError,
+                       match=rf"elbow_flex: range_min {lo} \.\. range_max {hi} spans {ticks} "
+                             rf"\({deg}\); a joint's recorded range spans at least 114 ticks"):
+        motors_from_dict(_edited("elbow_flex", range_min=lo, range_max=hi))
+    # the narrowest range taken is a joint's
+    assert motors_from_dict(_edited("elbow_flex", range_min=1900, range_max=2014))
+
+
+def test_deep_nesting_and_oversized_files_are_one_line_errors(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    deep = "[" * 200_000 + "]" * 200_000
+    rc, err, _ = _import(tmp_path, capsys, deep)
+    assert rc == 2 and len(err) == 1 and "JSON nested 200000 deep (at most 32)" in err[0]
+    # brackets inside a string are text, not nesting: refused for what it is
+    rc, err, _ = _import(tmp_path, capsys, json.dumps({"x" + "[" * 100: 1}))
+    assert rc == 2 and len(err) == 1 and "expected an object, got int" in err[0]
+    big = json.dumps(LEROBOT_FILE) + " " * (1 << 20)
+    rc, err, _ = _import(tmp_path, capsys, big)
+    assert rc == 2 and len(err) == 1 and "larger than 1048576 bytes" in err[0]
+    # the same file without the padding imports
+    rc, err, _ = _import(tmp_path, capsys, json.dumps(LEROBOT_FILE))
+    assert rc == 0, err
