@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import reprlib
 import types
 import typing
 from collections.abc import Mapping
@@ -22,13 +23,36 @@ from typing import Any, Literal, Protocol, Union, get_args, get_origin
 
 _FLOAT_TEXT = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 
+SHOWN_CHARS = 80
+"""Most characters of a refused value an error message shows (:func:`shown`)."""
+
+_SHOWN = reprlib.Repr()
+_SHOWN.maxlevel = 3
+_SHOWN.maxlist = _SHOWN.maxtuple = _SHOWN.maxdict = _SHOWN.maxset = 6
+_SHOWN.maxstring = _SHOWN.maxother = _SHOWN.maxlong = SHOWN_CHARS
+
+
+def shown(value: Any) -> str:
+    """``repr(value)`` as an error message shows a value that came from outside: at most
+    :data:`SHOWN_CHARS` characters, a few levels and items of a container (``[1, 2, ...]``).
+
+    A message never formats a whole foreign value: a YAML alias bomb is a few hundred bytes
+    whose full repr is gigabytes, and a megabyte string makes a message nobody reads."""
+    try:
+        text = _SHOWN.repr(value)
+    except ValueError:  # an integer of more digits than Python converts to text
+        text = f"<an {type(value).__name__} too long to show>"
+    if len(text) > SHOWN_CHARS:
+        text = text[:SHOWN_CHARS - 3] + "..."
+    return text
+
 
 class ConfigFieldError(ValueError):
     """Field ``field`` of ``owner`` (a class or a file section) got ``value``; it accepts
-    ``expected``."""
+    ``expected``. The message shows the value shortened (:func:`shown`)."""
 
     def __init__(self, owner: str, field: str, expected: str, value: Any) -> None:
-        super().__init__(f"{owner}.{field}: expected {expected}, got {value!r}")
+        super().__init__(f"{owner}.{field}: expected {expected}, got {shown(value)}")
         self.owner = owner
         self.field = field
         self.expected = expected

@@ -144,3 +144,111 @@ def test_the_documented_example_loads(tmp_path: Path) -> None:
     cfg = load_run_config(_write(tmp_path, example))
     assert cfg.safety.max_speed_rad_s == 1.5 and cfg.runner.tracking_error_rad == 0.1
     assert all(cfg.given[name] for name in ("runner", "safety", "bus"))
+
+
+# -- a file from outside: bounded before any value is looked at ------------------------------
+
+def _bomb(levels: int, head: str = "", indent: str = "") -> str:
+    """A YAML alias bomb: each level a list of nine aliases of the one before, so ``levels``
+    lines expand to 9**levels items (a few hundred bytes, gigabytes built)."""
+    lines = [f"{indent}- &l0 [lol, lol, lol, lol, lol, lol, lol, lol, lol]"]
+    lines += [f"{indent}- &l{k} [{', '.join([f'*l{k - 1}'] * 9)}]" for k in range(1, levels)]
+    return head + "\n".join(lines) + "\n"
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("head, indent", [("", ""), ("runner:\n  observe_pose:\n", "    ")],
+                         ids=["top-level-list", "observe-pose"])
+def test_alias_bomb_is_refused_without_expanding(tmp_path: Path, head: str, indent: str) -> None:
+    text = _bomb(9, head, indent)
+    assert len(text.encode()) < 800  # 9**9 = 387 million items once expanded
+    path = _write(tmp_path, text)
+    line = 2 + head.count("\n")  # the first alias
+    with pytest.raises(RunConfigError, match=rf"line {line}: YAML aliases \(\*l0\) are not accepted"):
+        load_run_config(path)
+
+
+def test_an_anchor_alone_is_fine(tmp_path: Path) -> None:
+    cfg = load_run_config(_write(tmp_path, "runner:\n  observe_pose: &pose [0, 1.5, 0, 0]\n"))
+    assert cfg.runner.observe_pose == (0.0, 1.5, 0.0, 0.0)
+
+
+@pytest.mark.timeout(30)
+def test_a_large_file_is_refused_unread(tmp_path: Path) -> None:
+    from hil.run_config import MAX_FILE_BYTES
+
+    path = tmp_path / "big.yaml"
+    with path.open("w", encoding="utf-8") as f:
+        f.write("runner:\n  observe_pose: [")
+        f.write("0, " * 16_000_000)  # 48 MB
+        f.write("0]\n")
+    with pytest.raises(RunConfigError, match=rf"^{path}: larger than 1 MiB"):
+        load_run_config(path)
+    path.write_text("# " + "x" * (MAX_FILE_BYTES - 3) + "\n", encoding="utf-8")  # just fits
+    assert load_run_config(path).runner == RunnerConfig()
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize(("text", "message"), [
+    ("runner:\n  observe_pose: [" + ", ".join(["0"] * 20_000) + "]\n",
+     "more than 10000 YAML nodes"),
+    ("runner:\n  observe_pose: " + "[" * 50 + "]" * 50 + "\n",
+     "lists or mappings nested more than 16 deep"),
+], ids=["nodes", "depth"])
+def test_node_count_and_depth_are_bounded(tmp_path: Path, text: str, message: str) -> None:
+    with pytest.raises(RunConfigError, match=message):
+        load_run_config(_write(tmp_path, text))
+
+
+@pytest.mark.parametrize("text, line, first", [
+    ("runner:\n  rate_hz: 5\n  rate_hz: 50\n", 3, 2),
+    ("runner:\n  rate_hz: 5\nsafety: {}\nrunner:\n  rate_hz: 50\n", 4, 1),
+    ("bus: {retries: 2, retries: 3}\n", 1, 1),
+], ids=["key", "section", "flow"])
+def test_a_key_given_twice_is_refused(tmp_path: Path, text: str, line: int, first: int) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(RunConfigError) as err:
+        load_run_config(path)
+    assert f"{path}: line {line}: key " in str(err.value)
+    assert f"given twice (first on line {first})" in str(err.value)
+
+
+def test_a_file_that_is_not_utf8_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.yaml"
+    path.write_bytes("runner:\n  rate_hz: 50  # café\n".encode("latin-1"))
+    with pytest.raises(RunConfigError, match=rf"^{path}: not UTF-8 text \(byte 0xe9 at offset 28\)$"):
+        load_run_config(path)
+
+
+@pytest.mark.parametrize(("text", "shown"), [
+    ("runner:\n  safe_stop: " + "x" * 100_000 + "\n", "got 'xxxxx"),
+    ("runner:\n  observe_pose: [[" + ", ".join(["1"] * 5000) + "]]\n", "got [[1, 1, 1, 1, 1, 1, ...]]"),
+    ("runner:\n  rate_hz: " + "1" * 5000 + "\n", "Exceeds the limit"),
+    ("runner:\n  " + "\n  ".join(f"k{i}: 1" for i in range(3000)) + "\n",
+     "unknown setting(s) k0, k1, k10, k100, k1000, k1001, k1002, k1003 and 2992 more"),
+], ids=["long-string", "long-list", "long-integer", "many-unknown-keys"])
+def test_a_refusal_never_prints_a_whole_foreign_value(tmp_path: Path, text: str,
+                                                      shown: str) -> None:
+    with pytest.raises(RunConfigError) as err:
+        load_run_config(_write(tmp_path, text))
+    message = str(err.value)
+    assert shown in message and "\n" not in message
+    assert len(message) < 700 + len(str(tmp_path))  # the known settings are named too
+
+
+@pytest.mark.timeout(60)
+def test_fkdrl_run_refuses_a_bomb_in_one_line(tmp_path: Path, constant_policy: Callable[..., Path],
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    bomb = _write(tmp_path, _bomb(9, "runner:\n  observe_pose:\n", "    "))
+    latin1 = tmp_path / "latin1.yaml"
+    latin1.write_bytes(b"runner:\n  rate_hz: 50  # caf\xe9\n")
+    base = ["run", "--robot", "arm4", "--port", "simservo://arm4?realtime=0", "--protocol",
+            "feetech", "--policy", str(constant_policy(ARM4, Q_STAR)), "--out",
+            str(tmp_path / "o"), "--target", ",".join(f"{v:.6f}" for v in GOAL)]
+    for path, words in ((bomb, "YAML aliases (*l0) are not accepted"),
+                        (latin1, "not UTF-8 text")):
+        assert main([*base, "--config", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("fkdrl: error: --config: ") and words in err, err
+        assert err.count("\n") == 1 and "internal error" not in err
+    assert not (tmp_path / "o").exists()
