@@ -129,7 +129,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from policies.algos.config import ConfigError, build_config
+    from policies.algos.config import ConfigError, build_config, check_budget
     from policies.algos.run_dir import RunDirError
     from policies.algos.trainer import TrainError, train
     from policies.onnx_policy import TASK_BOUNDS, PolicyLoadError, check_fields
@@ -163,6 +163,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         check_fields(cfg.task.to_dict(), TASK_BOUNDS, "task")
     except PolicyLoadError as err:
         raise CliError(f"--set {err}") from err
+    try:
+        note = check_budget(cfg, steps=args.steps, episodes=args.episodes)
+    except ConfigError as err:
+        raise CliError(str(err)) from err
     bar = ProgressBar("training", total=1.0, enabled=progress_wanted(args))
     progress: Any = not args.no_progress
 
@@ -181,6 +185,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                             minutes=args.minutes, resume=args.resume, progress=progress)
     except (TrainError, RunDirError) as err:
         raise CliError(str(err)) from err
+    if note is not None:  # said once the run is trained, with what it trained
+        print(f"fkdrl: note: {note}; this invocation trained to {summary['env_steps']:,} "
+              "steps in all", file=sys.stderr)
     curves = _write_curves(args.out)
     if curves is not None:
         summary["curves"] = str(curves)

@@ -18,12 +18,21 @@ forward kinematics (:class:`~policies.algos.networks.Actor`). ``arrival_noise`` 
 the FK environment's arm: each episode's joints settle short of every command by an offset
 drawn per joint, so the policy learns to correct from what it measures
 (:class:`~policies.envs.fk_env.FKReachVecEnv`).
+
+Every field is checked when a configuration is built (:data:`TRAIN_BOUNDS`,
+:data:`PLANNER_BOUNDS`, and the checks between fields in :meth:`TrainConfig.__post_init__`), so a
+preset, a ``--set`` or a ``config.json`` read back cannot start a run that numpy or torch would
+stop half-way (``eval_episodes=0``, ``actor_lr=nan``) or that trains something else than it
+says (``gamma=5``, ``num_envs=1000000``). :func:`check_budget` holds the batch of environments
+to the run's budget.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -36,6 +45,84 @@ from policies.task import StepSemantics, TaskConfig, TaskConfigError
 
 class ConfigError(ValueError):
     """A run configuration is invalid; the message names the field."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """The accepted values of one numeric field: ``lo`` (exclusive when ``lo_open``) to ``hi``
+    (inclusive), ``integer`` for counts; ``why`` says what the field is, for the message."""
+
+    lo: float
+    hi: float
+    why: str = ""
+    lo_open: bool = False
+    integer: bool = False
+
+    def text(self) -> str:
+        def num(v: float) -> str:
+            return f"{int(v):,}" if self.integer else f"{v:g}"
+
+        return f"{'(' if self.lo_open else '['}{num(self.lo)}, {num(self.hi)}]"
+
+    def check(self, name: str, v: Any) -> None:
+        """Raise :class:`ConfigError` naming ``name`` unless ``v`` is a finite number in range."""
+        what = f" ({self.why})" if self.why else ""
+        kind = "an integer" if self.integer else "a number"
+        if isinstance(v, bool) or not isinstance(v, int | float) or (
+                self.integer and not isinstance(v, int)):
+            raise ConfigError(f"{name} must be {kind} in {self.text()}{what}, got {v!r:.40}")
+        ok = (self.lo < v if self.lo_open else self.lo <= v) and v <= self.hi
+        if not (math.isfinite(v) and ok):
+            raise ConfigError(f"{name} must be in {self.text()}{what}, got {v!r}")
+
+
+MAX_NUM_ENVS = 4_096
+"""Environments stepped as one batch: the fast preset uses 32; every one of them takes
+``task.max_steps`` steps a round, so a million would turn any budget into millions of steps
+and gigabytes of observations."""
+MAX_BUFFER = 5_000_000
+"""Replay capacity: about 1 GB of float32 transitions for the 7-DOF arm (allocated at start)."""
+MAX_HIDDEN = 4_096
+"""Units of one hidden layer (the presets use 256)."""
+
+TRAIN_BOUNDS: Mapping[str, Range] = {
+    "seed": Range(0, 2**32 - 1, "what numpy's and torch's generators take", integer=True),
+    "actor_lr": Range(0.0, 1.0, "Adam's learning rate", lo_open=True),
+    "critic_lr": Range(0.0, 1.0, "Adam's learning rate", lo_open=True),
+    "gamma": Range(0.0, 1.0, "the discount per step", lo_open=True),
+    "tau": Range(0.0, 1.0, "the target networks' step toward the networks", lo_open=True),
+    "buffer_size": Range(1, MAX_BUFFER, "replay transitions", integer=True),
+    "batch_size": Range(1, 65_536, "transitions per update", integer=True),
+    "num_envs": Range(1, MAX_NUM_ENVS, "environments stepped as one batch", integer=True),
+    "updates_per_step": Range(0.0, 1_000.0, "updates per batched environment step"),
+    "learning_starts": Range(0, MAX_BUFFER, "transitions before the first update",
+                             integer=True),
+    "explore_noise": Range(0.0, 1.0, "std of the action noise on actions in [-1, 1]"),
+    "policy_delay": Range(1, 1_000, "critic updates per actor update", integer=True),
+    "target_noise": Range(0.0, 1.0, "std of the target smoothing noise"),
+    "target_noise_clip": Range(0.0, 1.0, "bound of the target smoothing noise"),
+    "init_alpha": Range(0.0, 100.0, "SAC's initial temperature", lo_open=True),
+    "fk_weight": Range(0.0, 1e6, "weight of the FK-gradient actor term"),
+    "joint_reg": Range(0.0, 1e6, "weight of the joint-range term"),
+    "table_reg": Range(0.0, 1e6, "weight of the table clearance term"),
+    "threads": Range(1, 1_024, "torch threads", integer=True),
+    "eval_every": Range(1, 10**12, "environment steps between evaluations", integer=True),
+    "eval_episodes": Range(1, 100_000, "episodes of each evaluation", integer=True),
+    "checkpoint_minutes": Range(0.0, 7 * 24 * 60.0, "minutes between checkpoints",
+                                lo_open=True),
+    "log_seconds": Range(0.0, 86_400.0, "seconds between progress lines"),
+}
+"""The range of every numeric field of :class:`TrainConfig` but ``heads`` and
+``arrival_noise`` (checked with their own messages)."""
+
+PLANNER_BOUNDS: Mapping[str, Range] = {
+    "episodes": Range(1, MAX_NUM_ENVS, "P, planning episodes per round", integer=True),
+    "horizon": Range(1, 1_000, "T2, model steps per planning episode", integer=True),
+    "ou_theta": Range(0.0, 1.0, "the OU noise's pull toward 0 per step"),
+    "ou_sigma": Range(0.0, 1.0, "the OU noise's std per step"),
+    "updates_per_transition": Range(0.0, 1_000.0, "updates per planned transition"),
+}
+MAX_HEADS = 16
 
 
 @dataclass(frozen=True)
@@ -79,6 +166,38 @@ class TrainConfig:
     eval_episodes: int = 200
     checkpoint_minutes: float = 2.0
     log_seconds: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name, bound in TRAIN_BOUNDS.items():
+            bound.check(name, getattr(self, name))
+        for name, bound in PLANNER_BOUNDS.items():
+            bound.check(f"planner.{name}", getattr(self.planner, name))
+        hidden = self.hidden
+        if not (isinstance(hidden, tuple) and 1 <= len(hidden) <= 8 and all(
+                isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= MAX_HIDDEN
+                for h in hidden)):
+            raise ConfigError(f"hidden must be 1 to 8 layer widths in [1, {MAX_HIDDEN:,}], "
+                              f"got {hidden!r:.60}")
+        if isinstance(self.heads, bool) or not isinstance(self.heads, int) or \
+                not 1 <= self.heads <= MAX_HEADS:
+            raise ConfigError(f"heads={self.heads!r}: expected at least 1 and at most "
+                              f"{MAX_HEADS} actor heads")
+        if not (isinstance(self.arrival_noise, int | float)
+                and 0.0 <= self.arrival_noise <= MAX_ARRIVAL_NOISE):
+            raise ConfigError(f"arrival_noise={self.arrival_noise!r}: expected 0 to "
+                              f"{MAX_ARRIVAL_NOISE} rad (the standard deviation of a joint's "
+                              "offset per episode)")
+        if self.batch_size > self.buffer_size:
+            raise ConfigError(f"batch_size must be <= buffer_size ({self.buffer_size:,}), got "
+                              f"{self.batch_size:,}")
+        if self.learning_starts > self.buffer_size:
+            # Updates start once the buffer holds learning_starts transitions: a buffer
+            # smaller than that never would.
+            raise ConfigError(f"learning_starts must be <= buffer_size ({self.buffer_size:,}), "
+                              f"got {self.learning_starts:,}")
+        if self.env == "pybullet" and self.num_envs != 1:
+            raise ConfigError(f"num_envs must be 1 in the pybullet env (one simulated robot), "
+                              f"got {self.num_envs:,}")
 
     @property
     def rule(self) -> str:
@@ -150,7 +269,13 @@ def _convert(value: str, current: Any, key: str) -> Any:
 
 
 def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """Apply ``KEY=VALUE`` strings; nested keys as ``task.eps``, ``planner.episodes``."""
+    """Apply ``KEY=VALUE`` strings; nested keys as ``task.eps``, ``planner.episodes``.
+
+    The values are set together and then checked (:meth:`TrainConfig.__post_init__`), so
+    ``--set buffer_size=100 --set batch_size=50`` is judged as a whole, not through a
+    configuration that holds only the first."""
+    top: dict[str, Any] = {}
+    groups: dict[str, Any] = {}
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
@@ -160,20 +285,46 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
             group, sub = key.split(".", 1)
             if group not in ("task", "step", "planner"):
                 raise ConfigError(f"--set {key}: unknown group {group!r} (task, step, planner)")
-            obj = getattr(cfg, group)
+            obj = groups.get(group, getattr(cfg, group))
             if sub not in {f.name for f in fields(obj)}:
                 raise ConfigError(f"--set {key}: unknown field; {group} has "
                                   f"{sorted(f.name for f in fields(obj))}")
             try:
-                new = replace(obj, **{sub: _convert(value, getattr(obj, sub), key)})
+                groups[group] = replace(obj, **{sub: _convert(value, getattr(obj, sub), key)})
             except TaskConfigError as err:
                 raise ConfigError(f"--set {key}: {err}") from err
-            cfg = replace(cfg, **{group: new})
         else:
             if key not in {f.name for f in fields(cfg)} or key in ("task", "step", "planner"):
                 raise ConfigError(f"--set {key}: unknown field; see config.json of a run")
-            cfg = replace(cfg, **{key: _convert(value, getattr(cfg, key), key)})
-    return cfg
+            top[key] = _convert(value, getattr(cfg, key), key)
+    if not top and not groups:
+        return cfg
+    try:
+        return replace(cfg, **top, **groups)
+    except ConfigError as err:
+        raise ConfigError(f"--set {err}") from err
+
+
+def check_budget(cfg: TrainConfig, *, steps: int | None = None, episodes: int | None = None
+                 ) -> str | None:
+    """Refuse (:class:`ConfigError`) a batch of environments the budget cannot hold: every
+    batched step advances all ``num_envs`` environments, and the first round of
+    ``task.max_steps`` steps ends at least ``num_envs`` episodes. Returns a note when one round
+    (``num_envs`` x ``task.max_steps`` steps, the unit the trainer stops at) is more than the
+    step budget, which the run then overshoots to a whole round; ``None`` otherwise."""
+    if steps is not None and cfg.num_envs > steps:
+        raise ConfigError(f"num_envs ({cfg.num_envs:,}) must be <= the step budget "
+                          f"({steps:,}): every batched step advances every environment")
+    if episodes is not None and cfg.num_envs > episodes:
+        raise ConfigError(f"num_envs ({cfg.num_envs:,}) must be <= the episode budget "
+                          f"({episodes:,}): the first round ends an episode in every "
+                          "environment")
+    one_round = cfg.num_envs * cfg.task.max_steps
+    if steps is not None and one_round > steps:
+        return (f"a run trains whole rounds of num_envs x task.max_steps = {cfg.num_envs:,} x "
+                f"{cfg.task.max_steps} = {one_round:,} environment steps, more than the "
+                f"budget of {steps:,}")
+    return None
 
 
 def fkg_defaults(algo: str) -> dict[str, Any]:
@@ -200,26 +351,19 @@ def build_config(*, robot: RobotModel, algo: str, env: str = "fk", preset: str =
     if update_matched and (family != "plain" or planning):
         raise ConfigError("--update-matched is the baseline for a plain algorithm without planning")
     source = robot.source.removeprefix("builtin:")
-    cfg = TrainConfig(robot=source, robot_sha256=robot.sha256, algo=algo, env=env, preset=preset,
-                      seed=seed, planning=planning, update_matched=update_matched,
-                      **(fkg_defaults(algo) if family == "fkg" else {}), **PRESETS[preset])
+    settings = {**PRESETS[preset], **(fkg_defaults(algo) if family == "fkg" else {})}
     if env == "pybullet":
         # One simulated robot; the environment is the slow part, so each step gets one update.
-        cfg = replace(cfg, num_envs=1)
+        settings["num_envs"] = 1
+    cfg = TrainConfig(robot=source, robot_sha256=robot.sha256, algo=algo, env=env,
+                      preset=preset, seed=seed, planning=planning, update_matched=update_matched,
+                      **settings)
     cfg = apply_overrides(cfg, overrides or [])
-    if cfg.num_envs < 1 or cfg.batch_size < 1 or cfg.buffer_size < cfg.batch_size:
-        raise ConfigError("num_envs, batch_size must be >= 1 and buffer_size >= batch_size")
     if cfg.fk_weight > 0 and family != "fkg":
         raise ConfigError(f"fk_weight > 0 needs an fkg-* algorithm, not {algo!r}")
-    if not 0.0 <= cfg.arrival_noise <= MAX_ARRIVAL_NOISE:
-        raise ConfigError(f"--set arrival_noise={cfg.arrival_noise}: expected 0 to "
-                          f"{MAX_ARRIVAL_NOISE} rad (the standard deviation of a joint's offset "
-                          "per episode)")
     if cfg.arrival_noise > 0 and cfg.env != "fk":
         raise ConfigError("--set arrival_noise randomises the FK environment's arm; the "
                           "pybullet environment has its own (--env fk)")
-    if cfg.heads < 1:
-        raise ConfigError(f"--set heads={cfg.heads}: expected at least 1")
     if cfg.heads > 1 and (family != "fkg" or cfg.rule == "sac"):
         raise ConfigError(f"--set heads={cfg.heads}: several actor heads, chosen by the forward "
                           f"kinematics, need fkg-ddpg or fkg-td3, not {algo!r}")
