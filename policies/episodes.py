@@ -26,6 +26,16 @@ without its footer, a garbage file or a missing one gives no rows (its summary, 
 lists it, is still shown); ``run.json`` or episode metadata that is not JSON, or whose fields
 have the wrong types, loses those fields only. :class:`RecordingError` is raised only when
 nothing at all can be read, or for a recording of another format version.
+
+Rows that are there but wrong are damage too, of a kind a learner must not guess around
+(:attr:`EpisodeRecord.unsound`): a value that is not finite where a reading must be
+(:data:`FINITE_ALWAYS`, :data:`FINITE_WITH_READING`; a failed joint read leaves ``q`` null and
+``p_e`` NaN, as the runner writes it), or a file holding other rows than ``run.json`` lists.
+The readers that learn or export (:func:`episode_tables`, :func:`check_sound`,
+:func:`episode_transitions`) refuse those, an episode file that ``run.json`` lists and that is
+gone, and a ``run.json`` that is missing or damaged, with :class:`DamagedRecordingError`
+naming the file and the row; the readers that show (``load_run``, ``EpisodeRecord.table``)
+name them and give what is there.
 """
 
 from __future__ import annotations
@@ -58,9 +68,22 @@ PARTIAL_STATUSES = (STATUS_STOPPED, STATUS_INTERRUPTED, STATUS_UNKNOWN)
 PHASES = ("read", "fk", "camera", "inference", "filter", "write", "health")
 """Loop phases timed per tick; column ``t_<phase>`` of :class:`Tick`."""
 
+FINITE_ALWAYS = ("action_raw", "command", "p_g")
+"""Columns finite on every tick: the runner stops before it records a non-finite policy
+target (the safety filter flags it), the command is what was written, the target is fixed."""
+FINITE_WITH_READING = ("q", "p_e")
+"""Columns finite on every tick whose joint read succeeded; a failed read leaves ``q`` null
+and ``p_e`` NaN (``hil.runner``), which is no damage."""
+
 
 class RecordingError(Exception):
     """A recording cannot be written or read (the message names the file)."""
+
+
+class DamagedRecordingError(RecordingError):
+    """A recording a learner or an exporter must not read: a reading that is not finite, rows
+    that differ from what ``run.json`` lists, a listed episode file that is gone, a missing
+    or damaged ``run.json`` (the message names the file, and the row)."""
 
 
 def episode_file_name(index: int) -> str:
@@ -288,6 +311,67 @@ def _json_object(raw: bytes | str | None, what: str, problems: list[str]) -> dic
     return obj
 
 
+# -- rows that must be finite -----------------------------------------------------------------
+
+
+def _list_values(column: pa.ChunkedArray) -> tuple[npt.NDArray[np.float64],
+                                                   npt.NDArray[np.bool_]] | None:
+    """``(values (rows, width), null (rows,))`` of a fixed-size list column of numbers (a null
+    inside a list reads as NaN), ``None`` for a column of another type (named elsewhere)."""
+    if not (isinstance(column.type, pa.FixedSizeListType)
+            and pa.types.is_floating(column.type.value_type)):
+        return None
+    arr = column.combine_chunks()
+    assert isinstance(arr, pa.FixedSizeListArray)
+    w = column.type.list_size
+    flat = arr.values.slice(arr.offset * w, len(arr) * w).to_numpy(zero_copy_only=False)
+    null = arr.is_null().to_numpy(zero_copy_only=False)
+    return (np.asarray(flat, dtype=np.float64).reshape(len(arr), w),
+            np.asarray(null, dtype=bool))
+
+
+def _text(values: npt.NDArray[np.float64]) -> str:
+    return "[" + ", ".join(f"{v:.6g}" for v in values) + "]"
+
+
+def nonfinite_rows(table: pa.Table) -> str | None:
+    """Where ``table`` holds a value that must be finite and is not (:data:`FINITE_ALWAYS` on
+    every row, :data:`FINITE_WITH_READING` where ``q`` is not null): one sentence naming the
+    first such row (0-based), its step and tick, the columns and their values, and how many
+    rows hold one; ``None`` when there is none."""
+    rows = table.num_rows
+    names = set(table.column_names)
+    null_q = np.zeros(rows, bool)
+    if "q" in names and (q := _list_values(table.column("q"))) is not None:
+        null_q = q[1]
+    bad: dict[str, npt.NDArray[np.bool_]] = {}
+    values: dict[str, npt.NDArray[np.float64]] = {}
+    for name in (*FINITE_WITH_READING, *FINITE_ALWAYS):
+        got = _list_values(table.column(name)) if name in names else None
+        if got is None:
+            continue
+        v, null = got
+        wrong = ~np.all(np.isfinite(v), axis=1) & ~null
+        if name in FINITE_WITH_READING:
+            wrong &= ~null_q
+        else:
+            wrong |= null  # (a null here is refused by the schema; a foreign file may hold one)
+        if wrong.any():
+            bad[name], values[name] = wrong, v
+    if not bad:
+        return None
+    any_bad = np.logical_or.reduce(list(bad.values()))
+    i = int(np.flatnonzero(any_bad)[0])
+    where = [f"{k} {_text(values[k][i])}" for k, w in bad.items() if w[i]]
+    step = table.column("step")[i].as_py() if "step" in names else None
+    tick = table.column("tick")[i].as_py() if "tick" in names else None
+    count = int(any_bad.sum())
+    return (f"row {i} (step {step}, tick {tick}) holds a non-finite reading: "
+            f"{', '.join(where)}"
+            + (f" ({count} rows hold one)" if count > 1 else "")
+            + "; a recorded reading must be finite")
+
+
 # -- reading one episode file -----------------------------------------------------------------
 
 
@@ -376,26 +460,32 @@ def _open_parquet(path: Path) -> pq.ParquetFile:
         raise _Unreadable(f"not a readable Parquet file ({_one_line(err)})") from err
 
 
+_CHECKED = ("step", "tick", *FINITE_WITH_READING, *FINITE_ALWAYS)
+"""The columns :func:`nonfinite_rows` reads."""
+
+
 def _read_file(path: Path, rows_only: bool = False
-               ) -> tuple[pa.Table | None, int, dict[str, Any], list[str]]:
-    """``(table, rows, meta, problems)`` of one episode file; ``table`` is ``None`` with
-    ``rows_only`` (a Parquet file then has only its footer read). Raises :class:`_Unreadable`
+               ) -> tuple[pa.Table | None, int, dict[str, Any], list[str], str | None]:
+    """``(table, rows, meta, problems, nonfinite)`` of one episode file: ``nonfinite`` is
+    :func:`nonfinite_rows` of its rows. ``table`` is ``None`` with ``rows_only`` (a Parquet
+    file then has only its footer and the checked columns read). Raises :class:`_Unreadable`
     when no rows can be read."""
     if path.name.endswith(PARTIAL_SUFFIX):
         table, meta, stream_problems = _read_stream(path)
-        return table, table.num_rows, meta, stream_problems
+        return table, table.num_rows, meta, stream_problems, nonfinite_rows(table)
     pf = _open_parquet(path)
     problems: list[str] = []
     schema = pf.schema_arrow
     meta = _episode_meta(schema, problems)
     problems += _schema_problems(schema)
-    if rows_only:
-        return None, pf.metadata.num_rows, meta, problems
     try:
+        if rows_only:
+            checked = pf.read(columns=[c for c in _CHECKED if c in schema.names])
+            return None, pf.metadata.num_rows, meta, problems, nonfinite_rows(checked)
         table = _completed(pf.read())
     except (pa.ArrowException, OSError, ValueError) as err:
         raise _Unreadable(f"the rows cannot be read ({_one_line(err)})") from err
-    return table, table.num_rows, meta, problems
+    return table, table.num_rows, meta, problems, nonfinite_rows(table)
 
 
 def read_episode(path: str | Path) -> tuple[pa.Table, dict[str, Any]]:
@@ -405,7 +495,7 @@ def read_episode(path: str | Path) -> tuple[pa.Table, dict[str, Any]]:
     naming the file, when no rows can be read."""
     p = Path(path)
     try:
-        table, _, meta, _ = _read_file(p)
+        table, _, meta, _, _ = _read_file(p)
     except _Unreadable as err:
         raise RecordingError(str(Damage(p, (err.reason,)))) from err
     assert table is not None
@@ -421,7 +511,9 @@ class EpisodeRecord:
 
     ``rows``: rows that can be read (0 when the file is unreadable or missing: ``readable``
     is then false). ``meta``: the file's metadata, completed by what ``run.json`` says about
-    the episode. ``damage``: what is wrong with its files.
+    the episode. ``damage``: what is wrong with its files. ``unsound``: the part of it that
+    makes the rows wrong rather than short (a non-finite reading, other rows than ``run.json``
+    lists, its listed file gone), each naming the file: a learner refuses the episode.
     """
 
     index: int
@@ -431,6 +523,7 @@ class EpisodeRecord:
     rows: int = 0
     damage: list[Damage] = field(default_factory=list)
     readable: bool = True
+    unsound: list[str] = field(default_factory=list)
 
     @property
     def partial(self) -> bool:
@@ -440,12 +533,24 @@ class EpisodeRecord:
     def damaged(self) -> bool:
         return bool(self.damage)
 
-    def table(self) -> pa.Table:
-        """The episode's rows; :class:`RecordingError` (naming the file) when unreadable."""
+    @property
+    def sound(self) -> bool:
+        """Whether a learner may read the episode: readable, its rows as recorded."""
+        return self.readable and not self.unsound
+
+    def table(self, *, check: bool = False) -> pa.Table:
+        """The episode's rows; :class:`RecordingError` (naming the file) when unreadable.
+        ``check``: refuse (:class:`DamagedRecordingError`, naming the file and the row) an
+        episode that is not :attr:`sound`, and rows read now that hold a non-finite reading."""
         if not self.readable:
             raise RecordingError(str(self.damage[0]) if self.damage else
                                  f"{str(self.path)!r} cannot be read")
-        return read_episode(self.path)[0]
+        if check and self.unsound:
+            raise DamagedRecordingError(self.unsound[0])
+        table = read_episode(self.path)[0]
+        if check and (bad := nonfinite_rows(table)) is not None:
+            raise DamagedRecordingError(str(Damage(self.path, (bad,))))
+        return table
 
 
 @dataclass
@@ -461,6 +566,31 @@ class Recording:
 
     def all_damage(self) -> list[Damage]:
         return self.damage + [d for e in self.episodes for d in e.damage]
+
+    def unsound(self) -> list[str]:
+        """What a learner or an exporter must not read past, each naming the file: a missing
+        or damaged ``run.json`` (the robot, the episodes and their rows cannot be checked
+        against it), then each episode's :attr:`EpisodeRecord.unsound`."""
+        return [f"{d} (the recording's metadata: its robot and its episodes cannot be checked)"
+                for d in self.damage] + [x for e in self.episodes for x in e.unsound]
+
+
+def check_sound(rec: Recording) -> None:
+    """Refuse (:class:`DamagedRecordingError`, one line naming the first file and, for a
+    non-finite reading, its row) a recording that is not sound for learning or export
+    (:meth:`Recording.unsound`)."""
+    problems = rec.unsound()
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        if rec.damage:
+            fix = "put run.json back as the recorder wrote it"
+        elif problems[0].endswith(_MISSING):
+            fix = "put the file back, or take its entry out of run.json, to use the rest"
+        else:
+            fix = ("repair the episode, or move its file out of the recording and its entry "
+                   "out of run.json, to use the rest")
+        raise DamagedRecordingError(f"damaged recording {str(rec.directory)!r}: "
+                                    f"{problems[0]}{more}: {fix}")
 
 
 def _read_run_file(run_file: Path) -> tuple[dict[str, Any] | None, list[str]]:
@@ -500,33 +630,54 @@ def _index_of(path: Path) -> int | None:
     return int(stem) if stem.isdigit() else None
 
 
+_MISSING = "missing (run.json lists this episode)"
+
+
+def _listed_file(index: int, entry: Mapping[str, Any] | None, directory: Path) -> Path | None:
+    """The file ``run.json`` lists for the episode (``None`` when it lists none)."""
+    if entry is None:
+        return None
+    name = entry.get("file")
+    # The recorder lists an episode once its Parquet file is in place (hil.recorder).
+    return directory / (name if isinstance(name, str) and name else episode_file_name(index))
+
+
 def _episode_record(index: int, files: list[Path], entry: Mapping[str, Any] | None,
                     directory: Path) -> EpisodeRecord:
-    """The first readable of ``files`` (Parquet before stream), else an unreadable record."""
+    """The first readable of ``files`` (Parquet before stream), else an unreadable record;
+    checked against ``run.json``'s ``entry`` (its file there, its rows as listed)."""
     damage: list[Damage] = []
+    unsound: list[str] = []
+    listed = _listed_file(index, entry, directory)
+    if listed is not None and listed not in files:
+        gone = Damage(listed, (_MISSING,))
+        damage.append(gone)
+        unsound.append(str(gone))
     for p in files:
         try:
-            _, rows, meta, problems = _read_file(p, rows_only=True)
+            _, rows, meta, problems, nonfinite = _read_file(p, rows_only=True)
         except _Unreadable as err:
             damage.append(Damage(p, (err.reason,)))
             continue
-        if problems:
-            damage.append(Damage(p, tuple(problems)))
+        wrong = [] if nonfinite is None else [nonfinite]
+        listed_rows = (entry or {}).get("rows")
+        if p == listed and isinstance(listed_rows, int) and listed_rows != rows:
+            wrong.append(f"holds {rows} rows, run.json lists {listed_rows}")
+        if problems or wrong:
+            damage.append(Damage(p, (*problems, *wrong)))
+        unsound += [str(Damage(p, (w,))) for w in wrong]
         merged = {**(entry or {}), **meta, "rows": rows}
         if p.name.endswith(PARTIAL_SUFFIX):
             status = STATUS_INTERRUPTED
         else:
             status = str(meta.get("status") or (entry or {}).get("status") or STATUS_UNKNOWN)
         merged["status"] = status
-        return EpisodeRecord(index, p, status, merged, rows, damage)
+        return EpisodeRecord(index, p, status, merged, rows, damage, unsound=unsound)
     meta = dict(entry or {})
-    if files:
-        path = files[0]
-    else:
-        path = directory / str(meta.get("file") or episode_file_name(index))
-        damage.append(Damage(path, ("missing (run.json lists this episode)",)))
+    path = files[0] if files else listed if listed is not None else \
+        directory / episode_file_name(index)
     status = str(meta.get("status") or STATUS_UNKNOWN)
-    return EpisodeRecord(index, path, status, meta, 0, damage, readable=False)
+    return EpisodeRecord(index, path, status, meta, 0, damage, readable=False, unsound=unsound)
 
 
 def load_run(directory: str | Path) -> Recording:
@@ -624,14 +775,20 @@ def _joints_of(schema: pa.Schema) -> int:
     return int(t.list_size)
 
 
-def episode_transitions(table: pa.Table, status: str = STATUS_COMPLETE) -> Transitions:
+def episode_transitions(table: pa.Table, status: str = STATUS_COMPLETE, *,
+                        source: str | Path | None = None) -> Transitions:
     """The transitions of one episode table (see :class:`Transitions`).
 
     As the runner does: the observation before step ``k`` is built from the last tick before
     the step's first tick whose joint read succeeded, the one after it from the last such tick
     up to the tick that ends the step (``step_end``); the action, reward and success are that
-    tick's. ``status`` is the episode's (only a ``complete`` episode can be truncated)."""
+    tick's. ``status`` is the episode's (only a ``complete`` episode can be truncated).
+    Refuses (:class:`DamagedRecordingError`) a table holding a non-finite reading
+    (:func:`nonfinite_rows`), naming ``source`` (the file), else the episode, and the row."""
     n = _joints_of(table.schema)
+    bad = nonfinite_rows(table)
+    if bad is not None:
+        raise DamagedRecordingError(f"{_table_name(table, source)}: {bad}")
     cols = table.select(["episode", "step", "q", "p_e", "p_g", "action_raw", "reward",
                          "step_end", "success", "command", "p_obs"]).to_pydict()
     rows = len(cols["step"])
@@ -678,19 +835,32 @@ def episode_transitions(table: pa.Table, status: str = STATUS_COMPLETE) -> Trans
         command=np.array(parts["command"]), next_p_obs=np.array(parts["next_p_obs"]))
 
 
+def _table_name(table: pa.Table, source: str | Path | None) -> str:
+    if source is not None:
+        return repr(str(source))
+    try:
+        index = json.loads((table.schema.metadata or {}).get(EPISODE_KEY, b"")).get("index")
+    except (ValueError, AttributeError):
+        index = None
+    return f"episode {index}" if isinstance(index, int) else "the episode table"
+
+
 def episode_tables(directory: str | Path, *, robot: str | None = None, strict: bool = False
                    ) -> Iterator[tuple[EpisodeRecord, pa.Table]]:
-    """The episodes of a run directory with their tables, in episode order; a damaged episode
-    gives what it still holds. ``robot``: refuse (:class:`RecordingError`) a recording that
-    ``run.json`` says is of another robot. ``strict``: refuse an episode file that exists and
-    cannot be read, naming it (by default it is skipped, as is an episode that ``run.json``
-    lists and the process never wrote)."""
+    """The episodes of a run directory with their tables, in episode order, for a learner.
+    ``robot``: refuse (:class:`RecordingError`) a recording that ``run.json`` says is of
+    another robot. Always refused (:class:`DamagedRecordingError`, before any table is
+    given): a recording that is not sound (:func:`check_sound`: ``run.json`` missing or
+    damaged, a listed episode gone, a non-finite reading, rows other than listed).
+    ``strict``: refuse an episode file that exists and cannot be read, naming it (by default
+    it is skipped)."""
     d = Path(directory)
     rec = load_run(d)
     meta_robot = rec.meta.get("robot")
     name = meta_robot.get("name") if isinstance(meta_robot, dict) else None
     if robot is not None and isinstance(name, str) and name != robot:
         raise RecordingError(f"{str(d)!r} is a recording of robot {name!r}, not {robot!r}")
+    check_sound(rec)
     for e in rec.episodes:
         if not e.readable:
             if strict and e.path.exists():
@@ -698,7 +868,9 @@ def episode_tables(directory: str | Path, *, robot: str | None = None, strict: b
                 raise RecordingError(f"a recorded episode cannot be read: {why}")
             continue
         try:
-            table = e.table()
+            table = e.table(check=True)
+        except DamagedRecordingError:
+            raise
         except RecordingError:
             if strict:
                 raise
@@ -707,14 +879,14 @@ def episode_tables(directory: str | Path, *, robot: str | None = None, strict: b
 
 
 def load_transitions(directory: str | Path) -> Transitions:
-    """The transitions of every readable episode of a run, in episode order (a damaged
-    episode gives what it still holds; an unreadable one nothing)."""
+    """The transitions of every readable episode of a run, in episode order (an unreadable
+    one gives nothing; a recording that is not sound is refused: :func:`episode_tables`)."""
     rec = load_run(directory)
     parts = []
     n: int | None = None
     for e, table in episode_tables(directory):
         n = _joints_of(table.schema)
-        parts.append(episode_transitions(table, e.status))
+        parts.append(episode_transitions(table, e.status, source=e.path))
     if n is None:
         joints = (rec.meta.get("robot") or {}).get("joints")
         n = len(joints) if isinstance(joints, list) and joints else 0

@@ -20,8 +20,11 @@ from policies.episodes import (
     PHASES,
     STATUS_COMPLETE,
     STATUS_STOPPED,
+    DamagedRecordingError,
     Tick,
+    check_sound,
     episode_schema,
+    episode_tables,
     episode_transitions,
     load_run,
     read_episode,
@@ -133,3 +136,124 @@ def test_a_recording_from_before_the_observed_pose_reads_without_it(tmp_path: Pa
     # (this bare file has no run.json and no episode metadata: only that is damage)
     problems = [p for d in load_run(tmp_path).all_damage() for p in d.problems]
     assert problems and not [p for p in problems if "column" in p]
+
+
+# -- damaged rows and recordings that do not match their run.json ------------------------------
+
+
+def _record(d: Path) -> Path:
+    """A recording as the recorder writes it: episode 0 complete (7 rows, reads failing on
+    ticks 3 and 4, which leaves q null and p_e NaN), episode 1 complete (3 rows)."""
+    from hil.recorder import RunRecorder
+
+    rec = RunRecorder(d, N, {"robot": {"name": "arm2", "sha256": "ab" * 32,
+                                       "joints": ["a", "b"]}}, clock=lambda: 0.0)
+    for e, rows in enumerate((STEPS, STEPS[:3])):
+        w = rec.episode(e, {"target": P_G})
+        for t in rows:
+            w.append(t)
+        w.close(STATUS_COMPLETE, {"success": e == 0, "steps": 3})
+    rec.finish({})
+    return d
+
+
+def _set(path: Path, row: int, column: str, value: Any) -> None:
+    """Rewrite one cell of a Parquet episode file, keeping its schema and metadata: a valid
+    file whose data is wrong."""
+    table = pq.read_table(path)
+    i = table.schema.get_field_index(column)
+    cells = table.column(column).to_pylist()
+    cells[row] = value
+    table = table.set_column(i, table.schema.field(i), pa.array(cells, table.schema.field(i).type))
+    pq.write_table(table, path)
+
+
+P0 = "episode_0000.parquet"
+
+
+def test_a_recording_with_failed_reads_is_sound(tmp_path: Path) -> None:
+    run = _record(tmp_path / "run")
+    rec = load_run(run)
+    assert rec.unsound() == [] and all(e.sound for e in rec.episodes)
+    assert [len(episode_transitions(t, e.status)) for e, t in episode_tables(run)] == [3, 1]
+
+
+@pytest.mark.parametrize(("column", "row", "value", "shown"), [
+    ("q", 5, [np.nan, 0.1], "q [nan, 0.1]"),
+    ("q", 2, [0.2, np.inf], "q [0.2, inf]"),
+    ("p_e", 1, [np.nan] * 6, "p_e [nan, nan, nan, nan, nan, nan]"),  # its read succeeded
+    ("command", 3, [0.0, -np.inf], "command [0, -inf]"),  # on a failed read too
+    ("p_g", 4, [np.nan, *P_G[1:]], "p_g [nan, 0, 0.05, 0, 1, 0]"),
+    ("action_raw", 6, [np.nan, -3.0], "action_raw [nan, -3]"),
+], ids=["q-nan", "q-inf", "p_e-with-reading", "command", "p_g", "action_raw"])
+def test_a_non_finite_reading_is_damage_naming_file_and_row(
+        tmp_path: Path, column: str, row: int, value: Any, shown: str) -> None:
+    run = _record(tmp_path / "run")
+    _set(run / P0, row, column, value)
+    where = f"{str(run / P0)!r}: row {row} (step {STEPS[row].step}, tick {row}) holds a " \
+            f"non-finite reading: {shown}; a recorded reading must be finite"
+    rec = load_run(run)
+    ep = rec.episodes[0]
+    assert not ep.sound and ep.readable and rec.episodes[1].sound
+    assert ep.unsound == [where] and [str(d) for d in rec.all_damage()] == [where]
+    # the viewers get the rows as they are; the learners and exporters are refused
+    assert ep.table().num_rows == len(STEPS)
+    with pytest.raises(DamagedRecordingError, match="non-finite reading"):
+        ep.table(check=True)
+    for strict in (False, True):
+        with pytest.raises(DamagedRecordingError) as err:
+            list(episode_tables(run, strict=strict))
+        assert str(err.value).startswith(f"damaged recording {str(run)!r}: {where}: repair")
+        assert "\n" not in str(err.value)
+    with pytest.raises(DamagedRecordingError, match=r"^episode 0: row \d"):
+        episode_transitions(ep.table())
+    with pytest.raises(DamagedRecordingError, match=rf"^{str(run / P0)!r}: row {row} "):
+        episode_transitions(ep.table(), source=run / P0)
+
+
+def test_a_non_finite_reading_in_a_left_over_stream_is_damage(tmp_path: Path) -> None:
+    from hil.recorder import RunRecorder
+
+    rec = RunRecorder(tmp_path / "run", N, {"robot": {"name": "arm2", "sha256": "ab" * 32}},
+                      flush_every=1, clock=lambda: 0.0)
+    w = rec.episode(0)
+    for t in [*STEPS[:2], _tick(2, 1, [0.3, np.nan], end=True)]:
+        w.append(t)
+    w.flush()  # left open, as a killed process leaves it
+    ep = load_run(tmp_path / "run").episodes[0]
+    assert ep.status == "interrupted" and not ep.sound
+    assert ep.unsound[0].endswith("row 2 (step 1, tick 2) holds a non-finite reading: "
+                                  "q [0.3, nan], p_e [nan, 0, 0, 0, 0, 0]; a recorded "
+                                  "reading must be finite")
+
+
+def _cut_run_json(d: Path) -> None:
+    text = (d / "run.json").read_text()
+    (d / "run.json").write_text(text[:len(text) // 2])
+
+
+def _fewer_rows(d: Path) -> None:
+    table = pq.read_table(d / P0)
+    pq.write_table(table.slice(0, 4), d / P0)
+
+
+@pytest.mark.parametrize(("damage", "named", "says"), [
+    (lambda d: (d / "episode_0001.parquet").unlink(), "episode_0001.parquet",
+     "missing (run.json lists this episode): put the file back, or take its entry out"),
+    (_cut_run_json, "run.json", "the run metadata is not JSON"),
+    (lambda d: (d / "run.json").unlink(), "run.json", "missing: the run's metadata is lost"),
+    (_fewer_rows, P0, "holds 4 rows, run.json lists 7"),
+], ids=["episode-deleted", "run-json-cut", "run-json-deleted", "rows-not-as-listed"])
+def test_a_recording_is_checked_against_its_run_json(tmp_path: Path, damage: Any, named: str,
+                                                     says: str) -> None:
+    run = _record(tmp_path / "run")
+    damage(run)
+    rec = load_run(run)  # shown as far as it goes ...
+    assert [str(d.path) for d in rec.all_damage()] == [str(run / named)]
+    for strict in (False, True):  # ... never learnt from
+        with pytest.raises(DamagedRecordingError) as err:
+            list(episode_tables(run, strict=strict))
+        msg = str(err.value)
+        assert "\n" not in msg and str(run / named) in msg and says in msg, msg
+    with pytest.raises(DamagedRecordingError):
+        check_sound(rec)
