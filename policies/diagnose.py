@@ -334,21 +334,28 @@ def _joints_of(table: pa.Table) -> int:
     return int(t.list_size)
 
 
+def _not_diagnosed(damage: list[str], path: Path) -> list[str]:
+    named = f"{str(path)!r}: "
+    return [f"{x}; not diagnosed" if x.startswith(named) else x for x in damage]
+
+
 def _read(rec: EpisodeRecord) -> tuple[pa.Table | None, list[str]]:
-    """An episode's table (``None`` when no rows can be read) and what is wrong with it."""
+    """An episode's table (``None`` when no rows can be read, or its rows are wrong: a
+    non-finite reading, other rows than ``run.json`` lists) and what is wrong with it."""
     damage = [str(d) for d in rec.damage]
     if not rec.readable:
         return None, damage
+    if not rec.sound:
+        return None, _not_diagnosed(damage, rec.path)
     try:
-        table = rec.table()
+        table = rec.table(check=True)
     except RecordingError as err:
-        return None, [*damage, str(err)]
+        return None, [*damage, f"{err}; not diagnosed"]
     missing = [c for c in _NEEDED if c not in table.column_names]
     if missing:
         named = f"{str(rec.path)!r}: "
         if any(x.startswith(named) for x in damage):  # load_run named the columns
-            return None, [f"{x}; not diagnosed" if x.startswith(named) else x
-                          for x in damage]
+            return None, _not_diagnosed(damage, rec.path)
         return None, [*damage, f"{named}columns {missing} missing; not diagnosed"]
     return table, damage
 
@@ -596,7 +603,10 @@ def _episode(rec: Recording, ep: EpisodeRecord, damage: list[str], c: _Episode |
     summary = ep.meta.get("summary") or {}
     fk_pos = fk_rot = obs_fk = obs_target = None
     n_steps = 0
-    success = summary.get("success") if isinstance(summary.get("success"), bool) else None
+    # An episode not diagnosed (its rows unreadable, missing or wrong) has no outcome: what
+    # run.json says of it is not taken for one (a damaged episode is never a success).
+    success = summary.get("success") if isinstance(summary.get("success"), bool) and \
+        not damage else None
     series = None
     if c is not None and s is not None:
         fk_pos, fk_rot, obs_fk, obs_target = _final(c, s)
@@ -648,6 +658,12 @@ def diagnose_recordings(recordings: Sequence[Recording],
         where = ", ".join(repr(str(r.directory)) for r in recordings)
         raise DiagnosisError(f"no readable episode in {where} and no joint names in its "
                              "run.json: nothing to diagnose")
+    if tables and all(tb is None for _, _, tb, _ in tables):
+        where = ", ".join(repr(str(r.directory)) for r in recordings)
+        first = next((x for _, _, _, dmg in tables for x in dmg), "no rows")
+        more = len(tables) - 1
+        raise DiagnosisError(f"nothing to diagnose in {where}: no episode can be diagnosed "
+                             f"({first}{f'; and {more} more episodes' if more else ''})")
     if names is None:
         names = [f"joint{j}" for j in range(n)]
     columns = [None if tb is None else _columns(tb, n) for _, _, tb, _ in tables]
