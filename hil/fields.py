@@ -80,6 +80,11 @@ def _number(value: Any) -> float:
     raise ValueError("not a number")
 
 
+def _bound(x: float) -> str:
+    """A range's end as a person writes it: ``12000000``, not ``1.2e+07``; ``0.001``."""
+    return str(int(x)) if x == int(x) and abs(x) < 1e15 else f"{x:g}"
+
+
 @dataclass(frozen=True)
 class Number:
     """A finite number, optionally bounded (``gt``/``ge`` below, ``le`` above), an integer when
@@ -94,11 +99,11 @@ class Number:
     def describe(self) -> str:
         words = ["an integer" if self.integer else "a number"]
         if self.gt is not None:
-            words.append(f"> {self.gt:g}")
+            words.append(f"> {_bound(self.gt)}")
         if self.ge is not None:
-            words.append(f">= {self.ge:g}")
+            words.append(f">= {_bound(self.ge)}")
         if self.le is not None:
-            words.append(("and " if len(words) > 1 else "") + f"<= {self.le:g}")
+            words.append(("and " if len(words) > 1 else "") + f"<= {_bound(self.le)}")
         text = " ".join(words)
         return f"{text}, or null" if self.optional else text
 

@@ -234,6 +234,10 @@ see :class:`calibration.marker.ToolObserver`."""
 
 JUDGES = ("fk", "camera")
 
+MAX_BUS_FAILURES = 100
+"""Most consecutive failed bus calls of one operation :attr:`RunnerConfig.max_bus_failures` may
+allow before a safe stop (``--max-bus-failures`` takes the same range)."""
+
 
 class StopRequest:
     """A request to stop the loop safely at its next tick, and why (set by a signal handler,
@@ -315,27 +319,29 @@ class RunnerConfig:
     observe_timeout: float = 1.0
     correction: Literal["none", "dls"] = "none"
 
+    # Every number within a stated range: a limit past its end is no limit (a million bus
+    # failures, an hour to go home) and a run configured so would never stop on its own.
     FIELD_RULES: ClassVar[dict[str, Rule]] = {
         "rate_hz": Number(ge=1, le=1000),
-        "max_steps": Number(ge=1, integer=True, optional=True),
+        "max_steps": Number(ge=1, le=100_000, integer=True, optional=True),
         "safe_stop": Choice(("hold", "torque_off")),
-        "max_bus_failures": Number(ge=1, integer=True),
-        "max_rejections": Number(ge=1, integer=True),
-        "health_every": Number(ge=0, integer=True),
-        "max_temperature_c": Number(optional=True),
-        "min_voltage_v": Number(ge=0, optional=True),
-        "settle_window": Number(gt=0),
-        "max_frame_age": Number(gt=0),
-        "target_margin": Number(ge=0),
-        "reach_factor": Number(gt=0),
-        "home_tolerance": Number(gt=0),
-        "home_timeout": Number(gt=0),
+        "max_bus_failures": Number(ge=1, le=MAX_BUS_FAILURES, integer=True),
+        "max_rejections": Number(ge=1, le=10_000, integer=True),
+        "health_every": Number(ge=0, le=100_000, integer=True),
+        "max_temperature_c": Number(ge=0, le=150, optional=True),
+        "min_voltage_v": Number(ge=0, le=50, optional=True),
+        "settle_window": Number(gt=0, le=10),
+        "max_frame_age": Number(gt=0, le=60),
+        "target_margin": Number(ge=0, le=1),
+        "reach_factor": Number(gt=0, le=10),
+        "home_tolerance": Number(gt=0, le=math.pi),
+        "home_timeout": Number(gt=0, le=600),
         "observe_pose": Numbers(optional=True),
-        "tracking_error_rad": Number(gt=0, optional=True),
-        "tracking_timeout_s": Number(gt=0),
-        "tracking_lag_s": Number(ge=0),
+        "tracking_error_rad": Number(gt=0, le=math.pi, optional=True),
+        "tracking_timeout_s": Number(gt=0, le=60),
+        "tracking_lag_s": Number(ge=0, le=10),
         "judge": Choice(JUDGES),
-        "observe_timeout": Number(gt=0),
+        "observe_timeout": Number(gt=0, le=60),
         "correction": Choice(CORRECTIONS),
     }
 

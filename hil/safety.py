@@ -32,7 +32,7 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from hil.fields import Number, Rule, check_fields
+from hil.fields import ConfigFieldError, Number, Rule, check_fields
 from policies.collision import CollisionModel
 from policies.kinematics import FloatArray, frame_positions
 from policies.robot import RobotModel
@@ -71,14 +71,17 @@ class SafetyConfig:
     workspace_margin: float | None = None
     max_tool_height: float | None = None
 
+    # The margins and clearances within a range: past its end a margin switches its check off
+    # (a workspace margin of 100 m admits every tool position) or leaves no pose at all. The
+    # speed caps and the ceiling only tighten the checks, and null switches them off.
     FIELD_RULES: ClassVar[dict[str, Rule]] = {
         "max_step": Number(gt=0),
         "speed_fraction": Number(gt=0, le=1),
         "max_speed_rad_s": Number(gt=0, optional=True),
-        "limit_margin": Number(ge=0),
-        "table_clearance": Number(ge=0),
-        "self_clearance": Number(ge=0),
-        "workspace_margin": Number(ge=0, optional=True),
+        "limit_margin": Number(ge=0, le=1),
+        "table_clearance": Number(ge=0, le=0.1),
+        "self_clearance": Number(ge=0, le=0.1),
+        "workspace_margin": Number(ge=0, le=1, optional=True),
         "max_tool_height": Number(gt=0, optional=True),
     }
 
@@ -151,7 +154,10 @@ class SafetyFilter:
         self.lower = model.lower + c.limit_margin
         self.upper = model.upper - c.limit_margin
         if np.any(self.lower > self.upper):
-            raise ValueError("SafetyConfig.limit_margin leaves no room inside the joint limits")
+            room = float(np.min(model.upper - model.lower)) / 2
+            raise ConfigFieldError("SafetyConfig", "limit_margin", f"a margin that leaves room "
+                                   f"inside {model.name}'s joint limits (<= {room:.3g} rad)",
+                                   c.limit_margin)
         #: Largest change per tick for each joint, ``(n,)`` rad.
         speed = c.speed_fraction * model.max_speed
         if c.max_speed_rad_s is not None:

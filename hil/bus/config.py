@@ -22,9 +22,10 @@ another shape are told apart by their size and command and dropped. A reply late
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
+
+from hil.fields import Choice, ConfigFieldError, Flag, Number, Rule, check_fields
 
 BITS_PER_BYTE_8N1 = 10
 
@@ -33,27 +34,38 @@ BITS_PER_BYTE_8N1 = 10
 class BusConfig:
     """Timing and retry policy of one bus; frozen, built once.
 
-    Attributes (seconds unless stated):
-        baudrate: line rate (bit/s) the port is opened at.
-        bits_per_byte: bits on the wire per byte (10 for 8N1).
-        return_delay_s: each servo's configured delay before its reply.
-        margin_s: added to every computed timeout (host scheduling, USB latency).
+    Attributes (seconds unless stated), each within a stated range (:attr:`FIELD_RULES`):
+        baudrate: line rate (bit/s) the port is opened at, 9600 to 12 Mbaud (the slowest rate
+            of any family's servos to the fastest USB adapter's).
+        bits_per_byte: bits on the wire per byte (10 for 8N1; 11 or 12 with parity or two
+            stop bits).
+        return_delay_s: each servo's configured delay before its reply, at most 1 ms (the
+            register's largest, 254 units of 2 us, is 0.508 ms).
+        margin_s: added to every computed timeout (host scheduling, USB latency), at most 0.5 s.
         retries: extra attempts after a failed transaction (a sync read re-asks only the
-            servos whose replies are missing).
-        backoff_s: wait before the first retry; multiplied by ``backoff_factor`` each retry.
+            servos whose replies are missing), at most 50.
+        backoff_s: wait before the first retry (at most 0.1 s); multiplied by
+            ``backoff_factor`` (1 to 10) each retry.
         backoff_factor: growth of the backoff.
-        call_budget_s: upper bound on the time one call may spend over all its attempts.
-        scan_timeout_s: how long a scan waits for each ping (and a broadcast ping collects).
+        call_budget_s: upper bound on the time one call may spend over all its attempts, more
+            than 0 and at most 5 s: a control loop whose bus call takes longer than that is
+            blind, and a stop request waits for it (see :class:`~hil.bus.ServoBus`).
+        scan_timeout_s: how long a scan waits for each ping (and a broadcast ping collects),
+            at most 1 s.
         late_reply_s: how long past its deadline a reply the bus gave up on may still
             arrive (see the module docstring); a request it could be taken for waits for
             it, up to this long. The default is three times an FTDI adapter's default
             latency timer (16 ms), the usual reason for a reply to reach the host late;
-            it must be shorter than ``call_budget_s``.
+            it must be shorter than ``call_budget_s`` (and at most 1 s).
         echo: the adapter is single-wire half duplex and hears its own requests.
         replies_to_writes: the servos' status return level makes them answer writes
             (Feetech level 1, Dynamixel level 2: the factory settings).
         status_errors: ``"raise"`` a :class:`~hil.errors.ServoStatusError` when a reply
             carries error flags, or only ``"count"`` them in the statistics.
+
+    Within these ranges one call lasts at most ``call_budget_s`` plus one attempt (its
+    timeout at the slowest rate: well under a second for a few servos), whatever the wire
+    does; a bad value is a :class:`~hil.fields.ConfigFieldError` naming the field.
     """
 
     baudrate: int = 1_000_000
@@ -70,27 +82,28 @@ class BusConfig:
     replies_to_writes: bool = True
     status_errors: Literal["raise", "count"] = "raise"
 
-    def __post_init__(self) -> None:
-        def bad(name: str, why: str) -> ValueError:
-            return ValueError(f"BusConfig.{name} {why}, got {getattr(self, name)!r}")
+    FIELD_RULES: ClassVar[dict[str, Rule]] = {
+        "baudrate": Number(ge=9600, le=12_000_000, integer=True),
+        "bits_per_byte": Number(ge=10, le=12, integer=True),
+        "return_delay_s": Number(ge=0, le=0.001),
+        "margin_s": Number(ge=0, le=0.5),
+        "retries": Number(ge=0, le=50, integer=True),
+        "backoff_s": Number(ge=0, le=0.1),
+        "backoff_factor": Number(ge=1, le=10),
+        "call_budget_s": Number(gt=0, le=5),
+        "scan_timeout_s": Number(ge=0, le=1),
+        "late_reply_s": Number(ge=0, le=1),
+        "echo": Flag(),
+        "replies_to_writes": Flag(),
+        "status_errors": Choice(("raise", "count")),
+    }
 
-        if not isinstance(self.baudrate, int) or self.baudrate <= 0:
-            raise bad("baudrate", "must be a positive integer")
-        if self.bits_per_byte not in (10, 11, 12):
-            raise bad("bits_per_byte", "must be 10 (8N1), 11 or 12")
-        for name in ("return_delay_s", "margin_s", "backoff_s", "call_budget_s", "scan_timeout_s",
-                     "late_reply_s"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
-                raise bad(name, "must be a finite number >= 0")
-        if not isinstance(self.retries, int) or self.retries < 0:
-            raise bad("retries", "must be an integer >= 0")
-        if self.backoff_factor < 1.0:
-            raise bad("backoff_factor", "must be >= 1")
-        if self.status_errors not in ("raise", "count"):
-            raise bad("status_errors", "must be 'raise' or 'count'")
+    def __post_init__(self) -> None:
+        check_fields(self, self.FIELD_RULES)
         if self.late_reply_s >= self.call_budget_s:
-            raise bad("late_reply_s", f"must be shorter than call_budget_s ({self.call_budget_s})")
+            raise ConfigFieldError(type(self).__name__, "late_reply_s",
+                                   f"a time shorter than call_budget_s ({self.call_budget_s:g})",
+                                   self.late_reply_s)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> BusConfig:

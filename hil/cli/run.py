@@ -46,7 +46,7 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
                    help="MDP steps per episode (default: the policy's T1)")
     p.add_argument("--safe-stop", choices=("hold", "torque_off"),
                    help="what a safe stop does (default hold: keep torque, hold the measured pose)")
-    p.add_argument("--max-bus-failures", type=integer(1, 1000),
+    p.add_argument("--max-bus-failures", type=integer(1, 100),  # RunnerConfig's range
                    help="consecutive failed bus calls before a safe stop (default 5)")
     p.add_argument("--judge", choices=("fk", "camera"),
                    help="what success and reward are judged by: fk, the forward kinematics of "

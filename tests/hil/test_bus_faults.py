@@ -259,5 +259,5 @@ def test_an_intact_reply_of_the_wrong_size_is_a_malformed_reply_error() -> None:
 
 
 def test_late_reply_time_must_fit_the_call_budget() -> None:
-    with pytest.raises(ValueError, match="late_reply_s must be shorter than call_budget_s"):
+    with pytest.raises(ValueError, match=r"late_reply_s: expected a time shorter than call_budget_s \(0.25\)"):
         BusConfig(late_reply_s=0.3, call_budget_s=0.25)

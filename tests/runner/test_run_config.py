@@ -68,20 +68,22 @@ def test_empty_file_is_the_defaults(tmp_path: Path) -> None:
     ("safety:\n  max_speed_rad_s: fast\n",
      "safety.max_speed_rad_s: expected a number > 0, or null, got 'fast'"),
     ("runner:\n  max_bus_failures: 2.5\n",
-     "runner.max_bus_failures: expected an integer >= 1, got 2.5"),
+     "runner.max_bus_failures: expected an integer >= 1 and <= 100, got 2.5"),
     ("runner:\n  safe_stop: limp\n",
      "runner.safe_stop: expected one of 'hold', 'torque_off', got 'limp'"),
     ("runner:\n  observe_pose: upright\n",
      "runner.observe_pose: expected a list of numbers, or null, got 'upright'"),
-    ("bus:\n  retries: many\n", "bus.retries: expected an integer, got 'many'"),
+    ("bus:\n  retries: many\n", "bus.retries: expected an integer >= 0 and <= 50, got 'many'"),
     ("bus:\n  echo: 3\n", "bus.echo: expected true or false, got 3"),
-    ("bus:\n  bits_per_byte: 9\n", "bus: BusConfig.bits_per_byte must be 10 (8N1), 11 or 12"),
+    ("bus:\n  bits_per_byte: 9\n", "bus.bits_per_byte: expected an integer >= 10 and <= 12, got 9"),
+    ("bus:\n  late_reply_s: 0.3\n",
+     "bus.late_reply_s: expected a time shorter than call_budget_s (0.25), got 0.3"),
     ("safety:\n  max_sped: 1\n", "safety: unknown setting(s) max_sped; known: max_step,"),
     ("servo:\n  id: 1\n", "unknown section(s) servo; known: runner, safety, bus"),
     ("safety: 3\n", "safety: expected a mapping of settings, got 3"),
     ("version: 2\n", "version: expected 1, got 2"),
     ("runner: [1\n", "not valid YAML"),
-], ids=["number", "integer", "choice", "list", "bus-type", "bus-bool", "bus-own-check",
+], ids=["number", "integer", "choice", "list", "bus-type", "bus-bool", "bus-range", "bus-across",
         "unknown-key", "unknown-section", "not-a-mapping", "version", "yaml"])
 def test_errors_name_file_and_field(tmp_path: Path, text: str, message: str) -> None:
     path = _write(tmp_path, text)
@@ -251,4 +253,90 @@ def test_fkdrl_run_refuses_a_bomb_in_one_line(tmp_path: Path, constant_policy: C
         err = capsys.readouterr().err
         assert err.startswith("fkdrl: error: --config: ") and words in err, err
         assert err.count("\n") == 1 and "internal error" not in err
+    assert not (tmp_path / "o").exists()
+
+
+# -- every setting within a stated range ---------------------------------------------------
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("bus: {retries: 1000000000, call_budget_s: 1.0e9}\n",
+     "bus.retries: expected an integer >= 0 and <= 50, got 1000000000"),
+    ("bus: {call_budget_s: 1.0e9}\n",
+     "bus.call_budget_s: expected a number > 0 and <= 5, got '1.0e9'"),
+    ("bus: {call_budget_s: 0}\n", "bus.call_budget_s: expected a number > 0 and <= 5, got 0"),
+    ("bus: {baudrate: 12}\n",
+     "bus.baudrate: expected an integer >= 9600 and <= 12000000, got 12"),
+    ("bus: {margin_s: 60}\n", "bus.margin_s: expected a number >= 0 and <= 0.5, got 60"),
+    ("bus: {backoff_s: 100}\n", "bus.backoff_s: expected a number >= 0 and <= 0.1, got 100"),
+    ("bus: {backoff_factor: 1000}\n",
+     "bus.backoff_factor: expected a number >= 1 and <= 10, got 1000"),
+    ("bus: {late_reply_s: 5, call_budget_s: 5}\n",
+     "bus.late_reply_s: expected a number >= 0 and <= 1, got 5"),
+    ("runner: {max_bus_failures: 1000000}\n",
+     "runner.max_bus_failures: expected an integer >= 1 and <= 100, got 1000000"),
+    ("runner: {home_timeout: 1.0e9}\n",
+     "runner.home_timeout: expected a number > 0 and <= 600, got '1.0e9'"),
+    ("safety: {limit_margin: 10}\n",
+     "safety.limit_margin: expected a number >= 0 and <= 1, got 10"),
+    ("safety: {workspace_margin: 100}\n",
+     "safety.workspace_margin: expected a number >= 0 and <= 1, or null, got 100"),
+], ids=["retries", "call-budget", "no-call-budget", "baudrate", "margin", "backoff",
+        "backoff-factor", "late-reply", "max-bus-failures", "home-timeout", "limit-margin",
+        "workspace-margin"])
+def test_settings_out_of_range_are_refused_by_name(tmp_path: Path, text: str,
+                                                   message: str) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(RunConfigError) as err:
+        load_run_config(path)
+    assert str(err.value) == f"{path}: {message}"
+
+
+def test_the_ranges_hold_in_code_too() -> None:
+    with pytest.raises(ValueError, match=r"^BusConfig.retries: expected an integer >= 0 and <= 50"):
+        BusConfig(retries=10**9)
+    with pytest.raises(ValueError, match=r"^RunnerConfig.max_bus_failures: .* got 1000000$"):
+        RunnerConfig(max_bus_failures=10**6)
+    with pytest.raises(ValueError, match=r"^SafetyConfig.workspace_margin: .* got 100$"):
+        SafetyConfig(workspace_margin=100)
+    # The ends of the ranges are settings like any other.
+    top = BusConfig(retries=50, call_budget_s=5.0, margin_s=0.5, backoff_s=0.1,
+                    backoff_factor=10, late_reply_s=1.0, baudrate=9600)
+    assert top.retries == 50 and isinstance(top.backoff_factor, float)
+    assert RunnerConfig(max_bus_failures=100).max_bus_failures == 100
+
+
+def test_a_limit_margin_wider_than_a_joint_is_refused_by_name() -> None:
+    import dataclasses
+
+    from hil.fields import ConfigFieldError
+    from hil.safety import SafetyFilter
+
+    joints = list(ARM4.joints)
+    joints[2] = dataclasses.replace(joints[2], lower=-0.2, upper=0.2)
+    narrow = dataclasses.replace(ARM4, name="narrow", joints=tuple(joints))
+    with pytest.raises(ConfigFieldError, match=r"^SafetyConfig.limit_margin: expected a margin "
+                       r"that leaves room inside narrow's joint limits \(<= 0.2 rad\), got 0.3$"):
+        SafetyFilter(narrow, SafetyConfig(limit_margin=0.3))
+
+
+def test_fkdrl_run_refuses_an_unbounded_config_in_one_line(
+        tmp_path: Path, constant_policy: Callable[..., Path],
+        capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["run", "--robot", "arm4", "--port", "simservo://arm4?realtime=0", "--protocol",
+            "feetech", "--policy", str(constant_policy(ARM4, Q_STAR)), "--out",
+            str(tmp_path / "o"), "--target", ",".join(f"{v:.6f}" for v in GOAL)]
+    for text, words in (
+            ("bus: {retries: 1000000000, call_budget_s: 1.0e9}\n"
+             "runner: {max_bus_failures: 1000000}\n", "runner.max_bus_failures: expected an"),
+            ("bus: {retries: 1000000000, call_budget_s: 1.0e9}\n",
+             "bus.retries: expected an integer"),
+            ("safety: {limit_margin: 10}\n", "safety.limit_margin: expected a number"),
+            ("safety: {workspace_margin: 100}\n", "safety.workspace_margin: expected a number")):
+        assert main([*base, "--config", str(_write(tmp_path, text))]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("fkdrl: error: --config: ") and words in err, err
+        assert err.count("\n") == 1
+    assert main([*base, "--max-bus-failures", "1000"]) == 2
+    assert "--max-bus-failures: expected an integer in [1, 100], got 1000" in \
+        capsys.readouterr().err
     assert not (tmp_path / "o").exists()

@@ -184,7 +184,7 @@ def test_max_speed_caps_the_step_limit() -> None:
     ("max_speed_rad_s", "fast", "a number > 0, or null"),
     ("max_speed_rad_s", 0, "a number > 0, or null"),
     ("speed_fraction", 1.5, "a number > 0 and <= 1"),
-    ("limit_margin", float("nan"), "a number >= 0"),
+    ("limit_margin", float("nan"), "a number >= 0 and <= 1"),
     ("max_step", True, "a number > 0"),
 ])
 def test_config_errors_name_the_field(field: str, value: object, expected: str) -> None:
