@@ -14,6 +14,7 @@ Layout of a study directory::
 
     study.json                       the manifest (below), rewritten atomically
     study.lock                       held (flock) while an invocation runs
+    workers.lock                     held (shared flock) by every local worker while it lives
     runs/ROBOT/LABEL/seedS/          a finished run: config.json, metrics.csv, actor.pt,
                                      summary.json, result.json (what the report reads)
     work/ROBOT/LABEL/seedS/          a run in progress (or killed); never read by the report
@@ -30,6 +31,13 @@ resuming from the last checkpoint keeps a run's result independent of when it wa
 a ``--minutes`` budget is wall-clock of one invocation, and the metrics written after the
 last checkpoint would be duplicated.)
 
+Workers die with their study. A local worker asks the kernel to kill it when the study's
+process ends (``PR_SET_PDEATHSIG`` on Linux) and, on every system, watches its parent's pid
+and exits once it changes, so a study killed with SIGKILL (an out-of-memory kill, a closed
+terminal) leaves no worker training on. Each worker holds ``workers.lock`` (shared) while it
+lives, and an invocation, once it holds ``study.lock``, waits for that lock to be free before
+it starts anything, so it never runs beside a killed invocation's workers.
+
 Engines. Local worker processes by default (``concurrent.futures`` with the ``spawn`` start
 method: no fork of a process that holds torch threads), each limited to one torch thread;
 or a Ray cluster (:func:`run_study` with ``ray_address``). A Ray task trains into a temporary
@@ -44,13 +52,16 @@ This module imports no torch at module level: the spawn workers import it inside
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import fcntl
 import json
 import os
 import platform
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -216,7 +227,7 @@ def with_update_matched(labels: Iterable[str]) -> tuple[str, ...]:
 def build_run_config(study: StudySpec, run: RunSpec) -> Any:
     """The :class:`~policies.algos.config.TrainConfig` of one run (as ``fkdrl train`` builds
     it); raises :class:`StudyError` naming the run on a bad setting."""
-    from policies.algos.config import ConfigError, build_config
+    from policies.algos.config import ConfigError, build_config, check_budget
     from policies.onnx_policy import TASK_BOUNDS, PolicyLoadError, check_fields
     from policies.robot import RobotModelError, load_robot
 
@@ -226,6 +237,7 @@ def build_run_config(study: StudySpec, run: RunSpec) -> Any:
                            seed=run.seed, overrides=list(study.overrides),
                            update_matched=run.update_matched)
         check_fields(cfg.task.to_dict(), TASK_BOUNDS, "task")
+        check_budget(cfg, steps=study.budget.steps, episodes=study.budget.episodes)
     except (ConfigError, RobotModelError, PolicyLoadError) as err:
         raise StudyError(f"{run.key}: {err}") from err
     return cfg
@@ -253,10 +265,57 @@ def write_json_atomic(path: Path, data: Any) -> None:
 
 
 def limit_threads() -> None:
-    """Worker initializer: one thread for every math library, set before torch is imported
-    (training sets torch's own count from the run configuration, one by default)."""
+    """One thread for every math library, set before torch is imported (training sets torch's
+    own count from the run configuration, one by default)."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
+
+
+PR_SET_PDEATHSIG = 1
+"""``prctl`` option: the signal the kernel sends this process when its parent thread ends
+(``<linux/prctl.h>``; see prctl(2))."""
+PARENT_POLL_S = 0.5
+"""How often a worker checks that its study still runs (where no death signal is set)."""
+WORKER_GRACE_S = 10.0
+"""How long an invocation waits for a killed invocation's workers to go (they poll their
+parent every :data:`PARENT_POLL_S`) before it refuses to start."""
+
+_worker_lock: Any = None
+"""A worker's open ``workers.lock``: kept open (so locked) for the life of the process."""
+
+
+def die_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
+    """Make this process end when ``parent_pid`` (its parent) does.
+
+    On Linux the kernel sends SIGKILL at once (``PR_SET_PDEATHSIG``; it fires when the parent
+    *thread* that started this process ends, which for the study is its main thread). On
+    every system a daemon thread polls ``os.getppid()``: a process whose parent died is
+    re-parented, so its parent pid changes. A worker's state is its run's work directory,
+    which the next invocation restarts, so nothing is lost by exiting without cleanup."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before the death signal was set
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="fkdrl-study-parent", daemon=True).start()
+
+
+def init_worker(parent_pid: int, lock_path: str) -> None:
+    """Initializer of a local worker: one thread per math library, die with the study, and
+    hold ``workers.lock`` (shared) for as long as this process lives."""
+    global _worker_lock
+    limit_threads()
+    die_with_parent(parent_pid)
+    fh = open(lock_path, "a+", encoding="utf-8")  # noqa: SIM115 -- held until the process ends
+    fcntl.flock(fh, fcntl.LOCK_SH)
+    _worker_lock = fh
 
 
 def train_one(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[str, Any]:
@@ -365,6 +424,21 @@ class StudyDir:
     def work_dir(self, run: RunSpec) -> Path:
         return self.root / "work" / run.key
 
+    def check_place(self) -> None:
+        """Refuse a study directory inside a training run (or a run's own directory) or
+        inside another study: its files would be taken for the run's, or for the other
+        study's runs."""
+        root = self.root.resolve()
+        for folder in (root, *root.parents):
+            if (folder / "config.json").is_file() and any(
+                    (folder / name).exists() for name in ("metrics.csv", "checkpoint.pt",
+                                                          "actor.pt")):
+                raise StudyError(f"{self.root} is inside the training run {folder}; give the "
+                                 "study a directory of its own")
+            if folder != root and (folder / "study.json").is_file():
+                raise StudyError(f"{self.root} is inside the study {folder}; give the study "
+                                 "a directory of its own")
+
     def finished(self, run: RunSpec) -> bool:
         return (self.run_dir(run) / "result.json").is_file()
 
@@ -421,9 +495,16 @@ class StudyDir:
             ended=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), status=status, **counts)
         write_json_atomic(self.manifest_path, data)
 
+    @property
+    def workers_lock_path(self) -> Path:
+        return self.root / "workers.lock"
+
     @contextlib.contextmanager
-    def lock(self) -> Iterator[None]:
-        """Hold ``study.lock`` (released by the kernel if the process dies)."""
+    def lock(self, grace_s: float = WORKER_GRACE_S, clock: Callable[[], float] = time.monotonic,
+             sleep: Callable[[float], None] = time.sleep) -> Iterator[None]:
+        """Hold ``study.lock`` (released by the kernel if the process dies), once no worker
+        of an earlier invocation holds ``workers.lock``: waits up to ``grace_s`` for such
+        workers to exit (a killed study's workers do within a second), then refuses."""
         self.root.mkdir(parents=True, exist_ok=True)
         fh = (self.root / "study.lock").open("a+")
         try:
@@ -431,6 +512,7 @@ class StudyDir:
                 fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 raise StudyError(f"{self.root} is in use by another fkdrl study") from None
+            self._wait_for_old_workers(grace_s, clock, sleep)
             fh.seek(0)
             fh.truncate()
             fh.write(f"{os.getpid()}\n")
@@ -438,6 +520,24 @@ class StudyDir:
             yield
         finally:
             fh.close()
+
+    def _wait_for_old_workers(self, grace_s: float, clock: Callable[[], float],
+                              sleep: Callable[[float], None]) -> None:
+        with self.workers_lock_path.open("a+") as wl:
+            deadline = clock() + grace_s
+            while True:
+                try:
+                    fcntl.flock(wl, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if clock() >= deadline:
+                        raise StudyError(
+                            f"{self.root}: workers of an earlier fkdrl study are still "
+                            f"running (they hold {self.workers_lock_path}); wait for them to "
+                            "exit") from None
+                    sleep(0.1)
+            # Free again for this invocation's workers (which take it shared).
+            fcntl.flock(wl, fcntl.LOCK_UN)
 
     def prepare(self, run: RunSpec) -> Path:
         """An empty work directory for ``run`` (a killed attempt's leftovers removed)."""
@@ -582,13 +682,22 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
     otherwise the address of a running cluster (``ray.init(address=...)``).
     ``stop_after``: stop starting runs after that many have finished in this invocation
     (the test of resuming uses it as a controlled interruption)."""
+    from policies.algos.config import check_budget
+
     if workers < 1:
         raise StudyError(f"workers must be >= 1, got {workers}")
     sd = StudyDir(root)
+    sd.check_place()
     runs = study.runs()
+    notes = []
     for run in runs:  # refuse a bad setting before anything trains
-        build_run_config(study, run)
+        cfg = build_run_config(study, run)
+        note = check_budget(cfg, steps=study.budget.steps, episodes=study.budget.episodes)
+        if note is not None and note not in notes:
+            notes.append(note)
     with sd.lock():
+        for note in notes:
+            (stream or sys.stderr).write(f"note: {note}\n")
         todo = [r for r in runs if not sd.finished(r)]
         invocation = {"command": list(command), "started": _now(), "workers": workers,
                       "engine": "local" if ray_address is None else f"ray:{ray_address}",
@@ -643,7 +752,8 @@ def _run_local(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int
         # A worker that dies (killed, out of memory) breaks the whole pool: its runs are
         # reported failed and the study goes on in a new pool.
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                   initializer=limit_threads)
+                                   initializer=init_worker,
+                                   initargs=(os.getpid(), str(sd.workers_lock_path)))
         active: dict[Future[Any], tuple[RunSpec, float]] = {}
         try:
             while pending or active:

@@ -1,11 +1,17 @@
 """``fkdrl study``: a tiny study end to end with local workers, resumed after an interruption,
 a failing run, the Ray path (a stand-in module, and the real one with --run-slow), the CLI's
-refusals."""
+refusals, workers that die with a killed study and the lock that keeps a rerun from them."""
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
+import signal
+import subprocess
 import sys
+import textwrap
+import time
 import types
 from pathlib import Path
 from typing import Any
@@ -207,3 +213,133 @@ def test_update_matched_labels_follow_their_algorithm() -> None:
     assert study_mod.with_update_matched(["ddpg", "fk-ddpg", "td3", "fkg-td3"]) == (
         "ddpg", "ddpg-um", "fk-ddpg", "td3", "td3-um", "fkg-td3")
     assert study_mod.parse_label("sac-um") == ("sac", True)
+
+
+def _spawned_children(pid: int) -> list[int]:
+    """The multiprocessing workers (spawn start method) whose parent is ``pid``."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        if ppid == pid and b"spawn_main" in cmdline:
+            out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_die_with_a_study_killed_with_sigkill(tiny_robot_path: str,
+                                                      tmp_path: Path) -> None:
+    root = tmp_path / "study"
+    script = tmp_path / "study_main.py"
+    # Budget far beyond the test: the workers are training when the study is killed.
+    script.write_text(textwrap.dedent(f"""
+        from policies.study import Budget, StudySpec, run_study
+
+        if __name__ == "__main__":
+            spec = StudySpec(robots=({tiny_robot_path!r},), labels=("td3",), seeds=(0, 1),
+                             budget=Budget(steps=10**9), overrides={TINY_SET!r},
+                             test_episodes=20)
+            run_study({str(root)!r}, spec, workers=2)
+    """), encoding="utf-8")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # both runs have evaluated at least once
+            if len(list((root / "work").glob("*/*/seed*/metrics.csv"))) == 2:
+                break
+            assert proc.poll() is None, "the study ended by itself"
+            time.sleep(0.2)
+        else:
+            pytest.fail("the workers did not start training within 120 s")
+        workers = _spawned_children(proc.pid)
+        assert len(workers) == 2
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        killed = time.monotonic()
+        deadline = killed + 60
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        outlived = time.monotonic() - killed
+        assert not any(_alive(w) for w in workers), "workers still run 60 s after the kill"
+        assert outlived <= 5.0, f"workers outlived the study by {outlived:.1f} s"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for w in workers:
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+
+
+def test_a_rerun_waits_for_live_workers_then_refuses(tmp_path: Path) -> None:
+    sd = StudyDir(tmp_path / "study")
+    sd.root.mkdir()
+    now = [0.0]
+
+    def sleep(s: float) -> None:
+        now[0] += s
+
+    # A worker of a killed invocation: it holds workers.lock (shared), not study.lock.
+    with sd.workers_lock_path.open("a+") as worker:
+        fcntl.flock(worker, fcntl.LOCK_SH)
+        with pytest.raises(StudyError, match="workers of an earlier fkdrl study are still"), \
+                sd.lock(grace_s=3.0, clock=lambda: now[0], sleep=sleep):
+            pytest.fail("the lock was taken beside a live worker")
+        assert now[0] >= 3.0  # it waited its grace first
+    # The worker is gone: the lock is taken, and a second invocation is refused beside it.
+    with sd.lock(grace_s=3.0, clock=lambda: now[0], sleep=sleep), \
+            pytest.raises(StudyError, match="in use by another fkdrl study"), sd.lock():
+        pass
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_worker_without_the_death_signal_exits_by_watching_its_parent(tmp_path: Path) -> None:
+    # The grandchild poses as another system (no prctl): only the parent watch can end it.
+    grandchild = textwrap.dedent("""
+        import os, sys, time
+        sys.platform = "other"
+        from policies.study import die_with_parent
+        die_with_parent(os.getppid(), poll_s=0.1)
+        print("ready", flush=True)
+        time.sleep(60)
+    """)
+    child = textwrap.dedent(f"""
+        import subprocess, sys, time
+        p = subprocess.Popen([sys.executable, "-c", {grandchild!r}])
+        print(p.pid, flush=True)
+        time.sleep(60)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    pid = 0
+    try:
+        assert proc.stdout is not None
+        pid = int(proc.stdout.readline())
+        assert proc.stdout.readline().strip() == "ready"
+        proc.kill()
+        proc.wait(timeout=30)
+        killed = time.monotonic()
+        while _alive(pid) and time.monotonic() < killed + 30:
+            time.sleep(0.05)
+        assert not _alive(pid) and time.monotonic() - killed <= 5.0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if pid and _alive(pid):
+            os.kill(pid, signal.SIGKILL)
