@@ -295,12 +295,21 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from policies.episodes import STATUS_COMPLETE, RecordingError, load_run
+    from policies.episodes import (
+        STATUS_COMPLETE,
+        DamagedRecordingError,
+        RecordingError,
+        check_sound,
+        load_run,
+    )
 
     if out.exists():
         raise CliError(f"--out {out} exists; a dataset is written into a new folder")
     try:
         rec = load_run(run_dir)
+        # A dataset is learnt from: a non-finite reading, a listed episode gone or a damaged
+        # run.json refuse the export (one line naming the file), rather than leave it out.
+        check_sound(rec)
     except RecordingError as err:
         raise CliError(str(err)) from err
     robot = rec.meta.get("robot") or {}
@@ -326,7 +335,9 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
             report["skipped"][e.index] = "no rows" if e.readable else "unreadable"
             continue
         try:
-            table = e.table()
+            table = e.table(check=True)
+        except DamagedRecordingError as err:  # rows read now that hold a non-finite reading
+            raise CliError(str(err)) from err
         except RecordingError as err:
             report["skipped"][e.index] = str(err)
             continue
