@@ -523,7 +523,12 @@ class StudyDir:
 
     def _wait_for_old_workers(self, grace_s: float, clock: Callable[[], float],
                               sleep: Callable[[float], None]) -> None:
-        with self.workers_lock_path.open("a+") as wl:
+        try:
+            # Only a study's workers create it (other writers share this lock: no new file).
+            wl = self.workers_lock_path.open(encoding="utf-8")
+        except FileNotFoundError:
+            return
+        with wl:
             deadline = clock() + grace_s
             while True:
                 try:

@@ -289,7 +289,9 @@ def test_workers_die_with_a_study_killed_with_sigkill(tiny_robot_path: str,
 
 def test_a_rerun_waits_for_live_workers_then_refuses(tmp_path: Path) -> None:
     sd = StudyDir(tmp_path / "study")
-    sd.root.mkdir()
+    with sd.lock():  # the lock of a folder no worker ever ran in adds no file to it
+        pass
+    assert sorted(p.name for p in sd.root.iterdir()) == ["study.lock"]
     now = [0.0]
 
     def sleep(s: float) -> None:
