@@ -2,8 +2,9 @@
 
 Registered under ``fkdrl episodes`` by :func:`register`. A damaged recording is diagnosed as
 far as its files go: each damaged file is named on one ``fkdrl: warning:`` line on stderr and
-in the report; a directory that is not a recording is refused with one ``fkdrl: error:`` line
-naming it (exit status 2).
+in the report (an episode holding a non-finite reading is left out, naming the row, and has no
+outcome); a directory that is not a recording, or recordings of which no episode can be
+diagnosed, are refused with one ``fkdrl: error:`` line naming them (exit status 2).
 """
 
 from __future__ import annotations
