@@ -263,7 +263,7 @@ def _left_empty(directory: Path) -> bool:
         return False
     try:
         meta = json.loads((directory / RUN_FILE).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
         return False
     return isinstance(meta, dict) and meta.get("episodes") == [] and meta.get("finished") is True
 

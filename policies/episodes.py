@@ -305,6 +305,9 @@ def _json_object(raw: bytes | str | None, what: str, problems: list[str]) -> dic
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         problems.append(f"{what} is not JSON ({_one_line(err)})")
         return None
+    except RecursionError:  # json recurses per level: a garbage file of brackets
+        problems.append(f"{what} is nested too deep to be read (not as the recorder writes it)")
+        return None
     if not isinstance(obj, dict):
         problems.append(f"{what} is {_kind(obj)}, expected an object")
         return None

@@ -85,6 +85,8 @@ DAMAGE: dict[str, tuple[Callable[[Path], None], str, str]] = {
     "episode-deleted": (lambda d: (d / "episode_0001.parquet").unlink(),
                         "episode_0001.parquet", "missing (run.json lists this episode)"),
     "run-json-cut": (_cut_run_json, "run.json", "the run metadata is not JSON"),
+    "run-json-deep": (lambda d: (d / "run.json").write_text("[" * 200_000 + "]" * 200_000),
+                      "run.json", "the run metadata is nested too deep to be read"),
 }
 
 
@@ -154,3 +156,14 @@ def test_viewers_name_a_nan_reading_and_never_call_it_a_success(
     rc, out, err = _cli(capsys, "episodes", "diagnose", str(run))
     assert rc == 2 and out == "" and len(err) == 1, err
     assert err[0].startswith("fkdrl: error: nothing to diagnose in ") and where in err[0]
+
+
+@pytest.mark.parametrize("case", list(DAMAGE))
+def test_viewers_name_each_damage_on_one_warning_line(
+        run: Path, case: str, capsys: pytest.CaptureFixture[str]) -> None:
+    damage, name, says = DAMAGE[case]
+    damage(run)
+    for argv in (["ls", str(run)], ["show", str(run)], ["diagnose", str(run)]):
+        rc, out, err = _cli(capsys, "episodes", *argv)
+        assert rc == 0 and out and len(err) == 1, (argv, err)
+        assert err[0].startswith(f"fkdrl: warning: {str(run / name)!r}: ") and says in err[0]

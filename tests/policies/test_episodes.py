@@ -243,7 +243,10 @@ def _fewer_rows(d: Path) -> None:
     (_cut_run_json, "run.json", "the run metadata is not JSON"),
     (lambda d: (d / "run.json").unlink(), "run.json", "missing: the run's metadata is lost"),
     (_fewer_rows, P0, "holds 4 rows, run.json lists 7"),
-], ids=["episode-deleted", "run-json-cut", "run-json-deleted", "rows-not-as-listed"])
+    (lambda d: (d / "run.json").write_text("[" * 200_000 + "]" * 200_000), "run.json",
+     "the run metadata is nested too deep to be read"),
+], ids=["episode-deleted", "run-json-cut", "run-json-deleted", "rows-not-as-listed",
+        "run-json-deep"])
 def test_a_recording_is_checked_against_its_run_json(tmp_path: Path, damage: Any, named: str,
                                                      says: str) -> None:
     run = _record(tmp_path / "run")
