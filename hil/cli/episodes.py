@@ -4,6 +4,9 @@
 A damaged recording is read as far as it can be (:func:`policies.episodes.load_run`): each
 damaged file is named on one ``fkdrl: warning:`` line on stderr and the rest is shown (exit
 status 0); when nothing can be read the verb fails with one ``fkdrl: error:`` line (status 2).
+Rows that are there but wrong (a non-finite reading, other rows than ``run.json`` lists) are
+shown as they are, named on the warning line; ``ls --json`` says ``"sound": false`` for such
+an episode, which fine-tuning and ``export-lerobot`` refuse.
 """
 
 from __future__ import annotations
@@ -78,7 +81,7 @@ def _episode_line(e: Any) -> dict[str, Any]:
             "steps": s.get("steps"), "success": s.get("success"),
             "pos_error_mm": None if pos is None else pos * 1e3,
             "cause": e.meta.get("cause"), "file": e.path.name, "readable": e.readable,
-            "damage": [str(d) for d in e.damage]}
+            "sound": e.sound, "damage": [str(d) for d in e.damage]}
 
 
 def _runs_in(d: Path) -> list[Path]:

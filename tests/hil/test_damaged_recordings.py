@@ -147,6 +147,8 @@ def test_viewers_name_a_nan_reading_and_never_call_it_a_success(
         rc, out, err = _cli(capsys, "episodes", *argv)
         assert rc == 0 and out and len(err) == 1, (argv, err)
         assert err[0].startswith(f"fkdrl: warning: {where}"), err
+    rc, out, err = _cli(capsys, "episodes", "ls", str(run), "--json")
+    assert rc == 0 and [e["sound"] for e in json.loads(out)["episodes"]] == [False, True]
     rc, out, err = _cli(capsys, "episodes", "diagnose", str(run), "--json")
     assert rc == 0 and len(err) == 1 and err[0].startswith(f"fkdrl: warning: {where}")
     episodes = json.loads(out)["episodes"]
