@@ -21,7 +21,10 @@ Layout of a study directory::
 
 ``LABEL`` is the algorithm, or ``ALGO-um`` for the update-matched baseline of a plain one.
 
-Resuming. A run is finished when ``runs/.../result.json`` exists: the run trains in
+Resuming. A run is finished when ``runs/.../result.json`` describes it (:func:`check_result`:
+the robot, algorithm and seed of its directory and of the manifest, the manifest's number of
+test episodes, rates in [0, 1]) and the run's ``config.json``, ``metrics.csv`` and
+``actor.pt`` are there; a run that fails this is named and trained again. The run trains in
 ``work/``, writes ``result.json`` there (atomically), drops its checkpoint and replay buffer
 (tens of MB each, useless once the run is over) and is moved into ``runs/`` by one directory
 rename. A study that is killed leaves finished runs in ``runs/`` and at most ``workers``
@@ -55,8 +58,10 @@ import contextlib
 import ctypes
 import fcntl
 import json
+import math
 import os
 import platform
+import re
 import shutil
 import signal
 import sys
@@ -79,8 +84,25 @@ KEEP_FILES = ("config.json", "metrics.csv", "actor.pt", "summary.json", "result.
 TensorBoard scalars (``tb/``) that training writes when TensorBoard is installed."""
 
 
+FINISHED_FILES = ("config.json", "metrics.csv", "actor.pt")
+"""What a finished run holds beside ``result.json``: its configuration (``fkdrl eval --run``),
+its evaluation curve (the report) and its best actor."""
+SEED_DIR = re.compile(r"seed(0|[1-9][0-9]*)")
+
+
 class StudyError(ValueError):
     """A study cannot be run as asked (bad option, a directory holding another study)."""
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A directory under ``runs/`` that is not a finished run of the study, and why."""
+
+    path: Path
+    why: str
+
+    def line(self) -> str:
+        return f"rejected {self.path}: {self.why}"
 
 
 # -- what a study is ------------------------------------------------------------------------
@@ -350,6 +372,58 @@ def train_one(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[
     return result
 
 
+def _check_number(value: Any, name: str, lo: float, hi: float = math.inf,
+                  integer: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or (
+            integer and not isinstance(value, int)):
+        raise StudyError(f"result.json: {name} must be {'an integer' if integer else 'a number'}"
+                         f", got {value!r:.40}")
+    if not (math.isfinite(value) and lo <= value <= hi):
+        bound = f"in [{lo:g}, {hi:g}]" if math.isfinite(hi) else f">= {lo:g}"
+        raise StudyError(f"result.json: {name} must be {bound}, got {value!r}")
+
+
+def check_result(res: Any, run: RunSpec, study: StudySpec) -> None:
+    """Refuse (:class:`StudyError`, naming the field) a ``result.json`` that is not the result
+    of ``run`` of ``study``: another robot, algorithm or seed than its directory, another
+    number of test episodes than the manifest, a rate outside [0, 1], a count or a time that
+    is negative or not a number, a missing field."""
+    if not isinstance(res, dict):
+        raise StudyError(f"result.json holds a {type(res).__name__}, not a run's result")
+    try:
+        said = res["run"]
+        if not isinstance(said, dict):
+            raise StudyError("result.json: run must be an object")
+        for name, want in (("robot", run.robot_name), ("algo", run.algo), ("seed", run.seed),
+                           ("update_matched", run.update_matched)):
+            got = robot_name(str(said["robot"])) if name == "robot" else said[name]
+            if got != want or type(got) is not type(want):
+                raise StudyError(f"result.json says {name} {got!r}, its directory "
+                                 f"{run.key} is {want!r}")
+        for name, want in (("key", run.key), ("label", run.label)):
+            if res[name] != want:
+                raise StudyError(f"result.json says {name} {res[name]!r}, its directory is "
+                                 f"{want!r}")
+        test, summary = res["test"], res["summary"]
+        if not isinstance(test, dict) or not isinstance(summary, dict):
+            raise StudyError("result.json: test and summary must be objects")
+        _check_number(test["success_rate"], "test.success_rate", 0.0, 1.0)
+        _check_number(test["average_reward"], "test.average_reward", -math.inf)
+        _check_number(test["pos_error_mm"]["p50"], "test.pos_error_mm.p50", 0.0)
+        if test["episodes"] != study.test_episodes:
+            raise StudyError(f"result.json: tested on {test['episodes']!r} episodes, the study "
+                             f"on {study.test_episodes}")
+        _check_number(summary["best_eval_success"], "summary.best_eval_success", 0.0, 1.0)
+        _check_number(summary["env_steps"], "summary.env_steps", 0, integer=True)
+        _check_number(summary["updates"], "summary.updates", 0, integer=True)
+        _check_number(summary["minutes"], "summary.minutes", 0.0)
+        _check_number(res["train_wall_s"], "train_wall_s", 0.0)
+    except KeyError as err:
+        raise StudyError(f"result.json: missing field {err}") from None
+    except TypeError as err:
+        raise StudyError(f"result.json: a field of the wrong kind ({err})") from None
+
+
 def _collect_files(run_dir: Path) -> dict[str, bytes]:
     files: dict[str, bytes] = {}
     for path in sorted(run_dir.rglob("*")):
@@ -439,8 +513,65 @@ class StudyDir:
                 raise StudyError(f"{self.root} is inside the study {folder}; give the study "
                                  "a directory of its own")
 
-    def finished(self, run: RunSpec) -> bool:
-        return (self.run_dir(run) / "result.json").is_file()
+    def finished(self, run: RunSpec, study: StudySpec) -> bool:
+        """Whether ``run`` is a finished run of ``study`` (:meth:`read_result` accepts it)."""
+        try:
+            self.read_result(run, study)
+        except StudyError:
+            return False
+        return True
+
+    def run_of(self, run_dir: Path, study: StudySpec) -> RunSpec:
+        """The run of ``study`` that ``runs/ROBOT/LABEL/seedS`` stands for; :class:`StudyError`
+        saying why when it stands for none."""
+        robot, label, seed_dir = Path(run_dir).relative_to(self.root / "runs").parts
+        m = SEED_DIR.fullmatch(seed_dir)
+        if m is None:
+            raise StudyError(f"{seed_dir!r} is not a seed directory (seed0, seed1, ...)")
+        seed = int(m.group(1))
+        robots = {robot_name(r): r for r in study.robots}
+        if robot not in robots:
+            raise StudyError(f"robot {robot!r} is not in the study ({', '.join(robots)})")
+        if label not in study.labels:
+            raise StudyError(f"algorithm {label!r} is not in the study "
+                             f"({', '.join(study.labels)})")
+        if seed not in study.seeds:
+            raise StudyError(f"seed {seed} is not in the study "
+                             f"({', '.join(map(str, study.seeds))})")
+        algo, um = parse_label(label)
+        return RunSpec(robots[robot], algo, seed, um)
+
+    def read_result(self, run: RunSpec, study: StudySpec) -> dict[str, Any]:
+        """``result.json`` of the finished ``run``, checked (:func:`check_result`) with the
+        run's other files present; :class:`StudyError` saying why otherwise."""
+        run_dir = self.run_dir(run)
+        path = run_dir / "result.json"
+        if not path.is_file():
+            raise StudyError("no result.json")
+        try:
+            res = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise StudyError(f"result.json is damaged ({err})") from err
+        check_result(res, run, study)
+        missing = [n for n in FINISHED_FILES if not (run_dir / n).is_file()
+                   or (run_dir / n).stat().st_size == 0]
+        if missing:
+            raise StudyError(f"missing or empty {', '.join(missing)}")
+        return dict(res)
+
+    def scan(self, study: StudySpec) -> tuple[list[dict[str, Any]], list[Rejected]]:
+        """Every directory ``runs/ROBOT/LABEL/SEED``: the results of the finished runs of
+        ``study`` (in a stable order) and the directories rejected, each with why."""
+        accepted: list[dict[str, Any]] = []
+        rejected: list[Rejected] = []
+        for run_dir in sorted((self.root / "runs").glob("*/*/*")):
+            if not run_dir.is_dir():
+                continue
+            try:
+                accepted.append(self.read_result(self.run_of(run_dir, study), study))
+            except StudyError as err:
+                rejected.append(Rejected(run_dir, str(err)))
+        return accepted, rejected
 
     def read_manifest(self) -> dict[str, Any] | None:
         if not self.manifest_path.exists():
@@ -558,7 +689,7 @@ class StudyDir:
         if not (work / "result.json").is_file():
             raise StudyError(f"{work}: run ended without result.json")
         final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():  # an unfinished leftover (no result.json): replace it
+        if final.exists():  # a leftover that is no finished run (named when found): replace it
             shutil.rmtree(final)
         work.rename(final)
         for folder in (work.parent, work.parent.parent):  # work/ROBOT/LABEL, work/ROBOT
@@ -579,14 +710,9 @@ class StudyDir:
         self.commit(run)
 
     def results(self) -> list[dict[str, Any]]:
-        """``result.json`` of every finished run, in a stable order."""
-        out = []
-        for path in sorted((self.root / "runs").glob("*/*/seed*/result.json")):
-            try:
-                out.append(json.loads(path.read_text(encoding="utf-8")))
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-                raise StudyError(f"{path}: damaged run result ({err})") from err
-        return out
+        """``result.json`` of every finished run of the study in the manifest, in a stable
+        order (those :meth:`scan` rejects left out)."""
+        return self.scan(self.spec())[0]
 
 
 def _union(a: Sequence[Any], b: Sequence[Any]) -> tuple[Any, ...]:
@@ -700,17 +826,25 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
         note = check_budget(cfg, steps=study.budget.steps, episodes=study.budget.episodes)
         if note is not None and note not in notes:
             notes.append(note)
+    out = stream or sys.stderr
     with sd.lock():
         for note in notes:
-            (stream or sys.stderr).write(f"note: {note}\n")
-        todo = [r for r in runs if not sd.finished(r)]
+            out.write(f"note: {note}\n")
+        todo = []
+        for run in runs:
+            try:
+                sd.read_result(run, study)
+            except StudyError as err:
+                todo.append(run)
+                if sd.run_dir(run).exists():  # not a finished run: say so, train it again
+                    out.write(f"{Rejected(sd.run_dir(run), str(err)).line()}; training it "
+                              "again\n")
         invocation = {"command": list(command), "started": _now(), "workers": workers,
                       "engine": "local" if ray_address is None else f"ray:{ray_address}",
                       "machine": machine(), "versions": versions(),
                       "runs_total": len(runs), "runs_skipped": len(runs) - len(todo)}
         sd.begin(study, invocation)
-        progress = Progress(len(runs), len(runs) - len(todo), workers,
-                            stream=stream or sys.stderr)
+        progress = Progress(len(runs), len(runs) - len(todo), workers, stream=out)
         status = "interrupted"
         try:
             if todo:
@@ -848,6 +982,6 @@ def _run_ray(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int, 
             ray.shutdown()
 
 
-__all__ = ["Budget", "Progress", "RunSpec", "StudyDir", "StudyError", "StudySpec",
-           "build_run_config", "machine", "parse_label", "run_study", "train_one",
+__all__ = ["Budget", "Progress", "Rejected", "RunSpec", "StudyDir", "StudyError", "StudySpec",
+           "build_run_config", "check_result", "die_with_parent", "machine", "parse_label", "run_study", "train_one",
            "train_one_remote", "with_update_matched", "write_json_atomic"]

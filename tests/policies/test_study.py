@@ -345,3 +345,32 @@ def test_a_worker_without_the_death_signal_exits_by_watching_its_parent(tmp_path
             proc.wait()
         if pid and _alive(pid):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_a_resumed_study_trains_again_the_runs_it_cannot_count(tiny_robot_path: str,
+                                                               tmp_path: Path) -> None:
+    import io
+
+    root = tmp_path / "study"
+    spec = tiny_study([tiny_robot_path], seeds=(0, 1, 2, 3), labels=("td3",))
+    assert run_study(root, spec, stream=io.StringIO())["done"] == 4
+    runs = {r.seed: StudyDir(root).run_dir(r) for r in spec.runs()}
+    (runs[0] / "result.json").write_text("[]", encoding="utf-8")  # a list
+    (runs[1] / "actor.pt").unlink()
+    res = json.loads((runs[2] / "result.json").read_text())
+    res["test"]["success_rate"] = 5.0
+    (runs[2] / "result.json").write_text(json.dumps(res), encoding="utf-8")
+    kept = json.loads((runs[3] / "result.json").read_text())["finished"]
+
+    log = io.StringIO()
+    assert run_study(root, spec, stream=log) == {"total": 4, "skipped": 1, "done": 3,
+                                                 "failed": 0}
+    rejected = [ln for ln in log.getvalue().splitlines() if ln.startswith("rejected")]
+    assert rejected == [
+        f"rejected {runs[0]}: result.json holds a list, not a run's result; training it again",
+        f"rejected {runs[1]}: missing or empty actor.pt; training it again",
+        f"rejected {runs[2]}: result.json: test.success_rate must be in [0, 1], got 5.0; "
+        "training it again"]
+    assert [r["test"]["success_rate"] <= 1 for r in StudyDir(root).results()] == [True] * 4
+    assert (runs[1] / "actor.pt").is_file()
+    assert json.loads((runs[3] / "result.json").read_text())["finished"] == kept
