@@ -17,6 +17,13 @@ finished run its ``result.json`` and ``metrics.csv``) and writes, per robot:
 * ``report.md``: the tables, beside the paper's numbers, with the criterion, the budget and
   the machine stated.
 
+Only what the study can vouch for is counted: each ``runs/ROBOT/LABEL/seedS`` is checked
+against its directory and the manifest (:meth:`policies.study.StudyDir.scan`: robot,
+algorithm and seed, the test episodes, rates in [0, 1], its files present) and its
+``metrics.csv`` read in full (rates in [0, 1], finite counts and times); a directory that
+fails is left out and named, on the ``note`` callback of :func:`build_report` and in
+``report.md``.
+
 The *convergence criterion* is the first evaluation whose success rate is at least
 ``criterion`` (0.95 by default); the paper's own ("the reward curve converged and remained
 stable") is not defined precisely enough to re-measure.
@@ -29,14 +36,14 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from policies.study import StudyDir, StudyError, parse_label, robot_name
+from policies.study import Rejected, StudyDir, StudyError, StudySpec, parse_label, robot_name
 
 FAMILIES = ("ddpg", "td3", "sac")
 KINDS = ("plain", "um", "fk", "fkg")
@@ -115,34 +122,57 @@ class RunData:
         return hit["time_s"] if hit else float(self.result["summary"]["minutes"]) * 60
 
 
+CURVE_COLUMNS = ("time_s", "env_steps", "updates", "eval_success", "eval_reward",
+                 "eval_pos_p50_mm")
+
+
 def read_curve(path: Path) -> dict[str, np.ndarray]:
-    cols = ("time_s", "env_steps", "updates", "eval_success", "eval_reward", "eval_pos_p50_mm")
+    """The evaluation curve of ``metrics.csv``; :class:`ReportError` naming the file and the
+    column when it is unreadable, empty, not finite, negative or a rate outside [0, 1]."""
     try:
         with path.open(newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh))
-        data = {c: np.array([float(r[c]) for r in rows]) for c in cols}
-    except (OSError, KeyError, ValueError, TypeError) as err:
+        data = {c: np.array([float(r[c]) for r in rows]) for c in CURVE_COLUMNS}
+    except (OSError, UnicodeDecodeError, KeyError, ValueError, TypeError) as err:
         raise ReportError(f"{path}: unreadable metrics ({err})") from err
     if not rows:
         raise ReportError(f"{path}: no evaluations")
+    for c in CURVE_COLUMNS:
+        if not np.all(np.isfinite(data[c])):
+            raise ReportError(f"{path}: {c} is not finite in every row")
+        if c != "eval_reward" and np.any(data[c] < 0):
+            raise ReportError(f"{path}: {c} is negative in a row")
+    if np.any(data["eval_success"] > 1):
+        raise ReportError(f"{path}: eval_success must be in [0, 1], got "
+                          f"{float(data['eval_success'].max())!r}")
     return data
 
 
-def load_runs(root: Path) -> tuple[dict[str, Any], list[RunData]]:
+def load_runs(root: Path) -> tuple[dict[str, Any], list[RunData], list[Rejected]]:
+    """The manifest, the runs the report counts and the directories it leaves out (each with
+    why); :class:`ReportError` when there is no study or no run to count."""
     sd = StudyDir(root)
     manifest = sd.read_manifest()
     if manifest is None:
         raise ReportError(f"{root} is not a study (no study.json)")
+    spec: StudySpec = sd.spec()
+    results, rejected = sd.scan(spec)
     runs = []
-    for res in sd.results():
+    for res in results:
         r = res["run"]
         run_dir = sd.root / "runs" / res["key"]
-        label = res["label"]
-        runs.append(RunData(robot_name(r["robot"]), label, int(r["seed"]), res,
-                            read_curve(run_dir / "metrics.csv")))
+        try:
+            curve = read_curve(run_dir / "metrics.csv")
+        except ReportError as err:
+            rejected.append(Rejected(run_dir, str(err).removeprefix(f"{run_dir}/")))
+            continue
+        runs.append(RunData(robot_name(r["robot"]), res["label"], int(r["seed"]), res, curve))
+    rejected.sort(key=lambda rj: rj.path)
     if not runs:
-        raise ReportError(f"{root}: no finished runs yet (see {root}/runs/)")
-    return manifest, runs
+        why = f"; {len(rejected)} rejected: " + "; ".join(rj.line() for rj in rejected) \
+            if rejected else ""
+        raise ReportError(f"{root}: no finished runs yet (see {root}/runs/){why}")
+    return manifest, runs, rejected
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -393,16 +423,21 @@ def paper_lines() -> list[str]:
 
 
 def build_report(root: Path, out: Path, *, criterion: float = 0.95,
-                 seeds: Sequence[int] | None = None) -> list[Path]:
+                 seeds: Sequence[int] | None = None,
+                 note: Callable[[str], None] | None = None) -> list[Path]:
     """Write the figures and ``report.md`` of the study in ``root`` into ``out``; returns the
     paths written. ``seeds``: only those seeds' runs (for example the seeds every algorithm
-    finished, when a study was stopped part-way)."""
+    finished, when a study was stopped part-way). ``note`` is given one line per directory
+    under ``runs/`` that is left out (:func:`load_runs`), before anything is written."""
     if not 0 < criterion <= 1:
         raise ReportError(f"criterion must be in (0, 1], got {criterion}")
     try:
-        manifest, runs = load_runs(Path(root))
+        manifest, runs, rejected = load_runs(Path(root))
     except StudyError as err:
         raise ReportError(str(err)) from err
+    for rj in rejected:
+        if note is not None:
+            note(rj.line())
     if seeds is not None:
         runs = [r for r in runs if r.seed in set(seeds)]
         if not runs:
@@ -431,6 +466,11 @@ def build_report(root: Path, out: Path, *, criterion: float = 0.95,
         written.append(path)
     path = out / "report.md"
     lines = report_markdown(manifest, grouped, criterion, len(runs), total, budget_text)
+    if rejected:
+        lines[3:3] = [  # after "Runs finished"
+            f"* Left out: {len(rejected)} director{'y' if len(rejected) == 1 else 'ies'} "
+            "under runs/ that the study cannot vouch for:",
+            *(f"  - `{rj.path.relative_to(Path(root) / 'runs')}`: {rj.why}" for rj in rejected)]
     if seeds is not None:
         lines.insert(2, f"* Seeds reported: {', '.join(map(str, sorted(set(seeds))))} (of "
                         f"{', '.join(map(str, study['seeds']))} in the study).")

@@ -179,7 +179,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     out = args.out if args.out is not None else args.study / "report"
     try:
-        written = build_report(args.study, out, criterion=args.criterion, seeds=args.seeds)
+        written = build_report(args.study, out, criterion=args.criterion, seeds=args.seeds,
+                               note=lambda line: print(f"fkdrl report: {line}",
+                                                       file=sys.stderr))
     except (ReportError, StudyError) as err:
         raise CliError(str(err)) from err
     for path in written:

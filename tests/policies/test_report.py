@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -36,6 +37,8 @@ def write_run(root: Path, robot: str, label: str, seed: int, success: list[float
                         "updates": 100 * i, "eval_success": s, "eval_reward": 20 * s,
                         "eval_pos_p50_mm": 50 * (1.01 - s)})
     algo, um = (label[:-3], True) if label.endswith("-um") else (label, False)
+    (run_dir / "config.json").write_text(json.dumps({"algo": algo, "seed": seed}))
+    (run_dir / "actor.pt").write_bytes(b"weights")
     write_json_atomic(run_dir / "result.json", {
         "run": {"robot": robot, "algo": algo, "seed": seed, "update_matched": um},
         "key": key, "label": label, "train_wall_s": minutes * 60,
@@ -123,3 +126,71 @@ def test_family_kind() -> None:
     assert family_kind("fkg-ddpg") == ("ddpg", "fkg")
     assert family_kind("td3-um") == ("td3", "um")
     assert family_kind("sac") == ("sac", "plain")
+
+
+def test_report_counts_only_results_the_study_vouches_for(
+        study_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    runs = study_dir / "runs"
+
+    def edit(key: str, change: object) -> None:
+        path = runs / key / "result.json"
+        res = json.loads(path.read_text())
+        res = change(res) if callable(change) else change
+        path.write_text(json.dumps(res))
+
+    # A 500 % test success on td3 seed 1: it would count as a seed >= 95 %.
+    edit("arm7/td3/seed1", lambda r: {**r, "test": {**r["test"], "success_rate": 5.0}})
+    # A robot the study never trained: one relabelled copy of a result.
+    shutil.copytree(runs / "arm7/fk-td3/seed0", runs / "arm99/fk-td3/seed0")
+    edit("arm99/fk-td3/seed0", lambda r: {**r, "key": "arm99/fk-td3/seed0",
+                                          "run": {**r["run"], "robot": "arm99"}})
+    # The same seed twice: a copy under another spelling of its directory, and a copy that
+    # claims a seed of the study it was not trained with.
+    shutil.copytree(runs / "arm7/fk-td3/seed0", runs / "arm7/fk-td3/seed00")
+    (runs / "arm7/td3/seed0/result.json").write_text("[1, 2]")  # a list
+    with (runs / "arm7/fk-td3/seed1/metrics.csv").open("a") as fh:
+        fh.write("150,5000,300,500,2.0,40,0.1\n")  # an evaluation 200 % successful
+
+    assert main(["report", str(study_dir)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        f"fkdrl report: rejected {runs}/arm7/fk-td3/seed00: 'seed00' is not a seed "
+        "directory (seed0, seed1, ...)",
+        f"fkdrl report: rejected {runs}/arm7/fk-td3/seed1: metrics.csv: eval_success must "
+        "be in [0, 1], got 2.0",
+        f"fkdrl report: rejected {runs}/arm7/td3/seed0: result.json holds a list, not a "
+        "run's result",
+        f"fkdrl report: rejected {runs}/arm7/td3/seed1: result.json: test.success_rate must "
+        "be in [0, 1], got 5.0",
+        f"fkdrl report: rejected {runs}/arm99/fk-td3/seed0: robot 'arm99' is not in the "
+        "study (arm7)"]
+    out = study_dir / "report"
+    assert not list(out.glob("*arm99*"))  # no section grew for the robot
+    md = (out / "report.md").read_text()
+    assert "Runs finished: 1 of 4" in md and "* Left out: 5 directories" in md
+    assert "  - `arm7/td3/seed1`: result.json: test.success_rate must be in [0, 1]" in md
+    assert "arm99 (" not in md
+    rows = {line.split(" | ")[0].strip("| "): line for line in md.splitlines()
+            if line.startswith("| ")}
+    assert "TD3" not in rows  # neither td3 result is counted
+    assert rows["FK-TD3"].startswith("| FK-TD3 | 1 | 90.0 ± 0.0 | 90-90 | 0/1 |")
+
+
+def test_result_relabelled_to_another_seed_of_the_study_is_rejected(study_dir: Path) -> None:
+    runs = study_dir / "runs"
+    # seed1's directory holding seed0's result: that seed would be counted twice.
+    shutil.copy(runs / "arm7/td3/seed0/result.json", runs / "arm7/td3/seed1/result.json")
+    notes: list[str] = []
+    build_report(study_dir, study_dir / "r", note=notes.append)
+    assert notes == [f"rejected {runs}/arm7/td3/seed1: result.json says seed 0, its "
+                     "directory arm7/td3/seed1 is 1"]
+    md = (study_dir / "r" / "report.md").read_text()
+    assert "| TD3 | 1 | 10.0 ± 0.0 |" in md
+
+
+def test_report_of_nothing_but_rejected_results_says_why(study_dir: Path) -> None:
+    for path in (study_dir / "runs").glob("*/*/*/result.json"):
+        path.write_text("{}")
+    with pytest.raises(ReportError, match=r"no finished runs yet .*; 4 rejected: rejected "
+                                          r".*result.json: missing field 'run'"):
+        build_report(study_dir, study_dir / "r")
