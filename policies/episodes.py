@@ -348,7 +348,7 @@ def nonfinite_rows(table: pa.Table) -> str | None:
     if "q" in names and (q := _list_values(table.column("q"))) is not None:
         null_q = q[1]
     bad: dict[str, npt.NDArray[np.bool_]] = {}
-    values: dict[str, npt.NDArray[np.float64]] = {}
+    values: dict[str, tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]] = {}
     for name in (*FINITE_WITH_READING, *FINITE_ALWAYS):
         got = _list_values(table.column(name)) if name in names else None
         if got is None:
@@ -360,12 +360,13 @@ def nonfinite_rows(table: pa.Table) -> str | None:
         else:
             wrong |= null  # (a null here is refused by the schema; a foreign file may hold one)
         if wrong.any():
-            bad[name], values[name] = wrong, v
+            bad[name], values[name] = wrong, (v, null)
     if not bad:
         return None
     any_bad = np.logical_or.reduce(list(bad.values()))
     i = int(np.flatnonzero(any_bad)[0])
-    where = [f"{k} {_text(values[k][i])}" for k, w in bad.items() if w[i]]
+    where = [f"{k} {'null' if values[k][1][i] else _text(values[k][0][i])}"
+             for k, w in bad.items() if w[i]]
     step = table.column("step")[i].as_py() if "step" in names else None
     tick = table.column("tick")[i].as_py() if "tick" in names else None
     count = int(any_bad.sum())
