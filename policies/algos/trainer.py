@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import platform
 import sys
 import time
@@ -163,8 +164,16 @@ class Trainer:
             parts = [p.sample(m, self.rng) for p, m in ((self.real_buffer, k),
                                                         (self.buffer, b - k)) if m]
             batch = {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
-        for k, v in self.rule.update(batch).items():
-            self._losses[k] = v
+        losses = self.rule.update(batch)
+        bad = sorted(k for k, v in losses.items() if not math.isfinite(v))
+        if bad:
+            # The step that made the loss NaN has already been taken: the networks are
+            # spoilt, so nothing more is saved and the last checkpoint and actor.pt stay.
+            raise TrainError(f"{self.dir}: {', '.join(bad)} not finite at update "
+                             f"{self.updates + 1:,}; training stopped, the last checkpoint "
+                             "and actor.pt (the best actor so far) kept; lower actor_lr or "
+                             "critic_lr")
+        self._losses.update(losses)
         self.updates += 1
 
     def evaluate(self) -> dict[str, Any]:

@@ -142,3 +142,31 @@ def test_study_refuses_a_directory_inside_a_run_or_a_study(tmp_path: Path,
     assert main([*STUDY, "--steps", "2048", "--out", str(other / "runs" / "x")]) == 2
     assert f"is inside the study {other}" in capsys.readouterr().err
     assert sorted(p.name for p in run.iterdir()) == ["config.json", "metrics.csv"]
+
+
+def test_training_stops_on_a_non_finite_loss_and_keeps_the_last_good_files(
+        tiny_robot: RobotModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from policies.algos import rules
+    from policies.algos.trainer import TrainError, train
+
+    cfg = build_config(robot=tiny_robot, algo="td3", preset="fast", overrides=[
+        "task.targets=joints", "task.eps=0.05", "task.max_steps=4", "num_envs=8",
+        "batch_size=32", "buffer_size=2000", "learning_starts=64", "eval_every=64",
+        "eval_episodes=8", "hidden=16,16"])
+    run = tmp_path / "run"
+    train(cfg, run, steps=128, progress=False)
+    kept = {name: (run / name).read_bytes() for name in ("checkpoint.pt", "actor.pt")}
+    real = rules.TD3Rule.update
+    calls = []
+
+    def diverging(self: object, batch: object) -> dict[str, float]:
+        out: dict[str, float] = real(self, batch)  # type: ignore[arg-type]
+        calls.append(1)
+        return {**out, "critic_loss": float("nan")} if len(calls) > 3 else out
+
+    monkeypatch.setattr(rules.TD3Rule, "update", diverging)
+    with pytest.raises(TrainError, match=r"critic_loss not finite at update [\d,]+; training "
+                                         "stopped"):
+        train(cfg, run, steps=128, resume=True, progress=False)
+    assert len(calls) == 4  # stopped at the first one
+    assert {name: (run / name).read_bytes() for name in kept} == kept
