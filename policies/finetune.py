@@ -20,16 +20,25 @@ in a new run directory, with:
 The new run records its parent, the recordings (directory and sha256 of every episode file
 read) and the settings in ``lineage.json``; ``fkdrl export`` copies it into the ONNX metadata
 (``fkdrl.lineage``). Recordings are only read.
+
+The new run is written into a sibling work folder, ``OUT.partial``, held by a lock naming the
+writer's pid (:func:`hold`), and renamed to ``OUT`` when whole: ``OUT`` is a complete run or
+absent. An interrupted fine-tune's work folder is replaced by the next one; one whose writer is
+alive is refused, naming it. A fine-tune whose networks or losses went non-finite is not
+renamed into place.
 """
 
 from __future__ import annotations
 
+import contextlib
+import csv
 import dataclasses
 import hashlib
 import json
 import math
+import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,6 +64,7 @@ from policies.episodes import (
     load_run,
 )
 from policies.robot import RobotModel
+from policies.study import StudyDir, StudyError
 from policies.task import ReachTask
 
 if TYPE_CHECKING:
@@ -62,10 +72,138 @@ if TYPE_CHECKING:
 
 JUDGES = ("fk", "camera")
 LINEAGE_FILE = "lineage.json"
+PARTIAL_SUFFIX = ".partial"
+"""A run is written into ``OUT.partial`` and renamed to ``OUT`` when whole."""
+LOCK_FILE = "study.lock"
+"""The file :meth:`policies.study.StudyDir.lock` holds and writes its pid into (the name is
+the study's); it makes other ``*.lock`` files beside it (:func:`is_lock_file`)."""
+RUN_FILES = frozenset({"config.json", "lineage.json", "arrival.json", "metrics.csv",
+                       "checkpoint.pt", "checkpoint.pt.tmp", "buffer.npz", "state.json",
+                       "actor.pt", "summary.json", "tb"})
+"""What a run directory holds (:mod:`policies.algos.trainer`): a work folder holding nothing
+else (but lock files) is an unfinished run's, replaced by the next writer."""
+
+
+def is_lock_file(path: Path) -> bool:
+    """Whether ``path`` is one of the files :func:`hold` makes in the folder it holds."""
+    return path.suffix == ".lock" and path.is_file()
 
 
 class FinetuneError(ValueError):
     """Fine-tuning cannot start (the message names the run, recording or setting)."""
+
+
+class FolderBusyError(FinetuneError):
+    """Another live process holds the folder's lock (the message names its pid)."""
+
+
+@contextlib.contextmanager
+def hold(folder: str | Path, what: str) -> Iterator[None]:
+    """Hold ``folder``'s lock while the body runs (created with the folder where missing).
+
+    The lock is :meth:`policies.study.StudyDir.lock`: an ``flock`` on a file in the folder
+    that names the holder's pid, released by the kernel when the holder dies, so a lock left
+    by a dead process is simply taken over. Refused with :class:`FolderBusyError` naming the
+    holder's pid (``what``: the kind of writer, for the message)."""
+    folder = Path(folder)
+    stack = contextlib.ExitStack()
+    try:
+        stack.enter_context(StudyDir(folder).lock())
+    except StudyError:
+        try:
+            pid = (folder / LOCK_FILE).read_text(encoding="utf-8").strip()
+        except OSError:
+            pid = ""
+        holder = f"pid {pid}" if pid.isdigit() else "another process"
+        raise FolderBusyError(f"{folder} is in use by {holder} ({what}); wait for it to end "
+                              "or choose another folder") from None
+    with stack:
+        yield
+
+
+def _unfinished(work: Path) -> bool:
+    """Whether ``work`` holds nothing but what a run writes (an unfinished run's folder)."""
+    return all(p.name in RUN_FILES or is_lock_file(p) for p in work.iterdir())
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an ``out`` that holds anything: a run, an unfinished one of an earlier version
+    (written in place), or other files."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise FinetuneError(f"{out} is not a directory")
+    if (out / "config.json").exists():
+        if not (out / "checkpoint.pt").is_file():
+            raise FinetuneError(f"{out} holds an unfinished run written in place by an earlier "
+                                "fkdrl (config.json, no checkpoint.pt): remove it or choose a "
+                                "new directory")
+        raise FinetuneError(f"{out} already holds a run; choose a new directory")
+    if any(out.iterdir()):
+        raise FinetuneError(f"{out} is not empty; choose a new directory")
+
+
+@contextlib.contextmanager
+def writing_run(out: str | Path, what: str) -> Iterator[Path]:
+    """The work folder ``OUT.partial`` to write a new run into, held (:func:`hold`) and
+    emptied of an interrupted writer's leftovers; renamed to ``out`` when the body returns.
+    Refused (:class:`FinetuneError`) where ``out`` holds anything, the work folder's writer is
+    alive, or the work folder holds files no run writes. When the body raises, the work folder
+    stays, and the next writer replaces it."""
+    out = Path(out)
+    work = out.with_name(out.name + PARTIAL_SUFFIX)
+    _check_out(out)
+    if work.exists() and (not work.is_dir() or not _unfinished(work)):
+        raise FinetuneError(f"{work} holds files no run writes (it is where {out} is written "
+                            "until whole): move it away")
+    with hold(work, what):
+        try:
+            _check_out(out)  # again, holding the lock: a writer may have finished meanwhile
+        except FinetuneError:
+            if all(is_lock_file(p) for p in work.iterdir()):  # made by this hold only
+                shutil.rmtree(work)
+            raise
+        for p in work.iterdir():
+            if is_lock_file(p):
+                continue
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        yield work
+        if out.exists():
+            out.rmdir()  # empty (checked above); a rename onto it is not portable
+        # Renamed while held: a writer that opens the old lock file fails until then, and
+        # one that starts after finds the run in place.
+        work.rename(out)
+        for p in out.iterdir():
+            if is_lock_file(p):
+                with contextlib.suppress(OSError):
+                    p.unlink()
+
+
+def _non_finite(trainer: Any) -> str | None:
+    """What went non-finite in a trained run: a loss in its metrics, a network or optimiser
+    tensor, or no actor kept (``None``: all is well)."""
+    import torch
+
+    metrics = Path(trainer.dir) / "metrics.csv"
+    if metrics.is_file():
+        with metrics.open(newline="", encoding="utf-8") as fh:
+            for row in csv.DictReader(fh):
+                for k in ("critic_loss", "actor_loss", "fk_loss"):
+                    text = row.get(k) or ""
+                    with contextlib.suppress(ValueError):
+                        if text and not math.isfinite(float(text)):
+                            return f"{k} was {text} at update {row.get('updates')}"
+    for name, module in trainer.rule.modules().items():
+        if isinstance(module, torch.nn.Module):
+            for key, v in module.state_dict().items():
+                if torch.is_floating_point(v) and not bool(torch.isfinite(v).all()):
+                    return f"{name}.{key} holds non-finite values"
+    if not (Path(trainer.dir) / "actor.pt").is_file():
+        return "no evaluation kept an actor (actor.pt)"
+    return None
 
 
 @dataclass(frozen=True)
@@ -155,10 +293,18 @@ def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: 
         if probes and not is_probe:
             raise FinetuneError(f"{str(directory)!r} is not a probe recording: pass it with "
                                 "the episodes")
+    given: dict[Path, str | Path] = {}
+    for directory in directories:
+        key = Path(directory).resolve()
+        if key in given:
+            raise FinetuneError(f"{str(directory)!r} is given twice (as {str(given[key])!r}): "
+                                "its episodes would be learnt twice; give each recording once")
+        given[key] = directory
     n = task.n
     parts: dict[str, list[Any]] = {k: [] for k in ("obs", "action", "reward", "next_obs",
                                                    "terminated", "command")}
     files: list[tuple[str, str]] = []
+    seen: dict[str, str] = {}
     episodes = left_out = 0
     for directory in directories:
         try:
@@ -172,9 +318,15 @@ def real_transitions(task: ReachTask, directories: Sequence[str | Path], judge: 
             if tr.obs.shape[1] != n + 12:
                 raise FinetuneError(f"{str(e.path)!r} records {tr.obs.shape[1] - 12} joints; "
                                     f"robot {task.model.name!r} has {n}")
-            files.append((str(e.path), _sha256(e.path)))
+            digest = _sha256(e.path)
+            files.append((str(e.path), digest))
             if not len(tr):
                 continue
+            if digest in seen:
+                raise FinetuneError(f"{str(e.path)!r} is the same episode as {seen[digest]!r} "
+                                    f"(sha256 {digest[:12]}...): it would be learnt twice; "
+                                    "give each recording once")
+            seen[digest] = str(e.path)
             episodes += 1
             obs, next_obs, reward, term, keep = _judged(task, tr, judge)
             left_out += int((~keep).sum())
@@ -219,6 +371,32 @@ def _root(model: RobotModel) -> str:
     return model.derived_from.sha256 if model.derived_from is not None else model.sha256
 
 
+@dataclass(frozen=True)
+class ParentRun:
+    """A run to fine-tune, read and checked: its config, robot and checkpoint (``state``)."""
+
+    directory: Path
+    cfg: TrainConfig
+    model: RobotModel
+    state: Any
+
+
+def parent_run(parent: str | Path, robot: RobotModel | None = None) -> ParentRun:
+    """Read run ``parent`` (config, robot file, checkpoint) and check that ``robot`` (the
+    planning model, or the arm a policy runs on) is its arm; :class:`FinetuneError` names
+    what is wrong (a missing or truncated checkpoint, another robot)."""
+    directory = Path(parent)
+    try:
+        cfg = read_config(directory)
+        model = load_run_robot(directory, cfg)
+        state = load_weights(directory / "checkpoint.pt")
+    except RunDirError as err:
+        raise FinetuneError(f"parent run: {err}") from err
+    if robot is not None:
+        _check_same_arm(model, robot)
+    return ParentRun(directory, cfg, model, state)
+
+
 def _check_same_arm(parent: RobotModel, robot: RobotModel) -> None:
     if robot.name != parent.name or robot.joint_names != parent.joint_names:
         raise FinetuneError(f"planning robot {robot.name!r} {list(robot.joint_names)} is not "
@@ -257,24 +435,17 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
     arrival model beside the recorded steps and not learnt from as transitions. Budget:
     ``updates`` gradient updates and/or ``minutes``; ``progress`` as
     :meth:`policies.algos.trainer.Trainer.run` takes it. Returns the new run's summary (with
-    ``lineage``)."""
-    from policies.algos.buffer import ReplayBuffer
-    from policies.algos.trainer import Trainer, versions
-
+    ``lineage``). ``out`` is written whole or not at all (:func:`writing_run`); everything
+    that can be refused (the parent, the robot, the recordings, the settings) is refused
+    before anything is written."""
     s = settings or FinetuneSettings()
-    parent_dir, out_dir = Path(parent), Path(out)
+    out_dir = Path(out)
     if updates is None and minutes is None:
         raise FinetuneError("give a budget: updates and/or minutes")
-    try:
-        parent_cfg = read_config(parent_dir)
-        parent_model = load_run_robot(parent_dir, parent_cfg)
-        state = load_weights(parent_dir / "checkpoint.pt")
-    except RunDirError as err:
-        raise FinetuneError(f"parent run: {err}") from err
+    found = parent_run(parent, robot)
+    parent_dir, parent_cfg, parent_model = found.directory, found.cfg, found.model
     model = robot or parent_model
-    _check_same_arm(parent_model, model)
-    if (out_dir / "config.json").exists():
-        raise FinetuneError(f"{out_dir} already holds a run; choose a new directory")
+    _check_out(out_dir)
     cfg = _config(parent_cfg, model, algo, s.arrival)
     task = ReachTask(model, cfg.task)
     real = real_transitions(task, recordings, s.judge)
@@ -282,6 +453,13 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
         raise FinetuneError("probe recordings serve the arrival model only: fit one "
                             "(arrival=True, --arrival) or leave them out")
     probe = real_transitions(task, probes, "fk", probes=True) if probes else None
+    used = recordings_used_for(s, cfg)
+    if not used:
+        raise FinetuneError(
+            f"real_ratio 0 (--real-ratio 0) draws none of the {len(real)} recorded steps into "
+            "a batch, and with neither an arrival model (--arrival) nor FK planning (an fk-* "
+            "algorithm) nothing else learns from them: give a real ratio above 0, or fit the "
+            "arrival model to fine-tune in the planning model only")
 
     arrival_model: ArrivalModel | None = None
     if s.arrival:
@@ -293,14 +471,6 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
                 np.concatenate([d.obs[:, :task.n] for d in fitted]))
         except ArrivalError as err:
             raise FinetuneError(f"arrival model: {err}: record more episodes") from err
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if arrival_model is not None:
-        arrival_model.save(out_dir / "arrival.json")
-    data = cfg.to_dict()
-    data["versions"] = versions()
-    data["run_id"] = f"{out_dir.name}-{time.strftime('%Y%m%dT%H%M%S')}"
-    (out_dir / "config.json").write_text(json.dumps(data, indent=2, sort_keys=True),
-                                         encoding="utf-8")
     lineage = {
         "parent": {"run_id": run_id(parent_dir), "directory": str(parent_dir),
                    "algorithm": parent_cfg.algo, "robot_sha256": parent_cfg.robot_sha256},
@@ -308,6 +478,7 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
         "episode_files": [{"path": p, "sha256": h} for p, h in real.files],
         "episodes": real.episodes, "transitions": len(real), "judge": s.judge,
         "left_out_steps": real.left_out, "real_ratio": s.real_ratio,
+        "recordings_used_for": used,
         "probes": None if probe is None else {
             "recordings": [str(Path(r)) for r in probes],
             "episode_files": [{"path": p, "sha256": h} for p, h in probe.files],
@@ -318,22 +489,64 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
             "samples": arrival_model.samples},
         "algorithm": cfg.algo,
     }
-    (out_dir / LINEAGE_FILE).write_text(json.dumps(lineage, indent=2), encoding="utf-8")
+    with writing_run(out_dir, "fkdrl finetune") as work:
+        summary = _train(cfg, model, found, s, real, arrival_model, lineage, work, out_dir,
+                         updates=updates, minutes=minutes, progress=progress)
+    return summary
 
-    trainer = Trainer(cfg, out_dir, model)
+
+def recordings_used_for(settings: FinetuneSettings, cfg: TrainConfig) -> list[str]:
+    """What the recorded steps serve in a fine-tune (empty: nothing)."""
+    used = []
+    if settings.real_ratio > 0:
+        used.append("batches")
+    if settings.arrival:
+        used.append("arrival model")
+    if cfg.planning:
+        used.append("planning starts")
+    return used
+
+
+def _train(cfg: TrainConfig, model: RobotModel, parent: ParentRun, s: FinetuneSettings,
+           real: RealData, arrival_model: ArrivalModel | None, lineage: dict[str, Any],
+           work: Path, out: Path, *, updates: int | None, minutes: float | None,
+           progress: bool | Progress) -> dict[str, Any]:
+    """Train the fine-tune in ``work`` (the run ``out`` once renamed): config and lineage
+    name ``out``; a run gone non-finite is refused."""
+    from policies.algos.buffer import ReplayBuffer
+    from policies.algos.trainer import Trainer, versions
+
+    if arrival_model is not None:
+        arrival_model.save(work / "arrival.json")
+    data = cfg.to_dict()
+    data["versions"] = versions()
+    data["run_id"] = f"{out.name}-{time.strftime('%Y%m%dT%H%M%S')}"
+    (work / "config.json").write_text(json.dumps(data, indent=2, sort_keys=True),
+                                      encoding="utf-8")
+    (work / LINEAGE_FILE).write_text(json.dumps(lineage, indent=2), encoding="utf-8")
+    task = ReachTask(model, cfg.task)
+    trainer = Trainer(cfg, work, model)
     try:
-        load_rule_state(trainer.rule, state, parent_dir / "checkpoint.pt")
-        if s.keep_model_buffer and model.sha256 == parent_model.sha256 and not s.arrival \
-                and (parent_dir / "buffer.npz").is_file():
-            trainer.buffer.load(parent_dir / "buffer.npz")
+        load_rule_state(trainer.rule, parent.state, parent.directory / "checkpoint.pt")
+        if s.keep_model_buffer and model.sha256 == parent.model.sha256 and not s.arrival \
+                and (parent.directory / "buffer.npz").is_file():
+            trainer.buffer.load(parent.directory / "buffer.npz")
         real_buf = ReplayBuffer(len(real), task.obs_dim, task.act_dim)
         real_buf.add(real.obs, real.action, real.reward, real.next_obs, real.terminated)
         trainer.real_buffer, trainer.real_ratio = real_buf, s.real_ratio
         if trainer.planner is not None:
             trainer.planner.start_from = real_buf
         summary = trainer.run(None, None, minutes, progress, updates=updates)
+        bad = _non_finite(trainer)
     finally:
         trainer.env.close()
+    if bad is not None:
+        raise FinetuneError(f"the fine-tuning diverged ({bad}), so {out} is not written (the "
+                            f"attempt stays in {work} for a look, replaced by the next "
+                            "fine-tune); try fewer updates, another real ratio or more "
+                            "recorded episodes")
+    summary["run"] = str(out)
+    (work / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     summary["lineage"] = lineage
     return summary
 

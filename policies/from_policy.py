@@ -137,28 +137,41 @@ def run_from_policy(path: str | Path, model: RobotModel, out: str | Path, *,
                     progress: bool | Progress = False) -> dict[str, Any]:
     """Write a run directory ``out`` whose actor is the policy ``path``'s and whose critics
     are warmed up in the planning model (module docstring); returns its summary. ``out``
-    must not hold a run."""
+    must not hold a run; it is written whole or not at all (written into ``OUT.partial``,
+    :func:`policies.finetune.writing_run`)."""
+    from policies.finetune import FinetuneError, writing_run
+
+    path, out = Path(path), Path(out)
+    if not 1 <= warmup_updates <= 10**6:
+        raise FromPolicyError(f"warm-up updates must be 1 to 1,000,000, got {warmup_updates}")
+    actor, found = actor_from_policy(path, model)
+    try:
+        with writing_run(out, "a run made from a policy") as work:
+            return _write_run(path, model, out, work, actor, found, warmup_updates, seed,
+                              progress)
+    except FinetuneError as err:
+        raise FromPolicyError(str(err)) from err
+
+
+def _write_run(path: Path, model: RobotModel, out: Path, work: Path, actor: Any,
+               found: dict[str, Any], warmup_updates: int, seed: int,
+               progress: bool | Progress) -> dict[str, Any]:
+    """:func:`run_from_policy`'s run, written into ``work`` (renamed to ``out`` when done:
+    its run id is ``out``'s)."""
     import torch
 
     from policies.algos.config import build_config
     from policies.algos.trainer import Trainer, versions
 
-    path, out = Path(path), Path(out)
-    if not 1 <= warmup_updates <= 10**6:
-        raise FromPolicyError(f"warm-up updates must be 1 to 1,000,000, got {warmup_updates}")
-    if (out / "config.json").exists():
-        raise FromPolicyError(f"{out} already holds a run; choose a new directory")
-    actor, found = actor_from_policy(path, model)
     cfg = build_config(robot=model, algo=found["algorithm"], preset="fast", seed=seed)
     cfg = replace(cfg, hidden=found["hidden"], heads=found["heads"],
                   table_reg=found["table_reg"], task=found["task"], step=found["step"],
                   env="fk", eval_every=10**9)
-    out.mkdir(parents=True, exist_ok=True)
     data = cfg.to_dict()
     data["versions"] = versions()
     data["run_id"] = f"{out.name}-{time.strftime('%Y%m%dT%H%M%S')}"
-    (out / "config.json").write_text(json.dumps(data, indent=2, sort_keys=True),
-                                     encoding="utf-8")
+    (work / "config.json").write_text(json.dumps(data, indent=2, sort_keys=True),
+                                      encoding="utf-8")
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     lineage = {"parent": {"policy": str(path), "sha256": digest, "run_id": found["run_id"],
                           "algorithm": found["algorithm"]},
@@ -166,8 +179,8 @@ def run_from_policy(path: str | Path, model: RobotModel, out: str | Path, *,
                                "table_reg": found["table_reg"],
                                "parity_max_abs_diff": found["parity_max_abs_diff"]},
                "algorithm": cfg.algo}
-    (out / LINEAGE_FILE).write_text(json.dumps(lineage, indent=2), encoding="utf-8")
-    trainer = Trainer(cfg, out, model)
+    (work / LINEAGE_FILE).write_text(json.dumps(lineage, indent=2), encoding="utf-8")
+    trainer = Trainer(cfg, work, model)
     try:
         rule = trainer.rule
         strict = not found["algorithm"].endswith("sac")  # SAC: the std head starts afresh
@@ -188,10 +201,11 @@ def run_from_policy(path: str | Path, model: RobotModel, out: str | Path, *,
                         zip(rule.actor.parameters(), actor.parameters(), strict=True))
         if moved != 0.0:
             raise FromPolicyError(f"the actor moved by {moved:g} during the critics' warm-up")
-        torch.save(rule.actor.state_dict(), out / "actor.pt")
+        torch.save(rule.actor.state_dict(), work / "actor.pt")
         trainer._save()
     finally:
         trainer.env.close()
+    summary["run"] = str(out)
     summary["lineage"] = lineage
-    (out / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    (work / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     return summary

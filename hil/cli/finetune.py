@@ -25,9 +25,15 @@ the recorded steps (where the arm's joints settle when commanded: sag, backlash)
 judges: fk (forward kinematics of the measured joints, the paper's) or camera (the tool
 pose the camera observed through the tool marker; steps without one are left out).
 
+--real-ratio 0 fine-tunes in the planning model only: no batch draws a recorded step; the
+recordings then serve the arrival model (--arrival) and the FK planner's start states (fk-*
+algorithms), and without either they would serve nothing, so that is refused. The same
+recording given twice (or a copy of its episodes) is refused: it would be learnt twice.
+
 The new run records its parent, the recordings (sha256 of every episode file) and the
 settings in lineage.json; `fkdrl export --run OUT` carries them into the ONNX file.
-Recordings are only read.
+Recordings are only read. The run is written into OUT.partial and renamed to OUT when
+whole: an interrupted finetune leaves OUT absent, and the same command starts it again.
 
 example:
   fkdrl finetune --run runs/arm4 --episodes runs/arm4-worn/recording --out runs/arm4-ft \\
@@ -64,7 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                    help="algorithm to continue with (same update rule as the run's; default: "
                         "the run's)")
     p.add_argument("--real-ratio", type=number(0.0, 1.0), default=0.25,
-                   help="share of every batch drawn from the recorded transitions")
+                   help="share of every batch drawn from the recorded transitions (0: the "
+                        "planning model only, see below)")
     p.add_argument("--no-progress", action="store_true", help="log lines only")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_finetune)
@@ -98,8 +105,14 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         return 0
     lin = summary["lineage"]
     ev = summary.get("last_eval") or {}
-    print(f"fine-tuned {lin['parent']['run_id']} on {lin['transitions']} recorded steps of "
-          f"{lin['episodes']} episodes (judge {lin['judge']}) -> {args.out}")
+    if args.real_ratio > 0:
+        print(f"fine-tuned {lin['parent']['run_id']} on {lin['transitions']} recorded steps of "
+              f"{lin['episodes']} episodes (judge {lin['judge']}) -> {args.out}")
+    else:
+        serve = " and ".join(u for u in lin["recordings_used_for"] if u != "batches")
+        print(f"fine-tuned {lin['parent']['run_id']} in the planning model only (--real-ratio "
+              f"0): no batch drew the {lin['transitions']} recorded steps of "
+              f"{lin['episodes']} episodes; they served the {serve} -> {args.out}")
     print(f"  {summary['updates']} updates in {summary['minutes']} min; evaluation in the "
           f"planning model: success {ev.get('success_rate', float('nan')) * 100:.1f}%")
     print(f"  export: fkdrl export --run {args.out} --out POLICY.onnx")
