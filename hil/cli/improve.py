@@ -6,7 +6,9 @@ policy (on the mock: ``fkdrl demo``'s session, with the simulator's truth; on ha
 policy; after the last round one more session measures the final policy. Every phase writes
 into its own folder and is noted in ``improve.json`` when done, so a crashed or interrupted
 ``improve`` continues where it stopped (a session cut off is kept aside, renamed, and run
-again; a learning phase cut off is redone).
+again; a learning phase cut off is redone). One improve at a time in a folder: a second is
+refused, naming the first's pid (a lock left by a process that died is taken over). The
+policy, its run and the robot are checked against each other before any session.
 
 Strategies:
   ``identify``  fit the arm (kinematic identification from the camera-observed tool poses
@@ -35,7 +37,6 @@ from typing import Any
 
 from hil.cli import (
     EXIT_SAFE_STOP,
-    SEED,
     CliError,
     add_realism_options,
     calibration_file,
@@ -58,6 +59,9 @@ _SAME = ("robot", "policy", "strategy", "judge", "episodes_per_round", "mock", "
 _BEFORE_DEFAULTS = {"probe_episodes": 0, "probe_spread": 10.0}
 PROBE_SEED = 500
 """The probe session's seed: ``seed * 1000 + PROBE_SEED`` (rounds use ``seed * 1000 + r``)."""
+MAX_SEED = (2**32 - 1 - PROBE_SEED) // 1000
+"""The largest ``--seed`` whose derived seeds (``seed * 1000 + r``, ``+ PROBE_SEED``) are all
+within what a session's ``--seed`` takes (``[0, 2**32 - 1]``)."""
 
 EPILOG = """\
 example (the mock, a worn arm):
@@ -107,8 +111,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                    help="fine-tuning updates per round")
     p.add_argument("--algo", choices=ALGOS, default=None,
                    help="fine-tuning algorithm (default: the run's)")
-    p.add_argument("--seed", type=SEED, default=0,
-                   help="seed of the block placements (round r uses seed * 1000 + r)")
+    p.add_argument("--seed", type=integer(0, MAX_SEED), default=0,
+                   help=f"seed of the block placements, 0 to {MAX_SEED} (round r uses seed * "
+                        f"1000 + r, the probe seed * 1000 + {PROBE_SEED}: each within a "
+                        "session's seeds, 0 to 2**32 - 1)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--mock", action="store_true",
                      help="the mock arm in this process, with its virtual camera")
@@ -156,21 +162,66 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
             "probe_spread": args.probe_spread}
 
 
+def _check_new_out(out: Path) -> None:
+    """Refuse an ``--out`` that holds other things than an improve (before its lock file is
+    made in it)."""
+    from policies.finetune import is_lock_file
+
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out: {out} is not a folder")
+    if (out / STATE_FILE).is_file() or not out.exists():
+        return
+    if not all(is_lock_file(p) for p in out.iterdir()):
+        raise CliError(f"{out} is not empty and holds no {STATE_FILE}: choose a new --out")
+
+
+def _check_shape(path: Path, state: Any) -> None:
+    """Refuse an ``improve.json`` that is not of the shape improve writes, naming the part."""
+    def bad(what: str) -> CliError:
+        return CliError(f"{path}: not an {STATE_FORMAT} file ({what}); choose a new --out")
+
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise bad("format" if isinstance(state, dict) else f"a {type(state).__name__}, "
+                  "not an object")
+    if not isinstance(state.get("settings", {}), dict):
+        raise bad("settings is not an object")
+    if state.get("start") is not None and not isinstance(state["start"], dict):
+        raise bad("start is not an object")
+    rounds = state.get("rounds")
+    if not isinstance(rounds, list):
+        raise bad("rounds is not a list")
+    for r, e in enumerate(rounds):
+        if not isinstance(e, dict) or e.get("round") != r:
+            raise bad(f"rounds[{r}] is not round {r}")
+        for key in ("policy", "robot"):
+            if not isinstance(e.get(key), str):
+                raise bad(f"rounds[{r}].{key} is not a string")
+        for key in ("probe", "session", "tuned", "learned"):
+            if e.get(key) is not None and not isinstance(e[key], dict):
+                raise bad(f"rounds[{r}].{key} is not an object")
+        for key in ("session", "probe"):
+            if e.get(key) is not None and not isinstance(e[key].get("recording"), str):
+                raise bad(f"rounds[{r}].{key} names no recording")
+        for key in ("tuned", "learned"):
+            if e.get(key) is not None and not isinstance(e[key].get("run"), str):
+                raise bad(f"rounds[{r}].{key} names no run")
+        if e.get("learned") is not None and not isinstance(e["learned"].get("policy"), str):
+            raise bad(f"rounds[{r}].learned names no policy")
+
+
 def _load_state(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
     path = out / STATE_FILE
     if not path.is_file():
-        if out.exists() and any(out.iterdir()):
-            raise CliError(f"{out} is not empty and holds no {STATE_FILE}: choose a new --out")
+        _check_new_out(out)
         out.mkdir(parents=True, exist_ok=True)
         fresh: dict[str, Any] = {"format": STATE_FORMAT, "settings": settings, "rounds": []}
         _write_json(path, fresh)
         return fresh
     try:
         state: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise CliError(f"{path}: not readable ({err})") from err
-    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-        raise CliError(f"{path}: not an {STATE_FORMAT} file")
+    _check_shape(path, state)
     before: dict[str, Any] = state.get("settings") or {}
     before = {**_BEFORE_DEFAULTS, **before}
     changed = [k for k in _SAME if before.get(k) != settings.get(k)]
@@ -183,31 +234,51 @@ def _load_state(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
 
 
 def _find_run(args: argparse.Namespace) -> Path | None:
+    """The policy's training run (``--run``, or found under ``--runs`` by the policy's run
+    id), checked against the policy and the robot: the policy runs on ``--robot``, the run is
+    that arm's and the policy's, and its checkpoint reads. ``None``: not at hand (round 0
+    then starts from a run made from the policy). Everything here is refused before any
+    session."""
     from policies.algos.run_dir import RunDirError, run_id
+    from policies.finetune import FinetuneError, parent_run
     from policies.onnx_policy import OnnxPolicy, PolicyLoadError
 
-    if args.run is not None:
-        if not (args.run / "config.json").is_file():
-            raise CliError(f"--run: {args.run} is not a run directory (no config.json)")
-        return Path(args.run)
     try:
         wanted = OnnxPolicy.load(args.policy, args.robot).metadata.run_id
     except PolicyLoadError as err:
         raise CliError(f"--policy: {err}") from err
-    for cfg in sorted(args.runs.glob("*/config.json")) if args.runs.is_dir() else []:
+    found: Path | None = None
+    if args.run is not None:
+        if not (args.run / "config.json").is_file():
+            raise CliError(f"--run: {args.run} is not a run directory (no config.json)")
+        found = Path(args.run)
+    for cfg in sorted(args.runs.glob("*/config.json")) if found is None and \
+            args.runs.is_dir() else []:
         try:
             if run_id(cfg.parent) == wanted:
-                return cfg.parent
+                found = cfg.parent
+                break
         except RunDirError:
             continue
-    return None
+    if found is None:
+        return None
+    flag = "--run" if args.run is not None else f"--runs: the policy's run {found}"
+    try:
+        parent_run(found, args.robot)
+        have = run_id(found)
+    except (FinetuneError, RunDirError) as err:
+        raise CliError(f"{flag}: {str(err).removeprefix('parent run: ')}") from err
+    if have != wanted:
+        raise CliError(f"--run: {found} is run {have!r}; --policy {args.policy} was exported "
+                       f"from run {wanted!r}: give that run, or leave out --run")
+    return found
 
 
-def _start_run(args: argparse.Namespace, state: dict[str, Any], note: Any, save: Any) -> Path:
+def _start_run(args: argparse.Namespace, found: Path | None, state: dict[str, Any], note: Any,
+               save: Any) -> Path:
     """The run round 0 fine-tunes: the policy's own training run where it is at hand
-    (``--run``, or found under ``--runs`` by its run id), else one made from the policy file
+    (``found`` by :func:`_find_run`), else one made from the policy file
     (:mod:`policies.from_policy`), once, in ``start/run``."""
-    found = _find_run(args)
     if found is not None:
         return found
     from policies.from_policy import FromPolicyError, run_from_policy
@@ -215,9 +286,8 @@ def _start_run(args: argparse.Namespace, state: dict[str, Any], note: Any, save:
     run = args.out / "start" / "run"
     if state.get("start") is not None and (run / "checkpoint.pt").is_file():
         return run
-    partial = args.out / "start" / "run.partial"
-    if partial.exists():
-        shutil.rmtree(partial)
+    if run.exists():  # made, but not noted in improve.json: made again
+        shutil.rmtree(run)
     note(f"start: {args.policy}'s training run is not under {args.runs}/: making one from the "
          f"policy (its actor; critics warmed up in the planning model, "
          f"{args.warmup_updates} updates)")
@@ -229,13 +299,10 @@ def _start_run(args: argparse.Namespace, state: dict[str, Any], note: Any, save:
              + ("" if left is None else f", {left / 60:.1f} min left"))
 
     try:
-        summary = run_from_policy(args.policy, args.robot, partial,
+        summary = run_from_policy(args.policy, args.robot, run,
                                   warmup_updates=args.warmup_updates, progress=progress)
     except FromPolicyError as err:
         raise CliError(f"--policy: {err}; or pass its training run with --run DIR") from err
-    if run.exists():
-        shutil.rmtree(run)
-    partial.rename(run)
     note(f"  made {run} in {time.monotonic() - t0:.0f} s (the policy's actor: "
          f"{summary['lineage']['from_policy']['parity_max_abs_diff']:.1e} rad from the file)")
     state["start"] = {"run": str(run.relative_to(args.out)), "policy": str(args.policy),
@@ -357,9 +424,8 @@ def _learn(args: argparse.Namespace, state: dict[str, Any], r: int, parent: Path
             robot, what = _identify(args, recordings + probes, rd, note)
         settings = FinetuneSettings(judge=args.judge, arrival=identify,
                                     real_ratio=0.0 if args.strategy == "identify" else 0.25)
-        partial = rd / "run.partial"
-        if partial.exists():
-            shutil.rmtree(partial)
+        if run.exists():  # fine-tuned, but not noted in improve.json: fine-tuned again
+            shutil.rmtree(run)
         t0 = time.monotonic()
 
         def progress(p: dict[str, Any]) -> None:
@@ -368,12 +434,11 @@ def _learn(args: argparse.Namespace, state: dict[str, Any], r: int, parent: Path
             note(f"  fine-tuning {0 if frac is None else frac * 100:3.0f}%"
                  + ("" if left is None else f", {left / 60:.1f} min left"))
 
-        summary = finetune(parent, recordings, partial, robot=robot, algo=args.algo,
+        # Written into round-R/run.partial and renamed to round-R/run when whole (a cut-off
+        # fine-tune's work folder is replaced); the run's id and lineage name round-R/run.
+        summary = finetune(parent, recordings, run, robot=robot, algo=args.algo,
                            settings=settings, updates=args.updates, progress=progress,
                            probes=probes)
-        if run.exists():
-            shutil.rmtree(run)
-        partial.rename(run)
         note(f"  fine-tuned {summary['updates']} updates on {summary['lineage']['transitions']} "
              f"recorded steps in {time.monotonic() - t0:.0f} s -> {run}")
         tuned = {**what, "run": str(run.relative_to(out)),
@@ -422,7 +487,7 @@ def print_rounds(state: dict[str, Any]) -> None:
 
 
 def cmd_improve(args: argparse.Namespace) -> int:
-    from policies.finetune import FinetuneError
+    from policies.finetune import FolderBusyError, hold
 
     if args.port is not None and (args.calibration is None or args.camera is None):
         raise CliError("--port needs --calibration and --camera (the camera locates the block)")
@@ -433,7 +498,22 @@ def cmd_improve(args: argparse.Namespace) -> int:
     if args.probe_episodes and args.strategy == "finetune":
         raise CliError("--probe-episodes identifies the arm; --strategy finetune does not "
                        "identify it: choose identify or both, or leave out the probe")
-    _find_run(args)  # a bad --run is refused before anything is written
+    # The policy, its run and the robot are checked against each other before anything is
+    # written or any session runs.
+    found = _find_run(args)
+    _check_new_out(args.out)
+    try:
+        with hold(args.out, "fkdrl improve"):
+            return _improve(args, found)
+    except FolderBusyError as err:
+        raise CliError(str(err).replace("choose another folder", "choose another --out")
+                       ) from err
+
+
+def _improve(args: argparse.Namespace, found: Path | None) -> int:
+    """:func:`cmd_improve` holding ``--out``'s lock (``found``: the policy's run)."""
+    from policies.finetune import FinetuneError
+
     state = _load_state(args.out, _settings(args))
 
     def note(text: str) -> None:
@@ -443,7 +523,7 @@ def cmd_improve(args: argparse.Namespace) -> int:
         _write_json(args.out / STATE_FILE, state)
 
     parent = None if state["rounds"] and state["rounds"][0].get("learned") else \
-        _start_run(args, state, note, save)
+        _start_run(args, found, state, note, save)
 
     rounds = state["rounds"]
     for r in range(args.rounds + 1):
