@@ -122,13 +122,20 @@ class BlockDetection:
                 "reason": self.reason, "candidates": [list(c) for c in self.candidates]}
 
 
-def _cube_corners(xy: FloatArray, z: float, yaw: float, size: float) -> FloatArray:
-    h = size / 2.0
-    c, s = np.cos(yaw), np.sin(yaw)
-    local = np.array([[sx * h, sy * h, sz * h] for sx in (-1, 1) for sy in (-1, 1)
-                      for sz in (-1, 1)])
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    out: FloatArray = local @ R.T + np.array([xy[0], xy[1], z])
+_UNIT_CUBE = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                      dtype=np.float64)
+"""The block's eight corners in half sizes; odd rows are the top (``+z``) face's."""
+
+
+def _cube_corners(xy: FloatArray, z: float, yaw: float | FloatArray, size: float) -> FloatArray:
+    """The block's corners ``(8, 3)`` (m, base frame), or ``(G, 8, 3)`` for ``G`` yaws."""
+    a = np.asarray(yaw, dtype=np.float64)
+    c, s = np.cos(a)[..., None], np.sin(a)[..., None]
+    local = _UNIT_CUBE * (size / 2.0)
+    x = local[:, 0] * c - local[:, 1] * s + xy[0]
+    y = local[:, 0] * s + local[:, 1] * c + xy[1]
+    zz = np.broadcast_to(local[:, 2] + z, x.shape)
+    out: FloatArray = np.stack([x, y, zz], axis=-1)
     return out
 
 
@@ -156,29 +163,44 @@ class _Fitter:
             hi, lo = v[v > t], v[v <= t]
             if hi.size >= 8 and lo.size >= 8 and float(hi.mean()) - float(lo.mean()) > 25.0:
                 self.obs_top = self.obs & (value[self.y0 : y1, self.x0 : x1] > t)
+        self._obs_mask = (self.obs.astype(np.uint8), self.obs_area)
+        self._top_mask = None if self.obs_top is None else (
+            self.obs_top.astype(np.uint8), int(self.obs_top.sum()))
 
     def hull(self, xy: FloatArray, yaw: float) -> FloatArray:
         uv = project_points(self.cam, self.T, _cube_corners(xy, self.z, yaw, self.size))
         return np.asarray(cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2), dtype=np.float64)
 
-    def _iou(self, poly: FloatArray, obs: npt.NDArray[np.bool_]) -> float:
-        pred = np.zeros(obs.shape, dtype=np.uint8)
+    def _iou(self, poly: FloatArray, obs: tuple[npt.NDArray[np.uint8], int]) -> float:
+        """IoU of the convex polygon ``poly`` (px) with a mask ``(bytes, its area)``."""
+        mask, area = obs
+        pred = np.zeros(mask.shape, dtype=np.uint8)
         # 4 fractional bits: the polygon is rasterized at sub-pixel precision.
         pts = np.round((poly - [self.x0, self.y0]) * 16).astype(np.int32)
         cv2.fillConvexPoly(pred, pts, 1, cv2.LINE_8, 4)
-        p = pred.astype(bool)
-        union = int((p | obs).sum())
-        return float((p & obs).sum()) / union if union else 0.0
+        # Counted by OpenCV on bytes (the search calls this a few hundred times a frame).
+        inter = cv2.countNonZero(cv2.bitwise_and(pred, mask))
+        union = cv2.countNonZero(pred) + area - inter
+        return float(inter) / union if union else 0.0
 
     def iou(self, xy: FloatArray, yaw: float) -> float:
         """Silhouette IoU, averaged with the top face's IoU where the top face is seen."""
-        score = self._iou(self.hull(xy, yaw), self.obs)
-        if self.obs_top is None:
-            return score
-        top = _cube_corners(xy, self.z, yaw, self.size)[1::2]  # the four corners with +z
-        uv = project_points(self.cam, self.T, top)
-        quad = np.asarray(cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2), np.float64)
-        return 0.5 * (score + self._iou(quad, self.obs_top))
+        return self.ious(xy, np.array([yaw]))[0]
+
+    def ious(self, xy: FloatArray, yaws: FloatArray) -> list[float]:
+        """:meth:`iou` at each of ``yaws``, the corners of all projected at once."""
+        uv = project_points(self.cam, self.T, _cube_corners(xy, self.z, yaws, self.size)
+                            ).reshape(len(yaws), 8, 2).astype(np.float32)
+        out = []
+        for corners in uv:
+            hull = np.asarray(cv2.convexHull(corners).reshape(-1, 2), dtype=np.float64)
+            score = self._iou(hull, self._obs_mask)
+            if self._top_mask is not None:
+                top = np.ascontiguousarray(corners[1::2])  # the four corners with +z
+                quad = np.asarray(cv2.convexHull(top).reshape(-1, 2), np.float64)
+                score = 0.5 * (score + self._iou(quad, self._top_mask))
+            out.append(score)
+        return out
 
     def centroid(self, xy: FloatArray, yaw: float) -> FloatArray:
         m = cv2.moments(self.hull(xy, yaw).astype(np.float32))
@@ -248,7 +270,7 @@ class _Fitter:
             grid = np.radians(np.arange(-45.0, 45.0, 3.0))
         else:
             grid = around + np.radians(np.arange(-2.0, 2.01, 0.1))
-        scores = [self.iou(xy, float(a)) for a in grid]
+        scores = self.ious(xy, grid)
         k = int(np.argmax(scores))
         best = float(grid[k])
         # Parabolic interpolation between the grid neighbours smooths the IoU's pixel steps.
