@@ -249,6 +249,22 @@ class ThreadedCamera:
                     raise StaleFrameError(f"{self.name}: no new frame within {timeout:.1f} s")
                 self._cond.wait(remaining)
 
+    def next_frame(self, after_seq: int, timeout: float) -> Frame | None:
+        """The newest frame if its ``seq`` is above ``after_seq``, else wait up to ``timeout``
+        s (wall time) for one; ``None`` if none came. Unlike :meth:`wait_for_frame` it never
+        asks a triggered camera for a capture: for a reader that takes every frame someone
+        else asked for (:class:`hil.tracker.ToolTracker`)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                self._check_error()
+                if self._frame is not None and self._frame.seq > after_seq:
+                    return self._frame
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._stop.is_set():
+                    return None
+                self._cond.wait(remaining)
+
     def peek(self) -> Frame | None:
         """The newest frame, however old (``None`` if none yet); never raises."""
         with self._cond:

@@ -56,6 +56,10 @@ class ProbePolicy:
     (module docstring). ``safety``: the runner's filter (same config and tick);
     ``seed``: of the poses drawn."""
 
+    correctable = False
+    """The runner's closed-loop correction leaves its commands alone: each is a pose chosen
+    to be measured, not an attempt at the goal."""
+
     def __init__(self, policy: Any, safety: SafetyFilter, *, spread: float = DEFAULT_SPREAD,
                  fine: float = DEFAULT_FINE, margin: float = DEFAULT_MARGIN,
                  seed: int = 0) -> None:

@@ -88,6 +88,7 @@ from hil.joint_map import JointMap
 from hil.recorder import RunRecorder
 from hil.safety import Flag, SafetyConfig, SafetyError, SafetyFilter, check_measured_pose
 from hil.timing import Clock, PhaseTimer, RateScheduler, Sleep
+from hil.tracker import ToolTracker, Tracked
 from policies.closed_loop import CORRECTIONS, Correction, correct, measured_pose
 from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED
 from policies.ik import solve_ik
@@ -295,6 +296,10 @@ class RunnerConfig:
     (:mod:`policies.closed_loop`): from the second step on, the last command moved by a
     damped-least-squares step from the measured tool pose (the camera's where it saw the
     tool, else the forward kinematics of the readings) to the goal.
+
+    ``observe_in``: where the tool marker is located, ``"thread"`` (a
+    :class:`hil.tracker.ToolTracker` beside the loop, on every frame the camera delivers) or
+    ``"tick"`` (in the camera phase of the tick that gets the frame, which then overruns).
     """
 
     rate_hz: float = 100.0
@@ -318,6 +323,7 @@ class RunnerConfig:
     judge: Literal["fk", "camera"] = "fk"
     observe_timeout: float = 1.0
     correction: Literal["none", "dls"] = "none"
+    observe_in: Literal["thread", "tick"] = "thread"
 
     # Every number within a stated range: a limit past its end is no limit (a million bus
     # failures, an hour to go home) and a run configured so would never stop on its own.
@@ -343,6 +349,7 @@ class RunnerConfig:
         "judge": Choice(JUDGES),
         "observe_timeout": Number(gt=0, le=60),
         "correction": Choice(CORRECTIONS),
+        "observe_in": Choice(("thread", "tick")),
     }
 
     def __post_init__(self) -> None:
@@ -426,12 +433,20 @@ class PolicyRunner:
         self.task = task or ReachTask(model, policy.task_config)
         self.step_semantics: StepSemantics = policy.step
         self.max_steps = self.config.max_steps or self.task.config.max_steps
-        self.correction = Correction(self.config.correction)
+        # A policy whose commands are not attempts at the goal (a probe session's poses)
+        # says so, and is never corrected.
+        self.correction = Correction(self.config.correction if getattr(
+            policy, "correctable", True) else "none")
         #: Corrected steps of the episode in progress, by the pose they followed.
         self.corrections: dict[str, int] = {"camera": 0, "fk": 0}
         self.clock = clock
         self.sleep = sleep
         self.stop = stop or StopRequest()
+        # A stop request also cuts short the bus call in progress (no more retries, no more
+        # back-off: hil.bus.ServoBus.stop_when), so a failing bus cannot hold the loop past it.
+        stop_when = getattr(bus, "stop_when", None)
+        if stop_when is not None:
+            stop_when(self.stop.is_set)
         self.scheduler = RateScheduler(self.config.rate_hz, clock=clock, sleep=sleep)
         self.phases = PhaseTimer(clock=clock)
         self.t_origin = clock()
@@ -448,6 +463,15 @@ class PolicyRunner:
         self.last_observation: Observation | None = None
         self.last_observation_reason = ""
         self.observations_tried = 0
+        self.tracker: ToolTracker | None = None
+        if observer is not None and camera is not None and self.config.observe_in == "thread":
+            from policies.kinematics import transform_from_pose
+
+            def expected() -> FloatArray | None:
+                q = self.q_measured  # replaced, never changed in place: safe to read here
+                return None if q is None else transform_from_pose(self.task.tool_pose(q))
+
+            self.tracker = ToolTracker(camera, observer, expected)
         self.observations_seen = 0
         self._unobserved = 0
         self._consecutive_failures: dict[str, int] = {}
@@ -649,11 +673,13 @@ class PolicyRunner:
 
     def _retry(self, what: str, fn: Callable[[], Any]) -> Any:
         """One bus operation, tried until it succeeds; ``max_bus_failures`` failures in a row
-        are a :class:`SafeStop` (raised by :meth:`_failure`)."""
+        are a :class:`SafeStop` (raised by :meth:`_failure`), and so is a failure after a stop
+        request."""
         while True:
             result, fault = self._bus_call(what, fn)
             if fault is None:
                 return result
+            self._check_stop_request()
 
     def connect(self) -> FloatArray:
         """Read the arm with torque untouched; refuse (:class:`SafetyError`) a measured pose
@@ -729,6 +755,8 @@ class PolicyRunner:
     def close(self, torque_off: bool = False) -> None:
         """End of the run: torque off if asked (else the arm keeps holding). A bus failure
         turning torque off is a :class:`SafeStop`."""
+        if self.tracker is not None:
+            self.tracker.stop()
         if torque_off and self.enabled:
             self._retry("torque off", lambda: self.bus.set_torque(False))
             self.enabled = False
@@ -832,13 +860,15 @@ class PolicyRunner:
 
     def _tick(self, target: FloatArray, p_g: FloatArray, writer: Any, step: int,
               episode: int, extra: Mapping[str, Any], *, hold: bool = False,
-              observe: Frame | None = None) -> tuple[FloatArray | None, str | None, Flag]:
+              observe: Frame | None = None, tracked: Tracked | None = None
+              ) -> tuple[FloatArray | None, str | None, Flag]:
         """One servo tick: read, FK, camera, filter, write, (health). Returns the measured
         joint angles (``None`` if the read failed), a fault text and the filter flags.
 
         ``hold``: command the present command instead of ``target`` (still recorded as the
         action). ``observe``: locate the tool marker in this frame during the camera phase
-        (:attr:`last_observation`)."""
+        (:attr:`last_observation`); ``tracked``: or record what the tracker located in its
+        frame."""
         assert self.q_command is not None
         self._check_stop_request()
         t_start = self.scheduler.wait()
@@ -862,11 +892,14 @@ class PolicyRunner:
             # only notes the newest frame (the camera may be triggered and idle meanwhile),
             # but the one that observes the tool.
             with self.phases.phase("camera"):
-                fr = observe if observe is not None else self.camera.peek()
+                fr = observe if observe is not None else (
+                    tracked.frame if tracked is not None else self.camera.peek())
                 if fr is not None:
                     frame_seq, frame_age = fr.seq, fr.age(self.camera.clock())
                 if observe is not None:
                     p_obs, obs_err = self._locate_tool(observe, q)
+                elif tracked is not None:
+                    p_obs, obs_err = self._note_tracked(tracked)
         with self.phases.phase("filter"):
             out = self.safety.filter(self.q_command if hold else target, self.q_command)
         if out.flags & Flag.NOT_FINITE:
@@ -928,6 +961,16 @@ class PolicyRunner:
         self.observations_seen += 1
         return [float(v) for v in obs.pose], float(obs.err_px)
 
+    def _note_tracked(self, tracked: Tracked) -> tuple[list[float] | None, float]:
+        """:meth:`_locate_tool`'s bookkeeping for what the tracker located."""
+        self.observations_tried += 1
+        obs = tracked.observation
+        self.last_observation, self.last_observation_reason = obs, tracked.reason
+        if obs is None:
+            return None, math.nan
+        self.observations_seen += 1
+        return [float(v) for v in obs.pose], float(obs.err_px)
+
     @property
     def observing(self) -> bool:
         return self.observer is not None and self.camera is not None
@@ -945,6 +988,8 @@ class PolicyRunner:
         t_req = self.camera.clock()
         self.camera.request()
         deadline = t_req + self.config.observe_timeout
+        if self.tracker is not None:
+            return self._observe_tracked(target, goal, writer, step, episode, t_req, deadline)
         while True:
             fr = self.camera.peek()
             fresh = fr is not None and fr.timestamp >= t_req
@@ -961,6 +1006,34 @@ class PolicyRunner:
             if q is not None:
                 q_last = q
             if fresh:
+                return q_last, self.last_observation
+
+    def _observe_tracked(self, target: FloatArray, goal: FloatArray, writer: Any, step: int,
+                         episode: int, t_req: float, deadline: float
+                         ) -> tuple[FloatArray | None, Observation | None]:
+        """:meth:`_observe` with the tracker: tick, holding, until it has located the tool
+        in a frame captured from ``t_req`` on (or ``deadline`` passes)."""
+        assert self.tracker is not None and self.camera is not None
+        self.tracker.start()
+        q_last: FloatArray | None = None
+        while True:
+            try:
+                tracked = self.tracker.result_after(t_req)
+            except RuntimeError as err:
+                self.safe_stop_and_raise(str(err))
+            if tracked is None and self.camera.clock() >= deadline:
+                self._count("observe_timeout")
+                self.last_observation = None
+                self.last_observation_reason = (f"no camera frame within "
+                                                f"{self.config.observe_timeout:g} s")
+                log.warning("episode %d step %d: %s", episode, step,
+                            self.last_observation_reason)
+                return q_last, None
+            q, _, _ = self._tick(target, goal, writer, step, episode, {}, hold=True,
+                                 tracked=tracked)
+            if q is not None:
+                q_last = q
+            if tracked is not None:
                 return q_last, self.last_observation
 
     def _judged(self, q: FloatArray, obs: Observation | None, goal: FloatArray

@@ -58,8 +58,8 @@ def _truth_observer(mock: MockRobot, seen: Callable[[int], bool] = lambda k: Tru
 
 
 def _episode(tmp_path: Path, policy_path: Path, judge: str, target: np.ndarray,
-             seen: Callable[[int], bool] = lambda k: True, name: str = "run"
-             ) -> tuple[EpisodeResult, Path, dict, np.ndarray]:
+             seen: Callable[[int], bool] = lambda k: True, name: str = "run",
+             **config: str) -> tuple[EpisodeResult, Path, dict, np.ndarray]:
     """One episode on a worn mock arm4 (lock-stepped) toward ``target``; returns the result,
     the recording, the summary and the true tool pose at the end."""
     # A worn arm whose pitch servos were also zeroed 20 ticks (1.8 deg) off: a gap between
@@ -72,7 +72,8 @@ def _episode(tmp_path: Path, policy_path: Path, judge: str, target: np.ndarray,
                                 triggered=True, max_age=5.0).start()
         out = tmp_path / name
         rec = RunRecorder(out, ARM4.n_joints, {"judge": judge})
-        cfg = RunnerConfig(judge=judge, max_steps=3, health_every=0)  # type: ignore[arg-type]
+        cfg = RunnerConfig(judge=judge, max_steps=3, health_every=0,  # type: ignore[arg-type]
+                           **config)
         runner = PolicyRunner(bus, ARM4, policy, config=cfg, recorder=rec, camera=camera,
                               observer=_truth_observer(mock, seen), clock=mock.clock,
                               sleep=mock.sleep)
@@ -186,3 +187,24 @@ def test_judge_in_the_run_config_file(tmp_path: Path) -> None:
     with pytest.raises(RunConfigError) as err:
         load_run_config(p)
     assert "runner.judge: expected one of 'fk', 'camera', got 'eyes'" in str(err.value)
+
+
+@pytest.mark.parametrize("observe_in", ["thread", "tick"])
+def test_the_correction_follows_the_camera_past_what_the_readings_show(
+        tmp_path: Path, policy_path: Path, observe_in: str) -> None:
+    """The worn arm with servos zeroed off: the readings say the constant command reaches
+    its target, the tool is more than a centimetre away. Judged by the camera, the one-shot
+    command never succeeds; closing the loop on the observed tool (``correction="dls"``)
+    brings the true tool to the target within the three steps, the tool marker located on
+    the tracker's thread or in the tick alike."""
+    target = pose_from_transform(fk(ARM4, Q_STAR))
+    open_res, _, _, open_end = _episode(tmp_path, policy_path, "camera", target,
+                                        name=f"open-{observe_in}", observe_in=observe_in)
+    res, out, _, true_end = _episode(tmp_path, policy_path, "camera", target,
+                                     name=f"closed-{observe_in}", observe_in=observe_in,
+                                     correction="dls")
+    assert not open_res.success and np.linalg.norm(open_end[:3] - target[:3]) > 0.012
+    assert res.success and res.steps <= 3
+    assert res.extra["corrected_steps"]["camera"] == res.steps - 1
+    assert np.linalg.norm(true_end[:3] - target[:3]) < 0.005
+    assert all(po is not None for po in _step_ends(out)["p_obs"])

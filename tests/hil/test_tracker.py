@@ -1,0 +1,86 @@
+"""The tool tracker (:mod:`hil.tracker`): it locates the tool in every frame the camera
+delivers, on its own thread, hands the control loop only results of frames captured after
+the moment asked, and passes an observer's failure on."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hil.camera import CallableSource, ThreadedCamera
+from hil.tracker import ToolTracker
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _wait(predicate, timeout: float = 10.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.005)
+
+
+def test_every_frame_is_observed_off_the_callers_thread() -> None:
+    images = iter(np.full((4, 4, 3), k, np.uint8) for k in range(10**6))
+    clock = _Clock()
+    camera = ThreadedCamera(CallableSource(lambda: next(images)), triggered=True, clock=clock)
+    seen: list[tuple[int, str, object]] = []
+
+    def observer(image: np.ndarray, expected: object) -> tuple[object, str]:
+        seen.append((int(image[0, 0, 0]), threading.current_thread().name, expected))
+        return ("pose", float(image[0, 0, 0])), ""
+
+    tracker = ToolTracker(camera, observer, lambda: "expected pose")
+    with camera:
+        tracker.start()
+        try:
+            assert tracker.result_after(0.0) is None
+            for k in range(3):
+                clock.t = float(k)
+                camera.request()
+                _wait(lambda k=k: tracker.result_after(float(k)) is not None)
+            got = tracker.result_after(2.0)
+            assert got is not None and got.observation == ("pose", 2.0)
+            assert got.frame.timestamp == 2.0 and got.seconds >= 0.0
+            clock.t = 5.0
+            assert tracker.result_after(5.0) is None  # no frame captured since
+        finally:
+            tracker.stop()
+    assert [s[0] for s in seen] == [0, 1, 2]  # each frame once, in order
+    assert all(name == "tool tracker" and e == "expected pose" for _, name, e in seen)
+    assert tracker.frames == 3
+
+
+def test_an_observer_failure_reaches_the_control_thread() -> None:
+    camera = ThreadedCamera(CallableSource(lambda: np.zeros((2, 2, 3), np.uint8)),
+                            triggered=True)
+
+    def broken(image: np.ndarray, expected: object) -> tuple[object, str]:
+        raise ValueError("corrupt frame")
+
+    tracker = ToolTracker(camera, broken, lambda: None)
+    with camera:
+        tracker.start()
+        camera.request()
+        try:
+            def failed() -> bool:
+                try:
+                    tracker.result_after(0.0)
+                except RuntimeError:
+                    return True
+                return False
+
+            _wait(failed)
+            with pytest.raises(RuntimeError, match="observer failed: ValueError: corrupt frame"):
+                tracker.result_after(0.0)
+        finally:
+            tracker.stop()
