@@ -514,7 +514,7 @@ def _train(cfg: TrainConfig, model: RobotModel, parent: ParentRun, s: FinetuneSe
     """Train the fine-tune in ``work`` (the run ``out`` once renamed): config and lineage
     name ``out``; a run gone non-finite is refused."""
     from policies.algos.buffer import ReplayBuffer
-    from policies.algos.trainer import Trainer, versions
+    from policies.algos.trainer import Trainer, TrainError, versions
 
     if arrival_model is not None:
         arrival_model.save(work / "arrival.json")
@@ -536,8 +536,15 @@ def _train(cfg: TrainConfig, model: RobotModel, parent: ParentRun, s: FinetuneSe
         trainer.real_buffer, trainer.real_ratio = real_buf, s.real_ratio
         if trainer.planner is not None:
             trainer.planner.start_from = real_buf
-        summary = trainer.run(None, None, minutes, progress, updates=updates)
-        bad = _non_finite(trainer)
+        try:
+            summary = trainer.run(None, None, minutes, progress, updates=updates)
+            bad = _non_finite(trainer)
+        except TrainError as err:
+            # The trainer stops at the first non-finite loss ("DIR: WHAT not finite at update
+            # N; ..."): what it keeps is not made a run here.
+            if "not finite" not in str(err):
+                raise FinetuneError(f"the fine-tuning stopped: {err}") from err
+            bad = str(err).removeprefix(f"{work}: ").split(";")[0]
     finally:
         trainer.env.close()
     if bad is not None:
