@@ -899,7 +899,8 @@ class PolicyRunner:
                 if observe is not None:
                     p_obs, obs_err = self._locate_tool(observe, q)
                 elif tracked is not None:
-                    p_obs, obs_err = self._note_tracked(tracked)
+                    p_obs, obs_err = self._note_observation(tracked.observation,
+                                                            tracked.reason)
         with self.phases.phase("filter"):
             out = self.safety.filter(self.q_command if hold else target, self.q_command)
         if out.flags & Flag.NOT_FINITE:
@@ -953,19 +954,14 @@ class PolicyRunner:
         assert self.observer is not None
         q_ref = q if q is not None else self.q_measured
         expected = None if q_ref is None else transform_from_pose(self.task.tool_pose(q_ref))
-        self.observations_tried += 1
-        obs, why = self.observer(frame.image, expected)
-        self.last_observation, self.last_observation_reason = obs, why
-        if obs is None:
-            return None, math.nan
-        self.observations_seen += 1
-        return [float(v) for v in obs.pose], float(obs.err_px)
+        return self._note_observation(*self.observer(frame.image, expected))
 
-    def _note_tracked(self, tracked: Tracked) -> tuple[list[float] | None, float]:
-        """:meth:`_locate_tool`'s bookkeeping for what the tracker located."""
+    def _note_observation(self, obs: Observation | None, why: str
+                          ) -> tuple[list[float] | None, float]:
+        """Count an observation (``None``: not seen, ``why``) and keep it as the last one;
+        ``(p_obs or None, err px or NaN)`` for the tick's row."""
         self.observations_tried += 1
-        obs = tracked.observation
-        self.last_observation, self.last_observation_reason = obs, tracked.reason
+        self.last_observation, self.last_observation_reason = obs, why
         if obs is None:
             return None, math.nan
         self.observations_seen += 1
@@ -994,12 +990,7 @@ class PolicyRunner:
             fr = self.camera.peek()
             fresh = fr is not None and fr.timestamp >= t_req
             if not fresh and self.camera.clock() >= deadline:
-                self._count("observe_timeout")
-                self.last_observation = None
-                self.last_observation_reason = (f"no camera frame within "
-                                                f"{self.config.observe_timeout:g} s")
-                log.warning("episode %d step %d: %s", episode, step,
-                            self.last_observation_reason)
+                self._observe_timed_out(episode, step)
                 return q_last, None
             q, _, _ = self._tick(target, goal, writer, step, episode, {}, hold=True,
                                  observe=fr if fresh else None)
@@ -1007,6 +998,12 @@ class PolicyRunner:
                 q_last = q
             if fresh:
                 return q_last, self.last_observation
+
+    def _observe_timed_out(self, episode: int, step: int) -> None:
+        self._count("observe_timeout")
+        self.last_observation = None
+        self.last_observation_reason = f"no camera frame within {self.config.observe_timeout:g} s"
+        log.warning("episode %d step %d: %s", episode, step, self.last_observation_reason)
 
     def _observe_tracked(self, target: FloatArray, goal: FloatArray, writer: Any, step: int,
                          episode: int, t_req: float, deadline: float
@@ -1022,12 +1019,7 @@ class PolicyRunner:
             except RuntimeError as err:
                 self.safe_stop_and_raise(str(err))
             if tracked is None and self.camera.clock() >= deadline:
-                self._count("observe_timeout")
-                self.last_observation = None
-                self.last_observation_reason = (f"no camera frame within "
-                                                f"{self.config.observe_timeout:g} s")
-                log.warning("episode %d step %d: %s", episode, step,
-                            self.last_observation_reason)
+                self._observe_timed_out(episode, step)
                 return q_last, None
             q, _, _ = self._tick(target, goal, writer, step, episode, {}, hold=True,
                                  tracked=tracked)
