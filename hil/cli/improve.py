@@ -54,9 +54,9 @@ STRATEGIES = ("finetune", "identify", "both")
 # The settings a resumed improve must share with the one that started the folder.
 _SAME = ("robot", "policy", "strategy", "judge", "episodes_per_round", "mock", "port",
          "protocol", "realism", "realism_seed", "seed", "algo", "updates", "probe_episodes",
-         "probe_spread")
+         "probe_spread", "correction")
 # Settings added since the first improve folders were written: what those folders ran with.
-_BEFORE_DEFAULTS = {"probe_episodes": 0, "probe_spread": 10.0}
+_BEFORE_DEFAULTS = {"probe_episodes": 0, "probe_spread": 10.0, "correction": "none"}
 PROBE_SEED = 500
 """The probe session's seed: ``seed * 1000 + PROBE_SEED`` (rounds use ``seed * 1000 + r``)."""
 MAX_SEED = (2**32 - 1 - PROBE_SEED) // 1000
@@ -135,6 +135,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--probe-spread", type=number(0.1, 45.0, "deg"), default=10.0,
                    metavar="DEG", help="how far from the policy's command a probe pose may "
                                        "lie, per joint")
+    p.add_argument("--correction", choices=("none", "dls"), default="none",
+                   help="every session closes the loop as fkdrl run --correction does (dls: "
+                        "later steps corrected from the measured tool); none (default): the "
+                        "policy's command every step")
     p.add_argument("--go-on-after-stop", action="store_true",
                    help="when a session ends in a safe stop (a fault, or the safety filter "
                         "refusing the policy's commands), learn from what it recorded and go on "
@@ -159,7 +163,7 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
             "port": args.port, "protocol": args.protocol, "realism": args.realism,
             "realism_seed": args.realism_seed, "seed": args.seed, "algo": args.algo,
             "updates": args.updates, "probe_episodes": args.probe_episodes,
-            "probe_spread": args.probe_spread}
+            "probe_spread": args.probe_spread, "correction": args.correction}
 
 
 def _check_new_out(out: Path) -> None:
@@ -327,6 +331,8 @@ def _session(args: argparse.Namespace, robot_ref: str, policy: Path, out: Path,
         common += ["--max-steps", str(args.max_steps)]
     if probe:
         common += ["--probe", str(args.probe_spread)]
+    if args.correction != "none":  # a probe session's poses are never corrected (hil.probe)
+        common += ["--correction", args.correction]
     if args.mock:
         from hil.cli.demo import run_demo
 
