@@ -51,6 +51,11 @@ HOLD_SPEED_RAD_S = 1.0
 _CACHE_LIMIT = 256
 """Entries kept in a bus's request-frame and reply-spec caches before they start over."""
 
+STOP_POLL_S = 0.005
+"""Longest slice (s, on the transport's clock) of a retry's back-off between two looks at the
+stop check of :meth:`ServoBus.stop_when`: a stop request ends a back-off within this, well
+inside one control period (10 ms at 100 Hz)."""
+
 
 @dataclass(eq=False)
 class _Owed:
@@ -123,6 +128,12 @@ class ServoBus:
     Thread safety: one transaction at a time (an internal lock); :meth:`close` may be
     called from another thread and makes a running call raise :class:`PortClosedError`.
 
+    Stopping: with a check given to :meth:`stop_when` (the runner gives its stop request's),
+    a call whose check turns true makes no further attempt: the attempt in progress ends at
+    its deadline, a back-off within :data:`STOP_POLL_S`, and the call raises the error its
+    last attempt earned, saying its retries were cut short. Every call still makes its first
+    attempt, so the safe stop's writes after a stop request go out.
+
     Replies: a value a call returns is one its servo sent in answer to that call's request
     (the first attempt or a retry). Before each request the bus drops the input that came
     since the last one; a reply of the wrong size or command (LX) is never decoded; a
@@ -157,6 +168,7 @@ class ServoBus:
         self._frames: dict[tuple[int, int, tuple[int, ...]], bytes] = {}
         self._specs: dict[bytes, ReplySpec] = {}
         self._goal_layout: tuple[int, int, tuple[tuple[int, int, Any], ...]] | None = None
+        self._stop_check: Callable[[], bool] | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
     @property
@@ -172,6 +184,31 @@ class ServoBus:
         """Close the port (idempotent; safe from another thread)."""
         self._closed = True
         self.transport.close()
+
+    def stop_when(self, check: Callable[[], bool] | None) -> None:
+        """From now on, end a call's retries and back-off as soon as ``check()`` is true (see
+        the class docstring); ``None`` lets every call run its retries. ``check`` is called
+        between attempts and during back-offs, from the calling thread: it must be cheap and
+        must not use the bus (``StopRequest.is_set``, ``threading.Event.is_set``)."""
+        self._stop_check = check
+
+    def _stopping(self) -> bool:
+        return self._stop_check is not None and self._stop_check()
+
+    def _back_off(self, seconds: float) -> bool:
+        """Wait ``seconds`` before a retry; ``False`` (at once, or within
+        :data:`STOP_POLL_S`) when the stop check turns true meanwhile."""
+        t = self.transport
+        if self._stop_check is None:
+            t.sleep(seconds)
+            return True
+        end = t.clock() + seconds
+        while not self._stopping():
+            left = end - t.clock()
+            if left <= 0:
+                return True
+            t.sleep(min(left, STOP_POLL_S))
+        return False
 
     def __enter__(self) -> ServoBus:
         return self
@@ -376,11 +413,15 @@ class ServoBus:
                     break
                 attempt += 1
                 wait = cfg.backoff_before(attempt)
-                if attempt > cfg.retries or t.clock() - start + wait > cfg.call_budget_s:
+                stopped = self._stopping()
+                if stopped or attempt > cfg.retries or \
+                        t.clock() - start + wait > cfg.call_budget_s:
                     self.stats.failures += 1
-                    raise self._failure(what, remaining, attempt, out)
+                    raise self._failure(what, remaining, attempt, out, stopped=stopped)
                 self.stats.retries += 1
-                t.sleep(wait)
+                if not self._back_off(wait):
+                    self.stats.failures += 1
+                    raise self._failure(what, remaining, attempt, out, stopped=True)
             if self._closed:
                 raise PortClosedError("the servo bus was closed")
         if check_status:
@@ -421,9 +462,11 @@ class ServoBus:
             self._flush_parser_stats()
 
     def _failure(self, what: str, missing: tuple[int, ...], attempts: int,
-                 last: _Attempt) -> Exception:
+                 last: _Attempt, *, stopped: bool = False) -> Exception:
         ids = ", ".join(str(i) for i in missing)
         tries = f"after {attempts} attempt(s)"
+        if stopped:
+            tries += " (retries cut short: stop requested)"
         broken, incomplete = last.broken, last.incomplete
         if last.mismatched:
             odd = ", ".join(str(i) for i in sorted(last.mismatched))
@@ -567,7 +610,9 @@ class ServoBus:
             timeout = max(self.config.scan_timeout_s,
                           self.config.reply_timeout_s(len(frame), spec.total_length, 1,
                                                       self.transport.baudrate))
-            for _ in range(1 + (self.config.retries if retries else 0)):
+            for k in range(1 + (self.config.retries if retries else 0)):
+                if k and self._stopping():
+                    break
                 self._drain(want)
                 # An unanswered ping is an answer (nobody there), not a bus fault.
                 out = self._attempt(frame, spec.frames, timeout, open_frame=open_frame,
