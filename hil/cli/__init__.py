@@ -21,6 +21,10 @@ Exit statuses and what reaches stderr
   extra that is not installed (``pip install 'fkdrl-hil[sim]'``). One line
   ``fkdrl: error: ...``;
 * ``3`` a safe stop of the runner (``fkdrl run`` and ``fkdrl demo`` return it themselves);
+* ``130`` Ctrl-C (SIGINT), ``143`` SIGTERM: ``fkdrl: interrupted`` (``(SIGTERM)``). Every verb
+  takes SIGTERM (a service manager's or ``kill``'s stop) as it takes Ctrl-C
+  (:func:`sigterm_as_interrupt`); a verb that turns signals into a safe stop (the runner's
+  :func:`hil.runner.stop_on_signals`) does so for both;
 * any other exception is a bug: one line saying so and where its traceback was written
   (:func:`crash_log_dir`), exit status 1. No traceback is ever printed on stderr.
 """
@@ -34,8 +38,10 @@ import importlib
 import math
 import os
 import platform
+import signal
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -658,10 +664,56 @@ def _os_error_text(err: OSError) -> str:
     return text if err.filename2 is None else f"{text} -> {err.filename2}"
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread as Ctrl-C raises :class:`KeyboardInterrupt`, so that
+    whatever a verb does on Ctrl-C (clean up, keep what it finished) it does on SIGTERM too."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    del frame
+    raise Terminated(signum)
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """While the block runs (main thread only), SIGTERM raises :class:`Terminated`, a
+    :class:`KeyboardInterrupt`: without it, SIGTERM ends the process at once, with no
+    clean-up and no message, where Ctrl-C says ``interrupted``. A verb may still install its
+    own handler inside the block (the runner's safe stop); the one before is put back."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one ``fkdrl`` command and return its exit status (also for ``--help`` and parse
     errors, which argparse ends with ``SystemExit``)."""
     args_list = list(sys.argv[1:] if argv is None else argv)
+    try:
+        with sigterm_as_interrupt():
+            return _main(args_list)
+    except KeyboardInterrupt as err:  # one that came after _main's handler
+        return _interrupted(err)
+
+
+def _interrupted(err: KeyboardInterrupt) -> int:
+    if isinstance(err, Terminated):
+        print(f"fkdrl: interrupted ({err})", file=sys.stderr)
+        return 128 + err.signum
+    print("fkdrl: interrupted", file=sys.stderr)
+    return 130
+
+
+def _main(args_list: list[str]) -> int:
     try:
         parser = build_parser()
         try:
@@ -682,9 +734,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CliError as err:
         print(f"fkdrl: error: {one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("fkdrl: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as err:
+        return _interrupted(err)
     except BrokenPipeError:
         # Output piped into `head` and the reader went away: stop quietly, as Unix tools do.
         devnull = os.open(os.devnull, os.O_WRONLY)
