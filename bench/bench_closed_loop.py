@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     cells: list[dict[str, Any]] = []
     if args.out.is_file():
         cells = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]
-    done = {(c["robot"], c["profile"], c["seed"], c["correction"], c["judge"]) for c in cells}
+    done = {(c["robot"], c["profile"], c["seed"], c["correction"], c["judge"]) for c in cells
+            if c["episodes"] == args.episodes}
     if not args.table_only:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         for robot in args.robots:
@@ -108,10 +109,15 @@ def main(argv: list[str] | None = None) -> int:
                             print(f"{robot} {profile} seed {seed} {corr} {judge}: true success "
                                   f"{sum(cell['true_success'])}/{cell['episodes']}, steps "
                                   f"{cell['steps']} ({cell['seconds']:.0f} s)", flush=True)
-    wanted = [c for c in cells if c["robot"] in args.robots and c["profile"] in args.profiles
+    chosen = [c for c in cells if c["robot"] in args.robots and c["profile"] in args.profiles
               and c["correction"] in args.corrections and c["judge"] in args.judges
               and c["seed"] in args.seeds]
-    print(table(wanted))
+    # A session that ended early (a safe stop, a signal) is listed, not averaged in.
+    short = [c for c in chosen if c["episodes"] != args.episodes]
+    print(table([c for c in chosen if c["episodes"] == args.episodes]))
+    for c in short:
+        print(f"  ended early: {c['robot']} {c['profile']} seed {c['seed']} {c['correction']} "
+              f"{c['judge']}: {c['episodes']} of {args.episodes} episodes, exit {c['exit']}")
     return 0
 
 
