@@ -418,10 +418,10 @@ class ServoBus:
                         t.clock() - start + wait > cfg.call_budget_s:
                     self.stats.failures += 1
                     raise self._failure(what, remaining, attempt, out, stopped=stopped)
-                self.stats.retries += 1
                 if not self._back_off(wait):
                     self.stats.failures += 1
                     raise self._failure(what, remaining, attempt, out, stopped=True)
+                self.stats.retries += 1
             if self._closed:
                 raise PortClosedError("the servo bus was closed")
         if check_status:

@@ -50,6 +50,7 @@ def test_a_stop_ends_the_back_off_within_a_poll(dead: MockRobot, at_s: float) ->
         # No attempt after the stop: the ones sent were sent before it.
         sent_before = 1 if at_s < 0.1 else 2
         assert bus.stats.transactions == sent_before
+        assert bus.stats.retries == sent_before - 1  # the retry cut short was never made
 
 
 def test_after_a_stop_a_call_makes_its_first_attempt_only(dead: MockRobot) -> None:
