@@ -596,12 +596,16 @@ def mock_marker_mount(model: RobotModel) -> FloatArray:
     poses, its centre 35 mm behind the tip and 1.5 mm above the link's surface, its ``x``
     along the tool's. A tool along its ``z`` axis (arm7, pointing down at the table): a flag
     sticking out 25 mm past the link's side along the tool's ``+y``, 30 mm above the tip,
-    facing up the tool axis (``-z``), where a camera looking down on the table sees it.
+    facing up the tool axis (``-z``), where a camera looking down on the table sees it (the
+    SO-101 too, whose tool row has neither length).
     """
     from calibration.camera import transform_from_rt
 
     r = model.geometry.link_radius
-    if abs(model.tool.a) >= abs(model.tool.d):
+    # A tool row with neither length (the SO-101's, whose chain ends in the jaw's frame with
+    # the jaws along z) is a tool along z: its -z faces a camera above the table at reach
+    # poses, its +y only half of them.
+    if abs(model.tool.a) > abs(model.tool.d):
         # columns: marker x = tool x, marker y = -tool z, marker z = tool y
         R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
         T = np.eye(4)
