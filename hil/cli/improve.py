@@ -137,7 +137,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                                        "lie, per joint")
     p.add_argument("--correction", choices=("none", "dls"), default="none",
                    help="every session closes the loop as fkdrl run --correction does (dls: "
-                        "later steps corrected from the measured tool); none (default): the "
+                        "later steps corrected from the measured tool); none: the "
                         "policy's command every step")
     p.add_argument("--go-on-after-stop", action="store_true",
                    help="when a session ends in a safe stop (a fault, or the safety filter "

@@ -132,7 +132,7 @@ def _folded_onto_itself(model, col: CollisionModel) -> np.ndarray:  # type: igno
 def test_filter_refuses_self_collision_and_names_the_links(robot: str) -> None:
     model = load_robot(robot)
     flt = SafetyFilter(model, SafetyConfig(max_step=10.0, speed_fraction=1.0,
-                                           workspace_margin=10.0), dt=10.0)
+                                           workspace_margin=1.0), dt=10.0)
     bad = _folded_onto_itself(model, flt.collision)
     assert not flt.is_safe(bad)
     out = flt.filter(bad, model.home_q)
@@ -148,7 +148,7 @@ def test_filter_refuses_a_step_whose_path_crosses_the_table() -> None:
     """Both ends clear, the straight joint path between them through the table: refused."""
     model = load_robot("arm4")
     flt = SafetyFilter(model, SafetyConfig(max_step=10.0, speed_fraction=1.0,
-                                           workspace_margin=10.0), dt=10.0)
+                                           workspace_margin=1.0), dt=10.0)
     col = flt.collision
     rng = np.random.default_rng(1)
     found = None
@@ -166,7 +166,7 @@ def test_filter_refuses_a_step_whose_path_crosses_the_table() -> None:
     out = flt.filter(b, a)
     assert not out.accepted and "on the way" in out.detail
     # The same move in the filter's ordinary steps: every accepted step's path is clear.
-    small = SafetyFilter(model, SafetyConfig(workspace_margin=10.0), dt=0.01)
+    small = SafetyFilter(model, SafetyConfig(workspace_margin=1.0), dt=0.01)
     prev = a
     for _ in range(400):
         out = small.filter(b, prev)
