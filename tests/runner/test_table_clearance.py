@@ -1,8 +1,8 @@
 """The table check covers the arm's bodies, not only the frame origins.
 
 The truth is computed here independently of :mod:`policies.collision`'s arithmetic: each
-capsule's surface is sampled densely (rings around its axis and its two round caps), in the
-base frame from :func:`policies.kinematics.joint_frames`, and its lowest sampled point taken.
+capsule is sampled as spheres along its axis, in the base frame from
+:func:`policies.kinematics.joint_frames`, and the lowest of their lowest points taken.
 """
 
 from __future__ import annotations
@@ -18,23 +18,15 @@ from policies.robot import RobotModel, load_robot
 from policies.targets import target_pose_for_block
 
 POSES = 3000
-SAMPLING_ERROR = 2e-4  # m: sphere directions every 1.2 deg, r (1 - cos 1.2 deg) < 1e-4 for r = 4 cm
-
-
-def _sphere_directions() -> np.ndarray:
-    """Unit vectors on a fine latitude-longitude grid, including both poles."""
-    lat = np.radians(np.linspace(-90.0, 90.0, 151))
-    lon = np.radians(np.linspace(0.0, 360.0, 300, endpoint=False))
-    la, lo = np.meshgrid(lat, lon)
-    return np.stack([np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)], -1).reshape(-1, 3)
+SAMPLING_ERROR = 2e-4  # m: the axis sampled at 21 points (a capsule's lowest point may lie between two)
 
 
 def sampled_lowest(model: RobotModel, q: np.ndarray) -> np.ndarray:
-    """Lowest sampled surface point of any moving capsule above the table, ``(N,)`` m: a
-    capsule is the union of spheres along its axis, sampled at 21 axis points."""
+    """Lowest point of any moving capsule above the table, ``(N,)`` m: a capsule is the union
+    of spheres along its axis, sampled at 21 axis points, and a sphere's lowest point lies its
+    radius straight below its centre."""
     frames = np.concatenate([np.broadcast_to(np.eye(4), (len(q), 1, 4, 4)),
                              joint_frames(model, q)[:, :-1]], axis=1)
-    dirs = _sphere_directions()
     lowest = np.full(len(q), np.inf)
     for c in capsules_of(model):
         if c.frame == 0:
@@ -43,8 +35,7 @@ def sampled_lowest(model: RobotModel, q: np.ndarray) -> np.ndarray:
         for s in np.linspace(0.0, 1.0, 21):
             p_local = (1 - s) * np.array(c.a) + s * np.array(c.b)
             centre = T[:, :3, :3] @ p_local + T[:, :3, 3]
-            z = centre[:, 2, None] + c.radius * dirs[None, :, 2]
-            lowest = np.minimum(lowest, z.min(axis=1))
+            lowest = np.minimum(lowest, centre[:, 2] - c.radius)
     return lowest - model.table_height
 
 
