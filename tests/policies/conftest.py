@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import pytest
 import yaml
 
@@ -34,3 +37,17 @@ def tiny_robot_path(tmp_path_factory: pytest.TempPathFactory) -> str:
 @pytest.fixture(scope="session")
 def tiny_robot(tiny_robot_path: str) -> RobotModel:
     return load_robot(tiny_robot_path)
+
+
+def set_parquet_cell(path: Path, row: int, column: str, value: Any) -> None:
+    """Rewrite one cell of a Parquet episode file, keeping its schema and metadata: a valid
+    file whose data is wrong (the damaged-recording tests)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    i = table.schema.get_field_index(column)
+    cells = table.column(column).to_pylist()
+    cells[row] = value
+    table = table.set_column(i, table.schema.field(i), pa.array(cells, table.schema.field(i).type))
+    pq.write_table(table, path)

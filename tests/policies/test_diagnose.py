@@ -29,6 +29,7 @@ from policies.diagnose import (
     require_matplotlib,
 )
 from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED
+from tests.policies.conftest import set_parquet_cell
 
 JOINTS = ("yaw", "shoulder", "elbow")
 TPR = 4096
@@ -258,26 +259,13 @@ def test_the_library_imports_neither_hil_torch_pybullet_nor_matplotlib() -> None
     assert out.stdout.strip() == ""
 
 
-def _set(path: Path, row: int, column: str, value: Any) -> None:
-    """Rewrite one cell of a Parquet episode file, keeping its schema and metadata."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    table = pq.read_table(path)
-    i = table.schema.get_field_index(column)
-    cells = table.column(column).to_pylist()
-    cells[row] = value
-    table = table.set_column(i, table.schema.field(i), pa.array(cells, table.schema.field(i).type))
-    pq.write_table(table, path)
-
-
 def test_an_episode_with_a_non_finite_reading_is_not_diagnosed_nor_a_success(
         tmp_path: Path) -> None:
     run = record(tmp_path / "run")
     first = run / "episode_0000.parquet"
-    _set(first, 49, "success", True)  # its last step end says it reached the target ...
+    set_parquet_cell(first, 49, "success", True)  # its last step end says it reached the target ...
     assert diagnose([run]).episodes[0].success is True
-    _set(first, 10, "q", [0.0, math.nan, -1.0])  # ... and a reading is NaN
+    set_parquet_cell(first, 10, "q", [0.0, math.nan, -1.0])  # ... and a reading is NaN
     d = diagnose([run])
     ep = d.episodes[0]
     assert ep.success is None and ep.steps == 0
@@ -292,7 +280,7 @@ def test_an_episode_with_a_non_finite_reading_is_not_diagnosed_nor_a_success(
 
 def test_nothing_diagnosable_is_one_error(tmp_path: Path) -> None:
     run = record(tmp_path / "run")
-    _set(run / "episode_0000.parquet", 3, "command", [math.inf, 1.0, -1.0])
+    set_parquet_cell(run / "episode_0000.parquet", 3, "command", [math.inf, 1.0, -1.0])
     (run / "episode_0001.parquet").unlink()
     with pytest.raises(DiagnosisError, match=r"^nothing to diagnose in .*: no episode can be "
                        r"diagnosed \(.*episode_0000\.parquet': row 3 .* not diagnosed; and 1 "

@@ -30,6 +30,7 @@ from policies.episodes import (
     read_episode,
     record_batch,
 )
+from tests.policies.conftest import set_parquet_cell
 
 _ARROW_OF = {int: pa.int32(), float: pa.float64(), bool: pa.bool_(), str: pa.string()}
 
@@ -157,17 +158,6 @@ def _record(d: Path) -> Path:
     return d
 
 
-def _set(path: Path, row: int, column: str, value: Any) -> None:
-    """Rewrite one cell of a Parquet episode file, keeping its schema and metadata: a valid
-    file whose data is wrong."""
-    table = pq.read_table(path)
-    i = table.schema.get_field_index(column)
-    cells = table.column(column).to_pylist()
-    cells[row] = value
-    table = table.set_column(i, table.schema.field(i), pa.array(cells, table.schema.field(i).type))
-    pq.write_table(table, path)
-
-
 P0 = "episode_0000.parquet"
 
 
@@ -189,7 +179,7 @@ def test_a_recording_with_failed_reads_is_sound(tmp_path: Path) -> None:
 def test_a_non_finite_reading_is_damage_naming_file_and_row(
         tmp_path: Path, column: str, row: int, value: Any, shown: str) -> None:
     run = _record(tmp_path / "run")
-    _set(run / P0, row, column, value)
+    set_parquet_cell(run / P0, row, column, value)
     where = f"{str(run / P0)!r}: row {row} (step {STEPS[row].step}, tick {row}) holds a " \
             f"non-finite reading: {shown}; a recorded reading must be finite"
     rec = load_run(run)
