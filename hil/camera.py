@@ -249,6 +249,11 @@ class ThreadedCamera:
                     raise StaleFrameError(f"{self.name}: no new frame within {timeout:.1f} s")
                 self._cond.wait(remaining)
 
+    @property
+    def stopped(self) -> bool:
+        """Whether :meth:`stop` was called: no frame will come any more."""
+        return self._stop.is_set()
+
     def next_frame(self, after_seq: int, timeout: float) -> Frame | None:
         """The newest frame if its ``seq`` is above ``after_seq``, else wait up to ``timeout``
         s (wall time) for one; ``None`` if none came. Unlike :meth:`wait_for_frame` it never

@@ -84,6 +84,8 @@ class ToolTracker:
             except CameraError:
                 return  # the runner sees the camera's error itself
             if frame is None or frame.seq <= seq:
+                if self.camera.stopped:
+                    return  # no frame will come: the thread ends with its camera
                 continue
             seq = frame.seq
             t0 = time.perf_counter()

@@ -84,3 +84,17 @@ def test_an_observer_failure_reaches_the_control_thread() -> None:
                 tracker.result_after(0.0)
         finally:
             tracker.stop()
+
+
+def test_the_tracker_ends_with_its_camera() -> None:
+    """A camera stopped under a running tracker (a runner never closed) ends the tracker's
+    thread; it does not spin on a camera that will deliver nothing."""
+    camera = ThreadedCamera(CallableSource(lambda: np.zeros((2, 2, 3), np.uint8)),
+                            triggered=True).start()
+    tracker = ToolTracker(camera, lambda image, expected: (None, "not seen"), lambda: None)
+    tracker.start()
+    thread = tracker._thread
+    assert thread is not None and thread.is_alive()
+    camera.stop()
+    thread.join(timeout=5.0)
+    assert not thread.is_alive()
