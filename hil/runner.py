@@ -767,14 +767,17 @@ class PolicyRunner:
                       ) -> tuple[FloatArray, dict[str, Any], Frame]:
         """Locate the block in a fresh camera frame (captured at or after ``after`` on the
         camera's clock, default now, and no older than ``max_frame_age`` when used): returns the target pose
-        ``(6,)`` by the robot's target rule, the detection as a dict, and the frame."""
+        ``(6,)`` by the robot's target rule, the detection as a dict, and the frame. A stop
+        request during the wait (up to ``timeout`` s) is a :class:`SafeStop` within a control
+        period."""
         if self.camera is None or self.locator is None:
             raise RunnerError("no camera/locator configured: give a target pose instead")
+        self._check_stop_request()
         # Frame times are on the camera's clock (wall time), which need not be the loop's
         # (simulated time with a lock-stepped mock).
         start = self.camera.clock() if after is None else after
         try:
-            frame = self.camera.wait_for_frame(start, timeout)
+            frame = self._wait_for_frame(start, timeout)
             age = frame.age(self.camera.clock())
             if age > self.config.max_frame_age:
                 raise StaleFrameError(f"frame is {age * 1e3:.0f} ms old when used (limit "
@@ -794,6 +797,30 @@ class PolicyRunner:
         xy = np.asarray(det.xy, dtype=np.float64)
         p_g = target_pose_for_block(self.model, xy, float(det.yaw))
         return p_g, info, frame
+
+    def _wait_for_frame(self, after: float, timeout: float) -> Frame:
+        """:meth:`ThreadedCamera.wait_for_frame` in slices of a control period (at most 50
+        ms), checking the stop request between them: one capture asked of a triggered camera,
+        then every frame it delivers looked at until one is captured at or after ``after``."""
+        assert self.camera is not None
+        cam = self.camera
+        cam.request()  # no effect on a free-running camera
+        deadline = time.monotonic() + timeout
+        poll = min(self.dt, 0.05)
+        seq = -1
+        while True:
+            self._check_stop_request()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise StaleFrameError(f"{cam.name}: no new frame within {timeout:.1f} s")
+            frame = cam.next_frame(seq, min(poll, remaining))
+            if frame is None:
+                if cam.stopped:  # no frame will come: do not spin until the deadline
+                    raise CameraError(f"{cam.name} is stopped")
+                continue
+            if frame.timestamp >= after:
+                return frame
+            seq = frame.seq
 
     def check_target(self, p_g: npt.ArrayLike) -> FloatArray:
         """Refuse (:class:`TargetRefused`) a target pose ``(6,)`` (m, rad, base frame) that
@@ -1337,7 +1364,7 @@ def run_session(runner: PolicyRunner, episodes: int, *,
                     runner.move_to(observe)
                 try:
                     goal, detection, _ = runner.locate_target()
-                except TargetRefused:
+                except (TargetRefused, SafeStop):
                     raise
                 except RunnerError as err:  # the camera failed: the arm must not wait on it
                     runner.safe_stop_and_raise(f"episode {i}: {err}")
