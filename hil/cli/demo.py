@@ -243,14 +243,15 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
     from hil.recorder import RunRecorder
 
     policy, probe_meta = _probe_policy(policy, model, cfg, safety, args)
-    recorder = RunRecorder(out / "recording", model.n_joints, _run_metadata(
+    meta = _run_metadata(
         model, policy, cal_path, cfg, safety,
         {"verb": "demo", "protocol": args.protocol, "seed": args.seed,
          "faults": faults.as_dict(), "calibration_source": cal_source,
          "realism": {"profile": args.realism, "seed": args.realism_seed},
          "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path),
-         **probe_meta}))
-    runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety, recorder=recorder,
+         **probe_meta})
+    # The recorder comes below, once the runner's signal handlers are in.
+    runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
                           camera=camera, locator=_make_locator(calib, model), task=task,
                           observer=_make_observer(calib, cfg.judge, True))
     rng = np.random.default_rng(args.seed)
@@ -300,22 +301,28 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
             note(f"  (no final frame: {err})")
 
     # Whatever happens from here, the arm is stopped safely and the summary is written
-    # (run.json and summary.json) before this returns or an error propagates.
+    # (run.json and summary.json) before this returns or an error propagates. The signal
+    # handlers go in before the recording exists and stay until its summary is written: a
+    # SIGINT or SIGTERM in between is the runner's stop request, never a KeyboardInterrupt
+    # that leaves a run.json without its summary.
     outcome = SessionOutcome()
     port_ok = True
-    try:
-        with stop_on_signals(runner.stop):
+    recorder = None
+    with stop_on_signals(runner.stop):
+        try:
+            recorder = runner.recorder = RunRecorder(out / "recording", model.n_joints, meta)
             run_lifecycle(runner, args.episodes, before_episode=place, after_episode=after,
                           return_home=not args.no_home, skip_refused=True, outcome=outcome)
-    finally:
-        camera.stop()
-        port_ok = close_port(bus, runner)
-        mock.close()
-        summary = _demo_summary(outcome, runner, model, policy_path, cal_path, cal_source, out,
-                                tiles)
-        recorder.finish(summary)
-        with open(out / "summary.json", "w", encoding="utf-8") as f:
-            json.dump(_json_ready(summary), f, indent=2)
+        finally:
+            camera.stop()
+            port_ok = close_port(bus, runner)
+            mock.close()
+            summary = _demo_summary(outcome, runner, model, policy_path, cal_path, cal_source,
+                                    out, tiles)
+            if recorder is not None:
+                recorder.finish(summary)
+            with open(out / "summary.json", "w", encoding="utf-8") as f:
+                json.dump(_json_ready(summary), f, indent=2)
     if outcome.refusal is not None:
         raise CliError(f"not enabling torque: {outcome.refusal}")
     return summary, EXIT_SAFE_STOP if outcome.stop is not None or not port_ok else 0

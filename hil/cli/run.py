@@ -352,15 +352,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         bus.close()
         raise
     policy, probe_meta = _probe_policy(policy, model, cfg, safety, args)
-    recorder = RunRecorder(out, model.n_joints, _run_metadata(
+    meta = _run_metadata(
         model, policy, args.calibration, cfg, safety,
         {"port": args.port, "protocol": args.protocol, "verb": "run",
          "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path),
-         **probe_meta}))
+         **probe_meta})
     # The transport's clock: wall time on a real port, simulated time on a lock-stepped
-    # simservo:// mock (whose world only moves while the host waits on it).
+    # simservo:// mock (whose world only moves while the host waits on it). The recorder
+    # comes below, once the runner's signal handlers are in.
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
-                          recorder=recorder, camera=camera, locator=locator,
+                          camera=camera, locator=locator,
                           observer=observer, clock=bus.transport.clock,
                           sleep=bus.transport.sleep)
     tiles: list[Any] = []
@@ -374,29 +375,35 @@ def cmd_run(args: argparse.Namespace) -> int:
                           f"{result.steps} steps")
 
     # Whatever happens from here (a safe stop, a refusal, even a bug), the arm is stopped
-    # safely and run.json gets its summary before this returns or the error propagates.
+    # safely and run.json gets its summary before this returns or the error propagates. The
+    # signal handlers go in before the recording exists and stay until its summary is
+    # written: a SIGINT or SIGTERM in between is the runner's stop request, never a
+    # KeyboardInterrupt that leaves a run.json without its summary.
     outcome = SessionOutcome()
     port_ok = True
-    try:
-        with stop_on_signals(runner.stop):
+    recorder = None
+    with stop_on_signals(runner.stop):
+        try:
+            recorder = runner.recorder = RunRecorder(out, model.n_joints, meta)
             run_lifecycle(runner, args.episodes, target=target, after_episode=keep_view,
                           return_home=not args.no_home,
                           torque_off_at_end=args.torque_off_at_end, outcome=outcome)
-    finally:
-        if camera is not None:
-            camera.stop()
-        port_ok = close_port(bus, runner)
-        summary = summarize(outcome.results, runner, outcome.refused)
-        summary["recording"] = str(out)
-        if tiles:
-            import cv2
+        finally:
+            if camera is not None:
+                camera.stop()
+            port_ok = close_port(bus, runner)
+            summary = summarize(outcome.results, runner, outcome.refused)
+            summary["recording"] = str(out)
+            if tiles:
+                import cv2
 
-            from hil.recorder import contact_sheet
+                from hil.recorder import contact_sheet
 
-            sheet = out / "contact_sheet.png"
-            cv2.imwrite(str(sheet), contact_sheet(tiles, labels, columns=4))
-            summary["picture"] = str(sheet)
-        recorder.finish(summary)
+                sheet = out / "contact_sheet.png"
+                cv2.imwrite(str(sheet), contact_sheet(tiles, labels, columns=4))
+                summary["picture"] = str(sheet)
+            if recorder is not None:
+                recorder.finish(summary)
     if outcome.refusal is not None and args.out is None:
         _drop_unused_folder(out, recorder)
     if isinstance(outcome.refusal, SafetyError):
