@@ -415,8 +415,16 @@ class PolicyRunner:
                  config: RunnerConfig | None = None, safety: SafetyConfig | None = None,
                  recorder: RunRecorder | None = None, camera: ThreadedCamera | None = None,
                  locator: Locator | None = None, task: ReachTask | None = None,
-                 clock: Clock = time.monotonic, sleep: Sleep = time.sleep,
+                 clock: Clock | None = None, sleep: Sleep | None = None,
                  stop: StopRequest | None = None, observer: Observer | None = None) -> None:
+        # Time runs on the bus transport's clock unless given: wall time on a real port,
+        # simulated time on a lock-stepped simservo:// mock, whose arm moves only while the
+        # host waits on it (on the wall clock it would look stalled).
+        transport = getattr(bus, "transport", None)
+        if clock is None:
+            clock = getattr(transport, "clock", time.monotonic)
+        if sleep is None:
+            sleep = getattr(transport, "sleep", time.sleep)
         self.bus = bus
         self.model = model
         self.policy = policy
