@@ -3,19 +3,26 @@
 A LeRobot calibration file (``~/.cache/huggingface/lerobot/calibration/robots/so101_follower/
 <id>.json``, written by ``lerobot-calibrate``) is a JSON mapping of motor name to
 ``{"id", "drive_mode", "homing_offset", "range_min", "range_max"}``, integers. What they mean,
-from LeRobot's Feetech bus (``lerobot/motors/feetech/feetech.py``, ``motors_bus.py``):
+as read in LeRobot 0.6.1 (``src/lerobot/motors/motors_bus.py``, ``motors/feetech/feetech.py``,
+``robots/so_follower/so_follower.py``):
 
 * ``homing_offset``: the value LeRobot writes to the servo's Homing_Offset register (EEPROM,
   sign-magnitude, +-2047 on the STS3215). The servo then reports
   ``Present_Position = Actual_Position - Homing_Offset``; ``lerobot-calibrate`` chooses it so
   that the arm, placed at the middle of its range, reads ``4095 // 2 = 2047``.
 * ``range_min``, ``range_max``: the extreme Present_Position ticks recorded while each joint
-  was moved through its range (already offset), written to the Min/Max_Position_Limit
-  registers, which the servo then enforces.
-* ``drive_mode``: 0, or 1 for a reversed joint (LeRobot's so101_follower always writes 0).
-* LeRobot's joint angle (``use_degrees``) is ``(Present_Position - mid) * 360 / 4095`` with
-  ``mid = (range_min + range_max) / 2``, and its default body mode maps ``[range_min,
-  range_max]`` onto ``[-100, 100]`` (the gripper onto ``[0, 100]``).
+  was moved through its range (already offset; wrist_roll gets ``0 .. 4095``), written to the
+  Min/Max_Position_Limit registers, which the servo then enforces. When the file and the
+  servo's registers differ, LeRobot's follower offers to write the file to the servos.
+* ``drive_mode``: 0, or 1 for a reversed motor (LeRobot's so101_follower always writes 0).
+* How LeRobot turns Present_Position ``P`` into a joint value (``MotorsBus._normalize``), by the
+  motor's norm mode; the SO-101 follower reads every motor but the gripper in ``DEGREES`` (its
+  default ``use_degrees=True``) and the gripper in ``RANGE_0_100``:
+
+  - ``DEGREES``: ``(P - mid) * 360 / 4095`` with ``mid = (range_min + range_max) / 2``.
+    **drive_mode is not applied**: a drive_mode 1 motor reads exactly as a drive_mode 0 one.
+  - ``RANGE_M100_100``: ``[range_min, range_max]`` onto ``[-100, 100]``, negated for drive_mode 1.
+  - ``RANGE_0_100``: onto ``[0, 100]``, ``100 - x`` for drive_mode 1.
 
 The mapping to an fkdrl servo map (``q = direction * (ticks - zero_ticks) * 2 pi / 4096``, ticks
 being Present_Position as the bus reads it):
@@ -24,29 +31,40 @@ being Present_Position as the bus reads it):
   the same Present_Position ticks LeRobot does;
 * **joint zero**: LeRobot's zero, the middle of the recorded range, is the robot file's zero
   (for the SO-101 the URDF's ``so101_new_calib`` zero): ``zero_ticks = floor(mid + 0.5)``;
-* ``direction = -1`` where ``drive_mode`` is 1, else ``+1``;
+* ``direction = +1`` whatever ``drive_mode`` says: that is how LeRobot's bus reads a joint in
+  degrees (a drive_mode 1 joint is listed in the import's report, ``drive_mode_ignored``);
 * ``id`` is the motor's.
 
-The two angles then agree to within half a tick of rounding ``mid`` and LeRobot's
-``360 / 4095`` per tick against fkdrl's ``360 / 4096`` (0.024 %, 0.04 degrees at 180 degrees).
 Servos the robot file holds still (``servos.held``: the SO-101's gripper) are not in the servo
 map; their LeRobot entry is kept with the others in the calibration's servo report
-(``servos.report.lerobot``), so an export gives back the very file that was imported.
+(``servos.report.lerobot``).
 
-Export (:func:`lerobot_from_calibration`) writes each motor as imported when the calibration
-still has the imported zero and direction. Otherwise (a servo map from ``fkdrl calibrate
-servos`` or the wizard) it derives the entry: ``homing_offset`` 0 (the servo's factory value:
-fkdrl never writes it, so the ticks it calibrated are raw), the range centred on
-``zero_ticks`` wide enough for the joint's limits in the robot file (clipped to the encoder),
-``drive_mode`` 1 for ``direction = -1``; such entries are listed in :attr:`LeRobotExport.derived`.
+Export (:func:`lerobot_from_calibration`) writes, for every joint, an entry whose LeRobot angle
+equals fkdrl's within half a tick over the whole encoder: LeRobot's ``mid`` is fkdrl's
+``zero_ticks`` exactly, and the rest is the two scales (``360 / 4095`` against ``360 / 4096``
+per tick: ``|P - zero| / 4095 < 0.5`` of a tick). A motor imported and unchanged since is
+written as imported; where its recorded range has a half-tick middle (LeRobot's wrist_roll,
+``0 .. 4095``, always has), one end moves by a tick so that the middle is fkdrl's zero
+(:attr:`LeRobotExport.adjusted`). Otherwise (a servo map from ``fkdrl calibrate servos`` or the
+wizard) the entry is derived: ``homing_offset`` 0 (the servo's factory value: fkdrl never
+writes it, so the ticks it calibrated are raw), the range centred on ``zero_ticks`` wide enough
+for the joint's limits in the robot file (clipped to the encoder), ``drive_mode`` 0; such
+entries are listed in :attr:`LeRobotExport.derived`. A joint whose servo runs reversed
+(``direction = -1``) is refused (:class:`ReversedServoError`): LeRobot reads joints in degrees
+without drive_mode, and no register of the STS3215 is documented to reverse a servo (its Phase
+byte, address 18, is a special-function byte: LeRobot's Feetech bus clears its bit 4, the angle
+feedback mode, and the table documents no direction bit), so no file makes LeRobot read that
+joint the way fkdrl does. The held gripper is read in ``RANGE_0_100``, which applies ``drive_mode``; its
+derived entry keeps ``drive_mode 1`` for a reversed gripper servo.
 """
+
 
 from __future__ import annotations
 
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -76,10 +94,29 @@ MAX_DEPTH = 32
 REPORT_KEY = "lerobot"
 """Where the imported LeRobot entries are kept in the calibration's servo report."""
 
+LEROBOT_VERSION = "0.6.1"
+"""The LeRobot release whose bus, follower and file format this module follows."""
+
+NORM_DEGREES = "degrees"
+NORM_RANGE_M100_100 = "range_m100_100"
+NORM_RANGE_0_100 = "range_0_100"
+"""LeRobot's ``MotorNormMode`` values. The SO-101 follower reads a robot file's joints in
+``degrees`` (``use_degrees=True``, its default) and a held servo (the gripper) in
+``range_0_100``."""
+
 
 class LeRobotCalibrationError(ValueError):
     """A LeRobot calibration file that cannot be read or mapped; the message names the motor
     and field."""
+
+
+class ReversedServoError(LeRobotCalibrationError):
+    """A servo map with a reversed joint servo, which no LeRobot file can describe to LeRobot's
+    follower (module docstring); ``joints`` names them."""
+
+    def __init__(self, message: str, joints: tuple[str, ...]) -> None:
+        super().__init__(message)
+        self.joints = joints
 
 
 @dataclass(frozen=True)
@@ -99,7 +136,8 @@ class LeRobotMotor:
         return (self.range_min + self.range_max) / 2.0
 
     def degrees(self, ticks: float) -> float:
-        """LeRobot's ``use_degrees`` angle of a Present_Position reading (``motors_bus.py``)."""
+        """LeRobot's ``DEGREES`` angle of a Present_Position reading (``motors_bus.py``): the
+        same for either drive_mode."""
         return (ticks - self.mid) * 360.0 / MAX_RES
 
     def as_dict(self) -> dict[str, int]:
@@ -246,14 +284,15 @@ def _check_names(motors: Mapping[str, LeRobotMotor], model: RobotModel, where: s
 
 def servo_spec_from_motor(m: LeRobotMotor, nominal: ServoSpec) -> ServoSpec:
     """The fkdrl servo spec of a LeRobot motor (module docstring) for the joint of
-    ``nominal`` (the robot file's entry: family, model and ticks per turn)."""
+    ``nominal`` (the robot file's entry: family, model and ticks per turn). Direction +1 for
+    either drive_mode: LeRobot's bus reads a joint in ``DEGREES`` without it."""
     if nominal.ticks_per_rev != MAX_RES + 1:
         raise LeRobotCalibrationError(f"{m.name}: the robot file's servo has "
                                       f"{nominal.ticks_per_rev} ticks per turn; LeRobot's "
                                       f"Feetech calibration is for {MAX_RES + 1}")
     zero = math.floor(m.mid + 0.5)
     return ServoSpec(nominal.joint, m.id, nominal.family, nominal.model, nominal.ticks_per_rev,
-                     -1 if m.drive_mode else 1, zero)
+                     1, zero)
 
 
 def calibration_from_lerobot(motors: Mapping[str, LeRobotMotor], model: RobotModel, *,
@@ -264,18 +303,22 @@ def calibration_from_lerobot(motors: Mapping[str, LeRobotMotor], model: RobotMod
     specs = tuple(servo_spec_from_motor(motors[s.joint], s) for s in model.servos)
     report = {"method": "imported from a LeRobot calibration file", "source": source,
               REPORT_KEY: {name: m.as_dict() for name, m in motors.items()},
-              "held": {h.name: motors[h.name].as_dict() for h in model.held}}
+              "held": {h.name: motors[h.name].as_dict() for h in model.held},
+              # LeRobot's bus reads these in degrees as if drive_mode were 0; so does fkdrl.
+              "drive_mode_ignored": [j for j in model.joint_names if motors[j].drive_mode]}
     return Calibration.empty(model).with_step("servos", "done", servo_map=specs,
                                               servo_report=report)
 
 
 @dataclass(frozen=True)
 class LeRobotExport:
-    """A LeRobot calibration (``motors``, JSON-ready) and the motors whose entry was derived
-    rather than carried over from an import (``derived``)."""
+    """A LeRobot calibration (``motors``, JSON-ready), the motors whose entry was derived
+    rather than carried over from an import (``derived``), and imported motors whose range
+    moved by a tick so that its middle is fkdrl's zero (``adjusted``: motor -> what moved)."""
 
     motors: dict[str, dict[str, int]]
     derived: tuple[str, ...]
+    adjusted: dict[str, str] = field(default_factory=dict)
 
 
 def _span(lower: float, upper: float, zero: int) -> tuple[int, int]:
@@ -286,8 +329,36 @@ def _span(lower: float, upper: float, zero: int) -> tuple[int, int]:
     return zero - half, zero + half
 
 
+def _whole_middle(m: LeRobotMotor, zero: int) -> tuple[LeRobotMotor, str]:
+    """``m`` with its range moved by one tick at one end when its middle is half a tick from
+    ``zero`` (``floor(mid + 0.5)``), so that LeRobot's zero is fkdrl's; and what moved."""
+    if m.range_min + m.range_max == 2 * zero:
+        return m, ""
+    if m.range_max < MAX_RES:
+        moved = replace(m, range_max=m.range_max + 1)
+        return moved, f"range_max {m.range_max} -> {moved.range_max} (middle {m.mid:g} -> {zero})"
+    # the top of the encoder (LeRobot's wrist_roll, 0 .. 4095): narrow from below
+    moved = replace(m, range_min=m.range_min + 1)
+    return moved, f"range_min {m.range_min} -> {moved.range_min} (middle {m.mid:g} -> {zero})"
+
+
+def _reversed_error(joints: list[tuple[str, float]]) -> ReversedServoError:
+    names = [j for j, _ in joints]
+    apart = ", ".join(f"{j} up to {2.0 * math.degrees(a):.0f} deg" for j, a in joints)
+    return ReversedServoError(
+        f"{', '.join(names)}: the servo map reads {'this servo' if len(names) == 1 else 'these servos'} "
+        "reversed (direction -1), which a LeRobot calibration cannot say: LeRobot's SO-101 "
+        "follower reads its joints in degrees, where its Feetech bus ignores drive_mode "
+        f"((Present_Position - mid) * 360 / 4095, lerobot/motors/motors_bus.py, LeRobot "
+        f"{LEROBOT_VERSION}), so LeRobot would read the joint mirrored ({apart} from fkdrl), and "
+        "no STS3215 register is documented to reverse a servo. Mount the servo as the arm's "
+        "assembly guide does, so that it turns the robot file's positive way, run `fkdrl "
+        "calibrate servos` (or the wizard's servo step) again, then export", tuple(names))
+
+
 def lerobot_from_calibration(cal: Calibration, model: RobotModel) -> LeRobotExport:
-    """The LeRobot calibration of ``cal``'s servo map (module docstring)."""
+    """The LeRobot calibration of ``cal``'s servo map (module docstring); a reversed joint
+    servo raises :class:`ReversedServoError` naming every such joint."""
     if cal.servo_map is None:
         raise CalibrationFileError("the calibration has no servo map (its servo step is "
                                    f"{cal.steps.get('servos', 'pending')}): run `fkdrl calibrate "
@@ -295,6 +366,11 @@ def lerobot_from_calibration(cal: Calibration, model: RobotModel) -> LeRobotExpo
     imported = cal.servo_report.get(REPORT_KEY, {}) if isinstance(cal.servo_report, Mapping) else {}
     out: dict[str, dict[str, int]] = {}
     derived: list[str] = []
+    adjusted: dict[str, str] = {}
+    reversed_joints = [(s.joint, max(abs(j.lower), abs(j.upper)))
+                       for s, j in zip(cal.servo_map, model.joints, strict=True) if s.direction < 0]
+    if reversed_joints:
+        raise _reversed_error(reversed_joints)
     for spec, joint in zip(cal.servo_map, model.joints, strict=True):
         raw = imported.get(spec.joint) if isinstance(imported, Mapping) else None
         if raw is not None:
@@ -303,14 +379,17 @@ def lerobot_from_calibration(cal: Calibration, model: RobotModel) -> LeRobotExpo
             except LeRobotCalibrationError:
                 m = None
             if m is not None and servo_spec_from_motor(m, spec) == spec:
+                m, moved = _whole_middle(m, spec.zero_ticks)
                 out[spec.joint] = m.as_dict()
+                if moved:
+                    adjusted[spec.joint] = moved
                 continue
         if spec.ticks_per_rev != MAX_RES + 1:
             raise LeRobotCalibrationError(f"{spec.joint}: {spec.ticks_per_rev} ticks per turn; "
                                           f"LeRobot's Feetech calibration is for {MAX_RES + 1}")
         lo, hi = _span(joint.lower, joint.upper, spec.zero_ticks)
-        out[spec.joint] = {"id": spec.id, "drive_mode": int(spec.direction < 0),
-                           "homing_offset": 0, "range_min": lo, "range_max": hi}
+        out[spec.joint] = {"id": spec.id, "drive_mode": 0, "homing_offset": 0,
+                           "range_min": lo, "range_max": hi}
         derived.append(spec.joint)
     for h in model.held:
         raw = imported.get(h.name) if isinstance(imported, Mapping) else None
@@ -325,4 +404,4 @@ def lerobot_from_calibration(cal: Calibration, model: RobotModel) -> LeRobotExpo
         out[h.name] = {"id": h.id, "drive_mode": int(h.direction < 0), "homing_offset": 0,
                        "range_min": max(0, ends[0]), "range_max": min(MAX_RES, ends[1])}
         derived.append(h.name)
-    return LeRobotExport(out, tuple(derived))
+    return LeRobotExport(out, tuple(derived), adjusted)

@@ -23,7 +23,8 @@ def register_calibrate(cs: argparse._SubParsersAction) -> None:  # type: ignore[
         description="Read a LeRobot calibration file (lerobot-calibrate's JSON: per motor id, "
                     "drive_mode, homing_offset, range_min, range_max) and write the servo map of "
                     "an fkdrl calibration: joint zero at LeRobot's zero (the middle of the "
-                    "recorded range), direction -1 where drive_mode is 1, the motor's id. The "
+                    "recorded range), direction +1 (LeRobot's bus reads a joint in degrees "
+                    "without its drive_mode, and so does fkdrl), the motor's id. The "
                     "servos keep the Homing_Offset LeRobot wrote; nothing is written to them. "
                     "An existing --out for the same robot keeps its camera steps and gets the "
                     "new servo map. See docs/robots.md.")
@@ -37,10 +38,13 @@ def register_calibrate(cs: argparse._SubParsersAction) -> None:  # type: ignore[
     p = cs.add_parser(
         "export-lerobot", help="LeRobot calibration file from a calibration's servo map",
         description="Write the servo map of an fkdrl calibration as a LeRobot calibration file. "
-                    "Motors imported with import-lerobot and unchanged since are written as "
-                    "they were read; others are derived: homing_offset 0 (the servo's factory "
-                    "value), the range centred on the joint zero and as wide as the joint's "
-                    "limits, drive_mode 1 for a reversed servo. See docs/robots.md.")
+                    "Every joint reads in LeRobot (the SO-101 follower's degrees) what it reads "
+                    "in fkdrl, within half a tick. Motors imported with import-lerobot and "
+                    "unchanged since are written as they were read (a range whose middle falls "
+                    "on a half tick moves one end by a tick onto fkdrl's zero); others are "
+                    "derived: homing_offset 0 (the servo's factory value), the range centred on "
+                    "the joint zero and as wide as the joint's limits. A reversed joint servo is "
+                    "refused: LeRobot reads degrees without drive_mode. See docs/robots.md.")
     p.add_argument("calibration", type=Path, metavar="CAL.json", help="fkdrl calibration file")
     p.add_argument("--robot", type=robot_arg, required=True, help="robot (e.g. so101)")
     p.add_argument("--out", type=out_file, required=True, metavar="FILE.json",
@@ -101,6 +105,10 @@ def cmd_import_lerobot(args: argparse.Namespace) -> int:
         m = motors[h.name]
         print(f"  {h.name:<14} {m.id:>3}  held at {math.degrees(h.angle):.1f} deg "
               "(kept in the report)")
+    ignored = cal.servo_report.get("drive_mode_ignored") or []
+    if ignored:
+        print(f"  drive_mode 1 on {', '.join(ignored)}: LeRobot's bus reads a joint in degrees "
+              "without it, so fkdrl reads direction +1 as LeRobot does")
     return 0
 
 
@@ -129,6 +137,9 @@ def cmd_export_lerobot(args: argparse.Namespace) -> int:
     if export.derived:
         print(f"  derived (not from an import): {', '.join(export.derived)}; homing_offset 0 "
               "assumes those servos' Homing_Offset registers hold 0, as fkdrl leaves them")
+    for name, moved in export.adjusted.items():
+        print(f"  {name}: {moved}, so that LeRobot's zero is fkdrl's (LeRobot offers to "
+              "write the new limit to the servo when it connects)")
     return 0
 
 
