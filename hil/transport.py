@@ -225,8 +225,23 @@ def open_transport(url: str, baudrate: int = DEFAULT_BAUDRATE, **kwargs: Any) ->
     except (serial.SerialException, OSError, ValueError) as err:
         if getattr(err, "errno", None) in _BUSY_ERRNOS:
             raise PortBusyError(url) from err
-        raise PortOpenError(f"cannot open {url!r}: {err}") from err
+        raise PortOpenError(_open_error_text(url, err)) from err
     return SerialTransport(port)
+
+
+def _open_error_text(url: str, err: BaseException) -> str:
+    """Why ``url`` did not open, in one clause: pyserial's own message repeats the port
+    twice (``could not open port X: [Errno 2] No such file or directory: 'X'``)."""
+    code = getattr(err, "errno", None)
+    if code == errno.ENOENT:
+        why = "no such device"
+    elif code in (errno.EACCES, errno.EPERM):
+        why = "permission denied (the udev rule in the README gives your user the adapter)"
+    else:
+        why = str(err)
+    # A device path, not a URL (simservo://, socket://): the adapter may be on another one.
+    hint = "" if "://" in url else "; `fkdrl bus ports` lists the serial adapters"
+    return f"cannot open {url!r}: {why}{hint}"
 
 
 # -- FTDI latency timer (Linux) -----------------------------------------------------------

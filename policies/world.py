@@ -30,13 +30,15 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-import pybullet as pb
 
 from policies.collision import CollisionModel
 from policies.kinematics import FloatArray, euler_from_matrix
+from policies.pybullet_import import import_pybullet
 from policies.realism import Realism, ServoLoop
 from policies.robot import RobotModel
 from policies.urdf import urdf_from_model
+
+pb = import_pybullet()
 
 
 @dataclass(frozen=True)

@@ -460,20 +460,35 @@ def add_realism_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_bus_options(p: argparse.ArgumentParser, *, robot: bool = True,
-                    baud_default: int | None = None) -> None:
-    """``--port``, ``--protocol``, ``--baud`` (and ``--robot`` unless the verb has its own)."""
+                    baud_default: int | None = None, protocol_from_robot: bool = False) -> None:
+    """``--port``, ``--protocol``, ``--baud`` (and ``--robot`` unless the verb has its own).
+
+    ``protocol_from_robot``: ``--protocol`` may be left out, for the family of the robot's
+    servos (a verb that has a robot model; :func:`check_robot_bus_args` fills it in)."""
     from hil.bus.profiles import PROTOCOLS
 
     p.add_argument("--port", required=True,
                    help="serial port or pyserial URL (/dev/ttyUSB0, the pty of fkdrl mock "
                         "serve, simservo://...)")
-    p.add_argument("--protocol", required=True, choices=PROTOCOLS)
+    if protocol_from_robot:
+        p.add_argument("--protocol", default=None, choices=PROTOCOLS,
+                       help="servo protocol (default: the robot's servo family)")
+    else:
+        p.add_argument("--protocol", required=True, choices=PROTOCOLS)
     if robot:
         p.add_argument("--robot", default=None,
                        help="robot model name or file (default: arm4, arm7 for dynamixel)")
     p.add_argument("--baud", type=baud_arg, default=baud_default,
                    help="baud rate, one the servos support (default 1000000; 115200 for lx)")
-    p.set_defaults(check_args=check_bus_args)
+    p.set_defaults(check_args=check_robot_bus_args if protocol_from_robot else check_bus_args)
+
+
+def check_robot_bus_args(args: argparse.Namespace) -> None:
+    """:func:`check_bus_args`, after a ``--protocol`` left out became the family of
+    ``--robot``'s servos (as ``calibrate wizard`` and ``improve`` take it)."""
+    if getattr(args, "protocol", None) is None and getattr(args, "robot", None) is not None:
+        args.protocol = args.robot.servos[0].family
+    check_bus_args(args)
 
 
 def fkdrl_version() -> str:

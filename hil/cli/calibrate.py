@@ -78,7 +78,9 @@ example:
 
 
 def _add_board_args(p: argparse.ArgumentParser, prefix: str = "", *, required: bool = True,
-                    what: str = "board") -> None:
+                    what: str = "board", dictionary: str = "5X5_100") -> None:
+    """The board options; ``dictionary`` is ``--dict``'s default, the one of the board the
+    verb uses when none is given (the tool board's is 4X4_50, the table board's 5X5_100)."""
     d = prefix.replace("-", "_")
     p.add_argument(f"--{prefix}pattern", dest=f"{d}pattern", choices=("chessboard", "charuco"),
                    default=None if required else "charuco",
@@ -91,7 +93,7 @@ def _add_board_args(p: argparse.ArgumentParser, prefix: str = "", *, required: b
                    metavar="M", help="square side in metres")
     p.add_argument(f"--{prefix}marker", dest=f"{d}marker", type=BOARD_LENGTH, default=None,
                    metavar="M", help="charuco: marker side in metres (default 0.75 x square)")
-    p.add_argument(f"--{prefix}dict", dest=f"{d}dict", default="5X5_100",
+    p.add_argument(f"--{prefix}dict", dest=f"{d}dict", default=dictionary,
                    help="charuco: ArUco dictionary")
     p.add_argument(f"--{prefix}legacy", dest=f"{d}legacy", action="store_true",
                    help="charuco: pre-OpenCV-4.6 layout (calib.io boards), matters for even rows")
@@ -143,8 +145,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                       description="solvePnP of a board lying on the table at a known pose; "
                                   "writes (or updates) the robot's calibration file.")
     p.add_argument("--robot", type=robot_arg, required=True)
-    p.add_argument("--intrinsics", type=Path, required=True, metavar="FILE",
-                   help="intrinsics or calibration file")
+    p.add_argument("--intrinsics", type=calibration_file, required=True, metavar="FILE",
+                   help="intrinsics or calibration file, or a shipped calibration: "
+                        "shipped:arm4")
     p.add_argument("--image", type=Path, action="append", required=True,
                    help="image of the table board (repeat for several placements, each with "
                         "its --board-pose)")
@@ -169,9 +172,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                     "the calibration file --out, keeping its other sections.",
         epilog=HAND_EYE_EPILOG)
     p.add_argument("--robot", type=robot_arg, required=True)
-    p.add_argument("--intrinsics", type=Path, metavar="FILE",
-                   help="intrinsics or calibration file (default: the intrinsics already in "
-                        "--out)")
+    p.add_argument("--intrinsics", type=calibration_file, metavar="FILE",
+                   help="intrinsics or calibration file, or a shipped calibration: "
+                        "shipped:arm4 (default: the intrinsics already in --out)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", type=Path, metavar="DIR",
                      help="offline: folder of images, one per pose (with --joints)")
@@ -188,7 +191,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--poses", type=POSES, default=10,
                    help="live/mock: poses to take (live: or fewer, typing done)")
     p.add_argument("--seed", type=SEED, default=0, help="mock: seed of the simulated person")
-    _add_board_args(p, required=False, what="board on the tool")
+    _add_board_args(p, required=False, what="board on the tool", dictionary="4X4_50")
     p.add_argument("--out", type=out_file, required=True, metavar="FILE",
                    help="calibration file to write or update")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -265,7 +268,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--extrinsics", choices=("table", "hand-eye"), default="table",
                    help="extrinsics from the table board or from a board carried "
                         "by the arm (the check then lays the table board down to test them)")
-    _add_board_args(p, "tool-", required=False,
+    _add_board_args(p, "tool-", required=False, dictionary="4X4_50",
                     what="hand-eye: board on the tool (default: ChArUco 4 x 4 squares of "
                          "30 mm, 22 mm markers, 4X4_50);")
     p.add_argument("--poses", type=POSES, default=10, help="hand-eye: poses to take")
@@ -671,7 +674,25 @@ def cmd_show(args: argparse.Namespace) -> int:
         for s in cal.servo_map:
             print(f"servo {s.joint:<10} id {s.id:>3} {s.family}/{s.model} zero {s.zero_ticks} "
                   f"direction {s.direction:+d}")
+    print(_marker_line(cal))
     return 0
+
+
+def _marker_line(cal: Any) -> str:
+    """The tool marker of ``cal`` in one line: what to print and where it sits on the tool."""
+    m = cal.marker
+    if m is None:
+        return ("tool marker: none (the wizard's marker step measures it: fkdrl calibrate "
+                "wizard --redo marker)")
+    t = m.T_tool_marker[:3, 3] * 1000.0
+    text = (f"tool marker ArUco {m.dictionary} id {m.id}, {m.size * 1000:.1f} mm; at "
+            f"({t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}) mm in the tool frame")
+    rms, views = cal.marker_report.get("rms_px"), cal.marker_report.get("views")
+    if isinstance(rms, float) and isinstance(views, int):
+        text += f"; RMS {rms:.3f} px over {views} views"
+    if cal.steps.get("marker") != "done":
+        text += f" (marker step {cal.steps.get('marker', 'pending')}: its mount is not measured)"
+    return text
 
 
 def cmd_board(args: argparse.Namespace) -> int:

@@ -63,7 +63,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     demo.add_argument("--faults", default="", metavar="OPTS",
                       help="mock fault options, e.g. 'drop=0.02,corrupt=0.05'")
     add_realism_options(demo)
-    _add_loop_options(demo, 100.0)
+    _add_loop_options(demo, 100.0, judge_camera_needs="the demo's virtual camera; a "
+                      "--calibration without the tool marker is refused, the shipped ones "
+                      "have it")
     _add_probe_option(demo)
     demo.set_defaults(func=cmd_demo, episodes=10)
 

@@ -31,8 +31,12 @@ from hil.cli import (
     robot_arg,
 )
 
+JUDGE_CAMERA_NEEDS = "needs --camera and a calibration with the marker"
+"""What ``--judge camera`` needs in ``fkdrl run`` (the demo has its own camera)."""
 
-def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
+
+def _add_loop_options(p: argparse.ArgumentParser, rate: float, *,
+                      judge_camera_needs: str = JUDGE_CAMERA_NEEDS) -> None:
     # The flags that set a RunnerConfig field default to None: given, they override the
     # --config file; not given, the file's value (or the RunnerConfig default) holds.
     p.add_argument("--config", type=Path, metavar="YAML",
@@ -51,10 +55,9 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float) -> None:
     p.add_argument("--judge", choices=("fk", "camera"),
                    help="what success and reward are judged by: fk, the forward kinematics of "
                         "the measured joints (the paper; default), or camera, the tool pose "
-                        "the camera observes through the tool marker (needs --camera and a "
-                        "calibration with the marker; a step where the marker is not seen "
-                        "cannot succeed, and its reward comes from fk). Both are recorded "
-                        "whichever judges")
+                        f"the camera observes through the tool marker ({judge_camera_needs}; "
+                        "a step where the marker is not seen cannot succeed, and its reward "
+                        "comes from fk). Both are recorded whichever judges")
     p.add_argument("--correction", choices=("none", "dls"),
                    help="close the loop: dls moves each later step's command by a damped-"
                         "least-squares step from where the tool was measured (the camera's "
@@ -76,7 +79,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                     "through the safety filter. Every episode is recorded (Parquet + "
                     "run.json). Exit status 3 after a safe stop.")
     run.add_argument("--robot", type=robot_arg, required=True, help="built-in robot or robot YAML")
-    add_bus_options(run, robot=False)
+    add_bus_options(run, robot=False, protocol_from_robot=True)
     run.add_argument("--policy", type=policy_file, required=True,
                      help="exported .onnx policy, or a shipped one: shipped:arm4")
     run.add_argument("--calibration", type=calibration_file,
@@ -107,6 +110,19 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(_reported_refusal)
+
+
+REFUSAL_LOG = "episode %d refused: %s"
+"""The runner's log message for a refused episode (:func:`hil.runner.run_session`)."""
+
+
+def _reported_refusal(record: logging.LogRecord) -> bool:
+    """Drop the runner's warning of a refused episode: the verb reports every refusal
+    itself, as its error (``target refused: ...``) or in the summary (``refused episode
+    N: ...``), and the same sentence twice read as two refusals."""
+    return not (record.name == "hil.runner" and record.msg == REFUSAL_LOG)
 
 
 def _default_out(verb: str) -> Path:
@@ -301,7 +317,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from hil.bus import open_bus
-    from hil.errors import ServoBusError
+    from hil.errors import PortOpenError, ServoBusError
     from hil.recorder import RunRecorder
     from hil.runner import (
         PolicyRunner,
@@ -334,6 +350,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         bus = open_bus(args.port, args.protocol, model, servo_map=servo_map,
                        config=_bus_config(config_file, args.baud, args.protocol))
+    except PortOpenError as err:  # it names the port and why
+        raise CliError(str(err)) from err
     except (ServoBusError, ValueError) as err:
         raise CliError(f"cannot open {args.port!r}: {err}") from err
     camera = locator = observer = None

@@ -39,13 +39,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import numpy.typing as npt
-import pybullet as pb
 
 from calibration.boards import BoardSpec, face_up_board_pose
 from calibration.camera import CameraIntrinsics, FloatArray, invert_transform, look_at
 from calibration.marker import ToolMarker
+from policies.pybullet_import import import_pybullet
 from policies.robot import RobotModel
 from policies.world import SimWorld
+
+pb = import_pybullet()
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 PAPER_THICKNESS = 2e-4

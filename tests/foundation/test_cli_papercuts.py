@@ -1,0 +1,99 @@
+"""Small faults of the command line a new user met (issue 24), each pinned down."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hil.cli import build_parser, check_robot_bus_args, main
+
+TARGET = "0.17,0.05,0.03,0.286,0.710,1.571"
+
+
+def _fkdrl(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "hil", *args], capture_output=True, text=True,
+                          timeout=120, check=False, cwd=cwd)
+
+
+@pytest.mark.parametrize(("robot", "family"), [("arm4", "feetech"), ("arm7", "dynamixel")])
+def test_run_protocol_defaults_to_the_robots_servo_family(robot: str, family: str) -> None:
+    args = build_parser().parse_args(["run", "--robot", robot, "--port", "/dev/null",
+                                      "--policy", f"shipped:{robot}", "--target", TARGET])
+    assert args.protocol is None
+    check_robot_bus_args(args)
+    assert args.protocol == family
+
+
+def test_run_protocol_given_is_kept_and_its_bauds_checked() -> None:
+    args = build_parser().parse_args(["run", "--robot", "arm4", "--port", "/dev/null",
+                                      "--protocol", "lx", "--policy", "shipped:arm4",
+                                      "--baud", "1000000"])
+    with pytest.raises(Exception, match="lx servos talk at"):
+        args.check_args(args)
+
+
+def test_a_missing_port_is_named_once_with_a_hint(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    port = str(tmp_path / "ttyUSB9")
+    assert main(["run", "--robot", "arm4", "--port", port, "--policy", "shipped:arm4",
+                 "--target", TARGET, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count(port) == 1, err
+    assert "no such device" in err and "fkdrl bus ports" in err
+    assert main(["bus", "read", "--port", port, "--protocol", "feetech", "--ids", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count(port) == 1 and "fkdrl bus ports" in err, err
+
+
+def test_a_refused_target_is_said_once_and_pybullet_keeps_quiet(tmp_path: Path) -> None:
+    out = _fkdrl("run", "--robot", "arm4", "--port", "simservo://arm4?realtime=0",
+                 "--policy", "shipped:arm4", "--target", "0.5,0.5,0.5,0,0,0",
+                 "--out", str(tmp_path / "rec"), cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.count("is outside the arm4 workspace") == 1, out.stderr
+    assert "target refused" in out.stderr
+    assert "pybullet build time" not in out.stderr
+
+
+def test_pybullet_import_passes_other_stderr_output_on(capfd: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    from policies.pybullet_import import BANNER, _stderr_without
+
+    with _stderr_without(BANNER):
+        os.write(2, b"pybullet build time: today\nreal trouble\n")
+    assert capfd.readouterr().err == "real trouble\n"
+
+
+def test_demo_judge_help_names_no_flag_demo_lacks(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--judge" in text and "needs --camera" not in text
+
+
+def test_tool_board_dictionary_default_is_the_tool_boards() -> None:
+    from calibration.boards import default_tool_board
+
+    parser = build_parser()
+    wizard = parser.parse_args(["calibrate", "wizard", "--robot", "arm4", "--mock"])
+    hand_eye = parser.parse_args(["calibrate", "hand-eye", "--robot", "arm4", "--mock",
+                                  "--out", "cal.json"])
+    assert wizard.tool_dict == hand_eye.dict == default_tool_board().dictionary == "4X4_50"
+
+
+def test_intrinsics_takes_shipped_names() -> None:
+    from policies.assets import resolve_calibration
+
+    args = build_parser().parse_args(["calibrate", "hand-eye", "--robot", "arm4", "--mock",
+                                      "--intrinsics", "shipped:arm4-mock", "--out", "cal.json"])
+    assert args.intrinsics == resolve_calibration("shipped:arm4") and args.intrinsics.is_file()
+
+
+def test_calibrate_show_prints_the_tool_marker(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["calibrate", "show", "shipped:arm4"]) == 0
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert line.startswith("tool marker ArUco 4X4_50 id 42, 40.0 mm; at (")
+    assert "mm in the tool frame; RMS" in line
