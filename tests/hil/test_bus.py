@@ -1,14 +1,19 @@
 """One bus test class, run against the mock robot for every protocol variant (lock-stepped,
-so simulated seconds cost no wall time) and against real servos when ``HIL_PORT`` is set.
+so simulated seconds cost no wall time) and against real servos with ``--hil-port``.
 
-Hardware: ``HIL_PORT=/dev/ttyUSB0 HIL_PROTOCOL=feetech [HIL_ROBOT=arm4] pytest -m hardware``.
-The hardware run moves the arm by small steps around where it stands.
+Hardware, through the package's pytest plugin (:mod:`hil.pytest_plugin`)::
+
+    pytest tests/hil/test_bus.py -m hardware --hil-port /dev/ttyUSB0 --hil-protocol feetech
+
+(``HIL_PORT``, ``HIL_PROTOCOL`` and ``HIL_BAUD`` work as the options' defaults; ``HIL_ROBOT``
+names the arm, default arm4, arm7 for dynamixel). The pty of ``fkdrl mock serve`` stands in for
+the arm: ``--hil-port /dev/pts/N``. The hardware run moves the arm by small steps around where
+it stands.
 """
 
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -18,6 +23,7 @@ import pytest
 from hil.bus import PROTOCOLS, BusConfig, ServoBus, open_bus
 from hil.errors import PortClosedError, ServoBusError
 from hil.mock import MockRobot
+from hil.pytest_plugin import RobotSpec
 from policies.robot import RobotModel, load_robot
 
 ROBOT_FOR = {"feetech": "arm4", "scs": "arm4", "dynamixel": "arm7", "lx": "arm4"}
@@ -31,10 +37,7 @@ class Rig:
 
     def wait(self, seconds: float) -> None:
         """Let time pass on the bus's clock (simulated for the lock-stepped mock)."""
-        if self.mock is not None:
-            self.bus.transport.sleep(seconds)
-        else:
-            time.sleep(seconds)
+        self.bus.transport.sleep(seconds)
 
 
 BACKENDS = [pytest.param(p, id=f"mock-{p}") for p in PROTOCOLS] + [
@@ -42,15 +45,19 @@ BACKENDS = [pytest.param(p, id=f"mock-{p}") for p in PROTOCOLS] + [
 ]
 
 
+@pytest.fixture
+def fkdrl_robot_spec(request: pytest.FixtureRequest) -> RobotSpec:
+    """The arm on the real bus (the plugin's ``fkdrl_bus`` opens it): ``HIL_ROBOT``, else the
+    usual robot of ``--hil-protocol``'s family."""
+    protocol = request.config.getoption("--hil-protocol") or "feetech"
+    return RobotSpec(os.environ.get("HIL_ROBOT") or ROBOT_FOR.get(protocol, "arm4"))
+
+
 @pytest.fixture(params=BACKENDS)
 def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
     if request.param == "hardware":
-        protocol = os.environ.get("HIL_PROTOCOL", "feetech")
-        model = load_robot(os.environ.get("HIL_ROBOT", ROBOT_FOR.get(protocol, "arm4")))
-        bus = open_bus(os.environ["HIL_PORT"], protocol, model,
-                       config=BusConfig(baudrate=int(os.environ.get("HIL_BAUD", "1000000"))))
-        with bus:
-            yield Rig(bus, model, None)
+        yield Rig(request.getfixturevalue("fkdrl_bus"), request.getfixturevalue("fkdrl_model"),
+                  None)
         return
     protocol = request.param
     model = load_robot(ROBOT_FOR[protocol])
