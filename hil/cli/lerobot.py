@@ -149,9 +149,10 @@ def cmd_export_lerobot(args: argparse.Namespace) -> int:
 #
 #   meta/info.json                               codebase_version "v3.0", fps, features, totals,
 #                                                paths of the data (and video) files
-#   meta/stats.json                              per feature: min, max, mean, std, count
-#   meta/tasks.parquet                           one row per task: task_index, the task string
-#                                                as the (pandas) index
+#   meta/stats.json                              per feature: min, max, mean, std, count and
+#                                                the quantiles q01 q10 q50 q90 q99
+#   meta/tasks.parquet                           one row per task: task_index, and the task
+#                                                string as the pandas index named "task"
 #   meta/episodes/chunk-000/file-000.parquet     one row per episode: episode_index, tasks,
 #                                                length, dataset_from_index/to_index, where its
 #                                                data lie (data/chunk_index, data/file_index),
@@ -175,7 +176,12 @@ EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.par
 TASKS_PATH = "meta/tasks.parquet"
 DEFAULT_TASK = "reach the block"
 POSE_NAMES = ["x", "y", "z", "heading", "pitch", "roll"]
-STATS = ("min", "max", "mean", "std", "count")
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+QUANTILE_KEYS = ("q01", "q10", "q50", "q90", "q99")
+QUANTILE_BINS = 5000
+STORED_DTYPES = {"float32": "float32", "int64": "int64", "bool": "bool"}
+"""The numpy dtype of each feature dtype as the data file stores it."""
+STATS = ("min", "max", "mean", "std", "count", *QUANTILE_KEYS)
 
 
 def register_episodes(esub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
@@ -248,18 +254,58 @@ def _filled(rows: list[Any], what: str) -> tuple[Any, int]:
     return np.asarray(out, dtype=np.float64), filled
 
 
-def _stats(values: Any) -> dict[str, list[float]]:
+def _quantile(hist: Any, edges: Any, target: float) -> float:
+    """The value below which ``target`` of the counts in ``hist`` lie, interpolated within
+    its bin (LeRobot's ``RunningQuantileStats._compute_single_quantile``)."""
     import numpy as np
 
-    v = np.asarray(values, dtype=np.float64)
+    cumsum = np.cumsum(hist)
+    i = int(np.searchsorted(cumsum, target))
+    if i == 0:
+        return float(edges[0])
+    if i >= len(cumsum):
+        return float(edges[-1])
+    before = cumsum[i - 1]
+    inside = cumsum[i] - before
+    if inside == 0:
+        return float(edges[i])
+    return float(edges[i] + (target - before) / inside * (edges[i + 1] - edges[i]))
+
+
+def _stats(values: Any) -> dict[str, list[float]]:
+    """One episode's stats of a feature as LeRobot 0.6.1 computes them
+    (``lerobot/datasets/compute_stats.py``: ``get_feature_stats`` over one
+    ``RunningQuantileStats`` batch): ``values`` ``(T, ...)`` as the dataset stores them
+    (float32, bool or int64), promoted to at least float32; ``std`` is
+    ``sqrt(max(0, mean(x^2) - mean(x)^2))`` in that precision; the quantiles are read off a
+    5000-bin histogram between the least and greatest value. Fewer than 2 frames: quantiles
+    are the mean and ``std`` numpy's."""
+    import numpy as np
+
+    v = np.asarray(values)
     v = v.reshape(len(v), -1)
-    return {"min": v.min(axis=0).tolist(), "max": v.max(axis=0).tolist(),
-            "mean": v.mean(axis=0).tolist(), "std": v.std(axis=0).tolist(), "count": [len(v)]}
+    v = v.astype(np.result_type(v.dtype, np.float32), copy=False)
+    out: dict[str, Any] = {"min": v.min(axis=0), "max": v.max(axis=0), "count": [len(v)]}
+    if len(v) < 2:
+        out["mean"], out["std"] = v.mean(axis=0), v.std(axis=0)
+        out.update({k: out["mean"] for k in QUANTILE_KEYS})
+    else:
+        mean = np.mean(v, axis=0)
+        out["mean"] = mean
+        out["std"] = np.sqrt(np.maximum(0, np.mean(v**2, axis=0) - mean**2))
+        cols = []
+        for i in range(v.shape[1]):
+            edges = np.linspace(out["min"][i] - 1e-10, out["max"][i] + 1e-10, QUANTILE_BINS + 1)
+            cols.append((np.histogram(v[:, i], bins=edges)[0], edges))
+        for key, q in zip(QUANTILE_KEYS, QUANTILES, strict=True):
+            out[key] = [_quantile(h, e, q * len(v)) for h, e in cols]
+    return {k: np.asarray(x).tolist() for k, x in out.items()}
 
 
 def _merge_stats(parts: list[dict[str, list[float]]]) -> dict[str, list[float]]:
-    """Whole-dataset stats from per-episode ones (counts weigh the means and variances, as
-    LeRobot's aggregate_stats does)."""
+    """Whole-dataset stats from per-episode ones, as LeRobot's ``aggregate_stats`` makes
+    them: counts weigh the means, the variances (parallel algorithm) and the quantiles (a
+    count-weighted mean of the episodes' quantiles, not quantiles of the whole)."""
     import numpy as np
 
     counts = np.array([p["count"][0] for p in parts], dtype=np.float64)
@@ -268,26 +314,32 @@ def _merge_stats(parts: list[dict[str, list[float]]]) -> dict[str, list[float]]:
     total = counts.sum()
     mean = (means * counts[:, None]).sum(axis=0) / total
     second = ((var + (means - mean) ** 2) * counts[:, None]).sum(axis=0) / total
-    return {"min": np.min([p["min"] for p in parts], axis=0).tolist(),
-            "max": np.max([p["max"] for p in parts], axis=0).tolist(),
-            "mean": mean.tolist(), "std": np.sqrt(second).tolist(), "count": [int(total)]}
+    out = {"min": np.min([p["min"] for p in parts], axis=0).tolist(),
+           "max": np.max([p["max"] for p in parts], axis=0).tolist(),
+           "mean": mean.tolist(), "std": np.sqrt(second).tolist(), "count": [int(total)]}
+    for key in QUANTILE_KEYS:
+        q = np.array([p[key] for p in parts])
+        out[key] = ((q * counts[:, None]).sum(axis=0) / total).tolist()
+    return out
 
 
 def _tasks_table(task: str) -> Any:
-    """``meta/tasks.parquet`` as LeRobot writes it (``pandas.DataFrame({"task_index": ...},
-    index=tasks).to_parquet``): the task strings are the DataFrame's index, so the file carries
-    pandas' metadata naming ``__index_level_0__`` as the index column."""
+    """``meta/tasks.parquet`` as LeRobot 0.6.1 writes it (``LeRobotDatasetMetadata.
+    save_episode_tasks``: ``pandas.DataFrame({"task_index": ...}, index=pandas.Index(tasks,
+    name="task")).to_parquet``): the task strings are the DataFrame's index named ``task``, so
+    the file has the columns ``task_index`` and ``task`` and pandas' metadata naming ``task``
+    as the index column."""
     import pyarrow as pa
 
     table = pa.table({"task_index": pa.array([0], pa.int64()),
-                      "__index_level_0__": pa.array([task], pa.string())})
+                      "task": pa.array([task], pa.string())})
     pandas_meta = {
-        "index_columns": ["__index_level_0__"],
+        "index_columns": ["task"],
         "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
                             "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
         "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
                      "numpy_type": "int64", "metadata": None},
-                    {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode",
+                    {"name": "task", "field_name": "task", "pandas_type": "unicode",
                      "numpy_type": "object", "metadata": None}],
         "creator": {"library": "pyarrow", "version": pa.__version__},
         "pandas_version": "2.2.3",
@@ -380,7 +432,9 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
         for key, values in frames.items():
             arr = np.asarray(values)
             columns[key].extend(arr.tolist())
-            for stat, v in _stats(arr.astype(np.float64)).items():
+            # stats of the values as the dataset stores them (float32 rounds fkdrl's float64)
+            stored = arr.astype(STORED_DTYPES[features[key]["dtype"]])
+            for stat, v in _stats(stored).items():
                 row[f"stats/{key}/{stat}"] = v
         episode_rows.append(row)
         report["episodes"][e.index] = ep_index

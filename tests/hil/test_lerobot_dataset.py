@@ -68,4 +68,4 @@ def test_export_layout_and_contents(tmp_path: Path, capsys: pytest.CaptureFixtur
                  "--include-partial", "--task", "touch the cube"]) == 0
     check_v3_layout(tmp_path / "all", [6, 3, 4], JOINTS, 100)
     tasks = pq.read_table(tmp_path / "all" / "meta" / "tasks.parquet").to_pydict()
-    assert tasks["__index_level_0__"] == ["touch the cube"]
+    assert tasks["task"] == ["touch the cube"]
