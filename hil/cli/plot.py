@@ -59,20 +59,38 @@ def _run_label(run_dir: Path) -> str:
     return f"{Path(run_dir).name} ({', '.join(bits)})" if bits else Path(run_dir).name
 
 
-# The panels of a curves figure: (metrics column, axis label, scale, drawn dashed).
-_CURVE_PANELS: tuple[tuple[str, str, tuple[tuple[str, float, bool], ...]], ...] = (
-    ("success", "success (%)", (("eval_success", 100.0, False), ("train_success", 100.0, True))),
-    ("reward", "episode reward", (("eval_reward", 1.0, False), ("train_reward", 1.0, True))),
-    ("error", "eval median error (mm, deg)", (("eval_pos_p50_mm", 1.0, False),
-                                              ("eval_rot_p50_deg", 1.0, True))),
+# The panels of a curves figure: (metrics column, axis label, series); a series is (column,
+# scale, what it is). One meaning per line style: solid is the deterministic eval, dashed the
+# training episodes (with exploration noise); in the error panel, both eval, the marker tells
+# position (dots) from rotation (crosses).
+_CURVE_PANELS: tuple[tuple[str, str, tuple[tuple[str, float, str], ...]], ...] = (
+    ("success", "success (%)", (("eval_success", 100.0, "eval"),
+                                ("train_success", 100.0, "train"))),
+    ("reward", "episode reward", (("eval_reward", 1.0, "eval"), ("train_reward", 1.0, "train"))),
+    ("error", "eval median error (mm, deg)", (("eval_pos_p50_mm", 1.0, "position (mm)"),
+                                              ("eval_rot_p50_deg", 1.0, "rotation (deg)"))),
 )
+_SERIES_STYLE: dict[str, tuple[str, str]] = {
+    "eval": ("-", "."), "train": ("--", ""), "position (mm)": ("-", "."),
+    "rotation (deg)": ("-", "x"),
+}
+"""(line style, marker) of each kind of series: dashed only for training."""
+_STYLE_LEGEND: dict[str, tuple[tuple[str, str, str], ...]] = {
+    "success": (("-", ".", "eval (deterministic)"), ("--", "", "training (exploring)")),
+    "reward": (("-", ".", "eval (deterministic)"), ("--", "", "training (exploring)")),
+    "error": (("-", ".", "eval position (mm)"), ("-", "x", "eval rotation (deg)")),
+}
+"""What each panel's line styles mean, drawn in black as a legend of their own."""
 
 
 def curves_figure(runs: Sequence[Path]) -> Any:
     """Training curves of ``runs`` overlaid: eval success, reward and median errors against
-    environment steps (top row) and wall-clock minutes (bottom row); dashed lines are the
-    training figures (with exploration noise) and the rotation error."""
+    environment steps (top row) and wall-clock minutes (bottom row). A colour is a run; a
+    solid line the deterministic eval, a dashed one the training episodes (with exploration
+    noise); in the error panel dots are the position error and crosses the rotation error.
+    Each panel of the top row has a legend of the runs and one of the line styles."""
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
     fig = Figure(figsize=(15, 8.5), layout="constrained")
     axes = fig.subplots(2, 3)
@@ -85,24 +103,29 @@ def curves_figure(runs: Sequence[Path]) -> Any:
             xs = [v * xscale for v in m.get(xkey, [])]
             for col, (_, ylabel, series) in enumerate(_CURVE_PANELS):
                 ax = axes[row][col]
-                for key, scale, dashed in series:
+                for key, scale, what in series:
                     if key not in m:
                         continue
-                    what = {"train_success": "train", "train_reward": "train",
-                            "eval_pos_p50_mm": "position (mm)",
-                            "eval_rot_p50_deg": "rotation (deg)"}.get(key, "eval")
+                    linestyle, marker = _SERIES_STYLE[what]
                     ax.plot(xs, [v * scale for v in m[key]], color=colors[k % 10],
-                            linestyle="--" if dashed else "-", marker="." if not dashed else "",
+                            linestyle=linestyle, marker=marker,
                             label=f"{label}: {what}", gid=f"{run}:{key}:{xkey}")
                 ax.set_xlabel(xlabel)
                 ax.set_ylabel(ylabel)
                 ax.grid(True, alpha=0.3)
     axes[0][0].set_ylim(-2, 102)
     axes[1][0].set_ylim(-2, 102)
-    for ax in axes[0]:
-        ax.legend(fontsize=8, loc="best")
+    for ax, (panel, _, _) in zip(axes[0], _CURVE_PANELS, strict=True):
+        if len(runs) > 1:  # the runs by colour; one run's colour needs no key
+            ax.add_artist(ax.legend(handles=[
+                Line2D([], [], color=colors[k % 10], label=_run_label(run))
+                for k, run in enumerate(runs)], fontsize=8, loc="upper left"))
+        ax.legend(handles=[Line2D([], [], color="k", linestyle=ls, marker=mk, label=text)
+                           for ls, mk, text in _STYLE_LEGEND[panel]],
+                  fontsize=8, loc="lower right" if panel == "success" else "best")
     title = "training curves" if len(runs) > 1 else f"training curves of {_run_label(runs[0])}"
-    fig.suptitle(f"{title} (solid: deterministic eval; dashed: training, or rotation)")
+    fig.suptitle(f"{title} (solid: deterministic eval; dashed: training episodes, exploring; "
+                 "errors: dots position, crosses rotation)")
     return fig
 
 

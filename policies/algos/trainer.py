@@ -357,7 +357,7 @@ class Trainer:
                       f"{self.best_success * 100:5.1f}%)" if self.last_eval else "eval  pending")
                 line = (f"[{self.elapsed / 60:6.1f} min] steps {self.env_steps:>9,} "
                         f"episodes {self.episodes:>7,} updates {self.updates:>8,} | "
-                        f"episode reward {rw:7.2f} success {tr:5.1f}% | {ev}")
+                        f"explore: reward {rw:7.2f} success {tr:5.1f}% | {ev}")
                 frac = budget_spent()
                 left = ((now - start) * (1 - frac) / frac) if frac else None
                 if callable(progress):

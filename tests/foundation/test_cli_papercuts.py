@@ -97,3 +97,30 @@ def test_calibrate_show_prints_the_tool_marker(capsys: pytest.CaptureFixture[str
     line = capsys.readouterr().out.splitlines()[-1]
     assert line.startswith("tool marker ArUco 4X4_50 id 42, 40.0 mm; at (")
     assert "mm in the tool frame; RMS" in line
+
+
+def test_curves_dash_only_training(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    from hil.cli.plot import curves_figure
+
+    (tmp_path / "metrics.csv").write_text(
+        "time_s,env_steps,eval_success,train_success,eval_reward,train_reward,"
+        "eval_pos_p50_mm,eval_rot_p50_deg\n10,1000,1.0,0.05,20,5,1.2,0.4\n", encoding="utf-8")
+    fig = curves_figure([tmp_path])
+    styles = {ln.get_gid().split(":")[1]: (ln.get_linestyle(), ln.get_marker())
+              for ax in fig.axes for ln in ax.lines if ln.get_gid()}
+    dashed = {key for key, (ls, _) in styles.items() if ls == "--"}
+    assert dashed == {"train_success", "train_reward"}
+    assert styles["eval_pos_p50_mm"][1] != styles["eval_rot_p50_deg"][1]
+    legends = [t.get_text() for ax in fig.axes if ax.get_legend()
+               for t in ax.get_legend().get_texts()]
+    assert "training (exploring)" in legends and "eval rotation (deg)" in legends
+
+
+def test_training_progress_line_labels_the_exploring_success(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    out = _fkdrl("train", "--robot", "arm4", "--steps", "512", "--set", "eval_episodes=2",
+                 "--set", "log_seconds=0", "--out", str(tmp_path / "run"), cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    line = next(ln for ln in out.stdout.splitlines() if ln.startswith("["))
+    assert "| explore: reward" in line and "% | eval " in line
