@@ -15,7 +15,7 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from hil.cli import CliError, out_file
 
@@ -70,12 +70,13 @@ _CURVE_PANELS: tuple[tuple[str, str, tuple[tuple[str, float, str], ...]], ...] =
     ("error", "eval median error (mm, deg)", (("eval_pos_p50_mm", 1.0, "position (mm)"),
                                               ("eval_rot_p50_deg", 1.0, "rotation (deg)"))),
 )
-_SERIES_STYLE: dict[str, tuple[str, str]] = {
+_LineStyle = Literal["-", "--"]
+_SERIES_STYLE: dict[str, tuple[_LineStyle, str]] = {
     "eval": ("-", "."), "train": ("--", ""), "position (mm)": ("-", "."),
     "rotation (deg)": ("-", "x"),
 }
 """(line style, marker) of each kind of series: dashed only for training."""
-_STYLE_LEGEND: dict[str, tuple[tuple[str, str, str], ...]] = {
+_STYLE_LEGEND: dict[str, tuple[tuple[_LineStyle, str, str], ...]] = {
     "success": (("-", ".", "eval (deterministic)"), ("--", "", "training (exploring)")),
     "reward": (("-", ".", "eval (deterministic)"), ("--", "", "training (exploring)")),
     "error": (("-", ".", "eval position (mm)"), ("-", "x", "eval rotation (deg)")),
