@@ -897,3 +897,87 @@ def load_transitions(directory: str | Path) -> Transitions:
         if not n:
             raise RecordingError(f"no readable episode in {str(rec.directory)!r}")
     return Transitions.concatenate(parts, n)
+
+
+# -- time: the rate the loop achieved, and a recording on a fixed frame grid ----------------
+
+RATE_TOLERANCE = 0.02
+"""How far (fraction) an episode's achieved tick rate may be from a dataset's fps before the
+export warns."""
+
+
+@dataclass(frozen=True)
+class TickTiming:
+    """How an episode's ticks fell in time, from their measured ``t`` (s since the run began):
+    ``rate_hz`` the achieved rate, ``(ticks - 1) / duration_s``, None for fewer than 2 ticks
+    or no time between them; ``period_p50_s`` / ``period_max_s`` of the gaps between ticks."""
+
+    ticks: int
+    duration_s: float
+    rate_hz: float | None
+    period_p50_s: float | None
+    period_max_s: float | None
+
+    def off_by(self, fps: float) -> float | None:
+        """The achieved rate's relative distance from ``fps`` (0.36: 36 % slower or faster)."""
+        return None if self.rate_hz is None else abs(self.rate_hz - fps) / fps
+
+
+def tick_timing(t: Sequence[float] | npt.ArrayLike) -> TickTiming:
+    """:class:`TickTiming` of measured tick times ``t`` (s, increasing)."""
+    ts = np.asarray(t, dtype=np.float64).reshape(-1)
+    if len(ts) < 2:
+        return TickTiming(len(ts), 0.0, None, None, None)
+    gaps = np.diff(ts)
+    duration = float(ts[-1] - ts[0])
+    rate = (len(ts) - 1) / duration if duration > 0 else None
+    return TickTiming(len(ts), duration, rate, float(np.median(gaps)), float(gaps.max()))
+
+
+@dataclass(frozen=True)
+class FrameGrid:
+    """An episode on a grid of ``len(tick)`` frames at ``fps``: frame ``j``, at ``j / fps`` s
+    after the first tick, carries the row of tick ``tick[j]``, the tick measured nearest that
+    time (the last frame carries the last tick). ``first[j]`` is the first tick that frame
+    stands for, ``tick[j - 1] + 1``: a frame stands for ``tick[j] - first[j] + 1`` ticks, none
+    where it repeats the tick before (the loop fell behind the grid) and more than one where
+    ticks fell between two frames (the loop ran ahead of it)."""
+
+    fps: float
+    tick: npt.NDArray[np.int64]
+    first: npt.NDArray[np.int64]
+
+    @property
+    def repeated(self) -> int:
+        """Frames that repeat the tick of the frame before."""
+        return int(np.count_nonzero(self.tick[1:] == self.tick[:-1]))
+
+    @property
+    def dropped(self) -> int:
+        """Ticks that no frame carries."""
+        return int(self.tick[-1] + 1 - len(np.unique(self.tick)))
+
+
+def frame_grid(t: Sequence[float] | npt.ArrayLike, fps: float) -> FrameGrid:
+    """The frame grid at ``fps`` of an episode whose ticks were measured at ``t`` (s,
+    non-decreasing): ``round(duration * fps) + 1`` frames, so that the grid spans the
+    episode's measured duration to within half a frame, each carrying its nearest tick (the
+    earlier of two equally near)."""
+    ts = np.asarray(t, dtype=np.float64).reshape(-1)
+    if len(ts) == 0:
+        raise ValueError("an episode without ticks has no frames")
+    if not np.all(np.isfinite(ts)) or np.any(np.diff(ts) < 0):
+        raise ValueError("tick times must be finite and non-decreasing")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    rel = ts - ts[0]
+    n = math.floor(float(rel[-1]) * fps + 0.5) + 1
+    grid = np.arange(n) / fps
+    after = np.clip(np.searchsorted(rel, grid, side="left"), 0, len(ts) - 1)
+    before = np.clip(after - 1, 0, len(ts) - 1)
+    nearer_before = np.abs(grid - rel[before]) <= np.abs(rel[after] - grid)
+    tick = np.where(nearer_before, before, after).astype(np.int64)
+    tick = np.maximum.accumulate(tick)
+    tick[-1] = len(ts) - 1
+    first = np.concatenate([[0], tick[:-1] + 1]).astype(np.int64)
+    return FrameGrid(float(fps), tick, first)

@@ -160,7 +160,8 @@ def check_v3_layout(ds: Path, lengths: list[int], joints: list[str], fps: int) -
     stats = json.loads((ds / "meta" / "stats.json").read_text())
     state = np.asarray(d["observation.state"], dtype=np.float64)
     np.testing.assert_allclose(stats["observation.state"]["mean"], state.mean(axis=0), atol=1e-6)
-    np.testing.assert_allclose(stats["observation.state"]["std"], state.std(axis=0), atol=1e-5)
+    # (no check of std against numpy's: LeRobot's sqrt(E[x^2] - E[x]^2) in float32 is not 0
+    # for a constant joint, 4.8e-4 rad for one at 0.3; check_stats checks it as LeRobot has it)
     assert stats["observation.state"]["count"] == [sum(lengths)]
     for key in QUANTILES:
         assert eps[f"stats/observation.state/{key}"][0] is not None

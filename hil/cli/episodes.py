@@ -263,10 +263,34 @@ def _int(v: Any, width: int) -> str:
     return f"{v:{width}d}" if isinstance(v, int) else f"{'-':>{width}s}"
 
 
+def _ms(seconds: float | None) -> float | None:
+    return None if seconds is None else seconds * 1e3
+
+
+def _rate_text(timing: Any, loop_rate: float | None) -> str:
+    """``63.6 Hz achieved over 2.99 s (loop rate 100 Hz: 36.4% below), tick period median
+    11.2 ms, max 66.0 ms``"""
+    if timing.rate_hz is None:
+        return f"- ({timing.ticks} tick{'s' if timing.ticks != 1 else ''} with a time)"
+    text = f"{timing.rate_hz:.1f} Hz achieved over {timing.duration_s:.2f} s"
+    if loop_rate is not None:
+        off = timing.off_by(loop_rate)
+        side = "below" if timing.rate_hz < loop_rate else "above"
+        text += f" (loop rate {loop_rate:g} Hz: {off:.1%} {side})"
+    return (text + f", tick period median {timing.period_p50_s * 1e3:.1f} ms, "
+            f"max {timing.period_max_s * 1e3:.1f} ms")
+
+
 def cmd_episodes_show(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from policies.episodes import STATUS_INTERRUPTED, STATUS_STOPPED, RecordingError, Tick
+    from policies.episodes import (
+        STATUS_INTERRUPTED,
+        STATUS_STOPPED,
+        RecordingError,
+        Tick,
+        tick_timing,
+    )
 
     rec = _load(args.dir)
     if args.episode is None:
@@ -302,9 +326,16 @@ def cmd_episodes_show(args: argparse.Namespace) -> int:
                 phases[name[2:]] = {"median_ms": float(np.median(vals) * 1e3),
                                     "p99_ms": float(np.percentile(vals, 99) * 1e3)}
     faults = [(cols["tick"][i], f) for i, f in enumerate(cols["fault"]) if f]
+    times = [v for v in cols["t"] if isinstance(v, int | float) and math.isfinite(v)]
+    timing = tick_timing(times)
+    loop_rate = (rec.meta.get("runner") or {}).get("rate_hz")
+    loop_rate = float(loop_rate) if isinstance(loop_rate, int | float) and loop_rate > 0 else None
     out = {"index": ep.index, "status": ep.status, "partial": ep.partial,
            "meta": ep.meta, "rows": n if table is not None else None, "steps": step_rows,
            "phases": phases, "faults": [{"tick": t, "fault": f} for t, f in faults],
+           "timing": {"duration_s": timing.duration_s, "achieved_rate_hz": timing.rate_hz,
+                      "loop_rate_hz": loop_rate, "period_p50_ms": _ms(timing.period_p50_s),
+                      "period_max_ms": _ms(timing.period_max_s)},
            "damage": damage}
     if args.json:
         print(json.dumps(_json_ready(out), indent=2))
@@ -333,6 +364,7 @@ def cmd_episodes_show(args: argparse.Namespace) -> int:
         q = "-" if r["q"] is None else str(np.round(np.degrees(r["q"]), 1).tolist())
         print(f"  {_int(r['step'], 4)} {_int(r['tick'], 6)} {_fmt(r['d'], 1, 4):>8s} "
               f"{_fmt(r['reward'], 1, 3):>8s} {'yes' if r['success'] else 'no':>7s}  {q}")
+    print(f"  rate    {_rate_text(timing, loop_rate)}")
     if phases:
         print("  phases  " + ", ".join(f"{k} {v['median_ms']:.2f}/{v['p99_ms']:.2f} ms"
                                        for k, v in phases.items()) + " (median/p99)")

@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -160,11 +161,13 @@ def cmd_export_lerobot(args: argparse.Namespace) -> int:
 #   data/chunk-000/file-000.parquet              one row per frame: the features, timestamp,
 #                                                frame_index, episode_index, index, task_index
 #
-# One frame per servo tick of the recording, at the run's loop rate: observation.state is the
-# measured joints (q; a tick whose read failed repeats the last reading), action the commanded
-# joints (after the safety filter). Timestamps are frame_index / fps, the nominal tick times
-# (LeRobot checks them against its fps to 1e-4 s; the loop's own jitter is in the recording).
-# fkdrl records no camera images, so the dataset has no videos.
+# Frames on a grid at the dataset's fps (the run's loop rate unless --fps): LeRobot checks each
+# timestamp against frame_index / fps (to 1e-4 s), so the frames are at those times and each
+# carries the tick measured nearest its time (policies.episodes.frame_grid; the recording keeps
+# every tick's measured time, t). An episode whose achieved rate is more than 2 % from the fps
+# is exported with a warning that says by how much. observation.state is the measured joints
+# (q; a tick whose read failed repeats the last reading), action the commanded joints (after
+# the safety filter).
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -201,6 +204,9 @@ def register_episodes(esub: argparse._SubParsersAction) -> None:  # type: ignore
                    help=f"task text of every episode (default {DEFAULT_TASK!r})")
     p.add_argument("--include-partial", action="store_true",
                    help="also export stopped and interrupted episodes (their rows are intact)")
+    p.add_argument("--fps", type=int, default=None,
+                   help="the dataset's frames per second (default: the run's loop rate); each "
+                        "frame carries the tick measured nearest its time")
     p.add_argument("--json", action="store_true", help="print the dataset's info.json")
     p.set_defaults(func=cmd_export_dataset)
 
@@ -349,21 +355,27 @@ def _tasks_table(task: str) -> Any:
 
 
 def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
-                   include_partial: bool = False) -> dict[str, Any]:
+                   include_partial: bool = False, fps: int | None = None) -> dict[str, Any]:
     """Write the recording in ``run_dir`` as a LeRobotDataset v3.0 in ``out`` (created; it must
-    not exist). Returns a report: ``info`` (the info.json written), ``episodes`` (recording
-    index -> dataset index), ``skipped`` (index -> why) and ``filled`` (ticks whose failed
-    read repeats the last one)."""
+    not exist), at ``fps`` frames a second (default: the run's loop rate). Returns a report:
+    ``info`` (the info.json written), ``episodes`` (recording index -> dataset index),
+    ``skipped`` (index -> why), ``filled`` (ticks whose failed read repeats the last one),
+    ``timing`` (index -> ticks, frames, recorded and dataset seconds, achieved rate, frames
+    that repeat a tick, ticks left out) and ``warnings`` (episodes whose achieved rate is more
+    than :data:`~policies.episodes.RATE_TOLERANCE` from ``fps``)."""
     import numpy as np
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from policies.episodes import (
+        RATE_TOLERANCE,
         STATUS_COMPLETE,
         DamagedRecordingError,
         RecordingError,
         check_sound,
+        frame_grid,
         load_run,
+        tick_timing,
     )
 
     if out.exists():
@@ -380,16 +392,21 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
     if not isinstance(joints, list) or not joints:
         raise CliError(f"{run_dir}: run.json names no robot joints")
     rate = (rec.meta.get("runner") or {}).get("rate_hz")
-    if not isinstance(rate, int | float) or rate <= 0:
-        raise CliError(f"{run_dir}: run.json has no loop rate (runner.rate_hz)")
-    fps = round(float(rate))
-    if abs(fps - float(rate)) > 1e-9:
-        raise CliError(f"{run_dir}: loop rate {rate} Hz is not a whole number of frames per "
-                       "second, which a LeRobotDataset needs")
+    if fps is None:
+        if not isinstance(rate, int | float) or rate <= 0:
+            raise CliError(f"{run_dir}: run.json has no loop rate (runner.rate_hz); "
+                           "pass --fps")
+        fps = round(float(rate))
+        if abs(fps - float(rate)) > 1e-9:
+            raise CliError(f"{run_dir}: loop rate {rate} Hz is not a whole number of frames "
+                           "per second, which a LeRobotDataset needs; pass --fps")
+    elif fps <= 0:
+        raise CliError(f"--fps must be positive, got {fps}")
     features = _features(joints)
     columns: dict[str, list[Any]] = {k: [] for k in features}
     episode_rows: list[dict[str, Any]] = []
-    report: dict[str, Any] = {"episodes": {}, "skipped": {}, "filled": 0}
+    report: dict[str, Any] = {"episodes": {}, "skipped": {}, "filled": 0, "timing": {},
+                              "warnings": []}
     for e in rec.episodes:
         if e.status != STATUS_COMPLETE and not include_partial:
             report["skipped"][e.index] = f"{e.status} (use --include-partial)"
@@ -405,20 +422,33 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
             report["skipped"][e.index] = str(err)
             continue
         d = table.to_pydict()
-        length = table.num_rows
         state, filled = _filled(d["q"], f"episode {e.index}")
         report["filled"] += filled
         pose, _ = _filled([None if q is None else p for q, p in zip(d["q"], d["p_e"], strict=True)],
                           f"episode {e.index}")
+        # The ticks on the dataset's frame grid: each frame carries the tick measured nearest
+        # its time (policies.episodes.frame_grid); a frame's success is that of any tick it
+        # stands for, so a tick that falls between two frames does not lose its success.
+        timing = tick_timing(d["t"])
+        try:
+            grid = frame_grid(d["t"], fps)
+        except ValueError as err:
+            raise CliError(f"episode {e.index}: its tick times cannot be put on a frame grid: "
+                           f"{err}") from err
+        pick, length = grid.tick, len(grid.tick)
+        success = np.asarray(d["success"], dtype=bool)
         ep_index = len(episode_rows)
         start = len(columns["index"])
         done = [False] * length
         done[-1] = True
         frames = {
-            "observation.state": state, "action": np.asarray(d["command"], dtype=np.float64),
-            "observation.tool_pose": pose,
-            "observation.goal_pose": np.asarray(d["p_g"], dtype=np.float64),
-            "next.done": done, "next.success": [bool(s) for s in d["success"]],
+            "observation.state": state[pick],
+            "action": np.asarray(d["command"], dtype=np.float64)[pick],
+            "observation.tool_pose": pose[pick],
+            "observation.goal_pose": np.asarray(d["p_g"], dtype=np.float64)[pick],
+            "next.done": done,
+            "next.success": [bool(success[a:b + 1].any())
+                             for a, b in zip(grid.first, pick, strict=True)],
             "timestamp": np.arange(length) / fps, "frame_index": list(range(length)),
             "episode_index": [ep_index] * length, "index": list(range(start, start + length)),
             "task_index": [0] * length,
@@ -438,6 +468,21 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
                 row[f"stats/{key}/{stat}"] = v
         episode_rows.append(row)
         report["episodes"][e.index] = ep_index
+        report["timing"][e.index] = {
+            "ticks": timing.ticks, "frames": length, "recorded_s": timing.duration_s,
+            "dataset_s": (length - 1) / fps, "rate_hz": timing.rate_hz,
+            "repeated": grid.repeated, "dropped": grid.dropped}
+        off = timing.off_by(fps)
+        if off is not None and off > RATE_TOLERANCE:
+            assert timing.rate_hz is not None and timing.period_p50_s is not None
+            assert timing.period_max_s is not None
+            report["warnings"].append(
+                f"episode {e.index}: the loop ran at {timing.rate_hz:.1f} Hz, {off:.1%} "
+                f"{'below' if timing.rate_hz < fps else 'above'} the dataset's {fps} fps "
+                f"(tick period median {timing.period_p50_s * 1e3:.1f} ms, max "
+                f"{timing.period_max_s * 1e3:.1f} ms): its {timing.ticks} ticks over "
+                f"{timing.duration_s:.2f} s are {length} frames, each the tick measured nearest "
+                f"its time ({grid.repeated} repeat a tick, {grid.dropped} ticks left out)")
     if not episode_rows:
         raise CliError(f"{run_dir}: no episode to export ({report['skipped']})")
 
@@ -476,7 +521,9 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
 
 def cmd_export_dataset(args: argparse.Namespace) -> int:
     report = export_dataset(args.dir, args.out, task=args.task,
-                            include_partial=args.include_partial)
+                            include_partial=args.include_partial, fps=args.fps)
+    for warning in report["warnings"]:
+        print(f"fkdrl: warning: {warning}", file=sys.stderr)
     if args.json:
         print(json.dumps(report["info"], indent=2))
         return 0
@@ -488,4 +535,8 @@ def cmd_export_dataset(args: argparse.Namespace) -> int:
     if report["filled"]:
         print(f"  {report['filled']} ticks without a reading repeat the last one in "
               "observation.state")
+    for index, tm in report["timing"].items():
+        rate = "-" if tm["rate_hz"] is None else f"{tm['rate_hz']:.1f} Hz"
+        print(f"  episode {index}: {tm['ticks']} ticks over {tm['recorded_s']:.3f} s "
+              f"(achieved {rate}) -> {tm['frames']} frames over {tm['dataset_s']:.3f} s")
     return 0

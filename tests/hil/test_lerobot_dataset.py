@@ -12,16 +12,16 @@ from lerobot_v3 import check_v3_layout
 
 from hil.cli import main
 from hil.recorder import RunRecorder
-from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED, Tick
+from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED, Tick, frame_grid, tick_timing
 
 JOINTS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"]
 P_G = [0.02, -0.18, 0.03, 0.1, 0.0, 3.14]
 
 
 def _tick(episode: int, k: int, q: list[float] | None, *, end: bool = False,
-          success: bool = False) -> Tick:
+          success: bool = False, t: float | None = None) -> Tick:
     p_e = [0.01 * k, -0.2, 0.05, 0.0, 0.0, 3.0] if q is not None else [np.nan] * 6
-    return Tick(episode=episode, step=k // 3, tick=k, t=0.0101 * k,
+    return Tick(episode=episode, step=k // 3, tick=k, t=0.0101 * k if t is None else t,
                 ticks=None if q is None else [2048] * 5, q=q, action_raw=[0.1 * k] * 5,
                 command=[0.1 * k, 0.0, 0.0, 0.0, -0.1 * k], filter_flags=0, p_e=p_e, p_g=P_G,
                 d=0.05, step_end=end, success=success)
@@ -51,8 +51,12 @@ def test_export_layout_and_contents(tmp_path: Path, capsys: pytest.CaptureFixtur
     run = _recording(tmp_path / "run")
     ds = tmp_path / "ds"
     assert main(["episodes", "export-lerobot", str(run), "--out", str(ds)]) == 0
-    out = capsys.readouterr().out
+    cap = capsys.readouterr()
+    out = cap.out
     assert "2 episodes, 10 frames at 100 fps" in out and "left out episode 1: stopped" in out
+    # 99.0 Hz against 100 fps is within 2 %: no warning, one frame per tick
+    assert "warning" not in cap.err
+    assert "episode 0: 6 ticks over 0.050 s (achieved 99.0 Hz) -> 6 frames over 0.050 s" in out
     assert "1 ticks without a reading" in out
     check_v3_layout(ds, [6, 4], JOINTS, 100)
     d = pq.read_table(ds / "data" / "chunk-000" / "file-000.parquet").to_pydict()
@@ -69,3 +73,82 @@ def test_export_layout_and_contents(tmp_path: Path, capsys: pytest.CaptureFixtur
     check_v3_layout(tmp_path / "all", [6, 3, 4], JOINTS, 100)
     tasks = pq.read_table(tmp_path / "all" / "meta" / "tasks.parquet").to_pydict()
     assert tasks["task"] == ["touch the cube"]
+
+
+# -- time: measured tick times on the dataset's frame grid --------------------------------------
+
+
+def _irregular(root: Path, seed: int = 3) -> tuple[Path, np.ndarray]:
+    """One 100 Hz episode whose loop fell behind: tick periods of 8 to 30 ms and one of 66 ms
+    (a loaded machine), the joint angle a ramp of the tick time, a success on one tick."""
+    rng = np.random.default_rng(seed)
+    gaps = rng.uniform(0.008, 0.030, 120)
+    gaps[40] = 0.066
+    t = 5.0 + np.concatenate([[0.0], np.cumsum(gaps)])
+    run = RunRecorder(root, 5, {"robot": {"name": "so101", "joints": JOINTS, "sha256": "0" * 64},
+                                "runner": {"rate_hz": 100.0}})
+    w = run.episode(0)
+    for k, tk in enumerate(t):
+        w.append(_tick(0, k, [float(tk), 0.2, 0.3, 1.0, 0.0], t=float(tk), end=k == len(t) - 1,
+                       success=k == 77))
+    w.close(STATUS_COMPLETE)
+    run.finish({})
+    return root, t
+
+
+def test_frame_grid_carries_the_nearest_tick_and_keeps_each_success() -> None:
+    t = np.array([0.0, 0.004, 0.006, 0.031, 0.040])
+    grid = frame_grid(t, 100)
+    # frames at 0, 10, 20, 30, 40 ms: 4 and 6 ms fall between frames 0 and 1 (frame 1 carries
+    # the nearer, 6 ms, and stands for both), 31 ms is nearest to 20 and to 30
+    assert grid.tick.tolist() == [0, 2, 3, 3, 4]
+    assert grid.first.tolist() == [0, 1, 3, 4, 4]
+    assert (grid.repeated, grid.dropped) == (1, 1)
+    timing = tick_timing(t)
+    assert timing.rate_hz == pytest.approx(100.0) and timing.period_max_s == pytest.approx(0.025)
+    assert timing.off_by(50) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="non-decreasing"):
+        frame_grid([0.0, 0.02, 0.01], 100)
+
+
+def test_irregular_ticks_export_on_the_grid_with_a_warning(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run, t = _irregular(tmp_path / "run")
+    ds = tmp_path / "ds"
+    assert main(["episodes", "export-lerobot", str(run), "--out", str(ds)]) == 0
+    cap = capsys.readouterr()
+    rel = t - t[0]
+    frames = round(rel[-1] * 100) + 1
+    check_v3_layout(ds, [frames], JOINTS, 100)
+    # the dataset lasts what the episode lasted, to half a frame (well within 1 %)
+    assert abs((frames - 1) / 100 - rel[-1]) <= 0.005 + 1e-12
+    assert abs((frames - 1) / 100 - rel[-1]) / rel[-1] < 0.01
+    achieved = (len(t) - 1) / rel[-1]
+    assert len(cap.err.splitlines()) == 1
+    assert (f"fkdrl: warning: episode 0: the loop ran at {achieved:.1f} Hz, "
+            f"{abs(achieved - 100) / 100:.1%} below the dataset's 100 fps") in cap.err
+    assert "max 66.0 ms" in cap.err
+    d = pq.read_table(ds / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    # each frame carries the tick measured nearest its time (its joint 0 is that time)
+    for j, state in enumerate(d["observation.state"]):
+        nearest = np.abs(rel - j / 100).min()
+        assert abs(abs(state[0] - t[0] - j / 100) - nearest) < 1e-5, j
+    # the success of tick 77 reaches a frame even if no frame carries tick 77 itself
+    assert sum(d["next.success"]) >= 1
+    # episodes show says how fast the loop went
+    assert main(["episodes", "show", str(run), "0"]) == 0
+    out = capsys.readouterr().out
+    assert (f"rate    {achieved:.1f} Hz achieved over {rel[-1]:.2f} s (loop rate 100 Hz: "
+            f"{abs(achieved - 100) / 100:.1%} below), tick period median") in out
+    assert "max 66.0 ms" in out
+
+
+def test_fps_can_be_chosen(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run, t = _irregular(tmp_path / "run")
+    achieved = (len(t) - 1) / (t[-1] - t[0])
+    fps = round(achieved)
+    assert main(["episodes", "export-lerobot", str(run), "--out", str(tmp_path / "ds"),
+                 "--fps", str(fps)]) == 0
+    cap = capsys.readouterr()
+    assert "warning" not in cap.err and f"frames at {fps} fps" in cap.out
+    check_v3_layout(tmp_path / "ds", [round((t[-1] - t[0]) * fps) + 1], JOINTS, fps)
