@@ -22,7 +22,7 @@ read) and the settings in ``lineage.json``; ``fkdrl export`` copies it into the 
 (``fkdrl.lineage``). Recordings are only read.
 
 The new run is written into a sibling work folder, ``OUT.partial``, held by a lock naming the
-writer's pid (:func:`hold`), and renamed to ``OUT`` when whole: ``OUT`` is a complete run or
+writer (:func:`policies.locks.hold`), and renamed to ``OUT`` when whole: ``OUT`` is a complete run or
 absent. An interrupted fine-tune's work folder is replaced by the next one; one whose writer is
 alive is refused, naming it. A fine-tune whose networks or losses went non-finite is not
 renamed into place.
@@ -63,8 +63,9 @@ from policies.episodes import (
     episode_transitions,
     load_run,
 )
+from policies.locks import LOCK_NAME, hold, is_lock_file
+from policies.locks import FolderBusyError as FolderBusyError  # where it was first
 from policies.robot import RobotModel
-from policies.study import StudyDir, StudyError
 from policies.task import ReachTask
 
 if TYPE_CHECKING:
@@ -74,9 +75,8 @@ JUDGES = ("fk", "camera")
 LINEAGE_FILE = "lineage.json"
 PARTIAL_SUFFIX = ".partial"
 """A run is written into ``OUT.partial`` and renamed to ``OUT`` when whole."""
-LOCK_FILE = "study.lock"
-"""The file :meth:`policies.study.StudyDir.lock` holds and writes its pid into (the name is
-the study's); it makes other ``*.lock`` files beside it (:func:`is_lock_file`)."""
+LOCK_FILE = LOCK_NAME
+"""The lock file :func:`hold` holds in a folder (:data:`policies.locks.LOCK_NAME`)."""
 RUN_FILES = frozenset({"config.json", "lineage.json", "arrival.json", "metrics.csv",
                        "checkpoint.pt", "checkpoint.pt.tmp", "buffer.npz", "state.json",
                        "actor.pt", "summary.json", "tb"})
@@ -84,41 +84,8 @@ RUN_FILES = frozenset({"config.json", "lineage.json", "arrival.json", "metrics.c
 else (but lock files) is an unfinished run's, replaced by the next writer."""
 
 
-def is_lock_file(path: Path) -> bool:
-    """Whether ``path`` is one of the files :func:`hold` makes in the folder it holds."""
-    return path.suffix == ".lock" and path.is_file()
-
-
 class FinetuneError(ValueError):
     """Fine-tuning cannot start (the message names the run, recording or setting)."""
-
-
-class FolderBusyError(FinetuneError):
-    """Another live process holds the folder's lock (the message names its pid)."""
-
-
-@contextlib.contextmanager
-def hold(folder: str | Path, what: str) -> Iterator[None]:
-    """Hold ``folder``'s lock while the body runs (created with the folder where missing).
-
-    The lock is :meth:`policies.study.StudyDir.lock`: an ``flock`` on a file in the folder
-    that names the holder's pid, released by the kernel when the holder dies, so a lock left
-    by a dead process is simply taken over. Refused with :class:`FolderBusyError` naming the
-    holder's pid (``what``: the kind of writer, for the message)."""
-    folder = Path(folder)
-    stack = contextlib.ExitStack()
-    try:
-        stack.enter_context(StudyDir(folder).lock())
-    except StudyError:
-        try:
-            pid = (folder / LOCK_FILE).read_text(encoding="utf-8").strip()
-        except OSError:
-            pid = ""
-        holder = f"pid {pid}" if pid.isdigit() else "another process"
-        raise FolderBusyError(f"{folder} is in use by {holder} ({what}); wait for it to end "
-                              "or choose another folder") from None
-    with stack:
-        yield
 
 
 def _unfinished(work: Path) -> bool:

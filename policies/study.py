@@ -13,7 +13,8 @@ not the set the best actor was selected on.
 Layout of a study directory::
 
     study.json                       the manifest (below), rewritten atomically
-    study.lock                       held (flock) while an invocation runs
+    study.lock                       held (flock) while an invocation runs, naming it
+                                     (:mod:`policies.locks`, the lock of every output folder)
     workers.lock                     held (shared flock) by every local worker while it lives
     runs/ROBOT/LABEL/seedS/          a finished run: config.json, metrics.csv, actor.pt,
                                      summary.json, result.json (what the report reads)
@@ -633,24 +634,20 @@ class StudyDir:
     @contextlib.contextmanager
     def lock(self, grace_s: float = WORKER_GRACE_S, clock: Callable[[], float] = time.monotonic,
              sleep: Callable[[float], None] = time.sleep) -> Iterator[None]:
-        """Hold ``study.lock`` (released by the kernel if the process dies), once no worker
-        of an earlier invocation holds ``workers.lock``: waits up to ``grace_s`` for such
-        workers to exit (a killed study's workers do within a second), then refuses."""
-        self.root.mkdir(parents=True, exist_ok=True)
-        fh = (self.root / "study.lock").open("a+")
-        try:
+        """Hold the folder's lock (:func:`policies.locks.hold`: ``study.lock``, naming this
+        process, released by the kernel if it dies; held by another process, a
+        :class:`StudyError` naming that one), once no worker of an earlier invocation holds
+        ``workers.lock``: waits up to ``grace_s`` for such workers to exit (a killed study's
+        workers do within a second), then refuses."""
+        from policies.locks import FolderBusyError, hold
+
+        with contextlib.ExitStack() as stack:
             try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                raise StudyError(f"{self.root} is in use by another fkdrl study") from None
+                stack.enter_context(hold(self.root, "fkdrl study"))
+            except FolderBusyError as err:
+                raise StudyError(str(err)) from None
             self._wait_for_old_workers(grace_s, clock, sleep)
-            fh.seek(0)
-            fh.truncate()
-            fh.write(f"{os.getpid()}\n")
-            fh.flush()
             yield
-        finally:
-            fh.close()
 
     def _wait_for_old_workers(self, grace_s: float, clock: Callable[[], float],
                               sleep: Callable[[float], None]) -> None:

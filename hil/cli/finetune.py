@@ -79,6 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 
 def cmd_finetune(args: argparse.Namespace) -> int:
     from policies.finetune import FinetuneError, FinetuneSettings, finetune
+    from policies.locks import FolderBusyError
 
     if args.updates is None and args.minutes is None:
         raise CliError("give a budget: --updates N and/or --minutes M")
@@ -98,7 +99,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                                                      arrival=args.arrival),
                            updates=args.updates, minutes=args.minutes,
                            progress=not args.no_progress, probes=args.probes)
-    except FinetuneError as err:
+    except (FinetuneError, FolderBusyError) as err:
         raise CliError(f"fine-tuning refused: {err}") from err
     if args.json:
         print(json.dumps(summary, indent=2))

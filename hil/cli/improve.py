@@ -7,8 +7,9 @@ policy; after the last round one more session measures the final policy. Every p
 into its own folder and is noted in ``improve.json`` when done, so a crashed or interrupted
 ``improve`` continues where it stopped (a session cut off is kept aside, renamed, and run
 again; a learning phase cut off is redone). One improve at a time in a folder: a second is
-refused, naming the first's pid (a lock left by a process that died is taken over). The
-policy, its run and the robot are checked against each other before any session.
+refused, naming the first (its pid, command and start: :mod:`policies.locks`; a lock left
+by a process that died is taken over). The policy, its run and the robot are checked
+against each other before any session.
 
 Strategies:
   ``identify``  fit the arm (kinematic identification from the camera-observed tool poses
@@ -169,7 +170,7 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
 def _check_new_out(out: Path) -> None:
     """Refuse an ``--out`` that holds other things than an improve (before its lock file is
     made in it)."""
-    from policies.finetune import is_lock_file
+    from policies.locks import is_lock_file
 
     if out.exists() and not out.is_dir():
         raise CliError(f"--out: {out} is not a folder")
@@ -493,7 +494,7 @@ def print_rounds(state: dict[str, Any]) -> None:
 
 
 def cmd_improve(args: argparse.Namespace) -> int:
-    from policies.finetune import FolderBusyError, hold
+    from policies.locks import FolderBusyError, hold
 
     if args.port is not None and (args.calibration is None or args.camera is None):
         raise CliError("--port needs --calibration and --camera (the camera locates the block)")

@@ -306,7 +306,8 @@ def test_a_rerun_waits_for_live_workers_then_refuses(tmp_path: Path) -> None:
         assert now[0] >= 3.0  # it waited its grace first
     # The worker is gone: the lock is taken, and a second invocation is refused beside it.
     with sd.lock(grace_s=3.0, clock=lambda: now[0], sleep=sleep), \
-            pytest.raises(StudyError, match="in use by another fkdrl study"), sd.lock():
+            pytest.raises(StudyError, match=rf"in use by pid {os.getpid()} \(fkdrl study, "
+                                            "since "), sd.lock():
         pass
 
 

@@ -27,12 +27,12 @@ from runner.test_finetune import _synthetic_recording
 from hil.cli import build_parser, main
 from policies.algos.run_dir import run_id
 from policies.finetune import (
-    LOCK_FILE,
     FinetuneError,
     finetune,
     real_transitions,
 )
 from policies.from_policy import run_from_policy
+from policies.locks import read_holder
 from policies.onnx_policy import OnnxPolicy, shipped_policy_path
 from policies.robot import load_robot
 from policies.task import ReachTask
@@ -215,12 +215,12 @@ def test_improve_on_a_folder_in_use_is_refused_and_a_dead_holders_lock_taken_ove
         proc.wait()
     # The lock file still names the dead process; the next improve takes the lock over (and
     # here goes on to refuse the improve.json it finds).
-    assert (out / LOCK_FILE).read_text().strip() == str(dead)
+    assert read_holder(out).pid == dead  # type: ignore[union-attr]
     (out / "improve.json").write_text("[]")
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "in use" not in err and "a list, not an object" in err
-    assert (out / LOCK_FILE).read_text().strip() == str(os.getpid())
+    assert read_holder(out).pid == os.getpid()  # type: ignore[union-attr]
 
 
 @pytest.mark.parametrize(("state", "message"), [
