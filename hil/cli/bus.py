@@ -44,6 +44,23 @@ from hil.cli import (
     robot_arg,
 )
 
+MOCK_SERVE_DESCRIPTION = """\
+Run the PyBullet mock robot, its simulated servos speaking the real protocol, on a
+pseudo-terminal: other processes (fkdrl run, fkdrl bus, a vendor SDK, pytest --hil-port)
+open its path as they would open a USB adapter. The path is the first line on stdout;
+the server runs in real time until Ctrl-C or SIGTERM (exit status 0)."""
+
+MOCK_SERVE_EPILOG = """\
+example:
+  fkdrl mock serve --robot arm4 --protocol feetech --drop 0.01 --seed 3
+  (prints /dev/pts/N)   fkdrl bus read --port /dev/pts/N --protocol feetech
+                        pytest --hil-port /dev/pts/N --hil-protocol feetech
+
+Every option here is also a simservo:// URL option, the mock in the caller's own process
+(simservo://arm4?protocol=feetech&drop=0.01&realtime=0, lock-step: faster than real time).
+docs/testing.md has the table of them all, and the pytest plugin that runs tests against
+the mock and, with --hil-port, against this server or the real arm."""
+
 MAX_MOVE_TIME_S = 60.0
 """Longest ``bus write --move-time``: a slower move is a mistake in units (ms for s)."""
 
@@ -99,17 +116,22 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     mock = subparsers.add_parser("mock", help="serve the PyBullet mock robot on a pseudo-terminal")
     mverbs = mock.add_subparsers(title="mock commands", metavar="VERB", dest="mock_command")
     serve = mverbs.add_parser(
-        "serve", help="run the mock robot and serve it on a pty (prints the device path)")
+        "serve", help="run the mock robot and serve it on a pty (prints the device path)",
+        description=MOCK_SERVE_DESCRIPTION,
+        epilog=MOCK_SERVE_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     serve.add_argument("--robot", type=robot_name, default="arm4",
-                       help="built-in robot or robot YAML")
-    serve.add_argument("--protocol", default="feetech", choices=PROTOCOLS)
+                       help="built-in robot (fkdrl robots list) or robot YAML")
+    serve.add_argument("--protocol", default="feetech", choices=PROTOCOLS,
+                       help="servo protocol the mock speaks")
     serve.add_argument("--baud", type=baud_arg, default=None,
-                       help="baud rate the servos listen at (default 1000000; 115200 for lx)")
+                       help="baud rate the servos listen at (default 1000000; 115200 for lx); "
+                            "a client at another rate is not heard")
     serve.add_argument("--seed", type=SEED, default=0, help="seed of the fault generator")
     add_realism_options(serve)
     serve.add_argument("--no-timing", action="store_true",
-                       help="answer at once instead of modelling byte times")
-    serve.add_argument("--torque-off", action="store_true", help="start with torque off")
+                       help="answer at once instead of after the reply's byte times")
+    serve.add_argument("--torque-off", action="store_true",
+                       help="start with torque off (limp) instead of holding the home pose")
     faults = serve.add_argument_group("faults (deterministic with --seed)")
     faults.add_argument("--drop", type=PROBABILITY, default=0.0,
                         help="probability a reply is lost")
@@ -118,11 +140,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     faults.add_argument("--garbage", type=PROBABILITY, default=0.0,
                         help="probability of junk bytes before a reply")
     faults.add_argument("--delay", type=PROBABILITY, default=0.0,
-                        help="probability a reply is late")
+                        help="probability a reply is late (arrives after the host gave up)")
     faults.add_argument("--delay-s", type=number(0.0, 10.0, "s"), default=0.05,
                         help="lateness of a late reply (s)")
     faults.add_argument("--missing", type=parse_ids, default=[], help="ids that never answer")
-    faults.add_argument("--stall", type=parse_ids, default=[], help="ids that stop moving")
+    faults.add_argument("--stall", type=parse_ids, default=[],
+                        help="ids that stop following their goal (after --stall-after)")
     faults.add_argument("--stall-after", type=number(0.0, 1e6, "s"), default=0.0,
                         help="seconds after start when --stall servos freeze")
     faults.add_argument("--encoder-noise", type=number(0.0, 1000.0, "ticks"), default=0.0,
@@ -135,6 +158,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                         help="tracking error under load, rad per N m")
     faults.add_argument("--deadband", type=integer(0, 4096, "ticks"), default=0,
                         help="goal changes below this many ticks do not move the servo")
+    faults.add_argument("--backlash", type=number(0.0, 4096.0, "ticks"), default=0.0,
+                        help="free play in the gears, ticks")
+    faults.add_argument("--friction", type=number(0.0, 100.0, "N m"), default=0.0,
+                        help="Coulomb friction the position loop must overcome, N m")
+    faults.add_argument("--torque-limit", type=number(0.0, 1.0, lo_open=True), default=1.0,
+                        help="fraction of the robot file's max_effort the loop can give")
     faults.add_argument("--echo", action="store_true",
                         help="echo requests back, like a single-wire half-duplex adapter")
     serve.set_defaults(func=cmd_mock_serve, check_args=check_bus_args)
@@ -363,7 +392,8 @@ def cmd_mock_serve(args: argparse.Namespace) -> int:
             delay_s=args.delay_s, missing=tuple(args.missing), stall=tuple(args.stall),
             stall_after_s=args.stall_after, encoder_noise=args.encoder_noise,
             zero_offset=tuple(args.zero_offset), zero_offset_max=args.zero_offset_max,
-            sag=args.sag, deadband=args.deadband, echo=args.echo)
+            sag=args.sag, deadband=args.deadband, backlash=args.backlash,
+            friction=args.friction, torque_limit=args.torque_limit, echo=args.echo)
         mock = MockRobot(args.robot, args.protocol, faults=faults, seed=args.seed,
                          realtime=True, baud=args.baud or default_baud(args.protocol),
                          timing=not args.no_timing, torque_on=not args.torque_off,

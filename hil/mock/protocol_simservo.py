@@ -8,11 +8,13 @@
 Query options of a new robot: ``protocol`` (feetech, scs, dynamixel, lx), ``seed``,
 ``realtime`` (1: wall clock, the default; 0: lock-step), ``timing`` (1: model byte times),
 ``baud`` (the servos' baud rate, default 1000000; LX 115200), ``torque`` (1: start holding the home
-pose), ``realism`` (a realism profile of the simulated arm: ``ideal``, the default, or
-``worn``) and ``realism_seed`` (which arm of that profile), and every
+pose), ``realism`` (a realism profile of the simulated arm: ``ideal``, the default,
+``worn`` or ``worn-x2``) and ``realism_seed`` (which arm of that profile), and every
 :class:`~hil.mock.faults.FaultConfig` field (``drop``, ``corrupt``, ``missing=3``,
-``zero_offset=10,0,-5,0``, ``backlash=12``, ...). The robot may also be a robot file path:
-``simservo:///path/to/robot.yaml?...``::
+``zero_offset=10,0,-5,0``, ``backlash=12``, ``friction``, ``torque_limit``, ``echo``, ...).
+docs/testing.md has the table of every option, its type, default and meaning; the pytest
+plugin's ``fkdrl_robot`` marker and ``fkdrl mock serve`` take the same options. The robot may
+also be a robot file path: ``simservo:///path/to/robot.yaml?...``::
 
     simservo://arm4?protocol=feetech&realtime=0&realism=worn&realism_seed=3
 
