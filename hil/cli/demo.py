@@ -279,6 +279,9 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
                             true_success=true_success,
                             true_tool_pose=true_pose.tolist(), block_true=list(blocks[result.index]),
                             localization_error_m=loc_err)
+        if result.extra.get("obs_pose") is not None:  # the camera's own error on the tool
+            result.extra["camera_tool_error_m"] = float(np.linalg.norm(
+                np.asarray(result.extra["obs_pose"][:3]) - true_pose[:3]))
         verdict = f"success in {result.steps} steps" if result.success else \
             f"{result.status} after {result.steps} steps"
         obs = result.extra.get("obs_pos_error", math.nan)
@@ -363,6 +366,13 @@ def _demo_summary(outcome: Any, runner: Any, model: Any, policy_path: Path, cal_
                          "localization_error_m": r.extra.get("localization_error_m")}
                         for r in outcome.results],
     })
+    # How far the camera's tool pose (the marker's) lay from the simulator's true one at the
+    # episode ends: what the camera's error to the target adds to the true error.
+    camera_errors = [r.extra["camera_tool_error_m"] for r in outcome.results
+                     if "camera_tool_error_m" in r.extra]
+    if camera_errors:
+        summary["camera_tool_error_m"] = {**stats("camera_tool_error_m"),
+                                          "max": max(camera_errors)}
     if tiles:
         import cv2
 

@@ -217,6 +217,11 @@ def print_summary(summary: dict[str, Any], title: str) -> None:
         print(f"  final error simulator (true tool pose) position mean {_fmt(pt['mean'], 1e3)} "
               f"mm, median {_fmt(pt['median'], 1e3)} mm; orientation mean "
               f"{_fmt(rt['mean'], 180 / math.pi)} deg")
+    if "camera_tool_error_m" in summary:
+        ct = summary["camera_tool_error_m"]
+        print(f"  camera vs true tool marker pose mean {_fmt(ct['mean'], 1e3)} mm, median "
+              f"{_fmt(ct['median'], 1e3)} mm, max {_fmt(ct['max'], 1e3)} mm from the true tool "
+              "(the camera's own error: it adds to the camera's figure above)")
         if summary.get("true_success_rate") is not None:
             print(f"  true success   {summary['true_success_rate'] * 100:.0f}% (the simulator's "
                   "tool pose within the task's eps)")

@@ -124,3 +124,22 @@ def test_training_progress_line_labels_the_exploring_success(tmp_path: Path) -> 
     assert out.returncode == 0, out.stderr
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("["))
     assert "| explore: reward" in line and "% | eval " in line
+
+
+def test_demo_summary_says_the_cameras_own_error(capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.cli.run import print_summary
+
+    stats = {"mean": 0.0009, "median": 0.0009}
+    summary = {"episodes": 1, "successes": 1, "success_rate": 1.0, "mean_steps": 1.0,
+               "mean_steps_success": 1.0, "final_pos_error_fk_m": stats,
+               "final_rot_error_fk_rad": stats, "final_pos_error_obs_m": {"mean": 0.0019,
+                                                                         "median": 0.0013},
+               "final_pos_error_true_m": stats, "final_rot_error_true_rad": stats,
+               "camera_tool_error_m": {"mean": 0.0014, "median": 0.0006, "max": 0.005},
+               "loop": {"requested_hz": 100.0, "achieved_hz": 100.0, "ticks": 10,
+                        "jitter_p50_s": 0.0, "jitter_p99_s": 0.0, "overruns": 0}}
+    print_summary(summary, "fkdrl demo")
+    out = capsys.readouterr().out
+    assert "camera (tool marker) position mean 1.9 mm" in out
+    assert ("camera vs true tool marker pose mean 1.4 mm, median 0.6 mm, max 5.0 mm from the "
+            "true tool (the camera's own error") in out
