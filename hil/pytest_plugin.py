@@ -24,7 +24,9 @@ The robot and the mock are set by a marker on the test, class or module (the clo
 Its first argument is a built-in robot name or a robot YAML path (default ``arm4``); its
 keywords are the ``simservo://`` URL options (docs/testing.md has the table: ``protocol``,
 ``realtime``, ``timing``, ``torque``, ``seed``, ``baud``, ``realism``, ``realism_seed`` and
-every fault), ``realtime`` defaulting to false here.
+every fault), ``realtime`` defaulting to false here. The marker as data is the
+``fkdrl_robot_spec`` fixture (a :class:`RobotSpec`); parametrize it to run a test on several
+robots or mocks.
 
 ``--hil-port PORT`` (or ``HIL_PORT``) runs the same tests on a real bus: ``fkdrl_port`` is
 that port, the bus speaks ``--hil-protocol`` (``HIL_PROTOCOL``; default the marker's protocol,
@@ -45,7 +47,7 @@ import signal
 import subprocess
 import sys
 import urllib.parse
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -91,7 +93,8 @@ def pytest_configure(config: pytest.Config) -> None:
 def pytest_report_header(config: pytest.Config) -> str:
     port = config.getoption("--hil-port")
     if port:
-        return f"fkdrl: real bus on {port} ({config.getoption('--hil-protocol') or 'robot family'})"
+        protocol = config.getoption("--hil-protocol") or "the marker's or the robot's family"
+        return f"fkdrl: real bus on {port}, protocol {protocol}"
     return "fkdrl: in-process mock robot (lock-step unless a test's marker says realtime)"
 
 
@@ -106,30 +109,43 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 @dataclass(frozen=True)
 class RobotSpec:
-    """What a test's ``fkdrl_robot`` marker asks for: ``robot`` (name or YAML path) and the
-    mock's ``simservo://`` options (strings, as in the URL)."""
+    """The robot of the fkdrl fixtures and the options of its mock: ``robot`` (a built-in name
+    or a robot YAML path) and ``simservo://`` options as Python values (``missing=(3,)``,
+    ``torque=False``), kept as the URL's strings. ``realtime`` defaults to false (lock-step).
+
+    A test's ``fkdrl_robot`` marker makes one; parametrizing the ``fkdrl_robot_spec`` fixture
+    with several runs a test on each::
+
+        @pytest.mark.parametrize("fkdrl_robot_spec", [RobotSpec("arm4"), RobotSpec("so101")])
+    """
 
     robot: str = DEFAULT_ROBOT
-    options: dict[str, str] = field(default_factory=dict)
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        robot = str(self.robot)
+        if robot.endswith((".yaml", ".yml")):
+            robot = str(Path(robot).resolve())
+        object.__setattr__(self, "robot", robot)
+        object.__setattr__(self, "options",
+                           {k: _option_text(v) for k, v in self.options.items()})
 
     @classmethod
     def from_marker(cls, marker: pytest.Mark | None) -> RobotSpec:
         if marker is None:
-            return cls(options={"realtime": "0"})
+            return cls()
         if len(marker.args) > 1:
             raise pytest.UsageError(f"@pytest.mark.{MARKER} takes one robot, got {marker.args}")
-        robot = str(marker.args[0]) if marker.args else str(marker.kwargs.get("robot",
-                                                                              DEFAULT_ROBOT))
-        if robot.endswith((".yaml", ".yml")):
-            robot = str(Path(robot).resolve())
-        options = {"realtime": "0"}
-        options.update({k: _option_text(v) for k, v in marker.kwargs.items() if k != "robot"})
+        options = dict(marker.kwargs)
+        robot = marker.args[0] if marker.args else options.pop("robot", DEFAULT_ROBOT)
+        options.pop("robot", None)
         return cls(robot, options)
 
     @property
     def url(self) -> str:
         """The ``simservo://`` URL of this mock (``simservo:///abs/robot.yaml?...`` for a file)."""
-        return f"simservo://{self.robot}?{urllib.parse.urlencode(self.options)}"
+        query = {"realtime": "0", **self.options}
+        return f"simservo://{self.robot}?{urllib.parse.urlencode(query)}"
 
     def serve_args(self) -> list[str]:
         """The same mock as ``fkdrl mock serve`` arguments (which always runs in real time)."""
@@ -208,7 +224,7 @@ def fkdrl_mock(request: pytest.FixtureRequest, fkdrl_robot_spec: RobotSpec,
 
     spec = fkdrl_robot_spec
     if "protocol" not in spec.options:
-        spec = RobotSpec(spec.robot, {**spec.options, "protocol": fkdrl_model.servos[0].family})
+        spec = RobotSpec(spec.robot, {"protocol": fkdrl_model.servos[0].family, **spec.options})
     try:
         mock, _ = robot_from_url(spec.url)
     except SerialException as err:

@@ -49,6 +49,15 @@ def test_marker_sets_robot_and_mock_options(fkdrl_mock: Any, fkdrl_bus: Any,
     assert query == {"realtime": ["0"], "missing": ["3"], "torque": ["0"], "drop": ["0.0"]}
 
 
+@pytest.mark.parametrize("fkdrl_robot_spec", [RobotSpec("arm7"), RobotSpec("so101", {"seed": 2})],
+                         ids=["arm7", "so101"])
+def test_spec_parametrized_runs_each_robot(fkdrl_robot_spec: RobotSpec, fkdrl_mock: Any,
+                                          fkdrl_bus: Any) -> None:
+    family = {"arm7": "dynamixel", "so101": "feetech"}[fkdrl_robot_spec.robot]
+    assert fkdrl_mock.protocol_name == family and not fkdrl_mock.realtime
+    assert all(fkdrl_bus.ping(sid) for sid in fkdrl_bus.ids)
+
+
 @pytest.mark.fkdrl_robot("arm4", no_such_option=1)
 def test_unknown_marker_option_fails_naming_it(request: pytest.FixtureRequest) -> None:
     with pytest.raises(pytest.fail.Exception, match="no_such_option"):
