@@ -55,6 +55,8 @@ from typing import Any
 import pytest
 
 MARKER = "fkdrl_robot"
+PROTOCOLS = ("feetech", "scs", "dynamixel", "lx")
+"""``hil.bus.PROTOCOLS``, spelled out so that loading the plugin imports no bus code."""
 DEFAULT_ROBOT = "arm4"
 SERVE_STARTUP_TIMEOUT_S = 60.0
 """Longest wait for ``fkdrl mock serve`` to print its pty (it loads pybullet first)."""
@@ -72,10 +74,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                          "of the in-process mock; tests that need the mock skip "
                          "(default: $HIL_PORT)")
     group.addoption("--hil-protocol", default=os.environ.get("HIL_PROTOCOL") or None,
-                    metavar="PROTOCOL",
+                    choices=PROTOCOLS, metavar="PROTOCOL",
                     help="servo protocol on --hil-port: feetech, scs, dynamixel or lx "
                          "(default: $HIL_PROTOCOL, else the marker's, else the robot's family)")
-    group.addoption("--hil-baud", type=int, default=int(os.environ.get("HIL_BAUD") or 0) or None,
+    # argparse converts a string default with the option's type: a bad $HIL_BAUD is a usage
+    # error naming --hil-baud, not a crash of every pytest run.
+    group.addoption("--hil-baud", type=int, default=os.environ.get("HIL_BAUD") or None,
                     metavar="BAUD",
                     help="baud rate on --hil-port (default: $HIL_BAUD, else the family's: "
                          "1000000, 115200 for lx)")

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+import hil.bus
+import hil.pytest_plugin
 from hil.bus import open_bus
 from hil.cli import build_parser
 from hil.pytest_plugin import RobotSpec
@@ -28,6 +30,10 @@ def test_plugin_import_loads_neither_torch_nor_pybullet() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_plugin_protocols_are_the_bus_protocols() -> None:
+    assert hil.pytest_plugin.PROTOCOLS == hil.bus.PROTOCOLS
 
 
 def test_default_is_an_ideal_lock_step_arm4(fkdrl_mock: Any, fkdrl_model: Any,
