@@ -22,6 +22,12 @@ power cut):
 * **Episode end** (success, step limit, or a safe stop): the rows are written to
   ``episode_NNNN.parquet.tmp``, fsynced and renamed to ``episode_NNNN.parquet`` (atomic on
   POSIX), the stream is removed, and ``run.json`` gets the episode's summary.
+* **Camera frames** (when the runner has a camera and the recorder records video, its
+  default): every distinct frame a tick noted goes, in order, to ``episode_NNNN.video.mkv``
+  (:class:`EpisodeVideo`: FFV1, lossless, in Matroska, which a reader can follow up to the last
+  whole frame when a kill cuts it short), encoded on a thread of its own so that the loop only
+  hands the image over; the tick's ``video_frame`` is the frame's index there. The file is
+  closed, and the episode's metadata says what it holds (``video``), when the episode ends.
 """
 
 from __future__ import annotations
@@ -31,8 +37,10 @@ import hashlib
 import json
 import os
 import platform
+import queue
+import threading
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import replace
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -43,6 +51,7 @@ import pyarrow as pa
 import pyarrow.ipc as ipc
 import pyarrow.parquet as pq
 
+from hil.camera import Frame
 from policies.episodes import (
     EPISODE_KEY,
     RUN_FILE,
@@ -53,6 +62,7 @@ from policies.episodes import (
     episode_schema,
     partial_file_name,
     record_batch,
+    video_file_name,
 )
 
 FLUSH_INTERVAL_S = 0.25
@@ -129,6 +139,146 @@ def write_atomic(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
+VIDEO_FOURCC = "FFV1"
+"""The recording's video codec: FFV1, lossless, which the FFmpeg inside opencv-python-headless
+writes and reads back frame for frame (the lossy codec it writes, MPEG-4 Part 2, keeps rendered
+frames only near 35 dB PSNR; H.264 and AV1 it cannot write). docs/robots.md has the figures."""
+VIDEO_CODEC = "ffv1"
+VIDEO_FPS_NOMINAL = 30.0
+"""The frame rate written into the recording's video header. It means nothing: the camera's
+frames come when they come, and each tick's ``video_frame`` says which frame it saw."""
+
+
+class VideoError(RecordingError):
+    """A video file that cannot be written or read; the message names it."""
+
+
+def open_video_writer(path: Path, width: int, height: int, fps: float) -> Any:
+    """An OpenCV FFmpeg writer of FFV1 video at ``path`` (Matroska or MP4 by the suffix)."""
+    import cv2
+
+    writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter.fourcc(*VIDEO_FOURCC),
+                             float(fps), (int(width), int(height)))
+    if not writer.isOpened():
+        raise VideoError(f"{path}: OpenCV cannot write {VIDEO_FOURCC} video here")
+    return writer
+
+
+def _bgr(image: np.ndarray) -> np.ndarray:
+    """A camera image as the 3-channel BGR uint8 array the video writer takes."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        raise VideoError(f"camera images must be uint8, got {img.dtype}")
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.ndim == 3 and img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise VideoError(f"camera images must be (H, W), (H, W, 3) or (H, W, 4), got {img.shape}")
+    return np.ascontiguousarray(img).copy()  # the camera may reuse its buffer
+
+
+class EpisodeVideo:
+    """The camera frames of one episode, each distinct one (by sequence number) once, in the
+    order they come, encoded by a thread of its own (module docstring).
+
+    :meth:`add` returns the frame's index in the file at once; a frame that cannot be taken
+    (a size other than the first frame's, or the writer failed) gets -1 and the reason is kept
+    (:attr:`error`)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.frames = 0
+        self.size: tuple[int, int] | None = None  # (width, height)
+        self.error: str | None = None
+        self._last_seq: int | None = None
+        self._queue: queue.Queue[np.ndarray | None] = queue.Queue()
+        self._thread: threading.Thread | None = None
+
+    def add(self, seq: int, image: np.ndarray) -> int:
+        if self.error is not None:
+            return -1
+        if seq == self._last_seq:
+            return self.frames - 1
+        try:
+            img = _bgr(image)
+        except VideoError as err:
+            self.error = str(err)
+            return -1
+        size = (img.shape[1], img.shape[0])
+        if self.size is None:
+            self.size = size
+            self._thread = threading.Thread(target=self._encode, name=f"video {self.path.name}",
+                                            daemon=True)
+            self._thread.start()
+        elif size != self.size:
+            self.error = (f"frame {seq} is {size[0]}x{size[1]}, the episode's first was "
+                          f"{self.size[0]}x{self.size[1]}; later frames are not stored")
+            return -1
+        self._queue.put(img)
+        self._last_seq = seq
+        self.frames += 1
+        return self.frames - 1
+
+    def _encode(self) -> None:
+        assert self.size is not None
+        writer = None
+        try:
+            writer = open_video_writer(self.path, *self.size, VIDEO_FPS_NOMINAL)
+        except VideoError as err:
+            self.error = str(err)
+        while (img := self._queue.get()) is not None:
+            if writer is not None:
+                writer.write(img)
+        if writer is not None:
+            writer.release()
+
+    def close(self) -> dict[str, Any] | None:
+        """Finish the file (the frames still queued are written first); what it holds, for the
+        episode's metadata, or None when no frame came."""
+        if self._thread is None:
+            return None if self.error is None else {"error": self.error}
+        self._queue.put(None)
+        self._thread.join()
+        self._thread = None
+        out: dict[str, Any] = {"file": self.path.name, "codec": VIDEO_CODEC, "frames": self.frames,
+                               "width": self.size[0] if self.size else None,
+                               "height": self.size[1] if self.size else None}
+        if self.error is not None:
+            out["error"] = self.error
+        return out
+
+
+def read_video(path: str | Path) -> Iterator[np.ndarray]:
+    """The frames of a video, in order, as BGR uint8 arrays (:class:`VideoError` when it cannot
+    be opened)."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    if not cap.isOpened():
+        raise VideoError(f"{path}: cannot be opened as a video")
+    try:
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                return
+            yield img
+    finally:
+        cap.release()
+
+
+def read_video_frame(path: str | Path, index: int) -> np.ndarray:
+    """Frame ``index`` of a video (read from the start: FFV1 frames are each whole)."""
+    if index < 0:
+        raise VideoError(f"{path}: no frame {index}")
+    for i, img in enumerate(read_video(path)):
+        if i == index:
+            return img
+    raise VideoError(f"{path}: has no frame {index}")
+
+
 class EpisodeWriter:
     """Rows of one episode: streamed to the ``.arrows.partial`` file, then Parquet on close.
 
@@ -136,7 +286,7 @@ class EpisodeWriter:
 
     def __init__(self, run: RunRecorder, index: int, info: Mapping[str, Any], *,
                  flush_every: int = FLUSH_EVERY_ROWS, flush_interval: float = FLUSH_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, video: bool = True) -> None:
         if flush_every < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every!r}")
         if not flush_interval > 0:
@@ -152,6 +302,7 @@ class EpisodeWriter:
         self.partial_path = run.directory / partial_file_name(index)
         self._rows: list[Tick] = []
         self._pending: list[Tick] = []
+        self.video = EpisodeVideo(run.directory / video_file_name(index)) if video else None
         self.closed = False
         header = {EPISODE_KEY: json.dumps(_clean({"index": index, **self.info}),
                                           default=_json_default).encode()}
@@ -173,14 +324,17 @@ class EpisodeWriter:
         self._file.flush()
         os.fsync(self._file.fileno())
 
-    def append(self, row: Tick | Mapping[str, Any]) -> None:
+    def append(self, row: Tick | Mapping[str, Any], frame: Frame | None = None) -> None:
         """Add one tick's row: a :class:`~policies.episodes.Tick` or a mapping of its fields
         (``episode`` is filled in; :class:`RecordingError` names an unknown or missing
-        column)."""
+        column). ``frame``: the camera frame the tick noted, stored in the episode's video
+        (when recording video) and indexed by the row's ``video_frame``."""
         if self.closed:
             raise RecordingError(f"episode {self.index} is already closed")
         tick = replace(row, episode=self.index) if isinstance(row, Tick) else \
             Tick.from_mapping({"episode": self.index, **row})
+        if frame is not None and self.video is not None:
+            tick = replace(tick, video_frame=self.video.add(frame.seq, frame.image))
         # Flush before appending, so the newest row stays in memory and update_last can
         # still amend it (the end-of-step reward is known only after the tick was recorded).
         if len(self._pending) >= self.flush_every or \
@@ -237,8 +391,11 @@ class EpisodeWriter:
             self.flush()
             self._stream.close()
         self._file.close()
+        video = self.video.close() if self.video is not None else None
         meta = {"index": self.index, **self.info, "status": status, "cause": cause,
                 "rows": len(self._rows), "summary": dict(summary or {})}
+        if video is not None:
+            meta["video"] = video
         table = pa.Table.from_batches([record_batch(self._rows, self.schema)])
         table = table.replace_schema_metadata(
             {EPISODE_KEY: json.dumps(_clean(meta), default=_json_default).encode()})
@@ -273,7 +430,9 @@ class RunRecorder:
 
     def __init__(self, directory: str | Path, n_joints: int, metadata: Mapping[str, Any], *,
                  flush_every: int = FLUSH_EVERY_ROWS, flush_interval: float = FLUSH_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, video: bool = True) -> None:
+        """``video``: store the camera frames the ticks note (the default; the runner hands
+        them over only when it has a camera)."""
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         if (self.directory / RUN_FILE).exists() and not _left_empty(self.directory):
@@ -283,6 +442,7 @@ class RunRecorder:
         self.flush_every = flush_every
         self.flush_interval = flush_interval
         self.clock = clock
+        self.video = video
         self.meta: dict[str, Any] = {
             "format": RUN_FORMAT, "created_unix": time.time(), "versions": versions(),
             **dict(metadata), "episodes": [], "finished": False,
@@ -298,7 +458,8 @@ class RunRecorder:
         ``clock``: the caller's monotonic clock for the flush interval (default the
         recorder's)."""
         return EpisodeWriter(self, index, info or {}, flush_every=self.flush_every,
-                             flush_interval=self.flush_interval, clock=clock or self.clock)
+                             flush_interval=self.flush_interval, clock=clock or self.clock,
+                             video=self.video)
 
     def _episode_closed(self, meta: Mapping[str, Any], path: Path) -> None:
         self.meta["episodes"].append({"file": path.name, **{k: meta[k] for k in

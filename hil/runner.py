@@ -920,6 +920,7 @@ class PolicyRunner:
         with self.phases.phase("fk"):
             p_e = self.task.tool_pose(q) if q is not None else np.full(6, np.nan)
         frame_seq, frame_age = -1, math.nan
+        fr: Frame | None = None  # the frame this tick notes, for the recording's video
         p_obs: list[float] | None = None
         obs_err = math.nan
         if self.camera is not None:
@@ -977,7 +978,7 @@ class PolicyRunner:
                 "frame_seq": frame_seq, "frame_age": frame_age,
                 "p_obs": p_obs, "obs_err_px": obs_err, **extra,
             }
-            writer.append(row)
+            writer.append(row, frame=fr)
         return q, fault, out.flags
 
     def _locate_tool(self, frame: Frame, q: FloatArray | None

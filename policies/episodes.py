@@ -14,6 +14,9 @@ Layout of a run directory::
                                  an Arrow IPC stream whose schema metadata holds the episode's
                                  header (target, detection, rate, ...) and whose record batches
                                  hold the rows flushed so far
+    episode_0000.video.mkv       the camera frames the episode's ticks noted (FFV1, lossless;
+                                 absent without a camera or with --no-video); each row's
+                                 ``video_frame`` is its frame's index there
 
 Statuses: ``complete`` (ended by success or the step limit), ``stopped`` (ended by a safe stop:
 its rows are intact, the episode was cut short), ``interrupted`` (the process died while
@@ -94,6 +97,15 @@ def partial_file_name(index: int) -> str:
     return f"episode_{index:04d}{PARTIAL_SUFFIX}"
 
 
+VIDEO_SUFFIX = ".video.mkv"
+
+
+def video_file_name(index: int) -> str:
+    """The episode's camera video: every distinct frame the runner noted, in order, losslessly
+    (FFV1 in Matroska, written by :mod:`hil.recorder`); a tick's ``video_frame`` indexes it."""
+    return f"episode_{index:04d}{VIDEO_SUFFIX}"
+
+
 # -- one tick ---------------------------------------------------------------------------------
 
 # Arrow type of a column, from the number of joints n.
@@ -136,6 +148,8 @@ class Tick:
     ``p_obs``: the tool pose observed by the camera (the tool marker), in the base frame and
     the layout of ``p_e``, null when no marker was seen; orientation NaN where the marker gives
     position only. ``obs_err_px``: the marker's reprojection error (RMS px), NaN when none.
+    ``video_frame``: index, in the episode's video (:func:`video_file_name`), of the camera
+    frame this tick noted; -1 when none was stored (no camera, no frame yet, or no video).
     """
 
     episode: int = field(metadata=_arrow("int32"))
@@ -166,6 +180,7 @@ class Tick:
     frame_age: float = field(default=math.nan, metadata=_arrow("float64"))
     p_obs: list[float] | None = field(default=None, metadata=_arrow("float64[6]", nullable=True))
     obs_err_px: float = field(default=math.nan, metadata=_arrow("float64"))
+    video_frame: int = field(default=-1, metadata=_arrow("int32"))
 
     COLUMNS: ClassVar[tuple[str, ...]]
 
@@ -188,7 +203,7 @@ def _required(f: Any) -> bool:
 
 Tick.COLUMNS = tuple(f.name for f in fields(Tick))
 
-ADDED_COLUMNS = ("p_obs", "obs_err_px")
+ADDED_COLUMNS = ("p_obs", "obs_err_px", "video_frame")
 """Columns added after the format's first recordings: a recording without them reads with
 their defaults (no observation), not as damaged."""
 

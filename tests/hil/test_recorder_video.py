@@ -1,0 +1,79 @@
+"""The camera frames of a recording: each distinct frame a tick notes goes once, in order, to
+the episode's lossless video, and the tick's ``video_frame`` indexes it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from hil.camera import Frame
+from hil.recorder import RunRecorder, read_video, read_video_frame
+from policies.episodes import STATUS_COMPLETE, Tick, video_file_name
+
+
+def camera_image(k: int, height: int = 96, width: int = 128) -> np.ndarray:
+    """A rendered-looking BGR image that changes with ``k``: a gradient and a moving disc."""
+    yy, xx = np.mgrid[0:height, 0:width]
+    img = np.stack([xx * 2 % 256, yy * 2 % 256, np.full_like(xx, 40 + 3 * k)], -1)
+    img[(xx - 20 - 4 * k) ** 2 + (yy - 48) ** 2 < 150] = (20, 200, 240)
+    return img.astype(np.uint8)
+
+
+def tick(k: int, t: float) -> Tick:
+    return Tick(episode=0, step=0, tick=k, t=t, ticks=[2048] * 2, q=[0.1 * k, 0.0],
+                action_raw=[0.0, 0.0], command=[0.0, 0.0], filter_flags=0, p_e=[0.0] * 6,
+                p_g=[0.0] * 6, d=0.1)
+
+
+def test_distinct_frames_are_stored_once_and_indexed(tmp_path: Path) -> None:
+    run = RunRecorder(tmp_path, 2, {"runner": {"rate_hz": 100.0}})
+    w = run.episode(0)
+    seqs = [None, 7, 7, 8, 8, 8, 9, 11]  # no frame yet, then frames as a camera delivers them
+    for k, seq in enumerate(seqs):
+        w.append(tick(k, 0.01 * k), frame=None if seq is None else Frame(camera_image(seq),
+                                                                          0.0, seq))
+    w.close(STATUS_COMPLETE)
+    table = pq.read_table(tmp_path / "episode_0000.parquet")
+    assert table.column("video_frame").to_pylist() == [-1, 0, 0, 1, 1, 1, 2, 3]
+    meta = json.loads(table.schema.metadata[b"fkdrl.episode"])
+    assert meta["video"] == {"file": video_file_name(0), "codec": "ffv1", "frames": 4,
+                             "width": 128, "height": 96}
+    frames = list(read_video(tmp_path / video_file_name(0)))
+    assert len(frames) == 4
+    for img, seq in zip(frames, (7, 8, 9, 11), strict=True):
+        np.testing.assert_array_equal(img, camera_image(seq))  # lossless
+    np.testing.assert_array_equal(read_video_frame(tmp_path / video_file_name(0), 2),
+                                  camera_image(9))
+
+
+def test_no_video_and_no_camera_write_no_file(tmp_path: Path) -> None:
+    run = RunRecorder(tmp_path / "a", 2, {}, video=False)
+    w = run.episode(0)
+    w.append(tick(0, 0.0), frame=Frame(camera_image(0), 0.0, 1))
+    w.close(STATUS_COMPLETE)
+    assert pq.read_table(tmp_path / "a" / "episode_0000.parquet").column(
+        "video_frame").to_pylist() == [-1]
+    assert not (tmp_path / "a" / video_file_name(0)).exists()
+    run = RunRecorder(tmp_path / "b", 2, {})
+    w = run.episode(0)
+    w.append(tick(0, 0.0))
+    w.close(STATUS_COMPLETE)
+    assert not (tmp_path / "b" / video_file_name(0)).exists()
+    meta = json.loads(pq.read_table(tmp_path / "b" / "episode_0000.parquet").schema.metadata[
+        b"fkdrl.episode"])
+    assert "video" not in meta
+
+
+def test_a_frame_of_another_size_is_not_stored(tmp_path: Path) -> None:
+    run = RunRecorder(tmp_path, 2, {})
+    w = run.episode(0)
+    w.append(tick(0, 0.0), frame=Frame(camera_image(0), 0.0, 1))
+    w.append(tick(1, 0.01), frame=Frame(camera_image(1, 64, 64), 0.0, 2))
+    w.close(STATUS_COMPLETE)
+    table = pq.read_table(tmp_path / "episode_0000.parquet")
+    assert table.column("video_frame").to_pylist() == [0, -1]
+    meta = json.loads(table.schema.metadata[b"fkdrl.episode"])
+    assert meta["video"]["frames"] == 1 and "64x64" in meta["video"]["error"]
