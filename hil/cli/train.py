@@ -128,10 +128,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     ex.set_defaults(func=cmd_export, extra="train")
 
 
-def cmd_train(args: argparse.Namespace) -> int:
+def train_config(args: argparse.Namespace) -> tuple[Any, str | None]:
+    """``fkdrl train``'s up-front checks, before anything is written or trained: the output
+    folder, the budget, the ``--set`` overrides and the task bounds. Returns the training
+    configuration and the budget's note (or ``None``); a refusal is a :class:`CliError`."""
     from policies.algos.config import ConfigError, build_config, check_budget
     from policies.algos.run_dir import RunDirError
-    from policies.algos.trainer import TrainError, train
     from policies.onnx_policy import TASK_BOUNDS, PolicyLoadError, check_fields
 
     if args.resume:
@@ -167,6 +169,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         note = check_budget(cfg, steps=args.steps, episodes=args.episodes)
     except ConfigError as err:
         raise CliError(str(err)) from err
+    return cfg, note
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from policies.algos.run_dir import RunDirError
+    from policies.algos.trainer import TrainError, train
+
+    cfg, note = train_config(args)
     bar = ProgressBar("training", total=1.0, enabled=progress_wanted(args))
     progress: Any = not args.no_progress
 
