@@ -52,6 +52,7 @@ import numpy as np
 import numpy.typing as npt
 
 from policies.robot import RobotModel
+from policies.servo_model import load_servo_params
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -94,6 +95,10 @@ class RealismProfile:
     deadband: tuple[float, float] = (0.0, 0.0)
     encoder_noise: tuple[float, float] = (0.0, 0.0)
     quantise: bool = False
+    servo_model: str | None = None
+    """The servo type whose identified model (:mod:`policies.servo_model`, parameters in
+    ``policies/servos/<name>.json``) runs the position loops in the simulator; ``None``: the
+    loop is :class:`ServoLoop` with the drawn sag, friction, backlash and torque limit."""
 
     def __post_init__(self) -> None:
         for name in ("zero_offset", "link_error"):
@@ -137,11 +142,16 @@ WORN = RealismProfile(
     # A settled magnetic encoder flickers by one step at most.
     encoder_noise=(0.3 * STS3215_TICK, 0.6 * STS3215_TICK),
     quantise=True,
+    # The position loop: the STS3215 model identified from bench recordings
+    # (bench/fit_servo.py, docs/reality-gap.md).
+    servo_model="sts3215",
 )
 
 def scaled(profile: RealismProfile, factor: float, name: str) -> RealismProfile:
     """``profile`` with every magnitude times ``factor`` (zero offsets, link errors, free
-    play, sag, friction band, deadband, encoder noise; the torque limit, a rating, stays)."""
+    play, sag, friction band, deadband, encoder noise; the torque limit, a rating, stays).
+    An identified servo model cannot be scaled: the scaled profile's loop is
+    :class:`ServoLoop` with the scaled magnitudes."""
     def times(r: tuple[float, float]) -> tuple[float, float]:
         return (r[0] * factor, r[1] * factor)
 
@@ -149,11 +159,12 @@ def scaled(profile: RealismProfile, factor: float, name: str) -> RealismProfile:
                    link_error=profile.link_error * factor, backlash=times(profile.backlash),
                    error_at_torque_limit=times(profile.error_at_torque_limit),
                    stop_band=times(profile.stop_band), deadband=times(profile.deadband),
-                   encoder_noise=times(profile.encoder_noise))
+                   encoder_noise=times(profile.encoder_noise), servo_model=None)
 
 
 WORN_X2 = scaled(WORN, 2.0, "worn-x2")
-"""``worn`` with every magnitude doubled: an arm worse than any the measurements describe."""
+"""``worn`` with every magnitude doubled: an arm worse than any the measurements describe (its
+loop the hand-derived :class:`ServoLoop`, magnitudes doubled, not the servo model)."""
 
 PROFILES: dict[str, RealismProfile] = {p.name: p for p in (IDEAL, WORN, WORN_X2)}
 """The named profiles: ``ideal`` (the robot file exactly), ``worn`` (a real hobby arm) and
@@ -265,6 +276,9 @@ class Realism:
     servos: ServoErrors
     links: LinkErrors
     quantise: bool = False
+    servo_model: str | None = None
+    """The servo type whose identified model runs the position loops (see
+    :attr:`RealismProfile.servo_model`); ``None``: :class:`ServoLoop`."""
 
     @classmethod
     def ideal(cls, model: RobotModel) -> Realism:
@@ -297,18 +311,23 @@ class Realism:
         dd = rng.uniform(-prof.link_error, prof.link_error, n + 1)
         sag = e_limit / limit
         friction = np.divide(band, sag, out=np.zeros(n), where=sag > 0)
+        if prof.servo_model is not None:
+            # The loop is the identified servo model: what it does, not the draws (drawn all
+            # the same, so that a seed names the same links, offsets and encoders).
+            sag, friction, backlash = _model_loop(prof.servo_model, n)
         servos = ServoErrors.from_arrays(
             zero_offset=zero, backlash=backlash, sag=sag, friction=friction, torque_limit=limit,
             deadband=deadband, encoder_noise=noise)
         return cls(prof.name, int(seed), servos, LinkErrors(_tuple(da), _tuple(dd)),
-                   prof.quantise)
+                   prof.quantise, prof.servo_model)
 
     @property
     def is_ideal(self) -> bool:
         return (self.links.is_ideal and not any(self.servos.zero_offset)
                 and not any(self.servos.deadband) and not any(self.servos.encoder_noise)
                 and not any(self.servos.backlash) and not any(self.servos.sag)
-                and not any(self.servos.friction) and not self.quantise)
+                and not any(self.servos.friction) and not self.quantise
+                and self.servo_model is None)
 
     PARTS = ("zero_offset", "links", "loop", "backlash", "deadband", "encoder")
     """The separable parts of a realism, for :meth:`only`: ``loop`` is the position loop
@@ -318,7 +337,8 @@ class Realism:
         """This arm with only the named :attr:`PARTS` of its departures kept (the others as
         the robot file says), to see what each costs alone. The torque limit stays as drawn
         (it is the servo's rating); friction stays with the loop or the backlash (it decides
-        on which side of its play a lightly loaded gear rests)."""
+        on which side of its play a lightly loaded gear rests); the servo model stays with
+        the loop."""
         unknown = sorted(set(parts) - set(self.PARTS))
         if unknown:
             raise RealismError(f"unknown realism part(s) {unknown}; known: {list(self.PARTS)}")
@@ -335,7 +355,8 @@ class Realism:
             encoder_noise=s.encoder_noise if "encoder" in keep else zero)
         links = self.links if "links" in keep else LinkErrors((0.0,) * len(self.links.a),
                                                               (0.0,) * len(self.links.d))
-        return replace(self, servos=servos, links=links, quantise=self.quantise and "encoder" in keep)
+        return replace(self, servos=servos, links=links, quantise=self.quantise and "encoder" in keep,
+                       servo_model=self.servo_model if "loop" in keep else None)
 
     def with_servos(self, servos: ServoErrors | None = None, **changes: Any) -> Realism:
         """This arm with other servo errors (``servos``, or single fields replaced by
@@ -362,6 +383,17 @@ class Realism:
         out["servos"] = {k: list(v) for k, v in out["servos"].items()}
         out["links"] = {k: list(v) for k, v in out["links"].items()}
         return out
+
+
+def _model_loop(servo: str, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Sag, friction and backlash ``(n,)`` each, as a servo model shows them: the sag of its
+    loop at the factory P register (the servo's own stall torque over the error at which its
+    duty saturates: ``1 / stiffness``, before the friction that grows with the load), its
+    load-independent friction, and no free play (its encoder is on the output shaft, so the
+    reading shows the link). The torque limit stays the drawn share of the robot file's
+    ``max_effort``: with a servo model it is the share of the duty the loop may use."""
+    p = load_servo_params(servo)
+    return np.full(n, 1.0 / p.stiffness()), np.full(n, p.friction_on), np.zeros(n)
 
 
 def resolve_realism(model: RobotModel, realism: Realism | str | None,

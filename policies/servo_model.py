@@ -170,6 +170,11 @@ class ServoModel:
         self.torque_limit = np.broadcast_to(np.asarray(torque_limit, dtype=np.float64),
                                             (n,)).copy()
         self.goal: FloatArray = self.q.copy()
+        self.setpoint: FloatArray = self.q.copy()
+        """Where the loop drives now: the goal, or on its way there at :attr:`speed_limit`."""
+        self.speed_limit: FloatArray = np.full(n, np.inf)
+        """The goal-speed register (rad/s, ``inf``: none): the firmware moves its set point
+        towards the goal at this speed (acceleration not modelled)."""
         self.enabled = np.ones(n, dtype=bool)
         self.tau_motor: FloatArray = np.zeros(n)
         self._e_prev: FloatArray | None = None
@@ -186,6 +191,7 @@ class ServoModel:
         self.q = np.array(q, dtype=np.float64).ravel()
         self.w = np.zeros(self.n)
         self.goal = self.q.copy()
+        self.setpoint = self.q.copy()
         self._last_goal = self.goal.copy()
         self._pending.clear()
         self._e_prev = None
@@ -218,9 +224,13 @@ class ServoModel:
         p = self.params
         while self._pending and self._pending[0][0] <= self.t:
             _, self.goal, self.enabled = self._pending.popleft()
+        # A limp servo's set point follows the joint; a speed limit moves it at that speed.
+        step = self.speed_limit * dt
+        self.setpoint = np.where(self.enabled, np.clip(self.goal, self.setpoint - step,
+                                                       self.setpoint + step), self.q)
         tick = p.tick
         # The firmware's view: whole ticks of error.
-        e = np.rint(self.goal / tick) - np.rint(self.q / tick)
+        e = np.rint(self.setpoint / tick) - np.rint(self.q / tick)
         e = np.where(np.abs(e) <= p.deadband_ticks, 0.0, e)
         if self._e_prev is None:
             self._e_prev = e

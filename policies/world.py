@@ -20,6 +20,15 @@ every physics step turns the commanded goals into the angles the joint motors ho
 inverse dynamics. Angles stay in the true joint frame here: zero offsets, deadband and encoder
 noise belong to whoever reads the joints (the mock's servos, the PyBullet environment).
 Without one (or with ``ideal``) nothing changes: same body, same motor commands.
+
+A realism with a ``servo_model`` (``worn``: the STS3215 identified from bench recordings) runs
+the position loops in :class:`~policies.servo_model.ServoModel` instead: every physics step
+the model takes the joints' angles and speeds, the torque the rest of the arm puts on each
+joint (gravity and the speed terms, inverse dynamics) and the link inertia each joint turns
+(the mass matrix's diagonal; the servos' reflected inertia dwarfs the coupling), and gives the
+speed each joint reaches; the joint torques that produce those speeds (the mass matrix times
+the change, plus the bias) go to the simulator as torque control, so contacts still stop the
+arm. The P registers are :meth:`SimWorld.set_servo_gains`.
 """
 
 from __future__ import annotations
@@ -36,6 +45,7 @@ from policies.kinematics import FloatArray, euler_from_matrix
 from policies.pybullet_import import import_pybullet
 from policies.realism import Realism, ServoLoop
 from policies.robot import RobotModel
+from policies.servo_model import ServoModel, load_servo_params
 from policies.urdf import urdf_from_model
 
 pb = import_pybullet()
@@ -72,7 +82,18 @@ class SimWorld:
         self.realism = realism
         self.body_model = realism.true_model(model) if realism is not None else model
         self._loop: ServoLoop | None = None
-        if realism is not None and not realism.servos.loop_is_ideal(model):
+        self._torque_mode = False
+        self._joint_damping = np.zeros(model.n_joints)
+        self.servo: ServoModel | None = None
+        """The servo model running the position loops (a realism with a ``servo_model``)."""
+        if realism is not None and realism.servo_model is not None:
+            params = load_servo_params(realism.servo_model)
+            # The torque limit's share of the robot file's rating is the share of the duty
+            # the loop may use (the torque-limit register; 100 % at the factory).
+            effort = np.array([j.max_effort for j in model.joints], dtype=np.float64)
+            self.servo = ServoModel(params, model.home_q, torque_limit=np.clip(
+                realism.servos.array("torque_limit") / effort, 0.0, 1.0))
+        elif realism is not None and not realism.servos.loop_is_ideal(model):
             self._loop = ServoLoop(realism.servos, model.home_q)
             self._torque_limit = realism.servos.array("torque_limit")
         self._goal = model.home_q.copy()
@@ -167,12 +188,14 @@ class SimWorld:
             pb.resetJointState(self.robot, j, float(angle), 0.0, physicsClientId=self.client)
         if self._loop is not None:
             self._loop.reset(qa)
+        if self.servo is not None:
+            self.servo.reset(qa)
         self.set_joint_targets(qa)
 
     def set_joint_targets(self, q: npt.ArrayLike) -> None:
         """Command position targets ``q`` (rad); the joints move there within their limits."""
         qa = np.asarray(q, dtype=np.float64)
-        if self._loop is not None:
+        if self._loop is not None or self.servo is not None:
             self.set_joint_motors(qa, self.model.max_speed, np.ones(len(qa), dtype=bool))
             return
         for j, spec, angle in zip(self.joint_indices, self.model.joints, qa, strict=True):
@@ -191,6 +214,12 @@ class SimWorld:
         qa = np.asarray(q, dtype=np.float64)
         sa = np.asarray(max_speed, dtype=np.float64)
         ea = np.asarray(enabled, dtype=bool)
+        if self.servo is not None:
+            # A speed at the joint's limit is no limit (goal speed 0: the servo's fastest).
+            top = self.model.max_speed
+            self.servo.speed_limit = np.where(sa < top, np.maximum(sa, 1e-3), np.inf)
+            self.servo.command(qa, ea)
+            return
         if self._loop is not None:
             self._goal, self._speed, self._enabled = qa.copy(), sa.copy(), ea.copy()
             self._friction = friction
@@ -217,6 +246,41 @@ class SimWorld:
         return np.array(pb.calculateInverseDynamics(self.robot, q, zeros, zeros,
                                                     physicsClientId=self.client))
 
+    def set_servo_gains(self, p_gain: npt.ArrayLike) -> None:
+        """The servos' P registers ``(n,)`` (firmware units); only the servo model has them."""
+        if self.servo is not None:
+            self.servo.p_gain = np.broadcast_to(np.asarray(p_gain, dtype=np.float64),
+                                                (self.model.n_joints,)).copy()
+
+    def _apply_servo(self) -> None:
+        """One physics step of the servo model: the joints' speeds for the next step."""
+        assert self.servo is not None
+        c, idx = self.client, self.joint_indices
+        states = pb.getJointStates(self.robot, idx, physicsClientId=c)
+        q = [s[0] for s in states]
+        dq = [s[1] for s in states]
+        zeros = [0.0] * len(q)
+        bias = np.array(pb.calculateInverseDynamics(self.robot, q, dq, zeros, physicsClientId=c))
+        mass = np.array(pb.calculateMassMatrix(self.robot, q, physicsClientId=c))
+        servo = self.servo
+        servo.set_state(q, dq)
+        dt = self.config.time_step
+        w = servo.step(dt, -bias, np.diag(mass))
+        # The joint torques that give every joint the model's speed after this step (the
+        # simulator integrates v + dt * M^-1 (tau - bias)); a contact still stops the arm.
+        if not self._torque_mode:
+            # PyBullet's default velocity motors would fight the torques: switch them off.
+            pb.setJointMotorControlArray(self.robot, idx, pb.VELOCITY_CONTROL,
+                                         forces=[0.0] * len(idx), physicsClientId=c)
+            self._torque_mode = True
+            self._joint_damping = np.array([pb.getJointInfo(self.robot, j, physicsClientId=c)[6]
+                                            for j in idx])
+        # The URDF's joint damping is the simulator's, not the servo's: it is paid back.
+        dq_a = np.array(dq)
+        tau = bias + self._joint_damping * dq_a + mass @ ((w - dq_a) / dt)
+        pb.setJointMotorControlArray(self.robot, idx, pb.TORQUE_CONTROL, forces=tau.tolist(),
+                                     physicsClientId=c)
+
     def _apply_loop(self) -> None:
         """One physics step of the imperfect servo loops: goals -> motor angles."""
         assert self._loop is not None
@@ -241,7 +305,9 @@ class SimWorld:
     def step(self, n: int = 1) -> None:
         """Advance the physics by ``n`` time steps."""
         for _ in range(n):
-            if self._loop is not None:
+            if self.servo is not None:
+                self._apply_servo()
+            elif self._loop is not None:
                 self._apply_loop()
             pb.stepSimulation(physicsClientId=self.client)
         self.sim_time += n * self.config.time_step
@@ -251,7 +317,9 @@ class SimWorld:
         states = pb.getJointStates(self.robot, self.joint_indices, physicsClientId=self.client)
         q = np.array([s[0] for s in states])
         dq = np.array([s[1] for s in states])
-        tau = np.array([s[3] for s in states])
+        # Under torque control the simulator reports no motor torque: the servo model's.
+        tau = (self.servo.tau_motor.copy() if self.servo is not None
+               else np.array([s[3] for s in states]))
         return q, dq, tau
 
     def tool_transform(self) -> FloatArray:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Iterator
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -19,13 +20,16 @@ from hil.mock.protocol_simservo import robot_from_url
 from hil.runner import PolicyRunner, RunnerConfig
 from policies.kinematics import fk, pose_from_transform
 from policies.onnx_policy import OnnxPolicy, shipped_policy_path
-from policies.realism import STS3215_TICK, Realism
+from policies.realism import STS3215_TICK, WORN, Realism
 from policies.robot import load_robot
 from policies.targets import sample_blocks, target_pose_for_block
 
 ARM4 = load_robot("arm4")
 TICK = STS3215_TICK
 WORN1 = Realism.draw(ARM4, "worn", 1)
+HAND_WORN1 = Realism.draw(ARM4, replace(WORN, servo_model=None), 1)
+"""worn with the hand-derived :class:`~policies.realism.ServoLoop` (drawn sag, friction,
+backlash): the loop of worn-x2 and of the servo faults; worn itself runs the servo model."""
 
 
 @pytest.fixture
@@ -110,7 +114,7 @@ def test_link_errors_move_the_true_tool_and_nothing_on_the_bus_shows_them(make: 
 
 
 def test_sag_grows_with_the_load(make: Any) -> None:
-    r = WORN1.only("loop")
+    r = HAND_WORN1.only("loop")
     mock, bus = make(r)
     sag = mock.truth.servos.sag[1]
     errors = {}
@@ -141,7 +145,7 @@ def test_backlash_shows_on_reversal(make: Any) -> None:
 
 
 def test_friction_stops_the_loop_short_on_the_side_it_came_from(make: Any) -> None:
-    r = WORN1.only("loop")
+    r = HAND_WORN1.only("loop")
     mock, bus = make(r)
     band = mock.truth.servos.friction[0] * mock.truth.servos.sag[0]
     from_below, from_above = _approaches(bus, YAWED, 0, 0.2)

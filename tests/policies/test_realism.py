@@ -4,6 +4,7 @@ servo loop's effects one at a time, and the PyBullet environment reading through
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from policies.realism import (
     resolve_realism,
 )
 from policies.robot import load_robot
+from policies.servo_model import load_servo_params
 from policies.world import SimWorld
 
 ARM4 = load_robot("arm4")
@@ -38,6 +40,13 @@ def test_worn_draw_is_seeded_and_within_the_profile(model) -> None:  # type: ign
     a, b = Realism.draw(model, "worn", 3), Realism.draw(model, "worn", 3)
     assert a == b
     assert Realism.draw(model, "worn", 4) != a
+    # worn's loop is the identified STS3215: its sag at the factory P, its friction, no play.
+    servo = load_servo_params("sts3215")
+    assert a.servo_model == "sts3215"
+    np.testing.assert_allclose(a.servos.array("sag"), 1.0 / servo.stiffness())
+    assert not any(a.servos.backlash)
+    # The hand-derived magnitudes still bound the draws the loop does not replace.
+    a = Realism.draw(model, replace(WORN, servo_model=None), 3)
     s, effort = a.servos, np.array([j.max_effort for j in model.joints])
     assert np.all(np.abs(s.array("zero_offset")) <= WORN.zero_offset)
     assert np.all((s.array("backlash") >= WORN.backlash[0])
@@ -78,7 +87,10 @@ def test_unknown_profiles_and_mismatched_arms_are_refused() -> None:
 def test_the_doubled_profile_draws_the_same_arm_twice_as_far_off() -> None:
     """``worn-x2`` is ``worn`` with every magnitude doubled: the same seed gives the same arm
     with every departure twice as large (the torque limit, a rating, alike)."""
-    worn, doubled = Realism.draw(ARM4, "worn", 5), Realism.draw(ARM4, "worn-x2", 5)
+    # worn-x2 doubles the hand-derived loop (an identified servo model cannot be scaled).
+    worn = Realism.draw(ARM4, replace(WORN, servo_model=None), 5)
+    doubled = Realism.draw(ARM4, "worn-x2", 5)
+    assert doubled.servo_model is None
     for name in ("zero_offset", "backlash", "sag", "deadband", "encoder_noise"):
         assert np.allclose(doubled.servos.array(name), 2 * worn.servos.array(name)), name
     assert np.allclose(doubled.servos.array("friction"), worn.servos.array("friction"))
