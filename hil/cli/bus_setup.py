@@ -5,6 +5,7 @@ new arm's servos their ids and baud rate, one servo at a time).
 
     fkdrl bus ports [--json]
     fkdrl bus setup --robot so101 --port /dev/ttyACM0 [--protocol feetech] [--joint gripper]
+                    [--p-gain 16]
 
 Servos leave the factory with the same id (Feetech STS3215: id 1 at 1 Mbaud), so on a chain
 they cannot be told apart: each is set up alone on the line, in turn. ``bus setup`` finds the
@@ -15,6 +16,9 @@ writable, 1 protects it; values written while it is 1 are lost at power-off): to
 unlock, return delay 0 (the factory's 500 us slows every reply), id, baud rate, lock at the new
 id. It then scans again and checks that exactly the new
 id answers at the new baud rate, and reads the id, baud-rate and lock registers back.
+``--p-gain`` also writes the position loop's P register (Feetech ``P_Coefficient``, address
+21, EEPROM; the STS3215 leaves the factory at 32, LeRobot's SO-101 setup writes 16, which
+doubles the sag under a load) while the EEPROM is open, and reads it back.
 Dynamixel has no lock register: the EEPROM is writable while torque is off. The LX family
 (command bus) is not supported here.
 """
@@ -71,6 +75,9 @@ def register_bus_verbs(verbs: argparse._SubParsersAction) -> None:  # type: igno
                             "the family, the bus rate first)")
     setup.add_argument("--ids", type=parse_ids, default=list(range(0, 254)),
                        help="ids to look for the servo at")
+    setup.add_argument("--p-gain", type=int, default=None, metavar="P",
+                       help="also write the position loop's P register (Feetech P_Coefficient, "
+                            "0-254; STS3215 factory 32, LeRobot's SO-101 setting 16)")
     setup.set_defaults(func=cmd_setup)
 
 
@@ -146,6 +153,8 @@ class SetupResult:
     new_baud: int
     locked: bool | None
     """The lock register read back (``None``: the family has none)."""
+    p_gain: int | None = None
+    """The P register read back, when the setup wrote it."""
 
 
 class SetupError(Exception):
@@ -158,10 +167,16 @@ def _targets(model: Any) -> list[tuple[str, int]]:
     return list(reversed(servos))
 
 
+def p_gain_register(profile: Any) -> Any:
+    """The family's P-gain register (``P_COEFFICIENT``), or ``None`` if it has none here."""
+    return getattr(profile.table, "P_COEFFICIENT", None)
+
+
 def setup_one(bus: Any, name: str, new_id: int, new_baud: int, ids: Sequence[int],
-              bauds: Sequence[int]) -> SetupResult:
+              bauds: Sequence[int], p_gain: int | None = None) -> SetupResult:
     """Find the lone servo on ``bus`` (among ``ids`` at ``bauds``), give it ``new_id`` and
-    ``new_baud``, lock its EEPROM and verify (module docstring). Raises :class:`SetupError`."""
+    ``new_baud`` (and the P register ``p_gain``), lock its EEPROM and verify (module
+    docstring). Raises :class:`SetupError`."""
     from hil.errors import ServoBusError
 
     profile = bus.profile
@@ -188,6 +203,8 @@ def setup_one(bus: Any, name: str, new_id: int, new_baud: int, ids: Sequence[int
         # The factory return delay (STS3215: 250, i.e. 500 us) slows every reply; LeRobot's
         # configure_motors sets it to 0 too.
         bus.write_register(sid, profile.return_delay, 0)
+        if p_gain is not None:
+            bus.write_register(sid, p_gain_register(profile), p_gain)
         if new_id != sid:
             bus.write_register(sid, profile.id, new_id)  # acknowledged from the old id
         code = profile.baud_code(new_baud)
@@ -213,12 +230,15 @@ def setup_one(bus: Any, name: str, new_id: int, new_baud: int, ids: Sequence[int
         got_id = bus.read_register(new_id, profile.id)
         got_baud = bus.read_register(new_id, profile.baud_rate)
         locked = bool(bus.read_register(new_id, lock)) if lock is not None else None
+        got_p = (bus.read_register(new_id, p_gain_register(profile))
+                 if p_gain is not None else None)
     except ServoBusError as err:
         raise SetupError(f"{name}: reading the registers back failed: {err}") from err
-    if got_id != new_id or got_baud != code or locked is False:
-        raise SetupError(f"{name}: read back id {got_id}, baud code {got_baud}, lock {locked}; "
-                         f"expected {new_id}, {code}, locked")
-    return SetupResult(name, sid, hit.baudrate, hit.model_number, new_id, new_baud, locked)
+    if got_id != new_id or got_baud != code or locked is False or got_p != p_gain:
+        raise SetupError(f"{name}: read back id {got_id}, baud code {got_baud}, lock {locked}, "
+                         f"P {got_p}; expected {new_id}, {code}, locked, P {p_gain}")
+    return SetupResult(name, sid, hit.baudrate, hit.model_number, new_id, new_baud, locked,
+                       got_p)
 
 
 def cmd_setup(args: argparse.Namespace) -> int:
@@ -236,6 +256,13 @@ def cmd_setup(args: argparse.Namespace) -> int:
         raise CliError(f"--protocol {args.protocol} speaks to {profile.family} servos; robot "
                        f"{model.name} has {sorted(family)}")
     new_baud = args.baud or default_baud(args.protocol)
+    p_gain = getattr(args, "p_gain", None)
+    if p_gain is not None:
+        if p_gain_register(profile) is None:
+            raise CliError(f"--p-gain: the {args.protocol} family has no P register here "
+                           "(Feetech only)")
+        if not 0 <= p_gain <= 254:
+            raise CliError(f"--p-gain takes 0-254, got {p_gain}")
     targets = _targets(model)
     if args.joint:
         names = [t[0] for t in targets]
@@ -264,13 +291,14 @@ def cmd_setup(args: argparse.Namespace) -> int:
                     raise CliError("no answer on stdin: set up one servo at a time with "
                                    "--joint NAME instead") from err
             try:
-                res = setup_one(bus, name, new_id, new_baud, args.ids, bauds)
+                res = setup_one(bus, name, new_id, new_baud, args.ids, bauds, p_gain)
             except SetupError as err:
                 raise CliError(str(err)) from err
             results.append(res)
             lock = "" if res.locked is None else ", EEPROM locked"
+            gain = "" if res.p_gain is None else f", P {res.p_gain}"
             print(f"{name}: id {res.found_id} at {res.found_baud} baud -> id {res.new_id} at "
-                  f"{res.new_baud} baud{lock}; verified by a re-scan")
+                  f"{res.new_baud} baud{gain}{lock}; verified by a re-scan")
     if not args.joint:
         print(f"all {len(results)} servos set up; connect them in a chain and run "
               f"`fkdrl bus scan --port {args.port} --protocol {args.protocol} --robot "

@@ -251,7 +251,7 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
          "faults": faults.as_dict(), "calibration_source": cal_source,
          "realism": {"profile": args.realism, "seed": args.realism_seed},
          "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path),
-         **probe_meta})
+         **probe_meta}, bus=bus)
     # The recorder comes below, once the runner's signal handlers are in.
     runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
                           camera=camera, locator=_make_locator(calib, model), task=task,

@@ -161,8 +161,26 @@ def _load_policy(path: Path, model: Any) -> Any:
         raise CliError(f"policy refused: {err}") from err
 
 
+def servo_gains(bus: Any, model: Any) -> dict[str, int] | None:
+    """The P register of each joint's servo (joint name -> value), read once before the run;
+    ``None`` where the family has no P register here (Feetech only) or it could not be read.
+    The sag under a load goes as 1/P (LeRobot's SO-101 setting, 16, doubles the factory 32's),
+    so a recording says which loop it was made with."""
+    from hil.errors import ServoBusError
+
+    profile = getattr(bus, "profile", None)
+    reg = getattr(getattr(profile, "table", None), "P_COEFFICIENT", None)
+    if reg is None or getattr(profile, "bus_kind", "") != "register":
+        return None
+    try:
+        values = bus.sync_read_register(reg, [s.id for s in model.servos])
+    except (ServoBusError, ValueError):
+        return None
+    return {s.joint: int(values[s.id]) for s in model.servos}
+
+
 def _run_metadata(model: Any, policy: Any, calibration: Path | None, config: Any,
-                  safety: Any, extra: dict[str, Any]) -> dict[str, Any]:
+                  safety: Any, extra: dict[str, Any], bus: Any = None) -> dict[str, Any]:
     from dataclasses import asdict
 
     from hil.recorder import sha256_file
@@ -176,6 +194,8 @@ def _run_metadata(model: Any, policy: Any, calibration: Path | None, config: Any
         {"path": str(calibration), "sha256": sha256_file(calibration)},
         "runner": asdict(config), "safety": asdict(safety), "argv": sys.argv[1:],
     }
+    if bus is not None:
+        meta["servo_p_gain"] = servo_gains(bus, model)
     meta.update(extra)
     return meta
 
@@ -379,7 +399,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         model, policy, args.calibration, cfg, safety,
         {"port": args.port, "protocol": args.protocol, "verb": "run",
          "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path),
-         **probe_meta})
+         **probe_meta}, bus=bus)
     # The transport's clock: wall time on a real port, simulated time on a lock-stepped
     # simservo:// mock (whose world only moves while the host waits on it). The recorder
     # comes below, once the runner's signal handlers are in.

@@ -3,7 +3,7 @@ family's control table from :mod:`firmware_protocol`, starting from factory valu
 
 Factory values used (datasheets linked from each control table): Feetech STS3215 id 1,
 baud 1 Mbaud (code 0), return delay 0, status return level 1 (answer every instruction),
-model number 777; Feetech SCS0009 the same with model number 1284; Dynamixel X id 1, baud 57600 (code 1), return delay 250 (500 us), status
+model number 777, P coefficient 32; Feetech SCS0009 the same with model number 1284; Dynamixel X id 1, baud 57600 (code 1), return delay 250 (500 us), status
 return level 2. The mock starts every servo at the baud rate it is served at, since the ids
 and baud rates of a built arm have been set once already.
 """
@@ -18,6 +18,9 @@ from typing import Any
 from firmware_protocol.packets import Ping, Read, Request, SyncRead
 from firmware_protocol.tables import ControlTable, Register
 from hil.bus.profiles import FamilyProfile
+
+FACTORY_P_GAIN = 32
+"""The STS3215's P register as it leaves the factory (LeRobot's SO-101 setup writes 16)."""
 
 _LAYOUTS: dict[Any, tuple[tuple[ControlTable, int, int, bool], ...]] = {}
 
@@ -92,6 +95,9 @@ def factory_registers(profile: FamilyProfile, servo_id: int, baud: int) -> Regis
     dynamixel = profile.name == "dynamixel"
     regs.set(profile.return_delay, 250 if dynamixel else 0)
     regs.set(profile.status_return_level, 2 if dynamixel else 1)
+    p_gain = getattr(profile.table, "P_COEFFICIENT", None)
+    if p_gain is not None and profile.model == "sts3215":
+        regs.set(p_gain, FACTORY_P_GAIN)
     return regs
 
 

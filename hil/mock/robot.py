@@ -22,6 +22,12 @@ backlash, a deadband and encoder noise (:mod:`policies.realism`). The servo faul
 sees only what real servos would show (ticks, speeds, loads); the truth is in
 :attr:`MockRobot.truth` and the simulator (``world.tool_pose()``, :meth:`joint_positions`).
 ``realism=None`` (or ``"ideal"``) is the mock as it always was, byte for byte.
+
+Under ``worn`` the position loops are the identified STS3215 model
+(:mod:`policies.servo_model`), and the Feetech STS servos' P register (``P_Coefficient``,
+factory 32) is the model's P: a bus write to it changes the loop's stiffness (LeRobot's SO-101
+setup writes 16, which doubles the sag). Other families' gain registers are not modelled; the
+ideal arm ignores the register.
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ from hil.joint_map import JointMap
 from hil.mock.chain import MockServo, ServoChain
 from hil.mock.faults import FaultConfig
 from hil.mock.lx_chain import LxChain, LxServo
-from hil.mock.registers import factory_registers
+from hil.mock.registers import FACTORY_P_GAIN, factory_registers
 from policies.kinematics import FloatArray
 from policies.realism import Realism, ServoErrors, resolve_realism
 from policies.robot import RobotModel, ServoSpec, load_robot
@@ -212,6 +218,12 @@ class MockRobot:
                        for j, h in held]
             self.chain = ServoChain(self.profile, servos, self._refresh_registers, self._on_write)
         self._parser = self.profile.protocol.parser("servo", on_error="count")
+        # The position loop's P register (Feetech STS): the servo model honours it.
+        self._p_gain_reg = (getattr(self.profile.table, "P_COEFFICIENT", None)
+                            if self.profile.bus_kind == "register" else None)
+        self._p_gain = np.full(n, float(FACTORY_P_GAIN))
+        if self._p_gain_reg is not None and self.profile.model == "sts3215":
+            self.world.set_servo_gains(self._p_gain)
 
         # Servo state that lives outside the registers.
         self._target = self.model.home_q.copy()      # rad, position target per joint
@@ -442,6 +454,10 @@ class MockRobot:
             if p.torque_enable in touched:
                 self._held_torque[k] = bool(servo.regs.get(p.torque_enable) & 1)
             return
+        if self._p_gain_reg is not None and self._p_gain_reg in touched:
+            self._p_gain[servo.joint] = servo.regs.get(self._p_gain_reg)
+            with self.world_lock:
+                self.world.set_servo_gains(self._p_gain)
         if p.goal_position in touched:
             self.command_goal(servo.joint, servo.regs.get(p.goal_position))
         if p.goal_speed in touched:

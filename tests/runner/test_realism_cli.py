@@ -52,3 +52,5 @@ def test_demo_on_a_worn_arm_records_its_realism(tmp_path: Path,
     assert summary["episodes"] == 1
     run = json.loads((out / "recording" / "run.json").read_text())
     assert run["realism"] == {"profile": "worn", "seed": 3}
+    # The P register each servo ran with (the STS3215's factory 32 on the mock).
+    assert run["servo_p_gain"] == {name: 32 for name in run["robot"]["joints"]}
