@@ -40,7 +40,7 @@ import platform
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Generator, Iterable, Mapping, Sequence
 from dataclasses import replace
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -251,7 +251,7 @@ class EpisodeVideo:
         return out
 
 
-def read_video(path: str | Path) -> Iterator[np.ndarray]:
+def read_video(path: str | Path) -> Generator[np.ndarray, None, None]:
     """The frames of a video, in order, as BGR uint8 arrays (:class:`VideoError` when it cannot
     be opened)."""
     import cv2

@@ -15,6 +15,16 @@ data/chunk-000/file-000.parquet), pinned from LeRobot 0.6.1's code:
   fewer than 2 frames: quantiles = mean) and ``aggregate_stats`` (count-weighted mean, parallel
   variance, count-weighted mean of the quantiles). :func:`recompute_stats` below is that,
   written here from LeRobot's code.
+* Video features (``dtype: video``) are not columns of the data file; their frames are in
+  ``videos/<key>/chunk-000/file-000.mp4``, the episodes one after the other, and an episode's
+  rows ``videos/<key>/from_timestamp`` .. ``to_timestamp`` say where it lies there. The loader
+  (``DatasetReader._query_videos``, ``src/lerobot/datasets/dataset_reader.py``) asks for the
+  frames at ``from_timestamp + timestamp`` and ``decode_video_frames_pyav``
+  (``video_utils.py``) returns, for each, the decoded frame nearest in time, refusing one
+  further than the dataset's ``tolerance_s`` (1e-4 s by default): :func:`lerobot_decode_pyav`.
+  Image stats (``compute_episode_stats``): over ``sample_indices(length)`` frames, RGB,
+  downsampled by ``auto_downsample_height_width``, per channel, divided by 255, shaped
+  ``(3, 1, 1)``, count = frames sampled: :func:`lerobot_image_stats`.
 """
 
 from __future__ import annotations
@@ -116,12 +126,63 @@ def check_stats(ds: Path, atol: float = 1e-5) -> None:
                                        err_msg=f"{key}/{stat}")
 
 
-def check_v3_layout(ds: Path, lengths: list[int], joints: list[str], fps: int) -> dict[str, Any]:
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+
+
+def lerobot_decode_pyav(video: Path, timestamps: list[float],
+                        tolerance_s: float = 1e-4) -> np.ndarray:
+    """The frames LeRobot 0.6.1's pyav backend returns for ``timestamps`` (s), as
+    ``(N, H, W, 3)`` RGB uint8 (it returns them channel-first, /255)."""
+    import av
+
+    first, last = min(timestamps), max(timestamps)
+    frames, times = [], []
+    with av.open(str(video)) as container:
+        stream = container.streams.video[0]
+        container.seek(round(first / stream.time_base) - 1, backward=True, any_frame=False,
+                       stream=stream)
+        for frame in container.decode(stream):
+            if frame.pts is None:
+                continue
+            ts = float(frame.pts * stream.time_base)
+            frames.append(frame.to_ndarray(format="rgb24"))
+            times.append(ts)
+            if ts >= last:
+                break
+    dist = np.abs(np.asarray(timestamps)[:, None] - np.asarray(times)[None, :])
+    nearest = dist.argmin(axis=1)
+    assert (dist.min(axis=1) < tolerance_s).all(), (
+        f"query timestamps further than {tolerance_s} s from any frame: "
+        f"{np.asarray(timestamps)[dist.min(axis=1) >= tolerance_s]}")
+    return np.stack([frames[i] for i in nearest])
+
+
+def lerobot_image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
+    """compute_episode_stats of a video feature from an episode's frames ``(T, H, W, 3)`` RGB
+    uint8, as LeRobot 0.6.1 does it."""
+    t = len(images)
+    least = min(100, t)
+    n = max(least, min(int(t ** 0.75), 10_000))
+    idx = np.round(np.linspace(0, t - 1, n)).astype(int).tolist()
+    chw = images[idx].transpose(0, 3, 1, 2)
+    _, _, h, w = chw.shape
+    if max(w, h) >= 300:
+        step = int(w / 150) if w > h else int(h / 150)
+        chw = chw[:, :, ::step, ::step]
+    pixels = chw.transpose(0, 2, 3, 1).reshape(-1, 3)
+    stats = lerobot_episode_stats(pixels)
+    out = {k: (v / 255.0).reshape(3, 1, 1) for k, v in stats.items() if k != "count"}
+    out["count"] = np.array([len(idx)])
+    return out
+
+
+def check_v3_layout(ds: Path, lengths: list[int], joints: list[str], fps: int,
+                    video_keys: tuple[str, ...] = ()) -> dict[str, Any]:
     """The files, columns, lengths and metadata a LeRobotDataset v3.0 has; returns info.json."""
     info = json.loads((ds / "meta" / "info.json").read_text())
     assert info["codebase_version"] == "v3.0" and info["fps"] == fps
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-    assert info["video_path"] is None
+    assert info["video_path"] == (VIDEO_PATH if video_keys else None)
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (
         len(lengths), sum(lengths), 1)
     assert info["splits"] == {"train": f"0:{len(lengths)}"}
@@ -131,8 +192,9 @@ def check_v3_layout(ds: Path, lengths: list[int], joints: list[str], fps: int) -
     assert feats["observation.state"] == {"dtype": "float32", "shape": [len(joints)],
                                           "names": joints}
     assert feats["action"]["names"] == joints
+    assert [k for k, ft in feats.items() if ft["dtype"] == "video"] == list(video_keys)
     data = pq.read_table(ds / "data" / "chunk-000" / "file-000.parquet")
-    assert set(data.column_names) == set(feats)
+    assert set(data.column_names) == set(feats) - set(video_keys)
     assert data.num_rows == sum(lengths)
     assert data.schema.field("observation.state").type.list_size == len(joints)
     assert json.loads(data.schema.metadata[b"huggingface"])["info"]["features"]["action"][
@@ -147,6 +209,16 @@ def check_v3_layout(ds: Path, lengths: list[int], joints: list[str], fps: int) -
     for key in ("data/chunk_index", "data/file_index", "meta/episodes/chunk_index",
                 "meta/episodes/file_index"):
         assert eps[key] == [0] * len(lengths)
+    for key in video_keys:
+        ft = feats[key]
+        assert ft["names"] == ["height", "width", "channels"] and ft["shape"][2] == 3
+        assert ft["info"]["video.fps"] == fps and ft["info"]["has_audio"] is False
+        assert (ft["info"]["video.height"], ft["info"]["video.width"]) == tuple(ft["shape"][:2])
+        assert (ds / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)).is_file()
+        assert eps[f"videos/{key}/chunk_index"] == [0] * len(lengths)
+        assert eps[f"videos/{key}/file_index"] == [0] * len(lengths)
+        np.testing.assert_allclose(eps[f"videos/{key}/from_timestamp"], starts[:-1] / fps)
+        np.testing.assert_allclose(eps[f"videos/{key}/to_timestamp"], starts[1:] / fps)
     for i, (a, b) in enumerate(itertools.pairwise(starts)):
         assert d["episode_index"][a:b] == [i] * (b - a)
         assert d["frame_index"][a:b] == list(range(b - a))

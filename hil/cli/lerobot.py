@@ -178,10 +178,13 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 TASKS_PATH = "meta/tasks.parquet"
 DEFAULT_TASK = "reach the block"
+CAMERA_KEY = "observation.images.camera"
+"""The dataset's video feature: the runner's one camera."""
 POSE_NAMES = ["x", "y", "z", "heading", "pitch", "roll"]
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 QUANTILE_KEYS = ("q01", "q10", "q50", "q90", "q99")
 QUANTILE_BINS = 5000
+VIDEO_CODEC = "ffv1"
 STORED_DTYPES = {"float32": "float32", "int64": "int64", "bool": "bool"}
 """The numpy dtype of each feature dtype as the data file stores it."""
 STATS = ("min", "max", "mean", "std", "count", *QUANTILE_KEYS)
@@ -207,6 +210,9 @@ def register_episodes(esub: argparse._SubParsersAction) -> None:  # type: ignore
     p.add_argument("--fps", type=int, default=None,
                    help="the dataset's frames per second (default: the run's loop rate); each "
                         "frame carries the tick measured nearest its time")
+    p.add_argument("--no-video", action="store_true",
+                   help=f"leave the camera frames out (default: the recording's camera frames "
+                        f"become the video feature {CAMERA_KEY})")
     p.add_argument("--json", action="store_true", help="print the dataset's info.json")
     p.set_defaults(func=cmd_export_dataset)
 
@@ -314,18 +320,53 @@ def _merge_stats(parts: list[dict[str, list[float]]]) -> dict[str, list[float]]:
     count-weighted mean of the episodes' quantiles, not quantiles of the whole)."""
     import numpy as np
 
-    counts = np.array([p["count"][0] for p in parts], dtype=np.float64)
     means = np.array([p["mean"] for p in parts])
+    # one count per episode, shaped to weigh a vector's or an image's (3, 1, 1) stats
+    counts = np.array([p["count"][0] for p in parts], dtype=np.float64).reshape(
+        -1, *([1] * (means.ndim - 1)))
     var = np.array([p["std"] for p in parts]) ** 2
     total = counts.sum()
-    mean = (means * counts[:, None]).sum(axis=0) / total
-    second = ((var + (means - mean) ** 2) * counts[:, None]).sum(axis=0) / total
+    mean = (means * counts).sum(axis=0) / total
+    second = ((var + (means - mean) ** 2) * counts).sum(axis=0) / total
     out = {"min": np.min([p["min"] for p in parts], axis=0).tolist(),
            "max": np.max([p["max"] for p in parts], axis=0).tolist(),
            "mean": mean.tolist(), "std": np.sqrt(second).tolist(), "count": [int(total)]}
     for key in QUANTILE_KEYS:
         q = np.array([p[key] for p in parts])
-        out[key] = ((q * counts[:, None]).sum(axis=0) / total).tolist()
+        out[key] = ((q * counts).sum(axis=0) / total).tolist()
+    return out
+
+
+def _sampled_frames(length: int) -> list[int]:
+    """The frames of an episode that LeRobot 0.6.1 samples for its image stats
+    (``compute_stats.sample_indices``: ``length ** 0.75`` of them, at least 100 or all, at
+    most 10000, spread evenly)."""
+    import numpy as np
+
+    least = min(100, length)
+    n = max(least, min(int(length ** 0.75), 10_000))
+    return sorted(set(np.round(np.linspace(0, length - 1, n)).astype(int).tolist()))
+
+
+def _image_stats(images: list[Any]) -> dict[str, Any]:
+    """One episode's stats of a video feature as LeRobot 0.6.1's ``compute_episode_stats``
+    has them: over the sampled frames (RGB uint8), each downsampled to about 150 px
+    (``auto_downsample_height_width``) where it is 300 px or more, per channel, divided by
+    255, shaped ``(3, 1, 1)``; ``count`` is the number of frames."""
+    import numpy as np
+
+    small = []
+    for img in images:  # (H, W, 3) RGB
+        h, w = img.shape[:2]
+        if max(w, h) >= 300:
+            step = int(w / 150) if w > h else int(h / 150)
+            img = img[::step, ::step]
+        small.append(img)
+    pixels = np.concatenate([im.reshape(-1, 3) for im in small])
+    stats = _stats(pixels)
+    out: dict[str, Any] = {k: [[[x / 255.0]] for x in v] for k, v in stats.items()
+                           if k != "count"}
+    out["count"] = [len(images)]
     return out
 
 
@@ -355,14 +396,17 @@ def _tasks_table(task: str) -> Any:
 
 
 def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
-                   include_partial: bool = False, fps: int | None = None) -> dict[str, Any]:
+                   include_partial: bool = False, fps: int | None = None,
+                   video: bool = True) -> dict[str, Any]:
     """Write the recording in ``run_dir`` as a LeRobotDataset v3.0 in ``out`` (created; it must
     not exist), at ``fps`` frames a second (default: the run's loop rate). Returns a report:
     ``info`` (the info.json written), ``episodes`` (recording index -> dataset index),
     ``skipped`` (index -> why), ``filled`` (ticks whose failed read repeats the last one),
     ``timing`` (index -> ticks, frames, recorded and dataset seconds, achieved rate, frames
     that repeat a tick, ticks left out) and ``warnings`` (episodes whose achieved rate is more
-    than :data:`~policies.episodes.RATE_TOLERANCE` from ``fps``)."""
+    than :data:`~policies.episodes.RATE_TOLERANCE` from ``fps``). With ``video`` (the default)
+    and camera frames in the recording, the dataset gets the video feature
+    :data:`CAMERA_KEY` (:func:`_write_video`)."""
     import numpy as np
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -376,6 +420,7 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
         frame_grid,
         load_run,
         tick_timing,
+        video_file_name,
     )
 
     if out.exists():
@@ -405,6 +450,9 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
     features = _features(joints)
     columns: dict[str, list[Any]] = {k: [] for k in features}
     episode_rows: list[dict[str, Any]] = []
+    # per dataset episode: the recording's episode, its video, and the video frame of each
+    # dataset frame (-1: no frame noted yet)
+    video_plan: list[tuple[int, Path, Any, Any]] = []
     report: dict[str, Any] = {"episodes": {}, "skipped": {}, "filled": 0, "timing": {},
                               "warnings": []}
     for e in rec.episodes:
@@ -467,6 +515,8 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
             for stat, v in _stats(stored).items():
                 row[f"stats/{key}/{stat}"] = v
         episode_rows.append(row)
+        video_plan.append((e.index, run_dir / video_file_name(e.index), e.meta.get("video"),
+                           np.asarray(d.get("video_frame") or [-1] * len(d["t"]))[pick]))
         report["episodes"][e.index] = ep_index
         report["timing"][e.index] = {
             "ticks": timing.ticks, "frames": length, "recorded_s": timing.duration_s,
@@ -485,24 +535,39 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
                 f"its time ({grid.repeated} repeat a tick, {grid.dropped} ticks left out)")
     if not episode_rows:
         raise CliError(f"{run_dir}: no episode to export ({report['skipped']})")
+    size = _video_size(video_plan) if video else None
+    if size is not None:
+        features[CAMERA_KEY] = _video_feature(*size, fps)
 
     total = len(columns["index"])
     data = pa.table({k: pa.array(v, type=_arrow_type(features[k])) for k, v in columns.items()})
     data = data.replace_schema_metadata({b"huggingface": json.dumps(
-        {"info": {"features": _hf_features(features)}}).encode()})
+        {"info": {"features": _hf_features(
+            {k: v for k, v in features.items() if v["dtype"] != "video"})}}).encode()})
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": str(robot.get("name", "")),
         "total_episodes": len(episode_rows), "total_frames": total, "total_tasks": 1,
         "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
         "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB, "fps": fps,
         "splits": {"train": f"0:{len(episode_rows)}"}, "data_path": DATA_PATH,
-        "video_path": None, "features": features,
+        "video_path": VIDEO_PATH if size is not None else None, "features": features,
     }
+    video_tmp = out.with_name(f".{out.name}.video.tmp.mp4")
+    if size is not None:
+        try:
+            _write_video(video_plan, episode_rows, video_tmp, size, fps)
+        except BaseException:
+            video_tmp.unlink(missing_ok=True)
+            raise
     stats = {k: _merge_stats([{s: r[f"stats/{k}/{s}"] for s in STATS} for r in episode_rows])
              for k in features}
     episodes = pa.Table.from_pylist(episode_rows)
     out.mkdir(parents=True)
     try:
+        if size is not None:
+            path = out / VIDEO_PATH.format(video_key=CAMERA_KEY, chunk_index=0, file_index=0)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(video_tmp, path)
         for rel, table in ((DATA_PATH.format(chunk_index=0, file_index=0), data),
                            (EPISODES_PATH.format(chunk_index=0, file_index=0), episodes),
                            (TASKS_PATH, _tasks_table(task))):
@@ -515,13 +580,104 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
                                                  encoding="utf-8")
     except OSError as err:
         raise CliError(f"cannot write the dataset in {out}: {err}") from err
+    finally:
+        video_tmp.unlink(missing_ok=True)
     report["info"] = info
     return report
 
 
+def _has_frames(video_meta: Any, path: Path, frames: Any) -> bool:
+    return (isinstance(video_meta, dict) and isinstance(video_meta.get("frames"), int)
+            and video_meta["frames"] > 0 and path.is_file() and bool((frames >= 0).any()))
+
+
+def _video_size(plan: list[tuple[int, Path, Any, Any]]) -> tuple[int, int] | None:
+    """The (width, height) of the exported episodes' camera frames; None when none has any.
+    Refuses a mix of episodes with and without frames, or of sizes."""
+    have = [(i, meta) for i, path, meta, frames in plan if _has_frames(meta, path, frames)]
+    if not have:
+        return None
+    lacking = [i for i, path, meta, frames in plan if not _has_frames(meta, path, frames)]
+    if lacking:
+        raise CliError(f"episode(s) {lacking} have no camera frames (recorded without a camera "
+                       f"or with --no-video) and episode(s) {[i for i, _ in have]} have; a "
+                       "dataset's episodes all carry the video or none does: pass --no-video, "
+                       "or export the episodes apart")
+    sizes = sorted({(int(m["width"]), int(m["height"])) for _, m in have})
+    if len(sizes) > 1:
+        raise CliError(f"the episodes' camera frames differ in size ({sizes}); one video "
+                       "feature has one size: pass --no-video")
+    return sizes[0]
+
+
+def _video_feature(width: int, height: int, fps: int) -> dict[str, Any]:
+    """The video feature's info.json entry, with the ``video.*`` fields LeRobot's
+    ``get_video_info`` writes (the codec and pixel format as the export writes them)."""
+    return {"dtype": "video", "shape": [height, width, 3],
+            "names": ["height", "width", "channels"],
+            "info": {"video.height": height, "video.width": width, "video.codec": VIDEO_CODEC,
+                     "video.pix_fmt": "bgra", "video.is_depth_map": False, "video.fps": fps,
+                     "video.channels": 3, "has_audio": False}}
+
+
+def _write_video(plan: list[tuple[int, Path, Any, Any]], rows: list[dict[str, Any]],
+                 path: Path, size: tuple[int, int], fps: int) -> None:
+    """The dataset's one video file: the episodes one after the other, a video frame for
+    every dataset frame, at ``fps`` (frame ``j`` of an episode at ``from_timestamp + j /
+    fps``), each the camera frame its tick noted (before the episode's first frame: that
+    frame). FFV1, lossless, as the recording. Adds each episode's ``videos/...`` columns and
+    image stats to its row."""
+    import numpy as np
+
+    from hil.recorder import VideoError, open_video_writer, read_video
+
+    try:
+        writer = open_video_writer(path, *size, fps)
+    except VideoError as err:
+        raise CliError(str(err)) from err
+    offset = 0
+    try:
+        for (index, source, _, frames), row in zip(plan, rows, strict=True):
+            valid = np.flatnonzero(frames >= 0)
+            want = frames.copy()
+            want[: valid[0]] = frames[valid[0]]  # before the first frame: the first frame
+            want = np.maximum.accumulate(np.maximum(want, 0))  # a frame lost: hold the last
+            sampled = set(_sampled_frames(len(want)))
+            picked = []
+            reader = read_video(source)
+            have, image = -1, None
+            try:
+                for j, v in enumerate(want):
+                    while have < v:
+                        image = next(reader, None)
+                        if image is None:
+                            raise CliError(f"episode {index}: {source} ends after frame "
+                                           f"{have}, and tick rows refer to frame {v}")
+                        have += 1
+                    assert image is not None
+                    writer.write(image)
+                    if j in sampled:
+                        picked.append(image[:, :, ::-1])  # BGR -> RGB, as LeRobot decodes
+            except VideoError as err:
+                raise CliError(f"episode {index}: {err}") from err
+            finally:
+                reader.close()
+            length = len(want)
+            row.update({f"videos/{CAMERA_KEY}/chunk_index": 0,
+                        f"videos/{CAMERA_KEY}/file_index": 0,
+                        f"videos/{CAMERA_KEY}/from_timestamp": offset / fps,
+                        f"videos/{CAMERA_KEY}/to_timestamp": (offset + length) / fps})
+            for stat, v in _image_stats(picked).items():
+                row[f"stats/{CAMERA_KEY}/{stat}"] = v
+            offset += length
+    finally:
+        writer.release()
+
+
 def cmd_export_dataset(args: argparse.Namespace) -> int:
     report = export_dataset(args.dir, args.out, task=args.task,
-                            include_partial=args.include_partial, fps=args.fps)
+                            include_partial=args.include_partial, fps=args.fps,
+                            video=not args.no_video)
     for warning in report["warnings"]:
         print(f"fkdrl: warning: {warning}", file=sys.stderr)
     if args.json:

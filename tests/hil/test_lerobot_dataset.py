@@ -3,15 +3,19 @@ layout, schema and metadata of that format (lerobot/datasets/utils.py)."""
 
 from __future__ import annotations
 
+import itertools
+import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from lerobot_v3 import check_v3_layout
+from lerobot_v3 import check_v3_layout, lerobot_decode_pyav, lerobot_image_stats
 
+from hil.camera import Frame
 from hil.cli import main
-from hil.recorder import RunRecorder
+from hil.recorder import RunRecorder, read_video
 from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED, Tick, frame_grid, tick_timing
 
 JOINTS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"]
@@ -152,3 +156,125 @@ def test_fps_can_be_chosen(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     cap = capsys.readouterr()
     assert "warning" not in cap.err and f"frames at {fps} fps" in cap.out
     check_v3_layout(tmp_path / "ds", [round((t[-1] - t[0]) * fps) + 1], JOINTS, fps)
+
+
+# -- camera frames: the recording's video as LeRobot's video feature ----------------------------
+
+CAMERA = "observation.images.camera"
+
+
+def camera_image(seq: int, height: int = 120, width: int = 160) -> np.ndarray:
+    """A rendered-looking BGR image that changes with ``seq``: gradients and a moving disc."""
+    yy, xx = np.mgrid[0:height, 0:width]
+    img = np.stack([xx * 255 // width, yy * 255 // height, np.full_like(xx, 40 + 5 * seq)], -1)
+    img[(xx - 20 - 6 * seq) ** 2 + (yy - 60) ** 2 < 200] = (20, 200, 240)
+    return img.astype(np.uint8)
+
+
+def _video_recording(root: Path) -> tuple[Path, list[np.ndarray], list[list[int]]]:
+    """Two episodes with irregular ticks and a camera slower than the loop: episode 0's first
+    frame comes at its fourth tick, then a new frame every 4 ticks; episode 1's from its first.
+    Returns the run, each episode's tick times and the camera seq each tick noted (-1: none)."""
+    rng = np.random.default_rng(11)
+    run = RunRecorder(root, 5, {"robot": {"name": "so101", "joints": JOINTS, "sha256": "0" * 64},
+                                "runner": {"rate_hz": 100.0}})
+    times, seqs = [], []
+    seq = 0
+    for ep, (n, first) in enumerate(((40, 3), (25, 0))):
+        t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.006, 0.016, n - 1))])
+        w = run.episode(ep)
+        noted = []
+        for k in range(n):
+            if k >= first and (k - first) % 4 == 0:
+                seq += 1
+            s_k = seq if k >= first else -1
+            noted.append(s_k)
+            w.append(_tick(ep, k, [0.01 * k, 0.2, 0.3, 1.0, 0.0], t=float(t[k]), end=k == n - 1),
+                     frame=None if s_k < 0 else Frame(camera_image(s_k), float(t[k]), s_k))
+        w.close(STATUS_COMPLETE)
+        times.append(t)
+        seqs.append(noted)
+    run.finish({})
+    return root, times, seqs
+
+
+def _expected_frames(times: list[np.ndarray], seqs: list[list[int]]) -> list[np.ndarray]:
+    """The camera image of every dataset frame: that of the tick the frame carries (before an
+    episode's first camera frame, that frame)."""
+    out = []
+    for t, noted in zip(times, seqs, strict=True):
+        first = next(s for s in noted if s >= 0)
+        out += [camera_image(max(noted[k], first)) for k in frame_grid(t, 100).tick]
+    return out
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
+    return math.inf if mse == 0 else 10 * math.log10(255.0**2 / mse)
+
+
+def test_camera_frames_export_as_a_video_feature(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    run, times, seqs = _video_recording(tmp_path / "run")
+    ds = tmp_path / "ds"
+    assert main(["episodes", "export-lerobot", str(run), "--out", str(ds)]) == 0
+    capsys.readouterr()
+    lengths = [round((t[-1] - t[0]) * 100) + 1 for t in times]
+    info = check_v3_layout(ds, lengths, JOINTS, 100, video_keys=(CAMERA,))
+    assert info["features"][CAMERA]["shape"] == [120, 160, 3]
+    assert info["features"][CAMERA]["info"]["video.codec"] == "ffv1"
+    video = ds / "videos" / CAMERA / "chunk-000" / "file-000.mp4"
+    decoded = list(read_video(video))
+    expected = _expected_frames(times, seqs)
+    assert len(decoded) == len(expected) == sum(lengths)
+    for j, (got, want) in enumerate(zip(decoded, expected, strict=True)):
+        assert _psnr(got, want) >= 35.0, j
+        np.testing.assert_array_equal(got, want)  # FFV1: lossless
+    # the video feature's stats, as LeRobot computes image stats
+    stats = json.loads((ds / "meta" / "stats.json").read_text())[CAMERA]
+    eps = pq.read_table(ds / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pydict()
+    starts = np.cumsum([0, *lengths])
+    parts = [lerobot_image_stats(np.stack(decoded[a:b])[..., ::-1])
+             for a, b in itertools.pairwise(starts)]
+    for i, part in enumerate(parts):
+        for key, value in part.items():
+            np.testing.assert_allclose(eps[f"stats/{CAMERA}/{key}"][i], value, atol=1e-5,
+                                       err_msg=key)
+    assert np.asarray(stats["mean"]).shape == (3, 1, 1)
+    assert stats["count"] == [sum(int(p["count"][0]) for p in parts)]
+    # --no-video leaves the camera out
+    assert main(["episodes", "export-lerobot", str(run), "--out", str(tmp_path / "nv"),
+                 "--no-video"]) == 0
+    check_v3_layout(tmp_path / "nv", lengths, JOINTS, 100)
+
+
+def test_lerobots_pyav_loader_returns_our_frames_at_their_timestamps(tmp_path: Path) -> None:
+    pytest.importorskip("av")
+    run, times, seqs = _video_recording(tmp_path / "run")
+    ds = tmp_path / "ds"
+    assert main(["episodes", "export-lerobot", str(run), "--out", str(ds)]) == 0
+    data = pq.read_table(ds / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    eps = pq.read_table(ds / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pydict()
+    video = ds / "videos" / CAMERA / "chunk-000" / "file-000.mp4"
+    expected = _expected_frames(times, seqs)
+    for i in range(len(eps["episode_index"])):
+        a, b = eps["dataset_from_index"][i], eps["dataset_to_index"][i]
+        query = [eps[f"videos/{CAMERA}/from_timestamp"][i] + ts for ts in data["timestamp"][a:b]]
+        got = lerobot_decode_pyav(video, query)
+        for j, frame in enumerate(got):
+            assert _psnr(frame, expected[a + j][..., ::-1]) >= 35.0, (i, j)
+
+
+def test_lerobots_own_loader_where_installed(tmp_path: Path) -> None:
+    """LeRobot's LeRobotDataset on the export, where ``lerobot`` is importable (it pins other
+    torch and Python versions than this project, so the suite does not install it)."""
+    lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+    run, times, seqs = _video_recording(tmp_path / "run")
+    ds = tmp_path / "ds"
+    assert main(["episodes", "export-lerobot", str(run), "--out", str(ds)]) == 0
+    dataset = lerobot_dataset.LeRobotDataset("local/fkdrl", root=ds)
+    expected = _expected_frames(times, seqs)
+    for i in (0, len(expected) // 2, len(expected) - 1):
+        item = dataset[i]
+        rgb = (item[CAMERA].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+        assert _psnr(rgb, expected[i][..., ::-1]) >= 35.0
