@@ -315,7 +315,8 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
     recorder = None
     with stop_on_signals(runner.stop):
         try:
-            recorder = runner.recorder = RunRecorder(out / "recording", model.n_joints, meta)
+            recorder = runner.recorder = RunRecorder(out / "recording", model.n_joints, meta,
+                                                     video=not args.no_video)
             run_lifecycle(runner, args.episodes, before_episode=place, after_episode=after,
                           return_home=not args.no_home, skip_refused=True, outcome=outcome)
         finally:

@@ -65,6 +65,9 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float, *,
                         "to the goal; none (default) sends the policy's command every step "
                         "(docs/finetune.md)")
     p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
+    p.add_argument("--no-video", action="store_true",
+                   help="do not store the camera's frames in the recording (stored by default "
+                        "when there is a camera: episode_NNNN.video.mkv, see docs/robots.md)")
     p.add_argument("--out", type=out_dir, help="recording directory (default runs/<verb>-<time>)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("-v", "--verbose", action="store_true", help="log each fault and stop")
@@ -427,7 +430,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     recorder = None
     with stop_on_signals(runner.stop):
         try:
-            recorder = runner.recorder = RunRecorder(out, model.n_joints, meta)
+            recorder = runner.recorder = RunRecorder(out, model.n_joints, meta,
+                                                     video=not args.no_video)
             run_lifecycle(runner, args.episodes, target=target, after_episode=keep_view,
                           return_home=not args.no_home,
                           torque_off_at_end=args.torque_off_at_end, outcome=outcome)
