@@ -21,7 +21,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from hil.cli import CliError
+from hil.cli import CliError, integer, out_file
 from hil.cli.diagnose import register as register_diagnose
 from hil.cli.plot import add_episodes_plot
 from hil.cli.run import _fmt, _json_ready, print_summary
@@ -39,6 +39,20 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     show.add_argument("episode", type=int, nargs="?", help="episode index")
     show.add_argument("--json", action="store_true")
     show.set_defaults(func=cmd_episodes_show)
+    frames = esub.add_parser(
+        "frames", help="what the camera saw in an episode, from its recorded video",
+        description="Write the camera frames an episode's ticks noted (the recording's "
+                    "episode_NNNN.video.mkv) as a picture: the frame of one tick (--tick), or a "
+                    "contact sheet of --count frames spread over the episode, each labelled with "
+                    "its tick and time.")
+    frames.add_argument("dir", type=Path)
+    frames.add_argument("episode", type=int, help="episode index")
+    frames.add_argument("--out", type=out_file, required=True, metavar="PNG",
+                        help="picture to write")
+    frames.add_argument("--tick", type=int, help="the frame this tick noted")
+    frames.add_argument("--count", type=integer(1, 100), default=10,
+                        help="frames on the contact sheet")
+    frames.set_defaults(func=cmd_episodes_frames)
     register_diagnose(esub)
     add_episodes_plot(esub)
     from hil.cli.lerobot import register_episodes  # episodes export-lerobot
@@ -369,4 +383,64 @@ def cmd_episodes_show(args: argparse.Namespace) -> int:
         print("  phases  " + ", ".join(f"{k} {v['median_ms']:.2f}/{v['p99_ms']:.2f} ms"
                                        for k, v in phases.items()) + " (median/p99)")
     print(f"  faults  {len(faults)}" + "".join(f"\n    tick {t}: {f}" for t, f in faults[:20]))
+    return 0
+
+
+def cmd_episodes_frames(args: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+
+    from hil.recorder import VideoError, contact_sheet, read_video
+    from policies.episodes import RecordingError, video_file_name
+
+    rec = _load(args.dir)
+    match = [e for e in rec.episodes if e.index == args.episode]
+    if not match:
+        raise CliError(f"no episode {args.episode} in {str(args.dir)!r} "
+                       f"(have {[e.index for e in rec.episodes]})")
+    ep = match[0]
+    try:
+        table = ep.table()
+    except RecordingError as err:
+        raise CliError(str(err)) from err
+    video = rec.directory / video_file_name(ep.index)
+    ticks = table.column("tick").to_pylist()
+    times = table.column("t").to_pylist()
+    frame_of = table.column("video_frame").to_pylist()
+    rows = [i for i, f in enumerate(frame_of) if isinstance(f, int) and f >= 0]
+    if not rows or not video.is_file():
+        raise CliError(f"episode {ep.index} has no camera frames (recorded without a camera or "
+                       f"with --no-video; no {video.name})")
+    if args.tick is not None:
+        at = [i for i in rows if ticks[i] == args.tick]
+        if not at:
+            raise CliError(f"tick {args.tick} of episode {ep.index} noted no camera frame "
+                           f"(ticks with one: {ticks[rows[0]]} .. {ticks[rows[-1]]})")
+        chosen = at[:1]
+    else:
+        picks = np.unique(np.round(np.linspace(0, len(rows) - 1, min(args.count, len(rows)))))
+        chosen = [rows[int(k)] for k in picks]
+    wanted = {frame_of[i] for i in chosen}
+    images: dict[int, Any] = {}
+    try:
+        for k, img in enumerate(read_video(video)):
+            if k in wanted:
+                images[k] = img
+            if len(images) == len(wanted):
+                break
+    except VideoError as err:
+        raise CliError(str(err)) from err
+    lost = sorted(wanted - set(images))
+    if lost:
+        raise CliError(f"{video} ends before frame {lost[0]}, which the rows refer to")
+    t0 = times[0]
+    if args.tick is not None:
+        picture = images[frame_of[chosen[0]]]
+    else:
+        picture = contact_sheet([images[frame_of[i]] for i in chosen],
+                                [f"tick {ticks[i]}, t {times[i] - t0:.2f} s" for i in chosen])
+    if not cv2.imwrite(str(args.out), picture):
+        raise CliError(f"cannot write {args.out}")
+    print(f"episode {ep.index}: {len(chosen)} camera frame{'s' if len(chosen) != 1 else ''} "
+          f"-> {args.out}")
     return 0

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 
 from hil.camera import Frame
+from hil.cli import main
 from hil.recorder import RunRecorder, read_video, read_video_frame
 from policies.episodes import STATUS_COMPLETE, Tick, video_file_name
 
@@ -77,3 +79,37 @@ def test_a_frame_of_another_size_is_not_stored(tmp_path: Path) -> None:
     assert table.column("video_frame").to_pylist() == [0, -1]
     meta = json.loads(table.schema.metadata[b"fkdrl.episode"])
     assert meta["video"]["frames"] == 1 and "64x64" in meta["video"]["error"]
+
+
+def test_episodes_frames_takes_a_frame_or_a_contact_sheet(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import cv2
+
+    run = RunRecorder(tmp_path / "run", 2, {"runner": {"rate_hz": 100.0}})
+    w = run.episode(0)
+    for k in range(12):
+        seq = k // 3 if k >= 2 else None
+        w.append(tick(k, 0.01 * k), frame=None if seq is None else Frame(camera_image(seq),
+                                                                          0.0, seq))
+    w.close(STATUS_COMPLETE)
+    run.finish({})
+    one = tmp_path / "tick7.png"
+    assert main(["episodes", "frames", str(tmp_path / "run"), "0", "--tick", "7",
+                 "--out", str(one)]) == 0
+    np.testing.assert_array_equal(cv2.imread(str(one)), camera_image(7 // 3))
+    sheet = tmp_path / "sheet.png"
+    assert main(["episodes", "frames", str(tmp_path / "run"), "0", "--count", "4",
+                 "--out", str(sheet)]) == 0
+    assert "4 camera frames" in capsys.readouterr().out
+    assert cv2.imread(str(sheet)).shape[1] == 4 * 320
+    # a tick before the first frame, and an episode without video, are one-line refusals
+    assert main(["episodes", "frames", str(tmp_path / "run"), "0", "--tick", "0",
+                 "--out", str(one)]) == 2
+    assert "tick 0 of episode 0 noted no camera frame (ticks with one: 2 .. 11)" in (
+        capsys.readouterr().err)
+    bare = RunRecorder(tmp_path / "bare", 2, {}, video=False)
+    w = bare.episode(0)
+    w.append(tick(0, 0.0), frame=Frame(camera_image(0), 0.0, 1))
+    w.close(STATUS_COMPLETE)
+    assert main(["episodes", "frames", str(tmp_path / "bare"), "0", "--out", str(one)]) == 2
+    assert "episode 0 has no camera frames" in capsys.readouterr().err
