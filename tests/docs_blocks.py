@@ -66,7 +66,7 @@ class Block:
 
     @property
     def id(self) -> str:
-        return f"{self.page.relative_to(ROOT)}:{self.line}"
+        return f"{page_name(self.page)}:{self.line}"
 
     @property
     def is_python(self) -> bool:
@@ -89,6 +89,11 @@ class Block:
             if self.kind == "given" else []
 
 
+def page_name(page: Path) -> str:
+    """The page's name in messages: its path in the clone."""
+    return str(page.relative_to(ROOT)) if page.is_relative_to(ROOT) else page.name
+
+
 def pages() -> list[Path]:
     """README.md and every page of docs/ (docs/testing.md too, once it exists)."""
     return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -105,7 +110,7 @@ def read_blocks(page: Path) -> tuple[list[Block], list[str]]:
         m = FENCE.match(lines[i])
         mark = MARK.match(lines[i])
         if mark and not (i + 1 < len(lines) and FENCE.match(lines[i + 1])):
-            problems.append(f"{page.relative_to(ROOT)}:{i + 1}: a docs-test mark that is not "
+            problems.append(f"{page_name(page)}:{i + 1}: a docs-test mark that is not "
                             "on the line just before a code fence")
         if not m:
             i += 1
@@ -120,18 +125,18 @@ def read_blocks(page: Path) -> tuple[list[Block], list[str]]:
         before = MARK.match(lines[start - 1]) if start else None
         if before:
             block.kind, block.note = before.group("kind"), before.group("rest")
-            where = f"{block.id}: docs-test: {block.kind}"
+            at = f"{block.id}: docs-test: {block.kind}"
             if block.kind not in KINDS:
-                problems.append(f"{where}: unknown kind (known: {', '.join(KINDS)})")
+                problems.append(f"{at}: unknown kind (known: {', '.join(KINDS)})")
             elif block.kind in KINDS_WITH_REASON and not block.reason:
-                problems.append(f"{where}: say why in brackets, e.g. "
+                problems.append(f"{at}: say why in brackets, e.g. "
                                 f"'docs-test: {block.kind} (needs a real arm)'")
             elif block.kind == "given" and not block.given:
-                problems.append(f"{where}: name the commands it needs in backticks")
+                problems.append(f"{at}: name the commands it needs in backticks")
             elif block.kind == "continues":
                 previous = [b for b in blocks if b.is_python]
                 if not block.is_python or not previous:
-                    problems.append(f"{where}: only a Python block continues an earlier "
+                    problems.append(f"{at}: only a Python block continues an earlier "
                                     "Python block of its page")
                 else:
                     block.joined = [*previous[-1].joined, previous[-1]]
@@ -237,7 +242,7 @@ def inline_commands(page: Path) -> list[tuple[str, str]]:
         span = m.group(1).replace("\\|", "|").replace("\n", " ")
         if re.match(r"^\s*(\S*/)?fkdrl\s+[a-z-]", span):
             line = prose.count("\n", 0, m.start()) + 1
-            out.append((f"{page.relative_to(ROOT)}:{line}", span))
+            out.append((f"{page_name(page)}:{line}", span))
     return out
 
 

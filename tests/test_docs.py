@@ -24,7 +24,6 @@ from pathlib import Path
 
 import pytest
 from docs_blocks import (
-    ROOT,
     Block,
     block_commands,
     clone_paths,
@@ -32,6 +31,7 @@ from docs_blocks import (
     fkdrl_argv,
     inline_commands,
     is_example,
+    page_name,
     pages,
     python_imports,
     python_strings,
@@ -45,7 +45,7 @@ PAGES = pages()
 EXAMPLES = [b for page in PAGES for b in read_blocks(page)[0] if is_example(b)]
 RUN = [b for b in EXAMPLES if runnable(b)]
 CHECKED = [b for b in EXAMPLES if not runnable(b)]
-SLOW = [b for b in EXAMPLES if b.kind == "slow"]
+SLOW_PAGES = sorted({b.page for b in EXAMPLES if b.kind == "slow"})
 COMMAND_TIMEOUT_S = 300.0
 """Per command run here; the whole file runs in about two minutes on two idle cores."""
 
@@ -127,12 +127,36 @@ def test_example_runs_outside_the_clone(block: Block, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("block", SLOW, ids=_ids(SLOW))
-def test_slow_example_runs_outside_the_clone(block: Block, tmp_path: Path) -> None:
-    fk, other = block_commands(block)
-    if not block.is_python and (other or not all(concrete(a) for a in fk)):
-        pytest.skip("its commands hold placeholders or other programs; checked by the parser")
-    _run_block(block, tmp_path, None)
+@pytest.mark.parametrize("page", SLOW_PAGES, ids=[p.name for p in SLOW_PAGES])
+def test_slow_examples_run_outside_the_clone(page: Path, tmp_path: Path) -> None:
+    """A page's slow examples, in order, in one folder (a later one may use what an earlier
+    one trained, as its reader would); those with placeholders are left to the parser."""
+    ran = 0
+    for block in (b for b in EXAMPLES if b.page == page and b.kind == "slow"):
+        fk, other = block_commands(block)
+        if block.is_python or (fk and not other and all(concrete(a) for a in fk)):
+            _run_block(block, tmp_path, None)
+            ran += 1
+    if not ran:
+        pytest.skip("every slow example of the page holds placeholders: checked by the parser")
+
+
+CHEAP = (("robots",), ("fk",), ("policies", "list"), ("calibrate", "show"), ("bus", "ports"),
+         ("--help",), ("--version",))
+"""Verbs whose inline commands of the prose run here for real: they take a second or two."""
+
+
+def test_cheap_inline_commands_run(tmp_path: Path) -> None:
+    ran: list[list[str]] = []
+    for page in PAGES:
+        for where, text in inline_commands(page):
+            argv = fkdrl_argv(text)
+            # A verb named in passing (`fkdrl robots check`) is not a command to run.
+            if argv and argv not in ran and concrete(argv) and \
+                    any(tuple(argv[:len(c)]) == c for c in CHEAP) and parse_problem(argv) is None:
+                _run_fkdrl(argv, tmp_path, where, COMMAND_TIMEOUT_S)
+                ran.append(argv)
+    assert len(ran) >= 3, ran
 
 
 # -- checked without running ---------------------------------------------------------------
@@ -229,7 +253,7 @@ def test_no_example_names_a_path_of_the_clone() -> None:
                           "shipped: name):\n" + "\n".join(problems))
 
 
-@pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(ROOT)) for p in PAGES])
+@pytest.mark.parametrize("page", PAGES, ids=[page_name(p) for p in PAGES])
 def test_inline_commands_name_real_options(page: Path) -> None:
     problems = []
     for where, text in inline_commands(page):
@@ -237,3 +261,77 @@ def test_inline_commands_name_real_options(page: Path) -> None:
         if argv is not None:
             problems += [f"{where}: `{text}`: {p}" for p in option_problems(argv)]
     assert not problems, "\n".join(problems)
+
+
+# -- the convention itself -----------------------------------------------------------------
+
+PAGE = """\
+```python
+x = 1
+```
+<!-- docs-test: continues -->
+```python
+print(x)
+```
+```
+fkdrl robots list
+```
+```
+fkdrl episodes diagnose DIR [--json]
+```
+<!-- docs-test: hardware -->
+```sh
+fkdrl bus scan --port /dev/ttyUSB0 --protocol feetech
+```
+<!-- docs-test: hardware (a real arm) -->
+
+text, then a fence two lines on
+```
+$ fkdrl demo
+fkdrl: error: fkdrl demo needs pybullet
+fkdrl demo: arm4 on the mock robot
+```
+<!-- docs-test: given `fkdrl run --robot arm4 --port simservo://arm4 --policy arm4 --out runs/run-…` -->
+```
+fkdrl episodes ls runs/run-…
+```
+"""
+
+
+def test_the_convention_on_a_page(tmp_path: Path) -> None:
+    page = tmp_path / "page.md"
+    page.write_text(PAGE, encoding="utf-8")
+    blocks, problems = read_blocks(page)
+    assert [b.line for b in blocks] == [1, 5, 8, 11, 15, 21, 27]
+    first, joined, robots, synopsis, unreasoned, prompted, given = blocks
+    assert runnable(first) and runnable(joined) and joined.code == "x = 1\nprint(x)\n"
+    assert runnable(robots) and block_commands(robots)[0] == [["robots", "list"]]
+    assert not runnable(synopsis) and synopsis.kind is None  # unmarked and not run: refused
+    assert problems == ["page.md:15: docs-test: hardware: say why in brackets, e.g. "
+                        "'docs-test: hardware (needs a real arm)'",
+                        "page.md:18: a docs-test mark that is not on the line just before a "
+                        "code fence"]
+    assert not runnable(unreasoned)
+    assert block_commands(prompted) == ([["demo"]], [])  # output lines are no commands
+    assert runnable(given) and given.given[0][-1] == "runs/run-…"
+
+
+def test_options_and_paths_are_checked() -> None:
+    assert option_problems(["run", "--robot", "arm4", "--polcy", "arm4"]) == [
+        "`fkdrl run` has no option --polcy"]
+    assert option_problems(["calibrate", "servos"])[0].startswith(
+        "`fkdrl calibrate servos`: no such command")
+    assert option_problems(["run/demo", "--correction", "dls"]) == []
+    assert option_problems(["episodes", "ls|show", "--nope"]) == [
+        "`fkdrl episodes ls` has no option --nope", "`fkdrl episodes show` has no option --nope"]
+    assert parse_problem(["fk", "--robot", "arm4", "--q", "0,0,0,0"]) is None
+    assert "--q" in (parse_problem(["fk", "--robot", "arm4"]) or "")
+    refused = parse_problem(["train", "--robot", "arm4", "--steps", "100", "--set",
+                             "table_regg=1", "--out", "r"])
+    assert refused is not None and "table_regg" in refused
+    made: set[str] = set()
+    assert clone_paths(["eval", "--policy", "policies/shipped/arm4.onnx"], made) == [
+        "policies/shipped/arm4.onnx"]
+    assert clone_paths(["export", "--run", "r", "--out", "policies/shipped/arm4.onnx"],
+                       made) == []
+    assert clone_paths(["eval", "--policy", "policies/shipped/arm4.onnx"], made) == []
