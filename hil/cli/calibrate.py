@@ -754,6 +754,10 @@ def cmd_wizard(args: argparse.Namespace) -> int:
     except (WizardError, ServoBusError) as err:
         raise CliError(f"{err}\n(the steps done so far are saved in {out}; run again to "
                        "resume)") from err
+    except EOFError as err:  # stdin closed or not a terminal: nobody to answer the questions
+        raise CliError(f"no answer on stdin: the wizard asks a person at a terminal (or runs "
+                       f"unattended with --mock); the steps done so far are saved in {out}"
+                       ) from err
     finally:
         env.close()
     print(f"calibration written to {out}: " + ", ".join(f"{k} {v}" for k, v in cal.steps.items()))

@@ -143,3 +143,12 @@ def test_demo_summary_says_the_cameras_own_error(capsys: pytest.CaptureFixture[s
     assert "camera (tool marker) position mean 1.9 mm" in out
     assert ("camera vs true tool marker pose mean 1.4 mm, median 0.6 mm, max 5.0 mm from the "
             "true tool (the camera's own error") in out
+
+
+def test_wizard_without_a_person_at_stdin_is_refused(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "hil", "calibrate", "wizard", "--robot", "arm4",
+                          "--port", "simservo://arm4?realtime=0", "--camera", "0", "--out",
+                          str(tmp_path / "cal.json")], capture_output=True, text=True,
+                         timeout=120, check=False, cwd=tmp_path, stdin=subprocess.DEVNULL)
+    assert out.returncode == 2, out.stderr
+    assert "no answer on stdin" in out.stderr and "internal error" not in out.stderr
