@@ -417,9 +417,14 @@ def cmd_episodes_frames(args: argparse.Namespace) -> int:
             raise CliError(f"tick {args.tick} of episode {ep.index} noted no camera frame "
                            f"(ticks with one: {ticks[rows[0]]} .. {ticks[rows[-1]]})")
         chosen = at[:1]
-    else:
-        picks = np.unique(np.round(np.linspace(0, len(rows) - 1, min(args.count, len(rows)))))
-        chosen = [rows[int(k)] for k in picks]
+    else:  # distinct frames, each with the first tick that noted it
+        first_row: dict[int, int] = {}
+        for i in rows:
+            first_row.setdefault(frame_of[i], i)
+        firsts = list(first_row.values())
+        picks = np.unique(np.round(np.linspace(0, len(firsts) - 1,
+                                               min(args.count, len(firsts)))))
+        chosen = [firsts[int(k)] for k in picks]
     wanted = {frame_of[i] for i in chosen}
     images: dict[int, Any] = {}
     try:

@@ -587,8 +587,13 @@ def export_dataset(run_dir: Path, out: Path, *, task: str = DEFAULT_TASK,
 
 
 def _has_frames(video_meta: Any, path: Path, frames: Any) -> bool:
-    return (isinstance(video_meta, dict) and isinstance(video_meta.get("frames"), int)
-            and video_meta["frames"] > 0 and path.is_file() and bool((frames >= 0).any()))
+    """Whether an episode's video is whole (closed with the episode: its metadata names its
+    frames and their size) and its rows refer to it."""
+    if not isinstance(video_meta, dict) or "error" in video_meta:
+        return False
+    counts = [video_meta.get(k) for k in ("frames", "width", "height")]
+    return (all(isinstance(c, int) and not isinstance(c, bool) and c > 0 for c in counts)
+            and path.is_file() and bool((frames >= 0).any()))
 
 
 def _video_size(plan: list[tuple[int, Path, Any, Any]]) -> tuple[int, int] | None:
@@ -599,8 +604,9 @@ def _video_size(plan: list[tuple[int, Path, Any, Any]]) -> tuple[int, int] | Non
         return None
     lacking = [i for i, path, meta, frames in plan if not _has_frames(meta, path, frames)]
     if lacking:
-        raise CliError(f"episode(s) {lacking} have no camera frames (recorded without a camera "
-                       f"or with --no-video) and episode(s) {[i for i, _ in have]} have; a "
+        raise CliError(f"episode(s) {lacking} have no whole video (recorded without a camera or "
+                       "with --no-video, or cut short before the video was closed) and "
+                       f"episode(s) {[i for i, _ in have]} have; a "
                        "dataset's episodes all carry the video or none does: pass --no-video, "
                        "or export the episodes apart")
     sizes = sorted({(int(m["width"]), int(m["height"])) for _, m in have})

@@ -278,3 +278,25 @@ def test_lerobots_own_loader_where_installed(tmp_path: Path) -> None:
         item = dataset[i]
         rgb = (item[CAMERA].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
         assert _psnr(rgb, expected[i][..., ::-1]) >= 35.0
+
+
+def test_episodes_with_and_without_frames_are_refused_together(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = RunRecorder(tmp_path / "run", 5, {"robot": {"name": "so101", "joints": JOINTS,
+                                                      "sha256": "0" * 64},
+                                            "runner": {"rate_hz": 100.0}})
+    for ep, with_frames in enumerate((True, False)):
+        w = run.episode(ep)
+        for k in range(5):
+            w.append(_tick(ep, k, [0.0, 0.2, 0.3, 1.0, 0.0], t=0.01 * k, end=k == 4),
+                     frame=Frame(camera_image(k), 0.0, k) if with_frames else None)
+        w.close(STATUS_COMPLETE)
+    run.finish({})
+    assert main(["episodes", "export-lerobot", str(tmp_path / "run"), "--out",
+                 str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err
+    assert "episode(s) [1] have no whole video" in err and "pass --no-video" in err
+    assert not (tmp_path / "ds").exists()
+    assert main(["episodes", "export-lerobot", str(tmp_path / "run"), "--out",
+                 str(tmp_path / "ds"), "--no-video"]) == 0
+    check_v3_layout(tmp_path / "ds", [5, 5], JOINTS, 100)
