@@ -9,12 +9,13 @@ page::
     <!-- docs-test: hardware (needs a real arm on /dev/ttyUSB0) -->
     <!-- docs-test: slow (trains for 6 minutes) -->
     <!-- docs-test: repo (bench/ scripts and make targets of the clone) -->
+    <!-- docs-test: network (installs from the package index) -->
     <!-- docs-test: synopsis (placeholders in capitals, options in brackets) -->
     <!-- docs-test: output (what the command prints) -->
     <!-- docs-test: continues -->
     <!-- docs-test: given `fkdrl run ... --out runs/run-1` -->
 
-``hardware``, ``slow``, ``repo``, ``synopsis`` and ``output`` say why the block is not run and
+``hardware``, ``slow``, ``repo``, ``network``, ``synopsis`` and ``output`` say why the block is not run and
 need that reason in brackets; their ``fkdrl`` commands are still checked by the real argument
 parser (every option, and a whole command line through parsing and the up-front checks where
 it has no placeholder), their Python blocks by running their imports. ``slow`` blocks run
@@ -34,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 """The clone: the pages are read from it, their examples never run in it."""
 
-KINDS_WITH_REASON = ("hardware", "slow", "repo", "synopsis", "output")
+KINDS_WITH_REASON = ("hardware", "slow", "repo", "network", "synopsis", "output")
 KINDS = (*KINDS_WITH_REASON, "continues", "given")
 MARK = re.compile(r"^\s*<!--\s*docs-test:\s*(?P<kind>[a-z]+)\s*(?P<rest>.*?)\s*-->\s*$")
 FENCE = re.compile(r"^(?P<indent>\s*)```(?P<lang>[\w+-]*)\s*$")

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 from docs_blocks import (
+    KINDS_WITH_REASON,
     Block,
     block_commands,
     clone_paths,
@@ -107,8 +108,9 @@ def test_every_example_runs_or_says_why_not() -> None:
         else:
             why = "a command with a placeholder: " + next(
                 " ".join(a) for a in fk if not concrete(a))[:200]
-        problems.append(f"{b.id}: not run and not marked ({why}); run it, or mark the line "
-                        "before its fence, e.g. <!-- docs-test: hardware (needs a real arm) -->")
+        problems.append(f"{b.id}: not run and not marked ({why}); make it run, or mark the "
+                        "line before its fence: <!-- docs-test: KIND (why) -->, KIND one of "
+                        f"{', '.join(KINDS_WITH_REASON)} (tests/docs_blocks.py)")
     assert not problems, "\n".join(problems)
 
 
