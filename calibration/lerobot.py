@@ -45,9 +45,9 @@ equals fkdrl's within half a tick over the whole encoder: LeRobot's ``mid`` is f
 per tick: ``|P - zero| / 4095 < 0.5`` of a tick). A motor imported and unchanged since is
 written as imported; where its recorded range has a half-tick middle (LeRobot's wrist_roll,
 ``0 .. 4095``, always has), one end moves by a tick so that the middle is fkdrl's zero
-(:attr:`LeRobotExport.adjusted`). Otherwise (a servo map from ``fkdrl calibrate servos`` or the
-wizard) the entry is derived: ``homing_offset`` 0 (the servo's factory value: fkdrl never
-writes it, so the ticks it calibrated are raw), the range centred on ``zero_ticks`` wide enough
+(:attr:`LeRobotExport.adjusted`). Otherwise (a servo map from the wizard's servo step) the
+entry is derived: ``homing_offset`` 0 (the servo's factory value: fkdrl never writes it, so
+the ticks it calibrated are raw), the range centred on ``zero_ticks`` wide enough
 for the joint's limits in the robot file (clipped to the encoder), ``drive_mode`` 0; such
 entries are listed in :attr:`LeRobotExport.derived`. A joint whose servo runs reversed
 (``direction = -1``) is refused (:class:`ReversedServoError`): LeRobot reads joints in degrees
@@ -352,8 +352,9 @@ def _reversed_error(joints: list[tuple[str, float]]) -> ReversedServoError:
         f"((Present_Position - mid) * 360 / 4095, lerobot/motors/motors_bus.py, LeRobot "
         f"{LEROBOT_VERSION}), so LeRobot would read the joint mirrored ({apart} from fkdrl), and "
         "no STS3215 register is documented to reverse a servo. Mount the servo as the arm's "
-        "assembly guide does, so that it turns the robot file's positive way, run `fkdrl "
-        "calibrate servos` (or the wizard's servo step) again, then export", tuple(names))
+        "assembly guide does, so that it turns the robot file's positive way, calibrate the "
+        "servos again (`fkdrl calibrate wizard --robot ROBOT --redo servos`), then export",
+        tuple(names))
 
 
 def lerobot_from_calibration(cal: Calibration, model: RobotModel) -> LeRobotExport:
@@ -361,8 +362,9 @@ def lerobot_from_calibration(cal: Calibration, model: RobotModel) -> LeRobotExpo
     servo raises :class:`ReversedServoError` naming every such joint."""
     if cal.servo_map is None:
         raise CalibrationFileError("the calibration has no servo map (its servo step is "
-                                   f"{cal.steps.get('servos', 'pending')}): run `fkdrl calibrate "
-                                   "servos`, the wizard, or import-lerobot first")
+                                   f"{cal.steps.get('servos', 'pending')}): run the wizard's "
+                                   "servo step (`fkdrl calibrate wizard --redo servos`) or "
+                                   "import-lerobot first")
     imported = cal.servo_report.get(REPORT_KEY, {}) if isinstance(cal.servo_report, Mapping) else {}
     out: dict[str, dict[str, int]] = {}
     derived: list[str] = []
