@@ -379,6 +379,11 @@ def cmd_episodes_show(args: argparse.Namespace) -> int:
         print(f"  {_int(r['step'], 4)} {_int(r['tick'], 6)} {_fmt(r['d'], 1, 4):>8s} "
               f"{_fmt(r['reward'], 1, 3):>8s} {'yes' if r['success'] else 'no':>7s}  {q}")
     print(f"  rate    {_rate_text(timing, loop_rate)}")
+    video = ep.meta.get("video")
+    if isinstance(video, dict):
+        print(f"  video   {video.get('frames')} camera frames, {video.get('width')}x"
+              f"{video.get('height')}, {video.get('file')}"
+              + (f" ({video['error']})" if video.get("error") else ""))
     if phases:
         print("  phases  " + ", ".join(f"{k} {v['median_ms']:.2f}/{v['p99_ms']:.2f} ms"
                                        for k, v in phases.items()) + " (median/p99)")

@@ -160,6 +160,9 @@ def cmd_export_lerobot(args: argparse.Namespace) -> int:
 #                                                its own stats (stats/<feature>/<stat>)
 #   data/chunk-000/file-000.parquet              one row per frame: the features, timestamp,
 #                                                frame_index, episode_index, index, task_index
+#   videos/observation.images.camera/            with camera frames: one video frame per
+#     chunk-000/file-000.mp4                     dataset frame, the episodes one after the other
+#                                                (videos/<key>/from_timestamp, to_timestamp)
 #
 # Frames on a grid at the dataset's fps (the run's loop rate unless --fps): LeRobot checks each
 # timestamp against frame_index / fps (to 1e-4 s), so the frames are at those times and each

@@ -101,6 +101,8 @@ def test_episodes_frames_takes_a_frame_or_a_contact_sheet(
     assert main(["episodes", "frames", str(tmp_path / "run"), "0", "--count", "4",
                  "--out", str(sheet)]) == 0
     assert "4 camera frames" in capsys.readouterr().out
+    assert main(["episodes", "show", str(tmp_path / "run"), "0"]) == 0
+    assert "video   4 camera frames, 128x96, episode_0000.video.mkv" in capsys.readouterr().out
     assert cv2.imread(str(sheet)).shape[1] == 4 * 320
     # a tick before the first frame, and an episode without video, are one-line refusals
     assert main(["episodes", "frames", str(tmp_path / "run"), "0", "--tick", "0",
