@@ -144,6 +144,11 @@ VIDEO_FOURCC = "FFV1"
 writes and reads back frame for frame (the lossy codec it writes, MPEG-4 Part 2, keeps rendered
 frames only near 35 dB PSNR; H.264 and AV1 it cannot write). docs/robots.md has the figures."""
 VIDEO_CODEC = "ffv1"
+VIDEO_QUEUE_FRAMES = 64
+"""Most frames waiting for the encoder (64 VGA frames: 59 MB). FFV1 takes 10 to 70 ms a VGA
+frame on a busy two-core machine, more for a noisy picture, so a 30 fps camera can outrun it:
+a frame that finds the queue full is not stored (counted, its tick's ``video_frame`` -1) rather
+than let the queue, and the memory, grow."""
 VIDEO_FPS_NOMINAL = 30.0
 """The frame rate written into the recording's video header. It means nothing: the camera's
 frames come when they come, and each tick's ``video_frame`` says which frame it saw."""
@@ -186,15 +191,17 @@ class EpisodeVideo:
 
     :meth:`add` returns the frame's index in the file at once; a frame that cannot be taken
     (a size other than the first frame's, or the writer failed) gets -1 and the reason is kept
-    (:attr:`error`)."""
+    (:attr:`error`); one that finds ``queue_frames`` frames waiting for the encoder gets -1
+    too, and is counted (:attr:`dropped`; a later tick noting it tries again)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, queue_frames: int = VIDEO_QUEUE_FRAMES) -> None:
         self.path = path
         self.frames = 0
+        self.dropped = 0
         self.size: tuple[int, int] | None = None  # (width, height)
         self.error: str | None = None
         self._last_seq: int | None = None
-        self._queue: queue.Queue[np.ndarray | None] = queue.Queue()
+        self._queue: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=queue_frames)
         self._thread: threading.Thread | None = None
 
     def add(self, seq: int, image: np.ndarray) -> int:
@@ -217,7 +224,11 @@ class EpisodeVideo:
             self.error = (f"frame {seq} is {size[0]}x{size[1]}, the episode's first was "
                           f"{self.size[0]}x{self.size[1]}; later frames are not stored")
             return -1
-        self._queue.put(img)
+        try:
+            self._queue.put_nowait(img)
+        except queue.Full:
+            self.dropped += 1
+            return -1
         self._last_seq = seq
         self.frames += 1
         return self.frames - 1
@@ -246,6 +257,8 @@ class EpisodeVideo:
         out: dict[str, Any] = {"file": self.path.name, "codec": VIDEO_CODEC, "frames": self.frames,
                                "width": self.size[0] if self.size else None,
                                "height": self.size[1] if self.size else None}
+        if self.dropped:
+            out["dropped"] = self.dropped
         if self.error is not None:
             out["error"] = self.error
         return out

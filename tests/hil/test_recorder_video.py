@@ -115,3 +115,32 @@ def test_episodes_frames_takes_a_frame_or_a_contact_sheet(
     w.close(STATUS_COMPLETE)
     assert main(["episodes", "frames", str(tmp_path / "bare"), "0", "--out", str(one)]) == 2
     assert "episode 0 has no camera frames" in capsys.readouterr().err
+
+
+def test_frames_the_encoder_cannot_keep_up_with_are_counted_not_queued(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    import hil.recorder as recorder
+
+    release = threading.Event()
+    written: list[int] = []
+
+    class SlowWriter:  # an encoder that takes as long as the test says
+        def write(self, img: np.ndarray) -> None:
+            release.wait()
+            written.append(int(img[0, 0, 2]))
+
+        def release(self) -> None:
+            pass
+
+    monkeypatch.setattr(recorder, "open_video_writer", lambda *a: SlowWriter())
+    video = recorder.EpisodeVideo(tmp_path / "v.mkv", queue_frames=2)
+    # the first frame goes to the (stuck) encoder as soon as it is taken from the queue, so
+    # at most 2 + 1 frames are in hand; the rest find the queue full
+    got = [video.add(seq, camera_image(seq)) for seq in range(8)]
+    assert got[:2] == [0, 1] and got.count(-1) >= 4 and video.dropped == got.count(-1)
+    release.set()
+    meta = video.close()
+    assert meta is not None and meta["dropped"] == video.dropped
+    assert meta["frames"] == len(written) == len([g for g in got if g >= 0])
