@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 from docs_blocks import (
     KINDS_WITH_REASON,
+    ROOT,
     Block,
     block_commands,
     clone_paths,
@@ -67,6 +68,7 @@ def _in_tmp(argv: list[str], tmp: Path) -> list[str]:
 
 
 def _run_fkdrl(argv: list[str], cwd: Path, where: str, timeout: float | None) -> None:
+    assert not cwd.resolve().is_relative_to(ROOT), f"{cwd} is inside the clone"
     proc = subprocess.run([sys.executable, "-m", "hil", *_in_tmp(argv, cwd)], cwd=cwd,
                           env=_env(cwd), capture_output=True, text=True, timeout=timeout,
                           check=False)
@@ -76,6 +78,7 @@ def _run_fkdrl(argv: list[str], cwd: Path, where: str, timeout: float | None) ->
 
 
 def _run_python(code: str, cwd: Path, where: str, timeout: float | None) -> None:
+    assert not cwd.resolve().is_relative_to(ROOT), f"{cwd} is inside the clone"
     script = cwd / "example.py"
     script.write_text(code, encoding="utf-8")
     proc = subprocess.run([sys.executable, str(script)], cwd=cwd, env=_env(cwd),
