@@ -63,13 +63,13 @@ ACCEPT_P = (32, 16)
 _NS = {"m": "http://schemas.openxmlformats.org/spreadsheetml/2006/main"}
 
 FITTED = ("duty_per_p_tick", "stall_torque", "no_load_speed", "armature", "friction_on",
-          "friction_load", "friction_limp", "viscous", "friction_moving", "brake", "duty_lag_s")
+          "friction_load", "friction_limp", "viscous", "friction_moving", "brake", "duty_lag_s", "friction_braking")
 """The parameters the least-squares fit moves (all positive: fitted as logarithms)."""
 
 START = ServoParams(
     name="sts3215", ticks_per_rev=4096, duty_per_p_tick=6.0e-4, stall_torque=3.0,
     no_load_speed=6.0, armature=0.026, friction_on=0.05, friction_load=0.3,
-    friction_limp=0.1, viscous=0.05, friction_moving=0.5, brake=0.5, duty_lag_s=0.01, delay_s=0.03, deadband_ticks=1.0, p_gain=32,
+    friction_limp=0.1, viscous=0.05, friction_moving=0.5, brake=0.5, duty_lag_s=0.01, friction_braking=0.5, delay_s=0.03, deadband_ticks=1.0, p_gain=32,
     supply_v=12.0)
 """Where the fit starts: published figures of the same servo (armature, stall torque), the
 rest round numbers."""

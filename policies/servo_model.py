@@ -24,7 +24,8 @@ fitted by ``bench/fit_servo.py``, figures in ``docs/reality-gap.md``):
   against gravity is several times the one approaching with it), ``friction_limp`` when torque
   is off (the motor then coasts), and ``viscous`` always. A sliding joint feels
   ``friction_moving`` times the Coulomb friction that holds a joint at rest (stiction: the
-  steps overshoot although the stops are wide).
+  steps overshoot although the stops are wide), and ``friction_braking`` times that again
+  while the motor brakes it (gears driven back by the load lose less).
 * **goal write to motion**: a goal (or a torque switch) takes effect ``delay_s`` after it was
   written (the bus, the firmware's loop period and the time the motor needs to build current,
   lumped).
@@ -89,6 +90,7 @@ class ServoParams:
     friction_moving: float
     brake: float
     duty_lag_s: float
+    friction_braking: float
     delay_s: float
     deadband_ticks: float
     p_gain: int = 32
@@ -249,7 +251,12 @@ class ServoModel:
         tau_now = tau_u - damping * self.w
         friction = np.where(self.enabled, p.friction_on + p.friction_load * np.abs(tau_now),
                             p.friction_limp)
-        friction = np.where(self.w != 0.0, p.friction_moving * friction, friction)
+        # Sliding, the gears lose friction_moving times that; while the motor brakes the
+        # joint (its torque against the motion: the load drives the gears), friction_braking
+        # times it again.
+        braking = tau_now * self.w < 0.0
+        friction = np.where(self.w != 0.0, p.friction_moving * friction
+                            * np.where(braking, p.friction_braking, 1.0), friction)
         j = p.armature + np.asarray(inertia, dtype=np.float64)
         c = damping + p.viscous
         # Semi-implicit: damping and Coulomb friction at the new speed.

@@ -26,6 +26,7 @@ PARAMS = ServoParams(
     name="test", ticks_per_rev=4096, duty_per_p_tick=2.5e-4, stall_torque=6.0,
     no_load_speed=5.0, armature=0.02, friction_on=0.02, friction_load=0.3,
     friction_limp=0.1, viscous=0.03, friction_moving=1.0, brake=0.6, duty_lag_s=0.002,
+    friction_braking=1.0,
     delay_s=0.0375, deadband_ticks=1.0, p_gain=32)
 INERTIA = 0.012  # kg m2: the bench's 0.97 N m pendulum
 
