@@ -1,8 +1,9 @@
 """The examples of README.md and docs/*.md, as tests/test_docs.py runs and checks them.
 
-A fenced code block is an *example* when it is a Python block (```` ```python ````), a shell
-block (```` ```sh ````, ``bash``, ``shell``, ``console``), or any block with an ``fkdrl``
-command line in it. The suite runs every example (from a folder outside the clone) unless the
+A fenced code block is an *example* when it is a Python block (```` ```python ````) or has an
+``fkdrl`` command line in it (a shell block of other programs alone, ``pip``, ``make``,
+``pytest`` or ``bench/`` scripts, is not; in a shell block with an ``fkdrl`` command every line
+is a command to run). The suite runs every example (from a folder outside the clone) unless the
 line just before its fence marks it, visibly in the source and invisibly on the rendered
 page::
 
@@ -204,7 +205,7 @@ def block_commands(block: Block) -> tuple[list[list[str]], list[str]]:
 
 
 def is_example(block: Block) -> bool:
-    return block.is_python or block.lang in SHELL_LANGS or bool(block_commands(block)[0])
+    return block.is_python or bool(block_commands(block)[0])
 
 
 def concrete(argv: list[str], made: frozenset[str] = frozenset()) -> bool:

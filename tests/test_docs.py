@@ -300,6 +300,9 @@ fkdrl demo: arm4 on the mock robot
 ```
 fkdrl episodes ls runs/run-…
 ```
+```sh
+make test
+```
 """
 
 
@@ -307,8 +310,8 @@ def test_the_convention_on_a_page(tmp_path: Path) -> None:
     page = tmp_path / "page.md"
     page.write_text(PAGE, encoding="utf-8")
     blocks, problems = read_blocks(page)
-    assert [b.line for b in blocks] == [1, 5, 8, 11, 15, 21, 27]
-    first, joined, robots, synopsis, unreasoned, prompted, given = blocks
+    assert [b.line for b in blocks] == [1, 5, 8, 11, 15, 21, 27, 30]
+    first, joined, robots, synopsis, unreasoned, prompted, given, _ = blocks
     assert runnable(first) and runnable(joined) and joined.code == "x = 1\nprint(x)\n"
     assert runnable(robots) and block_commands(robots)[0] == [["robots", "list"]]
     assert not runnable(synopsis) and synopsis.kind is None  # unmarked and not run: refused
@@ -319,6 +322,7 @@ def test_the_convention_on_a_page(tmp_path: Path) -> None:
     assert not runnable(unreasoned)
     assert block_commands(prompted) == ([["demo"]], [])  # output lines are no commands
     assert runnable(given) and given.given[0][-1] == "runs/run-…"
+    assert [b.line for b in blocks if is_example(b)] == [1, 5, 8, 11, 15, 21, 27]
 
 
 def test_options_and_paths_are_checked() -> None:
