@@ -16,10 +16,10 @@ page::
     <!-- docs-test: continues -->
     <!-- docs-test: given `fkdrl run ... --out runs/run-1` -->
 
-``hardware``, ``slow``, ``repo``, ``network``, ``synopsis`` and ``output`` say why the block is not run and
-need that reason in brackets; their ``fkdrl`` commands are still checked by the real argument
-parser (every option, and a whole command line through parsing and the up-front checks where
-it has no placeholder), their Python blocks by running their imports. ``slow`` blocks run
+``hardware``, ``slow``, ``repo``, ``network``, ``synopsis`` and ``output`` say why the block
+is not run and need that reason in brackets; their ``fkdrl`` commands are still checked by
+the real argument parser (every option, and a whole command line through parsing and the
+up-front checks where it has no placeholder), their Python blocks by running their imports. ``slow`` blocks run
 for real under ``--run-slow``. ``continues`` joins a Python block to the page's previous one.
 ``given`` names ``fkdrl`` commands (each in backticks) that make what the block works on;
 they run before it, in the same folder.
