@@ -113,8 +113,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    for handler in logging.getLogger().handlers:
-        handler.addFilter(_reported_refusal)
+    logging.getLogger("hil.runner").addFilter(_reported_refusal)
 
 
 REFUSAL_LOG = "episode %d refused: %s"
