@@ -1,7 +1,10 @@
 """Fine-tuning on recorded episodes: ``fkdrl finetune`` and ``fkdrl improve`` on the mock.
 
 A small run of the arm4 reach task is trained once, its policy runs on a worn mock arm
-through the demo's runner and recorder, and the recordings feed the fine-tuning.
+through the demo's runner and recorder, and the recordings feed the fine-tuning. The arm is
+``worn-x2`` (the hand-derived servo loop with every magnitude doubled): on ``worn``, whose loop
+is now the identified STS3215, the policy lands within the task's tolerance in one step, and
+fine-tuning would have too few steps to learn from.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ def parent(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                  "--out", str(run), "--no-progress"]) == 0
     assert main(["export", "--run", str(run), "--out", str(policy),
                  "--parity-samples", "200"]) == 0
-    assert main(["demo", "--policy", str(policy), "--realism", "worn", "--realism-seed", "1",
+    assert main(["demo", "--policy", str(policy), "--realism", "worn-x2", "--realism-seed", "1",
                  "--episodes", "6", "--max-steps", "3", "--seed", "5",
                  "--out", str(d / "worn")]) == 0
     recording = d / "worn" / "recording"
@@ -155,7 +158,7 @@ def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Any],
                                              capsys: pytest.CaptureFixture[str]) -> None:
     out = parent["dir"] / "improve"
     argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
-            "--runs", str(parent["dir"] / "runs"), "--mock", "--realism", "worn",
+            "--runs", str(parent["dir"] / "runs"), "--mock", "--realism", "worn-x2",
             "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "6",
             "--max-steps", "3", "--updates", "30", "--out", str(out)]
     assert main(argv) == 0
@@ -198,7 +201,7 @@ def test_improve_starts_from_a_policy_whose_run_is_not_at_hand(
 
     out = parent["dir"] / "imp-from-file"
     argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
-            "--runs", str(parent["dir"] / "nothing"), "--mock", "--realism", "worn",
+            "--runs", str(parent["dir"] / "nothing"), "--mock", "--realism", "worn-x2",
             "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "2",
             "--max-steps", "2", "--updates", "10", "--warmup-updates", "20", "--strategy",
             "finetune", "--out", str(out)]
@@ -333,7 +336,7 @@ def test_probe_recordings_serve_identification_only(parent: dict[str, Any],
     episodes to learn from, fitted by the arrival model beside them, and named in the
     lineage."""
     probe = parent["dir"] / "probe"
-    assert main(["demo", "--policy", str(parent["policy"]), "--realism", "worn",
+    assert main(["demo", "--policy", str(parent["policy"]), "--realism", "worn-x2",
                  "--realism-seed", "1", "--episodes", "2", "--max-steps", "4", "--seed", "6",
                  "--probe", "10", "--out", str(probe)]) == 0
     recording = probe / "recording"
@@ -367,7 +370,7 @@ def test_improve_starts_with_a_probe_session(parent: dict[str, Any],
                                              capsys: pytest.CaptureFixture[str]) -> None:
     out = parent["dir"] / "improve-probe"
     argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
-            "--run", str(parent["run"]), "--mock", "--realism", "worn", "--realism-seed", "1",
+            "--run", str(parent["run"]), "--mock", "--realism", "worn-x2", "--realism-seed", "1",
             "--rounds", "1", "--episodes-per-round", "2", "--max-steps", "3",
             "--probe-episodes", "2", "--updates", "20", "--out", str(out)]
     assert main(argv) == 0
