@@ -243,8 +243,19 @@ class SimWorld:
         q = [s[0] for s in pb.getJointStates(self.robot, self.joint_indices,
                                              physicsClientId=self.client)]
         zeros = [0.0] * len(q)
-        return np.array(pb.calculateInverseDynamics(self.robot, q, zeros, zeros,
-                                                    physicsClientId=self.client))
+        return self._inverse_dynamics(q, zeros)
+
+    def _inverse_dynamics(self, q: list[float], dq: list[float]) -> FloatArray:
+        """Joint torques ``(n,)`` (N m) at angles ``q`` and speeds ``dq`` with no acceleration:
+        gravity and the speed terms. Asked in the floating-base form (``flags=1``: six base
+        terms, then the joints'): PyBullet 3.2.7's fixed-base form returns about 0 N m at every
+        angle on a chain whose first joint is horizontal (a one-joint pendulum) and wrong
+        figures on so101, where the floating-base form agrees with the simulator's own free
+        fall (tests/policies/test_world_gravity.py)."""
+        zeros = [0.0] * len(q)
+        tau = pb.calculateInverseDynamics(self.robot, q, dq, zeros, flags=1,
+                                          physicsClientId=self.client)
+        return np.array(tau[-len(q):], dtype=np.float64)
 
     def set_servo_gains(self, p_gain: npt.ArrayLike) -> None:
         """The servos' P registers ``(n,)`` (firmware units); only the servo model has them."""
@@ -259,8 +270,7 @@ class SimWorld:
         states = pb.getJointStates(self.robot, idx, physicsClientId=c)
         q = [s[0] for s in states]
         dq = [s[1] for s in states]
-        zeros = [0.0] * len(q)
-        bias = np.array(pb.calculateInverseDynamics(self.robot, q, dq, zeros, physicsClientId=c))
+        bias = self._inverse_dynamics(q, dq)
         mass = np.array(pb.calculateMassMatrix(self.robot, q, physicsClientId=c))
         servo = self.servo
         servo.set_state(q, dq)
