@@ -315,13 +315,18 @@ def _json_object(raw: bytes | str | None, what: str, problems: list[str]) -> dic
     if raw is None:
         problems.append(f"no {what}")
         return None
+    from policies.jsonfile import JSONFileError, loads
+
     try:
-        obj = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        problems.append(f"{what} is not JSON ({_one_line(err)})")
-        return None
-    except RecursionError:  # json recurses per level: a garbage file of brackets
-        problems.append(f"{what} is nested too deep to be read (not as the recorder writes it)")
+        # NaN as older recordings may hold it; a key twice, a number of 5,000 digits or a
+        # file of brackets is damage, named (policies.jsonfile).
+        obj = loads(raw, allow_nan=True)
+    except JSONFileError as err:
+        if "nested" in str(err):
+            problems.append(f"{what} is nested too deep to be read (not as the recorder "
+                            "writes it)")
+        else:
+            problems.append(f"{what} is not JSON ({_one_line(err)})")
         return None
     if not isinstance(obj, dict):
         problems.append(f"{what} is {_kind(obj)}, expected an object")

@@ -63,6 +63,7 @@ from policies.episodes import (
     episode_transitions,
     load_run,
 )
+from policies.jsonfile import read_json
 from policies.locks import LOCK_NAME, hold, is_lock_file
 from policies.locks import FolderBusyError as FolderBusyError  # where it was first
 from policies.robot import RobotModel
@@ -531,7 +532,9 @@ def read_lineage(run_dir: str | Path) -> dict[str, Any] | None:
     if not p.is_file():
         return None
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        data = read_json(p)
+    except (OSError, ValueError) as err:  # JSONFileError: damaged, nested, too large, ...
         raise RunDirError(f"{p}: not readable lineage ({err})") from err
-    return data if isinstance(data, dict) else None
+    if not isinstance(data, dict):  # a fine-tune's provenance, damaged: never dropped quietly
+        raise RunDirError(f"{p}: not a lineage (a JSON object), got {type(data).__name__}")
+    return data

@@ -74,6 +74,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from policies.jsonfile import read_json
+
 STUDY_FORMAT = "fkdrl-study/1"
 TEST_SEED = 12345
 """Seed of the test episodes: that of ``fkdrl eval``, so a run's test figure can be re-measured
@@ -550,8 +552,8 @@ class StudyDir:
         if not path.is_file():
             raise StudyError("no result.json")
         try:
-            res = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            res = read_json(path, allow_nan=True)
+        except (OSError, ValueError) as err:  # JSONFileError: damaged, nested, too large, ...
             raise StudyError(f"result.json is damaged ({err})") from err
         check_result(res, run, study)
         missing = [n for n in FINISHED_FILES if not (run_dir / n).is_file()
@@ -578,14 +580,23 @@ class StudyDir:
         if not self.manifest_path.exists():
             return None
         try:
-            data = json.loads(self.manifest_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            data = read_json(self.manifest_path, allow_nan=True)
+        except (OSError, ValueError) as err:  # JSONFileError: damaged, nested, too large, ...
             raise StudyError(f"{self.manifest_path}: not a readable study manifest "
                              f"({err})") from err
         if not isinstance(data, dict) or data.get("format") != STUDY_FORMAT:
+            format_ = data.get("format") if isinstance(data, dict) else None
             raise StudyError(f"{self.manifest_path}: not a study manifest (format "
-                             f"{data.get('format') if isinstance(data, dict) else None!r}, "
-                             f"expected {STUDY_FORMAT!r})")
+                             f"{repr(format_)[:40]}, expected {STUDY_FORMAT!r})")
+        # The parts every reader takes as they are written: a manifest of another shape is
+        # damage, named here rather than met as a TypeError deep in the report.
+        for key, kind in (("study", dict), ("invocations", list)):
+            if not isinstance(data.get(key), kind):
+                raise StudyError(f"{self.manifest_path}: not a study manifest ({key} is "
+                                 f"{type(data.get(key)).__name__}, not {kind.__name__})")
+        if not all(isinstance(inv, dict) for inv in data["invocations"]):
+            raise StudyError(f"{self.manifest_path}: not a study manifest (an invocation is "
+                             "not an object)")
         return data
 
     def spec(self) -> StudySpec:

@@ -222,9 +222,11 @@ def _load_state(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
         fresh: dict[str, Any] = {"format": STATE_FORMAT, "settings": settings, "rounds": []}
         _write_json(path, fresh)
         return fresh
+    from policies.jsonfile import read_json
+
     try:
-        state: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        state: dict[str, Any] = read_json(path, allow_nan=True)
+    except (OSError, ValueError) as err:  # JSONFileError: damaged, nested, too large, ...
         raise CliError(f"{path}: not readable ({err})") from err
     _check_shape(path, state)
     before: dict[str, Any] = state.get("settings") or {}

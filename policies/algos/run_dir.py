@@ -17,7 +17,6 @@ failure is a :class:`RunDirError` naming the directory and the file. Weights are
 
 from __future__ import annotations
 
-import json
 import pickle
 import warnings
 from collections.abc import Callable
@@ -31,6 +30,7 @@ from policies.algos.config import ConfigError, TrainConfig
 from policies.algos.networks import Actor, GaussianActor
 from policies.algos.rules import RULES
 from policies.arrival import ArrivalModel
+from policies.jsonfile import read_json
 from policies.kinematics import FloatArray
 from policies.robot import RobotModel, RobotModelError, load_robot
 from policies.task import ReachTask
@@ -45,8 +45,8 @@ def _config_data(run_dir: Path) -> dict[str, Any]:
     if not path.is_file():
         raise RunDirError(f"{run_dir} is not a run directory (no config.json)")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        data = read_json(path)
+    except (OSError, ValueError) as err:  # JSONFileError: damaged, nested, too large, ...
         raise RunDirError(f"{path}: not a readable run configuration ({err})") from err
     if not isinstance(data, dict):
         raise RunDirError(f"{path}: expected a JSON object, got {type(data).__name__}")
