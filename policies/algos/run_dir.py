@@ -110,7 +110,9 @@ def load_weights(path: Path) -> Any:
         # Garbage and a pickle that would run code look alike to the weights-only unpickler.
         # Its message carries a hint on turning the protection off: never pass it on.
         raise RunDirError(f"{path}: not a weights-only file, refused") from None
-    except (OSError, RuntimeError, EOFError, ValueError) as err:
+    except Exception as err:
+        # Foreign bytes: torch's unpickler raises anything (an IndexError for a text file, a
+        # KeyError, a zip error, ...); each is a file that holds no weights.
         raise RunDirError(f"{path}: cannot read weights ({type(err).__name__})") from err
 
 
@@ -132,9 +134,10 @@ def load_rule_state(rule: Any, state: dict[str, Any], where: Path) -> None:
             m.load_state_dict(state[k])
         if hasattr(rule, "load_extra_state"):
             rule.load_extra_state(state["extra"])
-    except (KeyError, RuntimeError, ValueError) as err:
+    except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as err:
+        # a state of other keys or shapes, or no dict of tensors at all (a list, a number)
         raise RunDirError(f"{where}: does not fit a {type(rule).__name__} of this run's "
-                          f"configuration ({err})") from err
+                          f"configuration ({str(err)[:200]})") from err
 
 
 def load_rule(run_dir: Path, cfg: TrainConfig, task: ReachTask) -> Any:
@@ -154,8 +157,8 @@ def load_actor(run_dir: Path, cfg: TrainConfig, task: ReachTask) -> torch.nn.Mod
                               else Actor(task, cfg.hidden, cfg.heads, cfg.table_reg))
     try:
         actor.load_state_dict(load_weights(path))
-    except (RuntimeError, KeyError) as err:
-        raise RunDirError(f"{path}: does not fit this run's actor ({err})") from err
+    except (RuntimeError, KeyError, TypeError, AttributeError, ValueError) as err:
+        raise RunDirError(f"{path}: does not fit this run's actor ({str(err)[:200]})") from err
     actor.eval()
     return actor
 
