@@ -243,6 +243,9 @@ def read_lerobot_file(path: str | Path) -> dict[str, LeRobotMotor]:
     most :data:`MAX_DEPTH` deep, each key once per object (:class:`LeRobotCalibrationError`
     names the file and what is wrong)."""
     p = Path(path)
+    if p.exists() and not p.is_dir() and not p.is_file():
+        # A FIFO or a device: reading it could block, or never end.
+        raise LeRobotCalibrationError(f"{p}: not a regular file")
     try:
         with open(p, "rb") as f:
             raw = f.read(MAX_FILE_BYTES + 1)
@@ -264,6 +267,10 @@ def read_lerobot_file(path: str | Path) -> dict[str, LeRobotMotor]:
         raise LeRobotCalibrationError(f"{p}: not JSON: {err}") from err
     except RecursionError as err:  # not reached after the depth check; kept as a backstop
         raise LeRobotCalibrationError(f"{p}: JSON nested too deep to read") from err
+    except LeRobotCalibrationError:
+        raise  # a key given twice (the hook's)
+    except ValueError as err:  # a number of more than 4,300 digits: no JSONDecodeError
+        raise LeRobotCalibrationError(f"{p}: holds a number too long to read") from err
     return motors_from_dict(data, str(p))
 
 

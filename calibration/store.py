@@ -466,6 +466,9 @@ def read_json_file(path: Path, what: str) -> Any:
     """Parse the JSON file ``path`` (a ``what``: "calibration file", ...), or a
     :class:`CalibrationFileError` saying why not: missing, a folder, unreadable, not UTF-8
     text, not JSON, or JSON with NaN/Infinity in it."""
+    if path.exists() and not path.is_dir() and not path.is_file():
+        # A FIFO or a device: reading it could block, or never end.
+        raise CalibrationFileError(f"{what} {path} is not a regular file")
     try:
         raw = path.read_bytes()
     except FileNotFoundError as err:
@@ -488,6 +491,8 @@ def read_json_file(path: Path, what: str) -> Any:
         raise CalibrationCorruptError(f"{path}: not valid JSON ({err})") from err
     except RecursionError as err:
         raise CalibrationCorruptError(f"{path}: JSON nested too deeply") from err
+    except ValueError as err:  # a number of more than 4,300 digits: no JSONDecodeError
+        raise CalibrationCorruptError(f"{path}: holds a number too long to read") from err
 
 
 def load_calibration(path: str | Path, model: RobotModel) -> Calibration:
