@@ -469,6 +469,10 @@ def load_robot(name_or_path: str | Path) -> RobotModel:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         raise RobotModelError(f"{source}: not valid YAML: {err}") from err
+    except RecursionError as err:  # the pure-Python parser recurses per level of nesting
+        raise RobotModelError(f"{source}: nested too deep to be a robot file") from err
+    except ValueError as err:  # YAML builds an int of more than 4,300 digits with int()
+        raise RobotModelError(f"{source}: holds a number too long to read") from err
     if not isinstance(data, Mapping):
         raise RobotModelError(f"{source}: not a robot file (expected a YAML mapping of fields, "
                               f"got {type(data).__name__})")
