@@ -18,7 +18,7 @@ value is refused naming its field (``safety.max_speed_rad_s: expected a number >
 that command-line flags can override exactly those they name.
 
 The file comes from outside, so it is read within stated bounds before any value is looked at:
-at most :data:`MAX_FILE_BYTES`, UTF-8 text, YAML without aliases (``*name``: a few hundred
+a regular file of at most :data:`MAX_FILE_BYTES`, UTF-8 text, YAML without aliases (``*name``: a few hundred
 bytes of nested aliases expand to gigabytes), at most :data:`MAX_NODES` nodes nested at most
 :data:`MAX_DEPTH` deep, and no key twice in one mapping (YAML would silently keep the last).
 Each bound is refused with one line naming the file; a refused value is shown shortened
@@ -193,6 +193,9 @@ def _yaml_words(err: yaml.YAMLError) -> str:
 
 def _read_yaml(p: Path) -> Any:
     """The YAML document of ``p``, within the bounds of the module docstring."""
+    if p.exists() and not p.is_dir() and not p.is_file():
+        # A FIFO or a device: reading it could block (a FIFO nobody writes) or never end.
+        raise RunConfigError(f"{p}: not a regular file")
     try:
         with p.open("rb") as f:
             raw = f.read(MAX_FILE_BYTES + 1)
