@@ -11,6 +11,8 @@ maximum absolute difference exceeds ``PARITY_TOL`` radians.
 from __future__ import annotations
 
 import io
+import os
+import tempfile
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -138,7 +140,10 @@ def export_policy(actor: torch.nn.Module, task: ReachTask, out: Path, *, algorit
     onnx.checker.check_model(model_proto)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
+    # A name of its own beside OUT (never OUT.tmp, which may be someone's file).
+    fd, tmp_name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    os.close(fd)
+    tmp = Path(tmp_name)
     try:  # whatever ends it (an error, Ctrl-C), no half-written file stays behind
         onnx.save(model_proto, str(tmp))
         # Parity: the file as the robot will load it, against the torch graph.
