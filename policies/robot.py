@@ -462,7 +462,7 @@ def load_robot(name_or_path: str | Path) -> RobotModel:
         base_dir = candidate.resolve().parent
     else:
         raise RobotModelError(
-            f"unknown robot {str(name_or_path)!r}: expected one of {builtin_robots()} "
+            f"unknown robot {repr(str(name_or_path))[:60]}: expected one of {builtin_robots()} "
             "or a path to a robot .yaml file"
         )
     try:

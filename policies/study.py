@@ -176,8 +176,8 @@ def parse_label(label: str) -> tuple[str, bool]:
     um = label.endswith(UM_SUFFIX)
     algo = label[: -len(UM_SUFFIX)] if um else label
     if algo not in ALGOS:
-        raise StudyError(f"unknown algorithm {label!r}; choose from {list(ALGOS)} or a plain "
-                         f"one with {UM_SUFFIX!r} (update-matched), e.g. td3{UM_SUFFIX}")
+        raise StudyError(f"unknown algorithm {repr(label)[:40]}; choose from {list(ALGOS)} or a "
+                         f"plain one with {UM_SUFFIX!r} (update-matched), e.g. td3{UM_SUFFIX}")
     if um and algo not in PLAIN:
         raise StudyError(f"{label!r}: the update-matched baseline exists for the plain "
                          f"algorithms {list(PLAIN)} only")

@@ -122,9 +122,20 @@ def _loaded(names: tuple[tuple[str, str], ...]) -> tuple[type[BaseException], ..
     return tuple(out)
 
 
+MAX_MESSAGE = 1200
+"""Longest message :func:`one_line` passes on whole; a longer one keeps its head and its tail
+(where a refusal says what to do)."""
+
+
 def one_line(text: object) -> str:
-    """``text`` on one line (a YAML or ONNX runtime message may span several)."""
-    return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
+    """``text`` on one line (a YAML or ONNX runtime message may span several), at most about
+    :data:`MAX_MESSAGE` characters: a message that quotes a foreign value whole (a 5,000-digit
+    number, a megabyte name) is cut in the middle, saying how much was left out."""
+    line = " ".join(part.strip() for part in str(text).splitlines() if part.strip())
+    if len(line) > MAX_MESSAGE:
+        head, tail = line[:MAX_MESSAGE * 2 // 3], line[-MAX_MESSAGE // 4:]
+        line = f"{head} [... {len(line) - len(head) - len(tail)} characters left out ...] {tail}"
+    return line
 
 
 # -- the parser -----------------------------------------------------------------------------
@@ -208,7 +219,13 @@ class CliParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"fkdrl: error: {one_line(message)} (see {self.prog} --help)\n")
 
 
+GOT_CHARS = 40
+"""Most characters of a refused command-line value a message shows."""
+
+
 def _got(text: str) -> str:
+    if len(text) > GOT_CHARS:  # a 5,000-digit number is refused in a line one can read
+        return f"{text[:GOT_CHARS - 10]!r}... ({len(text)} characters)"
     return text if text.strip() else repr(text)
 
 
@@ -242,7 +259,8 @@ def integer(lo: int, hi: int, unit: str = "") -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(
                 f"expected an integer in {span}, got {_got(text)}") from None
         if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"expected an integer in {span}, got {v}")
+            raise argparse.ArgumentTypeError(
+                f"expected an integer in {span}, got {_got(text.strip() or text)}")
         return v
 
     parse.__name__ = "integer"

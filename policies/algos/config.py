@@ -47,6 +47,16 @@ class ConfigError(ValueError):
     """A run configuration is invalid; the message names the field."""
 
 
+def _shown(value: Any) -> str:
+    """``repr(value)``, at most 40 characters (a refused value from ``--set`` may be a
+    5,000-digit number, whose repr Python may even refuse to make)."""
+    try:
+        text = repr(value)
+    except ValueError:
+        return f"<an {type(value).__name__} too long to show>"
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 @dataclass(frozen=True)
 class Range:
     """The accepted values of one numeric field: ``lo`` (exclusive when ``lo_open``) to ``hi``
@@ -73,7 +83,7 @@ class Range:
             raise ConfigError(f"{name} must be {kind} in {self.text()}{what}, got {v!r:.40}")
         ok = (self.lo < v if self.lo_open else self.lo <= v) and v <= self.hi
         if not (math.isfinite(v) and ok):
-            raise ConfigError(f"{name} must be in {self.text()}{what}, got {v!r}")
+            raise ConfigError(f"{name} must be in {self.text()}{what}, got {_shown(v)}")
 
 
 MAX_NUM_ENVS = 4_096
@@ -278,7 +288,7 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
     groups: dict[str, Any] = {}
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+            raise ConfigError(f"--set expects KEY=VALUE, got {_shown(item)}")
         key, value = item.split("=", 1)
         key = key.strip()
         if "." in key:
