@@ -30,25 +30,40 @@ def _csv(text: str) -> list[str]:
     return out
 
 
+MAX_SEEDS = 10_000
+"""Most seeds a study (or a report's selection) names: a count, a range or a list alike (a
+range of a hundred million seeds was a list of a hundred million runs, built before
+anything could refuse it)."""
+
+
 def _seeds(text: str) -> list[int]:
-    """``5`` -> seeds 0..4; ``0,3,7`` -> those; ``2-6`` -> 2..6."""
+    """``5`` -> seeds 0..4; ``0,3,7`` -> those; ``2-6`` -> 2..6; at most :data:`MAX_SEEDS`."""
     text = text.strip()
+    what = repr(text) if len(text) <= 40 else f"{text[:30]!r}... ({len(text)} characters)"
     try:
         if "," in text:
-            seeds = [SEED(p) for p in text.split(",") if p.strip()]
+            parts = [p for p in text.split(",") if p.strip()]
+            if len(parts) > MAX_SEEDS:
+                raise argparse.ArgumentTypeError(f"{len(parts)} seeds, more than {MAX_SEEDS}")
+            seeds = [SEED(p) for p in parts]
+            if not seeds:
+                raise argparse.ArgumentTypeError(f"no seed in {what}")
         elif "-" in text:
             lo, hi = (SEED(p) for p in text.split("-", 1))
             if lo > hi:
-                raise argparse.ArgumentTypeError(f"seed range {text!r} runs backwards")
+                raise argparse.ArgumentTypeError(f"seed range {what} runs backwards")
+            if hi - lo + 1 > MAX_SEEDS:
+                raise argparse.ArgumentTypeError(f"seed range {what} holds {hi - lo + 1} seeds, "
+                                                 f"more than {MAX_SEEDS}")
             seeds = list(range(lo, hi + 1))
         else:
-            n = integer(1, 10_000)(text)
+            n = integer(1, MAX_SEEDS)(text)
             seeds = list(range(n))
     except argparse.ArgumentTypeError as err:
         raise argparse.ArgumentTypeError(
             f"expected a count (5: seeds 0-4), a range (2-6) or a list (0,3,7): {err}") from None
     if len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"seed {text!r} lists a seed twice")
+        raise argparse.ArgumentTypeError(f"seed {what} lists a seed twice")
     return seeds
 
 
