@@ -64,7 +64,7 @@ from policies.episodes import (
     load_run,
 )
 from policies.jsonfile import read_json
-from policies.locks import LOCK_NAME, hold, is_lock_file
+from policies.locks import LOCK_NAME, enclosing_output, hold, is_lock_file
 from policies.locks import FolderBusyError as FolderBusyError  # where it was first
 from policies.robot import RobotModel
 from policies.task import ReachTask
@@ -120,6 +120,9 @@ def writing_run(out: str | Path, what: str) -> Iterator[Path]:
     stays, and the next writer replaces it."""
     out = Path(out)
     work = out.with_name(out.name + PARTIAL_SUFFIX)
+    inside = enclosing_output(out, ("run", "study", "recording"))
+    if inside is not None:
+        raise FinetuneError(f"{out} is inside {inside}; give the new run a folder of its own")
     _check_out(out)
     if work.exists() and (not work.is_dir() or not _unfinished(work)):
         raise FinetuneError(f"{work} holds files no run writes (it is where {out} is written "

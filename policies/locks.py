@@ -1,6 +1,7 @@
 """One lock per output folder, naming its holder: every verb that writes into a folder of its
 own (``fkdrl study``, ``fkdrl finetune`` and the runs made from a policy, ``fkdrl improve``)
-holds it while it writes.
+holds it while it writes; and :func:`enclosing_output`, which says when such a folder would lie
+inside another verb's output (a training run, a study, a recording, an improve).
 
 The lock is an ``flock`` on a file in the folder (:data:`LOCK_NAME`), taken without waiting:
 a second writer is refused at once with :class:`FolderBusyError`, whose message names the
@@ -122,6 +123,40 @@ def read_holder(folder: str | Path, name: str = LOCK_NAME) -> Holder | None:
                   else None, field("what"), field("command"), field("started"))
 
 
+OUTPUT_KINDS = ("run", "study", "recording", "improve")
+
+
+def _kind_of(folder: Path) -> str | None:
+    """What fkdrl output ``folder`` is, by the files that make one (``None``: none)."""
+    if (folder / "config.json").is_file() and any(
+            (folder / n).exists() for n in ("metrics.csv", "checkpoint.pt", "actor.pt")):
+        return "run"
+    for kind, name in (("study", "study.json"), ("recording", "run.json"),
+                       ("improve", "improve.json")):
+        if (folder / name).is_file():
+            return kind
+    return None
+
+
+_KIND_TEXT = {"run": "the training run", "study": "the study", "recording": "the recording",
+              "improve": "the improve"}
+
+
+def enclosing_output(path: str | Path, kinds: tuple[str, ...] = OUTPUT_KINDS, *,
+                     itself: bool = False) -> str | None:
+    """``"the training run /x/run"`` when ``path`` lies inside a folder that fkdrl wrote as
+    one of ``kinds`` (a training run, a study, a recording, an improve; its parents are
+    looked at, and with ``itself`` ``path`` too), else ``None``: a verb's output written
+    there would be taken for a part of that one (a study's run, a recording's episode) or mix
+    with it."""
+    p = Path(path).resolve()
+    for folder in (p, *p.parents) if itself else p.parents:
+        kind = _kind_of(folder)
+        if kind in kinds:
+            return f"{_KIND_TEXT[kind]} {folder}"
+    return None
+
+
 @contextlib.contextmanager
 def hold(folder: str | Path, what: str = "", *, name: str = LOCK_NAME,
          command: str | None = None) -> Iterator[Path]:
@@ -157,5 +192,5 @@ def hold(folder: str | Path, what: str = "", *, name: str = LOCK_NAME,
         fh.close()  # releases the flock
 
 
-__all__ = ["LOCK_NAME", "FolderBusyError", "Holder", "command_line", "hold", "is_lock_file",
-           "read_holder"]
+__all__ = ["LOCK_NAME", "OUTPUT_KINDS", "FolderBusyError", "Holder", "command_line",
+           "enclosing_output", "hold", "is_lock_file", "read_holder"]

@@ -170,10 +170,13 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
 def _check_new_out(out: Path) -> None:
     """Refuse an ``--out`` that holds other things than an improve (before its lock file is
     made in it)."""
-    from policies.locks import is_lock_file
+    from policies.locks import enclosing_output, is_lock_file
 
     if out.exists() and not out.is_dir():
         raise CliError(f"--out: {out} is not a folder")
+    inside = enclosing_output(out)
+    if inside is not None:
+        raise CliError(f"--out: {out} is inside {inside}; give the improve a folder of its own")
     if (out / STATE_FILE).is_file() or not out.exists():
         return
     if not all(is_lock_file(p) for p in out.iterdir()):

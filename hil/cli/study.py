@@ -189,10 +189,15 @@ def _study(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from policies.locks import enclosing_output
     from policies.report import ReportError, build_report
     from policies.study import StudyError
 
     out = args.out if args.out is not None else args.study / "report"
+    inside = enclosing_output(out, ("run", "recording"), itself=True)
+    if inside is not None:
+        raise CliError(f"--out: {out} is inside {inside}; the report's figures would be taken "
+                       "for its files: give the report a folder of its own")
     try:
         written = build_report(args.study, out, criterion=args.criterion, seeds=args.seeds,
                                note=lambda line: print(f"fkdrl report: {line}",
