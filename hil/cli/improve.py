@@ -243,6 +243,19 @@ def _load_state(out: Path, settings: dict[str, Any]) -> dict[str, Any]:
     return state
 
 
+def _check_calibration(args: argparse.Namespace) -> None:
+    """Refuse a ``--calibration`` that every session would refuse (damaged, another robot's)
+    before the first one, as the policy and its run are."""
+    if args.calibration is None:
+        return
+    from calibration.store import CalibrationFileError, load_calibration
+
+    try:
+        load_calibration(args.calibration, args.robot)
+    except CalibrationFileError as err:
+        raise CliError(f"--calibration: {err}") from err
+
+
 def _find_run(args: argparse.Namespace) -> Path | None:
     """The policy's training run (``--run``, or found under ``--runs`` by the policy's run
     id), checked against the policy and the robot: the policy runs on ``--robot``, the run is
@@ -513,6 +526,7 @@ def cmd_improve(args: argparse.Namespace) -> int:
     # The policy, its run and the robot are checked against each other before anything is
     # written or any session runs.
     found = _find_run(args)
+    _check_calibration(args)
     _check_new_out(args.out)
     try:
         with hold(args.out, "fkdrl improve"):
