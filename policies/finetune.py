@@ -38,6 +38,7 @@ import json
 import math
 import shutil
 import time
+import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -501,7 +502,15 @@ def _train(cfg: TrainConfig, model: RobotModel, parent: ParentRun, s: FinetuneSe
         load_rule_state(trainer.rule, parent.state, parent.directory / "checkpoint.pt")
         if s.keep_model_buffer and model.sha256 == parent.model.sha256 and not s.arrival \
                 and (parent.directory / "buffer.npz").is_file():
-            trainer.buffer.load(parent.directory / "buffer.npz")
+            buffer = parent.directory / "buffer.npz"
+            try:
+                trainer.buffer.load(buffer)
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+                # not a buffer numpy wrote (truncated, a bad CRC, pickled objects, ...)
+                raise FinetuneError(f"parent run: {buffer} cannot be read "
+                                    f"({type(err).__name__}: {str(err)[:120]}); move it away "
+                                    "to fine-tune without the parent's model transitions"
+                                    ) from err
         real_buf = ReplayBuffer(len(real), task.obs_dim, task.act_dim)
         real_buf.add(real.obs, real.action, real.reward, real.next_obs, real.terminated)
         trainer.real_buffer, trainer.real_ratio = real_buf, s.real_ratio
