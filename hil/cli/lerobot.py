@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.cli import CliError, out_file, robot_arg
+from hil.cli import CliError, integer, out_file, robot_arg
 
 
 def register_calibrate(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
@@ -210,7 +210,7 @@ def register_episodes(esub: argparse._SubParsersAction) -> None:  # type: ignore
                    help=f"task text of every episode (default {DEFAULT_TASK!r})")
     p.add_argument("--include-partial", action="store_true",
                    help="also export stopped and interrupted episodes (their rows are intact)")
-    p.add_argument("--fps", type=int, default=None,
+    p.add_argument("--fps", type=integer(1, 1000), default=None,  # the runner's rate range
                    help="the dataset's frames per second (default: the run's loop rate); each "
                         "frame carries the tick measured nearest its time")
     p.add_argument("--no-video", action="store_true",
