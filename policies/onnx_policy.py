@@ -132,6 +132,18 @@ STEP_BOUNDS: Mapping[str, Bound] = {
 """What the step semantics (how long one MDP step lasts on the robot) may hold."""
 
 
+def check_trainable(task: TaskConfig, step: StepSemantics, where: str = "") -> None:
+    """Refuse (``PolicyLoadError``) a task or step semantics that a policy file may not hold
+    (:data:`TASK_BOUNDS`, :data:`STEP_BOUNDS`, ``max_time`` below ``min_time``): what ``fkdrl
+    train`` and ``fkdrl study`` check before a run trains, so that no run trains a policy
+    that the loader would refuse. ``where`` prefixes the field names (``--set ``)."""
+    check_fields(task.to_dict(), TASK_BOUNDS, f"{where}task")
+    check_fields(step.to_dict(), STEP_BOUNDS, f"{where}step")
+    if step.max_time < step.min_time:
+        raise PolicyLoadError(f"{where}step.max_time ({step.max_time:g} s) is below min_time "
+                              f"({step.min_time:g} s)")
+
+
 def check_fields(values: Mapping[str, Any], bounds: Mapping[str, Bound], where: str) -> None:
     """Refuse (``PolicyLoadError``, naming ``where.field``) a value of ``values`` that is not a
     finite number within its :class:`Bound` (fields without a bound are not checked here)."""

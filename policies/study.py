@@ -253,7 +253,7 @@ def build_run_config(study: StudySpec, run: RunSpec) -> Any:
     """The :class:`~policies.algos.config.TrainConfig` of one run (as ``fkdrl train`` builds
     it); raises :class:`StudyError` naming the run on a bad setting."""
     from policies.algos.config import ConfigError, build_config, check_budget
-    from policies.onnx_policy import TASK_BOUNDS, PolicyLoadError, check_fields
+    from policies.onnx_policy import PolicyLoadError, check_trainable
     from policies.robot import RobotModelError, load_robot
 
     try:
@@ -261,7 +261,7 @@ def build_run_config(study: StudySpec, run: RunSpec) -> Any:
         cfg = build_config(robot=model, algo=run.algo, env=study.env, preset=study.preset,
                            seed=run.seed, overrides=list(study.overrides),
                            update_matched=run.update_matched)
-        check_fields(cfg.task.to_dict(), TASK_BOUNDS, "task")
+        check_trainable(cfg.task, cfg.step)
         check_budget(cfg, steps=study.budget.steps, episodes=study.budget.episodes)
     except (ConfigError, RobotModelError, PolicyLoadError) as err:
         raise StudyError(f"{run.key}: {err}") from err

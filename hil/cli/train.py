@@ -134,7 +134,7 @@ def train_config(args: argparse.Namespace) -> tuple[Any, str | None]:
     configuration and the budget's note (or ``None``); a refusal is a :class:`CliError`."""
     from policies.algos.config import ConfigError, build_config, check_budget
     from policies.algos.run_dir import RunDirError
-    from policies.onnx_policy import TASK_BOUNDS, PolicyLoadError, check_fields
+    from policies.onnx_policy import PolicyLoadError, check_trainable
 
     if args.resume:
         if not (args.out / "config.json").is_file():
@@ -160,9 +160,10 @@ def train_config(args: argparse.Namespace) -> tuple[Any, str | None]:
     except ConfigError as err:
         raise CliError(str(err)) from err
     try:
-        # The bounds the policy loader applies to a file's task: a run whose policy no robot
-        # would load (eps = 1e9 makes every episode a success) is refused before it trains.
-        check_fields(cfg.task.to_dict(), TASK_BOUNDS, "task")
+        # The bounds the policy loader applies to a file's task and step: a run whose policy
+        # no robot would load (eps = 1e9 makes every episode a success; a step of -inf s)
+        # is refused before it trains.
+        check_trainable(cfg.task, cfg.step)
     except PolicyLoadError as err:
         raise CliError(f"--set {err}") from err
     try:
