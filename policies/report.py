@@ -133,8 +133,9 @@ def read_curve(path: Path) -> dict[str, np.ndarray]:
         with path.open(newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh))
         data = {c: np.array([float(r[c]) for r in rows]) for c in CURVE_COLUMNS}
-    except (OSError, UnicodeDecodeError, KeyError, ValueError, TypeError) as err:
-        raise ReportError(f"{path}: unreadable metrics ({err})") from err
+    except (OSError, UnicodeDecodeError, KeyError, ValueError, TypeError, csv.Error) as err:
+        # csv.Error: a field past csv's limit (131,072 characters), a NUL, ...
+        raise ReportError(f"{path}: unreadable metrics ({str(err)[:200]})") from err
     if not rows:
         raise ReportError(f"{path}: no evaluations")
     for c in CURVE_COLUMNS:
