@@ -1,0 +1,71 @@
+"""One rig, one run at a time: what a face holds between requests (:class:`RunController`)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from hil.app.events import EventLog
+from hil.app.session import ENDED, Rig, RunPlan, RunSession, SessionError
+
+
+class RunController:
+    """Starts :class:`~hil.app.session.RunSession` s on ``rig``, one at a time, each recorded
+    in a new folder under ``runs_root`` (``ui-YYYYmmdd-HHMMSS``, suffixed when taken)."""
+
+    def __init__(self, rig: Rig, runs_root: Path, *, seed: int = 0) -> None:
+        self.rig = rig
+        self.runs_root = Path(runs_root)
+        self.seed = seed
+        self.session: RunSession | None = None
+        #: One log for all the runs, so a follower's event numbers go on across them.
+        self.events = EventLog()
+        self._lock = threading.Lock()
+        self._runs = 0
+
+    def _new_folder(self) -> Path:
+        stem = f"ui-{time.strftime('%Y%m%d-%H%M%S')}"
+        path, n = self.runs_root / stem, 1
+        while path.exists():
+            n += 1
+            path = self.runs_root / f"{stem}-{n}"
+        return path
+
+    def start(self, episodes: int, **plan: Any) -> RunSession:
+        """A new run of ``episodes`` episodes; :class:`SessionError` while one is going."""
+        with self._lock:
+            if self.session is not None and not self.session.ended:
+                raise SessionError("a run is going: stop it first")
+            try:
+                run_plan = RunPlan(episodes=episodes, seed=self.seed + self._runs, **plan)
+            except (TypeError, ValueError) as err:
+                raise SessionError(str(err)) from err
+            self._runs += 1
+            self.runs_root.mkdir(parents=True, exist_ok=True)
+            session = RunSession(self.rig, run_plan, self._new_folder(), events=self.events)
+            session.start()
+            self.session = session
+            return session
+
+    def stop(self, reason: str = "stop requested") -> bool:
+        """Stop the run going, if any (the runner's safe stop); whether there was one."""
+        session = self.session
+        if session is None or session.state in ENDED:
+            return False
+        session.stop(reason)
+        return True
+
+    def shutdown(self, timeout: float = 60.0) -> None:
+        """Stop the run going and wait for its safe stop and its summary."""
+        session = self.session
+        if session is not None:
+            session.stop("the server is shutting down")
+            session.join(timeout)
+
+    def status(self) -> dict[str, Any]:
+        session = self.session
+        if session is None:
+            return {"state": "idle", "rig": self.rig.name, "runs_root": str(self.runs_root)}
+        return {**session.status(), "runs_root": str(self.runs_root)}

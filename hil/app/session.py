@@ -1,0 +1,699 @@
+"""A run on an arm as an object: the sequence of ``fkdrl run`` and ``fkdrl demo`` (open the bus,
+the calibration and the camera, locate the block, run the episodes, record them, stop safely),
+on its own thread, with progress, an event stream and a :meth:`RunSession.stop`.
+
+Where the run happens is a :class:`Rig`: :class:`MockRig` (the mock arm, its virtual camera
+and the shipped calibration in this process, blocks placed at random, as ``fkdrl demo``) or
+:class:`HardwareRig` (a servo port and a camera, as ``fkdrl run``). The session opens the rig
+on its thread, builds the :class:`~hil.runner.PolicyRunner` and drives
+:func:`~hil.runner.run_lifecycle`, so every guarantee of the runner holds: a stop, a bus
+failure or a bug ends in the runner's safe stop, and the recording's ``run.json`` gets its
+summary whatever happened.
+
+Observers never hold the loop up. The recorder the runner writes to is an
+:class:`ObservedRecorder`: each tick's row (a fresh dict the runner builds anyway) and the
+camera frame it noted go into a :class:`~hil.app.events.LatestSlot` (one assignment), and at
+most ``tick_event_hz`` times a second into the :class:`~hil.app.events.EventLog`; episodes
+started and finished are events too. Everything costly (JSON, drawing, JPEG) happens on the
+reader's thread, from those references.
+
+:meth:`RunSession.stop` is the runner's own :class:`~hil.runner.StopRequest` (the one SIGINT
+sets under ``fkdrl run``): the loop takes the safe-stop path at its next tick, the episode in
+progress is closed as ``stopped`` and the run summarised.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.app.events import EventLog, LatestSlot
+from hil.camera import Frame
+from hil.recorder import EpisodeWriter, RunRecorder, sha256_file
+from hil.runner import (
+    BUS_FAILURES,
+    PROGRAMMING_ERRORS,
+    EpisodeResult,
+    PolicyRunner,
+    RunnerConfig,
+    SessionOutcome,
+    StopRequest,
+    run_lifecycle,
+    summarize,
+)
+from hil.safety import SafetyConfig, SafetyError
+from policies.robot import RobotModel
+
+log = logging.getLogger("hil.app")
+
+TICK_EVENT_HZ = 10.0
+"""Tick events a second in the event log (the newest tick is always in the slot)."""
+
+PERIODS_KEPT = 500
+"""Recent tick periods kept for the live jitter figure (5 s at 100 Hz)."""
+
+# The states of a session, in the order they can come.
+IDLE, STARTING, RUNNING, STOPPING = "idle", "starting", "running", "stopping"
+FINISHED, STOPPED, REFUSED, FAILED = "finished", "stopped", "refused", "failed"
+ENDED = frozenset({FINISHED, STOPPED, REFUSED, FAILED})
+"""``finished``: every episode run; ``stopped``: a safe stop ended the run early (a stop
+request, a bus failure, ...); ``refused``: nothing moved (a pose outside the limits, a target
+refused, the rig would not open); ``failed``: a bug, after the runner's best-effort stop."""
+
+
+class SessionError(Exception):
+    """A run cannot be set up (no policy, no calibration, a port that will not open, ...)."""
+
+
+# -- where a run happens --------------------------------------------------------------------
+
+
+@dataclass
+class RigParts:
+    """What an opened rig hands the session: the runner's inputs, the episode hooks and what
+    to close. ``target``: a fixed target pose ``(6,)`` (m, rad, base frame), else the camera
+    locates the block. ``calibration``: for drawing on the camera's frames (may be ``None``)."""
+
+    model: RobotModel
+    policy: Any
+    bus: Any
+    config: RunnerConfig
+    safety: SafetyConfig
+    camera: Any = None
+    locator: Any = None
+    observer: Any = None
+    task: Any = None
+    calibration: Any = None
+    target: Any = None
+    before_episode: Callable[[int], None] | None = None
+    after_episode: Callable[[EpisodeResult], None] | None = None
+    skip_refused: bool = False
+    meta: dict[str, Any] = field(default_factory=dict)
+    close: Callable[[], None] = lambda: None
+
+
+class Rig:
+    """Opens what a run needs; :meth:`open` runs on the session's thread (it may take
+    seconds: a mock world, a camera)."""
+
+    name = "rig"
+
+    def open(self, seed: int) -> RigParts:
+        raise NotImplementedError
+
+
+def _load_policy(path: Path, model: RobotModel) -> Any:
+    from policies.onnx_policy import OnnxPolicy, PolicyLoadError
+
+    try:
+        return OnnxPolicy.load(path, model)
+    except PolicyLoadError as err:
+        raise SessionError(f"policy refused: {err}") from err
+
+
+def _load_calibration(path: Path, model: RobotModel, camera: bool) -> Any:
+    from calibration.store import CalibrationFileError, load_calibration
+
+    try:
+        calib = load_calibration(path, model)
+        if camera:
+            calib.require_camera()
+    except (CalibrationFileError, ValueError, OSError) as err:
+        raise SessionError(f"calibration refused: {err}") from err
+    return calib
+
+
+def _observer(calib: Any, judge: str) -> Any:
+    """The calibration's tool-marker observer (``None`` without a marker; ``judge camera``
+    without one is refused)."""
+    marker = getattr(calib, "marker", None)
+    if marker is None:
+        if judge == "camera":
+            raise SessionError("judge camera needs a calibration with the tool marker")
+        return None
+    from calibration.marker import ToolObserver
+
+    cam, T_base_cam = calib.require_camera()
+    return ToolObserver(marker, cam, T_base_cam)
+
+
+def _locator(calib: Any, model: RobotModel) -> Callable[[Any], Any]:
+    from calibration.localize import locate_block
+
+    def locate(image: Any) -> Any:
+        return locate_block(image, calib, model)
+
+    return locate
+
+
+def _run_config(path: Path | None) -> Any:
+    from hil.run_config import RunConfigError, RunConfigFile, load_run_config
+
+    try:
+        return RunConfigFile() if path is None else load_run_config(path)
+    except RunConfigError as err:
+        raise SessionError(f"config: {err}") from err
+
+
+def _bus_config(file: Any, baud: int | None, protocol: str) -> Any:
+    from hil.bus import default_baud
+
+    if baud is None and "baudrate" not in file.given.get("bus", ()):
+        baud = default_baud(protocol)
+    return file.bus if baud is None else replace(file.bus, baudrate=baud)
+
+
+# Where the mock arm waits while its camera looks for the block (as fkdrl demo): out of the
+# view of the mock world's default camera.
+MOCK_OBSERVE_POSES: dict[str, tuple[float, ...]] = {
+    "arm4": (0.0, math.pi / 2, 0.0, 0.0),
+    "arm7": (0.0,) * 7,
+    "so101": (-1.57, -1.49, 0.0, 0.0, 0.0),
+}
+
+
+@dataclass
+class MockRig(Rig):
+    """The mock arm in this process (``fkdrl demo``'s world): its virtual camera, the given or
+    shipped calibration and policy, a block placed at random (``seed``) before each episode.
+    Needs the ``sim`` extra. ``realtime``: wall-clock physics (as a person watches it); False,
+    the lock-stepped mock (faster than real time)."""
+
+    model: RobotModel
+    protocol: str = "feetech"
+    policy_path: Path | None = None
+    calibration_path: Path | None = None
+    config_path: Path | None = None
+    realtime: bool = True
+    name = "mock"
+
+    def open(self, seed: int) -> RigParts:
+        from hil.bus import default_baud, open_bus
+        from hil.camera import CallableSource, ThreadedCamera
+        from hil.mock import MockRobot
+        from hil.sim.camera import default_virtual_camera
+        from policies.assets import shipped_calibration_for, shipped_policy_for
+        from policies.targets import sample_blocks
+        from policies.task import ReachTask
+
+        model = self.model
+        policy_path = self.policy_path or shipped_policy_for(model.name)
+        if policy_path is None or not Path(policy_path).is_file():
+            raise SessionError(f"no {model.name} policy is shipped with this installation; "
+                               "give a policy file (an fkdrl export)")
+        cal_path = self.calibration_path or shipped_calibration_for(model.name)
+        if cal_path is None:
+            raise SessionError(f"no {model.name} calibration is shipped with this "
+                               "installation; give one (fkdrl calibrate wizard --mock)")
+        policy = _load_policy(Path(policy_path), model)
+        calib = _load_calibration(Path(cal_path), model, camera=True)
+        file = _run_config(self.config_path)
+        cfg = file.runner
+        # The virtual camera needs the arm out of its view and renders slowly on a CPU: the
+        # demo's observation pose and frame age, unless the config file says otherwise.
+        given = file.given.get("runner", frozenset())
+        if "observe_pose" not in given:
+            cfg = replace(cfg, observe_pose=MOCK_OBSERVE_POSES.get(model.name))
+        if "max_frame_age" not in given:
+            cfg = replace(cfg, max_frame_age=2.0)
+        if "observe_timeout" not in given:
+            cfg = replace(cfg, observe_timeout=5.0)
+        task = ReachTask(model, policy.task_config)
+        mock = MockRobot(model, self.protocol, seed=seed, realtime=self.realtime)
+        try:
+            vcam = default_virtual_camera(mock.world, lock=mock.world_lock, mirror=True)
+            camera = ThreadedCamera(CallableSource(vcam.render, vcam.close),
+                                    max_age=cfg.max_frame_age, triggered=True,
+                                    name="virtual camera").start()
+            bus = open_bus(mock.url, self.protocol, model, servo_map=None,
+                           config=_bus_config(file, default_baud(self.protocol), self.protocol))
+        except BaseException:
+            mock.close()
+            raise
+        rng = np.random.default_rng(seed)
+        blocks: dict[int, tuple[float, float, float]] = {}
+
+        def place(i: int) -> None:
+            xy, yaw = sample_blocks(model, rng)
+            blocks[i] = (float(xy[0]), float(xy[1]), float(yaw))
+            with mock.world_lock:
+                mock.world.place_block(*blocks[i])
+
+        def truth(result: EpisodeResult) -> None:  # the simulator's own view of the episode
+            with mock.world_lock:
+                true_pose = mock.world.tool_pose()
+            pos, rot = task.errors(true_pose, np.array(result.target))
+            result.extra.update(
+                true_pos_error=float(pos), true_rot_error=float(rot),
+                true_success=bool(task.success(task.distance(true_pose,
+                                                             np.array(result.target)))),
+                block_true=list(blocks.get(result.index, ())))
+
+        return RigParts(
+            model=model, policy=policy, bus=bus, config=cfg, safety=file.safety,
+            camera=camera, locator=_locator(calib, model), observer=_observer(calib, cfg.judge),
+            task=task, calibration=calib, before_episode=place, after_episode=truth,
+            skip_refused=True, close=mock.close,
+            meta={"rig": "mock", "protocol": self.protocol, "seed": seed,
+                  "calibration": _file_ref(Path(cal_path)),
+                  "config_file": _file_ref(file.path), "bus": bus.config.as_dict()})
+
+
+@dataclass
+class HardwareRig(Rig):
+    """An arm on a servo port (``fkdrl run``): ``port`` (a path or pyserial URL), its
+    ``protocol`` and ``baud``; the block located by ``camera`` (a device index, a file, or
+    ``None``) through the calibration, or a fixed ``target`` pose ``(6,)`` (m, rad)."""
+
+    model: RobotModel
+    port: str
+    protocol: str
+    policy_path: Path
+    calibration_path: Path | None = None
+    camera: str | None = None
+    target: tuple[float, ...] | None = None
+    baud: int | None = None
+    config_path: Path | None = None
+    name = "hardware"
+
+    def open(self, seed: int) -> RigParts:
+        del seed  # the blocks lie where a person put them
+        from hil.bus import open_bus
+        from hil.camera import CameraError, ThreadedCamera, open_source
+        from hil.errors import PortOpenError, ServoBusError
+
+        model = self.model
+        if self.target is None and self.camera is None:
+            raise SessionError("give a target pose or a camera (with a calibration) to "
+                               "locate the block")
+        if self.camera is not None and self.calibration_path is None:
+            raise SessionError("a camera needs a calibration (intrinsics and extrinsics)")
+        policy = _load_policy(self.policy_path, model)
+        calib = None if self.calibration_path is None else _load_calibration(
+            self.calibration_path, model, camera=self.camera is not None)
+        file = _run_config(self.config_path)
+        cfg = file.runner
+        try:
+            bus = open_bus(self.port, self.protocol, model,
+                           servo_map=getattr(calib, "servo_map", None),
+                           config=_bus_config(file, self.baud, self.protocol))
+        except PortOpenError as err:
+            raise SessionError(str(err)) from err
+        except (ServoBusError, ValueError) as err:
+            raise SessionError(f"cannot open {self.port!r}: {err}") from err
+        camera = locator = observer = None
+        try:
+            if self.camera is not None:
+                observer = _observer(calib, cfg.judge)
+                try:
+                    camera = ThreadedCamera(open_source(self.camera), fps=15.0,
+                                            max_age=cfg.max_frame_age).start()
+                except CameraError as err:
+                    raise SessionError(str(err)) from err
+                if self.target is None:
+                    locator = _locator(calib, model)
+            elif cfg.judge == "camera":
+                raise SessionError("judge camera needs a camera to see the tool")
+        except BaseException:
+            bus.close()
+            raise
+        return RigParts(
+            model=model, policy=policy, bus=bus, config=cfg, safety=file.safety, camera=camera,
+            locator=locator, observer=observer, calibration=calib,
+            target=None if self.target is None else np.array(self.target, dtype=float),
+            meta={"rig": "hardware", "port": self.port, "protocol": self.protocol,
+                  "calibration": _file_ref(self.calibration_path),
+                  "config_file": _file_ref(file.path), "bus": bus.config.as_dict()})
+
+
+def _file_ref(path: Path | None) -> dict[str, str] | None:
+    return None if path is None else {"path": str(path), "sha256": sha256_file(path)}
+
+
+# -- the tap on the recording -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TickView:
+    """The newest tick: the runner's row (``q``, ``command`` in rad; ``p_e``, ``p_g`` (m, rad,
+    base frame); ``t`` and the ``t_<phase>`` durations in s; see
+    :class:`policies.episodes.Tick`), the camera frame it noted (or ``None``) and the
+    episode it belongs to."""
+
+    episode: int
+    row: dict[str, Any]
+    frame: Frame | None
+
+
+class TickTap:
+    """What the recorder tells the session, called on the loop's thread: cheap and
+    non-blocking (see the module docstring)."""
+
+    def __init__(self, events: EventLog, every_s: float,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.events = events
+        self.latest: LatestSlot[TickView] = LatestSlot()
+        self.every_s = every_s
+        self.clock = clock
+        self._next = 0.0
+        self._last_t: float | None = None
+        self._lock = threading.Lock()
+        self._periods: collections.deque[float] = collections.deque(maxlen=PERIODS_KEPT)
+        self.finished: list[dict[str, Any]] = []
+
+    def episode_started(self, index: int, info: dict[str, Any]) -> None:
+        self._last_t = None  # the ticks between episodes (going home) are not recorded
+        self.events.publish("episode_started", {"index": index, **info})
+
+    def tick(self, episode: int, row: dict[str, Any], frame: Frame | None) -> None:
+        t = row.get("t")
+        if isinstance(t, float):
+            if self._last_t is not None:
+                with self._lock:
+                    self._periods.append(t - self._last_t)
+            self._last_t = t
+        self.latest.put(TickView(episode, row, frame))
+        now = self.clock()
+        if now >= self._next:
+            self._next = now + self.every_s
+            self.events.publish("tick", row)
+
+    def episode_finished(self, index: int, status: str, summary: dict[str, Any],
+                         cause: str | None, rows: int) -> None:
+        entry = {"index": index, "status": status, "cause": cause, "rows": rows,
+                 "summary": summary}
+        self.finished.append(entry)
+        self.events.publish("episode_finished", entry)
+
+    def periods(self) -> list[float]:
+        """The recent tick periods (s), oldest first: a copy."""
+        with self._lock:
+            return list(self._periods)
+
+
+class ObservedEpisodeWriter(EpisodeWriter):
+    """An episode writer that also shows each row to a :class:`TickTap`."""
+
+    def __init__(self, run: RunRecorder, index: int, info: dict[str, Any], *, tap: TickTap,
+                 **kwargs: Any) -> None:
+        super().__init__(run, index, info, **kwargs)
+        self.tap = tap
+
+    def append(self, row: Any, frame: Frame | None = None) -> None:
+        super().append(row, frame)
+        if isinstance(row, dict):
+            self.tap.tick(self.index, row, frame)
+
+    def close(self, status: str, summary: Any = None, cause: str | None = None) -> Path:
+        was_closed = self.closed
+        path = super().close(status, summary, cause)
+        if not was_closed:
+            self.tap.episode_finished(self.index, status, dict(summary or {}), cause, self.rows)
+        return path
+
+
+class ObservedRecorder(RunRecorder):
+    """A :class:`~hil.recorder.RunRecorder` whose episodes show their rows to ``tap``."""
+
+    def __init__(self, directory: Path, n_joints: int, metadata: dict[str, Any], *,
+                 tap: TickTap, video: bool = True) -> None:
+        super().__init__(directory, n_joints, metadata, video=video)
+        self.tap = tap
+
+    def episode(self, index: int, info: Any = None, *,
+                clock: Callable[[], float] | None = None) -> EpisodeWriter:
+        writer = ObservedEpisodeWriter(self, index, dict(info or {}), tap=self.tap,
+                                       flush_every=self.flush_every,
+                                       flush_interval=self.flush_interval,
+                                       clock=clock or self.clock, video=self.video)
+        self.tap.episode_started(index, dict(info or {}))
+        return writer
+
+
+# -- the session ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """What one run does: ``episodes`` reach episodes, ``seed`` of the mock's block
+    placements, going home after each, and the camera's frames stored in the recording."""
+
+    episodes: int = 10
+    seed: int = 0
+    return_home: bool = True
+    video: bool = True
+    torque_off_at_end: bool = False
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.episodes <= 10_000:
+            raise ValueError(f"episodes must be in [1, 10000], got {self.episodes!r}")
+
+
+def servo_gains(bus: Any, model: RobotModel) -> dict[str, int] | None:
+    """The P register of each joint's servo (joint name -> value), read once before the run;
+    ``None`` where the family has no P register (Feetech only) or it could not be read (the
+    sag under a load goes as 1/P: a recording says which loop it was made with)."""
+    from hil.errors import ServoBusError
+
+    profile = getattr(bus, "profile", None)
+    reg = getattr(getattr(profile, "table", None), "P_COEFFICIENT", None)
+    if reg is None or getattr(profile, "bus_kind", "") != "register":
+        return None
+    try:
+        values = bus.sync_read_register(reg, [s.id for s in model.servos])
+    except (ServoBusError, ValueError):
+        return None
+    return {s.joint: int(values[s.id]) for s in model.servos}
+
+
+def close_bus(bus: Any, runner: PolicyRunner) -> bool:
+    """Close the servo port at the end of a run; a failure is recorded as a safe stop of the
+    runner (nothing more can be done on a port that will not close). Whether it closed."""
+    port_failures: tuple[type[Exception], ...] = (*BUS_FAILURES, OSError)
+    try:
+        bus.close()
+    except PROGRAMMING_ERRORS:
+        raise
+    except port_failures as err:
+        runner.safe_stop(f"closing the port failed: {type(err).__name__}: {err}",
+                         bus_alive=False)
+        return False
+    return True
+
+
+class RunSession:
+    """One run of ``plan`` on ``rig``, recorded into ``out``; see the module docstring.
+
+    :meth:`start` it, follow :meth:`status`, :attr:`events` and :meth:`latest_tick`,
+    :meth:`stop` it, :meth:`join` it. One session is one run."""
+
+    def __init__(self, rig: Rig, plan: RunPlan, out: Path, *,
+                 tick_event_hz: float = TICK_EVENT_HZ, events: EventLog | None = None,
+                 verb: str = "ui") -> None:
+        self.rig = rig
+        self.plan = plan
+        self.out = Path(out)
+        self.verb = verb
+        self.events = events or EventLog()
+        self.tap = TickTap(self.events, 1.0 / tick_event_hz)
+        self.stop_request = StopRequest()
+        self.runner: PolicyRunner | None = None
+        self.parts: RigParts | None = None
+        self.summary: dict[str, Any] | None = None
+        self.error: str | None = None
+        self._state = IDLE
+        self._started_at: float | None = None
+        self._thread: threading.Thread | None = None
+
+    # -- control ------------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise SessionError("this session was already started; one session is one run")
+        self._set_state(STARTING)
+        self._started_at = time.monotonic()
+        self._thread = threading.Thread(target=self._main, name="fkdrl-run", daemon=True)
+        self._thread.start()
+
+    def stop(self, reason: str = "stop requested") -> None:
+        """Ask the loop to stop safely at its next tick (the runner's stop request)."""
+        if self._state in ENDED or self.stop_request.is_set():
+            return
+        self.stop_request.request(reason)
+        self._set_state(STOPPING)
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for the run to end; whether it has."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+        return self._state in ENDED or self._thread is None
+
+    def run(self) -> dict[str, Any]:
+        """Start and wait: the run on the caller's thread's behalf; returns :meth:`status`."""
+        self.start()
+        self.join()
+        return self.status()
+
+    # -- what observers read --------------------------------------------------------------
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    @property
+    def ended(self) -> bool:
+        return self._state in ENDED
+
+    def latest_tick(self) -> TickView | None:
+        return self.tap.latest.get()
+
+    def latest_frame(self) -> Frame | None:
+        """The camera's newest frame (also between episodes), else the newest tick's."""
+        parts = self.parts
+        camera = None if parts is None else parts.camera
+        if camera is not None:
+            frame: Frame | None = camera.peek()
+            if frame is not None:
+                return frame
+        view = self.latest_tick()
+        return None if view is None else view.frame
+
+    def episodes(self) -> list[dict[str, Any]]:
+        """The episodes finished so far (complete or stopped), in order."""
+        return list(self.tap.finished)
+
+    def loop_timing(self) -> dict[str, Any]:
+        """The recent tick periods: rate, and jitter (the period's distance from the
+        requested one) p50/p99, in s."""
+        periods = np.array(self.tap.periods(), dtype=float)
+        runner = self.runner
+        requested = runner.config.rate_hz if runner is not None else None
+        out: dict[str, Any] = {"requested_hz": requested, "ticks": int(periods.size)}
+        if periods.size and requested:
+            jitter = np.abs(periods - 1.0 / requested)
+            out.update(period_median_s=float(np.median(periods)),
+                       achieved_hz=float(1.0 / np.mean(periods)),
+                       jitter_p50_s=float(np.percentile(jitter, 50)),
+                       jitter_p99_s=float(np.percentile(jitter, 99)))
+        return out
+
+    def status(self) -> dict[str, Any]:
+        episodes = self.episodes()
+        view = self.latest_tick()
+        frame = self.latest_frame()
+        runner = self.runner
+        return {
+            "state": self._state, "rig": self.rig.name,
+            "robot": None if self.parts is None else self.parts.model.name,
+            "episodes_planned": self.plan.episodes, "episodes_done": len(episodes),
+            "successes": sum(1 for e in episodes if e["summary"].get("success")),
+            "episode": None if view is None else view.episode,
+            "elapsed_s": None if self._started_at is None else
+            time.monotonic() - self._started_at,
+            "stop_requested": self.stop_request.reason or None,
+            "safe_stops": [] if runner is None else list(runner.stops),
+            "error": self.error, "recording": str(self.out),
+            "frame_seq": None if frame is None else frame.seq,
+            "tick": None if view is None else view.row.get("tick"),
+            "last_event": self.events.last_seq,
+            "loop": self.loop_timing(), "summary": self.summary,
+        }
+
+    # -- the run, on its thread ------------------------------------------------------------
+
+    def _set_state(self, state: str, **data: Any) -> None:
+        self._state = state
+        self.events.publish("state", {"state": state, **data})
+
+    def _main(self) -> None:
+        try:
+            state = self._run()
+        except SessionError as err:
+            self.error = str(err)
+            state = REFUSED
+        except BaseException as err:  # a bug: the runner stopped the arm; say what it was
+            log.exception("the run failed")
+            self.error = f"{type(err).__name__}: {err}"
+            state = FAILED
+        self._set_state(state, error=self.error)
+
+    def _run(self) -> str:
+        parts = self.parts = self.rig.open(self.plan.seed)
+        try:
+            runner = self.runner = PolicyRunner(
+                parts.bus, parts.model, parts.policy, config=parts.config,
+                safety=parts.safety, camera=parts.camera, locator=parts.locator,
+                task=parts.task, observer=parts.observer, stop=self.stop_request)
+        except BaseException:
+            self._close_parts(parts)
+            raise
+        if self._state == STARTING:
+            self._set_state(RUNNING)
+        outcome = SessionOutcome()
+        recorder = None
+        try:
+            recorder = runner.recorder = ObservedRecorder(
+                self.out, parts.model.n_joints, self._metadata(parts), tap=self.tap,
+                video=self.plan.video)
+            run_lifecycle(runner, self.plan.episodes, target=parts.target,
+                          before_episode=parts.before_episode,
+                          after_episode=parts.after_episode,
+                          return_home=self.plan.return_home,
+                          skip_refused=parts.skip_refused,
+                          torque_off_at_end=self.plan.torque_off_at_end, outcome=outcome)
+        finally:
+            port_ok = self._close_parts(parts, runner)
+            summary = summarize(outcome.results, runner, outcome.refused)
+            summary["recording"] = str(self.out)
+            summary["per_episode"] = [{"index": r.index, "status": r.status,
+                                       "steps": r.steps, "pos_error_fk_m": r.pos_error,
+                                       **{k: r.extra[k] for k in ("true_pos_error",
+                                                                  "true_success")
+                                          if k in r.extra}}
+                                      for r in outcome.results]
+            if recorder is not None:
+                recorder.finish(summary)
+            from hil.recorder import _clean
+
+            self.summary = _clean(summary)
+        if isinstance(outcome.refusal, SafetyError):
+            self.error = f"not enabling torque: {outcome.refusal}"
+            return REFUSED
+        if outcome.refusal is not None:
+            self.error = f"target refused: {outcome.refusal}"
+            return REFUSED
+        return STOPPED if outcome.stop is not None or not port_ok else FINISHED
+
+    def _close_parts(self, parts: RigParts, runner: PolicyRunner | None = None) -> bool:
+        if parts.camera is not None:
+            parts.camera.stop()
+        try:
+            if runner is not None:
+                return close_bus(parts.bus, runner)
+            parts.bus.close()
+            return True
+        finally:
+            parts.close()
+
+    def _metadata(self, parts: RigParts) -> dict[str, Any]:
+        policy = parts.policy
+        return {
+            "robot": {"name": parts.model.name, "sha256": parts.model.sha256,
+                      "source": parts.model.source, "joints": list(parts.model.joint_names)},
+            "policy": {"path": str(policy.path), "sha256": sha256_file(policy.path),
+                       "metadata": policy.metadata.to_props()},
+            "runner": asdict(parts.config), "safety": asdict(parts.safety),
+            "argv": sys.argv[1:], "verb": self.verb,
+            "servo_p_gain": servo_gains(parts.bus, parts.model),
+            "plan": asdict(self.plan), **parts.meta,
+        }

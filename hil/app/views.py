@@ -1,0 +1,137 @@
+"""Pictures of a run for a person: the camera's frame with the block, the target and the tool
+drawn where the calibrated camera sees them, and a zoomed inset at the target so a miss of a
+few millimetres shows (a whole frame shows a 10 mm miss like a 0.5 mm success).
+
+Pure functions over images (BGR ``uint8``) and the runner's tick rows; they run on the
+reader's thread, never on the control loop's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+GREEN, MAGENTA, CYAN, YELLOW = (0, 200, 0), (255, 0, 255), (255, 255, 0), (0, 220, 255)
+INSET_HALF_PX = 24
+"""Half the side (px) of the frame's square around the target that the inset enlarges."""
+INSET_SCALE = 4
+
+
+def _pixel(det: Mapping[str, Any] | None) -> tuple[float, float] | None:
+    """The block's pixel in a detection dict (the locators name it differently)."""
+    if not det:
+        return None
+    uv = det.get("pixel") or det.get("center_px") or det.get("uv")
+    if uv is None and "u" in det and "v" in det:
+        uv = (det["u"], det["v"])
+    if uv is None or len(uv) < 2:
+        return None
+    u, v = float(uv[0]), float(uv[1])
+    return (u, v) if math.isfinite(u) and math.isfinite(v) else None
+
+
+def _points(row: Mapping[str, Any] | None) -> dict[str, Sequence[float]]:
+    """The base-frame positions (m) a tick row holds: target, tool by FK, tool seen."""
+    out: dict[str, Sequence[float]] = {}
+    for key, name in (("p_g", "target"), ("p_e", "tool"), ("p_obs", "seen")):
+        value = None if row is None else row.get(key)
+        if value is not None and len(value) >= 3 and all(
+                isinstance(c, float | int) and math.isfinite(c) for c in value[:3]):
+            out[name] = value[:3]
+    return out
+
+
+def tool_error_m(row: Mapping[str, Any] | None) -> float | None:
+    """Distance (m) from the tool (forward kinematics of the reading) to the target."""
+    pts = _points(row)
+    if "tool" not in pts or "target" not in pts:
+        return None
+    return float(np.linalg.norm(np.subtract(pts["tool"], pts["target"])))
+
+
+def draw_run_view(image: Any, calibration: Any, row: Mapping[str, Any] | None,
+                  detection: Mapping[str, Any] | None) -> Any:
+    """A copy of ``image`` with the located block (green cross), the target (magenta ring),
+    the tool by forward kinematics (cyan dot) and as the camera saw it (yellow ring), a
+    zoomed inset at the target, and the tool's error in a band below."""
+    import cv2
+
+    img = np.ascontiguousarray(image).copy()
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    uv_block = _pixel(detection)
+    if uv_block is not None:
+        u, v = round(uv_block[0]), round(uv_block[1])
+        cv2.drawMarker(img, (u, v), GREEN, cv2.MARKER_CROSS, 24, 2)
+    pixels: dict[str, tuple[int, int]] = {}
+    pts = _points(row)
+    cam = getattr(calibration, "camera", None)
+    T_base_cam = getattr(calibration, "T_base_cam", None)
+    if pts and cam is not None and T_base_cam is not None:
+        from calibration.camera import project_points
+
+        names = list(pts)
+        uv = project_points(cam, T_base_cam, [pts[n] for n in names])
+        for name, (pu, pv) in zip(names, uv, strict=True):
+            if math.isfinite(pu) and math.isfinite(pv) and abs(pu) < 1e5 and abs(pv) < 1e5:
+                pixels[name] = (round(pu), round(pv))
+    plain = img.copy()  # the inset enlarges the scene, with only its own thin marks
+    if "target" in pixels:
+        cv2.circle(img, pixels["target"], 12, MAGENTA, 2, cv2.LINE_AA)
+    if "seen" in pixels:
+        cv2.circle(img, pixels["seen"], 7, YELLOW, 2, cv2.LINE_AA)
+    if "tool" in pixels:
+        cv2.circle(img, pixels["tool"], 4, CYAN, -1, cv2.LINE_AA)
+    if "target" in pixels:
+        _inset(img, plain, pixels)
+    err = tool_error_m(row)
+    text = "tool " + ("-" if err is None else f"{err * 1e3:.1f} mm") + " from target"
+    if row is not None and row.get("episode") is not None:
+        text = f"episode {row['episode']}, step {row.get('step', '-')}: {text}"
+    band = np.full((28, img.shape[1], 3), 255, dtype=np.uint8)
+    cv2.putText(band, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1,
+                cv2.LINE_AA)
+    return np.vstack([img, band])
+
+
+def _inset(img: Any, plain: Any, pixels: Mapping[str, tuple[int, int]]) -> None:
+    """Paste, in the top-right corner of ``img``, the square around the target enlarged
+    :data:`INSET_SCALE` times, with the target and the tools marked at that scale."""
+    import cv2
+
+    h, w = plain.shape[:2]
+    r = INSET_HALF_PX
+    tu, tv = pixels["target"]
+    if not (r <= tu < w - r and r <= tv < h - r):
+        return
+    side = 2 * r * INSET_SCALE
+    if side + 8 > min(w, h):
+        return
+    crop = cv2.resize(plain[tv - r:tv + r, tu - r:tu + r], (side, side),
+                      interpolation=cv2.INTER_NEAREST)
+
+    def at(p: tuple[int, int]) -> tuple[int, int]:
+        return ((p[0] - tu + r) * INSET_SCALE, (p[1] - tv + r) * INSET_SCALE)
+
+    cv2.drawMarker(crop, at(pixels["target"]), MAGENTA, cv2.MARKER_CROSS, 40, 1)
+    if "seen" in pixels:
+        cv2.circle(crop, at(pixels["seen"]), 10, YELLOW, 2, cv2.LINE_AA)
+    if "tool" in pixels:
+        cv2.circle(crop, at(pixels["tool"]), 5, CYAN, -1, cv2.LINE_AA)
+    x0, y0 = w - side - 4, 4
+    img[y0:y0 + side, x0:x0 + side] = crop
+    cv2.rectangle(img, (x0 - 1, y0 - 1), (x0 + side, y0 + side), MAGENTA, 1)
+    cv2.putText(img, f"x{INSET_SCALE}", (x0 + 4, y0 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                MAGENTA, 1, cv2.LINE_AA)
+
+
+def encode_jpeg(image: Any, quality: int = 80) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("the frame could not be encoded as JPEG")
+    return bytes(buf)
