@@ -62,6 +62,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "hil.cli.calibrate",
     "hil.cli.finetune",
     "hil.cli.improve",
+    "hil.cli.ui",
 )
 
 EXIT_BUG = 1
@@ -610,6 +611,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "sim": ("pybullet", "gymnasium"),
     "train": ("torch", "onnx", "gymnasium"),
     "plot": ("matplotlib",),
+    "ui": ("fastapi", "uvicorn"),
 }
 """The top-level modules each extra of pyproject.toml brings (``pip install
 'fkdrl-hil[sim]'``). The runtime alone (numpy, pyserial, OpenCV, onnxruntime) runs the robot;

@@ -1,0 +1,145 @@
+"""``fkdrl ui``: the local web page (Run, Recordings) on the mock or on an arm.
+
+The page and its ``/api/...`` drive :mod:`hil.app` (docs/ui.md); this module only parses the
+options, builds the rig and serves. Needs the ``ui`` extra (FastAPI, uvicorn); ``--mock``
+also the ``sim`` extra.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import secrets
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from hil.cli import (
+    SEED,
+    CliError,
+    baud_arg,
+    calibration_file,
+    floats,
+    integer,
+    policy_file,
+    robot_arg,
+)
+
+if TYPE_CHECKING:
+    from hil.app.session import HardwareRig, MockRig
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from hil.bus.profiles import PROTOCOLS
+
+    ui = subparsers.add_parser(
+        "ui", help="a local web page: watch a run live and stop it, browse recordings",
+        description="Serves the Run page (the live camera with block, target and tool drawn, "
+                    "joints commanded against measured, the tool's error, loop timing, a "
+                    "Stop button that takes the runner's safe stop, the episodes as they "
+                    "finish) and the Recordings page (episodes, plots, diagnosis), with the "
+                    "same state as JSON under /api/. Bound to 127.0.0.1; any other address "
+                    "needs a token (--token, or one generated and printed once). Needs the "
+                    "ui extra: pip install 'fkdrl-hil[ui]'.")
+    ui.add_argument("--robot", type=robot_arg, default=None, help="robot (default arm4)")
+    where = ui.add_argument_group("the arm: --mock, or a servo port (as fkdrl run)")
+    where.add_argument("--mock", action="store_true",
+                       help="the mock arm and its virtual camera in this process, blocks placed "
+                            "at random (as fkdrl demo; needs the sim extra)")
+    where.add_argument("--port-device", metavar="PORT",
+                       help="serial port or pyserial URL of the servo bus (fkdrl run's --port)")
+    where.add_argument("--protocol", default=None, choices=PROTOCOLS,
+                       help="servo protocol (default: the robot's servo family)")
+    where.add_argument("--baud", type=baud_arg, default=None,
+                       help="baud rate (default: the family's usual one)")
+    where.add_argument("--camera", help="camera: device index, image/folder/video path "
+                                        "(locates the block; needs --calibration)")
+    where.add_argument("--target", type=floats(6), metavar="X,Y,Z,HEADING,PITCH,ROLL",
+                       help="fixed target pose in the base frame (m, rad) instead of the camera")
+    ui.add_argument("--policy", type=policy_file,
+                    help="policy file or shipped name (default: the robot's shipped policy)")
+    ui.add_argument("--calibration", type=calibration_file,
+                    help="calibration file or shipped name (default with --mock: the robot's "
+                         "shipped one)")
+    ui.add_argument("--config", type=Path, metavar="YAML",
+                    help="run settings: sections runner, safety, bus (see docs/runner.md)")
+    ui.add_argument("--seed", type=SEED, default=0,
+                    help="seed of the mock's block placements (each run the next seed)")
+    ui.add_argument("--runs", type=Path, default=Path("runs"), metavar="DIR",
+                    help="folder each run is recorded in (ui-TIME) and the Recordings page "
+                         "lists")
+    web = ui.add_argument_group("the web server")
+    web.add_argument("--host", default=DEFAULT_HOST,
+                     help="address to listen on; any but the loopback needs a token")
+    web.add_argument("--port", type=integer(1, 65535), default=DEFAULT_PORT,
+                     help="HTTP port of the page")
+    web.add_argument("--token", help="the token every request must carry (default on a "
+                                     "non-loopback address: one generated and printed once)")
+    ui.set_defaults(func=cmd_ui, extra="ui")
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _rig(args: argparse.Namespace) -> MockRig | HardwareRig:
+    from hil.app.session import HardwareRig, MockRig
+    from policies.assets import shipped_policy_for
+    from policies.robot import load_robot
+
+    model = args.robot or load_robot("arm4")
+    protocol = args.protocol or model.servos[0].family
+    if args.mock:
+        if args.port_device or args.camera or args.target:
+            raise CliError("--mock runs the mock arm and its virtual camera: leave out "
+                           "--port-device, --camera and --target")
+        import pybullet  # noqa: F401 - refused here, naming the sim extra, not in the page
+
+        return MockRig(model, protocol=protocol, policy_path=args.policy,
+                       calibration_path=args.calibration, config_path=args.config)
+    if not args.port_device:
+        raise CliError("give --mock, or --port-device PORT (the servo bus, as fkdrl run's "
+                       "--port)")
+    policy = args.policy or shipped_policy_for(model.name)
+    if policy is None:
+        raise CliError(f"no {model.name} policy is shipped: give --policy FILE")
+    if args.target is None and args.camera is None:
+        raise CliError("give --target, or --camera (with --calibration) to locate the block")
+    if args.camera is not None and args.calibration is None:
+        raise CliError("--camera needs --calibration (camera intrinsics and extrinsics)")
+    return HardwareRig(model, port=args.port_device, protocol=protocol,
+                       policy_path=Path(policy), calibration_path=args.calibration,
+                       camera=args.camera, baud=args.baud, config_path=args.config,
+                       target=None if args.target is None else tuple(args.target))
+
+
+def cmd_ui(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from hil.app.controller import RunController
+    from hil.ui.server import create_app
+
+    token = args.token
+    if token is None and not _loopback(args.host):
+        token = secrets.token_urlsafe(16)
+    rig = _rig(args)
+    controller = RunController(rig, args.runs, seed=args.seed)
+    app = create_app(controller, token=token)
+    shown = f"[{args.host}]" if ":" in args.host else args.host
+    url = f"http://{shown}:{args.port}/run" + (f"?token={token}" if token else "")
+    print(f"fkdrl ui: {rig.name} {rig.model.name} at {url}", flush=True)
+    print("fkdrl ui: Ctrl-C ends the server (a run going stops safely first)",
+          file=sys.stderr, flush=True)
+    server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port,
+                                           log_level="warning", access_log=False))
+    server.run()
+    controller.shutdown()
+    return 0

@@ -1,0 +1,213 @@
+"""The web face: routes that only translate HTTP to the application layer (docs/ui.md).
+
+Access: bound to 127.0.0.1, the server answers only requests addressed to the local host
+(a page elsewhere cannot reach it by rebinding a name to 127.0.0.1); on any other address it
+needs the token (``Authorization: Bearer``, the ``X-Fkdrl-Token`` header, or ``?token=`` once,
+which sets a cookie for the page). A request that changes something (``POST``) must send
+JSON: a form on another site cannot, without a cross-origin preflight this server never
+grants.
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, HTTPException, Request, Response
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
+
+from hil.app import recordings
+from hil.app.controller import RunController
+from hil.app.session import SessionError
+from hil.app.views import draw_run_view, encode_jpeg, tool_error_m
+from hil.recorder import _clean
+from policies.episodes import RecordingError
+
+STATIC = Path(__file__).parent / "static"
+TOKEN_COOKIE = "fkdrl_token"
+LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "[::1]", "::1", "testserver"})
+"""Host names a token-less server answers to (``testserver``: Starlette's test client)."""
+EVENTS_WAIT_MAX_S = 5.0
+
+
+class StartRun(BaseModel):
+    episodes: int = Field(10, ge=1, le=10_000)
+
+
+def _host(request: Request) -> str:
+    host = request.headers.get("host", "")
+    if host.startswith("["):
+        return host.split("]")[0] + "]"
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+def _given_token(request: Request) -> str:
+    auth = request.headers.get("authorization", "")
+    if auth.lower().startswith("bearer "):
+        return auth[7:].strip()
+    return (request.headers.get("x-fkdrl-token") or request.cookies.get(TOKEN_COOKIE)
+            or request.query_params.get("token") or "")
+
+
+def create_app(controller: RunController, *, token: str | None = None,
+               runs_root: Path | None = None) -> FastAPI:
+    """The application: pages, ``/api/...`` and the access rule above. ``token``: ``None``
+    answers the local host only; otherwise every request must carry it. ``runs_root``: the
+    folder the Recordings page lists (default the controller's)."""
+    root = Path(runs_root or controller.runs_root)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        controller.shutdown()  # the arm stops safely and the recording gets its summary
+
+    app = FastAPI(title="fkdrl ui", lifespan=lifespan, docs_url=None, redoc_url=None,
+                  openapi_url=None)
+
+    @app.middleware("http")
+    async def access(request: Request,
+                     call_next: Callable[[Request], Awaitable[Response]]) -> Response:
+        if token is None:
+            if _host(request) not in LOCAL_HOSTS:
+                return JSONResponse({"detail": "this server answers the local host only"},
+                                    status_code=403)
+        elif not hmac.compare_digest(_given_token(request).encode(), token.encode()):
+            return JSONResponse({"detail": "a token is needed (?token=... or "
+                                           "Authorization: Bearer ...)"}, status_code=401)
+        if request.method == "POST" and not request.headers.get(
+                "content-type", "").startswith("application/json"):
+            return JSONResponse({"detail": "send JSON (Content-Type: application/json)"},
+                                status_code=415)
+        response = await call_next(request)
+        if token is not None and request.query_params.get("token"):
+            response.set_cookie(TOKEN_COOKIE, token, httponly=True, samesite="strict")
+        response.headers["Cache-Control"] = "no-store"
+        return response
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    # -- pages ------------------------------------------------------------------------------
+
+    @app.get("/", include_in_schema=False)
+    def index() -> RedirectResponse:
+        return RedirectResponse("/run")
+
+    @app.get("/run", include_in_schema=False)
+    def run_page() -> FileResponse:
+        return FileResponse(STATIC / "run.html")
+
+    @app.get("/recordings", include_in_schema=False)
+    def recordings_page() -> FileResponse:
+        return FileResponse(STATIC / "recordings.html")
+
+    # -- the run ----------------------------------------------------------------------------
+
+    @app.get("/api/status")
+    def status() -> Any:
+        return _clean(controller.status())
+
+    @app.post("/api/run")
+    def start(body: StartRun) -> Any:
+        try:
+            controller.start(body.episodes)
+        except SessionError as err:
+            raise HTTPException(409, str(err)) from err
+        return _clean(controller.status())
+
+    @app.post("/api/run/stop")
+    def stop() -> Any:
+        stopping = controller.stop("Stop pressed on the page")
+        return {"stopping": stopping, **_clean(controller.status())}
+
+    @app.get("/api/episodes")
+    def episodes() -> Any:
+        session = controller.session
+        return _clean([] if session is None else session.episodes())
+
+    @app.get("/api/snapshot")
+    def snapshot() -> Any:
+        """The newest tick: joints commanded and measured (rad), the tool's error to the
+        target (m), the tick's phases (s)."""
+        session = controller.session
+        view = None if session is None else session.latest_tick()
+        if view is None:
+            raise HTTPException(404, "no tick yet")
+        row = view.row
+        return _clean({
+            "episode": view.episode, "step": row.get("step"), "tick": row.get("tick"),
+            "t": row.get("t"), "q": row.get("q"), "command": row.get("command"),
+            "joints": list(session.parts.model.joint_names) if session and session.parts
+            else None,
+            "p_e": row.get("p_e"), "p_g": row.get("p_g"), "p_obs": row.get("p_obs"),
+            "tool_error_m": tool_error_m(row), "d": row.get("d"), "fault": row.get("fault"),
+            "frame_seq": row.get("frame_seq"),
+            "phases_s": {k[2:]: v for k, v in row.items()
+                         if k.startswith("t_") and isinstance(v, float) and math.isfinite(v)},
+            "loop": session.loop_timing() if session else None})
+
+    @app.get("/api/events")
+    def events(since: int = 0, wait: float = 0.0) -> Any:
+        found, dropped = controller.events.since(
+            since, timeout=min(max(wait, 0.0), EVENTS_WAIT_MAX_S))
+        return _clean({"events": [e.as_dict() for e in found], "dropped": dropped,
+                       "last": controller.events.last_seq})
+
+    @app.get("/api/frame.jpg")
+    def frame() -> Response:
+        """The camera's newest frame, the block, target and tool drawn (JPEG, encoded here on
+        the server's thread, never on the loop's)."""
+        session = controller.session
+        fr = None if session is None else session.latest_frame()
+        if session is None or fr is None:
+            raise HTTPException(404, "no camera frame yet")
+        view = session.latest_tick()
+        row = None if view is None else {**view.row, "episode": view.episode}
+        runner = session.runner
+        parts = session.parts
+        image = draw_run_view(fr.image, None if parts is None else parts.calibration, row,
+                              None if runner is None else runner.last_detection)
+        return Response(encode_jpeg(image), media_type="image/jpeg",
+                        headers={"X-Frame-Seq": str(fr.seq)})
+
+    # -- recordings -------------------------------------------------------------------------
+
+    def _recording(fn: Callable[[], Any]) -> Any:
+        try:
+            return fn()
+        except recordings.RecordingNotFound as err:
+            raise HTTPException(404, str(err)) from err
+        except RecordingError as err:
+            raise HTTPException(422, str(err)) from err
+
+    @app.get("/api/recordings")
+    def recording_list() -> Any:
+        return _clean(recordings.list_recordings(root))
+
+    @app.get("/api/recordings/{name:path}/episodes/{index}/plot.png")
+    def episode_plot(name: str, index: int) -> Response:
+        try:
+            png = _recording(lambda: recordings.episode_plot_png(root, name, index))
+        except ModuleNotFoundError as err:
+            raise HTTPException(501, f"plots need matplotlib: pip install "
+                                     f"'fkdrl-hil[plot]' ({err.name} is not installed)") from err
+        except Exception as err:  # the episode cannot be drawn (no ticks): say why
+            if isinstance(err, HTTPException):
+                raise
+            raise HTTPException(422, f"episode {index} not plotted: {err}") from err
+        return Response(png, media_type="image/png")
+
+    @app.get("/api/recordings/{name:path}/diagnose")
+    def recording_diagnosis(name: str) -> Any:
+        return _recording(lambda: recordings.diagnosis(root, name))
+
+    @app.get("/api/recordings/{name:path}")
+    def recording(name: str) -> Any:
+        return _recording(lambda: recordings.recording_summary(root, name))
+
+    return app
