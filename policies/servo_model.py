@@ -226,41 +226,54 @@ class ServoModel:
         p = self.params
         while self._pending and self._pending[0][0] <= self.t:
             _, self.goal, self.enabled = self._pending.popleft()
+        enabled = self.enabled
+        all_on = bool(enabled.all())
         # A limp servo's set point follows the joint; a speed limit moves it at that speed.
-        step = self.speed_limit * dt
-        self.setpoint = np.where(self.enabled, np.clip(self.goal, self.setpoint - step,
-                                                       self.setpoint + step), self.q)
+        # (The common case, every servo on and no limit, skips the arithmetic: same result.)
+        if all_on and not np.isfinite(self.speed_limit).any():
+            self.setpoint = self.goal
+        else:
+            step = self.speed_limit * dt
+            self.setpoint = np.where(enabled, np.minimum(np.maximum(
+                self.goal, self.setpoint - step), self.setpoint + step), self.q)
         tick = p.tick
         # The firmware's view: whole ticks of error.
         e = np.rint(self.setpoint / tick) - np.rint(self.q / tick)
-        e = np.where(np.abs(e) <= p.deadband_ticks, 0.0, e)
-        if self._e_prev is None:
-            self._e_prev = e
-        de = (e - self._e_prev) * (FIRMWARE_MS / dt)
-        self._e_sum = np.where(self.enabled, self._e_sum + e * (dt / FIRMWARE_MS), 0.0)
+        e[np.abs(e) <= p.deadband_ticks] = 0.0
+        drive = self.p_gain * e
+        if self.d_gain.any() or self.i_gain.any():
+            if self._e_prev is None:
+                self._e_prev = e
+            de = (e - self._e_prev) * (FIRMWARE_MS / dt)
+            self._e_sum = np.where(enabled, self._e_sum + e * (dt / FIRMWARE_MS), 0.0)
+            drive = drive + self.d_gain * de + self.i_gain * self._e_sum * 1e-3
         self._e_prev = e
-        drive = self.p_gain * e + self.d_gain * de + self.i_gain * self._e_sum * 1e-3
-        u = np.clip(p.duty_per_p_tick * drive, -self.torque_limit, self.torque_limit)
-        u = np.where(self.enabled, u, 0.0)
+        u = np.minimum(np.maximum(p.duty_per_p_tick * drive, -self.torque_limit),
+                       self.torque_limit)
+        if not all_on:
+            u = np.where(enabled, u, 0.0)
         self._u = self._u + (u - self._u) * (dt / (p.duty_lag_s + dt))
         u = self._u
-        on = self.enabled.astype(np.float64)
         tau_u = p.stall_torque * u
-        damping = on * self._damping * (p.brake + (1.0 - p.brake) * np.abs(u))
+        damping = self._damping * (p.brake + (1.0 - p.brake) * np.abs(u))
+        if not all_on:
+            damping = damping * enabled
+        w = self.w
         # Friction from the torque the gears carry (the motor's, back-EMF included).
-        tau_now = tau_u - damping * self.w
-        friction = np.where(self.enabled, p.friction_on + p.friction_load * np.abs(tau_now),
-                            p.friction_limp)
+        tau_now = tau_u - damping * w
+        friction = p.friction_on + p.friction_load * np.abs(tau_now)
+        if not all_on:
+            friction = np.where(enabled, friction, p.friction_limp)
         # Sliding, the gears lose friction_moving times that; while the motor brakes the
         # joint (its torque against the motion: the load drives the gears), friction_braking
         # times it again.
-        braking = tau_now * self.w < 0.0
-        friction = np.where(self.w != 0.0, p.friction_moving * friction
-                            * np.where(braking, p.friction_braking, 1.0), friction)
+        sliding = np.where(tau_now * w < 0.0, p.friction_moving * p.friction_braking,
+                           p.friction_moving)
+        friction = np.where(w != 0.0, friction * sliding, friction)
         j = p.armature + np.asarray(inertia, dtype=np.float64)
         c = damping + p.viscous
         # Semi-implicit: damping and Coulomb friction at the new speed.
-        w_star = self.w + dt / j * (tau_u + np.asarray(tau_ext, dtype=np.float64))
+        w_star = w + dt / j * (tau_u + np.asarray(tau_ext, dtype=np.float64))
         grip = dt / j * friction
         w_new = np.where(np.abs(w_star) <= grip, 0.0,
                          (w_star - np.sign(w_star) * grip) / (1.0 + dt * c / j))
