@@ -123,3 +123,16 @@ def test_bus_setup_writes_the_p_gain_and_the_run_metadata_reads_it() -> None:
     with MockRobot(ARM4, "dynamixel", realtime=False) as mock, \
             open_bus(mock.url, "dynamixel", ARM4) as bus:
         assert servo_gains(bus, ARM4) is None
+
+
+def test_bus_setup_cli_takes_a_p_gain(capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.cli import main
+
+    with MockRobot(SO101, faults=FaultConfig(missing=(2, 3, 4, 5, 6)), realtime=False) as mock:
+        assert main(["bus", "setup", "--robot", "so101", "--port", mock.url, "--protocol",
+                     "feetech", "--joint", "wrist_roll", "--ids", "0-8", "--from-bauds",
+                     "1000000", "--p-gain", "16"]) == 0
+    assert "-> id 5 at 1000000 baud, P 16, EEPROM locked" in capsys.readouterr().out
+    assert main(["bus", "setup", "--robot", "so101", "--port", "simservo://so101",
+                 "--protocol", "feetech", "--joint", "wrist_roll", "--p-gain", "300"]) == 2
+    assert "--p-gain takes 0-254" in capsys.readouterr().err
