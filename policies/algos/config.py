@@ -1,8 +1,14 @@
 """Run configuration of ``fkdrl train`` and its two presets.
 
-``paper``: Table 3 of the paper. One environment, actor lr 1e-4, critic lr 5e-4, gamma 0.9,
-buffer 10,000, tau 0.005, batch 32, ``T1 = 16``, ``T2 = 16``, ``P = 5``, one update per
-environment step and one per planned transition.
+``paper``: Table 3 of the paper and the schedule of its Algorithm 1 (section 2.3). One
+environment, actor lr 1e-4, critic lr 5e-4, gamma 0.9, buffer 10,000, tau 0.005, batch 32,
+``T1 = 16``, ``T2 = 16``, ``P = 5``; one update per environment step from the first batch on
+(``learning_starts = 32``: "begins to update ... after each interaction"), and one per planned
+transition; a training round is one episode (``episode_rounds``), so the ``P`` planning
+episodes follow every episode, also one that succeeds before ``T1`` steps, and they run one
+after another (``planner.sequential``), each from its own unfinished transition.
+What the paper leaves open, and the value chosen, is listed in docs/results.md ("The paper's
+protocol").
 
 ``fast``: designed for a small CPU. 32 FK environments stepped as one numpy batch, batch 256,
 learning rates 1e-3, a 200,000-transition buffer, one update per batched environment step
@@ -150,6 +156,9 @@ class TrainConfig:
     planner: PlanningConfig = field(default_factory=PlanningConfig)
     planning: bool = False
     update_matched: bool = False
+    episode_rounds: bool = False
+    """A training round (``T1`` steps, then the planning episodes) ends with the episode, as
+    in Algorithm 1; otherwise a round is always ``T1`` batched steps (one environment)."""
     hidden: tuple[int, ...] = (256, 256)
     actor_lr: float = 1e-4
     critic_lr: float = 5e-4
@@ -205,9 +214,17 @@ class TrainConfig:
             # smaller than that never would.
             raise ConfigError(f"learning_starts must be <= buffer_size ({self.buffer_size:,}), "
                               f"got {self.learning_starts:,}")
+        for name, flag in (("episode_rounds", self.episode_rounds),
+                           ("planner.sequential", self.planner.sequential)):
+            if not isinstance(flag, bool):
+                raise ConfigError(f"{name} must be true or false, got {flag!r:.40}")
         if self.env == "pybullet" and self.num_envs != 1:
             raise ConfigError(f"num_envs must be 1 in the pybullet env (one simulated robot), "
                               f"got {self.num_envs:,}")
+        if self.episode_rounds and self.num_envs != 1:
+            # With a batch of environments the episodes end at different steps: a round
+            # cannot end with "the" episode.
+            raise ConfigError(f"episode_rounds needs num_envs = 1, got {self.num_envs:,}")
 
     @property
     def rule(self) -> str:
@@ -243,12 +260,22 @@ class TrainConfig:
             raise ConfigError(f"config: {err}") from err
 
 
+PAPER_EVAL_EVERY = 8_000
+"""Environment steps between the paper preset's evaluations: 500 full-length episodes (0.4 % of
+the paper's 120,000), so the episode at which a run first meets its criterion is known to that
+much, and a run to the cap evaluates 240 times. An evaluation (200 episodes of the FK model in
+one batch) took 0.02-0.04 s on arm4 beside about 50 s for the 8,000 updates before it, and the
+metrics of a whole run stay a few tens of kB (docs/results.md, "The paper's protocol")."""
+
 PRESETS: dict[str, dict[str, Any]] = {
+    # Table 3 and Algorithm 1; docs/results.md, "The paper's protocol", gives each value's
+    # source (the paper, or why it was chosen where the paper says nothing).
     "paper": {
         "actor_lr": 1e-4, "critic_lr": 5e-4, "gamma": 0.9, "buffer_size": 10_000, "tau": 0.005,
-        "batch_size": 32, "num_envs": 1, "updates_per_step": 1.0, "learning_starts": 256,
-        "eval_every": 2_000,
-        "planner": PlanningConfig(episodes=5, horizon=16, updates_per_transition=1.0),
+        "batch_size": 32, "num_envs": 1, "updates_per_step": 1.0, "learning_starts": 32,
+        "episode_rounds": True, "eval_every": PAPER_EVAL_EVERY,
+        "planner": PlanningConfig(episodes=5, horizon=16, updates_per_transition=1.0,
+                                  sequential=True),
     },
     "fast": {
         "actor_lr": 1e-3, "critic_lr": 1e-3, "gamma": 0.9, "buffer_size": 200_000, "tau": 0.005,

@@ -8,7 +8,10 @@ transition is stored in the buffer and followed by an update of the actor and cr
 
 The ``P`` planning episodes are stepped together (one batched FK call per step); with
 ``updates_per_transition = 1`` each model step is still followed by ``P`` updates, one per
-stored transition, so the update count matches the sequential algorithm exactly.
+stored transition, so the update count matches the sequential algorithm exactly. With
+``sequential`` they run one after another, as Algorithm 1 repeats steps (1)-(5) ``P`` times:
+each episode starts from its own unfinished transition, has its own OU process and acts with
+the actor as the previous episode's updates left it.
 """
 
 from __future__ import annotations
@@ -31,13 +34,15 @@ if TYPE_CHECKING:  # the buffer holds torch tensors; the run configuration must 
 @dataclass(frozen=True)
 class PlanningConfig:
     """``episodes`` (P), ``horizon`` (T2), OU noise ``ou_theta``/``ou_sigma`` (per step, on
-    the normalised action) and updates per stored model transition."""
+    the normalised action), updates per stored model transition, and whether the ``P``
+    episodes run one after another (``sequential``) or stepped as one batch."""
 
     episodes: int = 5
     horizon: int = 16
     ou_theta: float = 0.15
     ou_sigma: float = 0.2
     updates_per_transition: float = 1.0
+    sequential: bool = False
 
 
 class OUNoise:
@@ -71,11 +76,20 @@ class FKPlanner:
              update: Callable[[], None], rng: np.random.Generator) -> int:
         """Plan ``P`` episodes; ``policy(obs) -> action in [-1, 1]`` is deterministic,
         ``update()`` performs one gradient update. Returns the number of updates done."""
+        if self.config.sequential:
+            return sum(self._plan(1, buffer, policy, update, rng)
+                       for _ in range(self.config.episodes))
+        return self._plan(self.config.episodes, buffer, policy, update, rng)
+
+    def _plan(self, count: int, buffer: ReplayBuffer,
+              policy: Callable[[np.ndarray], np.ndarray], update: Callable[[], None],
+              rng: np.random.Generator) -> int:
+        """``count`` planning episodes stepped as one batch."""
         cfg = self.config
-        obs32, first_action = (self.start_from or buffer).sample_unfinished(cfg.episodes, rng)
+        obs32, first_action = (self.start_from or buffer).sample_unfinished(count, rng)
         obs: npt.NDArray[np.float64] = obs32.astype(np.float64)
         noise = OUNoise(first_action.shape, cfg.ou_theta, cfg.ou_sigma, rng)
-        active = np.ones(cfg.episodes, dtype=bool)
+        active = np.ones(count, dtype=bool)
         updates = 0
         for k in range(cfg.horizon):
             base = first_action if k == 0 else policy(obs)
