@@ -72,6 +72,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--episodes", type=integer(1, 10**9), help="budget: environment episodes")
     tr.add_argument("--minutes", type=number(0, MAX_MINUTES, "min", lo_open=True),
                     help="budget: wall-clock minutes of this invocation (at most a week)")
+    tr.add_argument("--until-success", type=number(0, 1, lo_open=True), metavar="FRACTION",
+                    help="stop at the first evaluation with at least this success rate (e.g. "
+                         "0.95); the budget is then the cap. summary.json records the "
+                         "episodes, steps, updates and time at which it was reached (null if "
+                         "never)")
     tr.add_argument("--out", type=out_dir, required=True, help="run directory (e.g. runs/NAME)")
     tr.add_argument("--resume", action="store_true",
                     help="continue the run in --out from its checkpoint (same configuration; "
@@ -193,7 +198,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         with bar:
             summary = train(cfg, args.out, steps=args.steps, episodes=args.episodes,
-                            minutes=args.minutes, resume=args.resume, progress=progress)
+                            minutes=args.minutes, resume=args.resume, progress=progress,
+                            until_success=args.until_success)
     except (TrainError, RunDirError) as err:
         raise CliError(str(err)) from err
     if note is not None:  # said once the run is trained, with what it trained

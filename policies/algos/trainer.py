@@ -1,9 +1,15 @@
 """The shared off-policy trainer: rollout, replay, updates, FK planning, logging, checkpoints.
 
 One training round is ``T1`` batched environment steps (one episode per environment when no
-episode ends early), each followed by ``updates_per_step`` updates, then (FK-DRL) the planning
-episodes of :class:`policies.algos.planning.FKPlanner`. Deterministic evaluation on a fixed
-seeded target set runs every ``eval_every`` environment steps; the best actor is kept.
+episode ends early; with ``episode_rounds``, the one environment's episode, however short),
+each followed by ``updates_per_step`` updates, then (FK-DRL) the planning episodes of
+:class:`policies.algos.planning.FKPlanner`. Deterministic evaluation on a fixed seeded target
+set runs every ``eval_every`` environment steps; the best actor is kept.
+
+Budget to convergence: with ``until_success`` a run stops at the first evaluation whose success
+rate reaches it (or at its budget, the cap, whichever comes first) and records where it got
+there (:meth:`Trainer.reached_at`): ``summary.json`` says ``reached`` (``None`` when the
+criterion was never met) and ``stopped`` (``"criterion"`` or ``"budget"``).
 
 Run directory::
 
@@ -143,6 +149,8 @@ class Trainer:
         self.best_success = -1.0
         self.best_score = -1.0
         self.last_eval: dict[str, Any] = {}
+        self.reached: dict[str, Any] | None = None
+        """Where the run first met its ``until_success`` criterion (:meth:`reached_at`)."""
         self._update_credit = 0.0
         self._recent_success: deque[float] = deque(maxlen=100)
         self._recent_reward: deque[float] = deque(maxlen=100)
@@ -200,7 +208,7 @@ class Trainer:
                 "best_score": self.best_score,
                 "rule_updates": self.rule.updates, "rng": self.rng.bit_generator.state,
                 "model_steps": self.planner.model_steps if self.planner else 0,
-                "update_credit": self._update_credit}
+                "update_credit": self._update_credit, "reached": self.reached}
         (self.dir / "state.json").write_text(json.dumps(meta), encoding="utf-8")
 
     def _load(self) -> None:
@@ -217,6 +225,7 @@ class Trainer:
         self.rule.updates = meta["rule_updates"]
         self.rng.bit_generator.state = meta["rng"]
         self._update_credit = meta["update_credit"]
+        self.reached = meta.get("reached")  # absent in checkpoints of before the criterion
         if self.planner:
             self.planner.model_steps = meta["model_steps"]
 
@@ -257,20 +266,37 @@ class Trainer:
                     self._tb.add_scalar(k, float(v), self.env_steps)
             self._tb.flush()
 
+    def reached_at(self, criterion: float) -> dict[str, Any]:
+        """Where the run stands, as recorded when an evaluation first meets ``criterion``: the
+        episodes, environment steps, gradient updates and model steps done, and the training
+        seconds (all invocations; the ``time_s`` of that evaluation's metrics row)."""
+        return {"criterion": criterion, "episodes": self.episodes,
+                "env_steps": self.env_steps, "updates": self.updates,
+                "model_steps": self.planner.model_steps if self.planner else 0,
+                "time_s": round(self.elapsed, 2)}
+
     # -- the loop ----------------------------------------------------------------------------
 
     def run(self, steps: int | None, episodes: int | None, minutes: float | None,
             progress: bool | Progress = True, checkpoint: bool = True,
-            updates: int | None = None) -> dict[str, Any]:
+            updates: int | None = None, until_success: float | None = None) -> dict[str, Any]:
         """Train until the first budget runs out (``None``: no limit of that kind; ``updates``:
-        gradient updates); evaluate at the end and (``checkpoint``) save a resumable
-        checkpoint.
+        gradient updates) or, with ``until_success`` (a fraction in (0, 1]), until an
+        evaluation's success rate reaches it; evaluate at the end and (``checkpoint``) save a
+        resumable checkpoint.
 
         ``progress``: ``True`` prints a progress line (with the time left) every
         ``log_seconds``; a callable is given ``{"fraction", "seconds_left", "text", "env_steps",
         "episode_reward", "train_success", "eval_success", "best_eval_success"}`` instead
         (``fraction`` of the budget done, ``None`` without one; successes in [0, 1])."""
         cfg = self.cfg
+        if until_success is not None and not 0.0 < until_success <= 1.0:
+            raise TrainError(f"until_success must be a fraction in (0, 1], got "
+                             f"{until_success!r:.40}")
+        if self.reached is not None and self.reached["criterion"] != until_success:
+            # Resumed with another criterion (or none): where the old one was met says
+            # nothing of the new one, which counts from the evaluations still to come.
+            self.reached = None
         start = time.monotonic()
         t_last = start
         last_ckpt = start
@@ -296,7 +322,12 @@ class Trainer:
                 parts.append((time.monotonic() - start) / (minutes * 60))
             return min(1.0, max(parts)) if parts else None
 
+        def converged() -> bool:
+            return until_success is not None and self.reached is not None
+
         def out_of_budget() -> bool:
+            if converged():
+                return True
             if steps is not None and self.env_steps - start_steps >= steps:
                 return True
             if episodes is not None and self.episodes - start_episodes >= episodes:
@@ -330,6 +361,8 @@ class Trainer:
                     while self._update_credit >= 1.0:
                         self._update()
                         self._update_credit -= 1.0
+                if cfg.episode_rounds and done.any():
+                    break  # Algorithm 1: the planning episodes follow every episode
             if self.planner is not None and self.buffer.size >= max(cfg.learning_starts,
                                                                      cfg.batch_size):
                 self.planner.plan(self.buffer, lambda o: self.rule.act(o, False, self.rng),
@@ -343,6 +376,9 @@ class Trainer:
                 rep = self.evaluate()
                 self.last_eval = rep
                 self._log_eval(rep)
+                if until_success is not None and self.reached is None and \
+                        rep["success_rate"] >= until_success - 1e-12:
+                    self.reached = self.reached_at(until_success)
                 # Ties on success go to the more precise actor.
                 score = rep["success_rate"] - 1e-4 * min(rep["pos_error_mm"]["p90"], 100.0)
                 if score >= self.best_score:
@@ -382,15 +418,20 @@ class Trainer:
                    "episodes": self.episodes, "updates": self.updates,
                    "model_steps": self.planner.model_steps if self.planner else 0,
                    "minutes": round(self.elapsed / 60, 2),
-                   "best_eval_success": self.best_success, "last_eval": self.last_eval}
+                   "best_eval_success": self.best_success, "last_eval": self.last_eval,
+                   "until_success": until_success,
+                   "reached": self.reached if until_success is not None else None,
+                   "stopped": "criterion" if converged() else "budget"}
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
         return summary
 
 
 def train(cfg: TrainConfig, run_dir: Path, *, steps: int | None = None,
           episodes: int | None = None, minutes: float | None = None, resume: bool = False,
-          progress: bool | Progress = True) -> dict[str, Any]:
-    """Train (or resume) the run in ``run_dir`` within the given budget; returns a summary."""
+          progress: bool | Progress = True, until_success: float | None = None
+          ) -> dict[str, Any]:
+    """Train (or resume) the run in ``run_dir`` within the given budget, or (``until_success``)
+    until an evaluation reaches that success rate; returns a summary."""
     run_dir = Path(run_dir)
     if resume:
         saved = read_config(run_dir)
@@ -412,7 +453,7 @@ def train(cfg: TrainConfig, run_dir: Path, *, steps: int | None = None,
     if resume:
         trainer._load()
     try:
-        return trainer.run(steps, episodes, minutes, progress)
+        return trainer.run(steps, episodes, minutes, progress, until_success=until_success)
     finally:
         trainer.env.close()
 
