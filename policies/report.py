@@ -17,6 +17,10 @@ finished run its ``result.json`` and ``metrics.csv``) and writes, per robot:
 * ``report.md``: the tables, beside the paper's numbers, with the criterion, the budget and
   the machine stated.
 
+A folder of results collected from a study (``fkdrl study --results-into``,
+:func:`policies.study.collect_results`: the manifest, and each finished run's ``result.json``,
+``metrics.csv`` and ``config.json``) is read the same way.
+
 Only what the study can vouch for is counted: each ``runs/ROBOT/LABEL/seedS`` is checked
 against its directory and the manifest (:meth:`policies.study.StudyDir.scan`: robot,
 algorithm and seed, the test episodes, rates in [0, 1], its files present) and its
@@ -43,7 +47,14 @@ from typing import Any
 
 import numpy as np
 
-from policies.study import Rejected, StudyDir, StudyError, StudySpec, parse_label, robot_name
+from policies.study import (
+    Rejected,
+    StudyError,
+    StudySpec,
+    open_results,
+    parse_label,
+    robot_name,
+)
 
 FAMILIES = ("ddpg", "td3", "sac")
 KINDS = ("plain", "um", "fk", "fkg")
@@ -151,8 +162,9 @@ def read_curve(path: Path) -> dict[str, np.ndarray]:
 
 def load_runs(root: Path) -> tuple[dict[str, Any], list[RunData], list[Rejected]]:
     """The manifest, the runs the report counts and the directories it leaves out (each with
-    why); :class:`ReportError` when there is no study or no run to count."""
-    sd = StudyDir(root)
+    why); :class:`ReportError` when there is no study or no run to count. ``root`` is a study
+    directory or a folder of results collected from one (:func:`policies.study.collect_results`)."""
+    sd = open_results(root)
     manifest = sd.read_manifest()
     if manifest is None:
         raise ReportError(f"{root} is not a study (no study.json)")
@@ -452,7 +464,9 @@ def build_report(root: Path, out: Path, *, criterion: float = 0.95,
     n_seeds_total = len(study["seeds"]) if seeds is None else len(set(seeds))
     total = len(study["robots"]) * len(study["algorithms"]) * n_seeds_total
     budget_text = ", ".join(f"{v:,} {k}" if isinstance(v, int) else f"{v:g} {k}"
-                            for k, v in budget.items() if v is not None)
+                            for k, v in budget.items() if v is not None and k != "until_success")
+    if budget.get("until_success") is not None:
+        budget_text += f" (the cap), or until {budget['until_success'] * 100:g}% eval success"
     for robot, by_label in grouped.items():
         n_seeds = max(len(v) for v in by_label.values())
         head = (f"{robot} ({ROBOT_DOF.get(robot, robot)}), {study['env']} env, preset "

@@ -42,6 +42,12 @@ terminal) leaves no worker training on. Each worker holds ``workers.lock`` (shar
 lives, and an invocation, once it holds ``study.lock``, waits for that lock to be free before
 it starts anything, so it never runs beside a killed invocation's workers.
 
+Results that last. A study directory holds actors and TensorBoard files and is not meant for
+the repository; :func:`collect_results` (``fkdrl study --results-into DIR``, after every
+finished run) copies the manifest and each finished run's ``result.json``, ``metrics.csv``
+and ``config.json`` into a folder that is (:class:`ResultsDir`), which ``fkdrl report``
+reads as it reads the study.
+
 Engines. Local worker processes by default (``concurrent.futures`` with the ``spawn`` start
 method: no fork of a process that holds torch threads), each limited to one torch thread;
 or a Ray cluster (:func:`run_study` with ``ray_address``). A Ray task trains into a temporary
@@ -113,11 +119,14 @@ class Rejected:
 
 @dataclass(frozen=True)
 class Budget:
-    """The budget of each run, as in ``fkdrl train`` (several: whichever ends first)."""
+    """The budget of each run, as in ``fkdrl train`` (several: whichever ends first);
+    ``until_success``: a run also stops at the first evaluation with at least that success
+    rate, the budget being then its cap (``fkdrl train --until-success``)."""
 
     steps: int | None = None
     episodes: int | None = None
     minutes: float | None = None
+    until_success: float | None = None
 
     def __post_init__(self) -> None:
         if self.steps is None and self.episodes is None and self.minutes is None:
@@ -126,6 +135,9 @@ class Budget:
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise StudyError(f"budget {name} must be > 0, got {v}")
+        if self.until_success is not None and not 0 < self.until_success <= 1:
+            raise StudyError(f"until_success must be a fraction in (0, 1], got "
+                             f"{self.until_success!r:.40}")
 
     def describe(self) -> str:
         parts = []
@@ -135,7 +147,9 @@ class Budget:
             parts.append(f"{self.episodes:,} episodes")
         if self.minutes is not None:
             parts.append(f"{self.minutes:g} min")
-        return " or ".join(parts) + " per run"
+        until = ("" if self.until_success is None else
+                 f", until {self.until_success * 100:g}% eval success")
+        return " or ".join(parts) + " per run" + until
 
 
 @dataclass(frozen=True)
@@ -359,7 +373,7 @@ def train_one(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[
     t0 = time.monotonic()
     b = spec.budget
     summary = train(cfg, out, steps=b.steps, episodes=b.episodes, minutes=b.minutes,
-                    progress=False)
+                    progress=False, until_success=b.until_success)
     train_wall = time.monotonic() - t0
     test = evaluate_run(out, episodes=spec.test_episodes, env=spec.env, seed=TEST_SEED)
     test.pop("run", None)
@@ -488,8 +502,13 @@ def versions() -> dict[str, str]:
 class StudyDir:
     """A study directory: its manifest, finished runs and runs in progress."""
 
+    finished_files: tuple[str, ...] = FINISHED_FILES
+    """What a finished run holds beside ``result.json`` (:class:`ResultsDir`: fewer)."""
+
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
+        self.after_commit: Callable[[RunSpec], None] | None = None
+        """Called with every run :meth:`commit` has moved into ``runs/``."""
 
     @property
     def manifest_path(self) -> Path:
@@ -556,7 +575,7 @@ class StudyDir:
         except (OSError, ValueError) as err:  # JSONFileError: damaged, nested, too large, ...
             raise StudyError(f"result.json is damaged ({err})") from err
         check_result(res, run, study)
-        missing = [n for n in FINISHED_FILES if not (run_dir / n).is_file()
+        missing = [n for n in self.finished_files if not (run_dir / n).is_file()
                    or (run_dir / n).stat().st_size == 0]
         if missing:
             raise StudyError(f"missing or empty {', '.join(missing)}")
@@ -703,6 +722,8 @@ class StudyDir:
         for folder in (work.parent, work.parent.parent):  # work/ROBOT/LABEL, work/ROBOT
             with contextlib.suppress(OSError):  # not empty: another run is in it
                 folder.rmdir()
+        if self.after_commit is not None:
+            self.after_commit(run)
 
     def write_remote(self, run: RunSpec, files: dict[str, bytes]) -> None:
         """Write a Ray task's returned files as the finished run."""
@@ -721,6 +742,78 @@ class StudyDir:
         """``result.json`` of every finished run of the study in the manifest, in a stable
         order (those :meth:`scan` rejects left out)."""
         return self.scan(self.spec())[0]
+
+
+# -- results kept in the repository -------------------------------------------------------
+
+
+COLLECTED_FILES = ("result.json", "metrics.csv", "config.json")
+"""What :func:`collect_results` keeps of a finished run: its result, its evaluation curve and
+its configuration (kilobytes; the actor, ``summary.json`` and TensorBoard scalars stay)."""
+
+
+class ResultsDir(StudyDir):
+    """A folder of collected results (:func:`collect_results`): the study's manifest, marked
+    ``collected``, and the :data:`COLLECTED_FILES` of every finished run under
+    ``runs/ROBOT/LABEL/seedS/`` as in the study, so :mod:`policies.report` reads it as it reads
+    the study. It holds no actor, so nothing trains or tests from it."""
+
+    finished_files = ("config.json", "metrics.csv")
+
+
+def open_results(root: Path) -> StudyDir:
+    """The study at ``root``, or the folder of results collected from one."""
+    sd = StudyDir(root)
+    manifest = sd.read_manifest()
+    return ResultsDir(root) if manifest is not None and "collected" in manifest else sd
+
+
+def check_results_place(root: Path, into: Path) -> None:
+    """Refuse (:class:`StudyError`) a results folder that is the study, lies inside it or
+    holds it, or is a study itself."""
+    study, dest = Path(root).resolve(), Path(into).resolve()
+    if dest == study or study in dest.parents or dest in study.parents:
+        raise StudyError(f"results folder {into}: give it a place outside the study {root} "
+                         "(and not one that holds it)")
+    manifest = StudyDir(dest).read_manifest()
+    if manifest is not None and "collected" not in manifest:
+        raise StudyError(f"results folder {into} is a study, not a folder of collected results")
+
+
+def _copy_atomic(src: Path, dest: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(src.read_bytes())
+        os.replace(tmp, dest)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def collect_results(root: Path, into: Path) -> int:
+    """Copy the study's manifest and every finished run's :data:`COLLECTED_FILES` from the
+    study ``root`` into ``into`` (a folder committed to the repository, say), each file
+    replaced atomically; a run collected before and no longer in the study is kept. Returns
+    the number of finished runs copied. Nothing is copied of a run in progress or rejected."""
+    check_results_place(root, into)
+    sd = StudyDir(root)
+    manifest = sd.read_manifest()
+    if manifest is None:
+        raise StudyError(f"{root} is not a study (no study.json)")
+    results, _ = sd.scan(sd.spec())
+    dest_root = Path(into)
+    dest_root.mkdir(parents=True, exist_ok=True)
+    for res in results:
+        src, dest = sd.root / "runs" / res["key"], dest_root / "runs" / res["key"]
+        dest.mkdir(parents=True, exist_ok=True)
+        for name in COLLECTED_FILES:
+            _copy_atomic(src / name, dest / name)
+    manifest["collected"] = {"from": os.fspath(root), "updated": _now(),
+                             "runs_finished": len(results)}
+    write_json_atomic(dest_root / "study.json", manifest)
+    return len(results)
 
 
 def _union(a: Sequence[Any], b: Sequence[Any]) -> tuple[Any, ...]:
@@ -812,7 +905,8 @@ Submit = Callable[[RunSpec], Any]
 
 def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: str | None = None,
               command: Sequence[str] = (), stream: TextIO | None = None,
-              stop_after: int | None = None) -> dict[str, int]:
+              stop_after: int | None = None, results_into: Path | None = None
+              ) -> dict[str, int]:
     """Run every unfinished run of ``study`` in ``root``; returns the counts
     ``{"total", "skipped", "done", "failed"}``.
 
@@ -820,13 +914,18 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
     ``ray_address``: ``None`` for local workers, ``"local"`` to start a Ray instance here,
     otherwise the address of a running cluster (``ray.init(address=...)``).
     ``stop_after``: stop starting runs after that many have finished in this invocation
-    (the test of resuming uses it as a controlled interruption)."""
+    (the test of resuming uses it as a controlled interruption).
+    ``results_into``: a folder kept up to date with :func:`collect_results` (the finished runs
+    when the invocation starts, then every run as it finishes); a failed copy is said on
+    ``stream`` and leaves the run finished."""
     from policies.algos.config import check_budget
 
     if workers < 1:
         raise StudyError(f"workers must be >= 1, got {workers}")
     sd = StudyDir(root)
     sd.check_place()
+    if results_into is not None:
+        check_results_place(root, results_into)
     runs = study.runs()
     notes = []
     for run in runs:  # refuse a bad setting before anything trains
@@ -852,6 +951,10 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
                       "machine": machine(), "versions": versions(),
                       "runs_total": len(runs), "runs_skipped": len(runs) - len(todo)}
         sd.begin(study, invocation)
+        if results_into is not None:
+            collect = _collector(sd.root, Path(results_into), out)
+            collect(None)  # the runs finished before this invocation
+            sd.after_commit = collect
         progress = Progress(len(runs), len(runs) - len(todo), workers, stream=out)
         status = "interrupted"
         try:
@@ -867,6 +970,18 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
             sd.end(status, {"runs_done": progress.done, "runs_failed": progress.failed})
     return {"total": progress.total, "skipped": progress.skipped, "done": progress.done,
             "failed": progress.failed}
+
+
+def _collector(root: Path, into: Path, out: TextIO) -> Callable[[RunSpec | None], None]:
+    """:func:`collect_results` as :attr:`StudyDir.after_commit`: a copy that fails is said on
+    ``out``, and the run it followed stays finished (the next copy takes it along)."""
+    def collect(run: RunSpec | None) -> None:
+        try:
+            collect_results(root, into)
+        except (OSError, StudyError) as err:
+            out.write(f"warning: results not copied into {into}: {err}\n")
+
+    return collect
 
 
 def _now() -> str:
@@ -990,6 +1105,7 @@ def _run_ray(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int, 
             ray.shutdown()
 
 
-__all__ = ["Budget", "Progress", "Rejected", "RunSpec", "StudyDir", "StudyError", "StudySpec",
-           "build_run_config", "check_result", "die_with_parent", "machine", "parse_label", "run_study", "train_one",
+__all__ = ["Budget", "Progress", "Rejected", "ResultsDir", "RunSpec", "StudyDir", "StudyError",
+           "StudySpec", "build_run_config", "check_result", "collect_results", "die_with_parent",
+           "machine", "open_results", "parse_label", "run_study", "train_one",
            "train_one_remote", "with_update_matched", "write_json_atomic"]

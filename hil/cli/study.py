@@ -93,6 +93,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--episodes", type=integer(1, 10**9), help="budget per run: episodes")
     st.add_argument("--minutes", type=number(0, MAX_MINUTES, "min", lo_open=True),
                     help="budget per run: wall-clock minutes (depends on the machine's load)")
+    st.add_argument("--until-success", type=number(0, 1, lo_open=True), metavar="FRACTION",
+                    help="a run also stops at its first evaluation with at least this success "
+                         "rate (e.g. 0.95); the budget is then the cap (as in fkdrl train)")
     st.add_argument("--env", choices=("fk", "pybullet"), default="fk",
                     help="training environment of every run")
     st.add_argument("--preset", choices=("paper", "fast"), default="fast",
@@ -104,6 +107,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--out", type=out_dir, required=True,
                     help="study directory (e.g. studies/NAME); rerun with the same settings "
                          "to continue it")
+    st.add_argument("--results-into", type=out_dir, metavar="DIR",
+                    help="also keep the finished runs' result.json, metrics.csv and "
+                         "config.json, and the manifest, in DIR (e.g. a folder committed to "
+                         "the repository), updated as each run finishes; fkdrl report reads "
+                         "DIR as it reads the study")
     st.add_argument("--workers", type=integer(1, 512), default=1,
                     help="runs trained at once: local processes, one torch thread each, or "
                          "Ray tasks in flight with --ray")
@@ -140,6 +148,8 @@ def canonical_command(args: argparse.Namespace, study: StudySpec) -> list[str]:
         value = getattr(args, flag)
         if value is not None:
             cmd += [f"--{flag}", f"{value:g}" if isinstance(value, float) else str(value)]
+    if study.budget.until_success is not None:
+        cmd += ["--until-success", f"{study.budget.until_success:g}"]
     cmd += ["--env", study.env, "--preset", study.preset]
     for item in study.overrides:
         cmd += ["--set", item]
@@ -147,6 +157,8 @@ def canonical_command(args: argparse.Namespace, study: StudySpec) -> list[str]:
             "--workers", str(args.workers)]
     if args.ray is not None:
         cmd += ["--ray", args.ray]
+    if args.results_into is not None:
+        cmd += ["--results-into", os.fspath(args.results_into)]
     return cmd
 
 
@@ -174,11 +186,13 @@ def _study(args: argparse.Namespace) -> int:
     labels = with_update_matched(args.algos) if args.update_matched else tuple(args.algos)
     try:
         study = StudySpec(robots=tuple(args.robots), labels=labels, seeds=tuple(args.seeds),
-                          budget=Budget(args.steps, args.episodes, args.minutes), env=args.env,
+                          budget=Budget(args.steps, args.episodes, args.minutes,
+                                        args.until_success), env=args.env,
                           preset=args.preset, overrides=tuple(args.set),
                           test_episodes=args.test_episodes)
         counts = run_study(args.out, study, workers=args.workers, ray_address=args.ray,
-                           command=canonical_command(args, study), stream=sys.stderr)
+                           command=canonical_command(args, study), stream=sys.stderr,
+                           results_into=args.results_into)
     except StudyError as err:
         raise CliError(str(err)) from err
     finished = counts["skipped"] + counts["done"]
