@@ -40,7 +40,7 @@ import time
 import weakref
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -189,6 +189,11 @@ class MockRobot:
             torque_limit=loop.torque_limit, deadband=self._deadband * tick,
             encoder_noise=self._noise * tick)
         world_realism = self.realism.with_servos(realised)
+        f = self.faults
+        if world_realism.servo_model is not None and (f.sag or f.friction or f.backlash):
+            # The identified servo model has no knob for extra sag, friction or play: servo
+            # faults of the loop run it as the hand-derived loop, with the values in truth.
+            world_realism = replace(world_realism, servo_model=None)
 
         # Everything above validates the arguments; the simulator starts only now.
         self.world_lock = threading.RLock()

@@ -136,3 +136,12 @@ def test_bus_setup_cli_takes_a_p_gain(capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["bus", "setup", "--robot", "so101", "--port", "simservo://so101",
                  "--protocol", "feetech", "--joint", "wrist_roll", "--p-gain", "300"]) == 2
     assert "--p-gain takes 0-254" in capsys.readouterr().err
+
+
+def test_loop_faults_run_worn_on_the_hand_loop_their_truth_says(make: Any) -> None:
+    mock, _ = make("worn", faults=FaultConfig(backlash=12))
+    assert mock.world.servo is None  # the servo model has no play to add to
+    assert mock.truth.servos.backlash == pytest.approx((12 * 2 * math.pi / 4096,) * 4)
+    limited, _ = make("worn", faults=FaultConfig(torque_limit=0.5))
+    assert limited.world.servo is not None
+    np.testing.assert_allclose(limited.world.servo.torque_limit, 0.5)
