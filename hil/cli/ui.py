@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
+SWITCH_INTERVAL_S = 0.0005
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -138,6 +139,11 @@ def cmd_ui(args: argparse.Namespace) -> int:
     print(f"fkdrl ui: {rig.name} {rig.model.name} at {url}", flush=True)
     print("fkdrl ui: Ctrl-C ends the server (a run going stops safely first)",
           file=sys.stderr, flush=True)
+    # The loop and the server share this process and its GIL. A thread that wants the GIL
+    # gets it once the holder has run for the switch interval (5 ms by default): half a
+    # control period of 100 Hz. At 0.5 ms, the server's Python (JSON, routing) delays a tick
+    # by at most that (bench/bench_ui.py measures the jitter with the page open and without).
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port,
                                            log_level="warning", access_log=False))
     server.run()
