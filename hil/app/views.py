@@ -56,7 +56,8 @@ def draw_run_view(image: Any, calibration: Any, row: Mapping[str, Any] | None,
                   detection: Mapping[str, Any] | None) -> Any:
     """A copy of ``image`` with the located block (green cross), the target (magenta ring),
     the tool by forward kinematics (cyan dot) and as the camera saw it (yellow ring), a
-    zoomed inset at the target, and the tool's error in a band below."""
+    zoomed inset at the target, and the tool's error in a band below. ``row``: the runner's
+    tick row of this frame (``None``: no tick saw it: no target or tool to draw)."""
     import cv2
 
     img = np.ascontiguousarray(image).copy()
@@ -89,7 +90,9 @@ def draw_run_view(image: Any, calibration: Any, row: Mapping[str, Any] | None,
         _inset(img, plain, pixels)
     err = tool_error_m(row)
     text = "tool " + ("-" if err is None else f"{err * 1e3:.1f} mm") + " from target"
-    if row is not None and row.get("episode") is not None:
+    if row is None:
+        text = "between episodes (no tick on this frame)"
+    elif row.get("episode") is not None:
         text = f"episode {row['episode']}, step {row.get('step', '-')}: {text}"
     band = np.full((28, img.shape[1], 3), 255, dtype=np.uint8)
     cv2.putText(band, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1,

@@ -167,11 +167,16 @@ def create_app(controller: RunController, *, token: str | None = None,
         if session is None or fr is None:
             raise HTTPException(404, "no camera frame yet")
         view = session.latest_tick()
-        row = None if view is None else {**view.row, "episode": view.episode}
         runner = session.runner
         parts = session.parts
+        row = detection = None
+        # The marks belong to the newest tick; a frame captured after it (between episodes,
+        # the arm on its way to look for the next block) is shown as it is.
+        if view is not None and fr.seq <= view.row.get("frame_seq", -1):
+            row = {**view.row, "episode": view.episode}
+            detection = None if runner is None else runner.last_detection
         image = draw_run_view(fr.image, None if parts is None else parts.calibration, row,
-                              None if runner is None else runner.last_detection)
+                              detection)
         return Response(encode_jpeg(image), media_type="image/jpeg",
                         headers={"X-Frame-Seq": str(fr.seq)})
 
