@@ -6,7 +6,9 @@ policy (on the mock: ``fkdrl demo``'s session, with the simulator's truth; on ha
 policy; after the last round one more session measures the final policy. Every phase writes
 into its own folder and is noted in ``improve.json`` when done, so a crashed or interrupted
 ``improve`` continues where it stopped (a session cut off is kept aside, renamed, and run
-again; a learning phase cut off is redone). One improve at a time in a folder: a second is
+again; a learning phase cut off is redone). Ctrl-C and SIGTERM end it as they end every verb
+(``fkdrl: interrupted``, exit 130 or 143), in a session too, where the runner takes them as
+its stop request first (the arm stopped, the recording closed). One improve at a time in a folder: a second is
 refused, naming the first (its pid, command and start: :mod:`policies.locks`; a lock left
 by a process that died is taken over). The policy, its run and the robot are checked
 against each other before any session.
@@ -31,6 +33,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -39,6 +42,7 @@ from typing import Any
 from hil.cli import (
     EXIT_SAFE_STOP,
     CliError,
+    Terminated,
     add_realism_options,
     calibration_file,
     integer,
@@ -536,6 +540,22 @@ def cmd_improve(args: argparse.Namespace) -> int:
                        ) from err
 
 
+SIGNAL_STOPS = {f"{sig.name} received": sig for sig in (signal.SIGINT, signal.SIGTERM)}
+"""The runner's stop causes for Ctrl-C and SIGTERM (:func:`hil.runner.stop_on_signals`)."""
+
+
+def _end_if_signalled(stops: list[Any]) -> None:
+    """A session the runner stopped for Ctrl-C or SIGTERM ends the improve as the signal
+    ends any verb (``fkdrl: interrupted``, exit 130 or 143), not as a safe stop to learn on
+    from: the arm is stopped, the recording closed and kept, and the same command runs the
+    session again."""
+    sig = next((SIGNAL_STOPS[c] for c in stops if c in SIGNAL_STOPS), None)
+    if sig == signal.SIGTERM:
+        raise Terminated(sig)
+    if sig == signal.SIGINT:
+        raise KeyboardInterrupt
+
+
 def _improve(args: argparse.Namespace, found: Path | None) -> int:
     """:func:`cmd_improve` holding ``--out``'s lock (``found``: the policy's run)."""
     from policies.finetune import FinetuneError
@@ -578,6 +598,7 @@ def _improve(args: argparse.Namespace, found: Path | None) -> int:
             seed = args.seed * 1000 + (PROBE_SEED if probe else r)
             summary, code = _session(args, entry["robot"], policy, folder, seed, probe=probe)
             stops = [st.get("cause") for st in summary.get("safe_stops", [])]
+            _end_if_signalled(stops)
             if code != 0 and not (args.go_on_after_stop and code == EXIT_SAFE_STOP):
                 print_rounds(state)
                 note(f"round {r}: the {key} stopped (exit {code}); run the same command to "
