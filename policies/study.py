@@ -1073,11 +1073,11 @@ def _run_ray(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int, 
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         else:
             ray.init(address=address, log_to_driver=False)
+    active: dict[Any, tuple[RunSpec, float]] = {}
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(train_one_remote)
         study_d = study.to_dict()
         pending = list(todo)
-        active: dict[Any, tuple[RunSpec, float]] = {}
         # Ray schedules; keeping at most `workers` tasks in flight lets the study stop
         # cleanly (stop_after, Ctrl-C) without a queue of tasks to cancel.
         limit = workers if address == "local" else max(workers, 1)
@@ -1100,9 +1100,23 @@ def _run_ray(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int, 
                     return out
 
                 _finish(progress, run, started, outcome)
+    except BaseException:
+        # Interrupted (Ctrl-C, SIGTERM) or failed: end the tasks in flight, as the local
+        # engine ends its workers, so none trains on for a study that has stopped (a task's
+        # files only ever reach the study through this driver, so none could write there).
+        _cancel(ray, list(active))
+        raise
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _cancel(ray: Any, refs: list[Any]) -> None:
+    """``ray.cancel(ref, force=True)`` for each task of ``refs`` (its worker process is
+    killed); one that already ended, or a cluster that went away, is no error here."""
+    for ref in refs:
+        with contextlib.suppress(Exception):
+            ray.cancel(ref, force=True)
 
 
 __all__ = ["Budget", "Progress", "Rejected", "ResultsDir", "RunSpec", "StudyDir", "StudyError",
