@@ -11,8 +11,9 @@ import argparse
 import ipaddress
 import secrets
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from hil.cli import (
     SEED,
@@ -26,6 +27,7 @@ from hil.cli import (
 )
 
 if TYPE_CHECKING:
+    from hil.app.calibrate import WizardController
     from hil.app.session import HardwareRig, MockRig
 
 DEFAULT_HOST = "127.0.0.1"
@@ -122,6 +124,25 @@ def _rig(args: argparse.Namespace) -> MockRig | HardwareRig:
                        target=None if args.target is None else tuple(args.target))
 
 
+def _mock_wizard(rig: MockRig | HardwareRig, args: argparse.Namespace) -> WizardController | None:
+    """The Calibrate page's wizard: on the mock, its own mock arm and camera (the servos
+    mounted as the robot file says, as ``calibrate wizard --mock --mock-nominal-servos``), the
+    calibration files written to ``--runs``. On an arm the page points to ``fkdrl calibrate
+    wizard``: its person's steps are asked at the terminal."""
+    from hil.app.calibrate import WizardController
+    from hil.app.session import MockRig
+
+    if not isinstance(rig, MockRig):
+        return None
+    from hil.sim.wizard_mock import MockEnv
+
+    def make_env(say: Callable[[str], None]) -> Any:  # a WizardEnv (as fkdrl demo holds it)
+        return MockEnv(rig.model, rig.protocol, seed=args.seed, print_fn=say,
+                       servo_faults=False)
+
+    return WizardController(rig.model, make_env, args.runs)
+
+
 def cmd_ui(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -133,7 +154,7 @@ def cmd_ui(args: argparse.Namespace) -> int:
         token = secrets.token_urlsafe(16)
     rig = _rig(args)
     controller = RunController(rig, args.runs, seed=args.seed)
-    app = create_app(controller, token=token)
+    app = create_app(controller, token=token, wizard=_mock_wizard(rig, args))
     shown = f"[{args.host}]" if ":" in args.host else args.host
     url = f"http://{shown}:{args.port}/run" + (f"?token={token}" if token else "")
     print(f"fkdrl ui: {rig.name} {rig.model.name} at {url}", flush=True)

@@ -22,7 +22,9 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
+from calibration.wizard import WizardError
 from hil.app import recordings
+from hil.app.calibrate import WizardController, draw_wizard_view
 from hil.app.controller import RunController
 from hil.app.session import SessionError
 from hil.app.views import draw_run_view, encode_jpeg, tool_error_m
@@ -38,6 +40,11 @@ EVENTS_WAIT_MAX_S = 5.0
 
 class StartRun(BaseModel):
     episodes: int = Field(10, ge=1, le=10_000)
+
+
+class StartWizard(BaseModel):
+    steps: list[str] | None = None
+    views: int = Field(15, ge=4, le=100)
 
 
 def _host(request: Request) -> str:
@@ -56,16 +63,20 @@ def _given_token(request: Request) -> str:
 
 
 def create_app(controller: RunController, *, token: str | None = None,
-               runs_root: Path | None = None) -> FastAPI:
+               runs_root: Path | None = None, wizard: WizardController | None = None
+               ) -> FastAPI:
     """The application: pages, ``/api/...`` and the access rule above. ``token``: ``None``
     answers the local host only; otherwise every request must carry it. ``runs_root``: the
-    folder the Recordings page lists (default the controller's)."""
+    folder the Recordings page lists (default the controller's). ``wizard``: the Calibrate
+    page's (``None``: the page says the wizard is not offered here)."""
     root = Path(runs_root or controller.runs_root)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
         controller.shutdown()  # the arm stops safely and the recording gets its summary
+        if wizard is not None:
+            wizard.shutdown()
 
     app = FastAPI(title="fkdrl ui", lifespan=lifespan, docs_url=None, redoc_url=None,
                   openapi_url=None)
@@ -106,6 +117,10 @@ def create_app(controller: RunController, *, token: str | None = None,
     def recordings_page() -> FileResponse:
         return FileResponse(STATIC / "recordings.html")
 
+    @app.get("/calibrate", include_in_schema=False)
+    def calibrate_page() -> FileResponse:
+        return FileResponse(STATIC / "calibrate.html")
+
     # -- the run ----------------------------------------------------------------------------
 
     @app.get("/api/status")
@@ -114,6 +129,8 @@ def create_app(controller: RunController, *, token: str | None = None,
 
     @app.post("/api/run")
     def start(body: StartRun) -> Any:
+        if wizard is not None and wizard.session is not None and not wizard.session.ended:
+            raise HTTPException(409, "the calibration wizard is running: stop it first")
         try:
             controller.start(body.episodes)
         except SessionError as err:
@@ -178,6 +195,49 @@ def create_app(controller: RunController, *, token: str | None = None,
         image = draw_run_view(fr.image, None if parts is None else parts.calibration, row,
                               detection)
         return Response(encode_jpeg(image), media_type="image/jpeg",
+                        headers={"X-Frame-Seq": str(fr.seq)})
+
+    # -- the calibration wizard -------------------------------------------------------------
+
+    def _wizard() -> WizardController:
+        if wizard is None:
+            raise HTTPException(501, "the calibration wizard is offered on the mock only "
+                                     "(fkdrl ui --mock); on an arm: fkdrl calibrate wizard")
+        return wizard
+
+    @app.get("/api/calibrate/status")
+    def wizard_status() -> Any:
+        if wizard is None:
+            return {"state": "unavailable", "error": "the calibration wizard is offered on the "
+                    "mock only (fkdrl ui --mock); on an arm: fkdrl calibrate wizard"}
+        return _clean(wizard.status())
+
+    @app.post("/api/calibrate")
+    def wizard_start(body: StartWizard) -> Any:
+        w = _wizard()
+        if controller.session is not None and not controller.session.ended:
+            raise HTTPException(409, "a run is going: stop it first")
+        try:
+            w.start(body.steps, body.views)
+        except WizardError as err:
+            raise HTTPException(409, str(err)) from err
+        except ValueError as err:
+            raise HTTPException(422, str(err)) from err
+        return _clean(w.status())
+
+    @app.post("/api/calibrate/stop")
+    def wizard_stop() -> Any:
+        return {"stopping": _wizard().stop(), **_clean(_wizard().status())}
+
+    @app.get("/api/calibrate/frame.jpg")
+    def wizard_frame() -> Response:
+        """The newest frame the wizard was given, the board it looks for drawn where found."""
+        session = _wizard().session
+        env = None if session is None else session.env
+        fr = None if env is None else env.latest.get()
+        if fr is None:
+            raise HTTPException(404, "no frame yet")
+        return Response(encode_jpeg(draw_wizard_view(fr)), media_type="image/jpeg",
                         headers={"X-Frame-Seq": str(fr.seq)})
 
     # -- recordings -------------------------------------------------------------------------

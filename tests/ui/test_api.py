@@ -136,3 +136,38 @@ def test_a_run_on_the_mock_followed_and_stopped_over_http(tmp_path: Path) -> Non
     rec_dir = runs / name
     loaded = load_run(rec_dir)
     assert loaded.meta["finished"] and all(e.sound for e in loaded.episodes)
+
+
+def test_the_calibrate_api_without_a_wizard_says_where_to_go(tmp_path: Path) -> None:
+    with TestClient(create_app(RunController(UnopenableRig(), tmp_path))) as client:
+        assert client.get("/calibrate").status_code == 200
+        status = client.get("/api/calibrate/status").json()
+        assert status["state"] == "unavailable" and "fkdrl calibrate wizard" in status["error"]
+        assert client.post("/api/calibrate", json={}).status_code == 501
+        assert client.get("/api/calibrate/frame.jpg").status_code == 501
+
+
+def test_the_wizard_over_http(tmp_path: Path) -> None:
+    pytest.importorskip("pybullet", reason="the mock needs the sim extra")
+    from hil.app.calibrate import WizardController
+    from hil.sim.wizard_mock import MockEnv
+
+    model = load_robot("arm4")
+    wizard = WizardController(
+        model, lambda say: MockEnv(model, "feetech", print_fn=say, servo_faults=False),
+        tmp_path)
+    app = create_app(RunController(UnopenableRig(), tmp_path), wizard=wizard)
+    with TestClient(app) as client:
+        assert client.post("/api/calibrate", json={"steps": ["nope"]}).status_code == 422
+        assert client.post("/api/calibrate", json={"views": 2}).status_code == 422
+        got = client.post("/api/calibrate", json={"steps": ["intrinsics"], "views": 4})
+        assert got.status_code == 200, got.text
+        assert client.post("/api/calibrate", json={}).status_code == 409  # one at a time
+        deadline = time.monotonic() + 120
+        while (status := client.get("/api/calibrate/status").json())["state"] == "running":
+            assert time.monotonic() < deadline, status
+            time.sleep(0.1)
+        assert status["state"] == "done", status
+        assert status["steps"]["intrinsics"] == "done"
+        frame = client.get("/api/calibrate/frame.jpg")
+        assert frame.status_code == 200 and frame.content[:2] == b"\xff\xd8"

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.app.calibrate import WizardController, draw_wizard_view
 from hil.app.events import EventLog, LatestSlot
 from hil.app.recordings import RecordingNotFound, list_recordings, resolve
 from hil.app.session import RunPlan, TickTap
@@ -107,7 +108,7 @@ def test_recording_names_stay_under_the_root(tmp_path: Path) -> None:
     assert list_recordings(tmp_path / "missing") == []
 
 
-@pytest.mark.parametrize("module", ["hil.app.session", "hil.app.controller",
+@pytest.mark.parametrize("module", ["hil.app.session", "hil.app.controller", "hil.app.calibrate",
                                     "hil.app.recordings", "hil.app.views", "hil.cli.ui"])
 def test_the_run_path_imports_no_torch_or_pybullet(module: str) -> None:
     code = (f"import sys, importlib; importlib.import_module({module!r}); "
@@ -146,3 +147,48 @@ def test_a_stopped_mock_run_ends_in_a_safe_stop_with_its_recording_intact(
     assert rec.meta["summary"]["safe_stops"][0]["cause"] == "stopped by the test"
     assert rec.episodes and all(e.sound for e in rec.episodes)
     assert rec.episodes[0].table().num_rows == rec.episodes[0].rows > 0
+
+
+def _mock_wizard(tmp_path: Path) -> WizardController:
+    pytest.importorskip("pybullet", reason="the mock needs the sim extra")
+    from hil.sim.wizard_mock import MockEnv
+    from policies.robot import load_robot
+
+    model = load_robot("arm4")
+    return WizardController(
+        model, lambda say: MockEnv(model, "feetech", print_fn=say, servo_faults=False),
+        tmp_path)
+
+
+def test_the_wizard_on_the_mock_shows_its_frames_steps_and_coverage(tmp_path: Path) -> None:
+    from calibration.store import load_calibration
+
+    wizard = _mock_wizard(tmp_path)
+    with pytest.raises(ValueError, match="unknown steps"):
+        wizard.start(["intrinsic"])
+    session = wizard.start(["intrinsics"], views=4)
+    assert session.join(120), session.status()
+    status = session.status()
+    assert status["state"] == "done", status
+    assert status["steps"] == {"servos": "skipped", "intrinsics": "done",
+                               "extrinsics": "skipped", "marker": "skipped",
+                               "check": "skipped"}
+    assert status["coverage"]["views"] == 4 and 0 < status["coverage"]["fraction"] <= 1
+    assert any("captured view 4/4" in m for m in status["messages"])
+    frame = session.env.latest.get()
+    assert frame is not None and frame.board is not None and frame.step == "intrinsics"
+    assert draw_wizard_view(frame).shape[0] == frame.image.shape[0] + 28
+    cal = load_calibration(session.out, session.model)
+    assert cal.camera is not None and cal.steps["intrinsics"] == "done"
+
+
+def test_a_stopped_wizard_ends_stopped(tmp_path: Path) -> None:
+    wizard = _mock_wizard(tmp_path)
+    session = wizard.start(["intrinsics"], views=30)
+    deadline = time.monotonic() + 60
+    while session.status()["frame_seq"] is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert wizard.stop()
+    assert session.join(60)
+    assert session.status()["state"] == "stopped"
+    assert session.steps()["intrinsics"] != "done"

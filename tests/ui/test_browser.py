@@ -78,3 +78,32 @@ def test_run_page_live_image_and_stop_end_in_a_safe_stop(browser: Any, ui_server
     finally:
         page.close()
     assert ui_server.close() == 130  # Ctrl-C's status, after the server's orderly end
+
+
+def test_calibrate_page_runs_the_wizard_by_clicking(browser: Any, ui_server: Any) -> None:
+    """The intrinsics step, chosen on the page, done on the mock: the live image with the
+    board, the steps, the coverage and the calibration file."""
+    from calibration.store import load_calibration
+    from policies.robot import load_robot
+
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.set_default_timeout(60_000)
+    try:
+        page.goto(ui_server.url + "/calibrate")
+        page.wait_for_function("document.getElementById('state').textContent === 'idle'")
+        for step in ("servos", "extrinsics", "marker", "check"):
+            page.uncheck(f"input.step[value='{step}']")
+        page.fill("#views", "6")
+        page.click("#start")
+        page.wait_for_function("document.getElementById('camera').dataset.seq !== ''")
+        page.wait_for_function("document.getElementById('state').textContent === 'done'",
+                               timeout=120_000)
+        assert page.inner_text("#steps-table tr[data-step='intrinsics'] td:nth-child(2)") \
+            == "done"
+        assert page.inner_text("#coverage-text").startswith("6 views")
+        _shot(page, "calibrate.png")
+    finally:
+        page.close()
+    (path,) = ui_server.runs.glob("calibration-arm4-*.json")
+    cal = load_calibration(path, load_robot("arm4"))
+    assert cal.camera is not None and cal.steps["intrinsics"] == "done"

@@ -1,0 +1,100 @@
+// The Calibrate page: the wizard's steps, the frames it is given with the board drawn, the
+// coverage of the image by the views it kept, its messages.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+let frameSeq = null;
+let frameBusy = false;
+const ENDED = new Set(["done", "stopped", "failed", "unavailable"]);
+
+function showSteps(steps) {
+  const body = $("steps-table").querySelector("tbody");
+  body.textContent = "";
+  for (const [name, state] of Object.entries(steps || {})) {
+    const tr = el("tr", {"data-step": name});
+    tr.appendChild(el("td", {class: "l"}, name));
+    const cls = state === "done" ? "success" : state === "running" ? "" : "muted";
+    tr.appendChild(el("td", {class: "l " + cls}, state));
+    body.appendChild(tr);
+  }
+}
+
+function showCoverage(cov) {
+  const canvas = $("coverage");
+  const ctx = canvas.getContext("2d");
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  if (!cov) { $("coverage-text").textContent = "no view kept yet"; return; }
+  const rows = cov.grid.length, cols = cov.grid[0].length;
+  const w = canvas.width / cols, h = canvas.height / rows;
+  const top = Math.max(1, ...cov.grid.flat());
+  for (let r = 0; r < rows; r++) {
+    for (let c = 0; c < cols; c++) {
+      const n = cov.grid[r][c];
+      ctx.fillStyle = n ? "rgba(27,127,59," + (0.25 + 0.75 * n / top) + ")" : "#f3f3f3";
+      ctx.fillRect(c * w + 1, r * h + 1, w - 2, h - 2);
+    }
+  }
+  $("coverage-text").textContent = cov.views + " views, " + fmt(cov.fraction, 100, 0) +
+    "% of the cells" + (cov.warnings.length ? "; " + cov.warnings.join("; ") : "");
+}
+
+async function fetchFrame() {
+  if (frameBusy) return;
+  frameBusy = true;
+  try {
+    const response = await fetch("/api/calibrate/frame.jpg", {credentials: "same-origin"});
+    if (!response.ok) return;
+    const got = response.headers.get("X-Frame-Seq");
+    const url = URL.createObjectURL(await response.blob());
+    const img = $("camera");
+    img.onload = () => { URL.revokeObjectURL(url); img.dataset.seq = got; };
+    img.src = url;
+    frameSeq = parseInt(got, 10);
+  } finally {
+    frameBusy = false;
+  }
+}
+
+async function poll() {
+  try {
+    const s = await api("/api/calibrate/status");
+    const badge = $("state");
+    badge.textContent = s.state;
+    badge.className = "state " + ({done: "finished", running: "running"}[s.state] || s.state);
+    const going = s.state === "running";
+    $("start").disabled = going || s.state === "unavailable";
+    $("stop").disabled = !going;
+    $("error").textContent = s.error || "";
+    $("robot").textContent = s.robot || "";
+    showSteps(s.steps);
+    showCoverage(s.coverage);
+    $("messages").textContent = (s.messages || []).join("\n");
+    $("messages").scrollTop = $("messages").scrollHeight;
+    if (s.calibration) $("file").textContent = "calibration file " + s.calibration;
+    if (s.frame_seq !== null && s.frame_seq !== undefined && s.frame_seq !== frameSeq) {
+      fetchFrame();
+    }
+  } catch (e) {
+    $("error").textContent = "server: " + e.message;
+  }
+}
+
+$("start").addEventListener("click", async () => {
+  $("error").textContent = "";
+  const steps = Array.from(document.querySelectorAll("input.step:checked")).map((i) => i.value);
+  try {
+    await post("/api/calibrate", {steps: steps, views: parseInt($("views").value, 10)});
+  } catch (e) {
+    $("error").textContent = e.message;
+  }
+  poll();
+});
+
+$("stop").addEventListener("click", async () => {
+  $("stop").disabled = true;
+  try { await post("/api/calibrate/stop"); } catch (e) { $("error").textContent = e.message; }
+  poll();
+});
+
+poll();
+setInterval(poll, 500);
