@@ -108,6 +108,10 @@ class Rig:
 
     name = "rig"
 
+    def check(self) -> None:
+        """Read what the rig's files say (policy, calibration, run settings), so a face can
+        refuse a bad one before it serves (:class:`SessionError`); opens no device."""
+
     def open(self, seed: int) -> RigParts:
         raise NotImplementedError
 
@@ -197,14 +201,9 @@ class MockRig(Rig):
     realtime: bool = True
     name = "mock"
 
-    def open(self, seed: int) -> RigParts:
-        from hil.bus import default_baud, open_bus
-        from hil.camera import CallableSource, ThreadedCamera
-        from hil.mock import MockRobot
-        from hil.sim.camera import default_virtual_camera
+    def _files(self) -> tuple[Any, Any, Path, Any]:
+        """``(policy, calibration, its path, run config file)``: given, else shipped."""
         from policies.assets import shipped_calibration_for, shipped_policy_for
-        from policies.targets import sample_blocks
-        from policies.task import ReachTask
 
         model = self.model
         policy_path = self.policy_path or shipped_policy_for(model.name)
@@ -215,9 +214,23 @@ class MockRig(Rig):
         if cal_path is None:
             raise SessionError(f"no {model.name} calibration is shipped with this "
                                "installation; give one (fkdrl calibrate wizard --mock)")
-        policy = _load_policy(Path(policy_path), model)
-        calib = _load_calibration(Path(cal_path), model, camera=True)
-        file = _run_config(self.config_path)
+        return (_load_policy(Path(policy_path), model),
+                _load_calibration(Path(cal_path), model, camera=True), Path(cal_path),
+                _run_config(self.config_path))
+
+    def check(self) -> None:
+        self._files()
+
+    def open(self, seed: int) -> RigParts:
+        from hil.bus import default_baud, open_bus
+        from hil.camera import CallableSource, ThreadedCamera
+        from hil.mock import MockRobot
+        from hil.sim.camera import default_virtual_camera
+        from policies.targets import sample_blocks
+        from policies.task import ReachTask
+
+        model = self.model
+        policy, calib, cal_path, file = self._files()
         cfg = file.runner
         # The virtual camera needs the arm out of its view and renders slowly on a CPU: the
         # demo's observation pose and frame age, unless the config file says otherwise.
@@ -265,7 +278,7 @@ class MockRig(Rig):
             task=task, calibration=calib, before_episode=place, after_episode=truth,
             skip_refused=True, close=mock.close,
             meta={"rig": "mock", "protocol": self.protocol, "seed": seed,
-                  "calibration": _file_ref(Path(cal_path)),
+                  "calibration": _file_ref(cal_path),
                   "config_file": _file_ref(file.path), "bus": bus.config.as_dict()})
 
 
@@ -286,6 +299,21 @@ class HardwareRig(Rig):
     config_path: Path | None = None
     name = "hardware"
 
+    def _files(self) -> tuple[Any, Any, Any]:
+        """``(policy, calibration or None, run config file)``."""
+        if self.target is None and self.camera is None:
+            raise SessionError("give a target pose or a camera (with a calibration) to "
+                               "locate the block")
+        if self.camera is not None and self.calibration_path is None:
+            raise SessionError("a camera needs a calibration (intrinsics and extrinsics)")
+        policy = _load_policy(self.policy_path, self.model)
+        calib = None if self.calibration_path is None else _load_calibration(
+            self.calibration_path, self.model, camera=self.camera is not None)
+        return policy, calib, _run_config(self.config_path)
+
+    def check(self) -> None:
+        self._files()
+
     def open(self, seed: int) -> RigParts:
         del seed  # the blocks lie where a person put them
         from hil.bus import open_bus
@@ -293,15 +321,7 @@ class HardwareRig(Rig):
         from hil.errors import PortOpenError, ServoBusError
 
         model = self.model
-        if self.target is None and self.camera is None:
-            raise SessionError("give a target pose or a camera (with a calibration) to "
-                               "locate the block")
-        if self.camera is not None and self.calibration_path is None:
-            raise SessionError("a camera needs a calibration (intrinsics and extrinsics)")
-        policy = _load_policy(self.policy_path, model)
-        calib = None if self.calibration_path is None else _load_calibration(
-            self.calibration_path, model, camera=self.camera is not None)
-        file = _run_config(self.config_path)
+        policy, calib, file = self._files()
         cfg = file.runner
         try:
             bus = open_bus(self.port, self.protocol, model,

@@ -152,7 +152,13 @@ def cmd_ui(args: argparse.Namespace) -> int:
     token = args.token
     if token is None and not _loopback(args.host):
         token = secrets.token_urlsafe(16)
+    from hil.app.session import SessionError
+
     rig = _rig(args)
+    try:
+        rig.check()  # a bad policy, calibration or --config refused now, not on the page
+    except SessionError as err:
+        raise CliError(str(err)) from err
     controller = RunController(rig, args.runs, seed=args.seed)
     app = create_app(controller, token=token, wizard=_mock_wizard(rig, args))
     shown = f"[{args.host}]" if ":" in args.host else args.host

@@ -37,3 +37,16 @@ def test_it_needs_the_mock_or_a_servo_port(capsys: pytest.CaptureFixture[str]) -
     ("0.0.0.0", False), ("192.168.1.5", False), ("robot.local", False)])
 def test_only_the_loopback_goes_without_a_token(host: str, loopback: bool) -> None:
     assert _loopback(host) is loopback
+
+
+def test_a_bad_file_is_refused_before_it_serves(tmp_path: object,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("fastapi", reason="the ui extra is not installed")
+    pytest.importorskip("pybullet", reason="the mock needs the sim extra")
+    from pathlib import Path
+
+    bad = Path(str(tmp_path)) / "bad.yaml"
+    bad.write_text("runner: [\n")
+    assert main(["ui", "--mock", "--config", str(bad), "--port", "1"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("fkdrl: error: config: ") and "not valid YAML" in line
