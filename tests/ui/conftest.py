@@ -84,9 +84,10 @@ def ui_server(tmp_path: Path) -> Iterator[UiServer]:
         server.close()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    """A headless Chromium (Debian's, driven by playwright's bundled driver)."""
+    """A headless Chromium (Debian's, driven by playwright's bundled driver), for one test
+    module: playwright's event loop is this thread's only while the module runs."""
     try:
         from playwright.sync_api import Error, sync_playwright
     except ImportError:
