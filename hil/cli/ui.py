@@ -62,6 +62,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                                         "(locates the block; needs --calibration)")
     where.add_argument("--target", type=floats(6), metavar="X,Y,Z,HEADING,PITCH,ROLL",
                        help="fixed target pose in the base frame (m, rad) instead of the camera")
+    where.add_argument("--block", type=floats(3), metavar="X,Y,YAW",
+                       help="a block pose (m, rad) turned into the target by the robot's rule")
     ui.add_argument("--policy", type=policy_file,
                     help="policy file or shipped name (default: the robot's shipped policy)")
     ui.add_argument("--calibration", type=calibration_file,
@@ -101,9 +103,9 @@ def _rig(args: argparse.Namespace) -> MockRig | HardwareRig:
     model = args.robot or load_robot("arm4")
     protocol = args.protocol or model.servos[0].family
     if args.mock:
-        if args.port_device or args.camera or args.target:
+        if args.port_device or args.camera or args.target or args.block:
             raise CliError("--mock runs the mock arm and its virtual camera: leave out "
-                           "--port-device, --camera and --target")
+                           "--port-device, --camera, --target and --block")
         import pybullet  # noqa: F401 - refused here, naming the sim extra, not in the page
 
         return MockRig(model, protocol=protocol, policy_path=args.policy,
@@ -114,14 +116,22 @@ def _rig(args: argparse.Namespace) -> MockRig | HardwareRig:
     policy = args.policy or shipped_policy_for(model.name)
     if policy is None:
         raise CliError(f"no {model.name} policy is shipped: give --policy FILE")
-    if args.target is None and args.camera is None:
-        raise CliError("give --target, or --camera (with --calibration) to locate the block")
+    target = args.target
+    if target is None and args.block is not None:
+        import numpy as np
+
+        from policies.targets import target_pose_for_block
+
+        target = target_pose_for_block(model, np.array(args.block[:2]), args.block[2]).tolist()
+    if target is None and args.camera is None:
+        raise CliError("give --target, --block, or --camera (with --calibration) to locate "
+                       "the block")
     if args.camera is not None and args.calibration is None:
         raise CliError("--camera needs --calibration (camera intrinsics and extrinsics)")
     return HardwareRig(model, port=args.port_device, protocol=protocol,
                        policy_path=Path(policy), calibration_path=args.calibration,
                        camera=args.camera, baud=args.baud, config_path=args.config,
-                       target=None if args.target is None else tuple(args.target))
+                       target=None if target is None else tuple(target))
 
 
 def _mock_wizard(rig: MockRig | HardwareRig, args: argparse.Namespace) -> WizardController | None:

@@ -192,3 +192,25 @@ def test_a_stopped_wizard_ends_stopped(tmp_path: Path) -> None:
     assert session.join(60)
     assert session.status()["state"] == "stopped"
     assert session.steps()["intrinsics"] != "done"
+
+
+def test_a_run_on_a_servo_port_with_a_fixed_target(tmp_path: Path) -> None:
+    """The hardware rig, on the in-process mock's port (as ``fkdrl run --port simservo://``)."""
+    pytest.importorskip("pybullet", reason="the simservo:// port is the mock's")
+    from hil.app.session import FINISHED, HardwareRig, RunSession
+    from policies.assets import shipped_policy_for
+    from policies.episodes import load_run
+    from policies.robot import load_robot
+    from policies.targets import target_pose_for_block
+
+    model = load_robot("arm4")
+    target = tuple(target_pose_for_block(model, np.array([0.17, 0.02]), 0.3).tolist())
+    rig = HardwareRig(model, port="simservo://arm4?realtime=0", protocol="feetech",
+                      policy_path=shipped_policy_for("arm4"), target=target)
+    rig.check()
+    status = RunSession(rig, RunPlan(episodes=1), tmp_path / "rec").run()
+    assert status["state"] == FINISHED, status
+    assert status["summary"]["successes"] == 1
+    rec = load_run(tmp_path / "rec")
+    assert rec.meta["rig"] == "hardware" and rec.meta["port"].startswith("simservo://")
+    assert [e.status for e in rec.episodes] == ["complete"]

@@ -29,7 +29,7 @@ def test_it_needs_the_mock_or_a_servo_port(capsys: pytest.CaptureFixture[str]) -
     assert main(["ui", "--robot", "arm4"]) == 2
     assert "give --mock, or --port-device PORT" in capsys.readouterr().err
     assert main(["ui", "--port-device", "/dev/null", "--robot", "arm4"]) == 2
-    assert "give --target, or --camera" in capsys.readouterr().err
+    assert "give --target, --block, or --camera" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("host", "loopback"), [
