@@ -67,9 +67,12 @@ class EventLog:
               ) -> tuple[list[Event], bool]:
         """The events numbered above ``seq`` (of ``kinds`` only, when given), waiting up to
         ``timeout`` s for one when there is none yet; and whether some after ``seq`` were
-        already dropped (the observer fell behind)."""
+        already dropped (the observer fell behind). A ``seq`` above the last one published
+        (the observer followed an earlier log, before a restart) reads from the start."""
         deadline = time.monotonic() + timeout
         with self._cond:
+            if seq > self._seq:
+                seq = 0
             while self._seq <= seq:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:

@@ -27,6 +27,7 @@ def test_event_log_numbers_events_and_says_when_some_were_dropped() -> None:
     events, dropped = log.since(4)
     assert [e.data["i"] for e in events] == [4] and not dropped
     assert log.since(5, timeout=0.0) == ([], False)
+    assert [e.seq for e in log.since(99)[0]] == [3, 4, 5]  # a follower of an older log
 
 
 def test_event_log_wakes_a_waiting_reader() -> None:
