@@ -607,6 +607,48 @@ class RunSession:
                        jitter_p99_s=float(np.percentile(jitter, 99)))
         return out
 
+    def snapshot(self) -> dict[str, Any] | None:
+        """The newest tick for a reader: joints commanded and measured (rad, in the order of
+        ``joints``), the tool by kinematics, the target and the tool seen (m, rad, base
+        frame), the tool's error to the target (m), the tick's phases (s) and the loop's
+        recent timing; ``None`` before the first tick."""
+        from hil.app.views import tool_error_m
+
+        view = self.latest_tick()
+        if view is None:
+            return None
+        row = view.row
+        return {
+            "episode": view.episode, "step": row.get("step"), "tick": row.get("tick"),
+            "t": row.get("t"), "q": row.get("q"), "command": row.get("command"),
+            "joints": None if self.parts is None else list(self.parts.model.joint_names),
+            "p_e": row.get("p_e"), "p_g": row.get("p_g"), "p_obs": row.get("p_obs"),
+            "tool_error_m": tool_error_m(row), "d": row.get("d"), "fault": row.get("fault"),
+            "frame_seq": row.get("frame_seq"),
+            "phases_s": {k[2:]: v for k, v in row.items()
+                         if k.startswith("t_") and isinstance(v, float) and math.isfinite(v)},
+            "loop": self.loop_timing()}
+
+    def run_view(self) -> tuple[int, Any] | None:
+        """The camera's newest frame drawn for a person (:func:`hil.app.views.draw_run_view`)
+        and its number; ``None`` before the first frame. The marks are the newest tick's
+        when that tick saw this frame; a frame captured after it (between episodes, the arm
+        on its way to look for the next block) is shown as it is. Runs on the caller's
+        thread."""
+        from hil.app.views import draw_run_view
+
+        frame = self.latest_frame()
+        if frame is None:
+            return None
+        view = self.latest_tick()
+        runner, parts = self.runner, self.parts
+        row = detection = None
+        if view is not None and frame.seq <= view.row.get("frame_seq", -1):
+            row = {**view.row, "episode": view.episode}
+            detection = None if runner is None else runner.last_detection
+        return frame.seq, draw_run_view(frame.image, None if parts is None else
+                                        parts.calibration, row, detection)
+
     def status(self) -> dict[str, Any]:
         episodes = self.episodes()
         view = self.latest_tick()

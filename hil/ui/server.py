@@ -11,7 +11,6 @@ grants.
 from __future__ import annotations
 
 import hmac
-import math
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -27,7 +26,7 @@ from hil.app import recordings
 from hil.app.calibrate import WizardController, draw_wizard_view
 from hil.app.controller import RunController
 from hil.app.session import SessionError
-from hil.app.views import draw_run_view, encode_jpeg, tool_error_m
+from hil.app.views import encode_jpeg
 from hil.recorder import _clean
 from policies.episodes import RecordingError
 
@@ -149,24 +148,11 @@ def create_app(controller: RunController, *, token: str | None = None,
 
     @app.get("/api/snapshot")
     def snapshot() -> Any:
-        """The newest tick: joints commanded and measured (rad), the tool's error to the
-        target (m), the tick's phases (s)."""
         session = controller.session
-        view = None if session is None else session.latest_tick()
-        if view is None:
+        snap = None if session is None else session.snapshot()
+        if snap is None:
             raise HTTPException(404, "no tick yet")
-        row = view.row
-        return _clean({
-            "episode": view.episode, "step": row.get("step"), "tick": row.get("tick"),
-            "t": row.get("t"), "q": row.get("q"), "command": row.get("command"),
-            "joints": list(session.parts.model.joint_names) if session and session.parts
-            else None,
-            "p_e": row.get("p_e"), "p_g": row.get("p_g"), "p_obs": row.get("p_obs"),
-            "tool_error_m": tool_error_m(row), "d": row.get("d"), "fault": row.get("fault"),
-            "frame_seq": row.get("frame_seq"),
-            "phases_s": {k[2:]: v for k, v in row.items()
-                         if k.startswith("t_") and isinstance(v, float) and math.isfinite(v)},
-            "loop": session.loop_timing() if session else None})
+        return _clean(snap)
 
     @app.get("/api/events")
     def events(since: int = 0, wait: float = 0.0) -> Any:
@@ -177,25 +163,15 @@ def create_app(controller: RunController, *, token: str | None = None,
 
     @app.get("/api/frame.jpg")
     def frame() -> Response:
-        """The camera's newest frame, the block, target and tool drawn (JPEG, encoded here on
-        the server's thread, never on the loop's)."""
+        """The camera's newest frame with the block, target and tool drawn (drawn and
+        encoded here, on the server's thread, never on the loop's)."""
         session = controller.session
-        fr = None if session is None else session.latest_frame()
-        if session is None or fr is None:
+        drawn = None if session is None else session.run_view()
+        if drawn is None:
             raise HTTPException(404, "no camera frame yet")
-        view = session.latest_tick()
-        runner = session.runner
-        parts = session.parts
-        row = detection = None
-        # The marks belong to the newest tick; a frame captured after it (between episodes,
-        # the arm on its way to look for the next block) is shown as it is.
-        if view is not None and fr.seq <= view.row.get("frame_seq", -1):
-            row = {**view.row, "episode": view.episode}
-            detection = None if runner is None else runner.last_detection
-        image = draw_run_view(fr.image, None if parts is None else parts.calibration, row,
-                              detection)
+        seq, image = drawn
         return Response(encode_jpeg(image), media_type="image/jpeg",
-                        headers={"X-Frame-Seq": str(fr.seq)})
+                        headers={"X-Frame-Seq": str(seq)})
 
     # -- the calibration wizard -------------------------------------------------------------
 
