@@ -691,6 +691,10 @@ class RunSession:
 
     def _run(self) -> str:
         parts = self.parts = self.rig.open(self.plan.seed)
+        if self.stop_request.is_set():  # stopped while the rig opened: touch nothing
+            self._close_parts(parts)
+            self.error = f"stopped before the arm was enabled: {self.stop_request.reason}"
+            return STOPPED
         try:
             runner = self.runner = PolicyRunner(
                 parts.bus, parts.model, parts.policy, config=parts.config,

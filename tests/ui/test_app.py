@@ -215,3 +215,36 @@ def test_a_run_on_a_servo_port_with_a_fixed_target(tmp_path: Path) -> None:
     rec = load_run(tmp_path / "rec")
     assert rec.meta["rig"] == "hardware" and rec.meta["port"].startswith("simservo://")
     assert [e.status for e in rec.episodes] == ["complete"]
+
+
+def test_a_stop_while_the_rig_opens_enables_nothing(tmp_path: Path) -> None:
+    import threading
+
+    from hil.app.session import STOPPED, Rig, RigParts, RunSession
+    from hil.runner import RunnerConfig
+    from hil.safety import SafetyConfig
+    from policies.robot import load_robot
+
+    opening, go_on = threading.Event(), threading.Event()
+    closed: list[str] = []
+
+    class Port:
+        def close(self) -> None:
+            closed.append("port")
+
+    class SlowRig(Rig):
+        def open(self, seed: int) -> RigParts:
+            opening.set()
+            go_on.wait(10)
+            return RigParts(model=load_robot("arm4"), policy=None, bus=Port(),
+                            config=RunnerConfig(), safety=SafetyConfig(),
+                            close=lambda: closed.append("rig"))
+
+    session = RunSession(SlowRig(), RunPlan(episodes=1), tmp_path / "rec")
+    session.start()
+    assert opening.wait(10)
+    session.stop("stopped at once")
+    go_on.set()
+    assert session.join(10)
+    assert session.state == STOPPED and "before the arm was enabled" in session.error
+    assert closed == ["port", "rig"] and not (tmp_path / "rec").exists()
