@@ -171,3 +171,17 @@ def test_the_wizard_over_http(tmp_path: Path) -> None:
         assert status["steps"]["intrinsics"] == "done"
         frame = client.get("/api/calibrate/frame.jpg")
         assert frame.status_code == 200 and frame.content[:2] == b"\xff\xd8"
+
+
+def test_the_pages_load_nothing_from_the_network() -> None:
+    import re
+
+    from hil.ui.server import STATIC
+
+    files = sorted(STATIC.iterdir())
+    assert {p.suffix for p in files} == {".html", ".js", ".css"}
+    for path in files:
+        text = path.read_text(encoding="utf-8")
+        assert not re.search(r"(https?:)?//[\w.-]+\.[a-z]{2,}/", text), path.name
+        for src in re.findall(r'(?:src|href)="([^"]+)"', text):
+            assert src.startswith("/"), (path.name, src)
