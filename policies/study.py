@@ -916,8 +916,8 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
     ``stop_after``: stop starting runs after that many have finished in this invocation
     (the test of resuming uses it as a controlled interruption).
     ``results_into``: a folder kept up to date with :func:`collect_results` (the finished runs
-    when the invocation starts, then every run as it finishes); a failed copy is said on
-    ``stream`` and leaves the run finished."""
+    when the invocation starts, every run as it finishes, and the manifest when the invocation
+    ends, however it ends); a failed copy is said on ``stream`` and leaves the run finished."""
     from policies.algos.config import check_budget
 
     if workers < 1:
@@ -951,6 +951,7 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
                       "machine": machine(), "versions": versions(),
                       "runs_total": len(runs), "runs_skipped": len(runs) - len(todo)}
         sd.begin(study, invocation)
+        collect = None
         if results_into is not None:
             collect = _collector(sd.root, Path(results_into), out)
             collect(None)  # the runs finished before this invocation
@@ -968,6 +969,8 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
         finally:
             progress.close()
             sd.end(status, {"runs_done": progress.done, "runs_failed": progress.failed})
+            if collect is not None:  # the manifest copy, with how this invocation ended
+                collect(None)
     return {"total": progress.total, "skipped": progress.skipped, "done": progress.done,
             "failed": progress.failed}
 

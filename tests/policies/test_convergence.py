@@ -173,6 +173,7 @@ def test_results_kept_in_a_folder_that_the_report_reads(tiny_robot_path: str,
     manifest, runs, rejected = load_runs(kept)
     assert len(runs) == 1 and not rejected
     assert manifest["collected"]["runs_finished"] == 1
+    assert manifest["invocations"][-1]["status"] == "complete"  # copied once it ended
     assert manifest["study"]["budget"]["until_success"] == 0.95
     # Collecting again changes nothing; a results folder is never the study or inside it.
     assert collect_results(root, kept) == 1
