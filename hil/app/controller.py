@@ -33,18 +33,24 @@ class RunController:
             path = self.runs_root / f"{stem}-{n}"
         return path
 
-    def start(self, episodes: int, **plan: Any) -> RunSession:
-        """A new run of ``episodes`` episodes; :class:`SessionError` while one is going."""
+    def start(self, episodes: int, *, calibration: Path | None = None,
+              **plan: Any) -> RunSession:
+        """A new run of ``episodes`` episodes, with ``calibration`` instead of the rig's own
+        when given; :class:`SessionError` while one is going or the calibration is refused."""
         with self._lock:
             if self.session is not None and not self.session.ended:
                 raise SessionError("a run is going: stop it first")
+            rig = self.rig
+            if calibration is not None:
+                rig = rig.with_calibration(Path(calibration))
+                rig.check()
             try:
                 run_plan = RunPlan(episodes=episodes, seed=self.seed + self._runs, **plan)
             except (TypeError, ValueError) as err:
                 raise SessionError(str(err)) from err
             self._runs += 1
             self.runs_root.mkdir(parents=True, exist_ok=True)
-            session = RunSession(self.rig, run_plan, self._new_folder(), events=self.events)
+            session = RunSession(rig, run_plan, self._new_folder(), events=self.events)
             session.start()
             self.session = session
             return session

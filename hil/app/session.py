@@ -115,6 +115,10 @@ class Rig:
     def open(self, seed: int) -> RigParts:
         raise NotImplementedError
 
+    def with_calibration(self, path: Path) -> Rig:
+        """This rig with the calibration file ``path`` instead of its own."""
+        raise SessionError(f"the {self.name} rig takes no calibration")
+
 
 def _load_policy(path: Path, model: RobotModel) -> Any:
     from policies.onnx_policy import OnnxPolicy, PolicyLoadError
@@ -221,6 +225,9 @@ class MockRig(Rig):
     def check(self) -> None:
         self._files()
 
+    def with_calibration(self, path: Path) -> Rig:
+        return replace(self, calibration_path=path)
+
     def open(self, seed: int) -> RigParts:
         from hil.bus import default_baud, open_bus
         from hil.camera import CallableSource, ThreadedCamera
@@ -313,6 +320,9 @@ class HardwareRig(Rig):
 
     def check(self) -> None:
         self._files()
+
+    def with_calibration(self, path: Path) -> Rig:
+        return replace(self, calibration_path=path)
 
     def open(self, seed: int) -> RigParts:
         del seed  # the blocks lie where a person put them
@@ -665,6 +675,8 @@ class RunSession:
             "stop_requested": self.stop_request.reason or None,
             "safe_stops": [] if runner is None else list(runner.stops),
             "error": self.error, "recording": str(self.out),
+            "calibration": None if self.parts is None else
+            (self.parts.meta.get("calibration") or {}).get("path"),
             "frame_seq": None if frame is None else frame.seq,
             "tick": None if view is None else view.row.get("tick"),
             "last_event": self.events.last_seq,

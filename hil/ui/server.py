@@ -39,6 +39,8 @@ EVENTS_WAIT_MAX_S = 5.0
 
 class StartRun(BaseModel):
     episodes: int = Field(10, ge=1, le=10_000)
+    #: Run with the calibration the Calibrate page made last (never a path from the request).
+    wizard_calibration: bool = False
 
 
 class StartWizard(BaseModel):
@@ -130,8 +132,14 @@ def create_app(controller: RunController, *, token: str | None = None,
     def start(body: StartRun) -> Any:
         if wizard is not None and wizard.session is not None and not wizard.session.ended:
             raise HTTPException(409, "the calibration wizard is running: stop it first")
+        calibration = None
+        if body.wizard_calibration:
+            made = None if wizard is None else wizard.session
+            if made is None or made.state != "done":
+                raise HTTPException(409, "no calibration was made on the Calibrate page")
+            calibration = made.out
         try:
-            controller.start(body.episodes)
+            controller.start(body.episodes, calibration=calibration)
         except SessionError as err:
             raise HTTPException(409, str(err)) from err
         return _clean(controller.status())

@@ -156,7 +156,7 @@ def test_the_wizard_over_http(tmp_path: Path) -> None:
     wizard = WizardController(
         model, lambda say: MockEnv(model, "feetech", print_fn=say, servo_faults=False),
         tmp_path)
-    app = create_app(RunController(UnopenableRig(), tmp_path), wizard=wizard)
+    app = create_app(RunController(MockRig(model), tmp_path), wizard=wizard)
     with TestClient(app) as client:
         assert client.post("/api/calibrate", json={"steps": ["nope"]}).status_code == 422
         assert client.post("/api/calibrate", json={"views": 2}).status_code == 422
@@ -171,6 +171,16 @@ def test_the_wizard_over_http(tmp_path: Path) -> None:
         assert status["steps"]["intrinsics"] == "done"
         frame = client.get("/api/calibrate/frame.jpg")
         assert frame.status_code == 200 and frame.content[:2] == b"\xff\xd8"
+        # The run takes the file the page made, and refuses it whole: intrinsics only.
+        got = client.post("/api/run", json={"episodes": 1, "wizard_calibration": True})
+        assert got.status_code == 409 and "calibration refused" in got.json()["detail"]
+        assert "extrinsics" in got.json()["detail"]
+
+
+def test_a_run_with_the_wizard_calibration_needs_one(tmp_path: Path) -> None:
+    with TestClient(create_app(RunController(UnopenableRig(), tmp_path))) as client:
+        got = client.post("/api/run", json={"episodes": 1, "wizard_calibration": True})
+        assert got.status_code == 409 and "Calibrate page" in got.json()["detail"]
 
 
 def test_the_pages_load_nothing_from_the_network() -> None:

@@ -177,6 +177,7 @@ function showSummary(s, status) {
     "final error (FK) mean " + fmt(s.final_pos_error_fk_m && s.final_pos_error_fk_m.mean, 1e3) +
       " mm",
     "recording " + status.recording,
+    "calibration " + (status.calibration || "-"),
   ];
   for (const stop of s.safe_stops || []) lines.push("SAFE STOP: " + stop.cause + " -> " +
                                                     stop.action);
@@ -216,7 +217,8 @@ async function loadEpisodes() {
 $("start").addEventListener("click", async () => {
   $("error").textContent = "";
   try {
-    await post("/api/run", {episodes: parseInt($("episodes").value, 10)});
+    await post("/api/run", {episodes: parseInt($("episodes").value, 10),
+                            wizard_calibration: $("use-cal").checked});
   } catch (e) {
     $("error").textContent = e.message;
   }
