@@ -222,14 +222,30 @@ class CalibrationSession:
             self.error, state = f"{type(err).__name__}: {err}", "failed"
         self._set_state(state)
 
+    def _saved(self) -> dict[str, Any]:
+        """The calibration file as the wizard last wrote it (``{}`` before the first step)."""
+        try:
+            saved = json.loads(self.out.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return {}
+        return saved if isinstance(saved, dict) else {}
+
+    def intrinsics(self) -> dict[str, Any] | None:
+        """The intrinsics step's figures once done: RMS (px), each view's reprojection error
+        (px, by view name) and the views it rejected as outliers."""
+        camera = self._saved().get("camera")
+        report = camera.get("report") if isinstance(camera, dict) else None
+        if not isinstance(report, dict):
+            return None
+        return {k: report.get(k) for k in ("rms_px", "views_used", "views_rejected")}
+
     def steps(self) -> dict[str, str]:
         """Each step's state as the calibration file says (``pending`` before the file)."""
         from calibration.store import STEPS
 
         steps = dict.fromkeys(STEPS, "pending")
-        try:
-            saved = json.loads(self.out.read_text(encoding="utf-8")).get("steps") or {}
-        except (OSError, ValueError, AttributeError):
+        saved = self._saved().get("steps")
+        if not isinstance(saved, dict):
             saved = {}
         steps.update({k: str(v) for k, v in saved.items() if k in steps})
         if self.env is not None and not self.ended and self.env.step in steps \
@@ -246,6 +262,7 @@ class CalibrationSession:
                 "messages": [] if env is None else env.messages[-40:],
                 "frame_seq": None if frame is None else frame.seq,
                 "coverage": None if env is None else env.coverage(),
+                "intrinsics": self.intrinsics(),
                 "views_wanted": self.options.intrinsics_views,
                 "elapsed_s": None if self._started_at is None else
                 time.monotonic() - self._started_at}

@@ -176,6 +176,8 @@ def test_the_wizard_on_the_mock_shows_its_frames_steps_and_coverage(tmp_path: Pa
                                "check": "skipped"}
     assert status["coverage"]["views"] == 4 and 0 < status["coverage"]["fraction"] <= 1
     assert any("captured view 4/4" in m for m in status["messages"])
+    assert status["intrinsics"]["rms_px"] > 0 and len(status["intrinsics"]["views_used"]) + \
+        len(status["intrinsics"]["views_rejected"]) == 4
     frame = session.env.latest.get()
     assert frame is not None and frame.board is not None and frame.step == "intrinsics"
     assert draw_wizard_view(frame).shape[0] == frame.image.shape[0] + 28

@@ -101,6 +101,8 @@ def test_calibrate_page_runs_the_wizard_by_clicking(browser: Any, ui_server: Any
         assert page.inner_text("#steps-table tr[data-step='intrinsics'] td:nth-child(2)") \
             == "done"
         assert page.inner_text("#coverage-text").startswith("6 views")
+        page.wait_for_selector("#views-table tr[data-view]")
+        assert page.inner_text("#rms").startswith("RMS ")
         _shot(page, "calibrate.png")
     finally:
         page.close()

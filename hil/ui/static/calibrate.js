@@ -38,6 +38,33 @@ function showCoverage(cov) {
     "% of the cells" + (cov.warnings.length ? "; " + cov.warnings.join("; ") : "");
 }
 
+function showViews(intr) {
+  const body = $("views-table").querySelector("tbody");
+  body.textContent = "";
+  if (!intr) { $("rms").textContent = "-"; return; }
+  $("rms").textContent = "RMS " + fmt(intr.rms_px, 1, 3) + " px over " +
+    Object.keys(intr.views_used || {}).length + " views";
+  const used = Object.entries(intr.views_used || {});
+  const top = Math.max(1e-9, ...used.map(([, e]) => e));
+  for (const [name, err] of used) {
+    const tr = el("tr", {"data-view": name});
+    tr.appendChild(el("td", {class: "l"}, name));
+    tr.appendChild(el("td", {}, fmt(err, 1, 3)));
+    const bar = el("td", {class: "l"});
+    bar.appendChild(el("span", {style: "display:inline-block;background:#1b7f3b;height:0.7em;" +
+                                       "width:" + Math.round(120 * err / top) + "px"}));
+    tr.appendChild(bar);
+    body.appendChild(tr);
+  }
+  for (const r of intr.views_rejected || []) {
+    const tr = el("tr", {"data-view": r.view});
+    tr.appendChild(el("td", {class: "l failure"}, r.view));
+    tr.appendChild(el("td", {}, fmt(r.rms_px, 1, 3)));
+    tr.appendChild(el("td", {class: "l muted"}, "rejected: " + r.reason));
+    body.appendChild(tr);
+  }
+}
+
 async function fetchFrame() {
   if (frameBusy) return;
   frameBusy = true;
@@ -68,6 +95,7 @@ async function poll() {
     $("robot").textContent = s.robot || "";
     showSteps(s.steps);
     showCoverage(s.coverage);
+    showViews(s.intrinsics);
     $("messages").textContent = (s.messages || []).join("\n");
     $("messages").scrollTop = $("messages").scrollHeight;
     if (s.calibration) $("file").textContent = "calibration file " + s.calibration;
