@@ -711,8 +711,10 @@ class PolicyRunner:
         goes on, the servos the reach does not move (a gripper) go to their set angles
         (:meth:`hil.bus.ServoBus.hold`), and a pose outside the filter's margined limits is
         ramped inside them within the per-tick step limit. A bus failure is a :class:`SafeStop`; a pose outside the
-        limits is refused (:class:`SafetyError`) before torque goes on.
+        limits is refused (:class:`SafetyError`) before torque goes on; so is a stop requested
+        before torque goes on (a Ctrl-C between connect and enable): torque stays off.
         """
+        self._check_stop_request()
         ticks = np.asarray(self._retry("read positions", self.bus.read_ticks), dtype=np.int64)
         q = np.asarray(self.bus.joint_map.radians_from_ticks(ticks), dtype=np.float64)
         self.ticks_measured, self.q_measured = ticks, q
@@ -723,6 +725,7 @@ class PolicyRunner:
                               f"{self.safety.config.limit_margin} rad) fails the table or "
                               "workspace check: move the arm toward home by hand (torque off)")
         self._retry("write goals", lambda: self.bus.write_ticks(ticks))
+        self._check_stop_request()
         # From the first torque-on attempt the torque state is unknown (a sync write that
         # failed may have reached some servos): count the arm as enabled, so that a safe
         # stop acts on it.

@@ -250,6 +250,19 @@ def test_servo_overheat_flag_is_a_safe_stop(mock: MockRobot, policy: OnnxPolicy,
     assert "OVERHEAT" in run.episodes[-1].meta["cause"]
 
 
+def test_a_stop_before_enable_leaves_torque_off(mock: MockRobot, policy: OnnxPolicy) -> None:
+    """A Ctrl-C between connect and enable is a safe stop with torque never switched on, not
+    an arm that powers up and runs its first tick first."""
+    runner = _runner(mock, policy)
+    runner.bus.set_torque(False)
+    runner.connect()
+    runner.stop.request("SIGINT received")
+    with pytest.raises(SafeStop, match="SIGINT"):
+        runner.enable()
+    assert not runner.enabled
+    assert not mock.torque_enabled().any()
+
+
 def test_stop_on_signals_sets_the_event_and_restores_handlers() -> None:
     import os
     import signal
