@@ -62,6 +62,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     demo.add_argument("--seed", type=SEED, default=0, help="seed of the block placements")
     demo.add_argument("--faults", default="", metavar="OPTS",
                       help="mock fault options, e.g. 'drop=0.02,corrupt=0.05'")
+    demo.add_argument("--clock", choices=("wall", "sim"), default="wall",
+                      help="the mock's clock: wall, real time as a person watches "
+                      "it; sim, lock-step simulated time (tests, CI): the servos move only as "
+                      "the loop's clock does, so a busy machine cannot make them lag the "
+                      "loop (a false stall); the camera still renders in wall time, so the "
+                      "ticks spent waiting for a frame vary from run to run")
     add_realism_options(demo)
     _add_loop_options(demo, 100.0, judge_camera_needs="the demo's virtual camera; a "
                       "--calibration without the tool marker is refused, the shipped ones "
@@ -233,7 +239,8 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
     # The arm itself is its robot file's (with its realism); the runner may be given a
     # corrected file of the same arm (`fkdrl improve` after an identification).
     body = arm or model
-    mock = MockRobot(body, args.protocol, faults=faults, seed=args.seed, realtime=True,
+    mock = MockRobot(body, args.protocol, faults=faults, seed=args.seed,
+                     realtime=args.clock == "wall",
                      realism=args.realism, realism_seed=args.realism_seed)
     vcam = default_virtual_camera(mock.world, lock=mock.world_lock, mirror=True)
     camera = ThreadedCamera(CallableSource(vcam.render, vcam.close), max_age=cfg.max_frame_age,

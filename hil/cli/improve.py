@@ -126,6 +126,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     src.add_argument("--port", help="servo bus port or URL of the real arm")
     p.add_argument("--protocol", default=None,
                    help="servo protocol (default: the robot's family; mock: feetech)")
+    p.add_argument("--clock", choices=("wall", "sim"), default="wall",
+                   help="with --mock, the mock's clock: wall (real time) or sim "
+                        "(lock-step simulated time, as fkdrl demo --clock sim: a busy machine "
+                        "cannot make the servos lag the loop)")
     p.add_argument("--calibration", type=calibration_file,
                    help="calibration file or shipped name, shipped:arm4 (hardware: required; "
                         "mock: default the shipped one, or the wizard's on the mock, made "
@@ -360,7 +364,8 @@ def _session(args: argparse.Namespace, robot_ref: str, policy: Path, out: Path,
         from hil.cli.demo import run_demo
 
         argv = ["demo", *common, "--seed", str(seed), "--protocol", args.protocol or "feetech",
-                "--realism", args.realism, "--realism-seed", str(args.realism_seed)]
+                "--realism", args.realism, "--realism-seed", str(args.realism_seed),
+                "--clock", args.clock]
         if args.calibration is not None:
             argv += ["--calibration", str(args.calibration)]
         ns = build_parser().parse_args(argv)
@@ -522,6 +527,8 @@ def cmd_improve(args: argparse.Namespace) -> int:
         raise CliError("--port needs --calibration and --camera (the camera locates the block)")
     if args.port is not None and args.realism != "ideal":
         raise CliError("--realism is the mock's: a real arm is as worn as it is")
+    if args.port is not None and args.clock != "wall":
+        raise CliError("--clock sim is the mock's: a real arm keeps wall-clock time")
     if not args.policy.is_file():
         raise CliError(f"--policy: {args.policy} is not a file")
     if args.probe_episodes and args.strategy == "finetune":

@@ -152,3 +152,15 @@ def test_wizard_without_a_person_at_stdin_is_refused(tmp_path: Path) -> None:
                          timeout=120, check=False, cwd=tmp_path, stdin=subprocess.DEVNULL)
     assert out.returncode == 2, out.stderr
     assert "no answer on stdin" in out.stderr and "internal error" not in out.stderr
+
+
+def test_improve_refuses_the_mocks_clock_on_a_real_arm(tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """--clock sim is lock-step simulated time, which only the mock has: with --port it is a
+    refusal before anything is opened or recorded."""
+    code = main(["improve", "--robot", "arm4", "--policy", "shipped:arm4", "--port", "/dev/null",
+                 "--calibration", "shipped:arm4", "--camera", "0", "--clock", "sim",
+                 "--out", str(tmp_path / "imp")])
+    assert code == 2
+    assert "--clock sim is the mock's" in capsys.readouterr().err
+    assert not (tmp_path / "imp").exists()

@@ -46,7 +46,7 @@ def parent(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                  "--out", str(run), "--no-progress"]) == 0
     assert main(["export", "--run", str(run), "--out", str(policy),
                  "--parity-samples", "200"]) == 0
-    assert main(["demo", "--policy", str(policy), "--realism", "worn-x2", "--realism-seed", "1",
+    assert main(["demo", "--clock", "sim", "--policy", str(policy), "--realism", "worn-x2", "--realism-seed", "1",
                  "--episodes", "6", "--max-steps", "3", "--seed", "5",
                  "--out", str(d / "worn")]) == 0
     recording = d / "worn" / "recording"
@@ -100,7 +100,7 @@ def test_finetune_learns_the_arm_keeps_the_recording_and_names_its_lineage(
     lineage = json.loads((out / "lineage.json").read_text())
     assert lineage["parent"]["run_id"] == run_id(parent["run"])
     files = {Path(f["path"]).name: f["sha256"] for f in lineage["episode_files"]}
-    assert files == {k: v for k, v in before.items() if k.startswith("episode_")}
+    assert files == {k: v for k, v in before.items() if k.endswith(".parquet")}
 
     # The actor changed, and in the arrival model of the recorded arm (where its joints
     # settle when commanded) it lands closer to the recorded targets than its parent.
@@ -157,7 +157,7 @@ def test_finetune_refusals_name_the_problem(parent: dict[str, Any], argv: list[s
 def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Any],
                                              capsys: pytest.CaptureFixture[str]) -> None:
     out = parent["dir"] / "improve"
-    argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
+    argv = ["improve", "--clock", "sim", "--robot", "arm4", "--policy", str(parent["policy"]),
             "--runs", str(parent["dir"] / "runs"), "--mock", "--realism", "worn-x2",
             "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "6",
             "--max-steps", "3", "--updates", "30", "--out", str(out)]
@@ -200,7 +200,7 @@ def test_improve_starts_from_a_policy_whose_run_is_not_at_hand(
     from policies.export import ExportError
 
     out = parent["dir"] / "imp-from-file"
-    argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
+    argv = ["improve", "--clock", "sim", "--robot", "arm4", "--policy", str(parent["policy"]),
             "--runs", str(parent["dir"] / "nothing"), "--mock", "--realism", "worn-x2",
             "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "2",
             "--max-steps", "2", "--updates", "10", "--warmup-updates", "20", "--strategy",
@@ -313,7 +313,7 @@ def test_improve_after_a_safe_stop(parent: dict[str, Any], monkeypatch: pytest.M
 
     monkeypatch.setattr(improve, "_session", session)
     out = parent["dir"] / "improve-stop"
-    argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]), "--run",
+    argv = ["improve", "--clock", "sim", "--robot", "arm4", "--policy", str(parent["policy"]), "--run",
             str(parent["run"]), "--mock", "--rounds", "1", "--episodes-per-round", "6",
             "--updates", "20", "--out", str(out)]
     assert main(argv) == 3
@@ -336,7 +336,7 @@ def test_probe_recordings_serve_identification_only(parent: dict[str, Any],
     episodes to learn from, fitted by the arrival model beside them, and named in the
     lineage."""
     probe = parent["dir"] / "probe"
-    assert main(["demo", "--policy", str(parent["policy"]), "--realism", "worn-x2",
+    assert main(["demo", "--clock", "sim", "--policy", str(parent["policy"]), "--realism", "worn-x2",
                  "--realism-seed", "1", "--episodes", "2", "--max-steps", "4", "--seed", "6",
                  "--probe", "10", "--out", str(probe)]) == 0
     recording = probe / "recording"
@@ -362,14 +362,14 @@ def test_probe_recordings_serve_identification_only(parent: dict[str, Any],
     assert lineage["transitions"] == parent["steps"]  # the reach steps only are transitions
     assert lineage["probes"]["steps"] == steps and lineage["probes"]["episodes"] == 2
     assert {Path(f["path"]).name: f["sha256"] for f in lineage["probes"]["episode_files"]} \
-        == {k: v for k, v in before.items() if k.startswith("episode_")}
+        == {k: v for k, v in before.items() if k.endswith(".parquet")}
     assert steps <= lineage["arrival"]["samples"] <= parent["steps"] + steps  # repeats once
 
 
 def test_improve_starts_with_a_probe_session(parent: dict[str, Any],
                                              capsys: pytest.CaptureFixture[str]) -> None:
     out = parent["dir"] / "improve-probe"
-    argv = ["improve", "--robot", "arm4", "--policy", str(parent["policy"]),
+    argv = ["improve", "--clock", "sim", "--robot", "arm4", "--policy", str(parent["policy"]),
             "--run", str(parent["run"]), "--mock", "--realism", "worn-x2", "--realism-seed", "1",
             "--rounds", "1", "--episodes-per-round", "2", "--max-steps", "3",
             "--probe-episodes", "2", "--updates", "20", "--out", str(out)]
