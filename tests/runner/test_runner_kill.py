@@ -40,14 +40,14 @@ from hil import recorder
 N = int(sys.argv[1])
 count = 0
 append = recorder.EpisodeWriter.append
-def append_or_die(self, row):
+def append_or_die(self, row, frame=None):
     global count
     count += 1
     if count == N:
         print(json.dumps({"episode": self.index, "rows": self.rows, "pending": self.pending,
                           "step": row["step"]}), flush=True)
         os.kill(os.getpid(), signal.SIGKILL)
-    append(self, row)
+    append(self, row, frame)
 recorder.EpisodeWriter.append = append_or_die
 from hil.cli import main
 sys.exit(main(sys.argv[2:]))

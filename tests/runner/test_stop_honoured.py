@@ -189,7 +189,10 @@ def _check_safe_stop(run_json: Path, sig: signal.Signals, rc: int, took: float,
     assert meta["finished"]
     summary = meta["summary"]
     assert [s["cause"] for s in summary["safe_stops"]] == [f"{sig.name} received"]
-    assert summary["episodes"] == 0 and summary["bus"]["failures"] == 2
+    # Three failed calls: the P gain read for run.json before the run (nothing answers, so it
+    # is recorded as unknown) and the runner's two.
+    assert summary["episodes"] == 0 and summary["bus"]["failures"] == 3
+    assert meta["servo_p_gain"] is None
     assert meta["bus"]["retries"] == 50 and meta["runner"]["max_bus_failures"] == 100
 
 
