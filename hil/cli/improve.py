@@ -529,6 +529,8 @@ def cmd_improve(args: argparse.Namespace) -> int:
         raise CliError("--realism is the mock's: a real arm is as worn as it is")
     if args.port is not None and args.clock != "wall":
         raise CliError("--clock sim is the mock's: a real arm keeps wall-clock time")
+    if args.port is not None:
+        _check_port(args.port)
     if not args.policy.is_file():
         raise CliError(f"--policy: {args.policy} is not a file")
     if args.probe_episodes and args.strategy == "finetune":
@@ -545,6 +547,21 @@ def cmd_improve(args: argparse.Namespace) -> int:
     except FolderBusyError as err:
         raise CliError(str(err).replace("choose another folder", "choose another --out")
                        ) from err
+
+
+def _check_port(port: str) -> None:
+    """A device that does not open (missing, busy, not permitted) is refused before the
+    critics' warm-up and the first session: opened and closed at once, torque untouched.
+    URLs (``simservo://``, ``socket://``) are left to the session."""
+    from hil.errors import PortBusyError, PortOpenError
+    from hil.transport import open_transport
+
+    if "://" in port:
+        return
+    try:
+        open_transport(port).close()
+    except (PortOpenError, PortBusyError) as err:
+        raise CliError(f"--port: {err}") from err
 
 
 SIGNAL_STOPS = {f"{sig.name} received": sig for sig in (signal.SIGINT, signal.SIGTERM)}

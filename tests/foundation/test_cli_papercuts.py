@@ -164,3 +164,15 @@ def test_improve_refuses_the_mocks_clock_on_a_real_arm(tmp_path: Path,
     assert code == 2
     assert "--clock sim is the mock's" in capsys.readouterr().err
     assert not (tmp_path / "imp").exists()
+
+
+def test_improve_refuses_a_port_that_does_not_open_before_any_work(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A missing adapter is named at once, not after the critics' warm-up (minutes)."""
+    code = main(["improve", "--robot", "arm4", "--policy", "shipped:arm4",
+                 "--port", str(tmp_path / "ttyUSB9"), "--calibration", "shipped:arm4",
+                 "--camera", "0", "--out", str(tmp_path / "imp")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "no such device" in err and "fkdrl bus ports" in err and err.count("\n") == 1
+    assert not (tmp_path / "imp").exists()
