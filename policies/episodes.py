@@ -1001,3 +1001,16 @@ def frame_grid(t: Sequence[float] | npt.ArrayLike, fps: float) -> FrameGrid:
     tick[-1] = len(ts) - 1
     first = np.concatenate([[0], tick[:-1] + 1]).astype(np.int64)
     return FrameGrid(float(fps), tick, first)
+
+
+def episode_line(e: Any) -> dict[str, Any]:
+    """One episode of a recording as plain data (``fkdrl episodes ls --json``, the page's
+    recordings): index, status, rows, steps, success, final position error (mm), cause, file,
+    and whether it is readable and sound, with its damage."""
+    s = e.meta.get("summary") or {}
+    pos = s.get("pos_error")
+    return {"index": e.index, "status": e.status, "partial": e.partial, "rows": e.rows,
+            "steps": s.get("steps"), "success": s.get("success"),
+            "pos_error_mm": None if pos is None else pos * 1e3,
+            "cause": e.meta.get("cause"), "file": e.path.name, "readable": e.readable,
+            "sound": e.sound, "damage": [str(d) for d in e.damage]}

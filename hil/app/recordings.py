@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from policies.episodes import PARTIAL_SUFFIX, RUN_FILE, RecordingError, load_run
+from policies.episodes import PARTIAL_SUFFIX, RUN_FILE, RecordingError, episode_line, load_run
 
 
 class RecordingNotFound(LookupError):
@@ -71,16 +71,6 @@ def list_recordings(root: Path) -> list[dict[str, Any]]:
     return out
 
 
-def _episode_line(e: Any) -> dict[str, Any]:
-    s = e.meta.get("summary") or {}
-    pos = s.get("pos_error")
-    return {"index": e.index, "status": e.status, "partial": e.partial, "rows": e.rows,
-            "steps": s.get("steps"), "success": s.get("success"),
-            "pos_error_mm": None if pos is None else pos * 1e3,
-            "cause": e.meta.get("cause"), "file": e.path.name, "readable": e.readable,
-            "sound": e.sound, "damage": [str(d) for d in e.damage]}
-
-
 def recording_summary(root: Path, name: str) -> dict[str, Any]:
     """A recording's run summary and its episodes (as ``fkdrl episodes show`` lists them)."""
     rec = load_run(resolve(root, name))
@@ -91,7 +81,7 @@ def recording_summary(root: Path, name: str) -> dict[str, Any]:
                    "robot": (rec.meta.get("robot") or {}).get("name"),
                    "summary": rec.meta.get("summary"),
                    "damage": [str(d) for d in rec.damage],
-                   "episodes": [_episode_line(e) for e in rec.episodes]})
+                   "episodes": [episode_line(e) for e in rec.episodes]})
 
 
 def episode_plot_png(root: Path, name: str, index: int) -> bytes:

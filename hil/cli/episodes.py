@@ -88,16 +88,6 @@ def _name(meta: dict[str, Any], key: str, field: str) -> str | None:
     return value if isinstance(value, str) else None
 
 
-def _episode_line(e: Any) -> dict[str, Any]:
-    s = e.meta.get("summary") or {}
-    pos = s.get("pos_error")
-    return {"index": e.index, "status": e.status, "partial": e.partial, "rows": e.rows,
-            "steps": s.get("steps"), "success": s.get("success"),
-            "pos_error_mm": None if pos is None else pos * 1e3,
-            "cause": e.meta.get("cause"), "file": e.path.name, "readable": e.readable,
-            "sound": e.sound, "damage": [str(d) for d in e.damage]}
-
-
 def _runs_in(d: Path) -> list[Path]:
     """The recordings in ``d`` and one level below (``runs/demo-X/recording``: a demo's
     folder holds its summary and pictures beside the recording)."""
@@ -149,12 +139,14 @@ def _ls_runs(d: Path, args: argparse.Namespace) -> int:
 
 
 def cmd_episodes_ls(args: argparse.Namespace) -> int:
+    from policies.episodes import episode_line
+
     d: Path = args.dir
     if d.is_dir() and not _is_run(d):
         return _ls_runs(d, args)
     rec = _load(d)
     _warn(rec.all_damage())
-    lines = [_episode_line(e) for e in rec.episodes]
+    lines = [episode_line(e) for e in rec.episodes]
     if args.json:
         print(json.dumps(_json_ready({"run": str(d), "episodes": lines,
                                       "damage": [str(x) for x in rec.damage]}), indent=2))
@@ -180,12 +172,12 @@ def cmd_episodes_ls(args: argparse.Namespace) -> int:
 
 
 def _show_run(rec: Any, args: argparse.Namespace) -> int:
-    from policies.episodes import RUN_FILE, Damage
+    from policies.episodes import RUN_FILE, Damage, episode_line
 
     _warn(rec.all_damage())
     out = {k: rec.meta.get(k) for k in ("robot", "policy", "calibration", "versions",
                                         "summary", "finished", "runner", "safety")}
-    out["episodes"] = [_episode_line(e) for e in rec.episodes]
+    out["episodes"] = [episode_line(e) for e in rec.episodes]
     out["damage"] = [str(x) for x in rec.damage]
     if args.json:
         print(json.dumps(_json_ready(out), indent=2))

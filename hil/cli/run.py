@@ -163,24 +163,6 @@ def _load_policy(path: Path, model: Any) -> Any:
         raise CliError(f"policy refused: {err}") from err
 
 
-def servo_gains(bus: Any, model: Any) -> dict[str, int] | None:
-    """The P register of each joint's servo (joint name -> value), read once before the run;
-    ``None`` where the family has no P register here (Feetech only) or it could not be read.
-    The sag under a load goes as 1/P (LeRobot's SO-101 setting, 16, doubles the factory 32's),
-    so a recording says which loop it was made with."""
-    from hil.errors import ServoBusError
-
-    profile = getattr(bus, "profile", None)
-    reg = getattr(getattr(profile, "table", None), "P_COEFFICIENT", None)
-    if reg is None or getattr(profile, "bus_kind", "") != "register":
-        return None
-    try:
-        values = bus.sync_read_register(reg, [s.id for s in model.servos])
-    except (ServoBusError, ValueError):
-        return None
-    return {s.joint: int(values[s.id]) for s in model.servos}
-
-
 def _run_metadata(model: Any, policy: Any, calibration: Path | None, config: Any,
                   safety: Any, extra: dict[str, Any], bus: Any = None) -> dict[str, Any]:
     from dataclasses import asdict
@@ -197,6 +179,8 @@ def _run_metadata(model: Any, policy: Any, calibration: Path | None, config: Any
         "runner": asdict(config), "safety": asdict(safety), "argv": sys.argv[1:],
     }
     if bus is not None:
+        from hil.app.session import servo_gains
+
         meta["servo_p_gain"] = servo_gains(bus, model)
     meta.update(extra)
     return meta
@@ -476,21 +460,11 @@ def _drop_unused_folder(out: Path, recorder: Any) -> None:
 
 
 def close_port(bus: Any, runner: Any) -> bool:
-    """Close the servo port at the end of a run; a failure is logged and recorded as a safe
-    stop of the runner (nothing more can be done on a port that will not close). Returns
-    whether the port closed cleanly."""
-    from hil.runner import BUS_FAILURES, PROGRAMMING_ERRORS
+    """:func:`hil.app.session.close_bus`: the port closed at the end of a run, a failure
+    recorded as a safe stop; whether it closed."""
+    from hil.app.session import close_bus
 
-    port_failures: tuple[type[Exception], ...] = (*BUS_FAILURES, OSError)
-    try:
-        bus.close()
-    except PROGRAMMING_ERRORS:
-        raise
-    except port_failures as err:
-        runner.safe_stop(f"closing the port failed: {type(err).__name__}: {err}",
-                         bus_alive=False)
-        return False
-    return True
+    return bool(close_bus(bus, runner))
 
 
 def _open_camera(spec: str, bus: Any, max_age: float) -> Any:

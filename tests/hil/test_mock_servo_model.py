@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hil.app.session import servo_gains
 from hil.bus import BusConfig, ServoBus, open_bus
 from hil.cli.bus_setup import setup_one
-from hil.cli.run import servo_gains
 from hil.mock import FaultConfig, MockRobot
 from policies.realism import Realism
 from policies.robot import load_robot
