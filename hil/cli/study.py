@@ -56,6 +56,9 @@ def _seeds(text: str) -> list[int]:
                 raise argparse.ArgumentTypeError(f"seed range {what} holds {hi - lo + 1} seeds, "
                                                  f"more than {MAX_SEEDS}")
             seeds = list(range(lo, hi + 1))
+        elif text == "0":
+            raise argparse.ArgumentTypeError("a count of 0 seeds is no study; seed 0 alone is "
+                                             "0-0 (or 0,)")
         else:
             n = integer(1, MAX_SEEDS)(text)
             seeds = list(range(n))

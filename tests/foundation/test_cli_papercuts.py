@@ -176,3 +176,15 @@ def test_improve_refuses_a_port_that_does_not_open_before_any_work(
     err = capsys.readouterr().err
     assert "no such device" in err and "fkdrl bus ports" in err and err.count("\n") == 1
     assert not (tmp_path / "imp").exists()
+
+
+def test_study_seeds_zero_says_how_to_ask_for_seed_zero(capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    """--seeds 5 is a count (seeds 0-4), so --seeds 0 is no study: the refusal names the
+    spelling of seed 0 alone."""
+    from hil.cli.study import _seeds
+
+    assert _seeds("0-0") == [0] and _seeds("0,") == [0]
+    assert main(["study", "--robots", "arm4", "--seeds", "0", "--steps", "100",
+                 "--out", "unused"]) == 2
+    assert "seed 0 alone is 0-0" in capsys.readouterr().err
