@@ -4,7 +4,18 @@ skips them otherwise."""
 
 from __future__ import annotations
 
+import signal
+
 import pytest
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # A suite started in the background by a script (`make test &`, nohup) inherits SIGINT
+    # ignored, and so would every fkdrl process a test starts: Python keeps an inherited
+    # ignore, so the tests that stop one with Ctrl-C's SIGINT would wait on a process that
+    # cannot hear it. Handled here, SIGINT reaches those children at its default again.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
