@@ -181,13 +181,30 @@ def _bus_config(file: Any, baud: int | None, protocol: str) -> Any:
     return file.bus if baud is None else replace(file.bus, baudrate=baud)
 
 
-# Where the mock arm waits while its camera looks for the block (as fkdrl demo): out of the
-# view of the mock world's default camera.
+# Where the mock arm waits while its camera looks for the block: folded upright, out of the
+# view of the mock world's default camera (which looks at the workspace from the -y side).
 MOCK_OBSERVE_POSES: dict[str, tuple[float, ...]] = {
     "arm4": (0.0, math.pi / 2, 0.0, 0.0),
     "arm7": (0.0,) * 7,
+    # Turned away from the workspace, the upper arm back and the forearm up: clear of the
+    # table and of itself (the wrist camera meets the upper arm in a tighter fold), and
+    # 29 px or more outside the image of the workspace.
     "so101": (-1.57, -1.49, 0.0, 0.0, 0.0),
 }
+
+
+def mock_runner_config(cfg: RunnerConfig, given: frozenset[str] | set[str],
+                       model: RobotModel) -> RunnerConfig:
+    """``cfg`` for the mock's virtual camera, which needs the arm out of its view and renders
+    slowly on a CPU: the mock's observation pose, a 2 s frame age and a 5 s observation
+    timeout, each unless the config file's runner section (``given``) sets it."""
+    if "observe_pose" not in given:
+        cfg = replace(cfg, observe_pose=MOCK_OBSERVE_POSES.get(model.name))
+    if "max_frame_age" not in given:
+        cfg = replace(cfg, max_frame_age=2.0)
+    if "observe_timeout" not in given:
+        cfg = replace(cfg, observe_timeout=5.0)
+    return cfg
 
 
 @dataclass
@@ -238,16 +255,7 @@ class MockRig(Rig):
 
         model = self.model
         policy, calib, cal_path, file = self._files()
-        cfg = file.runner
-        # The virtual camera needs the arm out of its view and renders slowly on a CPU: the
-        # demo's observation pose and frame age, unless the config file says otherwise.
-        given = file.given.get("runner", frozenset())
-        if "observe_pose" not in given:
-            cfg = replace(cfg, observe_pose=MOCK_OBSERVE_POSES.get(model.name))
-        if "max_frame_age" not in given:
-            cfg = replace(cfg, max_frame_age=2.0)
-        if "observe_timeout" not in given:
-            cfg = replace(cfg, observe_timeout=5.0)
+        cfg = mock_runner_config(file.runner, file.given.get("runner", frozenset()), model)
         task = ReachTask(model, policy.task_config)
         mock = MockRobot(model, self.protocol, seed=seed, realtime=self.realtime)
         try:

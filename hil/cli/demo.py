@@ -78,18 +78,6 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 # -- fkdrl demo -------------------------------------------------------------------------------
 
-# Where the arm waits while the camera looks for the block: folded upright, out of the view of
-# the mock world's default camera (which looks at the workspace from the -y side).
-DEMO_OBSERVE_POSES: dict[str, tuple[float, ...]] = {
-    "arm4": (0.0, math.pi / 2, 0.0, 0.0),
-    "arm7": (0.0,) * 7,
-    # Turned away from the workspace, the upper arm back and the forearm up: clear of the
-    # table and of itself (the wrist camera meets the upper arm in a tighter fold), and
-    # 29 px or more outside the image of the workspace.
-    "so101": (-1.57, -1.49, 0.0, 0.0, 0.0),
-}
-
-
 def _parse_faults(text: str) -> dict[str, str]:
     """``"drop=0.02,corrupt=0.05,zero_offset=10,0,-5,0"`` -> options (a bare value after a
     comma continues the previous option's list)."""
@@ -220,17 +208,9 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
     servo_map = _demo_servo_map(calib, model, note)
 
     cfg, safety, config_file = _configs(args, model)
-    from dataclasses import replace
+    from hil.app.session import mock_runner_config
 
-    # The demo's camera needs the arm out of its view, and renders slowly on a CPU: its own
-    # observation pose and frame age, unless the config file says otherwise.
-    runner_given = config_file.given.get("runner", frozenset())
-    if "observe_pose" not in runner_given:
-        cfg = replace(cfg, observe_pose=DEMO_OBSERVE_POSES.get(model.name))
-    if "max_frame_age" not in runner_given:
-        cfg = replace(cfg, max_frame_age=2.0)
-    if "observe_timeout" not in runner_given:
-        cfg = replace(cfg, observe_timeout=5.0)
+    cfg = mock_runner_config(cfg, config_file.given.get("runner", frozenset()), model)
     try:
         faults = FaultConfig.from_options(_parse_faults(args.faults))
     except ValueError as err:

@@ -86,10 +86,10 @@ def test_the_demos_observation_pose_is_one_the_filter_lets_the_arm_reach(robot: 
     every episode was refused)."""
     import numpy as np
 
-    from hil.cli.demo import DEMO_OBSERVE_POSES
+    from hil.app.session import MOCK_OBSERVE_POSES
     from hil.safety import SafetyFilter
 
     model = load_robot(robot)
     safety = SafetyFilter(model, None, 0.01)
-    q = np.clip(np.array(DEMO_OBSERVE_POSES[robot]), safety.lower, safety.upper)
+    q = np.clip(np.array(MOCK_OBSERVE_POSES[robot]), safety.lower, safety.upper)
     assert safety.is_safe(q)
