@@ -50,6 +50,7 @@ from hostile import (
     tree_state,
     watchdog,
 )
+from lerobot_calibration import LEROBOT_FILE
 
 from hil.cli import main
 from policies.onnx_policy import shipped_policy_path
@@ -64,22 +65,6 @@ MAX_LINE = 1300
 """Longest line a refusal may print: a foreign value is shown shortened, never whole."""
 SIM = "simservo://arm4?protocol=feetech"
 TARGET = "0.17,0.05,0.03,0.286,0.710,1.571"
-
-LEROBOT_FILE: dict[str, dict[str, int]] = {
-    "shoulder_pan": {"id": 1, "drive_mode": 0, "homing_offset": -1470, "range_min": 758,
-                     "range_max": 3292},
-    "shoulder_lift": {"id": 2, "drive_mode": 0, "homing_offset": 157, "range_min": 822,
-                      "range_max": 3226},
-    "elbow_flex": {"id": 3, "drive_mode": 0, "homing_offset": -1096, "range_min": 882,
-                   "range_max": 3100},
-    "wrist_flex": {"id": 4, "drive_mode": 0, "homing_offset": 1179, "range_min": 887,
-                   "range_max": 3146},
-    "wrist_roll": {"id": 5, "drive_mode": 0, "homing_offset": -1504, "range_min": 133,
-                   "range_max": 3970},
-    "gripper": {"id": 6, "drive_mode": 0, "homing_offset": 1407, "range_min": 1990,
-                "range_max": 3416},
-}
-"""A LeRobot calibration of an SO-101 follower (as tests/calibration/test_lerobot.py's)."""
 RUN_CONFIG = "runner: {rate_hz: 100, max_bus_failures: 5}\nsafety: {limit_margin: 0.05}\n" \
              "bus: {retries: 3}\n"
 
