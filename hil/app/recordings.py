@@ -7,9 +7,12 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from policies.episodes import PARTIAL_SUFFIX, RUN_FILE, RecordingError, episode_line, load_run
+
+if TYPE_CHECKING:
+    from hil.app.plots import FrameChoice
 
 
 class RecordingNotFound(LookupError):
@@ -84,16 +87,19 @@ def recording_summary(root: Path, name: str) -> dict[str, Any]:
                    "episodes": [episode_line(e) for e in rec.episodes]})
 
 
-def episode_plot_png(root: Path, name: str, index: int) -> bytes:
-    """The plot of ``fkdrl episodes plot`` for episode ``index`` as PNG bytes (needs the
-    ``plot`` extra: matplotlib)."""
-    from hil.cli.plot import episode_figure  # the one drawing of an episode
+def episode_plot_png(root: Path, name: str, index: int,
+                     frame: FrameChoice | None = None) -> bytes:
+    """The plot of ``fkdrl episodes plot`` for episode ``index`` as PNG bytes, with the camera
+    frame of tick ``frame`` beside it where given (needs the ``plot`` extra: matplotlib);
+    :class:`hil.app.plots.PlotError` names a frame the episode does not have."""
+    from hil.app.plots import episode_camera_frame, episode_figure  # one drawing of an episode
 
     rec = load_run(resolve(root, name))
     ep = next((e for e in rec.episodes if e.index == index), None)
     if ep is None:
         raise RecordingNotFound(f"no episode {index} in {name!r}")
-    fig = episode_figure(ep, rec.meta)
+    camera = None if frame is None else episode_camera_frame(ep, frame)
+    fig = episode_figure(ep, rec.meta, camera)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=72)
     return buf.getvalue()

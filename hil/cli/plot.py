@@ -1,5 +1,6 @@
 """Pictures: training curves (``fkdrl train`` writes ``curves.png``; ``fkdrl plot runs/A
-runs/B`` overlays runs) and recorded episodes (``fkdrl episodes plot DIR``).
+runs/B`` overlays runs) and recorded episodes (``fkdrl episodes plot DIR``, drawn by
+:mod:`hil.app.plots`, which the Recordings page shares).
 
 matplotlib comes with the ``plot`` extra (``pip install 'fkdrl-hil[plot]'``) and is imported
 inside the functions, never at import time. Figures are built without pyplot (no global state,
@@ -17,7 +18,17 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
+from hil.app.plots import (
+    FrameChoice,
+    PlotError,
+    episode_camera_frame,
+    episode_figure,
+    frame_choice,
+)
 from hil.cli import CliError, out_file
+
+__all__ = ["curves_figure", "episode_figure", "read_metrics", "write_curves",
+           "write_episode_plots"]
 
 CURVES_FILE = "curves.png"
 """What ``fkdrl train`` writes into the run directory."""
@@ -140,94 +151,12 @@ def write_curves(run_dir: Path) -> Path:
 # -- recorded episodes ------------------------------------------------------------------------
 
 
-def _column(table: Any, name: str) -> list[Any]:
-    return table.column(name).to_pylist() if name in table.column_names else \
-        [None] * table.num_rows
-
-
-def episode_figure(ep: Any, meta: dict[str, Any]) -> Any:
-    """One recorded episode (:class:`policies.episodes.EpisodeFile` with a readable table):
-    commanded (dashed) against measured joint angles, the tool's position and rotation error
-    to the target, the loop period against the requested one, and the time each phase of a
-    tick took (stacked). Dotted verticals mark the ticks that end an MDP step; red ones a
-    fault."""
-    import numpy as np
-    from matplotlib.figure import Figure
-
-    from policies.episodes import Tick
-
-    table = ep.table()
-    t0 = _column(table, "t")
-    if not t0:
-        raise CliError(f"episode {ep.index} has no ticks to plot")
-    t = np.array(t0, dtype=float) - float(t0[0])
-    n = len(t)
-    joints = (meta.get("robot") or {}).get("joints") or []
-
-    def matrix(name: str, width: int) -> Any:
-        rows = _column(table, name)
-        return np.array([r if r is not None else [np.nan] * width for r in rows], dtype=float)
-
-    width = len(next((r for r in _column(table, "command") if r is not None), []))
-    q = matrix("q", width)
-    cmd = matrix("command", width)
-    p_e = matrix("p_e", 6)
-    p_g = matrix("p_g", 6)
-    pos_mm = np.linalg.norm(p_e[:, :3] - p_g[:, :3], axis=1) * 1e3
-    d_rot = np.abs((p_e[:, 3:] - p_g[:, 3:] + np.pi) % (2 * np.pi) - np.pi)
-    rot_deg = np.degrees(np.linalg.norm(d_rot, axis=1))
-
-    fig = Figure(figsize=(13, 11), layout="constrained")
-    ax_q, ax_err, ax_dt, ax_ph = fig.subplots(4, 1, sharex=True)
-    for j in range(width):
-        name = joints[j] if j < len(joints) else f"joint {j}"
-        ax_q.plot(t, np.degrees(q[:, j]), color=f"C{j}", label=f"{name} measured",
-                  gid=f"q:{j}")
-        ax_q.plot(t, np.degrees(cmd[:, j]), color=f"C{j}", linestyle="--",
-                  label=f"{name} commanded", gid=f"command:{j}")
-    ax_q.set_ylabel("joint angle (deg)")
-    ax_q.legend(fontsize=8, ncol=max(1, width), loc="best")
-    ax_err.plot(t, pos_mm, color="C0", label="position error (mm)", gid="pos_error_mm")
-    ax_err.plot(t, rot_deg, color="C1", label="rotation error (deg)", gid="rot_error_deg")
-    ax_err.set_ylabel("tool error to target")
-    ax_err.set_yscale("symlog", linthresh=1.0)
-    ax_err.legend(fontsize=8, loc="best")
-    if n > 1:
-        period_ms = np.diff(t) * 1e3
-        ax_dt.plot(t[1:], period_ms, color="C2", label="tick period", gid="period_ms")
-    rate = (meta.get("runner") or {}).get("rate_hz")
-    if isinstance(rate, int | float) and rate > 0:
-        ax_dt.axhline(1e3 / rate, color="k", linestyle=":", label=f"requested ({rate:g} Hz)")
-    ax_dt.set_ylabel("loop period (ms)")
-    ax_dt.legend(fontsize=8, loc="best")
-    phases = [c for c in Tick.COLUMNS if c.startswith("t_")]
-    stack = [np.nan_to_num(np.array(_column(table, c), dtype=float)) * 1e3 for c in phases]
-    ax_ph.stackplot(t, *stack, labels=[c[2:] for c in phases], gid="phases")
-    ax_ph.set_ylabel("tick phases (ms, stacked)")
-    ax_ph.set_xlabel("time in episode (s)")
-    ax_ph.legend(fontsize=8, ncol=len(phases), loc="upper right")
-    step_end = _column(table, "step_end")
-    faults = _column(table, "fault")
-    for ax in (ax_q, ax_err, ax_dt, ax_ph):
-        for i in range(n):
-            if step_end[i]:
-                ax.axvline(t[i], color="0.5", linestyle=":", linewidth=0.8)
-            if faults[i]:
-                ax.axvline(t[i], color="r", linewidth=0.8)
-        ax.grid(True, alpha=0.3)
-    summary = ep.meta.get("summary") or {}
-    verdict = "success" if summary.get("success") else ep.status
-    final = summary.get("pos_error")
-    fig.suptitle(f"episode {ep.index}: {verdict}, {n} ticks"
-                 + (f", final error {final * 1e3:.1f} mm" if isinstance(final, float) else "")
-                 + f" ({(meta.get('robot') or {}).get('name', '?')})")
-    return fig
-
-
-def write_episode_plots(recording: Path, out: Path, episodes: Sequence[int] | None = None
-                        ) -> list[Path]:
+def write_episode_plots(recording: Path, out: Path, episodes: Sequence[int] | None = None,
+                        frame: FrameChoice | None = None) -> list[Path]:
     """``episode_NNN.png`` in ``out`` for each readable episode of ``recording`` (or only
-    ``episodes``); damaged files are named on stderr and skipped."""
+    ``episodes``); damaged files are named on stderr and skipped. ``frame``: the camera frame
+    of that tick (``first``, ``last`` or a tick number) beside each episode's plots; an episode
+    without that frame is refused (:class:`CliError` naming the value), not skipped."""
     import sys
 
     from policies.episodes import RecordingError, load_run
@@ -245,8 +174,19 @@ def write_episode_plots(recording: Path, out: Path, episodes: Sequence[int] | No
     written = []
     for ep in chosen:
         try:
-            fig = episode_figure(ep, rec.meta)
-        except (RecordingError, CliError) as err:
+            table = ep.table()
+        except RecordingError as err:
+            print(f"fkdrl: warning: episode {ep.index} not plotted: {err}", file=sys.stderr)
+            continue
+        camera = None
+        if frame is not None:
+            try:
+                camera = episode_camera_frame(ep, frame, table)
+            except PlotError as err:
+                raise CliError(f"--frame {frame}: {err}") from err
+        try:
+            fig = episode_figure(ep, rec.meta, camera)
+        except (RecordingError, PlotError) as err:
             print(f"fkdrl: warning: episode {ep.index} not plotted: {err}", file=sys.stderr)
             continue
         path = out / f"episode_{ep.index:03d}.png"
@@ -284,7 +224,17 @@ def add_episodes_plot(esub: argparse._SubParsersAction[argparse.ArgumentParser])
                    help="folder for the pictures (default: DIR/plots)")
     p.add_argument("--episode", type=int, action="append", default=None, metavar="N",
                    help="only episode N (repeatable; default: every episode)")
+    p.add_argument("--frame", type=_frame_arg, default=None, metavar="first|last|TICK",
+                   help="draw the camera frame this tick noted (from the episode's recorded "
+                        "video) beside the plots: first, last, or a tick number")
     p.set_defaults(func=cmd_episodes_plot, extra="plot")
+
+
+def _frame_arg(text: str) -> FrameChoice:
+    try:
+        return frame_choice(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _need_matplotlib() -> None:
@@ -307,7 +257,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def cmd_episodes_plot(args: argparse.Namespace) -> int:
     _need_matplotlib()
     out = args.out or (args.dir / "plots")
-    written = write_episode_plots(args.dir, out, args.episode)
+    written = write_episode_plots(args.dir, out, args.episode, args.frame)
     for path in written:
-        print(f"wrote {path}")
+        print(f"wrote {path}" + ("" if args.frame is None else f" (camera frame {args.frame})"))
     return 0
