@@ -240,14 +240,14 @@ def create_app(controller: RunController, *, token: str | None = None,
 
     @app.get("/api/recordings/{name:path}/episodes/{index}/plot.png")
     def episode_plot(name: str, index: int) -> Response:
-        from hil.cli import CliError
+        from hil.app.plots import PlotError
 
         try:
             png = _recording(lambda: recordings.episode_plot_png(root, name, index))
         except ModuleNotFoundError as err:
             raise HTTPException(501, f"plots need matplotlib: pip install "
                                      f"'fkdrl-hil[plot]' ({err.name} is not installed)") from err
-        except CliError as err:  # the episode cannot be drawn (no ticks): say why
+        except PlotError as err:  # the episode cannot be drawn (no ticks): say why
             raise HTTPException(422, f"episode {index} not plotted: {err}") from err
         return Response(png, media_type="image/png")
 
