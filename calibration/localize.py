@@ -176,7 +176,7 @@ class _Fitter:
         mask, area = obs
         pred = np.zeros(mask.shape, dtype=np.uint8)
         # 4 fractional bits: the polygon is rasterized at sub-pixel precision.
-        pts = np.round((poly - [self.x0, self.y0]) * 16).astype(np.int32)
+        pts = np.rint((poly - [self.x0, self.y0]) * 16).astype(np.int32)
         cv2.fillConvexPoly(pred, pts, 1, cv2.LINE_8, 4)
         # Counted by OpenCV on bytes (the search calls this a few hundred times a frame).
         inter = cv2.countNonZero(cv2.bitwise_and(pred, mask))
@@ -265,11 +265,15 @@ class _Fitter:
         # Bring it to the branch nearest to the outline fit.
         return float(yaw0 + fold_quarter_turn(mean4 - yaw0))
 
-    def best_yaw(self, xy: FloatArray, around: float | None) -> tuple[float, float]:
+    def best_yaw(self, xy: FloatArray, around: float | None, span_deg: float = 2.0,
+                 step_deg: float = 0.1) -> tuple[float, float]:
+        """The yaw (rad) whose outline fits best at ``xy`` and its score: over a quarter turn
+        in 3 degree steps (``around=None``), else within ``span_deg`` of ``around`` in
+        ``step_deg`` steps, refined between the grid's neighbours."""
         if around is None:
             grid = np.radians(np.arange(-45.0, 45.0, 3.0))
         else:
-            grid = around + np.radians(np.arange(-2.0, 2.01, 0.1))
+            grid = around + np.radians(np.arange(-span_deg, span_deg + step_deg / 2, step_deg))
         scores = self.ious(xy, grid)
         k = int(np.argmax(scores))
         best = float(grid[k])
@@ -330,7 +334,7 @@ def locate_block(image_bgr: npt.NDArray[np.uint8], calibration_or_camera: Any,
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     opened = cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel)
     mask = np.asarray(cv2.morphologyEx(opened, cv2.MORPH_CLOSE, kernel), dtype=np.uint8)
-    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    n, labels, stats, cents = _regions(mask)
 
     blocks = []
     largest = 0
@@ -361,12 +365,16 @@ def locate_block(image_bgr: npt.NDArray[np.uint8], calibration_or_camera: Any,
                   hsv_img[..., 2])
     obs_c = np.asarray(cents[i], dtype=np.float64)
     yaw, score = fit.best_yaw(xy, None)
+    # While the position moves, the yaw needs only follow it to a fraction of a degree (a
+    # 0.5 degree grid, refined between its points); the last search is the fine one. (A 0.1
+    # degree grid at every pass cost 160 outline fits a frame, three times the rest of the
+    # localization, for the same answer to 0.1 mm.)
     for _ in range(3):
-        yaw, score = fit.best_yaw(xy, yaw)
+        yaw, score = fit.best_yaw(xy, yaw, span_deg=2.0, step_deg=0.5)
         pred_c = fit.centroid(xy, yaw)
         shift = pixel_to_plane(cam, T, obs_c, z)[:2] - pixel_to_plane(cam, T, pred_c, z)[:2]
         xy = xy + shift
-    yaw, score = fit.best_yaw(xy, yaw)
+    yaw, score = fit.best_yaw(xy, yaw, span_deg=0.6, step_deg=0.1)
     edge_yaw = fit.yaw_from_top_edges(xy, yaw)
     if edge_yaw is not None:
         yaw = edge_yaw
@@ -384,6 +392,28 @@ def locate_block(image_bgr: npt.NDArray[np.uint8], calibration_or_camera: Any,
     return BlockDetection(found, 1, np.asarray(xy, dtype=np.float64), z,
                           float(fold_quarter_turn(yaw)), float(np.clip(score, 0.0, 1.0)),
                           obs_c, reason, cands)
+
+
+def _regions(mask: npt.NDArray[np.uint8]) -> tuple[int, npt.NDArray[np.int32],
+                                                   npt.NDArray[np.int32], FloatArray]:
+    """``cv2.connectedComponentsWithStats(mask, connectivity=8)`` computed inside the bounding
+    box of the mask's set pixels only (labels, stats and centroids in full-image pixels): the
+    same answer, at a fraction of the cost when the coloured pixels cover a small part of the
+    image (labelling a whole 640x480 frame costs about 3 ms, a block's box a few tens of us)."""
+    x, y, w, h = cv2.boundingRect(mask)
+    if w == 0 or h == 0:
+        return (1, np.zeros(mask.shape, np.int32), np.array([[0, 0, *mask.shape[::-1],
+                                                              mask.size]], np.int32),
+                np.zeros((1, 2)))
+    n, sub, stats, cents = cv2.connectedComponentsWithStats(
+        np.ascontiguousarray(mask[y:y + h, x:x + w]), connectivity=8)
+    labels: npt.NDArray[np.int32] = np.zeros(mask.shape, np.int32)
+    labels[y:y + h, x:x + w] = sub
+    boxes: npt.NDArray[np.int32] = np.array(stats, dtype=np.int32)
+    boxes[1:, cv2.CC_STAT_LEFT] += x
+    boxes[1:, cv2.CC_STAT_TOP] += y
+    centres: FloatArray = np.asarray(cents, np.float64) + np.array([x, y], np.float64)
+    return int(n), labels, boxes, centres
 
 
 def _hull_of(cam: CameraIntrinsics, T: FloatArray, xy: FloatArray, z: float,
