@@ -1,5 +1,6 @@
 """The calibration wizard's world on real hardware: a servo bus, a camera and a person at the
-terminal (a :class:`calibration.wizard.WizardEnv`)."""
+terminal (a :class:`calibration.wizard.WizardEnv`), or at the page (``input_fn`` and
+``operator`` from :mod:`hil.app.calibrate_person`)."""
 
 from __future__ import annotations
 
@@ -24,16 +25,21 @@ STILL_TOLERANCE_DEG = 0.5
 
 class HardwareEnv:
     """A real bus on ``port`` (``protocol``), a camera from ``camera`` (see
-    :func:`hil.camera.open_source`) and a person at the terminal."""
+    :func:`hil.camera.open_source`) and a person: at the terminal by default; ``input_fn``
+    asks them a question and returns their answer, ``operator`` guides the servo step
+    (default: the terminal's, :class:`calibration.servos.TerminalOperator`). ``baud``: the
+    bus's baud rate (default the family's usual one)."""
 
     def __init__(self, port: str | None, protocol: str, camera: str | None,
                  input_fn: Callable[[str], str] = input,
-                 print_fn: Callable[[str], None] = print) -> None:
+                 print_fn: Callable[[str], None] = print,
+                 operator: Operator | None = None, baud: int | None = None) -> None:
         from calibration.servos import TerminalOperator
 
-        self.port, self.protocol, self.camera = port, protocol, camera
+        self.port, self.protocol, self.camera, self.baud = port, protocol, camera, baud
         self.input, self.print = input_fn, print_fn
-        self.operator: Operator = TerminalOperator(input_fn=input_fn, print_fn=print_fn)
+        self.operator: Operator = operator or TerminalOperator(input_fn=input_fn,
+                                                               print_fn=print_fn)
         self._source: Any = None
 
     def say(self, text: str) -> None:
@@ -45,10 +51,12 @@ class HardwareEnv:
 
     def open_bus(self, model: RobotModel, servo_map: Sequence[ServoSpec] | None = None) -> Any:
         from hil.bus import open_bus
+        from hil.bus.config import BusConfig
 
         if not self.port:
             raise WizardError("the servo step needs --port (or skip it with --skip servos)")
-        return open_bus(self.port, self.protocol, model, servo_map)
+        config = None if self.baud is None else BusConfig(baudrate=self.baud)
+        return open_bus(self.port, self.protocol, model, servo_map, config)
 
     def _frames(self) -> Iterator[npt.NDArray[np.uint8]]:
         from hil.camera import open_source

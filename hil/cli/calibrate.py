@@ -11,8 +11,10 @@ corrected robot file from recordings: :mod:`hil.cli.kinematics`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -28,8 +30,6 @@ from hil.cli import (
     out_file,
     robot_arg,
 )
-
-MAX_MISSED_FRAMES = 100
 
 BOARD_SIZE = integer(2, 100)
 """Squares (or inner corners) per board side."""
@@ -280,6 +280,20 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 
 
 # --------------------------------------------------------------------------------------------
+# The sequences are hil.app.calibrate_steps'; here they are given the parsed options and
+# their results printed.
+
+
+@contextlib.contextmanager
+def _refusals() -> Iterator[None]:
+    """A calibration sequence's refusal (:class:`~hil.app.calibrate_steps.CalibrateError`)
+    as the CLI's (``fkdrl: error: ...``, exit status 2)."""
+    from hil.app.calibrate_steps import CalibrateError
+
+    try:
+        yield
+    except CalibrateError as err:
+        raise CliError(str(err)) from err
 
 
 def _print_intrinsics(res: Any) -> None:
@@ -302,72 +316,22 @@ def _print_intrinsics(res: Any) -> None:
         print(f"warning: {w}")
 
 
-def cmd_intrinsics(args: argparse.Namespace) -> int:
-    import cv2
+def _flushed(text: str) -> None:
+    print(text, flush=True)
 
-    from calibration.intrinsics import (
-        CalibrationFailed,
-        calibrate_intrinsics,
-        capture_views,
-        detect_in_files,
-        list_images,
-    )
-    from calibration.store import save_intrinsics
+
+def cmd_intrinsics(args: argparse.Namespace) -> int:
+    from hil.app import calibrate_steps as steps
 
     board = _board(args)
-    if args.images is not None:
-        try:
-            paths = list_images(args.images)
-        except FileNotFoundError as err:
-            raise CliError(str(err)) from err
-        if not paths:
-            raise CliError(f"no images in {args.images}")
-        views, skipped = detect_in_files(paths, board)
-        print(f"board found in {len(views)} of {len(paths)} images")
-        for name, why in skipped:
-            print(f"  skipped {name}: {why}")
-    else:
-        from hil.camera import CameraError, open_source
-
-        try:
-            source = open_source(args.camera)
-        except CameraError as err:
-            raise CliError(str(err)) from err
-
-        def frames() -> Any:
-            misses = 0
-            while misses < MAX_MISSED_FRAMES:
-                f = source.read()
-                misses = 0 if f is not None else misses + 1
-                if f is not None:
-                    yield f
-            raise CliError(f"camera {args.camera!r} gave no frame {MAX_MISSED_FRAMES} times "
-                           "in a row")
-
-        views = []
-        try:
-            last = ""
-            for state, kept, msg in capture_views(frames(), board, target_views=args.views):
-                if kept is not None or msg != last:
-                    print(f"[{len(state.views):2d}/{args.views}] {msg}", flush=True)
-                last = msg
-                if kept is not None:
-                    from calibration.intrinsics import coverage_of
-
-                    cov = coverage_of([v.image_points for v in state.views], kept.image_size)
-                    print(cov.text(), flush=True)
-                views = list(state.views)
-        except KeyboardInterrupt:
-            print(f"stopped: calibrating from the {len(views)} views captured")
-        finally:
-            source.close()
-    flags = cv2.CALIB_RATIONAL_MODEL if args.rational else 0
-    try:
-        res = calibrate_intrinsics(views, board, reject_outliers=not args.keep_outliers,
-                                   flags=flags)
-    except CalibrationFailed as err:
-        raise CliError(str(err)) from err
-    save_intrinsics(args.out, res.camera, res.to_dict())
+    with _refusals():
+        if args.images is not None:
+            views = steps.intrinsics_views_from_folder(args.images, board, print)
+        else:
+            views = steps.intrinsics_views_from_camera(args.camera, board, args.views,
+                                                       _flushed)
+        res = steps.calibrate_intrinsics_into(views, board, args.out, rational=args.rational,
+                                              keep_outliers=args.keep_outliers)
     if args.json:
         print(json.dumps(res.to_dict(), indent=2))
     else:
@@ -378,73 +342,26 @@ def cmd_intrinsics(args: argparse.Namespace) -> int:
 
 def table_pose(values: list[float], table_height: float) -> Any:
     """``T_base_board`` from ``X,Y,YAW_DEG[,Z]`` for a board lying face up."""
-    from calibration.boards import face_up_board_pose
+    from hil.app.calibrate_steps import table_pose as pose
 
-    if len(values) not in (3, 4):
-        raise CliError(f"--board-pose needs X,Y,YAW[,Z], got {values}")
-    x, y, yaw = values[:3]
-    z = values[3] if len(values) == 4 else table_height
-    return face_up_board_pose(x, y, math.radians(yaw), z)
-
-
-def _read_image(path: Path) -> Any:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise CliError(f"cannot read image {path}")
-    return img
+    with _refusals():
+        return pose(values, table_height)
 
 
 def _load_cal(path: Path, model: Any) -> Any:
-    from calibration.store import CalibrationFileError, load_calibration
+    from hil.app.calibrate_steps import load_cal
 
-    try:
-        cal = load_calibration(path, model)
-    except CalibrationFileError as err:
-        raise CliError(str(err)) from err
-    for w in cal.warnings:
-        print(f"warning: {w}")
-    return cal
+    with _refusals():
+        return load_cal(path, model, print)
 
 
 def cmd_extrinsics(args: argparse.Namespace) -> int:
-    from calibration.extrinsics import ExtrinsicsError, extrinsics_from_table_boards
-    from calibration.intrinsics import detect_board
-    from calibration.store import (
-        Calibration,
-        CalibrationFileError,
-        TableBoard,
-        load_intrinsics,
-        save_calibration,
-    )
+    from hil.app.calibrate_steps import extrinsics_from_images
 
-    model = args.robot
     board = _board(args)
-    if len(args.image) != len(args.board_pose):
-        raise CliError("give one --board-pose per --image")
-    try:
-        cam, cam_report = load_intrinsics(args.intrinsics)
-    except CalibrationFileError as err:
-        raise CliError(str(err)) from err
-    views, poses = [], []
-    for img_path, pose in zip(args.image, args.board_pose, strict=True):
-        view = detect_board(_read_image(img_path), board, img_path.name)
-        if view is None:
-            raise CliError(f"board not found in {img_path}")
-        views.append(view)
-        poses.append(table_pose(pose, model.table_height))
-    try:
-        res = extrinsics_from_table_boards(views, poses, cam)
-    except ExtrinsicsError as err:
-        raise CliError(str(err)) from err
-    cal = _load_cal(args.out, model) if args.out.exists() else Calibration.empty(model)
-    if cal.camera is None or cal.camera != cam:
-        cal = cal.with_step("intrinsics", "done", camera=cam, camera_report=cam_report)
-    cal = cal.with_step("extrinsics", "done", T_base_cam=res.T_base_cam,
-                        extrinsics_report=res.to_dict(),
-                        table_board=TableBoard(board, poses[0]))
-    save_calibration(args.out, cal)
+    with _refusals():
+        res = extrinsics_from_images(args.robot, board, args.intrinsics, args.image,
+                                     args.board_pose, args.out, print)
     if args.json:
         print(json.dumps({"T_base_cam": res.T_base_cam.tolist(), **res.to_dict()}, indent=2))
     else:
@@ -460,164 +377,53 @@ def cmd_extrinsics(args: argparse.Namespace) -> int:
 
 
 def cmd_hand_eye(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from calibration.boards import default_tool_board
-    from calibration.extrinsics import ExtrinsicsError
-    from calibration.handeye import HandEyeInputError, calibrate_hand_eye, samples_from_folder
-    from calibration.intrinsics import list_images
-    from calibration.store import Calibration, CalibrationFileError, load_intrinsics
-    from hil.errors import ServoBusError
+    from hil.app.calibrate_steps import hand_eye
 
-    model = args.robot
     board = _board(args) or default_tool_board()
-    if args.images is not None and args.joints is None:
-        raise CliError("--images needs --joints FILE (the joint readings of each image)")
-    if args.port is not None and args.camera is None:
-        raise CliError("--port needs --camera CAM (the fixed camera)")
-    if args.joints is not None and args.images is None:
-        raise CliError("--joints goes with --images DIR")
-    cal = _load_cal(args.out, model) if args.out.exists() else Calibration.empty(model)
-    if args.intrinsics is not None:
-        try:
-            cam, cam_report = load_intrinsics(args.intrinsics)
-        except CalibrationFileError as err:
-            raise CliError(str(err)) from err
-    elif cal.camera is not None:
-        cam, cam_report = cal.camera, cal.camera_report
-    else:
-        raise CliError("no camera intrinsics: give --intrinsics FILE (from `fkdrl calibrate "
-                       f"intrinsics`, or a calibration file that has them); {args.out} "
-                       + ("has none" if args.out.exists() else "does not exist yet"))
-    protocol = args.protocol or model.servos[0].family
-    say = (lambda s: None) if args.json else print
-    env: Any = None
-    try:
-        if args.images is not None:
-            try:
-                paths = list_images(args.images)
-            except FileNotFoundError as err:
-                raise CliError(str(err)) from err
-            samples = samples_from_folder(paths, args.joints, model)
-            max_views = None
-        elif args.mock:
-            from hil.sim.wizard_mock import MockEnv
-
-            env = MockEnv(model, protocol, seed=args.seed, print_fn=say, servo_faults=False)
-            samples = env.hand_eye_samples(model, board, None)
-            max_views = args.poses
-        else:
-            from hil.wizard_hardware import HardwareEnv
-
-            if cal.servo_map is None:
-                print(f"warning: {args.out} has no servo calibration; the joints are read "
-                      "with the robot file's servo map")
-            env = HardwareEnv(args.port, protocol, args.camera)
-            samples = env.hand_eye_samples(model, board, cal.servo_map)
-            max_views = args.poses
-        res = calibrate_hand_eye(samples, board, model, cam, max_views=max_views, on_view=say)
-    except HandEyeInputError as err:
-        raise CliError(str(err)) from err
-    except ExtrinsicsError as err:
-        raise CliError(f"hand-eye calibration failed: {err}") from err
-    except ServoBusError as err:
-        raise CliError(f"servo bus: {err}") from err
-    finally:
-        if env is not None:
-            truth = getattr(env, "true_T_base_cam", None)
-            env.close()
-    if cal.camera is None or cal.camera != cam:
-        cal = cal.with_step("intrinsics", "done", camera=cam, camera_report=cam_report)
-    cal = cal.with_step("extrinsics", "done", T_base_cam=res.T_base_cam,
-                        extrinsics_report=res.report())
-    if cal.steps.get("check") == "done":
-        cal = cal.with_step("check", "pending")  # it checked the extrinsics replaced here
-    if cal.steps.get("marker") == "done":  # its mount was measured through the camera pose
-        cal = cal.with_step("marker", "pending")  # replaced here: the wizard measures it again
-    save_calibration_or_fail(args.out, cal)
+    with _refusals():
+        got = hand_eye(args.robot, board, args.out, intrinsics=args.intrinsics,
+                       images=args.images, joints=args.joints, mock=args.mock, port=args.port,
+                       camera=args.camera, protocol=args.protocol, poses=args.poses,
+                       seed=args.seed, say=(lambda s: None) if args.json else print,
+                       warn=print)
+    res = got.result
     if args.json:
         print(json.dumps({"T_base_cam": res.T_base_cam.tolist(), **res.report()}, indent=2))
     else:
         print(res.text())
-        if env is not None and truth is not None:
-            err_mm = float(np.linalg.norm(res.T_base_cam[:3, 3] - truth[:3, 3]) * 1000.0)
-            R = res.T_base_cam[:3, :3].T @ truth[:3, :3]
-            deg = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1) / 2))))
-            print(f"mock: the camera is {err_mm:.2f} mm and {deg:.3f} deg from the simulator's "
-                  "truth")
+        if got.truth_mm is not None:
+            print(f"mock: the camera is {got.truth_mm:.2f} mm and {got.truth_deg:.3f} deg from "
+                  "the simulator's truth")
     print(f"wrote {args.out}")
     return 0
 
 
 def save_calibration_or_fail(path: Path, cal: Any) -> None:
-    from calibration.store import save_calibration
+    from hil.app.calibrate_steps import save_cal
 
-    try:
-        save_calibration(path, cal)
-    except OSError as err:
-        raise CliError(f"cannot write {path}: {err}") from err
+    with _refusals():
+        save_cal(path, cal)
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from calibration.extrinsics import check_extrinsics
-    from calibration.intrinsics import detect_board
+    from hil.app.calibrate_steps import check_stored_extrinsics
 
     cal = _load_cal(args.calibration, args.robot)
-    cam, T = _require_camera(cal)
-    if cal.table_board is None:
-        raise CliError("the calibration has no table board to look for (extrinsics were not "
-                       "made from a table board)")
-    tb = cal.table_board
-    if args.image is not None:
-        img = _read_image(args.image)
-    else:
-        from hil.camera import open_source
-
-        src = open_source(args.camera)
-        try:
-            img = None
-            for _ in range(30):
-                img = src.read()
-                if img is not None and detect_board(img, tb.board) is not None:
-                    break
-        finally:
-            src.close()
-        if img is None:
-            raise CliError("no frame from the camera")
-    view = detect_board(img, tb.board, "check")
-    if view is None:
-        raise CliError("the table board was not found in the image: is it where it was "
-                       "during calibration?")
-    chk = check_extrinsics(view, tb.T_base_board, cam, T, args.tolerance_px, args.tolerance_mm)
+    with _refusals():
+        chk = check_stored_extrinsics(cal, image=args.image, camera=args.camera,
+                                      tolerance_px=args.tolerance_px,
+                                      tolerance_mm=args.tolerance_mm)
     print(json.dumps(chk.to_dict(), indent=2) if args.json else chk.text())
     return 0 if chk.ok else 1
 
 
-def _require_camera(cal: Any) -> Any:
-    from calibration.store import CalibrationFileError
-
-    try:
-        return cal.require_camera()
-    except CalibrationFileError as err:
-        raise CliError(str(err)) from err
-
-
 def cmd_locate(args: argparse.Namespace) -> int:
-    from calibration.localize import RED, HsvRange, locate_block
+    from hil.app.calibrate_steps import locate
 
     cal = _load_cal(args.calibration, args.robot)
-    _require_camera(cal)
-    hsv: HsvRange | tuple[HsvRange, ...] = RED
-    if args.hsv:
-        try:
-            hsv = tuple(HsvRange.parse(h) for h in args.hsv)
-        except ValueError as err:
-            raise CliError(f"--hsv: expected H0,H1[,S0,S1,V0,V1] (OpenCV HSV, H 0..179), got "
-                           f"{' '.join(args.hsv)!r}: {err}") from err
-    det = locate_block(_read_image(args.image), cal, args.robot, hsv=hsv)
-    out = det.to_dict()
-    if det.found:
-        out["target_pose"] = det.target_pose(args.robot).tolist()
+    with _refusals():
+        det, out = locate(args.robot, cal, args.image, args.hsv)
     if args.json:
         print(json.dumps(out, indent=2))
     elif det.found:
@@ -717,10 +523,8 @@ def cmd_wizard(args: argparse.Namespace) -> int:
     from calibration.boards import default_table_board, default_tool_board
     from calibration.marker import ToolMarker
     from calibration.store import STEPS
-    from calibration.wizard import WizardError, WizardOptions, run_wizard
-    from hil.errors import ServoBusError
-    from hil.sim.wizard_mock import MockEnv
-    from hil.wizard_hardware import HardwareEnv
+    from calibration.wizard import WizardOptions
+    from hil.app import calibrate_steps as steps
 
     model = args.robot
     out = args.out or Path(f"calibration-{model.name}.json")
@@ -742,23 +546,13 @@ def cmd_wizard(args: argparse.Namespace) -> int:
         skip=frozenset(s for s in args.skip.split(",") if s),
         redo=frozenset(s for s in args.redo.split(",") if s),
         fresh=args.fresh, tool_marker=ToolMarker(size=args.marker_size / 1000.0))
-    if args.mock:
-        env: Any = MockEnv(model, protocol, seed=args.seed,
-                           servo_faults=not args.mock_nominal_servos)
-    else:
-        if not args.port and "servos" not in opts.skip:
-            raise CliError("--port is needed for the servo step (or --skip servos, or --mock)")
-        env = HardwareEnv(args.port, protocol, args.camera)
-    try:
-        cal = run_wizard(model, out, env, opts)
-    except (WizardError, ServoBusError) as err:
-        raise CliError(f"{err}\n(the steps done so far are saved in {out}; run again to "
-                       "resume)") from err
-    except EOFError as err:  # stdin closed or not a terminal: nobody to answer the questions
-        raise CliError(f"no answer on stdin: the wizard asks a person at a terminal (or runs "
-                       f"unattended with --mock); the steps done so far are saved in {out}"
-                       ) from err
-    finally:
-        env.close()
+    with _refusals():
+        env = steps.wizard_env(model, protocol, mock=args.mock, seed=args.seed,
+                               nominal_servos=args.mock_nominal_servos, port=args.port,
+                               camera=args.camera, servo_step="servos" not in opts.skip)
+        cal, album = steps.wizard(model, out, env, opts)
     print(f"calibration written to {out}: " + ", ".join(f"{k} {v}" for k, v in cal.steps.items()))
+    pictures = album.pictures()
+    if pictures:
+        print(f"views with their detections drawn: {album.folder}/ ({len(pictures)} pictures)")
     return 0
