@@ -52,6 +52,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     where.add_argument("--mock", action="store_true",
                        help="the mock arm and its virtual camera in this process, blocks placed "
                             "at random (as fkdrl demo; needs the sim extra)")
+    where.add_argument("--clock", choices=("wall", "sim"), default="wall",
+                       help="with --mock, the mock's clock (as fkdrl demo's): wall, real time "
+                            "as a person watches it; sim, lock-step simulated time (tests): the "
+                            "servos move only as the loop's clock does, so a busy machine "
+                            "cannot make them lag the loop")
     where.add_argument("--port-device", metavar="PORT",
                        help="serial port or pyserial URL of the servo bus (fkdrl run's --port)")
     where.add_argument("--protocol", default=None, choices=PROTOCOLS,
@@ -109,7 +114,10 @@ def _rig(args: argparse.Namespace) -> MockRig | HardwareRig:
         import pybullet  # noqa: F401 - refused here, naming the sim extra, not in the page
 
         return MockRig(model, protocol=protocol, policy_path=args.policy,
-                       calibration_path=args.calibration, config_path=args.config)
+                       calibration_path=args.calibration, config_path=args.config,
+                       realtime=args.clock == "wall")
+    if args.clock != "wall":
+        raise CliError(f"--clock {args.clock} is the mock's: an arm on a port runs in wall time")
     if not args.port_device:
         raise CliError("give --mock, or --port-device PORT (the servo bus, as fkdrl run's "
                        "--port)")

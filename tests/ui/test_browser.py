@@ -109,3 +109,75 @@ def test_calibrate_page_runs_the_wizard_by_clicking(browser: Any, ui_server: Any
     (path,) = ui_server.runs.glob("calibration-arm4-*.json")
     cal = load_calibration(path, load_robot("arm4"))
     assert cal.camera is not None and cal.steps["intrinsics"] == "done"
+
+
+def test_ten_episodes_run_from_the_page_alone(browser: Any, tmp_path: Path) -> None:
+    """Issue 26's run acceptance: ``fkdrl ui --mock --robot arm4`` in a process, 10 episodes
+    started by clicking, followed on the page to the end, listed on the Run page and on the
+    Recordings page as they are on disk, and the recording complete.
+
+    The mock runs lock-step (``--clock sim``): its servos move only as the loop's clock does,
+    so a loaded machine cannot make them lag into a false stall; the camera renders in wall
+    time, so the config gives its frames time (observe_timeout, max_frame_age). No wait here
+    has a deadline that a slow machine could miss short of a hang."""
+    import pytest
+
+    pytest.importorskip("fastapi", reason="the ui extra is not installed")
+    pytest.importorskip("pybullet", reason="the mock needs the sim extra")
+    from ui.conftest import UiServer  # the fixture's server, started here with options
+
+    config = tmp_path / "run.yaml"
+    config.write_text("runner:\n  observe_timeout: 30\n  max_frame_age: 30\n", encoding="utf-8")
+    server = UiServer(tmp_path / "runs", "--clock", "sim", "--config", str(config))
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.set_default_timeout(60_000)
+    hang = 1_800_000  # ms: only a hang gets here (10 episodes take 1 to 4 min)
+    try:
+        page.goto(server.url + "/run")
+        page.wait_for_function("document.getElementById('state').textContent === 'idle'")
+        page.fill("#episodes", "10")
+        page.click("#start")
+        page.wait_for_function(
+            "['finished', 'stopped', 'refused', 'failed'].includes("
+            "document.getElementById('state').textContent)", timeout=hang)
+        state = page.inner_text("#state")
+        page.wait_for_selector("#summary-card:not([hidden])")
+        summary = page.inner_text("#summary")
+        assert state == "finished", (state, summary, server.log.read_text())
+        rows = page.eval_on_selector_all(
+            "#episodes-table tbody tr",
+            "rows => rows.map(r => [r.dataset.index, r.cells[1].textContent])")
+
+        (folder,) = [p for p in server.runs.iterdir() if p.is_dir()]
+        meta = json.loads((folder / "run.json").read_text())
+        assert meta["finished"] is True
+        assert meta["summary"]["episodes"] == 10 and meta["summary"]["completed"] == 10
+        assert meta["summary"]["safe_stops"] == [] and meta["summary"]["refused"] == []
+        rec = load_run(folder)
+        assert rec.damage == [] and [e.index for e in rec.episodes] == list(range(10))
+        for e in rec.episodes:
+            assert e.status == "complete" and e.sound and not e.partial and not e.damage, e
+            table = e.table()
+            assert table.num_rows == e.rows > 0
+            frames = [f for f in table.column("video_frame").to_pylist() if f >= 0]
+            assert frames and (e.meta.get("video") or {}).get("frames") == max(frames) + 1
+            assert (folder / f"episode_{e.index:04d}.video.mkv").is_file()
+        # the page listed each episode once, as the recording has it
+        on_disk = [str(e.index) for e in rec.episodes]
+        assert [i for i, _ in rows] == on_disk
+        assert [s for _, s in rows] == [
+            "success" if (e.meta.get("summary") or {}).get("success") else e.status
+            for e in rec.episodes]
+        _shot(page, "run-10.png")
+
+        page.click("text=Recordings")
+        page.wait_for_selector(f"#recordings-table tr[data-name='{folder.name}']")
+        page.click(f"text={folder.name}")
+        page.wait_for_selector("#episode-table tbody tr[data-index='9']")
+        listed = page.eval_on_selector_all(
+            "#episode-table tbody tr", "rows => rows.map(r => r.cells[2].textContent)")
+        assert listed == [str(e.rows) for e in rec.episodes]
+        assert page.inner_text("#recording-summary").startswith("arm4, ui: 10 episodes")
+    finally:
+        page.close()
+        assert server.close() == 130
