@@ -18,6 +18,9 @@ GREEN, MAGENTA, CYAN, YELLOW = (0, 200, 0), (255, 0, 255), (255, 255, 0), (0, 22
 INSET_HALF_PX = 24
 """Half the side (px) of the frame's square around the target that the inset enlarges."""
 INSET_SCALE = 4
+"""How many times the inset enlarges that square (the live view's)."""
+INSET_HALF_MAX_PX = 64
+"""The largest half side (px) an inset grows to, to hold a tool far from the target."""
 
 
 def _pixel(det: Mapping[str, Any] | None) -> tuple[float, float] | None:
@@ -52,6 +55,50 @@ def tool_error_m(row: Mapping[str, Any] | None) -> float | None:
     return float(np.linalg.norm(np.subtract(pts["tool"], pts["target"])))
 
 
+def project_marks(calibration: Any, points: Mapping[str, Sequence[float]]
+                  ) -> dict[str, tuple[int, int]]:
+    """The pixels of base-frame ``points`` (name -> position, m) where the calibrated camera
+    sees them; a point behind the camera, off any sensible pixel or without a calibration is
+    left out."""
+    cam = getattr(calibration, "camera", None)
+    T_base_cam = getattr(calibration, "T_base_cam", None)
+    if not points or cam is None or T_base_cam is None:
+        return {}
+    from calibration.camera import project_points
+
+    names = list(points)
+    uv = project_points(cam, T_base_cam, [points[n] for n in names])
+    pixels: dict[str, tuple[int, int]] = {}
+    for name, (pu, pv) in zip(names, uv, strict=True):
+        if math.isfinite(pu) and math.isfinite(pv) and abs(pu) < 1e5 and abs(pv) < 1e5:
+            pixels[name] = (round(pu), round(pv))
+    return pixels
+
+
+def draw_marks(img: Any, pixels: Mapping[str, tuple[int, int]],
+               block_px: tuple[float, float] | None = None, *,
+               inset_half_px: int = INSET_HALF_PX) -> None:
+    """Draw on ``img`` (in place) the located block (green cross), the target (magenta
+    ring), the tool (cyan dot) and the tool seen (yellow ring) at their ``pixels``, and the
+    zoomed inset at the target (:func:`_inset`, ``inset_half_px``: half the side of the
+    square it enlarges)."""
+    import cv2
+
+    plain = img.copy()  # the inset enlarges the scene, with only its own thin marks
+    block = None if block_px is None else (round(block_px[0]), round(block_px[1]))
+    if block is not None:
+        cv2.drawMarker(img, block, GREEN, cv2.MARKER_CROSS, 24, 2)
+    if "target" in pixels:
+        cv2.circle(img, pixels["target"], 12, MAGENTA, 2, cv2.LINE_AA)
+    if "seen" in pixels:
+        cv2.circle(img, pixels["seen"], 7, YELLOW, 2, cv2.LINE_AA)
+    if "tool" in pixels:
+        cv2.circle(img, pixels["tool"], 4, CYAN, -1, cv2.LINE_AA)
+    if "target" in pixels:
+        _inset(img, plain, pixels if block is None else {**pixels, "block": block},
+               inset_half_px)
+
+
 def draw_run_view(image: Any, calibration: Any, row: Mapping[str, Any] | None,
                   detection: Mapping[str, Any] | None) -> Any:
     """A copy of ``image`` with the located block (green cross), the target (magenta ring),
@@ -63,31 +110,7 @@ def draw_run_view(image: Any, calibration: Any, row: Mapping[str, Any] | None,
     img = np.ascontiguousarray(image).copy()
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    uv_block = _pixel(detection)
-    if uv_block is not None:
-        u, v = round(uv_block[0]), round(uv_block[1])
-        cv2.drawMarker(img, (u, v), GREEN, cv2.MARKER_CROSS, 24, 2)
-    pixels: dict[str, tuple[int, int]] = {}
-    pts = _points(row)
-    cam = getattr(calibration, "camera", None)
-    T_base_cam = getattr(calibration, "T_base_cam", None)
-    if pts and cam is not None and T_base_cam is not None:
-        from calibration.camera import project_points
-
-        names = list(pts)
-        uv = project_points(cam, T_base_cam, [pts[n] for n in names])
-        for name, (pu, pv) in zip(names, uv, strict=True):
-            if math.isfinite(pu) and math.isfinite(pv) and abs(pu) < 1e5 and abs(pv) < 1e5:
-                pixels[name] = (round(pu), round(pv))
-    plain = img.copy()  # the inset enlarges the scene, with only its own thin marks
-    if "target" in pixels:
-        cv2.circle(img, pixels["target"], 12, MAGENTA, 2, cv2.LINE_AA)
-    if "seen" in pixels:
-        cv2.circle(img, pixels["seen"], 7, YELLOW, 2, cv2.LINE_AA)
-    if "tool" in pixels:
-        cv2.circle(img, pixels["tool"], 4, CYAN, -1, cv2.LINE_AA)
-    if "target" in pixels:
-        _inset(img, plain, pixels)
+    draw_marks(img, project_marks(calibration, _points(row)), _pixel(detection))
     err = tool_error_m(row)
     text = "tool " + ("-" if err is None else f"{err * 1e3:.1f} mm") + " from target"
     if row is None:
@@ -100,25 +123,42 @@ def draw_run_view(image: Any, calibration: Any, row: Mapping[str, Any] | None,
     return np.vstack([img, band])
 
 
-def _inset(img: Any, plain: Any, pixels: Mapping[str, tuple[int, int]]) -> None:
-    """Paste, in the top-right corner of ``img``, the square around the target enlarged
-    :data:`INSET_SCALE` times, with the target and the tools marked at that scale."""
+def inset_half_px_for(pixels: Mapping[str, tuple[int, int]]) -> int:
+    """Half the side (px) of an inset square that holds the target and the tools marked
+    near it: :data:`INSET_HALF_PX`, grown to take in a tool up to
+    :data:`INSET_HALF_MAX_PX` from the target (a farther one is shown by the whole frame)."""
+    if "target" not in pixels:
+        return INSET_HALF_PX
+    tu, tv = pixels["target"]
+    reach = max((max(abs(p[0] - tu), abs(p[1] - tv)) for name, p in pixels.items()
+                 if name in ("tool", "seen")), default=0)
+    return int(min(max(INSET_HALF_PX, reach + 8), INSET_HALF_MAX_PX))
+
+
+def _inset(img: Any, plain: Any, pixels: Mapping[str, tuple[int, int]],
+           half_px: int = INSET_HALF_PX) -> None:
+    """Paste, in the top-right corner of ``img``, the square of ``2 * half_px`` around the
+    target enlarged to ``2 * INSET_HALF_PX * INSET_SCALE`` px, with the target and the tools
+    marked at that scale."""
     import cv2
 
     h, w = plain.shape[:2]
-    r = INSET_HALF_PX
+    r = half_px
     tu, tv = pixels["target"]
     if not (r <= tu < w - r and r <= tv < h - r):
         return
-    side = 2 * r * INSET_SCALE
+    side = 2 * INSET_HALF_PX * INSET_SCALE
+    scale = side / (2 * r)
     if side + 8 > min(w, h):
         return
     crop = cv2.resize(plain[tv - r:tv + r, tu - r:tu + r], (side, side),
                       interpolation=cv2.INTER_NEAREST)
 
     def at(p: tuple[int, int]) -> tuple[int, int]:
-        return ((p[0] - tu + r) * INSET_SCALE, (p[1] - tv + r) * INSET_SCALE)
+        return (round((p[0] - tu + r) * scale), round((p[1] - tv + r) * scale))
 
+    if "block" in pixels:
+        cv2.drawMarker(crop, at(pixels["block"]), GREEN, cv2.MARKER_TILTED_CROSS, 16, 1)
     cv2.drawMarker(crop, at(pixels["target"]), MAGENTA, cv2.MARKER_CROSS, 40, 1)
     if "seen" in pixels:
         cv2.circle(crop, at(pixels["seen"]), 10, YELLOW, 2, cv2.LINE_AA)
@@ -127,8 +167,8 @@ def _inset(img: Any, plain: Any, pixels: Mapping[str, tuple[int, int]]) -> None:
     x0, y0 = w - side - 4, 4
     img[y0:y0 + side, x0:x0 + side] = crop
     cv2.rectangle(img, (x0 - 1, y0 - 1), (x0 + side, y0 + side), MAGENTA, 1)
-    cv2.putText(img, f"x{INSET_SCALE}", (x0 + 4, y0 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                MAGENTA, 1, cv2.LINE_AA)
+    cv2.putText(img, f"x{scale:.0f}" if scale >= 1.95 else f"x{scale:.1f}", (x0 + 4, y0 + 16),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, MAGENTA, 1, cv2.LINE_AA)
 
 
 def encode_jpeg(image: Any, quality: int = 80) -> bytes:
