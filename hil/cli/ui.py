@@ -11,9 +11,8 @@ import argparse
 import ipaddress
 import secrets
 import sys
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from hil.cli import (
     SEED,
@@ -100,6 +99,13 @@ def _loopback(host: str) -> bool:
         return False
 
 
+def _calibrating(args: argparse.Namespace) -> bool:
+    """An arm and a camera without a calibration: the page is there to make one (a run
+    refuses until it takes the Calibrate page's)."""
+    return bool(args.port_device and args.camera and args.calibration is None
+                and args.target is None and args.block is None)
+
+
 def _rig(args: argparse.Namespace) -> MockRig | HardwareRig:
     from hil.app.session import HardwareRig, MockRig
     from policies.assets import shipped_policy_for
@@ -134,7 +140,7 @@ def _rig(args: argparse.Namespace) -> MockRig | HardwareRig:
     if target is None and args.camera is None:
         raise CliError("give --target, --block, or --camera (with --calibration) to locate "
                        "the block")
-    if args.camera is not None and args.calibration is None:
+    if args.camera is not None and args.calibration is None and not _calibrating(args):
         raise CliError("--camera needs --calibration (camera intrinsics and extrinsics)")
     return HardwareRig(model, port=args.port_device, protocol=protocol,
                        policy_path=Path(policy), calibration_path=args.calibration,
@@ -142,23 +148,17 @@ def _rig(args: argparse.Namespace) -> MockRig | HardwareRig:
                        target=None if target is None else tuple(target))
 
 
-def _mock_wizard(rig: MockRig | HardwareRig, args: argparse.Namespace) -> WizardController | None:
-    """The Calibrate page's wizard: on the mock, its own mock arm and camera (the servos
-    mounted as the robot file says, as ``calibrate wizard --mock --mock-nominal-servos``), the
-    calibration files written to ``--runs``. On an arm the page points to ``fkdrl calibrate
-    wizard``: its person's steps are asked at the terminal."""
-    from hil.app.calibrate import WizardController
+def _wizard(rig: MockRig | HardwareRig, args: argparse.Namespace) -> WizardController:
+    """The Calibrate page's wizard, its calibration files (and their views) written to
+    ``--runs``: on the mock, its own mock arm and camera; on an arm, the bus on
+    ``--port-device`` and ``--camera``, the person's steps asked on the page."""
+    from hil.app.calibrate import hardware_wizard, mock_wizard
     from hil.app.session import MockRig
 
-    if not isinstance(rig, MockRig):
-        return None
-    from hil.sim.wizard_mock import MockEnv
-
-    def make_env(say: Callable[[str], None]) -> Any:  # a WizardEnv (as fkdrl demo holds it)
-        return MockEnv(rig.model, rig.protocol, seed=args.seed, print_fn=say,
-                       servo_faults=False)
-
-    return WizardController(rig.model, make_env, args.runs)
+    if isinstance(rig, MockRig):
+        return mock_wizard(rig.model, rig.protocol, args.runs, seed=args.seed)
+    return hardware_wizard(rig.model, rig.port, rig.protocol, args.camera, args.runs,
+                           baud=args.baud)
 
 
 def cmd_ui(args: argparse.Namespace) -> int:
@@ -174,11 +174,23 @@ def cmd_ui(args: argparse.Namespace) -> int:
 
     rig = _rig(args)
     try:
-        rig.check()  # a bad policy, calibration or --config refused now, not on the page
+        if _calibrating(args):  # no calibration to check yet: the policy and --config
+            from dataclasses import replace
+
+            from hil.app.session import HardwareRig
+
+            assert isinstance(rig, HardwareRig)
+            # Without the camera, a fixed target (never reached: this rig does not run) lets
+            # the check read the policy and the config without a calibration.
+            replace(rig, camera=None, target=(0.0,) * 6).check()
+            print("fkdrl ui: no --calibration: a run takes the one the Calibrate page makes",
+                  file=sys.stderr, flush=True)
+        else:
+            rig.check()  # a bad policy, calibration or --config refused now, not on the page
     except SessionError as err:
         raise CliError(str(err)) from err
     controller = RunController(rig, args.runs, seed=args.seed)
-    app = create_app(controller, token=token, wizard=_mock_wizard(rig, args))
+    app = create_app(controller, token=token, wizard=_wizard(rig, args))
     shown = f"[{args.host}]" if ":" in args.host else args.host
     url = f"http://{shown}:{args.port}/run" + (f"?token={token}" if token else "")
     print(f"fkdrl ui: {rig.name} {rig.model.name} at {url}", flush=True)

@@ -35,6 +35,8 @@ TOKEN_COOKIE = "fkdrl_token"
 LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "[::1]", "::1", "testserver"})
 """Host names a token-less server answers to (``testserver``: Starlette's test client)."""
 EVENTS_WAIT_MAX_S = 5.0
+NO_WIZARD = ("this server offers no calibration wizard (fkdrl ui serves one with --mock, or "
+             "--port-device and --camera); at a terminal: fkdrl calibrate wizard")
 
 
 class StartRun(BaseModel):
@@ -46,6 +48,13 @@ class StartRun(BaseModel):
 class StartWizard(BaseModel):
     steps: list[str] | None = None
     views: int = Field(15, ge=4, le=100)
+
+
+class WizardAnswer(BaseModel):
+    #: The number of the question answered (the status's ``question.seq``).
+    seq: int
+    #: ``""``: the terminal's Enter (Continue); ``"done"``: no more poses.
+    text: str = Field("", max_length=20)
 
 
 def _host(request: Request) -> str:
@@ -185,15 +194,13 @@ def create_app(controller: RunController, *, token: str | None = None,
 
     def _wizard() -> WizardController:
         if wizard is None:
-            raise HTTPException(501, "the calibration wizard is offered on the mock only "
-                                     "(fkdrl ui --mock); on an arm: fkdrl calibrate wizard")
+            raise HTTPException(501, NO_WIZARD)
         return wizard
 
     @app.get("/api/calibrate/status")
     def wizard_status() -> Any:
         if wizard is None:
-            return {"state": "unavailable", "error": "the calibration wizard is offered on the "
-                    "mock only (fkdrl ui --mock); on an arm: fkdrl calibrate wizard"}
+            return {"state": "unavailable", "error": NO_WIZARD}
         return _clean(wizard.status())
 
     @app.post("/api/calibrate")
@@ -212,6 +219,25 @@ def create_app(controller: RunController, *, token: str | None = None,
     @app.post("/api/calibrate/stop")
     def wizard_stop() -> Any:
         return {"stopping": _wizard().stop(), **_clean(_wizard().status())}
+
+    @app.post("/api/calibrate/answer")
+    def wizard_answer(body: WizardAnswer) -> Any:
+        """The person's answer to the wizard's question (an arm's wizard asks them)."""
+        w = _wizard()
+        try:
+            w.answer(body.seq, body.text)
+        except ValueError as err:
+            raise HTTPException(409, str(err)) from err
+        return _clean(w.status())
+
+    @app.get("/api/calibrate/views/{name}")
+    def wizard_view(name: str) -> FileResponse:
+        """A view the wizard saved with its detections drawn (a name its status lists)."""
+        session = _wizard().session
+        saved = {} if session is None else {p.name: p for p in session.album.paths()}
+        if name not in saved:
+            raise HTTPException(404, f"no saved view {name!r}")
+        return FileResponse(saved[name], media_type="image/jpeg")
 
     @app.get("/api/calibrate/frame.jpg")
     def wizard_frame() -> Response:

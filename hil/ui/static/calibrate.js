@@ -1,5 +1,6 @@
 // The Calibrate page: the wizard's steps, the frames it is given with the board drawn, the
-// coverage of the image by the views it kept, its messages.
+// coverage of the image by the views it kept, its messages; on an arm, its questions to the
+// person (Continue, Done) and the joint readings as they come; the views it saved.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -65,6 +66,66 @@ function showViews(intr) {
   }
 }
 
+let questionSeq = null;
+
+function showQuestion(q) {
+  const card = $("question-card");
+  card.hidden = !q;
+  questionSeq = q ? q.seq : null;
+  if (!q) return;
+  card.dataset.seq = q.seq;
+  $("question").textContent = q.text;
+  $("done").hidden = !q.choices.includes("done");
+  $("continue").disabled = false;
+  $("done").disabled = false;
+}
+
+function showJoints(j) {
+  const body = $("joints-table").querySelector("tbody");
+  body.textContent = "";
+  if (!j) { $("joints-text").textContent = "no reading yet"; return; }
+  j.joints.forEach((name, i) => {
+    const tr = el("tr", {"data-joint": name});
+    tr.appendChild(el("td", {class: "l"}, name));
+    tr.appendChild(el("td", {}, String(j.ticks[i])));
+    tr.appendChild(el("td", {}, fmt(j.deg[i], 1, 1)));
+    body.appendChild(tr);
+  });
+  $("joints-text").textContent = "reading " + j.seq + ", " + fmt(j.age_s, 1, 1) + " s ago";
+  $("joints-text").dataset.seq = j.seq;
+}
+
+let savedShown = "";
+
+function showSaved(dir, names) {
+  $("views-dir").textContent = dir ? "folder " + dir : "-";
+  const key = (names || []).join(",");
+  if (key === savedShown) return;
+  savedShown = key;
+  const box = $("views-saved");
+  box.textContent = "";
+  for (const name of names || []) {
+    const link = el("a", {href: "/api/calibrate/views/" + encodeURIComponent(name),
+                          target: "_blank", "data-saved": name});
+    const img = el("img", {src: "/api/calibrate/views/" + encodeURIComponent(name), alt: name,
+                           title: name, style: "width: 160px; margin: 0 0.4em 0.4em 0"});
+    link.appendChild(img);
+    box.appendChild(link);
+  }
+}
+
+async function answer(text) {
+  if (questionSeq === null) return;
+  $("continue").disabled = true;
+  $("done").disabled = true;
+  try {
+    await post("/api/calibrate/answer", {seq: questionSeq, text: text});
+  } catch (e) {
+    $("error").textContent = e.message;
+  }
+  poll();
+}
+
 async function fetchFrame() {
   if (frameBusy) return;
   frameBusy = true;
@@ -99,6 +160,9 @@ async function poll() {
     $("messages").textContent = (s.messages || []).join("\n");
     $("messages").scrollTop = $("messages").scrollHeight;
     if (s.calibration) $("file").textContent = "calibration file " + s.calibration;
+    showQuestion(s.question);
+    showJoints(s.joints);
+    showSaved(s.views_dir, s.views_saved);
     if (s.frame_seq !== null && s.frame_seq !== undefined && s.frame_seq !== frameSeq) {
       fetchFrame();
     }
@@ -117,6 +181,9 @@ $("start").addEventListener("click", async () => {
   }
   poll();
 });
+
+$("continue").addEventListener("click", () => answer(""));
+$("done").addEventListener("click", () => answer("done"));
 
 $("stop").addEventListener("click", async () => {
   $("stop").disabled = true;
