@@ -25,12 +25,13 @@ progress is closed as ``stopped`` and the run summarised.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -48,7 +49,6 @@ from hil.runner import (
     RunnerConfig,
     SessionOutcome,
     StopRequest,
-    run_lifecycle,
     summarize,
 )
 from hil.safety import SafetyConfig, SafetyError
@@ -71,6 +71,11 @@ request, a bus failure, ...); ``refused``: nothing moved (a pose outside the lim
 refused, the rig would not open); ``failed``: a bug, after the runner's best-effort stop."""
 
 
+Guard = Callable[[StopRequest], contextlib.AbstractContextManager[Any]]
+"""A context a run's lifecycle runs in, given its stop request
+(:func:`hil.runner.stop_on_signals`)."""
+
+
 class SessionError(Exception):
     """A run cannot be set up (no policy, no calibration, a port that will not open, ...)."""
 
@@ -82,7 +87,9 @@ class SessionError(Exception):
 class RigParts:
     """What an opened rig hands the session: the runner's inputs, the episode hooks and what
     to close. ``target``: a fixed target pose ``(6,)`` (m, rad, base frame), else the camera
-    locates the block. ``calibration``: for drawing on the camera's frames (may be ``None``)."""
+    locates the block. ``calibration``: for drawing on the camera's frames (may be ``None``).
+    ``summary_extra``: the rig's own figures for the run summary, from the episode results
+    (the mock's simulator truth)."""
 
     model: RobotModel
     policy: Any
@@ -99,6 +106,7 @@ class RigParts:
     after_episode: Callable[[EpisodeResult], None] | None = None
     skip_refused: bool = False
     meta: dict[str, Any] = field(default_factory=dict)
+    summary_extra: Callable[[list[EpisodeResult]], dict[str, Any]] | None = None
     close: Callable[[], None] = lambda: None
 
 
@@ -147,7 +155,8 @@ def _observer(calib: Any, judge: str) -> Any:
     marker = getattr(calib, "marker", None)
     if marker is None:
         if judge == "camera":
-            raise SessionError("judge camera needs a calibration with the tool marker")
+            raise SessionError("--judge camera needs a calibration with the tool marker: run "
+                               "`fkdrl calibrate wizard --redo marker` (its marker step)")
         return None
     from calibration.marker import ToolObserver
 
@@ -173,7 +182,37 @@ def _run_config(path: Path | None) -> Any:
         raise SessionError(f"config: {err}") from err
 
 
+def _runner_config(file: Any, overrides: Mapping[str, Any]) -> RunnerConfig:
+    """The config file's runner section with ``overrides`` (field -> value) on top."""
+    from hil.fields import ConfigFieldError
+
+    try:
+        cfg: RunnerConfig = replace(file.runner, **dict(overrides))
+    except ConfigFieldError as err:
+        raise SessionError(f"runner.{err.field}: expected {err.expected}, got "
+                           f"{err.value!r}") from err
+    except TypeError as err:  # a name that is no RunnerConfig field
+        raise SessionError(f"runner settings: {err}") from err
+    return cfg
+
+
+def _probe(policy: Any, model: RobotModel, cfg: RunnerConfig, safety: SafetyConfig,
+           spread_deg: float | None, seed: int) -> tuple[Any, dict[str, Any]]:
+    """``policy``, or with ``spread_deg`` the probe around it (:mod:`hil.probe`: random safe
+    poses within that many degrees per joint of its commands); and what the recording notes."""
+    if spread_deg is None:
+        return policy, {}
+    from hil.probe import ProbePolicy
+    from hil.safety import SafetyFilter
+
+    probe = ProbePolicy(policy, SafetyFilter(model, safety, 1.0 / cfg.rate_hz),
+                        spread=math.radians(spread_deg), seed=seed)
+    return probe, {"probe": probe.describe()}
+
+
 def _bus_config(file: Any, baud: int | None, protocol: str) -> Any:
+    """The file's bus section at ``baud``, else at the file's baud rate, else at the
+    protocol family's usual one."""
     from hil.bus import default_baud
 
     if baud is None and "baudrate" not in file.given.get("bus", ()):
@@ -207,12 +246,47 @@ def mock_runner_config(cfg: RunnerConfig, given: frozenset[str] | set[str],
     return cfg
 
 
+def _say(text: str) -> None:
+    log.info("%s", text)
+
+
+def _demo_servo_map(calib: Any, model: RobotModel, note: Callable[[str], None]) -> Any:
+    """The calibration's servo map, if it fits the mock (servos mounted as the robot file
+    says: same directions, zeros within 50 ticks); else ``None`` (the robot file's), with a
+    note. A calibration made on a mock with deliberate servo faults (``wizard --mock`` without
+    ``--mock-nominal-servos``) describes another arm."""
+    cal_map = getattr(calib, "servo_map", None)
+    if not cal_map:
+        return None
+    fits = all(c.direction == s.direction and abs(c.zero_ticks - s.zero_ticks) <= 50
+               for c, s in zip(cal_map, model.servos, strict=True))
+    if not fits:
+        note("note: the calibration's servo map is not this mock's (made with servo faults?); "
+             "using the robot file's servo map")
+        return None
+    return cal_map
+
+
+def _stats(values: list[Any]) -> dict[str, float | None]:
+    vals = [float(v) for v in values if v is not None and math.isfinite(v)]
+    return {"mean": float(np.mean(vals)) if vals else None,
+            "median": float(np.median(vals)) if vals else None}
+
+
 @dataclass
 class MockRig(Rig):
     """The mock arm in this process (``fkdrl demo``'s world): its virtual camera, the given or
     shipped calibration and policy, a block placed at random (``seed``) before each episode.
     Needs the ``sim`` extra. ``realtime``: wall-clock physics (as a person watches it); False,
-    the lock-stepped mock (faster than real time)."""
+    the lock-stepped mock (faster than real time).
+
+    ``arm``: the robot the mock is built from, when the runner is given a corrected robot
+    file (``model``) of the same arm; ``faults``: the mock's bus faults
+    (:class:`hil.mock.FaultConfig`); ``realism``, ``realism_seed``: how far the simulated arm
+    departs from its robot file. ``calibrate_into``: where the wizard writes a calibration
+    of this mock when none is given or shipped (``None``: refused). ``runner_overrides``:
+    runner settings (field -> value) over the config file's. ``probe_deg``: probe the arm
+    instead of reaching (:func:`_probe`). ``note``: where the rig's remarks go."""
 
     model: RobotModel
     protocol: str = "feetech"
@@ -220,50 +294,110 @@ class MockRig(Rig):
     calibration_path: Path | None = None
     config_path: Path | None = None
     realtime: bool = True
+    arm: RobotModel | None = None
+    faults: Any = None
+    realism: str = "ideal"
+    realism_seed: int = 0
+    calibrate_into: Path | None = None
+    runner_overrides: Mapping[str, Any] = field(default_factory=dict)
+    probe_deg: float | None = None
+    note: Callable[[str], None] = field(default=_say, compare=False)
     name = "mock"
 
-    def _files(self) -> tuple[Any, Any, Path, Any]:
-        """``(policy, calibration, its path, run config file)``: given, else shipped."""
-        from policies.assets import shipped_calibration_for, shipped_policy_for
+    def _policy_path(self) -> Path:
+        from policies.assets import shipped_policy_for
 
-        model = self.model
-        policy_path = self.policy_path or shipped_policy_for(model.name)
+        policy_path = self.policy_path or shipped_policy_for(self.model.name)
         if policy_path is None or not Path(policy_path).is_file():
-            raise SessionError(f"no {model.name} policy is shipped with this installation; "
-                               "give a policy file (an fkdrl export)")
-        cal_path = self.calibration_path or shipped_calibration_for(model.name)
+            raise SessionError(f"no policy at {policy_path}: no {self.model.name} policy is "
+                               "shipped with this installation; give a policy file (an "
+                               "fkdrl export)")
+        return Path(policy_path)
+
+    def _calibration_path(self) -> tuple[Path | None, str]:
+        """The calibration to use and where it comes from (``given``, ``shipped``,
+        ``wizard``: to be made); ``None`` when none can be had."""
+        from policies.assets import shipped_calibration_for
+
+        if self.calibration_path is not None:
+            return Path(self.calibration_path), "given"
+        shipped = shipped_calibration_for(self.model.name)
+        if shipped is not None:
+            return Path(shipped), "shipped"
+        if self.calibrate_into is not None:
+            return Path(self.calibrate_into), "wizard"
+        return None, "none"
+
+    def check(self) -> None:
+        model = self.model
+        _load_policy(self._policy_path(), model)
+        cal_path, source = self._calibration_path()
         if cal_path is None:
             raise SessionError(f"no {model.name} calibration is shipped with this "
                                "installation; give one (fkdrl calibrate wizard --mock)")
-        return (_load_policy(Path(policy_path), model),
-                _load_calibration(Path(cal_path), model, camera=True), Path(cal_path),
-                _run_config(self.config_path))
-
-    def check(self) -> None:
-        self._files()
+        if source != "wizard":
+            _load_calibration(cal_path, model, camera=True)
+        _run_config(self.config_path)
 
     def with_calibration(self, path: Path) -> Rig:
         return replace(self, calibration_path=path)
 
+    def _calibrate(self, path: Path) -> None:
+        """Calibrate this mock's world now, into ``path`` (``fkdrl calibrate wizard --mock
+        --mock-nominal-servos``: servos, intrinsics, extrinsics, check)."""
+        from calibration.wizard import WizardOptions, run_wizard
+        from hil.sim.wizard_mock import MockEnv
+
+        self.note("calibrating (fkdrl calibrate wizard --mock --mock-nominal-servos: servos, "
+                  "intrinsics, extrinsics, check) ...")
+        t0 = time.monotonic()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        env: Any = MockEnv(self.model, self.protocol, seed=0, print_fn=lambda _t: None,
+                           servo_faults=False)
+        try:
+            run_wizard(self.model, path, env, WizardOptions(fresh=True))
+        finally:
+            env.close()
+        self.note(f"  calibrated in {time.monotonic() - t0:.0f} s -> {path}")
+
     def open(self, seed: int) -> RigParts:
         from hil.bus import default_baud, open_bus
         from hil.camera import CallableSource, ThreadedCamera
-        from hil.mock import MockRobot
+        from hil.mock import FaultConfig, MockRobot
         from hil.sim.camera import default_virtual_camera
         from policies.targets import sample_blocks
         from policies.task import ReachTask
 
         model = self.model
-        policy, calib, cal_path, file = self._files()
-        cfg = mock_runner_config(file.runner, file.given.get("runner", frozenset()), model)
+        policy_path = self._policy_path()
+        policy = _load_policy(policy_path, model)
+        cal_path, cal_source = self._calibration_path()
+        if cal_path is None:
+            raise SessionError(f"no {model.name} calibration is shipped with this "
+                               "installation; give one (fkdrl calibrate wizard --mock)")
+        if cal_source == "wizard":
+            self._calibrate(cal_path)
+        calib = _load_calibration(cal_path, model, camera=True)
+        servo_map = _demo_servo_map(calib, model, self.note)
+        file = _run_config(self.config_path)
+        cfg = mock_runner_config(_runner_config(file, self.runner_overrides),
+                                 file.given.get("runner", frozenset()), model)
+        faults = self.faults if self.faults is not None else FaultConfig()
         task = ReachTask(model, policy.task_config)
-        mock = MockRobot(model, self.protocol, seed=seed, realtime=self.realtime)
+        policy, probe_meta = _probe(policy, model, cfg, file.safety, self.probe_deg, seed)
+        # The arm itself is its robot file's (with its realism); the runner may be given a
+        # corrected file of the same arm (`fkdrl improve` after an identification).
+        mock = MockRobot(self.arm or model, self.protocol, faults=faults, seed=seed,
+                         realtime=self.realtime, realism=self.realism,
+                         realism_seed=self.realism_seed)
         try:
             vcam = default_virtual_camera(mock.world, lock=mock.world_lock, mirror=True)
             camera = ThreadedCamera(CallableSource(vcam.render, vcam.close),
                                     max_age=cfg.max_frame_age, triggered=True,
                                     name="virtual camera").start()
-            bus = open_bus(mock.url, self.protocol, model, servo_map=None,
+            # The mock's servos listen at the family's usual baud rate: the bus section's
+            # other settings apply, its baud rate does not.
+            bus = open_bus(mock.url, self.protocol, model, servo_map=servo_map,
                            config=_bus_config(file, default_baud(self.protocol), self.protocol))
         except BaseException:
             mock.close()
@@ -281,27 +415,70 @@ class MockRig(Rig):
             with mock.world_lock:
                 true_pose = mock.world.tool_pose()
             pos, rot = task.errors(true_pose, np.array(result.target))
+            block = blocks.get(result.index)
+            det = result.detection or {}
+            loc_err = (float(np.hypot(det["xy"][0] - block[0], det["xy"][1] - block[1]))
+                       if det.get("xy") and block is not None else math.nan)
             result.extra.update(
                 true_pos_error=float(pos), true_rot_error=float(rot),
                 true_success=bool(task.success(task.distance(true_pose,
                                                              np.array(result.target)))),
-                block_true=list(blocks.get(result.index, ())))
+                true_tool_pose=true_pose.tolist(), block_true=list(block or ()),
+                localization_error_m=loc_err)
+            if result.extra.get("obs_pose") is not None:  # the camera's own error on the tool
+                result.extra["camera_tool_error_m"] = float(np.linalg.norm(
+                    np.asarray(result.extra["obs_pose"][:3]) - true_pose[:3]))
+
+        def figures(results: list[EpisodeResult]) -> dict[str, Any]:
+            """The simulator's truth and the localization's error, beside the runner's."""
+            out: dict[str, Any] = {
+                "robot": model.name, "policy": str(policy_path), "calibration": str(cal_path),
+                "calibration_source": cal_source,
+                "final_pos_error_true_m": _stats([r.extra.get("true_pos_error")
+                                                  for r in results]),
+                "final_rot_error_true_rad": _stats([r.extra.get("true_rot_error")
+                                                    for r in results]),
+                "true_success_rate": (sum(bool(r.extra.get("true_success")) for r in results)
+                                      / len(results)) if results else None,
+                "localization_error_m": _stats([r.extra.get("localization_error_m")
+                                                for r in results]),
+                "per_episode": [{"index": r.index, "status": r.status, "steps": r.steps,
+                                 "pos_error_fk_m": r.pos_error, "rot_error_fk_rad": r.rot_error,
+                                 "pos_error_true_m": r.extra.get("true_pos_error"),
+                                 "true_success": r.extra.get("true_success"),
+                                 "localization_error_m": r.extra.get("localization_error_m")}
+                                for r in results],
+            }
+            # How far the camera's tool pose (the marker's) lay from the simulator's true one
+            # at the episode ends: what the camera's error to the target adds to the true one.
+            camera_errors = [r.extra["camera_tool_error_m"] for r in results
+                             if "camera_tool_error_m" in r.extra]
+            if camera_errors:
+                out["camera_tool_error_m"] = {
+                    **_stats(camera_errors), "max": max(camera_errors)}
+            return out
 
         return RigParts(
             model=model, policy=policy, bus=bus, config=cfg, safety=file.safety,
             camera=camera, locator=_locator(calib, model), observer=_observer(calib, cfg.judge),
             task=task, calibration=calib, before_episode=place, after_episode=truth,
-            skip_refused=True, close=mock.close,
+            skip_refused=True, close=mock.close, summary_extra=figures,
             meta={"rig": "mock", "protocol": self.protocol, "seed": seed,
+                  "faults": faults.as_dict(), "calibration_source": cal_source,
+                  "realism": {"profile": self.realism, "seed": self.realism_seed},
                   "calibration": _file_ref(cal_path),
-                  "config_file": _file_ref(file.path), "bus": bus.config.as_dict()})
+                  "config_file": _file_ref(file.path), "bus": bus.config.as_dict(),
+                  **probe_meta})
 
 
 @dataclass
 class HardwareRig(Rig):
     """An arm on a servo port (``fkdrl run``): ``port`` (a path or pyserial URL), its
-    ``protocol`` and ``baud``; the block located by ``camera`` (a device index, a file, or
-    ``None``) through the calibration, or a fixed ``target`` pose ``(6,)`` (m, rad)."""
+    ``protocol`` and ``baud``; the block located by ``camera`` (a device index, a file,
+    ``mock``: the world of an in-process ``simservo://`` mock, or ``None``) through the
+    calibration, or a fixed ``target`` pose ``(6,)`` (m, rad). ``runner_overrides``: runner
+    settings (field -> value) over the config file's; ``probe_deg``: probe the arm instead of
+    reaching (:func:`_probe`, seeded by the plan's seed)."""
 
     model: RobotModel
     port: str
@@ -312,15 +489,18 @@ class HardwareRig(Rig):
     target: tuple[float, ...] | None = None
     baud: int | None = None
     config_path: Path | None = None
+    runner_overrides: Mapping[str, Any] = field(default_factory=dict)
+    probe_deg: float | None = None
     name = "hardware"
 
     def _files(self) -> tuple[Any, Any, Any]:
         """``(policy, calibration or None, run config file)``."""
         if self.target is None and self.camera is None:
-            raise SessionError("give a target pose or a camera (with a calibration) to "
+            raise SessionError("give --target, --block, or --camera (with --calibration) to "
                                "locate the block")
         if self.camera is not None and self.calibration_path is None:
-            raise SessionError("a camera needs a calibration (intrinsics and extrinsics)")
+            raise SessionError("--camera needs --calibration (camera intrinsics and "
+                               "extrinsics)")
         policy = _load_policy(self.policy_path, self.model)
         calib = None if self.calibration_path is None else _load_calibration(
             self.calibration_path, self.model, camera=self.camera is not None)
@@ -332,20 +512,24 @@ class HardwareRig(Rig):
     def with_calibration(self, path: Path) -> Rig:
         return replace(self, calibration_path=path)
 
+    def _runner_config(self, file: Any) -> RunnerConfig:
+        cfg = _runner_config(file, self.runner_overrides)
+        if self.camera == "mock" and "observe_timeout" not in file.given.get("runner", ()):
+            cfg = replace(cfg, observe_timeout=5.0)  # the mock's CPU renderer: seconds a frame
+        return cfg
+
     def open(self, seed: int) -> RigParts:
-        del seed  # the blocks lie where a person put them
         from hil.bus import open_bus
-        from hil.camera import CameraError, ThreadedCamera, open_source
         from hil.errors import PortOpenError, ServoBusError
 
         model = self.model
         policy, calib, file = self._files()
-        cfg = file.runner
+        cfg = self._runner_config(file)
         try:
             bus = open_bus(self.port, self.protocol, model,
                            servo_map=getattr(calib, "servo_map", None),
                            config=_bus_config(file, self.baud, self.protocol))
-        except PortOpenError as err:
+        except PortOpenError as err:  # it names the port and why
             raise SessionError(str(err)) from err
         except (ServoBusError, ValueError) as err:
             raise SessionError(f"cannot open {self.port!r}: {err}") from err
@@ -353,16 +537,16 @@ class HardwareRig(Rig):
         try:
             if self.camera is not None:
                 observer = _observer(calib, cfg.judge)
-                try:
-                    camera = ThreadedCamera(open_source(self.camera), fps=15.0,
-                                            max_age=cfg.max_frame_age).start()
-                except CameraError as err:
-                    raise SessionError(str(err)) from err
+                camera = _open_camera(self.camera, bus, cfg.max_frame_age)
                 if self.target is None:
                     locator = _locator(calib, model)
             elif cfg.judge == "camera":
-                raise SessionError("judge camera needs a camera to see the tool")
+                raise SessionError("--judge camera needs --camera (and --calibration with the "
+                                   "tool marker) to see the tool")
+            policy, probe_meta = _probe(policy, model, cfg, file.safety, self.probe_deg, seed)
         except BaseException:
+            if camera is not None:
+                camera.stop()
             bus.close()
             raise
         return RigParts(
@@ -371,7 +555,29 @@ class HardwareRig(Rig):
             target=None if self.target is None else np.array(self.target, dtype=float),
             meta={"rig": "hardware", "port": self.port, "protocol": self.protocol,
                   "calibration": _file_ref(self.calibration_path),
-                  "config_file": _file_ref(file.path), "bus": bus.config.as_dict()})
+                  "config_file": _file_ref(file.path), "bus": bus.config.as_dict(),
+                  **probe_meta})
+
+
+def _open_camera(spec: str, bus: Any, max_age: float) -> Any:
+    """The camera ``spec`` in its thread; ``mock`` renders the world of an in-process
+    ``simservo://`` mock robot with the mock world's default camera."""
+    from hil.camera import CallableSource, CameraError, ThreadedCamera, open_source
+
+    if spec == "mock":
+        robot = getattr(getattr(bus.transport, "port", None), "robot", None)
+        if robot is None or not hasattr(robot, "world"):
+            raise SessionError("--camera mock needs the mock robot in this process: a "
+                               "simservo:// port (or use fkdrl demo)")
+        from hil.sim.camera import default_virtual_camera
+
+        vcam = default_virtual_camera(robot.world, lock=robot.world_lock, mirror=True)
+        return ThreadedCamera(CallableSource(vcam.render, vcam.close), max_age=max(max_age, 2.0),
+                              triggered=True, name="virtual camera").start()
+    try:
+        return ThreadedCamera(open_source(spec), fps=15.0, max_age=max_age).start()
+    except CameraError as err:
+        raise SessionError(str(err)) from err
 
 
 def _file_ref(path: Path | None) -> dict[str, str] | None:
@@ -478,6 +684,18 @@ class ObservedRecorder(RunRecorder):
         return writer
 
 
+def _recorder_class() -> type[ObservedRecorder]:
+    """:class:`ObservedRecorder` over the recorder :mod:`hil.recorder` holds when the run
+    starts (looked up then, as the lifecycle is: a stand-in put there for a test reaches
+    the session)."""
+    import hil.recorder
+
+    base = hil.recorder.RunRecorder
+    if base is RunRecorder:
+        return ObservedRecorder
+    return type("ObservedRecorder", (ObservedRecorder, base), {})
+
+
 # -- the session ------------------------------------------------------------------------------
 
 
@@ -533,20 +751,33 @@ class RunSession:
     """One run of ``plan`` on ``rig``, recorded into ``out``; see the module docstring.
 
     :meth:`start` it, follow :meth:`status`, :attr:`events` and :meth:`latest_tick`,
-    :meth:`stop` it, :meth:`join` it. One session is one run."""
+    :meth:`stop` it, :meth:`join` it; or :meth:`run_here` on the caller's thread (a command
+    line's). One session is one run.
+
+    ``picture``: where the run's contact sheet goes (:mod:`hil.app.pictures`; default
+    ``out/contact_sheet.png``), made when the rig has a camera.
+    ``on_episode``: called with each episode's result once the rig has added its figures
+    (the command line prints a line); ``note``: where the session's remarks go."""
 
     def __init__(self, rig: Rig, plan: RunPlan, out: Path, *,
                  tick_event_hz: float = TICK_EVENT_HZ, events: EventLog | None = None,
-                 verb: str = "ui") -> None:
+                 verb: str = "ui", picture: Path | None = None,
+                 on_episode: Callable[[EpisodeResult], None] | None = None,
+                 note: Callable[[str], None] = _say) -> None:
         self.rig = rig
         self.plan = plan
         self.out = Path(out)
         self.verb = verb
+        self.picture = self.out / "contact_sheet.png" if picture is None else Path(picture)
+        self.on_episode = on_episode
+        self.note = note
         self.events = events or EventLog()
         self.tap = TickTap(self.events, 1.0 / tick_event_hz)
         self.stop_request = StopRequest()
         self.runner: PolicyRunner | None = None
         self.parts: RigParts | None = None
+        self.recorder: RunRecorder | None = None
+        self.outcome = SessionOutcome()
         self.summary: dict[str, Any] | None = None
         self.error: str | None = None
         self._state = IDLE
@@ -556,12 +787,38 @@ class RunSession:
     # -- control ------------------------------------------------------------------------
 
     def start(self) -> None:
-        if self._thread is not None:
+        if self._thread is not None or self._state != IDLE:
             raise SessionError("this session was already started; one session is one run")
         self._set_state(STARTING)
         self._started_at = time.monotonic()
         self._thread = threading.Thread(target=self._main, name="fkdrl-run", daemon=True)
         self._thread.start()
+
+    def run_here(self, guard: Guard | None = None
+                 ) -> str:
+        """The run on the caller's thread; its final state. ``guard(stop_request)``: a
+        context the lifecycle runs in, entered once the runner exists (before the recording)
+        and left once the summary is written: :func:`hil.runner.stop_on_signals`, so SIGINT
+        and SIGTERM are the runner's stop request while the arm may move, and interrupt the
+        rig's opening as they interrupt any command. A run that cannot be set up raises
+        :class:`SessionError` (state ``refused``); a bug propagates after the runner's safe
+        stop (state ``failed``), the summary written."""
+        if self._thread is not None or self._state != IDLE:
+            raise SessionError("this session was already started; one session is one run")
+        self._set_state(STARTING)
+        self._started_at = time.monotonic()
+        try:
+            state = self._run(guard)
+        except SessionError as err:
+            self.error = str(err)
+            self._set_state(REFUSED, error=self.error)
+            raise
+        except BaseException as err:
+            self.error = f"{type(err).__name__}: {err}"
+            self._set_state(FAILED, error=self.error)
+            raise
+        self._set_state(state, error=self.error)
+        return state
 
     def stop(self, reason: str = "stop requested") -> None:
         """Ask the loop to stop safely at its next tick (the runner's stop request)."""
@@ -699,7 +956,7 @@ class RunSession:
 
     def _main(self) -> None:
         try:
-            state = self._run()
+            state = self._run(None)
         except SessionError as err:
             self.error = str(err)
             state = REFUSED
@@ -709,7 +966,10 @@ class RunSession:
             state = FAILED
         self._set_state(state, error=self.error)
 
-    def _run(self) -> str:
+    def _run(self, guard: Guard | None) -> str:
+        # Looked up when the run starts (a stand-in for the lifecycle reaches this one).
+        from hil.runner import run_lifecycle
+
         parts = self.parts = self.rig.open(self.plan.seed)
         if self.stop_request.is_set():  # stopped while the rig opened: touch nothing
             self._close_parts(parts)
@@ -725,33 +985,40 @@ class RunSession:
             raise
         if self._state == STARTING:
             self._set_state(RUNNING)
-        outcome = SessionOutcome()
-        recorder = None
-        try:
-            recorder = runner.recorder = ObservedRecorder(
-                self.out, parts.model.n_joints, self._metadata(parts), tap=self.tap,
-                video=self.plan.video)
-            run_lifecycle(runner, self.plan.episodes, target=parts.target,
-                          before_episode=parts.before_episode,
-                          after_episode=parts.after_episode,
-                          return_home=self.plan.return_home,
-                          skip_refused=parts.skip_refused,
-                          torque_off_at_end=self.plan.torque_off_at_end, outcome=outcome)
-        finally:
-            port_ok = self._close_parts(parts, runner)
-            summary = summarize(outcome.results, runner, outcome.refused)
-            summary["recording"] = str(self.out)
-            summary["per_episode"] = [{"index": r.index, "status": r.status,
-                                       "steps": r.steps, "pos_error_fk_m": r.pos_error,
-                                       **{k: r.extra[k] for k in ("true_pos_error",
-                                                                  "true_success")
-                                          if k in r.extra}}
-                                      for r in outcome.results]
-            if recorder is not None:
-                recorder.finish(summary)
-            from hil.recorder import _clean
+        sheet = None
+        if parts.camera is not None:
+            from hil.app.pictures import ContactSheet
 
-            self.summary = _clean(summary)
+            sheet = ContactSheet(self.picture)
+
+        def after(result: EpisodeResult) -> None:
+            if parts.after_episode is not None:
+                parts.after_episode(result)
+            if self.on_episode is not None:
+                self.on_episode(result)
+            if sheet is not None:
+                self._add_tile(sheet, parts, runner, result)
+
+        # Whatever happens from here (a safe stop, a refusal, even a bug), the arm is stopped
+        # safely and run.json gets its summary before this returns or the error propagates.
+        outcome = self.outcome
+        with contextlib.ExitStack() as stack:
+            if guard is not None:
+                stack.enter_context(guard(self.stop_request))
+            try:
+                self.recorder = runner.recorder = _recorder_class()(
+                    self.out, parts.model.n_joints, self._metadata(parts), tap=self.tap,
+                    video=self.plan.video)
+                run_lifecycle(runner, self.plan.episodes, target=parts.target,
+                              before_episode=parts.before_episode, after_episode=after,
+                              return_home=self.plan.return_home,
+                              skip_refused=parts.skip_refused,
+                              torque_off_at_end=self.plan.torque_off_at_end, outcome=outcome)
+            finally:
+                port_ok = self._close_parts(parts, runner)
+                self.summary = self._summarize(parts, runner, sheet)
+                if self.recorder is not None:
+                    self.recorder.finish(self.summary)
         if isinstance(outcome.refusal, SafetyError):
             self.error = f"not enabling torque: {outcome.refusal}"
             return REFUSED
@@ -759,6 +1026,69 @@ class RunSession:
             self.error = f"target refused: {outcome.refusal}"
             return REFUSED
         return STOPPED if outcome.stop is not None or not port_ok else FINISHED
+
+    def _summarize(self, parts: RigParts, runner: PolicyRunner,
+                   sheet: Any) -> dict[str, Any]:
+        """The runner's summary, the recording, the rig's figures and the contact sheet."""
+        from hil.recorder import _clean
+
+        outcome = self.outcome
+        summary = summarize(outcome.results, runner, outcome.refused)
+        summary["recording"] = str(self.out)
+        summary["per_episode"] = [{"index": r.index, "status": r.status, "steps": r.steps,
+                                   "pos_error_fk_m": r.pos_error,
+                                   **{k: r.extra[k] for k in ("true_pos_error",
+                                                              "true_success") if k in r.extra}}
+                                  for r in outcome.results]
+        if parts.summary_extra is not None:
+            summary.update(parts.summary_extra(outcome.results))
+        if sheet is not None:
+            try:
+                path = sheet.write()
+            except (OSError, ValueError) as err:  # the picture is a by-product
+                self.note(f"  (no contact sheet: {err})")
+                path = None
+            if path is not None:
+                summary["picture"] = str(path)
+        cleaned: dict[str, Any] = _clean(summary)
+        return cleaned
+
+    def _add_tile(self, sheet: Any, parts: RigParts, runner: PolicyRunner,
+                  result: EpisodeResult) -> None:
+        """The episode's tile on the contact sheet: the camera's frame now (the arm at its
+        final pose, before it goes home), else the last one the loop saw."""
+        from hil.app.pictures import episode_lines, episode_tile
+
+        camera = parts.camera
+        frame = None
+        try:
+            if not self.stop_request.is_set():  # a stop goes home at once, unwaited
+                clock = getattr(camera, "clock", time.monotonic)
+                frame = camera.wait_for_frame(
+                    after=clock(), timeout=10.0 if getattr(camera, "triggered", False) else 2.0)
+        except Exception as err:  # the picture is a by-product; never lose the run over it
+            self.note(f"  (no final frame: {err})")
+        frame = frame or runner.last_frame
+        if frame is None:
+            return
+        view = self.tap.latest.get()
+        row = view.row if view is not None and view.episode == result.index else {}
+        extra = result.extra
+        true_tool = extra.get("true_tool_pose")
+        judge = parts.config.judge
+        lines = episode_lines(
+            result.index, result.status, result.success, result.steps,
+            judge=judge, true_m=extra.get("true_pos_error"),
+            judged_m=extra.get("obs_pos_error") if judge == "camera" else result.pos_error,
+            seen_m=extra.get("obs_pos_error"))
+        try:
+            sheet.add(episode_tile(
+                frame.image, parts.calibration, target_m=result.target[:3],
+                tool_m=true_tool[:3] if true_tool is not None else row.get("p_e"),
+                seen_m=extra.get("obs_pose") or row.get("p_obs"),
+                detection=result.detection or runner.last_detection, lines=lines))
+        except Exception as err:  # the picture is a by-product; never lose the run over it
+            self.note(f"  (no picture of episode {result.index}: {err})")
 
     def _close_parts(self, parts: RigParts, runner: PolicyRunner | None = None) -> bool:
         if parts.camera is not None:
@@ -772,14 +1102,17 @@ class RunSession:
             parts.close()
 
     def _metadata(self, parts: RigParts) -> dict[str, Any]:
+        """run.json's header: the robot, the policy, the calibration, the settings, the
+        command line, the servos' P gains; then what the rig says of itself, the verb and
+        the plan."""
         policy = parts.policy
         return {
             "robot": {"name": parts.model.name, "sha256": parts.model.sha256,
                       "source": parts.model.source, "joints": list(parts.model.joint_names)},
             "policy": {"path": str(policy.path), "sha256": sha256_file(policy.path),
                        "metadata": policy.metadata.to_props()},
-            "runner": asdict(parts.config), "safety": asdict(parts.safety),
-            "argv": sys.argv[1:], "verb": self.verb,
+            "calibration": None, "runner": asdict(parts.config),
+            "safety": asdict(parts.safety), "argv": sys.argv[1:],
             "servo_p_gain": servo_gains(parts.bus, parts.model),
-            "plan": asdict(self.plan), **parts.meta,
+            **parts.meta, "verb": self.verb, "plan": asdict(self.plan),
         }

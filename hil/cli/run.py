@@ -14,7 +14,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.cli import (
     EXIT_SAFE_STOP,
@@ -30,6 +30,9 @@ from hil.cli import (
     policy_file,
     robot_arg,
 )
+
+if TYPE_CHECKING:
+    from hil.app.session import RunSession
 
 JUDGE_CAMERA_NEEDS = "needs --camera and a calibration with the marker"
 """What ``--judge camera`` needs in ``fkdrl run`` (the demo has its own camera)."""
@@ -141,57 +144,6 @@ def _add_probe_option(p: argparse.ArgumentParser) -> None:
                         "improve --probe-episodes), not for fine-tuning")
 
 
-def _probe_policy(policy: Any, model: Any, cfg: Any, safety: Any,
-                  args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
-    """``policy``, or with ``--probe`` the probe around it; and what the recording notes."""
-    if getattr(args, "probe", None) is None:
-        return policy, {}
-    from hil.probe import ProbePolicy
-    from hil.safety import SafetyFilter
-
-    probe = ProbePolicy(policy, SafetyFilter(model, safety, 1.0 / cfg.rate_hz),
-                        spread=math.radians(args.probe), seed=getattr(args, "seed", 0))
-    return probe, {"probe": probe.describe()}
-
-
-def _load_policy(path: Path, model: Any) -> Any:
-    from policies.onnx_policy import OnnxPolicy, PolicyLoadError
-
-    try:
-        return OnnxPolicy.load(path, model)
-    except PolicyLoadError as err:
-        raise CliError(f"policy refused: {err}") from err
-
-
-def _run_metadata(model: Any, policy: Any, calibration: Path | None, config: Any,
-                  safety: Any, extra: dict[str, Any], bus: Any = None) -> dict[str, Any]:
-    from dataclasses import asdict
-
-    from hil.recorder import sha256_file
-
-    meta: dict[str, Any] = {
-        "robot": {"name": model.name, "sha256": model.sha256, "source": model.source,
-                  "joints": list(model.joint_names)},
-        "policy": {"path": str(policy.path), "sha256": sha256_file(policy.path),
-                   "metadata": policy.metadata.to_props()},
-        "calibration": None if calibration is None else
-        {"path": str(calibration), "sha256": sha256_file(calibration)},
-        "runner": asdict(config), "safety": asdict(safety), "argv": sys.argv[1:],
-    }
-    if bus is not None:
-        from hil.app.session import servo_gains
-
-        meta["servo_p_gain"] = servo_gains(bus, model)
-    meta.update(extra)
-    return meta
-
-
-def _file_ref(path: Path | None) -> dict[str, str] | None:
-    from hil.recorder import sha256_file
-
-    return None if path is None else {"path": str(path), "sha256": sha256_file(path)}
-
-
 def _fmt(v: Any, scale: float = 1.0, digits: int = 1) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
@@ -288,163 +240,72 @@ def _configs(args: argparse.Namespace, model: Any) -> tuple[Any, Any, Any]:
     return cfg, file.safety, file
 
 
-def _bus_config(file: Any, baud: int | None, protocol: str) -> Any:
-    """The file's bus section at ``--baud``, else at the file's baud rate, else at the
-    protocol family's usual one."""
-    from dataclasses import replace
-
-    from hil.bus import default_baud
-
-    if baud is None and "baudrate" not in file.given.get("bus", ()):
-        baud = default_baud(protocol)
-    return file.bus if baud is None else replace(file.bus, baudrate=baud)
-
-
-def _draw_detection(image: Any, det: dict[str, Any] | None, label: str) -> Any:
-    import cv2
-
-    img = image.copy()
-    if det:
-        uv = det.get("pixel") or det.get("center_px") or det.get("uv")
-        if uv is None and "u" in det and "v" in det:
-            uv = (det["u"], det["v"])
-        if uv is not None:
-            u, v = (round(float(c)) for c in uv[:2])
-            cv2.drawMarker(img, (u, v), (0, 255, 0), cv2.MARKER_CROSS, 24, 2)
-            cv2.circle(img, (u, v), 14, (0, 255, 0), 1)
-        xy = det.get("xy") or [det.get("x", float("nan")), det.get("y", float("nan"))]
-        txt = f"block x {float(xy[0]):.3f} m, y {float(xy[1]):.3f} m"
-        cv2.putText(img, txt, (6, img.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                    (0, 255, 0), 1, cv2.LINE_AA)
-    del label
-    return img
+def _runner_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The runner settings the flags give (RunnerConfig field -> value), over the config
+    file's (checked by :func:`_configs`)."""
+    flags = {flag: getattr(args, flag[2:].replace("-", "_"), None) for flag in RUNNER_FLAGS}
+    return {RUNNER_FLAGS[flag]: value for flag, value in flags.items() if value is not None}
 
 
 # -- fkdrl run --------------------------------------------------------------------------------
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    _setup_logging(args.verbose)
+def run_session(args: argparse.Namespace) -> tuple[RunSession, Path]:
+    """``fkdrl run``'s :class:`~hil.app.session.RunSession` from its arguments, and the
+    recording folder."""
     import numpy as np
 
-    from hil.bus import open_bus
-    from hil.errors import PortOpenError, ServoBusError
-    from hil.recorder import RunRecorder
-    from hil.runner import (
-        PolicyRunner,
-        SessionOutcome,
-        run_lifecycle,
-        stop_on_signals,
-        summarize,
-    )
-    from hil.safety import SafetyError
+    from hil.app.session import HardwareRig, RunPlan, RunSession
     from policies.targets import target_pose_for_block
 
     model = args.robot
-    policy = _load_policy(args.policy, model)
-    cfg, safety, config_file = _configs(args, model)
-    if args.camera == "mock" and "observe_timeout" not in config_file.given.get("runner", ()):
-        from dataclasses import replace
-
-        cfg = replace(cfg, observe_timeout=5.0)  # the mock's CPU renderer: up to seconds a frame
-    servo_map = None
-    calib = None
-    if args.calibration is not None:
-        calib = _load_calibration(args.calibration, model)
-        servo_map = getattr(calib, "servo_map", None)
+    _configs(args, model)  # the runner flags, checked by name
     target = None
     if args.target is not None:
-        target = np.array(args.target)
+        target = tuple(float(v) for v in args.target)
     elif args.block is not None:
-        target = target_pose_for_block(model, np.array(args.block[:2]), args.block[2])
+        target = tuple(target_pose_for_block(model, np.array(args.block[:2]),
+                                             args.block[2]).tolist())
     out = args.out or _default_out("run")
+    rig = HardwareRig(model, port=args.port, protocol=args.protocol, policy_path=args.policy,
+                      calibration_path=args.calibration, camera=args.camera, target=target,
+                      baud=args.baud, config_path=args.config,
+                      runner_overrides=_runner_overrides(args),
+                      probe_deg=getattr(args, "probe", None))
+    plan = RunPlan(episodes=args.episodes, seed=args.seed, return_home=not args.no_home,
+                   video=not args.no_video, torque_off_at_end=args.torque_off_at_end)
+    return RunSession(rig, plan, out, verb="run", note=_note), out
+
+
+def _note(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    _setup_logging(args.verbose)
+    from hil.app.session import REFUSED, STOPPED, SessionError
+    from hil.runner import stop_on_signals
+
+    session, out = run_session(args)
+    # Whatever happens once the runner exists (a safe stop, a refusal, even a bug), the arm
+    # is stopped safely and run.json gets its summary before this returns or the error
+    # propagates. The signal handlers go in before the recording exists and stay until its
+    # summary is written: a SIGINT or SIGTERM in between is the runner's stop request, never
+    # a KeyboardInterrupt that leaves a run.json without its summary.
     try:
-        bus = open_bus(args.port, args.protocol, model, servo_map=servo_map,
-                       config=_bus_config(config_file, args.baud, args.protocol))
-    except PortOpenError as err:  # it names the port and why
+        state = session.run_here(guard=stop_on_signals)
+    except SessionError as err:
         raise CliError(str(err)) from err
-    except (ServoBusError, ValueError) as err:
-        raise CliError(f"cannot open {args.port!r}: {err}") from err
-    camera = locator = observer = None
-    try:
-        if target is None and args.camera is None:
-            raise CliError("give --target, --block, or --camera (with --calibration) to "
-                           "locate the block")
-        if args.camera is not None and calib is None:
-            raise CliError("--camera needs --calibration (camera intrinsics and extrinsics)")
-        observer = _make_observer(calib, cfg.judge, args.camera is not None)
-        if args.camera is not None:
-            camera = _open_camera(args.camera, bus, cfg.max_frame_age)
-            if target is None:
-                locator = _make_locator(calib, model)
-    except BaseException:
-        bus.close()
-        raise
-    policy, probe_meta = _probe_policy(policy, model, cfg, safety, args)
-    meta = _run_metadata(
-        model, policy, args.calibration, cfg, safety,
-        {"port": args.port, "protocol": args.protocol, "verb": "run",
-         "bus": bus.config.as_dict(), "config_file": _file_ref(config_file.path),
-         **probe_meta}, bus=bus)
-    # The transport's clock: wall time on a real port, simulated time on a lock-stepped
-    # simservo:// mock (whose world only moves while the host waits on it). The recorder
-    # comes below, once the runner's signal handlers are in.
-    runner = PolicyRunner(bus, model, policy, config=cfg, safety=safety,
-                          camera=camera, locator=locator,
-                          observer=observer, clock=bus.transport.clock,
-                          sleep=bus.transport.sleep)
-    tiles: list[Any] = []
-    labels: list[str] = []
-
-    def keep_view(result: Any) -> None:  # the located block, for the contact sheet
-        if camera is not None and runner.last_frame is not None:
-            tiles.append(_draw_detection(runner.last_frame.image, runner.last_detection, ""))
-            labels.append(f"ep {result.index}: "
-                          f"{'success' if result.success else result.status}, "
-                          f"{result.steps} steps")
-
-    # Whatever happens from here (a safe stop, a refusal, even a bug), the arm is stopped
-    # safely and run.json gets its summary before this returns or the error propagates. The
-    # signal handlers go in before the recording exists and stay until its summary is
-    # written: a SIGINT or SIGTERM in between is the runner's stop request, never a
-    # KeyboardInterrupt that leaves a run.json without its summary.
-    outcome = SessionOutcome()
-    port_ok = True
-    recorder = None
-    with stop_on_signals(runner.stop):
-        try:
-            recorder = runner.recorder = RunRecorder(out, model.n_joints, meta,
-                                                     video=not args.no_video)
-            run_lifecycle(runner, args.episodes, target=target, after_episode=keep_view,
-                          return_home=not args.no_home,
-                          torque_off_at_end=args.torque_off_at_end, outcome=outcome)
-        finally:
-            if camera is not None:
-                camera.stop()
-            port_ok = close_port(bus, runner)
-            summary = summarize(outcome.results, runner, outcome.refused)
-            summary["recording"] = str(out)
-            if tiles:
-                import cv2
-
-                from hil.recorder import contact_sheet
-
-                sheet = out / "contact_sheet.png"
-                cv2.imwrite(str(sheet), contact_sheet(tiles, labels, columns=4))
-                summary["picture"] = str(sheet)
-            if recorder is not None:
-                recorder.finish(summary)
-    if outcome.refusal is not None and args.out is None:
-        _drop_unused_folder(out, recorder)
-    if isinstance(outcome.refusal, SafetyError):
-        raise CliError(f"not enabling torque: {outcome.refusal}")
-    if outcome.refusal is not None:
-        raise CliError(f"target refused: {outcome.refusal}")
+    if state == REFUSED:
+        if args.out is None and session.recorder is not None:
+            _drop_unused_folder(out, session.recorder)
+        raise CliError(session.error or "refused")
+    summary = session.summary or {}
     if args.json:
         print(json.dumps(_json_ready(summary), indent=2))
     else:
-        print_summary(summary, f"fkdrl run: {model.name}, policy {args.policy}")
-    return EXIT_SAFE_STOP if outcome.stop is not None or not port_ok else 0
+        print_summary(summary, f"fkdrl run: {args.robot.name}, policy {args.policy}")
+    return EXIT_SAFE_STOP if state == STOPPED else 0
 
 
 def _drop_unused_folder(out: Path, recorder: Any) -> None:
@@ -459,73 +320,7 @@ def _drop_unused_folder(out: Path, recorder: Any) -> None:
     out.rmdir()
 
 
-def close_port(bus: Any, runner: Any) -> bool:
-    """:func:`hil.app.session.close_bus`: the port closed at the end of a run, a failure
-    recorded as a safe stop; whether it closed."""
-    from hil.app.session import close_bus
-
-    return bool(close_bus(bus, runner))
-
-
-def _open_camera(spec: str, bus: Any, max_age: float) -> Any:
-    """The ``--camera`` source in its thread; ``mock`` renders the world of an in-process
-    ``simservo://`` mock robot with the mock world's default camera."""
-    from hil.camera import CallableSource, CameraError, ThreadedCamera, open_source
-
-    if spec == "mock":
-        robot = getattr(getattr(bus.transport, "port", None), "robot", None)
-        if robot is None or not hasattr(robot, "world"):
-            raise CliError("--camera mock needs the mock robot in this process: a "
-                           "simservo:// port (or use fkdrl demo)")
-        from hil.sim.camera import default_virtual_camera
-
-        vcam = default_virtual_camera(robot.world, lock=robot.world_lock, mirror=True)
-        return ThreadedCamera(CallableSource(vcam.render, vcam.close), max_age=max(max_age, 2.0),
-                              triggered=True, name="virtual camera").start()
-    try:
-        return ThreadedCamera(open_source(spec), fps=15.0, max_age=max_age).start()
-    except CameraError as err:
-        raise CliError(str(err)) from err
-
-
 def _json_ready(obj: Any) -> Any:
     from hil.recorder import _clean
 
     return _clean(obj)
-
-
-def _load_calibration(path: Path, model: Any) -> Any:
-    from calibration.store import load_calibration
-
-    try:
-        return load_calibration(path, model)
-    except (ValueError, OSError) as err:
-        raise CliError(f"calibration refused: {err}") from err
-
-
-def _make_observer(calib: Any, judge: str, camera: bool) -> Any:
-    """The tool-marker observer of the calibration (``None`` when it has no marker or there is
-    no camera); ``--judge camera`` without one of them is a :class:`CliError`."""
-    marker = getattr(calib, "marker", None)
-    if judge == "camera":
-        if not camera:
-            raise CliError("--judge camera needs --camera (and --calibration with the tool "
-                           "marker) to see the tool")
-        if marker is None:
-            raise CliError("--judge camera needs a calibration with the tool marker: run "
-                           "`fkdrl calibrate wizard --redo marker` (its marker step)")
-    if marker is None or not camera:
-        return None
-    from calibration.marker import ToolObserver
-
-    cam, T_base_cam = calib.require_camera()
-    return ToolObserver(marker, cam, T_base_cam)
-
-
-def _make_locator(calib: Any, model: Any) -> Any:
-    from calibration.localize import locate_block
-
-    def locate(image: Any) -> Any:
-        return locate_block(image, calib, model)
-
-    return locate
