@@ -11,10 +11,16 @@ Sources (all give BGR ``uint8`` images ``(h, w, 3)``):
 The control loop never waits on the camera: :meth:`ThreadedCamera.latest` returns the most
 recent :class:`Frame` and refuses one older than ``max_age`` seconds (:class:`StaleFrameError`),
 so a frozen camera cannot feed an old block position to the policy.
+
+:class:`LockstepCamera` is the same camera on a simulated clock, for a lock-stepped mock:
+frames are taken in the reader's thread when that clock says, stamped with its time and
+readable a latency later, so that a run on a busy machine records what it records on an idle
+one (:func:`hil.sim.camera.virtual_camera_feed` picks one or the other for a mock).
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -155,6 +161,10 @@ class ThreadedCamera:
     CPU renderer, which holds the world lock the simulated servos also need.
     """
 
+    synchronous = False
+    """Frames come from a thread of their own, on the wall clock (:class:`LockstepCamera`:
+    in the reader's thread, on a simulated clock)."""
+
     def __init__(self, source: FrameSource, fps: float = 15.0, max_age: float = 0.5,
                  clock: Clock = time.monotonic, name: str = "camera",
                  triggered: bool = False) -> None:
@@ -288,6 +298,177 @@ class ThreadedCamera:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+class LockstepCamera:
+    """A camera on a simulated clock: the virtual camera of a lock-stepped mock, whose world
+    moves only while the host waits on it (:mod:`hil.mock.robot`).
+
+    The interface of :class:`ThreadedCamera` (what the runner and the tracker use of it), but
+    no thread: a frame is captured in the thread that reads the camera, when the simulated
+    ``clock`` says one is due, and is stamped with that simulated time; it becomes readable
+    ``latency`` simulated seconds later (a real camera's exposure, transfer and decoding). A
+    free-running camera has a frame due every ``1 / fps`` s; a triggered one (``triggered``,
+    the default, as for the demo's CPU renderer) when :meth:`request` asked for one. Waiting
+    for a frame (:meth:`next_frame`, :meth:`wait_for_frame`) lets simulated time pass
+    (``sleep``, the mock's), as waiting on a real camera lets the world go on.
+
+    So what the camera sees, when, and which control tick gets it depend on the simulated
+    clock alone: a render that takes longer on a busy machine costs wall time, never a tick
+    (:class:`ThreadedCamera` on a lock-stepped mock stamps frames with the wall clock, and the
+    loop ticks through however many simulated periods a render takes). Use it from one thread,
+    the one that advances the clock.
+    """
+
+    synchronous = True
+
+    def __init__(self, source: FrameSource, clock: Clock, sleep: Callable[[float], None], *,
+                 fps: float = 30.0, latency: float | None = None, max_age: float = 0.5,
+                 name: str = "camera", triggered: bool = True) -> None:
+        if not (fps > 0 and fps < float("inf")):
+            raise ValueError(f"fps must be positive and finite, got {fps!r}")
+        latency = 1.0 / fps if latency is None else latency
+        if not 0 <= latency <= 10:
+            raise ValueError(f"latency must be 0..10 s, got {latency!r}")
+        self.source = source
+        self.clock = clock
+        self.sleep = sleep
+        self.period = 1.0 / fps
+        self.latency = float(latency)
+        self.max_age = max_age
+        self.name = name
+        self.triggered = triggered
+        self.frames = 0
+        self.dropped = 0
+        self._frame: Frame | None = None  # the newest readable frame
+        self._pending: Frame | None = None  # captured, readable at timestamp + latency
+        self._wanted = False
+        self._next_due: float | None = None
+        self._started = False
+        self._stopped = False
+        self._error: BaseException | None = None
+
+    def start(self) -> LockstepCamera:
+        if not self._started:
+            self._started = True
+            self._next_due = self.clock()
+        return self
+
+    @property
+    def stopped(self) -> bool:
+        return self._stopped
+
+    def _update(self) -> None:
+        """Capture what is due now, and make readable what has arrived by now."""
+        if self._error is not None:
+            raise CameraError(f"{self.name} failed: {self._error}") from self._error
+        if not self._started or self._stopped:
+            return
+        now = self.clock()
+        if self._pending is not None and now >= self._pending.timestamp + self.latency:
+            self._frame, self._pending = self._pending, None
+        due = self._wanted if self.triggered else \
+            (self._next_due is not None and now >= self._next_due)
+        if not due:
+            return
+        self._wanted = False
+        if not self.triggered:
+            assert self._next_due is not None
+            # The next frame on the camera's grid after now (frames a slow reader missed are
+            # lost, as on a real camera that keeps only the newest).
+            periods = math.floor((now - self._next_due) / self.period) + 1
+            self.dropped += periods - 1
+            self._next_due += periods * self.period
+        try:
+            img = self.source.read()
+        except BaseException as err:  # kept: every later read raises it
+            self._error = err
+            raise CameraError(f"{self.name} failed: {err}") from err
+        if img is None:
+            self.dropped += 1
+            return
+        self.frames += 1
+        if self._pending is not None:
+            self.dropped += 1  # replaced before it arrived
+        self._pending = Frame(img, now, self.frames)
+        if self.latency == 0:
+            self._frame, self._pending = self._pending, None
+
+    def request(self) -> None:
+        """Ask a triggered camera for one capture, made at the next read of the camera (at
+        once when called before one); no effect on a free-running one."""
+        if self.triggered:
+            self._wanted = True
+
+    def peek(self) -> Frame | None:
+        """The newest readable frame, however old (``None``: none yet); captures what is
+        due. Never lets time pass."""
+        self._update()
+        return self._frame
+
+    def latest(self, max_age: float | None = None) -> Frame:
+        """The newest readable frame; :class:`StaleFrameError` if none or older than
+        ``max_age`` (simulated) s."""
+        frame = self.peek()
+        limit = self.max_age if max_age is None else max_age
+        if frame is None:
+            raise StaleFrameError(f"{self.name}: no frame yet")
+        age = frame.age(self.clock())
+        if age > limit:
+            raise StaleFrameError(f"{self.name}: newest frame is {age * 1e3:.0f} ms old "
+                                  f"(limit {limit * 1e3:.0f} ms)")
+        return frame
+
+    def _wait(self, ready: Callable[[Frame], bool], timeout: float) -> Frame | None:
+        """Let simulated time pass, up to ``timeout`` s of it, until a readable frame is
+        ``ready``; ``None`` if none was."""
+        end = self.clock() + timeout
+        while True:
+            frame = self.peek()
+            if frame is not None and ready(frame):
+                return frame
+            if self._stopped or not self._started:
+                return None
+            if self._pending is not None:
+                wake = self._pending.timestamp + self.latency
+            elif not self.triggered and self._next_due is not None:
+                wake = self._next_due
+            else:
+                return None  # a triggered camera nobody asked: nothing will come
+            now = self.clock()
+            if now >= end:
+                return None
+            self.sleep(max(min(wake, end) - now, 0.0))
+
+    def next_frame(self, after_seq: int, timeout: float) -> Frame | None:
+        """The newest frame if its ``seq`` is above ``after_seq``, else let up to ``timeout``
+        simulated s pass for one (a frame already asked for, or the next free-running one;
+        never asks a triggered camera itself); ``None`` if none came."""
+        return self._wait(lambda f: f.seq > after_seq, timeout)
+
+    def wait_for_frame(self, after: float, timeout: float = 5.0) -> Frame:
+        """A frame captured at or after ``after`` (simulated s): asked for (triggered), then
+        waited for on the simulated clock."""
+        self.request()
+        frame = self._wait(lambda f: f.timestamp >= after, timeout)
+        if frame is None:
+            raise StaleFrameError(f"{self.name}: no new frame within {timeout:.1f} s")
+        return frame
+
+    def stop(self) -> None:
+        if not self._stopped:
+            self._stopped = True
+            self.source.close()
+
+    def __enter__(self) -> LockstepCamera:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+Camera = ThreadedCamera | LockstepCamera
+"""What the runner takes as its camera."""
 
 
 def open_source(spec: str) -> FrameSource:

@@ -26,6 +26,12 @@ moved more than ``settle_velocity * window`` or two encoder ticks, whichever is 
 encoders that flicker by more than that) when the mean readings of the older and the newer half
 of the window differ by no more than ``settle_velocity * window / 2`` plus one tick.
 
+The camera as a sensor (``observe_in="thread"``, the default): a :class:`hil.tracker.ToolTracker`
+locates the tool marker and the block in every frame the camera delivers, on its own thread,
+and publishes the newest result with its frame's time (:meth:`PolicyRunner.newest_observation`
+gives it with its age); the loop only reads that slot. The episode's target is the tracker's
+block on a frame captured after the target was asked for.
+
 Seeing the tool: with an ``observer`` (the tool marker, :class:`calibration.marker.ToolObserver`)
 and a camera, the runner looks at the tool once the episode's first reading is in and after
 every MDP step has ended: it asks for a frame captured after that moment and keeps ticking,
@@ -81,7 +87,7 @@ from firmware_protocol.errors import ProtocolError
 from hil.bus.config import BusStats
 from hil.bus.core import ServoHealth
 from hil.bus.profiles import hazard_names
-from hil.camera import CameraError, Frame, StaleFrameError, ThreadedCamera
+from hil.camera import Camera, CameraError, Frame, StaleFrameError
 from hil.errors import PortClosedError, ServoBusError, ServoStatusError
 from hil.fields import Choice, Number, Numbers, Rule, check_fields
 from hil.joint_map import JointMap
@@ -297,9 +303,14 @@ class RunnerConfig:
     damped-least-squares step from the measured tool pose (the camera's where it saw the
     tool, else the forward kinematics of the readings) to the goal.
 
-    ``observe_in``: where the tool marker is located, ``"thread"`` (a
-    :class:`hil.tracker.ToolTracker` beside the loop, on every frame the camera delivers) or
-    ``"tick"`` (in the camera phase of the tick that gets the frame, which then overruns).
+    ``observe_in``: where the tool marker and the block are located, ``"thread"`` (a
+    :class:`hil.tracker.ToolTracker` beside the loop, on every frame the camera delivers:
+    the episode's target and each observation are then the tracker's results on a frame
+    captured after they were asked for) or ``"tick"`` (the marker in the camera phase of the
+    tick that gets the frame, which then overruns; the block in the control thread before
+    the episode). A camera on a simulated clock (:class:`hil.camera.LockstepCamera`) is
+    always read as ``"tick"``: in lock-step, a thread beside the loop would see the world at
+    a moment set by the machine's speed.
     """
 
     rate_hz: float = 100.0
@@ -413,7 +424,7 @@ class PolicyRunner:
 
     def __init__(self, bus: Bus, model: RobotModel, policy: Policy, *,
                  config: RunnerConfig | None = None, safety: SafetyConfig | None = None,
-                 recorder: RunRecorder | None = None, camera: ThreadedCamera | None = None,
+                 recorder: RunRecorder | None = None, camera: Camera | None = None,
                  locator: Locator | None = None, task: ReachTask | None = None,
                  clock: Clock | None = None, sleep: Sleep | None = None,
                  stop: StopRequest | None = None, observer: Observer | None = None) -> None:
@@ -472,14 +483,19 @@ class PolicyRunner:
         self.last_observation_reason = ""
         self.observations_tried = 0
         self.tracker: ToolTracker | None = None
-        if observer is not None and camera is not None and self.config.observe_in == "thread":
+        # The camera as a sensor: the tool and the block located on every frame beside the
+        # loop. Not for a camera on a simulated clock (LockstepCamera): its frames are taken
+        # and located in this thread, so that the simulated moment of each is the clock's
+        # alone, not the machine's speed.
+        if camera is not None and not camera.synchronous and \
+                self.config.observe_in == "thread" and (observer or locator) is not None:
             from policies.kinematics import transform_from_pose
 
             def expected() -> FloatArray | None:
                 q = self.q_measured  # replaced, never changed in place: safe to read here
                 return None if q is None else transform_from_pose(self.task.tool_pose(q))
 
-            self.tracker = ToolTracker(camera, observer, expected)
+            self.tracker = ToolTracker(camera, observer, expected, locator=locator)
         self.observations_seen = 0
         self._unobserved = 0
         self._consecutive_failures: dict[str, int] = {}
@@ -787,8 +803,15 @@ class PolicyRunner:
         # Frame times are on the camera's clock (wall time), which need not be the loop's
         # (simulated time with a lock-stepped mock).
         start = self.camera.clock() if after is None else after
+        tracker = self.tracker if self.tracker is not None and \
+            self.tracker.locator is not None else None
+        tracked: Tracked | None = None
         try:
-            frame = self._wait_for_frame(start, timeout)
+            if tracker is not None:
+                tracked = self._wait_for_located(tracker, start, timeout)
+                frame = tracked.frame
+            else:
+                frame = self._wait_for_frame(start, timeout)
             age = frame.age(self.camera.clock())
             if age > self.config.max_frame_age:
                 raise StaleFrameError(f"frame is {age * 1e3:.0f} ms old when used (limit "
@@ -798,16 +821,56 @@ class PolicyRunner:
             raise RunnerError(f"camera: {err}") from err
         except CameraError as err:
             raise RunnerError(f"camera failed: {err}") from err
-        with self.phases.phase("locate"):
-            det = self.locator(frame.image)
-        info = det.to_dict()
+        if tracked is not None:  # located beside the loop, on the tracker's thread
+            det = tracked.detection
+            info = det.to_dict()
+            info["locate_s"] = tracked.seconds
+        else:
+            with self.phases.phase("locate"):
+                det = self.locator(frame.image)
+            info = det.to_dict()
         info["frame_seq"] = frame.seq
+        info["frame_age"] = age
         self.last_frame, self.last_detection = frame, info
         if not det.found:
             raise TargetRefused(f"block not located: {det.reason or 'no block'}")
         xy = np.asarray(det.xy, dtype=np.float64)
         p_g = target_pose_for_block(self.model, xy, float(det.yaw))
         return p_g, info, frame
+
+    def _wait_for_located(self, tracker: ToolTracker, after: float, timeout: float) -> Tracked:
+        """The tracker's first result on a frame captured at or after ``after`` (camera
+        clock), waited for in slices of a control period with the stop request checked
+        between them (one capture asked of a triggered camera)."""
+        assert self.camera is not None
+        tracker.start()
+        self.camera.request()
+        deadline = time.monotonic() + timeout
+        poll = min(self.dt, 0.05)
+        while True:
+            self._check_stop_request()
+            try:
+                tracked = tracker.result_after(after)
+            except RuntimeError as err:
+                raise CameraError(str(err)) from err
+            if tracked is not None and tracked.detection is not None:
+                return tracked
+            if time.monotonic() >= deadline:
+                raise StaleFrameError(f"{self.camera.name}: no frame located within "
+                                      f"{timeout:.1f} s")
+            if self.camera.stopped:
+                raise CameraError(f"{self.camera.name} is stopped")
+            time.sleep(poll)
+
+    def newest_observation(self) -> tuple[Tracked | None, float]:
+        """What the camera saw last, located beside the loop (the block, the tool), and its
+        age in seconds of the camera's clock: ``(None, nan)`` before the first result or
+        without a tracker. A read of one slot, for the loop or a policy between ticks."""
+        if self.tracker is None or self.camera is None:
+            return None, math.nan
+        tracked = self.tracker.newest()
+        return (None, math.nan) if tracked is None else \
+            (tracked, tracked.age(self.camera.clock()))
 
     def _wait_for_frame(self, after: float, timeout: float) -> Frame:
         """:meth:`ThreadedCamera.wait_for_frame` in slices of a control period (at most 50
@@ -1023,7 +1086,7 @@ class PolicyRunner:
         t_req = self.camera.clock()
         self.camera.request()
         deadline = t_req + self.config.observe_timeout
-        if self.tracker is not None:
+        if self.tracker is not None and self.tracker.observer is not None:
             return self._observe_tracked(target, goal, writer, step, episode, t_req, deadline)
         while True:
             fr = self.camera.peek()

@@ -1,17 +1,28 @@
-"""The tool marker located in every camera frame, off the control thread.
+"""The camera as a sensor at camera rate: the block and the tool marker located in every frame,
+off the control thread.
 
-The runner looks at the tool after every step (:mod:`hil.runner`, "Seeing the tool"). Locating
-the marker costs milliseconds on an idle core and tens of them on a loaded one; done in a
-control tick, that tick overruns its period. A :class:`ToolTracker` runs the observer on its
-own thread, on every frame the camera delivers (a free-running camera's every frame; a
-triggered one's when someone asks for a capture), searching near where the forward
-kinematics of the newest joint reading puts the tool, and keeps the newest result with its
-frame's time. The control loop only asks for it (:meth:`ToolTracker.result_after`): a dict
-lookup under a lock, never an image.
+Locating costs milliseconds on an idle core and tens of them on a loaded one; done in a
+control tick, that tick overruns its period. A :class:`ToolTracker` runs the localization on
+its own thread, on every frame the camera delivers (a free-running camera's every frame; a
+triggered one's when someone asks for a capture): the tool marker (``observer``), searching
+near where the forward kinematics of the newest joint reading puts the tool, and the block
+(``locator``, when given). It publishes the newest result, :class:`Tracked` (the frame with its
+capture time, the block detection, the tool observation, what locating cost), in a one-slot
+mailbox: the control loop reads it (:meth:`ToolTracker.newest`,
+:meth:`ToolTracker.result_after`) without a lock and without touching an image, and judges
+its age on the camera's clock (:meth:`Tracked.age`).
 
-OpenCV releases the GIL while it detects and fits, so the loop keeps its ticks meanwhile; the
-numpy around it holds the GIL for short stretches (``bench/bench_loop.py --camera`` measures
-what that costs the loop).
+The slot is one attribute holding an immutable object: the tracker replaces it with one
+store, a reader takes it with one load (atomic in CPython), so a reader sees a whole result or
+the previous one, never a mix, and neither side ever waits on the other.
+
+OpenCV releases the GIL while it converts, thresholds, detects and fits, so the loop keeps
+its ticks meanwhile; the numpy around it holds the GIL for stretches of tens of microseconds
+(``bench/bench_loop.py --camera`` measures what that costs the loop's jitter).
+
+A camera on a simulated clock (:class:`hil.camera.LockstepCamera`) is read in the control
+thread instead (the runner locates there): a thread beside a lock-stepped loop would see the
+world at whatever simulated moment the machine's speed let it.
 """
 
 from __future__ import annotations
@@ -28,7 +39,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from hil.camera import CameraError, Frame, ThreadedCamera
+from hil.camera import Camera, CameraError, Frame
 
 log = logging.getLogger("hil.tracker")
 
@@ -36,38 +47,56 @@ Observer = Callable[[npt.NDArray[np.uint8], Any], "tuple[Any, str]"]
 """``observe(image_bgr, T_base_tool_expected | None) -> (observation | None, why)``
 (:class:`calibration.marker.ToolObserver`)."""
 
+Locator = Callable[[npt.NDArray[np.uint8]], Any]
+"""``locate(image_bgr) -> detection`` (:func:`calibration.localize.locate_block`)."""
+
 
 @dataclass(frozen=True)
 class Tracked:
-    """The observer's result on one frame: the frame (its ``seq``, ``timestamp`` on the
-    camera's clock), the observation (``None``: not seen) and why not, and how long locating
-    took (s, wall time)."""
+    """The localization of one frame: the frame (its ``seq``, ``timestamp`` on the camera's
+    clock), the tool observation (``None``: not seen, or no observer) and why not, the block
+    detection (``None``: no locator), and how long locating took (s, thread CPU time of the
+    tracker, and wall time from the frame's arrival to the result)."""
 
     frame: Frame
     observation: Any
     reason: str
     seconds: float
+    detection: Any = None
+    wall_seconds: float = float("nan")
+
+    def age(self, now: float) -> float:
+        """Seconds (camera clock) since the frame was captured."""
+        return now - self.frame.timestamp
 
 
 class ToolTracker:
-    """Runs ``observer`` on every new frame of ``camera`` in a daemon thread (module
-    docstring). ``expected()`` gives the tool pose ``(4, 4)`` the search starts from, or
-    ``None``. Errors of the observer are kept and raised by :meth:`result_after`."""
+    """Locates the tool (``observer``, may be ``None``) and the block (``locator``, may be
+    ``None``) on every new frame of ``camera`` in a daemon thread (module docstring).
+    ``expected()`` gives the tool pose ``(4, 4)`` the marker search starts from, or ``None``.
+    An error of the observer or locator ends the thread; :meth:`result_after` and
+    :meth:`newest` raise it."""
 
-    def __init__(self, camera: ThreadedCamera, observer: Observer,
-                 expected: Callable[[], Any], name: str = "tool tracker") -> None:
+    def __init__(self, camera: Camera, observer: Observer | None,
+                 expected: Callable[[], Any], name: str = "tool tracker", *,
+                 locator: Locator | None = None) -> None:
+        if observer is None and locator is None:
+            raise ValueError("a tracker needs an observer (the tool marker), a locator (the "
+                             "block) or both")
         self.camera = camera
         self.observer = observer
+        self.locator = locator
         self.expected = expected
         self.name = name
-        self._lock = threading.Lock()
-        self._latest: Tracked | None = None
-        self._error: BaseException | None = None
+        self._latest: Tracked | None = None  # the slot: replaced whole, never changed
+        self._error: tuple[str, BaseException] | None = None  # (which, what it raised)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.frames = 0
         self.seconds: deque[float] = deque(maxlen=1000)
-        """Seconds each of the last frames took to locate (wall time)."""
+        """CPU seconds each of the last frames took to locate (the tracker thread's)."""
+        self.wall_seconds: deque[float] = deque(maxlen=1000)
+        """Wall seconds the same took (longer than the CPU's on a loaded machine)."""
 
     def start(self) -> ToolTracker:
         if self._thread is None:
@@ -75,6 +104,10 @@ class ToolTracker:
             self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
             self._thread.start()
         return self
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None
 
     def _run(self) -> None:
         seq = -1
@@ -88,32 +121,44 @@ class ToolTracker:
                     return  # no frame will come: the thread ends with its camera
                 continue
             seq = frame.seq
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
+            stage = "observer"
             try:
-                obs, why = self.observer(frame.image, self.expected())
+                obs, why = (None, "") if self.observer is None else \
+                    self.observer(frame.image, self.expected())
+                stage = "locator"
+                det = None if self.locator is None else self.locator(frame.image)
             except BaseException as err:  # kept for the control thread, which stops safely
-                with self._lock:
-                    self._error = err
+                self._error = (stage, err)
                 return
-            dt = time.perf_counter() - t0
-            with self._lock:
-                self._latest = Tracked(frame, obs, why, dt)
-                self.frames += 1
-                self.seconds.append(dt)
+            cpu, wall = time.thread_time() - c0, time.perf_counter() - t0
+            self._latest = Tracked(frame, obs, why, cpu, det, wall)
+            self.frames += 1
+            self.seconds.append(cpu)
+            self.wall_seconds.append(wall)
+
+    def _check(self) -> None:
+        failed = self._error
+        if failed is not None:
+            stage, err = failed
+            raise RuntimeError(f"{self.name}: the {stage} failed: "
+                               f"{type(err).__name__}: {err}") from err
+
+    def newest(self) -> Tracked | None:
+        """The newest result, however old (``None``: none yet); raises what the observer or
+        locator raised."""
+        self._check()
+        return self._latest
 
     def result_after(self, t: float) -> Tracked | None:
         """The newest result if its frame was captured at or after ``t`` (camera clock),
-        else ``None``; raises what the observer raised."""
-        with self._lock:
-            if self._error is not None:
-                raise RuntimeError(f"{self.name}: the observer failed: "
-                                   f"{type(self._error).__name__}: {self._error}") from self._error
-            latest = self._latest
+        else ``None``; raises what the observer or locator raised."""
+        latest = self.newest()
         return latest if latest is not None and latest.frame.timestamp >= t else None
 
-    def median_ms(self) -> float:
-        with self._lock:
-            values = list(self.seconds)
+    def median_ms(self, wall: bool = False) -> float:
+        """Median milliseconds per frame over the last frames: CPU, or ``wall`` time."""
+        values = list(self.wall_seconds if wall else self.seconds)
         return statistics.median(values) * 1e3 if values else float("nan")
 
     def stop(self) -> None:

@@ -38,12 +38,15 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     from hil.bus.profiles import PROTOCOLS
 
     ui = subparsers.add_parser(
-        "ui", help="a local web page: watch a run live and stop it, browse recordings",
+        "ui", help="a local web page: watch a run live and stop it, calibrate, browse "
+                   "recordings",
         description="Serves the Run page (the live camera with block, target and tool drawn, "
                     "joints commanded against measured, the tool's error, loop timing, a "
                     "Stop button that takes the runner's safe stop, the episodes as they "
-                    "finish) and the Recordings page (episodes, plots, diagnosis), with the "
-                    "same state as JSON under /api/. Bound to 127.0.0.1; any other address "
+                    "finish), the Calibrate page (the wizard's steps on the mock or on the "
+                    "arm, the camera with the detections drawn, the joints live, each view "
+                    "with its error) and the Recordings page (episodes, plots, diagnosis), "
+                    "with the same state as JSON under /api/. Bound to 127.0.0.1; any other address "
                     "needs a token (--token, or one generated and printed once). Needs the "
                     "ui extra: pip install 'fkdrl-hil[ui]'.")
     ui.add_argument("--robot", type=robot_arg, default=None, help="robot (default arm4)")
@@ -63,7 +66,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     where.add_argument("--baud", type=baud_arg, default=None,
                        help="baud rate (default: the family's usual one)")
     where.add_argument("--camera", help="camera: device index, image/folder/video path "
-                                        "(locates the block; needs --calibration)")
+                                        "(locates the block with --calibration; the "
+                                        "Calibrate page's wizard takes its views)")
     where.add_argument("--target", type=floats(6), metavar="X,Y,Z,HEADING,PITCH,ROLL",
                        help="fixed target pose in the base frame (m, rad) instead of the camera")
     where.add_argument("--block", type=floats(3), metavar="X,Y,YAW",

@@ -35,6 +35,7 @@ from collections.abc import Iterator
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -43,6 +44,7 @@ import numpy.typing as npt
 from calibration.boards import BoardSpec, face_up_board_pose
 from calibration.camera import CameraIntrinsics, FloatArray, invert_transform, look_at
 from calibration.marker import ToolMarker
+from hil.camera import CallableSource, LockstepCamera, ThreadedCamera
 from policies.pybullet_import import import_pybullet
 from policies.robot import RobotModel
 from policies.world import SimWorld
@@ -657,3 +659,18 @@ def marker_facing_poses(model: RobotModel, cam: CameraIntrinsics, T_base_cam: np
                 and (uv[:, 1] <= cam.height - 1 - margin_px).all()):
             continue
         yield q
+
+
+def virtual_camera_feed(vcam: VirtualCamera, mock: Any, *, max_age: float,
+                        name: str = "virtual camera") -> ThreadedCamera | LockstepCamera:
+    """The runner's camera over ``vcam`` in the world of ``mock`` (a
+    :class:`hil.mock.MockRobot`), on the mock's clock: a triggered :class:`ThreadedCamera`
+    (wall time, the render on a thread of its own) for a mock in real time; a
+    :class:`LockstepCamera` for a lock-stepped one, whose frames are rendered and stamped on
+    the simulated clock (``mock.clock``, waited for with ``mock.sleep``), so that what a run
+    records does not depend on how long the CPU renderer takes. Not started; ``stop`` closes
+    ``vcam``."""
+    source = CallableSource(vcam.render, vcam.close)
+    if getattr(mock, "realtime", True):
+        return ThreadedCamera(source, max_age=max_age, triggered=True, name=name)
+    return LockstepCamera(source, mock.clock, mock.sleep, max_age=max_age, triggered=True, name=name)
