@@ -8,7 +8,8 @@ recording holds the goal that was written (``command``) and the joints as read (
 forward-kinematics model of the reach task assumes ``q = command``; this module fits
 
     ``q_j = c_j - delta_j``,
-    ``delta_j = beta_j . f_j(c) + h_j sign(beta_j . f_j(c)) + k_j sign(c_j - p_j) + b_j``
+    ``delta_j = s_j + h_j sign(s_j) + (k_j + l_j |s_j|) sign(c_j - p_j) + b_j``,
+    ``s_j = beta_j . f_j(c)``
 
 per joint ``j``, with ``f_j(c)`` the *gravity features* of joint ``j`` at the joint angles
 ``c``: for every frame origin ``o_k`` beyond the joint (the later joints and the tool),
@@ -17,9 +18,13 @@ per joint ``j``, with ``f_j(c)`` the *gravity features* of joint ``j`` at the jo
 combination of them, so ``beta_j . f_j`` is the loop's sag (compliance times load), ``h_j``
 the part of the free play taken up on the load's side, ``k_j`` the part that follows the
 motion (``p``: the joints before the step; a lightly loaded joint stays where its last motion
-pushed it, a friction stop short of the goal likewise), and ``b_j`` what stays (a deadband's
-bias). The fit is linear least squares (the load's sign in a second pass, on the load the first
-pass predicts), with priors on the coefficients (``SPREAD_BETA``, ``SPREAD_OFFSET``) so that few distinct poses
+pushed it, a friction stop short of the goal likewise), ``l_j`` the part of that stop that
+grows with the load (gear friction grows with the torque the gears carry: on a real STS3215
+the stop approaching against gravity is several times the one approaching with it, about
++-0.95 deg per N m about a sag of 1.5 deg per N m, ``l`` about 0.64; ``bench/fit_servo.py``),
+and ``b_j`` what stays (a deadband's bias). The fit is linear least squares (the load's sign
+and the load's size in the band in later passes, on the load the pass before predicts), with
+priors on the coefficients (``SPREAD_BETA``, ``SPREAD_OFFSET``) so that few distinct poses
 give modest terms and a joint that holds no load keeps ``beta = 0``.
 
 A lightly loaded joint does not sit on a flank: gravity holds it there only where its torque
@@ -47,8 +52,9 @@ and the model must be differentiable and cheap in torch for the FK-gradient acto
 axis of a modified D-H frame, a chain robot's ``axis``); the turn moves neither the axis nor
 the frame's origin.
 
-Files: :meth:`ArrivalModel.save` / :func:`load_arrival` (JSON, ``fkdrl-arrival/2``; a
-``fkdrl-arrival/1`` file is read as the loaded model everywhere, ``t = 0``).
+Files: :meth:`ArrivalModel.save` / :func:`load_arrival` (JSON, ``fkdrl-arrival/3``; a
+``fkdrl-arrival/1`` file is read as the loaded model everywhere, ``t = 0``, and a
+``fkdrl-arrival/1`` or ``/2`` file with a band that does not grow with the load, ``l = 0``).
 """
 
 from __future__ import annotations
@@ -65,8 +71,8 @@ import numpy.typing as npt
 from policies.kinematics import FloatArray, joint_frames
 from policies.robot import RobotModel
 
-ARRIVAL_FORMAT = "fkdrl-arrival/2"
-_FORMATS = ("fkdrl-arrival/1", ARRIVAL_FORMAT)
+ARRIVAL_FORMAT = "fkdrl-arrival/3"
+_FORMATS = ("fkdrl-arrival/1", "fkdrl-arrival/2", ARRIVAL_FORMAT)
 NOISE = 2e-3
 """A-priori scatter (rad) of a settled reading about the model: a few encoder steps."""
 SPREAD_BETA = 0.3
@@ -76,6 +82,9 @@ SPREAD_OFFSET = math.radians(1.5)
 """Prior spread of the play, follow and bias terms (rad): a degree or so, the size of a
 hobby servo's free play and deadband. The priors keep a fit from few distinct poses (a reach
 policy repeats its command) from explaining them with large, cancelling terms."""
+SPREAD_FOLLOW_LOAD = 1.0
+"""Prior spread of the band's growth with the load (rad of stop per rad of sag): the real
+STS3215's is about 0.64."""
 MIN_SAMPLES = 8
 NO_LOAD = 1e-6
 """A predicted sag below this (rad) is no load: its sign is taken as 0 (a vertical axis, or
@@ -137,7 +146,8 @@ class ArrivalModel:
     unit feature; ``play[j]`` (``h_j``), ``follow[j]`` (``k_j``), ``bias[j]`` (``b_j``): rad.
     ``residual_rad``: RMS per joint of the fit; ``samples``: steps it was fitted to;
     ``free[j]`` (``t_j``): the sag (rad) below which the joint is in its free play (empty:
-    never, ``t = 0`` for every joint)."""
+    never, ``t = 0`` for every joint); ``follow_load[j]`` (``l_j``): the growth of the stop
+    with the load, rad per rad of sag (empty: none)."""
 
     robot: str
     beta: tuple[tuple[float, ...], ...]
@@ -147,10 +157,13 @@ class ArrivalModel:
     residual_rad: tuple[float, ...]
     samples: int
     free: tuple[float, ...] = ()
+    follow_load: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.free:
             object.__setattr__(self, "free", (0.0,) * len(self.beta))
+        if not self.follow_load:
+            object.__setattr__(self, "follow_load", (0.0,) * len(self.beta))
 
     def delta(self, model: RobotModel, c: npt.ArrayLike, p: npt.ArrayLike) -> FloatArray:
         """How far short of ``c`` ``(..., n)`` the joints settle when they start at ``p``,
@@ -159,7 +172,8 @@ class ArrivalModel:
         feats = gravity_features(model, ca)
         sag = np.stack([f @ np.asarray(b) for f, b in zip(feats, self.beta, strict=True)], -1)
         return _delta(sag, ca - np.asarray(p, dtype=np.float64), np.asarray(self.play),
-                      np.asarray(self.follow), np.asarray(self.bias), np.asarray(self.free))
+                      np.asarray(self.follow), np.asarray(self.bias), np.asarray(self.free),
+                      np.asarray(self.follow_load))
 
     def arrive(self, model: RobotModel, c: npt.ArrayLike, p: npt.ArrayLike) -> FloatArray:
         """Where the joints settle when commanded ``c`` from ``p`` (rad)."""
@@ -170,12 +184,14 @@ class ArrivalModel:
         """A torch module ``c (..., n) -> delta (..., n)`` (float32, differentiable)."""
         from policies.arrival_torch import TorchArrival
 
-        return TorchArrival(model, self.beta, self.play, self.follow, self.bias, self.free)
+        return TorchArrival(model, self.beta, self.play, self.follow, self.bias, self.free,
+                            self.follow_load)
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": ARRIVAL_FORMAT, "robot": self.robot,
                 "beta": [list(b) for b in self.beta], "play": list(self.play),
                 "follow": list(self.follow), "bias": list(self.bias), "free": list(self.free),
+                "follow_load": list(self.follow_load),
                 "residual_rad": list(self.residual_rad), "samples": self.samples}
 
     def save(self, path: str | Path) -> None:
@@ -191,17 +207,20 @@ class ArrivalModel:
             regime = ("always free" if t >= FREE_ALWAYS else "loaded" if t <= 0.0
                       else f"free below a sag of {math.degrees(t):.2f} deg")
             lines.append(f"  {name:<12} play with the load {math.degrees(self.play[j]):+5.2f} "
-                         f"deg, with the motion {math.degrees(self.follow[j]):+5.2f} deg, bias "
+                         f"deg, with the motion {math.degrees(self.follow[j]):+5.2f} deg "
+                         f"{self.follow_load[j]:+5.2f} x sag, bias "
                          f"{math.degrees(self.bias[j]):+5.2f} deg ({regime}), residual "
                          f"{math.degrees(self.residual_rad[j]):5.3f} deg")
         return "\n".join(lines)
 
 
 def _delta(sag: FloatArray, move: FloatArray, play: FloatArray, follow: FloatArray,
-           bias: FloatArray, free: FloatArray) -> FloatArray:
+           bias: FloatArray, free: FloatArray, follow_load: FloatArray | float = 0.0
+           ) -> FloatArray:
     """The model's ``delta`` from the predicted sag and the commanded move ``c - p``: the
     loaded model where ``|sag| >= free``, else the play operator (module docstring)."""
-    loaded = sag + play * _load_sign(sag) + follow * np.sign(move) + bias
+    loaded = (sag + play * _load_sign(sag) + (follow + follow_load * np.abs(sag)) * np.sign(move)
+              + bias)
     h = np.abs(play)
     return np.where(np.abs(sag) < free, np.clip(move, sag + bias - h, sag + bias + h), loaded)
 
@@ -246,7 +265,8 @@ def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
     # are left out of a second fit.
     for j, f in enumerate(fits if robust else ()):
         r = E[:, j] - _delta(feats[j] @ np.asarray(f.beta), M[:, j],
-                             *(np.asarray(v) for v in (f.play, f.follow, f.bias, f.free)))
+                             *(np.asarray(v) for v in (f.play, f.follow, f.bias, f.free,
+                                                       f.follow_load)))
         spread = 1.4826 * float(np.median(np.abs(r - np.median(r))))
         inlier = np.abs(r) <= max(OUTLIER_SPREADS * spread, OUTLIER_FLOOR)
         if not inlier.all() and inlier.sum() >= MIN_SAMPLES:
@@ -255,7 +275,8 @@ def fit_arrival(model: RobotModel, command: npt.ArrayLike, q: npt.ArrayLike,
                         play=tuple(f.play for f in fits), follow=tuple(f.follow for f in fits),
                         bias=tuple(f.bias for f in fits),
                         residual_rad=tuple(f.residual for f in fits), samples=len(C),
-                        free=tuple(f.free for f in fits))
+                        free=tuple(f.free for f in fits),
+                        follow_load=tuple(f.follow_load for f in fits))
 
 
 def _repeats(C: FloatArray, Q: FloatArray, S: FloatArray) -> npt.NDArray[np.bool_]:
@@ -278,6 +299,7 @@ class _JointFit:
     free: float
     residual: float
     cost: float
+    follow_load: float = 0.0
 
 
 def _penalised(resid: FloatArray, x: FloatArray, spreads: FloatArray) -> float:
@@ -294,13 +316,18 @@ def _fit_joint(F: FloatArray, e: FloatArray, move: FloatArray, free_play: bool) 
     spreads = np.array([SPREAD_BETA] * m + [SPREAD_OFFSET] * 2)
     x = _ridge_fit(np.hstack([F, motion, ones]), e, spreads)
     sag0 = F @ x[:-2]
-    A2 = np.hstack([F, _load_sign(sag0)[:, None], motion, ones])
-    spreads2 = np.append(spreads, SPREAD_OFFSET)
-    x2 = _ridge_fit(A2, e, spreads2)
+    # The load's sign and the band's growth with the load, on the sag the pass before
+    # predicts (twice: the first pass has no growing band to explain the steps with).
+    spreads2 = np.array([SPREAD_BETA] * m + [SPREAD_OFFSET] * 3 + [SPREAD_FOLLOW_LOAD])
+    for _ in range(2):
+        A2 = np.hstack([F, _load_sign(sag0)[:, None], motion, ones,
+                        motion * np.abs(sag0)[:, None]])
+        x2 = _ridge_fit(A2, e, spreads2)
+        sag0 = F @ x2[:m]
     resid = e - A2 @ x2
-    best = _JointFit(tuple(float(v) for v in x2[:-3]), float(x2[-3]), float(x2[-2]),
-                     float(x2[-1]), 0.0, float(np.sqrt(np.mean(resid**2))),
-                     _penalised(resid, x2, spreads2))
+    best = _JointFit(tuple(float(v) for v in x2[:m]), float(x2[m]), float(x2[m + 1]),
+                     float(x2[m + 2]), 0.0, float(np.sqrt(np.mean(resid**2))),
+                     _penalised(resid, x2, spreads2), float(x2[m + 3]))
     if not free_play:
         return best
     levels = np.quantile(np.abs(sag0), FREE_QUANTILES) if m else np.zeros(0)
@@ -322,21 +349,23 @@ def _fit_free(F: FloatArray, e: FloatArray, move: FloatArray, sag: FloatArray, t
     m = F.shape[1]
     motion = np.sign(move)
     zero = np.zeros(len(e))
-    x = np.zeros(m + 2)  # beta, follow, bias
+    spreads = np.append(spreads, SPREAD_FOLLOW_LOAD)
+    x = np.zeros(m + 3)  # beta, follow, bias, follow_load
     for _ in range(ACTIVE_SET_PASSES):
         free = np.abs(sag) < t
         centre = sag + x[m + 1]
         side = np.where(move > centre + h, 1.0, np.where(move < centre - h, -1.0, 0.0))
         rows = ~free | (side != 0)
         offset = np.where(free, h * side, h * _load_sign(sag))
-        A = np.hstack([F, np.where(free, zero, motion)[:, None], np.ones((len(e), 1))])
+        A = np.hstack([F, np.where(free, zero, motion)[:, None], np.ones((len(e), 1)),
+                       np.where(free, zero, motion * np.abs(sag))[:, None]])
         x = _ridge_fit(A[rows], (e - offset)[rows], spreads)
         sag = F @ x[:m]
-    beta, k, b = x[:m], x[m], x[m + 1]
-    resid = e - _delta(sag, move, *(np.asarray(v) for v in (h, k, b, t)))
+    beta, k, b, kl = x[:m], x[m], x[m + 1], x[m + 2]
+    resid = e - _delta(sag, move, *(np.asarray(v) for v in (h, k, b, t, kl)))
     cost = _penalised(resid, x, spreads) + (h / SPREAD_OFFSET) ** 2
     return _JointFit(tuple(float(v) for v in beta), h, float(k), float(b), t,
-                     float(np.sqrt(np.mean(resid**2))), cost)
+                     float(np.sqrt(np.mean(resid**2))), cost, float(kl))
 
 
 def load_arrival(path: str | Path, model: RobotModel) -> ArrivalModel:
@@ -357,12 +386,13 @@ def load_arrival(path: str | Path, model: RobotModel) -> ArrivalModel:
                          bias=tuple(float(v) for v in data["bias"]),
                          residual_rad=tuple(float(v) for v in data["residual_rad"]),
                          samples=int(data["samples"]),
-                         free=tuple(float(v) for v in data.get("free", ())))
+                         free=tuple(float(v) for v in data.get("free", ())),
+                         follow_load=tuple(float(v) for v in data.get("follow_load", ())))
     except (KeyError, TypeError, ValueError) as err:
         raise ArrivalError(f"{p}: malformed arrival model ({err})") from err
     if m.robot != model.name or len(m.beta) != n or any(
             len(b) != n - j for j, b in enumerate(m.beta)) or len(m.play) != n \
-            or len(m.free) != n:
+            or len(m.free) != n or len(m.follow_load) != n:
         raise ArrivalError(f"{p}: an arrival model of {m.robot!r} with {len(m.beta)} joints, "
                            f"not of {model.name!r} ({n} joints)")
     return m

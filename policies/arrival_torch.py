@@ -21,10 +21,12 @@ class TorchArrival(torch.nn.Module):
     follow: torch.Tensor
     bias: torch.Tensor
     free: torch.Tensor
+    follow_load: torch.Tensor
 
     def __init__(self, model: RobotModel, beta: Sequence[Sequence[float]],
                  play: Sequence[float], follow: Sequence[float],
-                 bias: Sequence[float], free: Sequence[float]) -> None:
+                 bias: Sequence[float], free: Sequence[float],
+                 follow_load: Sequence[float] | None = None) -> None:
         super().__init__()
         self.fk = TorchFK(model)
         self.n = model.n_joints
@@ -37,6 +39,8 @@ class TorchArrival(torch.nn.Module):
         self.register_buffer("follow", torch.tensor(list(follow), dtype=torch.float32))
         self.register_buffer("bias", torch.tensor(list(bias), dtype=torch.float32))
         self.register_buffer("free", torch.tensor(list(free), dtype=torch.float32))
+        self.register_buffer("follow_load", torch.tensor(
+            list(follow_load) if follow_load else [0.0] * self.n, dtype=torch.float32))
 
     def forward(self, c: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         mats = self.fk.link_transforms(c)
@@ -52,7 +56,8 @@ class TorchArrival(torch.nn.Module):
         sag = torch.stack(out, -1)
         load = torch.where(sag.abs() > NO_LOAD, torch.sign(sag), torch.zeros_like(sag))
         move = c - p
-        loaded = sag + self.play * load + self.follow * torch.sign(move) + self.bias
+        loaded = (sag + self.play * load
+                  + (self.follow + self.follow_load * sag.abs()) * torch.sign(move) + self.bias)
         h = self.play.abs()
         centre = sag + self.bias
         in_play = torch.minimum(torch.maximum(move, centre - h), centre + h)

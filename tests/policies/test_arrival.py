@@ -19,7 +19,7 @@ from policies.arrival import (
     load_arrival,
 )
 from policies.collision import CollisionModel
-from policies.robot import load_robot
+from policies.robot import RobotModel, load_robot
 
 DEG = math.radians(1.0)
 
@@ -32,6 +32,13 @@ def true_arrival(name: str) -> ArrivalModel:
     return ArrivalModel(robot=name, beta=beta, play=tuple([0.4 * DEG] * n),
                         follow=tuple([0.3 * DEG] * n), bias=tuple([0.1 * DEG] * n),
                         residual_rad=(0.0,) * n, samples=0)
+
+
+def growing_arrival(name: str, growth: float = 0.64) -> ArrivalModel:
+    """``true_arrival``'s arm whose friction stop grows with the load: ``growth`` rad of stop
+    per rad of sag on every joint (a real STS3215's is about 0.64)."""
+    truth = true_arrival(name)
+    return ArrivalModel(**{**truth.__dict__, "follow_load": (growth,) * len(truth.beta)})
 
 
 def free_arrival(name: str) -> ArrivalModel:
@@ -65,6 +72,12 @@ def probed(name: str, truth: ArrivalModel, count: int, seed: int
     return c, q, p
 
 
+def _sag(model: RobotModel, truth: ArrivalModel, c: np.ndarray) -> np.ndarray:
+    """``(N, n)``: the size of each joint's sag (rad) at commands ``c``."""
+    return np.abs(np.stack([f @ np.asarray(b) for f, b in
+                            zip(gravity_features(model, c), truth.beta, strict=True)], -1))
+
+
 def commands(name: str, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     model = load_robot(name)
     rng = np.random.default_rng(seed)
@@ -90,6 +103,35 @@ def test_the_fit_recovers_a_known_arm(name: str) -> None:
     raw = np.abs(c[200:] - truth.arrive(model, c[200:], p[200:]))
     assert np.median(raw) > 0.3 * DEG
     assert np.median(err) < 0.05 * DEG
+    # A band that does not grow with the load is fitted as one that does not (where the
+    # load is large enough to tell).
+    loaded = _sag(model, truth, c).mean(axis=0) > 0.5 * DEG
+    assert loaded.any()
+    assert np.max(np.abs(np.array(fitted.follow_load)[loaded])) < 0.05
+
+
+@pytest.mark.parametrize("name", ["arm4", "so101"])
+def test_the_fit_recovers_a_band_that_grows_with_the_load(name: str) -> None:
+    """Steps whose friction stop grows with the load (the stop lifting a load several times
+    the one lowering it): the fit finds the growth on the loaded joints and predicts held-out
+    steps; a band that cannot grow leaves the difference unexplained."""
+    model = load_robot(name)
+    truth = growing_arrival(name)
+    c, p = commands(name, 300, 1)
+    rng = np.random.default_rng(2)
+    q = truth.arrive(model, c, p) + rng.normal(0.0, 0.05 * DEG, c.shape)
+    fitted = fit_arrival(model, c[:200], q[:200], p[:200])
+    # Where the load is large enough to tell (the base carries none).
+    loaded = np.flatnonzero(_sag(model, truth, c).mean(axis=0) > 0.5 * DEG)
+    assert len(loaded)
+    for j in loaded:
+        assert fitted.follow_load[j] == pytest.approx(0.64, abs=0.1), j
+    held = truth.arrive(model, c[200:], p[200:])
+    err = np.abs(fitted.arrive(model, c[200:], p[200:]) - held)
+    assert np.median(err) < 0.05 * DEG
+    constant = ArrivalModel(**{**fitted.__dict__, "follow_load": (0.0,) * model.n_joints})
+    err_constant = np.abs(constant.arrive(model, c[200:], p[200:]) - held)
+    assert np.median(err_constant[:, loaded]) > 3 * np.median(err[:, loaded])
 
 
 @pytest.mark.parametrize("name", ["arm4", "arm7"])
@@ -149,7 +191,7 @@ def test_few_distinct_poses_give_modest_terms() -> None:
 @pytest.mark.parametrize("name", ["arm4", "arm7", "so101"])
 def test_torch_and_numpy_agree(name: str) -> None:
     model = load_robot(name)
-    for truth in (true_arrival(name), free_arrival(name)):
+    for truth in (true_arrival(name), free_arrival(name), growing_arrival(name)):
         c, _, p = probed(name, truth, 25, 5)
         got = truth.torch_delta(model)(torch.tensor(c, dtype=torch.float32),
                                        torch.tensor(p, dtype=torch.float32)).numpy()
@@ -170,8 +212,15 @@ def test_save_and_load(tmp_path: Path) -> None:
     old = {k: v for k, v in truth.to_dict().items() if k != "free"}
     (tmp_path / "old.json").write_text(json.dumps({**old, "format": "fkdrl-arrival/1"}))
     assert load_arrival(tmp_path / "old.json", model) == truth
+    # One of the second format (no growth of the band with the load) reads with none.
+    growing = growing_arrival("arm4")
+    growing.save(tmp_path / "g.json")
+    assert load_arrival(tmp_path / "g.json", model) == growing
+    second = {k: v for k, v in free.to_dict().items() if k != "follow_load"}
+    (tmp_path / "second.json").write_text(json.dumps({**second, "format": "fkdrl-arrival/2"}))
+    assert load_arrival(tmp_path / "second.json", model) == free
     (tmp_path / "b.json").write_text("{}")
-    with pytest.raises(ArrivalError, match="fkdrl-arrival/2"):
+    with pytest.raises(ArrivalError, match="fkdrl-arrival/3"):
         load_arrival(tmp_path / "b.json", model)
 
 
