@@ -73,6 +73,18 @@ class HardwareEnv:
                 yield frame
         raise WizardError(f"camera {self.camera!r} stopped giving frames")
 
+    def preview_frame(self) -> npt.NDArray[np.uint8] | None:
+        """A frame of the camera now, to show the person while they answer a question (at
+        the page); ``None`` without a camera or when it gave none this time."""
+        from hil.camera import open_source
+
+        if not self.camera:
+            return None
+        if self._source is None:
+            self._source = open_source(self.camera)
+        frame: npt.NDArray[np.uint8] | None = self._source.read()
+        return frame
+
     def intrinsics_frames(self, board: BoardSpec) -> Iterable[npt.NDArray[np.uint8]]:
         return self._frames()
 

@@ -81,6 +81,7 @@ class WizardTap:
         self.step = ""
         self._seq = itertools.count(1)
         self._intrinsics_frame = ""  # capture_views' name of the frame given last
+        self._looking_for: tuple[BoardSpec | None, ToolMarker | None] = (None, None)
 
     # -- what the wizard calls ---------------------------------------------------------------
 
@@ -123,6 +124,7 @@ class WizardTap:
 
     def table_board_frame(self, board: BoardSpec, T_base_board: Any) -> Any:
         self._check_stop()
+        self._looking_for = (board, None)
         image = self.inner.table_board_frame(board, T_base_board)
         # The extrinsics step's view is "table"; the check lays the board too after hand-eye.
         self._take("table" if self.step == "extrinsics" else "check", image, board)
@@ -130,20 +132,32 @@ class WizardTap:
 
     def check_frame(self, board: BoardSpec, T_base_board: Any) -> Any:
         self._check_stop()
+        self._looking_for = (board, None)
         image = self.inner.check_frame(board, T_base_board)
         self._take("check", image, board)
         return self._show(image, board)
 
     def hand_eye_samples(self, model: RobotModel, board: BoardSpec, poses: Any) -> Any:
         self._check_stop()
+        self._looking_for = (board, None)
         return self._samples(self.inner.hand_eye_samples(model, board, poses), board, None)
 
     def marker_samples(self, model: RobotModel, marker: Any, poses: Any) -> Any:
         self._check_stop()
+        self._looking_for = (None, marker)
         return self._samples(self.inner.marker_samples(model, marker, poses), None, marker)
 
     def close(self) -> None:
         self.inner.close()
+
+    def preview(self) -> None:
+        """Show a frame of the camera now, with what the step looks for drawn, while the
+        person answers a question (an env that has a camera to look through:
+        :meth:`hil.wizard_hardware.HardwareEnv.preview_frame`). On the wizard's thread."""
+        grab = getattr(self.inner, "preview_frame", None)
+        image = None if grab is None else grab()
+        if image is not None:
+            self._show(image, *self._looking_for)
 
     # -- the tap -----------------------------------------------------------------------------
 
@@ -314,6 +328,8 @@ class CalibrationSession:
             inner = self.make_env(person)
             env = self.env = ObservedWizardEnv(inner, self.events, self._stop, self.album,
                                                self.live)
+            if self.person is not None:
+                self.person.idle = env.preview  # the camera live while the person answers
             try:
                 run_wizard(self.model, self.out, env, self.options)
             finally:

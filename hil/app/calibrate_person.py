@@ -133,6 +133,8 @@ class PagePerson:
         self.stop = stop or threading.Event()
         self.say = say or (lambda text: None)
         self.live = LiveJoints()
+        #: Called while a question waits (on the wizard's thread): the camera shown live.
+        self.idle: Callable[[], None] | None = None
         self._cond = threading.Condition()
         self._question: Question | None = None
         self._answer: str | None = None
@@ -191,7 +193,7 @@ class PagePerson:
 
     def ask(self, text: str) -> str:
         """Ask ``text`` and wait for the answer (``input``'s signature); while waiting, the
-        joints are read (the person sees them move on the page)."""
+        joints are read (the person sees them move on the page) and :attr:`idle` called."""
         question = self.post(text)
         period = 1.0 / READ_WHILE_WAITING_HZ
         while True:
@@ -200,6 +202,8 @@ class PagePerson:
                 self.say(f"  answer: {got or 'Enter'}")
                 return got
             self.live.read_now()
+            if self.idle is not None:
+                self.idle()
 
 
 class PageOperator:

@@ -36,13 +36,23 @@ def _next_question(wizard: WizardController, after: int | None) -> dict[str, Any
 @pytest.mark.fkdrl_robot("arm4")
 def test_the_page_asks_the_servo_step_s_questions_on_a_served_mock_and_shows_the_joints(
         fkdrl_pty: str, tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
     model = load_robot("arm4")
-    wizard = hardware_wizard(model, fkdrl_pty, "feetech", None, tmp_path)
+    camera = tmp_path / "camera"
+    camera.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(camera / f"f{k}.png"), np.full((48, 64, 3), 60 * k, np.uint8))
+    wizard = hardware_wizard(model, fkdrl_pty, "feetech", str(camera), tmp_path)
     assert wizard.status()["rig"] == "hardware"
     session = wizard.start(["servos"])
     try:
         q = _until(lambda: _next_question(wizard, None))
         assert "reference pose" in q["text"] and q["choices"] == [""]
+        # The camera is shown live while the person answers.
+        seen = _until(lambda: wizard.status()["frame_seq"])
+        _until(lambda: wizard.status()["frame_seq"] > seen + 2)
         # The joints are read while the person holds the pose: several readings, live.
         first = _until(lambda: wizard.status()["joints"])
         assert first["joints"] == [j.name for j in model.joints]
