@@ -122,7 +122,20 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                                      "block localization, servo calibration and the wizard. "
                                      "See docs/calibration.md.")
     cs = cal.add_subparsers(dest="calibrate_command", metavar="ACTION", required=True)
+    _add_intrinsics(cs)
+    _add_extrinsics(cs)
+    _add_hand_eye(cs)
+    _add_check(cs)
+    _add_locate(cs)
+    _add_show(cs)
+    _add_board(cs)
+    _add_wizard(cs)
+    kinematics.register(cs)
+    from hil.cli.lerobot import register_calibrate  # import-lerobot, export-lerobot
+    register_calibrate(cs)
 
+
+def _add_intrinsics(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = cs.add_parser("intrinsics", help="camera matrix and distortion from board views",
                       description="Zhang's calibration from a folder of images or a live "
                                   "camera; prints RMS, the camera matrix, per-view errors, "
@@ -141,6 +154,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_intrinsics)
 
+
+def _add_extrinsics(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = cs.add_parser("extrinsics", help="camera pose in the base frame from a table board",
                       description="solvePnP of a board lying on the table at a known pose; "
                                   "writes (or updates) the robot's calibration file.")
@@ -161,6 +176,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_extrinsics)
 
+
+def _add_hand_eye(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = cs.add_parser(
         "hand-eye", help="camera pose in the base frame from a board carried by the arm",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -197,6 +214,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_hand_eye)
 
+
+def _add_check(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = cs.add_parser("check", help="do the stored extrinsics still hold?",
                       description="Re-detect the table board and compare with the stored "
                                   "camera pose (exit status 1 when the camera has moved).")
@@ -211,6 +230,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_check)
 
+
+def _add_locate(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = cs.add_parser("locate", help="block pose (and the robot's target pose) from an image")
     p.add_argument("--robot", type=robot_arg, required=True)
     p.add_argument("--calibration", type=calibration_file, required=True, metavar="FILE",
@@ -221,6 +242,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_locate)
 
+
+def _add_show(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = cs.add_parser("show", help="print a calibration file")
     p.add_argument("file", type=calibration_file,
                    help="calibration file, or a shipped one: shipped:arm4")
@@ -229,6 +252,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_show)
 
+
+def _add_board(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = cs.add_parser("board", help="write a printable board image (PNG)")
     _add_board_args(p)
     p.add_argument("--dpi", type=integer(50, 2400, "dpi"), default=300,
@@ -236,6 +261,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--out", type=out_file, required=True)
     p.set_defaults(func=cmd_board)
 
+
+def _add_wizard(cs: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     p = cs.add_parser(
         "wizard", help="step-by-step calibration: servos, intrinsics, extrinsics, marker, check",
         description="Walks through servo calibration, camera intrinsics, extrinsics, the tool "
@@ -273,10 +300,6 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                          "30 mm, 22 mm markers, 4X4_50);")
     p.add_argument("--poses", type=POSES, default=10, help="hand-eye: poses to take")
     p.set_defaults(func=cmd_wizard)
-
-    kinematics.register(cs)
-    from hil.cli.lerobot import register_calibrate  # import-lerobot, export-lerobot
-    register_calibrate(cs)
 
 
 # --------------------------------------------------------------------------------------------
