@@ -316,8 +316,10 @@ class LockstepCamera:
     So what the camera sees, when, and which control tick gets it depend on the simulated
     clock alone: a render that takes longer on a busy machine costs wall time, never a tick
     (:class:`ThreadedCamera` on a lock-stepped mock stamps frames with the wall clock, and the
-    loop ticks through however many simulated periods a render takes). Use it from one thread,
-    the one that advances the clock.
+    loop ticks through however many simulated periods a render takes). Frames are taken in one
+    thread, the one that started the camera or last asked it for a frame (the runner's, which
+    advances the clock); another thread (a web page showing the newest frame) only reads the
+    newest frame, never takes one.
     """
 
     synchronous = True
@@ -347,10 +349,12 @@ class LockstepCamera:
         self._started = False
         self._stopped = False
         self._error: BaseException | None = None
+        self._owner: int | None = None  # the thread that takes the frames
 
     def start(self) -> LockstepCamera:
         if not self._started:
             self._started = True
+            self._owner = threading.get_ident()
             self._next_due = self.clock()
         return self
 
@@ -362,7 +366,7 @@ class LockstepCamera:
         """Capture what is due now, and make readable what has arrived by now."""
         if self._error is not None:
             raise CameraError(f"{self.name} failed: {self._error}") from self._error
-        if not self._started or self._stopped:
+        if not self._started or self._stopped or threading.get_ident() != self._owner:
             return
         now = self.clock()
         if self._pending is not None and now >= self._pending.timestamp + self.latency:
@@ -397,6 +401,7 @@ class LockstepCamera:
     def request(self) -> None:
         """Ask a triggered camera for one capture, made at the next read of the camera (at
         once when called before one); no effect on a free-running one."""
+        self._owner = threading.get_ident()
         if self.triggered:
             self._wanted = True
 

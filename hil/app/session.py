@@ -362,9 +362,8 @@ class MockRig(Rig):
 
     def open(self, seed: int) -> RigParts:
         from hil.bus import default_baud, open_bus
-        from hil.camera import CallableSource, ThreadedCamera
         from hil.mock import FaultConfig, MockRobot
-        from hil.sim.camera import default_virtual_camera
+        from hil.sim.camera import default_virtual_camera, virtual_camera_feed
         from policies.targets import sample_blocks
         from policies.task import ReachTask
 
@@ -392,9 +391,8 @@ class MockRig(Rig):
                          realism_seed=self.realism_seed)
         try:
             vcam = default_virtual_camera(mock.world, lock=mock.world_lock, mirror=True)
-            camera = ThreadedCamera(CallableSource(vcam.render, vcam.close),
-                                    max_age=cfg.max_frame_age, triggered=True,
-                                    name="virtual camera").start()
+            # On the mock's clock: a lock-stepped mock's frames are taken in simulated time.
+            camera = virtual_camera_feed(vcam, mock, max_age=cfg.max_frame_age).start()
             # The mock's servos listen at the family's usual baud rate: the bus section's
             # other settings apply, its baud rate does not.
             bus = open_bus(mock.url, self.protocol, model, servo_map=servo_map,

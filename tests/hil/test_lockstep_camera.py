@@ -101,3 +101,24 @@ def test_staleness_and_failures_are_reported() -> None:
         LockstepCamera(CallableSource(broken), clock, clock.sleep, fps=0.0)
     with pytest.raises(ValueError, match="latency"):
         LockstepCamera(CallableSource(broken), clock, clock.sleep, latency=-1.0)
+
+
+def test_only_the_thread_that_asks_takes_frames() -> None:
+    """A page showing the newest frame from its own thread reads it, and never takes one at a
+    moment of its choosing."""
+    import threading
+
+    clock = _Clock()
+    cam, shots = _camera(clock, latency=0.0)
+    cam.request()
+    seen: list[object] = []
+    reader = threading.Thread(target=lambda: seen.append(cam.peek()))
+    reader.start()
+    reader.join()
+    assert seen == [None] and shots == []
+    frame = cam.peek()  # the asking thread takes it
+    assert frame is not None and shots == [0.0]
+    reader = threading.Thread(target=lambda: seen.append(cam.peek()))
+    reader.start()
+    reader.join()
+    assert seen[-1] is frame
