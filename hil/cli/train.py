@@ -6,8 +6,12 @@ torch, gymnasium and pybullet are imported inside the handlers only.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +19,7 @@ from hil.cli import (
     SEED,
     CliError,
     ProgressBar,
+    Terminated,
     add_realism_options,
     integer,
     number,
@@ -53,8 +58,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser(
         "train", help="train a reach policy (DDPG/TD3/SAC, FK-planning and FK-gradient variants)",
         description="Train a policy on the reach task. The run directory receives config.json, "
-                    "metrics.csv, checkpoint.pt (resumable) and actor.pt. Give a budget with "
-                    "--steps, --episodes or --minutes (several: whichever ends first).")
+                    "metrics.csv, checkpoint.pt and buffer.npz (resumable) and actor.pt. Give "
+                    "a budget with --steps, --episodes or --minutes (several: whichever ends "
+                    "first). Ctrl-C (or SIGTERM) stops after the episode in progress with a "
+                    "checkpoint (a second one at once, back to the last checkpoint, at most "
+                    "checkpoint_minutes old).")
     tr.add_argument("--robot", type=robot_arg, required=True, help="built-in robot or robot YAML")
     tr.add_argument("--algo", choices=ALGOS, default=DEFAULT_ALGO, action=_Given,
                     help="fk-*: FK planning; fkg-*: FK-gradient actor loss (docs/policies.md); "
@@ -79,8 +87,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "never)")
     tr.add_argument("--out", type=out_dir, required=True, help="run directory (e.g. runs/NAME)")
     tr.add_argument("--resume", action="store_true",
-                    help="continue the run in --out from its checkpoint (same configuration; "
-                         "--algo, --env, --preset and --seed not given are the run's)")
+                    help="continue the run in --out from its last checkpoint (same "
+                         "configuration; --algo, --env, --preset and --seed not given are the "
+                         "run's); with --whole-run it is the run that was not interrupted: the "
+                         "same weights and evaluation figures")
+    tr.add_argument("--whole-run", action="store_true",
+                    help="the budget is the whole run's, not this invocation's (--steps and "
+                         "--episodes from the run's start, --minutes of training over all "
+                         "invocations): the interrupted command with --resume --whole-run "
+                         "added finishes the same run")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a preset field, e.g. --set batch_size=256 --set fk_weight=5; "
                          "task fields as task.eps=0.01 (repeatable)")
@@ -196,12 +211,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     if bar.enabled:  # a person at a terminal: a bar with the time left, else log lines
         progress = report
     try:
-        with bar:
+        with bar, _stop_after_round() as stop:
             summary = train(cfg, args.out, steps=args.steps, episodes=args.episodes,
                             minutes=args.minutes, resume=args.resume, progress=progress,
-                            until_success=args.until_success)
+                            until_success=args.until_success, whole_run=args.whole_run,
+                            stop=stop)
     except (TrainError, RunDirError) as err:
         raise CliError(str(err)) from err
+    if summary["stopped"] == "interrupted":
+        signum = stop.signum or signal.SIGINT
+        print(f"fkdrl: interrupted ({signal.Signals(signum).name}): checkpoint saved at "
+              f"{summary['episodes']:,} episodes, {summary['env_steps']:,} steps; the same "
+              "command with --resume --whole-run finishes the run", file=sys.stderr)
+        return 128 + signum
     if note is not None:  # said once the run is trained, with what it trained
         print(f"fkdrl: note: {note}; this invocation trained to {summary['env_steps']:,} "
               "steps in all", file=sys.stderr)
@@ -210,6 +232,44 @@ def cmd_train(args: argparse.Namespace) -> int:
         summary["curves"] = str(curves)
     print(json.dumps(summary, indent=2))
     return 0
+
+
+class _StopRequest:
+    """``stop()`` for :func:`policies.algos.trainer.train`: whether a signal asked to stop."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+
+@contextlib.contextmanager
+def _stop_after_round() -> Iterator[_StopRequest]:
+    """While the block runs (main thread), the first SIGINT or SIGTERM asks the training to
+    stop after its round (the episode in progress, then a checkpoint); a second one
+    interrupts at once (:class:`KeyboardInterrupt`, or :class:`hil.cli.Terminated`), leaving
+    the last periodic checkpoint. The handlers before are put back; a signal that was
+    ignored stays ignored."""
+    request = _StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+
+    def handle(signum: int, frame: object) -> None:
+        del frame
+        if request.signum is not None:
+            raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(signum)
+        request.signum = signum
+
+    # A signal ignored when the process started (SIGINT of a background job) stays ignored.
+    previous = {s: signal.signal(s, handle) for s in (signal.SIGINT, signal.SIGTERM)
+                if signal.getsignal(s) is not signal.SIG_IGN}
+    try:
+        yield request
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _write_curves(run_dir: Path) -> Path | None:

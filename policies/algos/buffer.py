@@ -5,6 +5,7 @@ the joint offset each was drawn with where the FK environment randomises the arm
 from __future__ import annotations
 
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import numpy.typing as npt
@@ -60,15 +61,31 @@ class ReplayBuffer:
         idx = rng.choice(open_idx, size=count)
         return self.obs[idx], self.act[idx]
 
-    def save(self, path: Path) -> None:
+    def save(self, path: Path | BinaryIO, generation: int | None = None) -> None:
+        """Write the filled part (``size`` rows, the ring's own order, with ``pos``) as numpy
+        arrays, no pickle; ``generation``: the checkpoint this buffer belongs to."""
         n = self.size
-        np.savez(path, obs=self.obs[:n], act=self.act[:n], rew=self.rew[:n],
-                 next_obs=self.next_obs[:n], term=self.term[:n], offset=self.offset[:n],
-                 pos=np.array(self.pos))
+        arrays: dict[str, npt.NDArray[np.generic]] = {
+            "obs": self.obs[:n], "act": self.act[:n], "rew": self.rew[:n],
+            "next_obs": self.next_obs[:n], "term": self.term[:n], "offset": self.offset[:n],
+            "pos": np.array(self.pos)}
+        if generation is not None:
+            arrays["generation"] = np.array(generation)
+        np.savez(path, **arrays)  # type: ignore[arg-type]  # numpy's stub types allow_pickle
+
+    @staticmethod
+    def generation(path: Path) -> int | None:
+        """The checkpoint generation a saved buffer belongs to (``None``: saved without one,
+        by an earlier fkdrl)."""
+        with np.load(path, allow_pickle=False) as data:
+            return int(data["generation"]) if "generation" in data.files else None
 
     def load(self, path: Path) -> None:
         with np.load(path, allow_pickle=False) as data:
             n = data["obs"].shape[0]
+            if n > self.capacity:
+                raise ValueError(f"{path}: {n:,} transitions, more than the capacity "
+                                 f"{self.capacity:,}")
             for name in ("obs", "act", "rew", "next_obs", "term"):
                 getattr(self, name)[:n] = data[name]
             # Buffers saved before the offsets were kept come from unrandomised runs.

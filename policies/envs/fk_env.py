@@ -135,6 +135,27 @@ class FKReachVecEnv(VectorEnv):
         return (self._obs.astype(np.float32), reward.astype(np.float32), terminated, truncated,
                 info)
 
+    def state_dict(self) -> dict[str, Any]:
+        """What the next steps depend on: the generator's state, each environment's
+        observation, step count and joint offsets (a training checkpoint keeps it, so a
+        resumed run steps the episodes it stopped in)."""
+        return {"rng": self._rng.bit_generator.state, "obs": self._obs.copy(),
+                "t": self._t.copy(), "offset": self._offset.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Put back a :meth:`state_dict`; one of other shapes is refused naming the field."""
+        for name, have in (("obs", self._obs), ("t", self._t), ("offset", self._offset)):
+            got = np.asarray(state[name])
+            if got.shape != have.shape:
+                raise ValueError(f"environment state {name}: shape {got.shape}, expected "
+                                 f"{have.shape}")
+        rng = np.random.default_rng()
+        rng.bit_generator.state = state["rng"]
+        self._rng = rng
+        self._obs = np.asarray(state["obs"], dtype=np.float64).copy()
+        self._t = np.asarray(state["t"], dtype=np.int64).copy()
+        self._offset = np.asarray(state["offset"], dtype=np.float64).copy()
+
 
 class FKReachEnv(gym.Env):
     """Single reach episode in the FK model, Gymnasium API (``check_env`` clean).
