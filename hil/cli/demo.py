@@ -1,7 +1,9 @@
 """``fkdrl demo``: the mock arm, its virtual camera and the shipped policy, end to end.
 
 The demo hosts the mock robot in this process and so imports pybullet, never torch; it runs
-the episodes through the same runner as ``fkdrl run``.
+the episodes through the same runner as ``fkdrl run``. The run is the application layer's
+(:class:`hil.app.session.RunSession` on a :class:`~hil.app.session.MockRig`); this verb parses
+the arguments into its rig and plan and prints.
 """
 
 from __future__ import annotations

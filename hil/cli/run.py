@@ -1,5 +1,8 @@
 """``fkdrl run``: an exported policy on an arm, and the pieces the runner verbs share (loop
-options, policy and calibration loading, run metadata, the printed summary).
+options, the runner flags over the config file, the printed summary). The run itself is the
+application layer's (:class:`hil.app.session.RunSession` on a
+:class:`~hil.app.session.HardwareRig`); this verb parses the arguments into its rig and plan
+and prints.
 
 ``fkdrl run`` imports neither torch nor pybullet (it may talk to ``fkdrl mock serve`` in
 another process). Heavy imports stay inside the handlers.
