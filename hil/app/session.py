@@ -1,6 +1,8 @@
 """A run on an arm as an object: the sequence of ``fkdrl run`` and ``fkdrl demo`` (open the bus,
-the calibration and the camera, locate the block, run the episodes, record them, stop safely),
-on its own thread, with progress, an event stream and a :meth:`RunSession.stop`.
+the calibration and the camera, locate the block, run the episodes, record them, stop safely,
+summarise, draw the contact sheet), on its own thread (the page's) or on the caller's
+(:meth:`RunSession.run_here`, the command line's, under its signal handlers), with progress,
+an event stream and a :meth:`RunSession.stop`.
 
 Where the run happens is a :class:`Rig`: :class:`MockRig` (the mock arm, its virtual camera
 and the shipped calibration in this process, blocks placed at random, as ``fkdrl demo``) or
@@ -8,7 +10,8 @@ and the shipped calibration in this process, blocks placed at random, as ``fkdrl
 on its thread, builds the :class:`~hil.runner.PolicyRunner` and drives
 :func:`~hil.runner.run_lifecycle`, so every guarantee of the runner holds: a stop, a bus
 failure or a bug ends in the runner's safe stop, and the recording's ``run.json`` gets its
-summary whatever happened.
+summary whatever happened. Each episode's picture is its final frame, marked, with a zoomed
+inset at the target (:mod:`hil.app.pictures`), taken before the arm goes home.
 
 Observers never hold the loop up. The recorder the runner writes to is an
 :class:`ObservedRecorder`: each tick's row (a fresh dict the runner builds anyway) and the
