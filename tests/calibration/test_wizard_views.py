@@ -116,3 +116,16 @@ def test_draw_detections_marks_the_board_the_marker_and_the_block(arm4: RobotMod
     assert img.shape[0] == image.shape[0] + 28
     assert (img[-28:] < 128).any()  # the label's text
     assert (img[:-28] != image).any()
+
+
+@pytest.mark.parametrize("module", ["hil.app.calibrate_steps", "hil.app.calibrate_views",
+                                    "hil.app.calibrate_person", "hil.cli.calibrate"])
+def test_the_calibration_layer_imports_no_torch_pybullet_or_web_framework(module: str) -> None:
+    import subprocess
+    import sys
+
+    code = (f"import sys, importlib; importlib.import_module({module!r}); "
+            "print(','.join(m for m in ('torch', 'pybullet', 'fastapi') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert out.stdout.strip() == ""

@@ -1,0 +1,54 @@
+"""The Calibrate page on an arm in a real browser (headless Chromium, as test_browser.py):
+``fkdrl ui --port-device PTY --camera FOLDER`` on ``fkdrl mock serve``'s pty; the servo step
+started by clicking, its question answered with Continue, the joints shown live, Stop."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from .test_calibrate_hardware import _ui_server
+
+pytest.importorskip("fastapi", reason="the ui extra is not installed")
+pytest.importorskip("pybullet", reason="the mock needs the sim extra")
+
+
+@pytest.mark.fkdrl_robot("arm4")
+def test_the_servo_step_s_questions_and_joints_on_the_page(
+        browser: Any, fkdrl_pty: str, tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
+    camera = tmp_path / "camera"
+    camera.mkdir()
+    cv2.imwrite(str(camera / "f.png"), np.full((48, 64, 3), 90, np.uint8))
+    server = _ui_server(tmp_path / "runs",
+                        ["--port-device", fkdrl_pty, "--camera", str(camera)])
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.set_default_timeout(30_000)
+    try:
+        page.goto(server.url + "/calibrate")
+        page.wait_for_function("document.getElementById('state').textContent === 'idle'")
+        for step in ("intrinsics", "extrinsics", "marker", "check"):
+            page.uncheck(f"input.step[value='{step}']")
+        page.click("#start")
+        page.wait_for_selector("#question-card:not([hidden])")
+        assert "reference pose" in page.inner_text("#question")
+        assert page.is_hidden("#done")  # this question takes Enter only
+        first = page.get_attribute("#question-card", "data-seq")
+        page.wait_for_selector("#joints-table tr[data-joint='base_yaw']")
+        seq = page.get_attribute("#joints-text", "data-seq")
+        page.wait_for_function(
+            f"document.getElementById('joints-text').dataset.seq !== '{seq}'")
+        page.wait_for_function("document.getElementById('camera').dataset.seq !== ''")
+        page.click("#continue")
+        page.wait_for_function(
+            f"document.getElementById('question-card').dataset.seq !== '{first}'")
+        page.click("#stop")
+        page.wait_for_function("document.getElementById('state').textContent === 'stopped'")
+        page.wait_for_selector("#question-card", state="hidden")
+    finally:
+        page.close()
+        server.close()
