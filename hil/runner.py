@@ -481,6 +481,9 @@ class PolicyRunner:
         #: The last observation of the tool (``None``: not seen) and why there was none.
         self.last_observation: Observation | None = None
         self.last_observation_reason = ""
+        #: Seconds (camera clock) from the capture of the last observation's frame to the
+        #: tick that used it.
+        self.last_observation_age = math.nan
         self.observations_tried = 0
         self.tracker: ToolTracker | None = None
         # The camera as a sensor: the tool and the block located on every frame beside the
@@ -1003,6 +1006,8 @@ class PolicyRunner:
                 elif tracked is not None:
                     p_obs, obs_err = self._note_observation(tracked.observation,
                                                             tracked.reason)
+                if observe is not None or tracked is not None:
+                    self.last_observation_age = frame_age
         with self.phases.phase("filter"):
             out = self.safety.filter(self.q_command if hold else target, self.q_command)
         if out.flags & Flag.NOT_FINITE:
@@ -1104,6 +1109,7 @@ class PolicyRunner:
     def _observe_timed_out(self, episode: int, step: int) -> None:
         self._count("observe_timeout")
         self.last_observation = None
+        self.last_observation_age = math.nan
         self.last_observation_reason = f"no camera frame within {self.config.observe_timeout:g} s"
         log.warning("episode %d step %d: %s", episode, step, self.last_observation_reason)
 
@@ -1180,6 +1186,7 @@ class PolicyRunner:
         self._unobserved = 0
         self.last_observation = None
         self.last_observation_reason = ""
+        self.last_observation_age = math.nan
         try:
             q_last = self._settle_read(goal, writer, 0, index)
             view = None
@@ -1296,6 +1303,7 @@ class PolicyRunner:
             extra["observed"] = obs is not None
             extra["obs_pose"] = None if obs is None else [float(v) for v in obs.pose]
             extra["obs_reason"] = self.last_observation_reason
+            extra["obs_age_s"] = self.last_observation_age
             extra["unobserved_steps"] = self._unobserved
             if obs is not None:
                 po = np.asarray(obs.pose, dtype=np.float64)
