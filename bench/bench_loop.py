@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    python bench/bench_loop.py [--rates 50,100,200] [--repeats 3] [--episodes 3]
+    python bench/bench_loop.py [--rates 50,100,200] [--repeats 3] [--episodes 3] [--camera]
 
 For each requested loop rate, ``--repeats`` runs of ``--episodes`` reach episodes (random
 block placements over the workspace, target poses by the robot's rule, episodes from home,
@@ -12,6 +12,18 @@ Reported per rate, as medians over the repeats: achieved rate (Hz), tick-start j
 the deadlines (p50 and p99, ms), overruns, and the median duration of each loop phase (ms).
 Then ONNX inference alone: p50 and p99 over single-observation calls.
 
+With ``--camera``, each rate is run twice: without a camera, and with the camera as a sensor
+at camera rate: a free-running 30 fps camera (``--fps``) in its own thread, whose frames are
+640x480 renders of the mock world (the arm at reach poses over random blocks, the tool marker
+on it, lens distortion; rendered once before the runs, so that the CPU renderer is not what is
+measured), and the runner's :class:`hil.tracker.ToolTracker` locating the block
+(:func:`calibration.localize.locate_block`) and the tool marker
+(:class:`calibration.marker.ToolObserver`, searching near the pose the frame was rendered at)
+in every frame beside the loop, with the shipped calibration, the runner reading the newest
+result at the end of every step as ``fkdrl run --camera`` does. Reported besides: frames
+located per second and the median cost of locating both in one frame (CPU of the tracker's
+thread, and wall time), and the machine's load average when the rate's runs began.
+
 The policy is the shipped one (``policies/shipped/<robot>.onnx``). Nothing is asserted; the
 numbers depend on the machine and its load (the mock's physics thread shares the CPU).
 """
@@ -20,11 +32,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
+import cv2
 import numpy as np
 
 from hil.bus import BusConfig, open_bus
@@ -39,31 +54,102 @@ BAUD = 1_000_000
 PHASES = ("read", "fk", "inference", "filter", "write", "health")
 
 
-def run_rate(policy: OnnxPolicy, rate: float, episodes: int, seed: int) -> dict[str, float]:
+def render_frames(model: Any, count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``count`` frames ``(image (480, 640, 3) BGR, q (n,) rad)`` of the mock world's camera:
+    the arm at the reach pose of a random block (moved 2 cm so that the tool does not hide
+    it), the tool marker on the arm."""
+    from hil.sim.camera import default_virtual_camera, mock_tool_marker, tool_marker_in
+    from policies.ik import solve_ik
+    from policies.world import SimWorld
+
+    rng = np.random.default_rng(seed)
+    world = SimWorld(model)
+    cam = default_virtual_camera(world, marker=None)
+    cam.attached.append(tool_marker_in(world, mock_tool_marker(model)))
+    out = []
+    try:
+        xy, yaw = sample_blocks(model, rng, count)
+        qs = solve_ik(model, target_pose_for_block(model, xy, yaw),
+                      np.broadcast_to(model.home_q, (count, model.n_joints)))
+        for k in range(count):
+            world.place_block(float(xy[k, 0]) + 0.02, float(xy[k, 1]), float(yaw[k]))
+            world.reset_joints(qs[k])
+            out.append((cam.render(), qs[k].copy()))
+    finally:
+        cam.close()
+        world.close()
+    return out
+
+
+class _Sensor:
+    """The camera as a sensor: a free-running camera over ``frames`` and what locates the
+    block and the marker in them (the marker searched near the pose the frame shows)."""
+
+    def __init__(self, model: Any, frames: list[tuple[np.ndarray, np.ndarray]], fps: float,
+                 cal: Any) -> None:
+        from calibration.localize import locate_block
+        from calibration.marker import ToolObserver
+        from hil.camera import CallableSource, ThreadedCamera
+        from policies.kinematics import fk
+
+        self.frames = frames
+        self._k = 0
+        pose = {id(image): fk(model, q) for image, q in frames}
+        marker = ToolObserver(cal.require_marker(), cal.camera, cal.T_base_cam)
+        self.camera = ThreadedCamera(CallableSource(self._read), fps=fps, max_age=1.0,
+                                     name="bench camera")
+        self.locator = lambda image: locate_block(image, cal, model)
+        self.observer = lambda image, expected: marker(image, pose[id(image)])
+
+    def _read(self) -> np.ndarray:
+        image = self.frames[self._k % len(self.frames)][0]
+        self._k += 1
+        return image
+
+
+def run_rate(policy: OnnxPolicy, rate: float, episodes: int, seed: int,
+             sensor: _Sensor | None = None) -> dict[str, float]:
     model = policy.model
     mock = MockRobot(model, "feetech", realtime=True, timing=True, baud=BAUD, seed=seed)
     bus = open_bus(mock.url, "feetech", model, config=BusConfig(baudrate=BAUD))
     rng = np.random.default_rng(seed)
+    camera = sensor.camera.start() if sensor is not None else None
+    runner = None
     try:
         with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
-            rec = RunRecorder(Path(tmp) / "run", model.n_joints, {"bench": True})
-            runner = PolicyRunner(bus, model, policy, config=RunnerConfig(rate_hz=rate),
-                                  recorder=rec)
+            rec = RunRecorder(Path(tmp) / "run", model.n_joints, {"bench": True}, video=False)
+            runner = PolicyRunner(
+                bus, model, policy, config=RunnerConfig(rate_hz=rate), recorder=rec,
+                camera=camera, locator=None if sensor is None else sensor.locator,
+                observer=None if sensor is None else sensor.observer)
             runner.connect()
             runner.enable()
+            if runner.tracker is not None:
+                runner.tracker.start()
             successes = 0
+            t0 = time.monotonic()
+            frames0 = runner.tracker.frames if runner.tracker is not None else 0
             for i in range(episodes):
                 xy, yaw = sample_blocks(model, rng)
                 res = runner.run_episode(i, target_pose_for_block(model, xy, yaw))
                 successes += int(res.success)
                 runner.go_home()
+            elapsed = time.monotonic() - t0
             stats = runner.loop_stats()
+            tracker = runner.tracker
+            located = {} if tracker is None else {
+                "located_fps": (tracker.frames - frames0) / elapsed,
+                "locate_cpu_ms": tracker.median_ms(), "locate_wall_ms": tracker.median_ms(True)}
     finally:
+        if runner is not None:
+            runner.close()
+        if camera is not None:
+            camera.stop()
         bus.close()
         mock.close()
     out = {"achieved_hz": stats["achieved_hz"], "jitter_p50_ms": stats["jitter_p50_s"] * 1e3,
            "jitter_p99_ms": stats["jitter_p99_s"] * 1e3, "overruns": float(stats["overruns"]),
-           "ticks": float(stats["ticks"]), "success": successes / episodes}
+           "ticks": float(stats["ticks"]), "success": successes / episodes, **located}
     for p in PHASES:
         ph = stats["phases_s"].get(p)
         out[f"{p}_ms"] = ph["median"] * 1e3 if ph else float("nan")
@@ -91,25 +177,55 @@ def main() -> None:
     ap.add_argument("--rates", default="50,100,200")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--camera", action="store_true",
+                    help="each rate also with the camera observing every frame (see above)")
+    ap.add_argument("--fps", type=float, default=30.0, help="the camera's rate with --camera")
+    ap.add_argument("--frames", type=int, default=12,
+                    help="distinct rendered frames the camera cycles through with --camera")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    cv2.setNumThreads(1)  # one core for the localization, as on a small robot computer
     model = load_robot(args.robot)
     path = shipped_policy_path(model.name)
     policy = OnnxPolicy.load(path, model)
+    sensor = None
+    if args.camera:
+        from calibration.store import load_calibration
+        from policies.assets import shipped_calibration_for
+
+        cal_path = shipped_calibration_for(model.name)
+        if cal_path is None:
+            raise SystemExit(f"--camera: no shipped calibration for {model.name}")
+        sensor = _Sensor(model, render_frames(model, args.frames, seed=3), args.fps,
+                         load_calibration(cal_path, model))
     print(f"policy runner loop: {model.name}, {path.name}, mock robot in real time, feetech "
           f"at {BAUD} baud with modelled byte timing; medians of {args.repeats} runs of "
           f"{args.episodes} episodes")
-    header = (f"{'requested':>9s} {'achieved':>9s} {'jitter p50':>10s} {'p99':>7s} "
-              f"{'overruns':>8s} {'ticks':>6s} " + " ".join(f"{p:>9s}" for p in PHASES))
+    header = (f"{'requested':>9s} {'camera':>6s} {'achieved':>9s} {'jitter p50':>10s} "
+              f"{'p99':>7s} {'overruns':>8s} {'ticks':>6s} "
+              + " ".join(f"{p:>9s}" for p in PHASES) + f" {'load':>5s}")
     print(header)
-    print(f"{'Hz':>9s} {'Hz':>9s} {'ms':>10s} {'ms':>7s} {'':>8s} {'':>6s} "
+    print(f"{'Hz':>9s} {'':>6s} {'Hz':>9s} {'ms':>10s} {'ms':>7s} {'':>8s} {'':>6s} "
           + " ".join(f"{'ms':>9s}" for _ in PHASES))
+    located = []
     for rate in (float(r) for r in args.rates.split(",")):
-        runs = [run_rate(policy, rate, args.episodes, seed) for seed in range(args.repeats)]
-        med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-        print(f"{rate:9.0f} {med['achieved_hz']:9.1f} {med['jitter_p50_ms']:10.3f} "
-              f"{med['jitter_p99_ms']:7.3f} {med['overruns']:8.0f} {med['ticks']:6.0f} "
-              + " ".join(f"{med[f'{p}_ms']:9.3f}" for p in PHASES))
+        for cam in ((None, sensor) if sensor is not None else (None,)):
+            load = os.getloadavg()[0]
+            runs = [run_rate(policy, rate, args.episodes, seed, cam)
+                    for seed in range(args.repeats)]
+            med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+            label = f"{args.fps:g} fps" if cam is not None else "none"
+            print(f"{rate:9.0f} {label:>6s} "
+                  f"{med['achieved_hz']:9.1f} {med['jitter_p50_ms']:10.3f} "
+                  f"{med['jitter_p99_ms']:7.3f} {med['overruns']:8.0f} {med['ticks']:6.0f} "
+                  + " ".join(f"{med[f'{p}_ms']:9.3f}" for p in PHASES) + f" {load:5.1f}")
+            if cam is not None:
+                located.append((rate, med))
+    for rate, med in located:
+        print(f"camera at {rate:.0f} Hz: {med['located_fps']:.1f} frames/s located of "
+              f"{args.fps:g}; block and marker per 640x480 frame, median "
+              f"{med['locate_cpu_ms']:.2f} ms CPU, {med['locate_wall_ms']:.2f} ms wall "
+              "(one OpenCV thread)")
     p50, p99 = inference_times(policy)
     print(f"ONNX inference (onnxruntime CPU, 1 thread, one observation): p50 {p50 * 1e3:.3f} ms, "
           f"p99 {p99 * 1e3:.3f} ms")
