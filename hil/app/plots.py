@@ -86,12 +86,12 @@ def episode_camera_frame(ep: Any, choice: FrameChoice, table: Any = None) -> Cam
         at = [i for i, k in enumerate(ticks) if k == choice]
         if not at:
             raise PlotError(f"tick {choice} is out of range: episode {ep.index} has ticks "
-                            f"{min(known)}..{max(known)}" if known else
+                            f"{min(known)} .. {max(known)}" if known else
                             f"tick {choice}: episode {ep.index} has no ticks")
         row = at[0]
         if row not in rows:
             raise PlotError(f"tick {choice} of episode {ep.index} noted no camera frame "
-                            f"(ticks with one: {ticks[rows[0]]}..{ticks[rows[-1]]})")
+                            f"(ticks with one: {ticks[rows[0]]} .. {ticks[rows[-1]]})")
     else:
         raise PlotError(f"frame {choice!r} is not first, last or a tick number")
     try:

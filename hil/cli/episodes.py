@@ -387,6 +387,7 @@ def cmd_episodes_frames(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
+    from hil.app.plots import PlotError, episode_camera_frame
     from hil.recorder import VideoError, contact_sheet, read_video
     from policies.episodes import RecordingError, video_file_name
 
@@ -404,24 +405,27 @@ def cmd_episodes_frames(args: argparse.Namespace) -> int:
     ticks = table.column("tick").to_pylist()
     times = table.column("t").to_pylist()
     frame_of = table.column("video_frame").to_pylist()
+    if args.tick is not None:  # the frame episodes plot --frame draws
+        try:
+            frame = episode_camera_frame(ep, args.tick, table)
+        except PlotError as err:
+            raise CliError(str(err)) from err
+        if not cv2.imwrite(str(args.out), frame.image):
+            raise CliError(f"cannot write {args.out}")
+        print(f"episode {ep.index}: 1 camera frame -> {args.out}")
+        return 0
     rows = [i for i, f in enumerate(frame_of) if isinstance(f, int) and f >= 0]
     if not rows or not video.is_file():
         raise CliError(f"episode {ep.index} has no camera frames (recorded without a camera or "
                        f"with --no-video; no {video.name})")
-    if args.tick is not None:
-        at = [i for i in rows if ticks[i] == args.tick]
-        if not at:
-            raise CliError(f"tick {args.tick} of episode {ep.index} noted no camera frame "
-                           f"(ticks with one: {ticks[rows[0]]} .. {ticks[rows[-1]]})")
-        chosen = at[:1]
-    else:  # distinct frames, each with the first tick that noted it
-        first_row: dict[int, int] = {}
-        for i in rows:
-            first_row.setdefault(frame_of[i], i)
-        firsts = list(first_row.values())
-        picks = np.unique(np.round(np.linspace(0, len(firsts) - 1,
-                                               min(args.count, len(firsts)))))
-        chosen = [firsts[int(k)] for k in picks]
+    # distinct frames, each with the first tick that noted it
+    first_row: dict[int, int] = {}
+    for i in rows:
+        first_row.setdefault(frame_of[i], i)
+    firsts = list(first_row.values())
+    picks = np.unique(np.round(np.linspace(0, len(firsts) - 1,
+                                           min(args.count, len(firsts)))))
+    chosen = [firsts[int(k)] for k in picks]
     wanted = {frame_of[i] for i in chosen}
     images: dict[int, Any] = {}
     try:
@@ -436,11 +440,8 @@ def cmd_episodes_frames(args: argparse.Namespace) -> int:
     if lost:
         raise CliError(f"{video} ends before frame {lost[0]}, which the rows refer to")
     t0 = times[0]
-    if args.tick is not None:
-        picture = images[frame_of[chosen[0]]]
-    else:
-        picture = contact_sheet([images[frame_of[i]] for i in chosen],
-                                [f"tick {ticks[i]}, t {times[i] - t0:.2f} s" for i in chosen])
+    picture = contact_sheet([images[frame_of[i]] for i in chosen],
+                            [f"tick {ticks[i]}, t {times[i] - t0:.2f} s" for i in chosen])
     if not cv2.imwrite(str(args.out), picture):
         raise CliError(f"cannot write {args.out}")
     print(f"episode {ep.index}: {len(chosen)} camera frame{'s' if len(chosen) != 1 else ''} "

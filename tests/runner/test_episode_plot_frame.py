@@ -106,10 +106,10 @@ def test_episodes_plot_frame_writes_the_picture(recording: Path, tmp_path: Path,
 
 @pytest.mark.parametrize(("argv", "message"), [
     (["--episode", "0", "--frame", "999"],
-     f"--frame 999: tick 999 is out of range: episode 0 has ticks 0..{TICKS - 1}"),
+     f"--frame 999: tick 999 is out of range: episode 0 has ticks 0 .. {TICKS - 1}"),
     (["--episode", "0", "--frame", "1"],
      f"--frame 1: tick 1 of episode 0 noted no camera frame (ticks with one: "
-     f"{FIRST_FRAME_TICK}..{TICKS - 1})"),
+     f"{FIRST_FRAME_TICK} .. {TICKS - 1})"),
     (["--episode", "1", "--frame", "last"],
      "--frame last: episode 1 has no camera frames (recorded without a camera or with "
      "--no-video; no episode_0001.video.mkv)"),
