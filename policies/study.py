@@ -27,13 +27,21 @@ the robot, algorithm and seed of its directory and of the manifest, the manifest
 test episodes, rates in [0, 1]) and the run's ``config.json``, ``metrics.csv`` and
 ``actor.pt`` are there; a run that fails this is named and trained again. The run trains in
 ``work/``, writes ``result.json`` there (atomically), drops its checkpoint and replay buffer
-(tens of MB each, useless once the run is over) and is moved into ``runs/`` by one directory
-rename. A study that is killed leaves finished runs in ``runs/`` and at most ``workers``
-directories in ``work/``; the next invocation skips the finished ones and restarts the
-others from scratch, so a killed run can never be half counted. (Restarting rather than
-resuming from the last checkpoint keeps a run's result independent of when it was killed:
-a ``--minutes`` budget is wall-clock of one invocation, and the metrics written after the
-last checkpoint would be duplicated.)
+(useless once the run is over) and is moved into ``runs/`` by one directory rename. A study
+that is killed leaves finished runs in ``runs/`` and at most ``workers`` directories in
+``work/``; the next invocation skips the finished ones and resumes the others from their last
+checkpoint (:func:`resumable`: a checkpoint of the same run configuration; written every
+``checkpoint_minutes`` of training, 2 by default, so a kill costs at most that much). A run's
+budget is the whole run's, over all the invocations it took, and a resumed run is the run that
+was not interrupted (:mod:`policies.algos.trainer`, "Resuming"): the same updates, weights and
+evaluation figures, whenever and however often it was killed; only its wall-clock figures
+differ (``summary.minutes`` and the ``time_s`` column count the training seconds that were
+kept, not those lost after the last checkpoint). ``result.json`` says where a run was resumed
+(``resumed_from``: its episodes, steps and updates then; ``null`` for a run trained in one
+go). A work directory without a usable checkpoint (none yet, another configuration) is
+emptied and its run started from scratch; one whose checkpoint turns out damaged starts again
+too, and its ``result.json`` says why (``restarted``). Ray tasks train in a temporary
+directory of their node, so an interrupted Ray run starts again from scratch.
 
 Workers die with their study. A local worker asks the kernel to kill it when the study's
 process ends (``PR_SET_PDEATHSIG`` on Linux) and, on every system, watches its parent's pid
@@ -357,23 +365,74 @@ def init_worker(parent_pid: int, lock_path: str) -> None:
     _worker_lock = fh
 
 
+RESUMABLE_FORMAT = 2
+"""The checkpoint format (``state.json``'s ``format``) a study resumes from: one that holds
+the trainer's whole state (:data:`policies.algos.trainer.CHECKPOINT_FORMAT`). A checkpoint of
+an earlier fkdrl resumes with new episodes, so its run is trained again from scratch."""
+
+
+def resumable(run_dir: Path, cfg: Any) -> bool:
+    """Whether ``run_dir`` holds a checkpoint of a run trained with ``cfg`` (a
+    :class:`~policies.algos.config.TrainConfig`) that resumes as the uninterrupted run: its
+    ``config.json`` is ``cfg``'s (versions and run id aside), ``state.json`` says format
+    :data:`RESUMABLE_FORMAT`, and ``checkpoint.pt`` and ``buffer.npz`` (or, a save killed
+    between its renames, ``checkpoint.pt.tmp``) are there. Read without torch."""
+    run_dir = Path(run_dir)
+    try:
+        data = read_json(run_dir / "config.json")
+        state = read_json(run_dir / "state.json")
+    except (OSError, ValueError):
+        return False
+    if not isinstance(data, dict) or not isinstance(state, dict) or \
+            state.get("format") != RESUMABLE_FORMAT:
+        return False
+    data.pop("versions", None)
+    data.pop("run_id", None)
+    if data != json.loads(json.dumps(cfg.to_dict())):
+        return False
+    return (run_dir / "buffer.npz").is_file() and any(
+        (run_dir / n).is_file() for n in ("checkpoint.pt", "checkpoint.pt.tmp"))
+
+
 def train_one(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[str, Any]:
-    """Train one run into ``run_dir`` (which must not hold a run), test its best actor and
-    write ``result.json``; drops the checkpoint and buffer. Returns the result.
+    """Train one run into ``run_dir`` (empty, or holding that run's checkpoint, from which it
+    resumes), test its best actor and write ``result.json``; drops the checkpoint and buffer.
+    Returns the result. The budget is the whole run's (:func:`policies.algos.trainer.train`
+    with ``whole_run``), so a run resumed any number of times ends as the uninterrupted one.
 
     Arguments are plain dicts so the call pickles for a process pool and for Ray alike."""
-    from policies.algos.trainer import train
+    from policies.algos.trainer import CheckpointError, train
     from policies.evaluate import evaluate_run
 
     spec = study_from_dict(study)
     rs = RunSpec(**run)
     cfg = build_run_config(spec, rs)
     out = Path(run_dir)
-    out.mkdir(parents=True, exist_ok=False)
+    resume = out.is_dir() and resumable(out, cfg)
+    resumed_from: dict[str, Any] | None = None
+    if resume:  # state.json: the checkpoint's counters, a readable copy
+        before = read_json(out / "state.json")
+        resumed_from = {k: before.get(k) for k in ("episodes", "env_steps", "updates")}
+    else:
+        out.mkdir(parents=True, exist_ok=False)
     t0 = time.monotonic()
     b = spec.budget
-    summary = train(cfg, out, steps=b.steps, episodes=b.episodes, minutes=b.minutes,
-                    progress=False, until_success=b.until_success)
+
+    def go(resume: bool) -> dict[str, Any]:
+        return train(cfg, out, steps=b.steps, episodes=b.episodes, minutes=b.minutes,
+                     progress=False, until_success=b.until_success, resume=resume,
+                     whole_run=True)
+
+    restarted = None
+    try:
+        summary = go(resume)
+    except CheckpointError as err:
+        # A checkpoint that cannot be resumed (damaged on disk): the run starts again rather
+        # than fail at every invocation; its result says why.
+        restarted, resumed_from = str(err), None
+        shutil.rmtree(out)
+        out.mkdir(parents=True)
+        summary = go(False)
     train_wall = time.monotonic() - t0
     test = evaluate_run(out, episodes=spec.test_episodes, env=spec.env, seed=TEST_SEED)
     test.pop("run", None)
@@ -381,7 +440,8 @@ def train_one(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[
     result = {"run": asdict(rs), "key": rs.key, "label": rs.label, "summary": summary,
               "test": test, "train_wall_s": round(train_wall, 2),
               "wall_s": round(time.monotonic() - t0, 2), "host": platform.node(),
-              "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+              "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+              "resumed_from": resumed_from, "restarted": restarted}
     for name in ("checkpoint.pt", "buffer.npz", "state.json"):
         with contextlib.suppress(FileNotFoundError):
             (out / name).unlink()
@@ -702,9 +762,13 @@ class StudyDir:
             # Free again for this invocation's workers (which take it shared).
             fcntl.flock(wl, fcntl.LOCK_UN)
 
-    def prepare(self, run: RunSpec) -> Path:
-        """An empty work directory for ``run`` (a killed attempt's leftovers removed)."""
+    def prepare(self, run: RunSpec, study: StudySpec | None = None) -> Path:
+        """The work directory for ``run``: kept when it holds that run's checkpoint (of
+        ``study``'s settings; the run resumes from it), otherwise emptied (a killed attempt's
+        leftovers removed)."""
         work = self.work_dir(run)
+        if study is not None and work.is_dir() and resumable(work, build_run_config(study, run)):
+            return work
         if work.exists():
             shutil.rmtree(work)
         work.parent.mkdir(parents=True, exist_ok=True)
@@ -1026,7 +1090,9 @@ def _run_local(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int
                     stop_after
                 while pending and len(active) < workers and not stopping:
                     run = pending.pop(0)
-                    work = sd.prepare(run)
+                    work = sd.prepare(run, study)
+                    if work.exists():
+                        progress.event(f"{run.key}: resuming from its checkpoint")
                     active[pool.submit(train_one, study_d, asdict(run), str(work))] = (
                         run, progress.clock())
                     progress.running += 1
@@ -1124,5 +1190,5 @@ def _cancel(ray: Any, refs: list[Any]) -> None:
 
 __all__ = ["Budget", "Progress", "Rejected", "ResultsDir", "RunSpec", "StudyDir", "StudyError",
            "StudySpec", "build_run_config", "check_result", "collect_results", "die_with_parent",
-           "machine", "open_results", "parse_label", "run_study", "train_one",
+           "machine", "open_results", "parse_label", "resumable", "run_study", "train_one",
            "train_one_remote", "with_update_matched", "write_json_atomic"]

@@ -76,10 +76,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Train one independent `fkdrl train` run per robot, algorithm and seed, "
                     "each tested on the fixed seeded test set of `fkdrl eval` (100 "
                     "episodes, seed 12345). Finished runs are kept in OUT/runs/ and skipped "
-                    "when the command is run again; a run that was interrupted restarts "
-                    "from scratch. OUT/study.json records the command, budget, machine and "
-                    "versions. Give a budget per run with --steps, --episodes or --minutes "
-                    "(several: whichever ends first).",
+                    "when the command is run again; a run that was interrupted resumes from "
+                    "its last checkpoint (every checkpoint_minutes of training, 2 by "
+                    "default) and ends as it would have uninterrupted. OUT/study.json "
+                    "records the command, budget, machine and versions. Give a budget per "
+                    "run with --steps, --episodes or --minutes (several: whichever ends "
+                    "first); it is the whole run's, over every invocation it takes.",
         epilog="docs/results.md shows a whole study: its command, figures and tables.")
     st.add_argument("--robots", type=_csv, default=["arm4", "arm7"],
                     help="comma-separated built-in robots or robot YAML files")
@@ -95,7 +97,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="budget per run: environment steps (all envs counted)")
     st.add_argument("--episodes", type=integer(1, 10**9), help="budget per run: episodes")
     st.add_argument("--minutes", type=number(0, MAX_MINUTES, "min", lo_open=True),
-                    help="budget per run: wall-clock minutes (depends on the machine's load)")
+                    help="budget per run: minutes of training over every invocation the run "
+                         "takes (depends on the machine's load)")
     st.add_argument("--until-success", type=number(0, 1, lo_open=True), metavar="FRACTION",
                     help="a run also stops at its first evaluation with at least this success "
                          "rate (e.g. 0.95); the budget is then the cap (as in fkdrl train)")
