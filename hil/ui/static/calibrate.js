@@ -83,7 +83,8 @@ function showQuestion(q) {
 function showJoints(j) {
   const body = $("joints-table").querySelector("tbody");
   body.textContent = "";
-  if (!j) { $("joints-text").textContent = "no reading yet"; return; }
+  $("joints-box").hidden = !j;  // shown once the wizard has read the joints
+  if (!j) return;
   j.joints.forEach((name, i) => {
     const tr = el("tr", {"data-joint": name});
     tr.appendChild(el("td", {class: "l"}, name));
