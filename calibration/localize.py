@@ -334,7 +334,7 @@ def locate_block(image_bgr: npt.NDArray[np.uint8], calibration_or_camera: Any,
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     opened = cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel)
     mask = np.asarray(cv2.morphologyEx(opened, cv2.MORPH_CLOSE, kernel), dtype=np.uint8)
-    n, labels, stats, cents = _regions(mask)
+    n, (lx, ly, labels), stats, cents = _regions(mask)
 
     blocks = []
     largest = 0
@@ -360,7 +360,10 @@ def locate_block(image_bgr: npt.NDArray[np.uint8], calibration_or_camera: Any,
                           cands)
 
     i, xy, _, _ = blocks[0]
-    region = (labels == i).astype(np.uint8)
+    # The region as a full-size mask, written only inside the labelled box (np.zeros maps
+    # zeroed pages: no pass over the whole frame while the GIL is held).
+    region: npt.NDArray[np.uint8] = np.zeros(mask.shape, np.uint8)
+    region[ly:ly + labels.shape[0], lx:lx + labels.shape[1]] = labels == i
     fit = _Fitter(cam, T, z, size, region, tuple(int(v) for v in stats[i, :4]),  # type: ignore[arg-type]
                   hsv_img[..., 2])
     obs_c = np.asarray(cents[i], dtype=np.float64)
@@ -394,26 +397,26 @@ def locate_block(image_bgr: npt.NDArray[np.uint8], calibration_or_camera: Any,
                           obs_c, reason, cands)
 
 
-def _regions(mask: npt.NDArray[np.uint8]) -> tuple[int, npt.NDArray[np.int32],
-                                                   npt.NDArray[np.int32], FloatArray]:
+def _regions(mask: npt.NDArray[np.uint8]) -> tuple[
+        int, tuple[int, int, npt.NDArray[np.int32]], npt.NDArray[np.int32], FloatArray]:
     """``cv2.connectedComponentsWithStats(mask, connectivity=8)`` computed inside the bounding
-    box of the mask's set pixels only (labels, stats and centroids in full-image pixels): the
-    same answer, at a fraction of the cost when the coloured pixels cover a small part of the
-    image (labelling a whole 640x480 frame costs about 3 ms, a block's box a few tens of us)."""
+    box of the mask's set pixels only: the same answer, at a fraction of the cost when the
+    coloured pixels cover a small part of the image (labelling a whole 640x480 frame costs
+    about 3 ms, a block's box a few tens of us). Returns the count, ``(x, y, labels)`` (the
+    labels of the box whose top left pixel is ``(x, y)``), stats and centroids (full-image
+    pixels)."""
     x, y, w, h = cv2.boundingRect(mask)
     if w == 0 or h == 0:
-        return (1, np.zeros(mask.shape, np.int32), np.array([[0, 0, *mask.shape[::-1],
-                                                              mask.size]], np.int32),
-                np.zeros((1, 2)))
+        return (1, (0, 0, np.zeros((0, 0), np.int32)),
+                np.array([[0, 0, *mask.shape[::-1], mask.size]], np.int32), np.zeros((1, 2)))
     n, sub, stats, cents = cv2.connectedComponentsWithStats(
         np.ascontiguousarray(mask[y:y + h, x:x + w]), connectivity=8)
-    labels: npt.NDArray[np.int32] = np.zeros(mask.shape, np.int32)
-    labels[y:y + h, x:x + w] = sub
+    labels: npt.NDArray[np.int32] = np.asarray(sub, np.int32)
     boxes: npt.NDArray[np.int32] = np.array(stats, dtype=np.int32)
     boxes[1:, cv2.CC_STAT_LEFT] += x
     boxes[1:, cv2.CC_STAT_TOP] += y
     centres: FloatArray = np.asarray(cents, np.float64) + np.array([x, y], np.float64)
-    return int(n), labels, boxes, centres
+    return int(n), (x, y, labels), boxes, centres
 
 
 def _hull_of(cam: CameraIntrinsics, T: FloatArray, xy: FloatArray, z: float,
