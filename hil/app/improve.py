@@ -260,6 +260,8 @@ class Improve:
         self.found: Path | None = None
         self.ended: str | None = None
         """Why the improve ended before its last round (a session's stop), else ``None``."""
+        self.phase: dict[str, Any] | None = None
+        """The newest phase event's data (round, phase, state)."""
         self._stop = threading.Event()
         self._session: RunSession | None = None
 
@@ -275,6 +277,13 @@ class Improve:
         session = self._session
         if session is not None:
             session.stop(reason)
+
+    def status(self) -> dict[str, Any]:
+        """Where the improve stands: its rounds as ``improve.json`` notes them, the phase
+        going (the newest ``phase`` event), whether a stop was asked for, how it ended."""
+        return {"out": str(self.plan.out), "rounds": list(self.state.get("rounds", [])),
+                "phase": self.phase,
+                "stop_requested": self._stop.is_set(), "ended": self.ended}
 
     def check(self) -> Path | None:
         """The policy, its run and the robot checked against each other, the calibration
@@ -357,7 +366,8 @@ class Improve:
         write_json(self.plan.out / STATE_FILE, self.state)
 
     def _phase(self, r: int | None, what: str, state: str, **data: Any) -> None:
-        self.events.publish("phase", {"round": r, "phase": what, "state": state, **data})
+        self.phase = {"round": r, "phase": what, "state": state, **data}
+        self.events.publish("phase", self.phase)
 
     def _start_run(self) -> Path:
         """The run round 0 fine-tunes: the policy's own training run where it is at hand,
@@ -445,7 +455,8 @@ class Improve:
                               probe_deg=probe_deg)
             recording, picture, verb = out, out / "contact_sheet.png", "run"
         session = RunSession(rig, RunPlan(episodes=episodes, seed=seed), recording, verb=verb,
-                             picture=picture, on_episode=self.on_episode, note=self.note)
+                             picture=picture, on_episode=self.on_episode, note=self.note,
+                             summary_file=out / "summary.json" if plan.mock else None)
         self._session = session
         if plan.mock:
             out.mkdir(parents=True, exist_ok=True)
@@ -455,8 +466,6 @@ class Improve:
             raise ImproveError(str(err)) from err
         finally:
             self._session = None
-            if plan.mock and session.summary is not None:
-                write_json(out / "summary.json", session.summary)
         if state == REFUSED:
             raise ImproveError(session.error or "refused")
         summary = session.summary or {}

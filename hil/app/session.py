@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import json
 import logging
 import math
 import sys
@@ -758,13 +759,16 @@ class RunSession:
     ``picture``: where the run's contact sheet goes (:mod:`hil.app.pictures`; default
     ``out/contact_sheet.png``), made when the rig has a camera.
     ``on_episode``: called with each episode's result once the rig has added its figures
-    (the command line prints a line); ``note``: where the session's remarks go."""
+    (the command line prints a line); ``note``: where the session's remarks go;
+    ``summary_file``: a JSON file the summary is also written to (``fkdrl demo``'s
+    ``summary.json``), however the run ends."""
 
     def __init__(self, rig: Rig, plan: RunPlan, out: Path, *,
                  tick_event_hz: float = TICK_EVENT_HZ, events: EventLog | None = None,
                  verb: str = "ui", picture: Path | None = None,
                  on_episode: Callable[[EpisodeResult], None] | None = None,
-                 note: Callable[[str], None] = _say) -> None:
+                 note: Callable[[str], None] = _say,
+                 summary_file: Path | None = None) -> None:
         self.rig = rig
         self.plan = plan
         self.out = Path(out)
@@ -772,6 +776,7 @@ class RunSession:
         self.picture = self.out / "contact_sheet.png" if picture is None else Path(picture)
         self.on_episode = on_episode
         self.note = note
+        self.summary_file = summary_file
         self.events = events or EventLog()
         self.tap = TickTap(self.events, 1.0 / tick_event_hz)
         self.stop_request = StopRequest()
@@ -1020,6 +1025,9 @@ class RunSession:
                 self.summary = self._summarize(parts, runner, sheet)
                 if self.recorder is not None:
                     self.recorder.finish(self.summary)
+                if self.summary_file is not None:
+                    with open(self.summary_file, "w", encoding="utf-8") as f:
+                        json.dump(self.summary, f, indent=2)
         if isinstance(outcome.refusal, SafetyError):
             self.error = f"not enabling torque: {outcome.refusal}"
             return REFUSED

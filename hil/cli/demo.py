@@ -143,8 +143,8 @@ def demo_session(args: argparse.Namespace, arm: Any = None) -> tuple[RunSession,
     plan = RunPlan(episodes=args.episodes, seed=args.seed, return_home=not args.no_home,
                    video=not args.no_video)
     session = RunSession(rig, plan, out / "recording", verb="demo",
-                         picture=out / "contact_sheet.png", on_episode=lambda r: _note(
-                             _episode_line(r)), note=_note)
+                         picture=out / "contact_sheet.png", summary_file=out / "summary.json",
+                         on_episode=lambda r: _note(_episode_line(r)), note=_note)
     return session, out
 
 
@@ -170,10 +170,6 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
         state = session.run_here(guard=stop_on_signals)
     except SessionError as err:
         raise CliError(str(err)) from err
-    finally:
-        if session.summary is not None:
-            with open(out / "summary.json", "w", encoding="utf-8") as f:
-                json.dump(_json_ready(session.summary), f, indent=2)
     if state == REFUSED:
         raise CliError(session.error or "refused")
     summary = session.summary or {}

@@ -50,6 +50,10 @@ def test_a_stop_during_a_session_ends_the_improve_before_it_learns(tmp_path: Pat
     phases = [(e.data["round"], e.data["phase"], e.data["state"])
               for e in improve.events.since(0)[0] if e.kind == "phase"]
     assert phases == [(0, "session", "started"), (0, "session", "done")]
+    status = improve.status()
+    assert status["stop_requested"] and status["ended"] == "stopped"
+    assert status["phase"] == {"round": 0, "phase": "session", "state": "done",
+                               "figures": r0["session"]}
     notes = [e.data["text"] for e in improve.events.since(0)[0] if e.kind == "note"]
     assert notes and notes[0].startswith("round 0: 3 episodes with ")
 
