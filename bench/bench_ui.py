@@ -9,14 +9,15 @@ Starts ``fkdrl ui --mock --robot arm4`` on a free port, then per round two runs 
 episodes: one with nothing watching but a long-poll on the run's state, one with the Run page
 open in a headless Chromium (the live image, the plots, the status). Printed: each run's
 loop jitter p50/p99 and achieved rate (the runner's own figures, from the recording's
-run.json) and the median p99 of each side. Nothing is asserted: on a machine shared with
-other work the figures move with the load.
+run.json), its overruns and the machine's load average, and the median p99 of each side.
+Nothing is asserted: on a machine shared with other work the figures move with the load.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -114,10 +115,15 @@ def main() -> None:
                     thread.join(10)
                 loop = _loop(status)
                 p99[side].append(loop["jitter_p99_s"])
+                # A tick later than a whole period counts as an overrun and its lateness is
+                # taken from the next deadline (hil/timing.py), so where most ticks overrun the
+                # p99 stays under one period whatever the load: the overruns and the load
+                # average say whether the jitter figures mean anything.
                 print(f"round {rnd} {side:7s} the page: {status['state']}, "
                       f"{loop['achieved_hz']:.1f} Hz, jitter p50 "
-                      f"{loop['jitter_p50_s'] * 1e3:.3f} ms p99 {loop['jitter_p99_s'] * 1e3:.3f} ms",
-                      flush=True)
+                      f"{loop['jitter_p50_s'] * 1e3:.3f} ms p99 {loop['jitter_p99_s'] * 1e3:.3f} ms, "
+                      f"overruns {loop['overruns']} of {loop['ticks']} ticks, load average "
+                      f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
         print(f"watcher: {watcher}")
         print(f"median p99 jitter without the page {median(p99['without']) * 1e3:.3f} ms, "
               f"with it {median(p99['with']) * 1e3:.3f} ms "

@@ -131,7 +131,7 @@ def test_ten_episodes_run_from_the_page_alone(browser: Any, tmp_path: Path) -> N
     server = UiServer(tmp_path / "runs", "--clock", "sim", "--config", str(config))
     page = browser.new_page(viewport={"width": 1280, "height": 900})
     page.set_default_timeout(60_000)
-    hang = 1_800_000  # ms: only a hang gets here (10 episodes take 1 to 4 min)
+    hang = 1_800_000  # ms: only a hang gets here (10 episodes: 3.5 to 5 min, machine loaded)
     try:
         page.goto(server.url + "/run")
         page.wait_for_function("document.getElementById('state').textContent === 'idle'")
