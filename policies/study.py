@@ -30,8 +30,11 @@ test episodes, rates in [0, 1]) and the run's ``config.json``, ``metrics.csv`` a
 (useless once the run is over) and is moved into ``runs/`` by one directory rename. A study
 that is killed leaves finished runs in ``runs/`` and at most ``workers`` directories in
 ``work/``; the next invocation skips the finished ones and resumes the others from their last
-checkpoint (:func:`resumable`: a checkpoint of the same run configuration; written every
-``checkpoint_minutes`` of training, 2 by default, so a kill costs at most that much). A run's
+checkpoint (:func:`resumable`: a checkpoint of the same run configuration). A study stopped
+with SIGINT or SIGTERM loses no training (each worker saves after its round in progress,
+:func:`init_worker`); one killed outright loses what its runs trained since their last
+periodic checkpoint (every ``checkpoint_minutes`` of training, 2 by default). A run that was
+trained and tested but not yet moved into ``runs/`` is moved there. A run's
 budget is the whole run's, over all the invocations it took, and a resumed run is the run that
 was not interrupted (:mod:`policies.algos.trainer`, "Resuming"): the same updates, weights and
 evaluation figures, whenever and however often it was killed; only its wall-clock figures
@@ -354,12 +357,33 @@ def die_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
     threading.Thread(target=watch, name="fkdrl-study-parent", daemon=True).start()
 
 
+_stop_asked = False
+"""Set in a local worker by SIGTERM or SIGINT (:func:`init_worker`): its run stops after the
+round in progress, with a checkpoint."""
+
+
+def _ask_stop(signum: int, frame: object) -> None:
+    global _stop_asked
+    del signum, frame
+    _stop_asked = True
+
+
+def _stopping() -> bool:
+    return _stop_asked
+
+
 def init_worker(parent_pid: int, lock_path: str) -> None:
-    """Initializer of a local worker: one thread per math library, die with the study, and
-    hold ``workers.lock`` (shared) for as long as this process lives."""
+    """Initializer of a local worker: one thread per math library, die with the study, hold
+    ``workers.lock`` (shared) for as long as this process lives, and take SIGTERM (the
+    study's stop) and SIGINT (Ctrl-C, which reaches every process of the terminal's group) as
+    a request to end the run after its round in progress, with a checkpoint, so that a
+    stopped study loses no training. SIGKILL, and the study's death (``die_with_parent``),
+    end it at once: the run then resumes from its last periodic checkpoint."""
     global _worker_lock
     limit_threads()
     die_with_parent(parent_pid)
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, _ask_stop)
     fh = open(lock_path, "a+", encoding="utf-8")  # noqa: SIM115 -- held until the process ends
     fcntl.flock(fh, fcntl.LOCK_SH)
     _worker_lock = fh
@@ -421,7 +445,7 @@ def train_one(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[
     def go(resume: bool) -> dict[str, Any]:
         return train(cfg, out, steps=b.steps, episodes=b.episodes, minutes=b.minutes,
                      progress=False, until_success=b.until_success, resume=resume,
-                     whole_run=True)
+                     whole_run=True, stop=_stopping)
 
     restarted = None
     try:
@@ -433,6 +457,9 @@ def train_one(study: dict[str, Any], run: dict[str, Any], run_dir: str) -> dict[
         shutil.rmtree(out)
         out.mkdir(parents=True)
         summary = go(False)
+    if summary["stopped"] == "interrupted":  # the study is stopping: no result, the checkpoint
+        raise StudyError(f"{rs.key}: stopped by a signal at {summary['episodes']:,} "
+                         "episodes; its checkpoint is kept for the next invocation")
     train_wall = time.monotonic() - t0
     test = evaluate_run(out, episodes=spec.test_episodes, env=spec.env, seed=TEST_SEED)
     test.pop("run", None)
@@ -623,10 +650,12 @@ class StudyDir:
         algo, um = parse_label(label)
         return RunSpec(robots[robot], algo, seed, um)
 
-    def read_result(self, run: RunSpec, study: StudySpec) -> dict[str, Any]:
-        """``result.json`` of the finished ``run``, checked (:func:`check_result`) with the
-        run's other files present; :class:`StudyError` saying why otherwise."""
-        run_dir = self.run_dir(run)
+    def read_result(self, run: RunSpec, study: StudySpec, run_dir: Path | None = None
+                    ) -> dict[str, Any]:
+        """``result.json`` of the finished ``run`` (in ``run_dir``, by default its place in
+        ``runs/``), checked (:func:`check_result`) with the run's other files present;
+        :class:`StudyError` saying why otherwise."""
+        run_dir = self.run_dir(run) if run_dir is None else run_dir
         path = run_dir / "result.json"
         if not path.is_file():
             raise StudyError("no result.json")
@@ -1006,6 +1035,12 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
             try:
                 sd.read_result(run, study)
             except StudyError as err:
+                if sd.work_dir(run).is_dir() and _finished(sd, run, study):
+                    # Trained and tested, then stopped before its move into runs/: kept.
+                    sd.commit(run)
+                    out.write(f"{run.key}: finished before the study was stopped; moved into "
+                              "runs/\n")
+                    continue
                 todo.append(run)
                 if sd.run_dir(run).exists():  # not a finished run: say so, train it again
                     out.write(f"{Rejected(sd.run_dir(run), str(err)).line()}; training it "
@@ -1037,6 +1072,16 @@ def run_study(root: Path, study: StudySpec, *, workers: int = 1, ray_address: st
                 collect(None)
     return {"total": progress.total, "skipped": progress.skipped, "done": progress.done,
             "failed": progress.failed}
+
+
+def _finished(sd: StudyDir, run: RunSpec, study: StudySpec) -> bool:
+    """Whether ``run``'s work directory holds the run finished (its ``result.json`` written,
+    its checkpoint dropped)."""
+    try:
+        sd.read_result(run, study, sd.work_dir(run))
+    except StudyError:
+        return False
+    return True
 
 
 def _collector(root: Path, into: Path, out: TextIO) -> Callable[[RunSpec | None], None]:
@@ -1119,8 +1164,10 @@ def _run_local(sd: StudyDir, study: StudySpec, todo: list[RunSpec], workers: int
                     break
         except BaseException:
             # Interrupted (Ctrl-C, SIGTERM): stop the workers too, so that no run goes on
-            # writing into work/ after the study has stopped (the next invocation restarts
-            # it). concurrent.futures has no public call for this before Python 3.14.
+            # writing into work/ after the study has stopped. A worker takes SIGTERM as the
+            # request to end its run after the round in progress with a checkpoint (the next
+            # invocation resumes it), and the shutdown below waits for that.
+            # concurrent.futures has no public call for this before Python 3.14.
             for proc in list(getattr(pool, "_processes", {}).values()):
                 proc.terminate()
             raise

@@ -130,3 +130,89 @@ def test_what_a_study_resumes_from(tiny_robot_path: str, tmp_path: Path) -> None
     (run / "state.json").write_text(json.dumps(state), encoding="utf-8")
     (run / "buffer.npz").unlink()
     assert not resumable(run, cfg)
+
+
+def test_a_run_finished_but_not_moved_into_runs_is_kept(tiny_robot_path: str,
+                                                        tmp_path: Path) -> None:
+    from dataclasses import asdict
+
+    from policies.study import train_one
+
+    root = tmp_path / "study"
+    spec = _study(tiny_robot_path, steps=64)
+    run = spec.runs()[0]
+    work = StudyDir(root).work_dir(run)
+    # A worker that wrote result.json, then was stopped before the driver moved the run.
+    res = train_one(spec.to_dict(), asdict(run), str(work))
+    log = io.StringIO()
+    assert run_study(root, spec, stream=log) == {"total": 1, "skipped": 1, "done": 0,
+                                                  "failed": 0}
+    assert f"{run.key}: finished before the study was stopped; moved into runs/" in \
+        log.getvalue()
+    assert json.loads((root / "runs" / run.key / "result.json").read_text()) == res
+    assert not work.exists()
+
+
+def test_a_worker_asked_to_stop_saves_its_run_and_writes_no_result(
+        tiny_robot_path: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        whole: dict[str, Any]) -> None:
+    from dataclasses import asdict
+
+    import policies.study as study_mod
+
+    root = tmp_path / "study"
+    spec = _study(tiny_robot_path)
+    run = spec.runs()[0]
+    work = StudyDir(root).work_dir(run)
+    # What SIGTERM (the study's stop) or SIGINT does in a worker (init_worker's handler).
+    monkeypatch.setattr(study_mod, "_stop_asked", True)
+    with pytest.raises(study_mod.StudyError, match=r"stopped by a signal at \d+ episodes; its "
+                                                    "checkpoint is kept"):
+        study_mod.train_one(spec.to_dict(), asdict(run), str(work))
+    assert not (work / "result.json").exists() and resumable(work, build_run_config(spec, run))
+    monkeypatch.setattr(study_mod, "_stop_asked", False)
+    assert run_study(root, spec, stream=io.StringIO())["done"] == 1
+    assert _figures(root, run.key) == whole
+
+
+@pytest.mark.slow
+def test_fkdrl_study_stopped_with_sigint_and_run_again_is_the_study_run_in_one_go(
+        tiny_robot_path: str, tmp_path: Path, whole: dict[str, Any]) -> None:
+    """End to end: ``fkdrl study`` in its own process, SIGINT once its run has evaluated
+    (no periodic checkpoint yet: the worker saves on the study's stop), then again."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from hil.cli import main
+
+    root = tmp_path / "study"
+    argv = ["study", "--robots", tiny_robot_path, "--algos", "fk-td3", "--seeds", "0-0",
+            "--steps", "320", "--preset", "fast", "--test-episodes", "20", "--out",
+            str(root), "--workers", "1", "--set", "checkpoint_minutes=1000"]
+    for item in TINY_SET:
+        argv += ["--set", item]
+    key = _study(tiny_robot_path).runs()[0].key
+    metrics = root / "work" / key / "metrics.csv"
+    proc = subprocess.Popen([sys.executable, "-c",
+                             "import sys; from hil.cli import main; sys.exit(main())", *argv],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        while proc.poll() is None and not (metrics.is_file() and
+                                           len(metrics.read_text().splitlines()) >= 2):
+            time.sleep(0.05)
+        assert proc.poll() is None, "the study finished before it was stopped"
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=300) == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert (root / "work" / key / "checkpoint.pt").is_file()  # saved on the stop
+    assert main(argv) == 0
+    res = json.loads((root / "runs" / key / "result.json").read_text(encoding="utf-8"))
+    assert res["resumed_from"]["env_steps"] >= 64
+    assert _figures(root, key) == whole
