@@ -14,8 +14,9 @@ run (``mass``, ``length`` in its JSON) is looked up on the bench's setup sheet
 inertia (kg m2); a run whose load the sheet does not list is refused.
 
 Repetitions are numbered 1-4 in the order of the timestamps in the file names, per (trajectory,
-load, P). The fit (Levenberg-Marquardt on the position residuals, finite differences, the
-delay on a grid of physics steps) uses repetitions 1 and 2 of every load, P and trajectory;
+load, P). The fit (Levenberg-Marquardt on the position residuals, finite differences; the
+goal delay on a grid of physics steps by the residuals, the loop's feedback delay on a grid by
+how the 90 deg steps overshoot) uses repetitions 1 and 2 of every load, P and trajectory;
 every figure printed is from repetitions 3 and 4, replayed through the fitted model: each
 run's goal trace and torque switches fed to :class:`policies.servo_model.ServoModel` at the
 simulator's rate (240 Hz), the model's angle compared with the real one at the real sample
@@ -27,7 +28,8 @@ runs: RMS of real minus model per trajectory; steady error approaching against g
 angle minus goal over its last 0.1 s); onset delay (``brutal``: from the sample where the 90
 deg step, up or down, appears in the goal to the first sample 0.5 deg away from where the joint
 stood; mean of both steps); overshoot on the 90 deg steps, up and down. The acceptance of
-issue 25 is checked at P 32 and P 16. Nothing here is tuned to the held-out repetitions.
+issue 25 is checked at P 32 and P 16. Nothing here is tuned to the held-out repetitions. The
+cost of one model step for 6 servos is timed on the machine that runs the script.
 
 The logs carry no licence: the script reads them where they are and writes only the fitted
 parameters and the figures.
@@ -63,16 +65,23 @@ ACCEPT_P = (32, 16)
 _NS = {"m": "http://schemas.openxmlformats.org/spreadsheetml/2006/main"}
 
 FITTED = ("duty_per_p_tick", "stall_torque", "no_load_speed", "armature", "friction_on",
-          "friction_load", "friction_limp", "viscous", "friction_moving", "brake", "duty_lag_s", "friction_braking")
+          "friction_load", "friction_limp", "viscous", "friction_moving", "brake", "duty_lag_s",
+          "friction_braking", "torque_max", "torque_knee", "startup_duty", "duty_knee")
 """The parameters the least-squares fit moves (all positive: fitted as logarithms)."""
 
 START = ServoParams(
-    name="sts3215", ticks_per_rev=4096, duty_per_p_tick=6.0e-4, stall_torque=3.0,
-    no_load_speed=6.0, armature=0.026, friction_on=0.05, friction_load=0.3,
-    friction_limp=0.1, viscous=0.05, friction_moving=0.5, brake=0.5, duty_lag_s=0.01, friction_braking=0.5, delay_s=0.03, deadband_ticks=1.0, p_gain=32,
+    name="sts3215", ticks_per_rev=4096, duty_per_p_tick=1.0e-4, stall_torque=23.0,
+    no_load_speed=5.65, armature=0.02, friction_on=0.19, friction_load=0.12,
+    friction_limp=0.078, viscous=0.036, friction_moving=2.0, brake=0.28, duty_lag_s=6e-5,
+    friction_braking=0.74, torque_max=3.2, torque_knee=2.2, startup_duty=0.0058,
+    duty_knee=2.6, sense_delay_s=3 * DT, delay_s=0.033, deadband_ticks=1.0, p_gain=32,
     supply_v=12.0)
-"""Where the fit starts: published figures of the same servo (armature, stall torque), the
-rest round numbers."""
+"""Where the fit starts: round numbers near an earlier fit of the same repetitions 1-2 (from
+the published figures alone, armature 0.028 kg m2 and 2.94 N m, Levenberg-Marquardt settles
+in a poorer local minimum). The current limit ends near the published stall torque (3.0
+against 2.94 N m), the armature below the published 0.025-0.028 kg m2 (0.020)."""
+SENSE_STEPS = range(0, 5)
+"""Feedback delays (whole physics steps) :func:`fit_sense_delay` tries."""
 
 
 @dataclass(frozen=True)
@@ -260,12 +269,42 @@ def levenberg_marquardt(params: ServoParams, runs: Runs, iterations: int) -> Ser
 
 
 def fit_delay(params: ServoParams, runs: Runs, grid_steps: range) -> ServoParams:
-    """The delay on a grid of whole physics steps (the model applies writes on steps)."""
+    """The goal delay on a grid of whole physics steps (the model applies writes on steps)."""
     best, best_cost = params, math.inf
     for k in grid_steps:
         trial = replace(params, delay_s=k * DT)
         r = residuals(trial, runs)
         cost = float(r @ r)
+        if cost < best_cost:
+            best, best_cost = trial, cost
+    return best
+
+
+def overshoot_cost(params: ServoParams, runs: Runs) -> float:
+    """Sum of squares (deg2) of real minus model overshoot, up and down, over the ``brutal``
+    runs of ``runs``: what the loop's feedback delay shows most directly."""
+    steps = runs.select(runs.trajectory == "brutal")
+    model_q = simulate(params, steps)
+    cost = 0.0
+    for i in range(len(steps.t)):
+        real = _clean(steps.q[i], steps.valid[i])
+        _, up_r, down_r = step_figures(steps.t[i], steps.goal[i], real)
+        _, up_m, down_m = step_figures(steps.t[i], steps.goal[i], model_q[i])
+        cost += (up_r - up_m) ** 2 + (down_r - down_m) ** 2
+    return cost
+
+
+def fit_sense_delay(params: ServoParams, runs: Runs, grid_steps: range) -> ServoParams:
+    """The feedback delay on :data:`SENSE_STEPS`, each with its best goal delay: the one
+    whose 90 deg steps overshoot most as the real ones do (:func:`overshoot_cost`; the
+    position residuals alone prefer a longer one that rings well past the real overshoot)."""
+    best, best_cost = params, math.inf
+    for k in SENSE_STEPS:
+        trial = fit_delay(replace(params, sense_delay_s=k * DT), runs, grid_steps)
+        cost = overshoot_cost(trial, runs)
+        n = max(1, 2 * int(np.sum(runs.trajectory == "brutal")))
+        print(f"  feedback delay {k * DT * 1e3:.1f} ms: goal delay {trial.delay_s * 1e3:.1f} "
+              f"ms, overshoot residual {math.sqrt(cost / n):.2f} deg RMS", flush=True)
         if cost < best_cost:
             best, best_cost = trial, cost
     return best
@@ -278,14 +317,30 @@ def fit(runs: Runs, iterations: int) -> ServoParams:
     params = fit_delay(params, runs, grid)
     print(f"delay (start): {params.delay_s * 1e3:.1f} ms", flush=True)
     params = levenberg_marquardt(params, runs, iterations)
-    params = fit_delay(params, runs, grid)
-    print(f"delay: {params.delay_s * 1e3:.1f} ms", flush=True)
+    params = fit_sense_delay(params, runs, grid)
+    print(f"delay: {params.delay_s * 1e3:.1f} ms, feedback delay "
+          f"{params.sense_delay_s * 1e3:.1f} ms", flush=True)
     params = levenberg_marquardt(params, runs, iterations)
     print(f"fit: {time.monotonic() - t0:.0f} s", flush=True)
     return params
 
 
 # -- the figures -------------------------------------------------------------------------
+
+def step_cost_us(params: ServoParams, joints: int = 6, steps: int = 4000) -> float:
+    """Wall-clock microseconds of one :meth:`ServoModel.step` for ``joints`` servos (the
+    median of 5 runs of ``steps`` steps on a pendulum each; a figure of this machine)."""
+    times = []
+    for _ in range(5):
+        model = ServoModel(params, np.zeros(joints))
+        model.command(np.full(joints, 0.5))
+        d = np.linspace(0.5, 1.5, joints)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            model.step(DT, -d * np.sin(model.q), 0.012)
+        times.append((time.perf_counter() - t0) / steps * 1e6)
+    return float(np.median(times))
+
 
 def steady_errors(t: np.ndarray, goal: np.ndarray, q: np.ndarray) -> tuple[float, float]:
     """``up_and_down``: error (deg) approaching against gravity (goal peak minus the angle
@@ -425,12 +480,16 @@ def main() -> None:
             "bench/fit_servo.py on kscalelabs/sysid 6b78737 "
             "data/feetech/STS_3215_12V_20250317 (one STS3215, 12 V, pendulum bench), "
             "repetitions 1-2"))
-    for name in ("duty_per_p_tick", *FITTED[1:], "delay_s", "deadband_ticks"):
+    for name in ("duty_per_p_tick", *FITTED[1:], "sense_delay_s", "delay_s", "deadband_ticks"):
         print(f"  {name}: {getattr(params, name):.4g}")
     print(f"  stiffness at P 32: {params.stiffness(32):.1f} N m/rad "
           f"({math.radians(1) * params.stiffness(32):.3f} N m/deg)")
     fig = figures(test, simulate(params, test))
     text, ok = table(fig, loads, sorted(set(runs.p.tolist()), reverse=True))
+    cost = step_cost_us(params)
+    text += (f"\n\nCost: {cost:.0f} us per physics step for 6 servos (numpy, this machine; "
+             f"the 100 Hz loop runs 2.4 physics steps a tick, so {2.4 * cost / 1e3:.2f} ms "
+             "of each 10 ms tick).")
     print(text)
     print("acceptance:", "all checks pass" if ok else "some checks FAIL")
     if not args.no_fit:

@@ -19,9 +19,11 @@ drawn from a seed within the magnitudes of a named :class:`RealismProfile`:
     The encoder sits on the output shaft (STS3215, Dynamixel X), so the reading shows the sag.
   - ``torque_limit`` (N m): where the loop's torque saturates; above it the joint is pulled
     down by its load.
-  - ``friction`` (N m, Coulomb, seen by the loop): the loop stops once what is left of its
-    torque cannot beat it, so it stops up to ``friction * sag`` short of where it is
-    driving, on the side it came from (a direction-dependent stop).
+  - ``friction`` (N m, Coulomb, seen by the loop) and ``friction_load`` (N m per N m of
+    static load: gear friction grows with the torque the gears carry): the loop stops once
+    what is left of its torque cannot beat them, so it stops up to ``(friction +
+    friction_load * |load|) * sag`` short of where it is driving, on the side it came from
+    (a direction-dependent stop that widens with the load).
   - ``backlash`` (rad, total free play in the gears): the link sits against the gear on the
     side its load pushes it to when the load exceeds ``friction``; otherwise where the last
     motion left it. Either way the encoder on the output sees the link where it is.
@@ -37,13 +39,19 @@ environment in radians.
 
 Profiles: ``ideal`` changes nothing (the simulator is the robot file); ``worn`` has the
 magnitudes measured on Feetech STS3215 hobby servos and printed arms, each derived and
-sourced in ``docs/reality-gap.md``. Per-joint values are drawn uniformly within each range
+sourced in ``docs/reality-gap.md``; its position loop is the STS3215 model identified from
+bench recordings (:mod:`policies.servo_model`), and the sag, friction band and its growth
+that :class:`ServoErrors` records for it are what that model does holding a load
+(:func:`policies.servo_model.hold_figures`: per N m of the servo's own torque, not of the
+robot file's ``max_effort``). ``worn-x2`` doubles every magnitude: its loop is
+:class:`ServoLoop` with the model's sag doubled (so its band too). Per-joint values are drawn uniformly within each range
 (signed quantities with a random sign), from ``numpy.random.default_rng(seed)`` in a fixed
 order, so a seed names one arm.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
@@ -52,7 +60,7 @@ import numpy as np
 import numpy.typing as npt
 
 from policies.robot import RobotModel
-from policies.servo_model import load_servo_params
+from policies.servo_model import hold_figures, load_servo_params
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -99,9 +107,15 @@ class RealismProfile:
     """The servo type whose identified model (:mod:`policies.servo_model`, parameters in
     ``policies/servos/<name>.json``) runs the position loops in the simulator; ``None``: the
     loop is :class:`ServoLoop` with the drawn sag, friction, backlash and torque limit."""
+    loop_from: str | None = None
+    """Without a ``servo_model``: the servo type whose identified model's hold figures
+    (sag, friction band and its growth with the load, no free play) set :class:`ServoLoop`,
+    the sag times ``loop_scale``, instead of the hand-derived ``error_at_torque_limit``,
+    ``stop_band`` and ``backlash``."""
+    loop_scale: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("zero_offset", "link_error"):
+        for name in ("zero_offset", "link_error", "loop_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise RealismError(f"realism profile {self.name}.{name} must be >= 0, got {v!r}")
@@ -151,7 +165,8 @@ def scaled(profile: RealismProfile, factor: float, name: str) -> RealismProfile:
     """``profile`` with every magnitude times ``factor`` (zero offsets, link errors, free
     play, sag, friction band, deadband, encoder noise; the torque limit, a rating, stays).
     An identified servo model cannot be scaled: the scaled profile's loop is
-    :class:`ServoLoop` with the scaled magnitudes."""
+    :class:`ServoLoop` with that model's hold figures, the sag times ``factor``
+    (:attr:`RealismProfile.loop_from`)."""
     def times(r: tuple[float, float]) -> tuple[float, float]:
         return (r[0] * factor, r[1] * factor)
 
@@ -159,12 +174,15 @@ def scaled(profile: RealismProfile, factor: float, name: str) -> RealismProfile:
                    link_error=profile.link_error * factor, backlash=times(profile.backlash),
                    error_at_torque_limit=times(profile.error_at_torque_limit),
                    stop_band=times(profile.stop_band), deadband=times(profile.deadband),
-                   encoder_noise=times(profile.encoder_noise), servo_model=None)
+                   encoder_noise=times(profile.encoder_noise), servo_model=None,
+                   loop_from=profile.servo_model or profile.loop_from,
+                   loop_scale=profile.loop_scale * factor)
 
 
 WORN_X2 = scaled(WORN, 2.0, "worn-x2")
 """``worn`` with every magnitude doubled: an arm worse than any the measurements describe (its
-loop the hand-derived :class:`ServoLoop`, magnitudes doubled, not the servo model)."""
+loop :class:`ServoLoop` with the STS3215 model's hold figures, the sag doubled; not the servo
+model itself)."""
 
 PROFILES: dict[str, RealismProfile] = {p.name: p for p in (IDEAL, WORN, WORN_X2)}
 """The named profiles: ``ideal`` (the robot file exactly), ``worn`` (a real hobby arm) and
@@ -186,9 +204,13 @@ class ServoErrors:
     torque_limit: tuple[float, ...]
     deadband: tuple[float, ...]
     encoder_noise: tuple[float, ...]
+    friction_load: tuple[float, ...] = ()
+    """N m of friction per N m of static load (empty: none on any joint)."""
 
     def __post_init__(self) -> None:
         n = len(self.zero_offset)
+        if not self.friction_load:
+            object.__setattr__(self, "friction_load", (0.0,) * n)
         for f in fields(self):
             value = _tuple(getattr(self, f.name))
             object.__setattr__(self, f.name, value)
@@ -223,6 +245,7 @@ class ServoErrors:
         """Whether the position loop is the simulator's stiff motor (no sag, friction,
         backlash, and the full torque of the robot file)."""
         return (not any(self.backlash) and not any(self.sag) and not any(self.friction)
+                and not any(self.friction_load)
                 and self.torque_limit == tuple(j.max_effort for j in model.joints))
 
     def combined(self, other: ServoErrors) -> ServoErrors:
@@ -237,6 +260,7 @@ class ServoErrors:
             backlash=a.array("backlash") + b.array("backlash"),
             sag=a.array("sag") + b.array("sag"),
             friction=a.array("friction") + b.array("friction"),
+            friction_load=a.array("friction_load") + b.array("friction_load"),
             torque_limit=np.minimum(a.array("torque_limit"), b.array("torque_limit")),
             deadband=np.maximum(a.array("deadband"), b.array("deadband")),
             encoder_noise=np.hypot(a.array("encoder_noise"), b.array("encoder_noise")),
@@ -311,13 +335,17 @@ class Realism:
         dd = rng.uniform(-prof.link_error, prof.link_error, n + 1)
         sag = e_limit / limit
         friction = np.divide(band, sag, out=np.zeros(n), where=sag > 0)
-        if prof.servo_model is not None:
-            # The loop is the identified servo model: what it does, not the draws (drawn all
-            # the same, so that a seed names the same links, offsets and encoders).
-            sag, friction, backlash = _model_loop(prof.servo_model, n)
+        friction_load = np.zeros(n)
+        loop_from = prof.servo_model or prof.loop_from
+        if loop_from is not None:
+            # The loop is (or is set from) the identified servo model: what it does, not the
+            # draws (drawn all the same, so that a seed names the same links, offsets and
+            # encoders).
+            sag, friction, friction_load, backlash = _model_loop(loop_from, n)
+            sag = sag * (1.0 if prof.servo_model else prof.loop_scale)
         servos = ServoErrors.from_arrays(
             zero_offset=zero, backlash=backlash, sag=sag, friction=friction, torque_limit=limit,
-            deadband=deadband, encoder_noise=noise)
+            deadband=deadband, encoder_noise=noise, friction_load=friction_load)
         return cls(prof.name, int(seed), servos, LinkErrors(_tuple(da), _tuple(dd)),
                    prof.quantise, prof.servo_model)
 
@@ -326,7 +354,8 @@ class Realism:
         return (self.links.is_ideal and not any(self.servos.zero_offset)
                 and not any(self.servos.deadband) and not any(self.servos.encoder_noise)
                 and not any(self.servos.backlash) and not any(self.servos.sag)
-                and not any(self.servos.friction) and not self.quantise
+                and not any(self.servos.friction) and not any(self.servos.friction_load)
+                and not self.quantise
                 and self.servo_model is None)
 
     PARTS = ("zero_offset", "links", "loop", "backlash", "deadband", "encoder")
@@ -350,6 +379,7 @@ class Realism:
             backlash=s.backlash if "backlash" in keep else zero,
             sag=s.sag if "loop" in keep else zero,
             friction=s.friction if keep & {"loop", "backlash"} else zero,
+            friction_load=s.friction_load if keep & {"loop", "backlash"} else zero,
             torque_limit=s.torque_limit,
             deadband=s.deadband if "deadband" in keep else zero,
             encoder_noise=s.encoder_noise if "encoder" in keep else zero)
@@ -385,15 +415,22 @@ class Realism:
         return out
 
 
-def _model_loop(servo: str, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Sag, friction and backlash ``(n,)`` each, as a servo model shows them: the sag of its
-    loop at the factory P register (the servo's own stall torque over the error at which its
-    duty saturates: ``1 / stiffness``, before the friction that grows with the load), its
-    load-independent friction, and no free play (its encoder is on the output shaft, so the
-    reading shows the link). The torque limit stays the drawn share of the robot file's
-    ``max_effort``: with a servo model it is the share of the duty the loop may use."""
-    p = load_servo_params(servo)
-    return np.full(n, 1.0 / p.stiffness()), np.full(n, p.friction_on), np.zeros(n)
+@functools.lru_cache(maxsize=8)
+def _hold(servo: str) -> tuple[float, float, float]:
+    h = hold_figures(load_servo_params(servo))
+    return h.sag, h.friction, h.friction_load
+
+
+def _model_loop(servo: str, n: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Sag, friction, friction growth and backlash ``(n,)`` each, as a servo model holds a
+    static load at its factory P register (:func:`policies.servo_model.hold_figures`: loads
+    of the servo's own torque range, so the sag is per N m of what the servo carries, not a
+    share of the robot file's ``max_effort``), and no free play (its encoder is on the output
+    shaft, so the reading shows the link). The torque limit stays the drawn share of the
+    robot file's ``max_effort``: with a servo model it is the share of the duty the loop may
+    use."""
+    sag, friction, friction_load = _hold(servo)
+    return np.full(n, sag), np.full(n, friction), np.full(n, friction_load), np.zeros(n)
 
 
 def resolve_realism(model: RobotModel, realism: Realism | str | None,
@@ -437,7 +474,9 @@ class ServoLoop:
         self.servos = servos
         self._sag = servos.array("sag")
         self._friction = servos.array("friction")
+        self._friction_load = servos.array("friction_load")
         self._band = self._friction * self._sag
+        self._band_load = self._friction_load * self._sag
         # A load must beat friction to pick the gear's flank; a frictionless gear needs a load
         # above the inverse dynamics' rounding (a vertical axis carries 1e-16 N m or so).
         self._hold = np.maximum(self._friction, _LOAD_EPS)
@@ -457,8 +496,10 @@ class ServoLoop:
         tau = np.asarray(load, dtype=np.float64)
         # Proportional loop: it settles sag * load short of the goal...
         centre = g - self._sag * tau
-        # ...and stops as soon as friction holds it, on the side it came from.
-        self.rest = np.clip(self.rest, centre - self._band, centre + self._band)
+        # ...and stops as soon as friction holds it, on the side it came from (the gears'
+        # friction grows with the load they carry).
+        band = self._band + self._band_load * np.abs(tau)
+        self.rest = np.clip(self.rest, centre - band, centre + band)
         # Gear play: a load that beats friction holds the link on its side of the gap (a
         # motor pushing up, tau > 0, carries the link on the gear's low flank); a smaller
         # one leaves it where the last motion pushed it.

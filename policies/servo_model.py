@@ -8,7 +8,14 @@ fitted by ``bench/fit_servo.py``, figures in ``docs/reality-gap.md``):
   reading in ticks, clipped to the torque limit. On the bench the position error times ``P``
   is constant under a given load (P 4-32): the motor torque is proportional to ``P * e`` until
   the duty saturates. Within ``deadband_ticks`` of the goal the duty is zero (the firmware's
-  dead zone: the zero-load stop is a tick or so from the goal). The bench ran D = I = 0, so
+  dead zone: the zero-load stop is a tick or so from the goal); outside it the duty is at
+  least ``startup_duty`` (the Minimum Startup Force register). Towards full duty it rounds
+  off, ``x / (1 + |x| ** duty_knee) ** (1 / duty_knee)``, rather than clipping at once (a
+  90 deg step at P 16 runs slower than at P 32 on the bench, though both ask for full
+  duty). The loop reads an angle ``sense_delay_s`` old (the firmware's sampling and
+  filtering, lumped): with the back-EMF's
+  damping instantaneous and the loop's correction late, a stiff loop overshoots (at P 32 the
+  90 deg steps overshoot 1-3 deg on the bench, at P 16 hardly). The bench ran D = I = 0, so
   the D and I terms use the same gain per unit with the error change per millisecond and the
   error sum over milliseconds: an assumed form, not identified.
 * **torque-speed curve.** A DC motor behind an H-bridge: ``tau = stall_torque * (u - b * w /
@@ -16,24 +23,35 @@ fitted by ``bench/fit_servo.py``, figures in ``docs/reality-gap.md``):
   the no-load speed (peak speeds on the bench are set by this curve and the load, not by a
   firmware cap); at low duty only the ``brake`` share of the back-EMF damping (a bridge that
   coasts between pulses damps less). The torque follows the loop's duty with a first-order
-  lag (``duty_lag_s``: the current's build-up and the firmware's filtering, lumped); a lag
-  inside the loop is what makes a stiff loop overshoot.
+  lag (``duty_lag_s``: the current's build-up). The current limit rounds the torque off
+  towards ``torque_max``: ``tau / (1 + |tau / torque_max| ** torque_knee) ** (1 /
+  torque_knee)``. It binds where the current is large, held against a load (the bench's sag
+  grows faster than the load: 1.32 deg at 0.54 N m, 4.66 deg at 1.75 N m, P 32), not at
+  speed, where the back-EMF keeps the current down (the speed at a large error still grows
+  with P: 3.3 rad/s at P 4, 5.5-6.7 at P 32).
 * **reflected inertia** (``armature``, kg m2, at the output) added to the link's own.
-* **friction** (Coulomb, at the output): ``friction_on + friction_load * |tau_motor|`` while
+* **friction** (Coulomb, at the output): ``friction_on + friction_load * |tau_gear|`` while
   torque is on (gear friction grows with the torque it transmits: the error approaching
-  against gravity is several times the one approaching with it), ``friction_limp`` when torque
-  is off (the motor then coasts), and ``viscous`` always. A sliding joint feels
-  ``friction_moving`` times the Coulomb friction that holds a joint at rest (stiction: the
-  steps overshoot although the stops are wide), and ``friction_braking`` times that again
-  while the motor brakes it (gears driven back by the load lose less).
+  against gravity is several times the one approaching with it; ``tau_gear`` is the motor's
+  torque less what accelerates the rotor, whose reflected inertia the gears do not carry,
+  so at rest the load and while the motor speeds the rotor up much less than its torque),
+  ``friction_limp`` when torque is off (the motor then coasts), and ``viscous`` always. A
+  sliding joint feels ``friction_moving`` times the Coulomb friction that holds a joint at
+  rest (fitted near 2: the gears lose more turning than they hold still), and
+  ``friction_braking`` times that again while the motor brakes it (gears driven back by the
+  load lose less).
 * **goal write to motion**: a goal (or a torque switch) takes effect ``delay_s`` after it was
   written (the bus, the firmware's loop period and the time the motor needs to build current,
   lumped).
 
-Overshoot at high P is no separate effect: the stiff loop, the inertia and a damping that only
-the back-EMF provides ring on a step (about 2-4 deg on a 90 deg step at P 32, none at P 16).
+Overshoot at high P is no separate term: the stiff loop acting on a late reading, the inertia
+and a damping that only the back-EMF provides ring on a step (on the bench 1-3 deg on a 90 deg
+step at P 32, hardly any at P 16).
 
-State per joint: angle ``q`` (rad), speed ``w`` (rad/s), the goal in effect, the error sum.
+State per joint: angle ``q`` (rad), speed ``w`` (rad/s), the goal in effect, the error sum,
+the readings the loop has yet to see, the lagged duty. One step for 6 servos costs a few hundred
+microseconds of numpy (``bench/fit_servo.py`` measures it), under a millisecond of each 10 ms
+tick of a 100 Hz loop at the simulator's 240 Hz.
 Angles are the servo's output angle in the joint's frame; the encoder's tick is
 ``2 pi / ticks_per_rev``. The integration is semi-implicit (damping and Coulomb friction
 implicit, as in MuJoCo's frictionloss), so it is stable at the simulator's 240 Hz.
@@ -62,6 +80,12 @@ FIRMWARE_MS = 1.0e-3
 """Period (s) the D and I terms are counted in (assumed: a 1 kHz firmware loop)."""
 
 
+KNEE_MAX = 50.0
+"""Sharpest round-off a knee may ask for (50 is a clip to within 1.4 %)."""
+_ROUND_OFF_CAP = 1.0e6
+"""Arguments of the round-offs are capped here, so that ``cap ** KNEE_MAX`` stays finite."""
+
+
 class ServoModelError(ValueError):
     """A servo parameter file or value that cannot be used; the message names the field."""
 
@@ -73,7 +97,10 @@ class ServoParams:
     ``duty_per_p_tick``: PWM duty (1 = full) per unit of the P register per tick of error.
     ``stall_torque`` (N m) at ``supply_v``; ``no_load_speed`` (rad/s) at ``supply_v``;
     ``armature`` (kg m2); ``friction_on``, ``friction_limp`` (N m); ``friction_load`` (N m per
-    N m of motor torque); ``viscous`` (N m s/rad); ``delay_s`` (s); ``deadband_ticks``
+    N m the gears carry); ``viscous`` (N m s/rad); ``torque_max`` (N m, the current limit)
+    and ``torque_knee`` (how sharply it binds); ``startup_duty`` (duty) and ``duty_knee``
+    (how sharply the duty rounds off towards full); ``sense_delay_s``
+    (s, the loop's feedback) and ``delay_s`` (s, goal write to effect); ``deadband_ticks``
     (ticks); ``p_gain`` the factory P register. ``source`` says where the values come from.
     """
 
@@ -91,6 +118,11 @@ class ServoParams:
     brake: float
     duty_lag_s: float
     friction_braking: float
+    torque_max: float
+    torque_knee: float
+    startup_duty: float
+    duty_knee: float
+    sense_delay_s: float
     delay_s: float
     deadband_ticks: float
     p_gain: int = 32
@@ -105,9 +137,14 @@ class ServoParams:
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ServoModelError(f"servo {self.name}.{f.name} must be a finite number "
                                       f">= 0, got {v!r}")
-        for name in ("ticks_per_rev", "stall_torque", "no_load_speed", "duty_per_p_tick"):
+        for name in ("ticks_per_rev", "stall_torque", "no_load_speed", "duty_per_p_tick",
+                     "torque_max", "torque_knee", "duty_knee"):
             if getattr(self, name) <= 0:
                 raise ServoModelError(f"servo {self.name}.{name} must be > 0")
+        for name in ("torque_knee", "duty_knee"):
+            if getattr(self, name) > KNEE_MAX:
+                raise ServoModelError(f"servo {self.name}.{name} must be <= {KNEE_MAX:g}, got "
+                                      f"{getattr(self, name)!r}")
 
     @property
     def tick(self) -> float:
@@ -187,6 +224,8 @@ class ServoModel:
         self._last_goal = self.goal.copy()
         self._last_enabled = self.enabled.copy()
         self._damping = params.stall_torque / params.no_load_speed
+        # The angles the loop has yet to see (its reading lags by sense_delay_s).
+        self._sensed: deque[FloatArray] = deque()
 
     def reset(self, q: npt.ArrayLike) -> None:
         """At rest at ``q`` (rad), holding it; writes in flight are dropped."""
@@ -200,6 +239,7 @@ class ServoModel:
         self._e_sum = np.zeros(self.n)
         self._u = np.zeros(self.n)
         self.tau_motor = np.zeros(self.n)
+        self._sensed.clear()
 
     def command(self, goal: npt.ArrayLike | None = None,
                 enabled: npt.ArrayLike | None = None) -> None:
@@ -237,8 +277,15 @@ class ServoModel:
             self.setpoint = np.where(enabled, np.minimum(np.maximum(
                 self.goal, self.setpoint - step), self.setpoint + step), self.q)
         tick = p.tick
-        # The firmware's view: whole ticks of error.
-        e = np.rint(self.setpoint / tick) - np.rint(self.q / tick)
+        # The firmware's view: whole ticks of error, from a reading sense_delay_s old.
+        q_seen = self.q
+        if p.sense_delay_s > 0.0:
+            self._sensed.append(self.q)
+            keep = round(p.sense_delay_s / dt) + 1
+            while len(self._sensed) > keep:
+                self._sensed.popleft()
+            q_seen = self._sensed[0]
+        e = np.rint(self.setpoint / tick) - np.rint(q_seen / tick)
         e[np.abs(e) <= p.deadband_ticks] = 0.0
         drive = self.p_gain * e
         if self.d_gain.any() or self.i_gain.any():
@@ -248,8 +295,12 @@ class ServoModel:
             self._e_sum = np.where(enabled, self._e_sum + e * (dt / FIRMWARE_MS), 0.0)
             drive = drive + self.d_gain * de + self.i_gain * self._e_sum * 1e-3
         self._e_prev = e
-        u = np.minimum(np.maximum(p.duty_per_p_tick * drive, -self.torque_limit),
-                       self.torque_limit)
+        # The minimum startup force: outside the dead band the duty is at least this much;
+        # the duty rounds off towards full (duty_knee: how sharply), then the torque limit.
+        x = p.duty_per_p_tick * drive + p.startup_duty * np.sign(e)
+        x = x * (1.0 + np.minimum(np.abs(x), _ROUND_OFF_CAP) ** p.duty_knee) \
+            ** (-1.0 / p.duty_knee)
+        u = np.minimum(np.maximum(x, -self.torque_limit), self.torque_limit)
         if not all_on:
             u = np.where(enabled, u, 0.0)
         self._u = self._u + (u - self._u) * (dt / (p.duty_lag_s + dt))
@@ -259,9 +310,23 @@ class ServoModel:
         if not all_on:
             damping = damping * enabled
         w = self.w
-        # Friction from the torque the gears carry (the motor's, back-EMF included).
+        # The current limit: what the voltage drives, rounded off towards torque_max (at
+        # speed the back-EMF keeps the current below it; held against a load it binds).
+        # Both the drive and its back-EMF damping scale by the same share, so the implicit
+        # damping below stays stable.
+        share = (1.0 + np.minimum(np.abs((tau_u - damping * w) / p.torque_max),
+                                  _ROUND_OFF_CAP) ** p.torque_knee) ** (-1.0 / p.torque_knee)
+        tau_u = tau_u * share
+        damping = damping * share
+        j_link = np.asarray(inertia, dtype=np.float64)
+        j = p.armature + j_link
+        ext = np.asarray(tau_ext, dtype=np.float64)
+        # Friction from the torque the gears carry: the motor's (back-EMF included) less what
+        # accelerates the rotor's own inertia, which does not pass through the gears
+        # (``armature * acc``, ``acc = (tau_motor + tau_ext) / j``); at rest the load's.
         tau_now = tau_u - damping * w
-        friction = p.friction_on + p.friction_load * np.abs(tau_now)
+        tau_gear = (j_link * tau_now - p.armature * ext) / j
+        friction = p.friction_on + p.friction_load * np.abs(tau_gear)
         if not all_on:
             friction = np.where(enabled, friction, p.friction_limp)
         # Sliding, the gears lose friction_moving times that; while the motor brakes the
@@ -270,10 +335,9 @@ class ServoModel:
         sliding = np.where(tau_now * w < 0.0, p.friction_moving * p.friction_braking,
                            p.friction_moving)
         friction = np.where(w != 0.0, friction * sliding, friction)
-        j = p.armature + np.asarray(inertia, dtype=np.float64)
         c = damping + p.viscous
         # Semi-implicit: damping and Coulomb friction at the new speed.
-        w_star = w + dt / j * (tau_u + np.asarray(tau_ext, dtype=np.float64))
+        w_star = w + dt / j * (tau_u + ext)
         grip = dt / j * friction
         w_new = np.where(np.abs(w_star) <= grip, 0.0,
                          (w_star - np.sign(w_star) * grip) / (1.0 + dt * c / j))
@@ -282,3 +346,55 @@ class ServoModel:
         self.q = self.q + dt * w_new
         self.t += dt
         return w_new.copy()
+
+
+@dataclass(frozen=True)
+class HoldFigures:
+    """How a servo holds a static load, read off its model (see :func:`hold_figures`): it
+    settles ``sag * load`` short of the goal, give or take a direction-dependent band of
+    ``sag * (friction + friction_load * load)`` (short by more when it approached lifting
+    the load, by less when the load helped it there)."""
+
+    sag: float
+    """rad per N m of static load."""
+    friction: float
+    """N m: the band's part that does not grow with the load."""
+    friction_load: float
+    """N m per N m: the band's growth with the load."""
+    p_gain: float
+
+
+HOLD_LOADS = (0.6, 0.9, 1.2, 1.5, 1.75)
+"""Static loads (N m) :func:`hold_figures` holds: the bench's range, 0.2-0.6 of the STS3215's
+2.94 N m stall torque."""
+
+
+def hold_figures(params: ServoParams, p_gain: float | None = None,
+                 loads: tuple[float, ...] = HOLD_LOADS) -> HoldFigures:
+    """The model's static figures at P register ``p_gain`` (default the factory's): each of
+    ``loads`` (N m) held at a goal where it acts in full (a pendulum at 90 deg, link inertia
+    0.012 kg m2), approached slowly from 30 deg below (lifting it) and from 30 deg above (the
+    load helping); the centre of the two stops against the load is ``sag * load``, half their
+    distance the band, both fitted as straight lines in the load (least squares)."""
+    d = np.array(loads * 2, dtype=np.float64)
+    k = len(loads)
+    goal = math.pi / 2
+    start = np.concatenate([np.full(k, goal - math.radians(30.0)),
+                            np.full(k, goal + math.radians(30.0))])
+    p = params.p_gain if p_gain is None else p_gain
+    m = ServoModel(params, start, p_gain=p)
+    dt = 1.0 / 240.0
+    ramp = np.linspace(0.0, 1.0, 480)
+    for s in ramp * ramp * (3.0 - 2.0 * ramp):
+        m.command(start + (goal - start) * s)
+        m.step(dt, -d * np.sin(m.q), 0.012)
+    for _ in range(240):
+        m.step(dt, -d * np.sin(m.q), 0.012)
+    short = goal - m.q  # > 0: below the goal
+    centre = 0.5 * (short[:k] + short[k:])
+    band = 0.5 * (short[:k] - short[k:])
+    load = d[:k]
+    sag = float(load @ centre / (load @ load))
+    slope, intercept = np.polyfit(load, band, 1)
+    return HoldFigures(sag=sag, friction=max(0.0, float(intercept)) / sag,
+                       friction_load=max(0.0, float(slope)) / sag, p_gain=float(p))

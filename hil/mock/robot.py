@@ -186,7 +186,8 @@ class MockRobot:
         realised = ServoErrors.from_arrays(
             zero_offset=direction * np.array(offsets) * tick,
             backlash=loop.backlash, sag=loop.sag, friction=loop.friction,
-            torque_limit=loop.torque_limit, deadband=self._deadband * tick,
+            friction_load=loop.friction_load, torque_limit=loop.torque_limit,
+            deadband=self._deadband * tick,
             encoder_noise=self._noise * tick)
         world_realism = self.realism.with_servos(realised)
         f = self.faults

@@ -44,7 +44,7 @@ def make() -> Iterator[Any]:
 
 def _sag_after_a_lift(bus: ServoBus, goal: np.ndarray) -> np.ndarray:
     """Goal minus reading (rad) after a slow lift into ``goal`` (against gravity)."""
-    start = goal - np.array([0.0, -0.3, 0.0, 0.0])
+    start = goal - np.array([0.0, 0.3, 0.0, 0.0])
     bus.write_joint_positions(start)
     bus.transport.sleep(1.0)
     for s in np.linspace(0.0, 1.0, 40):
@@ -106,8 +106,10 @@ def test_the_load_register_reads_the_motor_torque(make: Any) -> None:
     _, _, tau = mock.present()
     with mock.world_lock:
         load = mock.world.gravity_load()
-    # At rest the motor holds the gravity load, to within its friction.
-    assert tau[1] == pytest.approx(load[1], abs=0.5 * load[1])
+    # At rest the motor holds the gravity load, to within its friction (which grows with the
+    # torque the gears carry).
+    assert tau[1] > 0.1
+    assert abs(tau[1] - load[1]) <= STS.friction_on + STS.friction_load * abs(tau[1]) + 0.02
 
 
 def test_bus_setup_writes_the_p_gain_and_the_run_metadata_reads_it() -> None:

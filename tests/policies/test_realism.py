@@ -25,7 +25,7 @@ from policies.realism import (
     resolve_realism,
 )
 from policies.robot import load_robot
-from policies.servo_model import load_servo_params
+from policies.servo_model import hold_figures, load_servo_params
 from policies.world import SimWorld
 
 ARM4 = load_robot("arm4")
@@ -40,10 +40,13 @@ def test_worn_draw_is_seeded_and_within_the_profile(model) -> None:  # type: ign
     a, b = Realism.draw(model, "worn", 3), Realism.draw(model, "worn", 3)
     assert a == b
     assert Realism.draw(model, "worn", 4) != a
-    # worn's loop is the identified STS3215: its sag at the factory P, its friction, no play.
-    servo = load_servo_params("sts3215")
+    # worn's loop is the identified STS3215: how it holds a load at the factory P (per N m
+    # of the servo's own torque, whatever the robot file rates the joint), no play.
+    hold = hold_figures(load_servo_params("sts3215"))
     assert a.servo_model == "sts3215"
-    np.testing.assert_allclose(a.servos.array("sag"), 1.0 / servo.stiffness())
+    np.testing.assert_allclose(a.servos.array("sag"), hold.sag)
+    np.testing.assert_allclose(a.servos.array("friction"), hold.friction)
+    np.testing.assert_allclose(a.servos.array("friction_load"), hold.friction_load)
     assert not any(a.servos.backlash)
     # The hand-derived magnitudes still bound the draws the loop does not replace.
     a = Realism.draw(model, replace(WORN, servo_model=None), 3)
@@ -86,16 +89,21 @@ def test_unknown_profiles_and_mismatched_arms_are_refused() -> None:
 
 def test_the_doubled_profile_draws_the_same_arm_twice_as_far_off() -> None:
     """``worn-x2`` is ``worn`` with every magnitude doubled: the same seed gives the same arm
-    with every departure twice as large (the torque limit, a rating, alike)."""
-    # worn-x2 doubles the hand-derived loop (an identified servo model cannot be scaled).
-    worn = Realism.draw(ARM4, replace(WORN, servo_model=None), 5)
+    with every departure twice as large (the torque limit, a rating, alike). Its loop is the
+    hand loop set from the STS3215 model's hold figures, the sag (so the band) doubled."""
+    worn = Realism.draw(ARM4, "worn", 5)
     doubled = Realism.draw(ARM4, "worn-x2", 5)
-    assert doubled.servo_model is None
-    for name in ("zero_offset", "backlash", "sag", "deadband", "encoder_noise"):
+    assert doubled.servo_model is None and worn.servo_model == "sts3215"
+    for name in ("zero_offset", "sag", "deadband", "encoder_noise"):
         assert np.allclose(doubled.servos.array(name), 2 * worn.servos.array(name)), name
-    assert np.allclose(doubled.servos.array("friction"), worn.servos.array("friction"))
-    assert np.allclose(doubled.servos.array("torque_limit"), worn.servos.array("torque_limit"))
+    for name in ("friction", "friction_load", "torque_limit", "backlash"):
+        assert np.allclose(doubled.servos.array(name), worn.servos.array(name)), name
     assert np.allclose(doubled.links.a, 2 * np.array(worn.links.a))
+    # The sag is the servo's, not a share of the robot file's rating.
+    weak = replace(ARM4, joints=tuple(replace(j, max_effort=0.5 * j.max_effort)
+                                      for j in ARM4.joints))
+    np.testing.assert_allclose(Realism.draw(weak, "worn-x2", 5).servos.array("sag"),
+                               doubled.servos.array("sag"))
 
 
 def test_true_model_changes_only_the_link_lengths() -> None:
@@ -167,6 +175,20 @@ def test_loop_sags_in_proportion_to_the_load() -> None:
     loop = _loop(sag=0.08)
     for load in (0.1, 0.4, -0.3):
         assert loop.link_targets([0.5], [load])[0] == pytest.approx(0.5 - 0.08 * load)
+
+
+def test_the_band_grows_with_the_load() -> None:
+    """Friction that grows with the load: lifting it the loop stops short by the sag and the
+    band, lowering it by the sag less the band, the band ``sag * (friction + friction_load *
+    load)``."""
+    sag, friction, growth = 0.03, 0.02, 0.6
+    for load in (0.5, 1.5):
+        band = sag * (friction + growth * load)
+        up = _loop(sag=sag, friction=friction, friction_load=growth)
+        assert up.link_targets([0.5], [load])[0] == pytest.approx(0.5 - sag * load - band)
+        down = _loop(sag=sag, friction=friction, friction_load=growth)
+        down.reset([1.0])
+        assert down.link_targets([0.5], [load])[0] == pytest.approx(0.5 - sag * load + band)
 
 
 def test_loop_stops_short_by_the_friction_band_on_the_side_it_came_from() -> None:
@@ -265,3 +287,31 @@ def test_env_worn_is_reproducible_and_differs_by_seed() -> None:
         runs.append((obs.tobytes(), info["true_pos_error"]))
         env.close()
     assert runs[0] == runs[1] and runs[0] != runs[2]
+
+
+@pytest.mark.parametrize("profile", ["worn", "worn-x2"])
+def test_a_one_joint_arm_sags_under_its_gravity_load(profile: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The load each joint carries comes from the simulator's inverse dynamics for every
+    chain, a one-joint robot too (it once read 0 N m there, so nothing sagged): lifted into
+    its horizontal pose, the link settles short by about the servo's sag times its load, the
+    band on top (``worn``: the servo model; ``worn-x2``: the hand loop at twice the sag)."""
+    from tests.policies.test_world_gravity import PENDULUM
+
+    path = tmp_path / "pendulum.yaml"
+    path.write_text(PENDULUM, encoding="utf-8")
+    model = load_robot(str(path))
+    realism = Realism.draw(model, profile, 0).only("loop")
+    hold = hold_figures(load_servo_params("sts3215"))
+    with SimWorld(model, realism=realism) as world:
+        world.reset_joints([-0.4])
+        for g in np.linspace(-0.4, 0.0, 240):
+            world.set_joint_targets([g])
+            world.step(1)
+        world.step(360)
+        load = float(world.gravity_load()[0])
+        short = -float(world.joint_state()[0][0])
+    sag = realism.servos.sag[0]
+    assert load > 0.05
+    assert sag == pytest.approx(hold.sag * (2.0 if profile == "worn-x2" else 1.0))
+    band = sag * (hold.friction + hold.friction_load * load)
+    assert short == pytest.approx(sag * load + band, rel=0.35, abs=STS3215_TICK)

@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 
 from policies.servo_model import (
+    KNEE_MAX,
     ServoModel,
     ServoModelError,
     ServoParams,
+    hold_figures,
     load_servo_params,
 )
 
@@ -26,7 +28,8 @@ PARAMS = ServoParams(
     name="test", ticks_per_rev=4096, duty_per_p_tick=2.5e-4, stall_torque=6.0,
     no_load_speed=5.0, armature=0.02, friction_on=0.02, friction_load=0.3,
     friction_limp=0.1, viscous=0.03, friction_moving=1.0, brake=0.6, duty_lag_s=0.002,
-    friction_braking=1.0,
+    friction_braking=1.0, torque_max=20.0, torque_knee=4.0, startup_duty=0.0,
+    duty_knee=KNEE_MAX, sense_delay_s=0.0,
     delay_s=0.0375, deadband_ticks=1.0, p_gain=32)
 INERTIA = 0.012  # kg m2: the bench's 0.97 N m pendulum
 
@@ -125,6 +128,34 @@ def test_a_step_overshoots_at_high_p_and_not_at_low_p() -> None:
     assert overshoot(8) < 0.5
 
 
+def test_the_current_limit_makes_a_heavy_load_sag_more_than_in_proportion() -> None:
+    """Held against a load near ``torque_max`` the motor's torque rounds off: the sag grows
+    faster than the load (the bench: 1.32 deg at 0.54 N m, 4.66 at 1.75 N m, P 32)."""
+    limited = dataclasses.replace(PARAMS, torque_max=1.5)
+
+    def sag(params: ServoParams, d: float) -> float:
+        m = ServoModel(params, [0.0])
+        s = np.linspace(0.0, 1.0, 720)
+        for g in 60.0 * s * s * (3.0 - 2.0 * s):
+            m.command([math.radians(g)])
+            m.step(DT, -d * np.sin(m.q), INERTIA)
+        run(m, 1.5, d)
+        return math.radians(60.0) - float(m.q[0])
+
+    light, heavy = sag(limited, 0.3), sag(limited, 1.2)
+    assert heavy > 1.25 * 4.0 * light
+    # Far below the limit the sag stays proportional.
+    assert sag(PARAMS, 1.2) == pytest.approx(4.0 * sag(PARAMS, 0.3), rel=0.2)
+
+
+def test_hold_figures_read_the_sag_and_the_growing_band_off_the_model() -> None:
+    h32, h16 = hold_figures(PARAMS, 32), hold_figures(PARAMS, 16)
+    assert h16.sag == pytest.approx(2.0 * h32.sag, rel=0.1)
+    # The band grows with the load as the model's friction does with the gears' torque.
+    assert h32.friction_load == pytest.approx(PARAMS.friction_load, abs=0.15)
+    assert hold_figures(dataclasses.replace(PARAMS, friction_load=0.0)).friction_load < 0.05
+
+
 def test_the_registers_are_per_servo_and_broadcast() -> None:
     m = ServoModel(PARAMS, [0.0, 0.0], p_gain=[32, 16])
     np.testing.assert_array_equal(m.p_gain, [32.0, 16.0])
@@ -144,9 +175,22 @@ def test_the_shipped_sts3215_parameters_load() -> None:
     assert 0.4 < math.radians(1.0) * p.stiffness(32) < 1.5
 
 
+def test_the_shipped_sts3215_holds_a_load_as_the_bench_did() -> None:
+    """The bench at P 32: the two stops centre 1.48 deg per N m short (error x P constant,
+    so twice that at P 16) and lie +-0.95 deg per N m about it."""
+    p = load_servo_params("sts3215")
+    h32, h16 = hold_figures(p, 32), hold_figures(p, 16)
+    assert 1.0 < math.degrees(h32.sag) < 2.0
+    assert h16.sag == pytest.approx(2.0 * h32.sag, rel=0.15)
+    band = math.degrees(h32.sag * h32.friction_load)  # deg per N m
+    assert 0.3 < band < 1.3
+
+
 def test_bad_parameters_are_refused_by_name() -> None:
     with pytest.raises(ServoModelError, match="armature"):
         dataclasses.replace(PARAMS, armature=-1.0)
+    with pytest.raises(ServoModelError, match="duty_knee"):
+        dataclasses.replace(PARAMS, duty_knee=KNEE_MAX + 1.0)
     with pytest.raises(ServoModelError, match="unknown field"):
         ServoParams.from_dict({**PARAMS.as_dict(), "kp": 1})
     with pytest.raises(ServoModelError, match="no servo parameters"):
