@@ -20,9 +20,11 @@ measured), and the runner's :class:`hil.tracker.ToolTracker` locating the block
 (:func:`calibration.localize.locate_block`) and the tool marker
 (:class:`calibration.marker.ToolObserver`, searching near the pose the frame was rendered at)
 in every frame beside the loop, with the shipped calibration, the runner reading the newest
-result at the end of every step as ``fkdrl run --camera`` does. Reported besides: frames
-located per second and the median cost of locating both in one frame (CPU of the tracker's
-thread, and wall time), and the machine's load average when the rate's runs began.
+result at the end of every step as ``fkdrl run --camera`` does; once for each
+``--observe-in`` (``thread``: a thread of this process; ``process``: a child process, whose
+Python never holds the loop's interpreter lock). Reported besides: frames located per second
+and the median cost of locating both in one frame (CPU of the locating thread, and wall time
+from the frame to the result), and the machine's load average when the rate's runs began.
 
 The policy is the shipped one (``policies/shipped/<robot>.onnx``). Nothing is asserted; the
 numbers depend on the machine and its load (the mock's physics thread shares the CPU).
@@ -31,6 +33,7 @@ numbers depend on the machine and its load (the mock's physics thread shares the
 from __future__ import annotations
 
 import argparse
+import hashlib
 import logging
 import os
 import statistics
@@ -81,25 +84,47 @@ def render_frames(model: Any, count: int, seed: int) -> list[tuple[np.ndarray, n
     return out
 
 
+def _fingerprint(image: np.ndarray) -> bytes:
+    return hashlib.blake2b(np.ascontiguousarray(image[::16, ::16]).tobytes(),
+                           digest_size=16).digest()
+
+
+class _FramePoseObserver:
+    """The tool marker searched near the pose the frame was rendered at (the runner would
+    search near its newest reading, which these cycled frames do not show); picklable, for
+    ``--observe-in process``."""
+
+    def __init__(self, marker: Any, poses: dict[bytes, np.ndarray]) -> None:
+        self.marker, self.poses = marker, poses
+
+    def __call__(self, image: np.ndarray, expected: Any) -> Any:
+        return self.marker(image, self.poses[_fingerprint(image)])
+
+
 class _Sensor:
     """The camera as a sensor: a free-running camera over ``frames`` and what locates the
     block and the marker in them (the marker searched near the pose the frame shows)."""
 
     def __init__(self, model: Any, frames: list[tuple[np.ndarray, np.ndarray]], fps: float,
                  cal: Any) -> None:
-        from calibration.localize import locate_block
+        from calibration.localize import BlockLocator
         from calibration.marker import ToolObserver
-        from hil.camera import CallableSource, ThreadedCamera
         from policies.kinematics import fk
 
         self.frames = frames
         self._k = 0
-        pose = {id(image): fk(model, q) for image, q in frames}
+        poses = {_fingerprint(image): fk(model, q) for image, q in frames}
         marker = ToolObserver(cal.require_marker(), cal.camera, cal.T_base_cam)
-        self.camera = ThreadedCamera(CallableSource(self._read), fps=fps, max_age=1.0,
-                                     name="bench camera")
-        self.locator = lambda image: locate_block(image, cal, model)
-        self.observer = lambda image, expected: marker(image, pose[id(image)])
+        self.fps = fps
+        self.locator = BlockLocator(cal, model)
+        self.observer = _FramePoseObserver(marker, poses)
+
+    def camera(self) -> Any:
+        """A new camera (a stopped one does not start again)."""
+        from hil.camera import CallableSource, ThreadedCamera
+
+        return ThreadedCamera(CallableSource(self._read), fps=self.fps, max_age=1.0,
+                              name="bench camera")
 
     def _read(self) -> np.ndarray:
         image = self.frames[self._k % len(self.frames)][0]
@@ -108,18 +133,20 @@ class _Sensor:
 
 
 def run_rate(policy: OnnxPolicy, rate: float, episodes: int, seed: int,
-             sensor: _Sensor | None = None) -> dict[str, float]:
+             sensor: _Sensor | None = None, observe_in: str = "thread") -> dict[str, float]:
     model = policy.model
     mock = MockRobot(model, "feetech", realtime=True, timing=True, baud=BAUD, seed=seed)
     bus = open_bus(mock.url, "feetech", model, config=BusConfig(baudrate=BAUD))
     rng = np.random.default_rng(seed)
-    camera = sensor.camera.start() if sensor is not None else None
+    camera = sensor.camera().start() if sensor is not None else None
     runner = None
     try:
         with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
             rec = RunRecorder(Path(tmp) / "run", model.n_joints, {"bench": True}, video=False)
             runner = PolicyRunner(
-                bus, model, policy, config=RunnerConfig(rate_hz=rate), recorder=rec,
+                bus, model, policy,
+                config=RunnerConfig(rate_hz=rate, observe_in=observe_in),  # type: ignore[arg-type]
+                recorder=rec,
                 camera=camera, locator=None if sensor is None else sensor.locator,
                 observer=None if sensor is None else sensor.observer)
             runner.connect()
@@ -180,6 +207,9 @@ def main() -> None:
     ap.add_argument("--camera", action="store_true",
                     help="each rate also with the camera observing every frame (see above)")
     ap.add_argument("--fps", type=float, default=30.0, help="the camera's rate with --camera")
+    ap.add_argument("--observe-in", default="thread,process",
+                    help="with --camera, where the frames are located (runner.observe_in), "
+                         "comma-separated: thread, process")
     ap.add_argument("--frames", type=int, default=12,
                     help="distinct rendered frames the camera cycles through with --camera")
     args = ap.parse_args()
@@ -201,28 +231,31 @@ def main() -> None:
     print(f"policy runner loop: {model.name}, {path.name}, mock robot in real time, feetech "
           f"at {BAUD} baud with modelled byte timing; medians of {args.repeats} runs of "
           f"{args.episodes} episodes")
-    header = (f"{'requested':>9s} {'camera':>6s} {'achieved':>9s} {'jitter p50':>10s} "
+    header = (f"{'requested':>9s} {'camera':>14s} {'achieved':>9s} {'jitter p50':>10s} "
               f"{'p99':>7s} {'overruns':>8s} {'ticks':>6s} "
               + " ".join(f"{p:>9s}" for p in PHASES) + f" {'load':>5s}")
     print(header)
-    print(f"{'Hz':>9s} {'':>6s} {'Hz':>9s} {'ms':>10s} {'ms':>7s} {'':>8s} {'':>6s} "
+    print(f"{'Hz':>9s} {'':>14s} {'Hz':>9s} {'ms':>10s} {'ms':>7s} {'':>8s} {'':>6s} "
           + " ".join(f"{'ms':>9s}" for _ in PHASES))
     located = []
     for rate in (float(r) for r in args.rates.split(",")):
-        for cam in ((None, sensor) if sensor is not None else (None,)):
+        modes = [("none", None)] + ([(where, sensor) for where in args.observe_in.split(",")]
+                                    if sensor is not None else [])
+        for where, cam in modes:
             load = os.getloadavg()[0]
-            runs = [run_rate(policy, rate, args.episodes, seed, cam)
+            runs = [run_rate(policy, rate, args.episodes, seed, cam, where if cam else "thread")
                     for seed in range(args.repeats)]
             med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-            label = f"{args.fps:g} fps" if cam is not None else "none"
-            print(f"{rate:9.0f} {label:>6s} "
+            label = f"{args.fps:g} fps {where}" if cam is not None else "none"
+            print(f"{rate:9.0f} {label:>14s} "
                   f"{med['achieved_hz']:9.1f} {med['jitter_p50_ms']:10.3f} "
                   f"{med['jitter_p99_ms']:7.3f} {med['overruns']:8.0f} {med['ticks']:6.0f} "
                   + " ".join(f"{med[f'{p}_ms']:9.3f}" for p in PHASES) + f" {load:5.1f}")
             if cam is not None:
-                located.append((rate, med))
-    for rate, med in located:
-        print(f"camera at {rate:.0f} Hz: {med['located_fps']:.1f} frames/s located of "
+                located.append((rate, where, med))
+    for rate, where, med in located:
+        print(f"camera at {rate:.0f} Hz, located in a {where}: {med['located_fps']:.1f} "
+              f"frames/s of "
               f"{args.fps:g}; block and marker per 640x480 frame, median "
               f"{med['locate_cpu_ms']:.2f} ms CPU, {med['locate_wall_ms']:.2f} ms wall "
               "(one OpenCV thread)")

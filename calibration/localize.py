@@ -419,6 +419,20 @@ def _regions(mask: npt.NDArray[np.uint8]) -> tuple[
     return int(n), (x, y, labels), boxes, centres
 
 
+@dataclass(frozen=True)
+class BlockLocator:
+    """:func:`locate_block` with its calibration (or camera and ``T_base_cam``) and robot
+    bound: ``locate(image) -> BlockDetection``, the runner's locator; picklable, so it can run
+    in another process (:class:`hil.tracker.ProcessTracker`)."""
+
+    calibration: Any
+    model: RobotModel
+    T_base_cam: Any = None
+
+    def __call__(self, image_bgr: npt.NDArray[np.uint8]) -> BlockDetection:
+        return locate_block(image_bgr, self.calibration, self.model, self.T_base_cam)
+
+
 def _hull_of(cam: CameraIntrinsics, T: FloatArray, xy: FloatArray, z: float,
              size: float) -> npt.NDArray[np.float32]:
     uv = project_points(cam, T, _cube_corners(xy, z, 0.0, size))

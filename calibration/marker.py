@@ -400,6 +400,12 @@ class ToolObserver:
         self.detector = MarkerDetector(marker)
         self._T_marker_tool = invert_transform(marker.T_tool_marker)
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled by its settings (OpenCV's detector cannot be): an observer sent to another
+        # process builds its detector there (hil.tracker.ProcessTracker).
+        return (ToolObserver, (self.marker, self.cam, self.T_base_cam, self.limits,
+                               self.roi_margin_px))
+
     def __call__(self, image: npt.NDArray[np.uint8], expected: npt.ArrayLike | None = None
                  ) -> tuple[ToolObservation | None, str]:
         roi = None

@@ -94,7 +94,7 @@ from hil.joint_map import JointMap
 from hil.recorder import RunRecorder
 from hil.safety import Flag, SafetyConfig, SafetyError, SafetyFilter, check_measured_pose
 from hil.timing import Clock, PhaseTimer, RateScheduler, Sleep
-from hil.tracker import ToolTracker, Tracked
+from hil.tracker import ProcessTracker, ToolTracker, Tracked
 from policies.closed_loop import CORRECTIONS, Correction, correct, measured_pose
 from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED
 from policies.ik import solve_ik
@@ -240,6 +240,9 @@ Observer = Callable[[npt.NDArray[np.uint8], FloatArray | None],
 see :class:`calibration.marker.ToolObserver`."""
 
 JUDGES = ("fk", "camera")
+OBSERVE_IN = ("thread", "process", "tick")
+"""Where the camera's frames are located: beside the loop on a thread, in a process of their
+own, or in the control tick (:attr:`RunnerConfig.observe_in`)."""
 
 MAX_BUS_FAILURES = 100
 """Most consecutive failed bus calls of one operation :attr:`RunnerConfig.max_bus_failures` may
@@ -308,7 +311,9 @@ class RunnerConfig:
     the episode's target and each observation are then the tracker's results on a frame
     captured after they were asked for) or ``"tick"`` (the marker in the camera phase of the
     tick that gets the frame, which then overruns; the block in the control thread before
-    the episode). A camera on a simulated clock (:class:`hil.camera.LockstepCamera`) is
+    the episode); ``"process"``: as ``"thread"``, the localization in a child process
+    (:class:`hil.tracker.ProcessTracker`, for an observer and locator that can be pickled),
+    so that it never holds the loop's interpreter lock. A camera on a simulated clock (:class:`hil.camera.LockstepCamera`) is
     always read as ``"tick"``: in lock-step, a thread beside the loop would see the world at
     a moment set by the machine's speed.
     """
@@ -334,7 +339,7 @@ class RunnerConfig:
     judge: Literal["fk", "camera"] = "fk"
     observe_timeout: float = 1.0
     correction: Literal["none", "dls"] = "none"
-    observe_in: Literal["thread", "tick"] = "thread"
+    observe_in: Literal["thread", "process", "tick"] = "thread"
 
     # Every number within a stated range: a limit past its end is no limit (a million bus
     # failures, an hour to go home) and a run configured so would never stop on its own.
@@ -360,7 +365,7 @@ class RunnerConfig:
         "judge": Choice(JUDGES),
         "observe_timeout": Number(gt=0, le=60),
         "correction": Choice(CORRECTIONS),
-        "observe_in": Choice(("thread", "tick")),
+        "observe_in": Choice(OBSERVE_IN),
     }
 
     def __post_init__(self) -> None:
@@ -491,14 +496,18 @@ class PolicyRunner:
         # and located in this thread, so that the simulated moment of each is the clock's
         # alone, not the machine's speed.
         if camera is not None and not camera.synchronous and \
-                self.config.observe_in == "thread" and (observer or locator) is not None:
+                self.config.observe_in != "tick" and (observer or locator) is not None:
             from policies.kinematics import transform_from_pose
 
             def expected() -> FloatArray | None:
                 q = self.q_measured  # replaced, never changed in place: safe to read here
                 return None if q is None else transform_from_pose(self.task.tool_pose(q))
 
-            self.tracker = ToolTracker(camera, observer, expected, locator=locator)
+            kind = ProcessTracker if self.config.observe_in == "process" else ToolTracker
+            try:
+                self.tracker = kind(camera, observer, expected, locator=locator)
+            except ValueError as err:
+                raise RunnerError(f"observe_in 'process': {err}") from err
         self.observations_seen = 0
         self._unobserved = 0
         self._consecutive_failures: dict[str, int] = {}

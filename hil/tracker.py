@@ -141,8 +141,8 @@ class ToolTracker:
         failed = self._error
         if failed is not None:
             stage, err = failed
-            raise RuntimeError(f"{self.name}: the {stage} failed: "
-                               f"{type(err).__name__}: {err}") from err
+            what = str(err) if isinstance(err, _ChildError) else f"{type(err).__name__}: {err}"
+            raise RuntimeError(f"{self.name}: the {stage} failed: {what}") from err
 
     def newest(self) -> Tracked | None:
         """The newest result, however old (``None``: none yet); raises what the observer or
@@ -166,3 +166,138 @@ class ToolTracker:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+
+
+class _ChildError(Exception):
+    """What the localization process raised, as ``"Type: message"`` (the exception itself
+    stays there)."""
+
+
+class ProcessTracker(ToolTracker):
+    """A :class:`ToolTracker` whose localization runs in a child process, so that its Python
+    never holds this process's interpreter lock (``runner.observe_in: process``).
+
+    A feeder thread here hands each new frame to the child (the image through a pipe, about
+    1 MB at 640x480, written by the OS with the lock released) with the expected tool pose,
+    and publishes the child's answer in the same one-slot mailbox. ``observer`` and
+    ``locator`` are sent to the child, so they must be picklable
+    (:class:`calibration.marker.ToolObserver`, :class:`calibration.localize.BlockLocator`);
+    what they return is sent back. The child is started with ``spawn`` (this process has
+    threads) and takes a few seconds to import OpenCV and numpy: :meth:`start` waits for it.
+    """
+
+    def __init__(self, camera: Camera, observer: Observer | None,
+                 expected: Callable[[], Any], name: str = "tool tracker", *,
+                 locator: Locator | None = None) -> None:
+        super().__init__(camera, observer, expected, name, locator=locator)
+        import pickle
+
+        try:
+            self._payload = pickle.dumps((observer, locator))
+        except Exception as err:
+            raise ValueError(f"a tracker in a process needs a picklable observer and locator "
+                             f"(calibration.marker.ToolObserver, calibration.localize."
+                             f"BlockLocator): {type(err).__name__}: {err}") from err
+        self._proc: Any = None
+        self._conn: Any = None
+
+    def start(self) -> ProcessTracker:
+        if self._thread is not None:
+            return self
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_locate_worker, args=(child, self._payload),
+                                 name=f"fkdrl-{self.name.replace(' ', '-')}", daemon=True)
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(120.0) or self._conn.recv() != "ready":
+            self._close_child()
+            raise RuntimeError(f"{self.name}: the localization process did not start")
+        return super().start()  # type: ignore[return-value]
+
+    def _run(self) -> None:
+        seq = -1
+        conn = self._conn
+        try:
+            while not self._stop.is_set():
+                try:
+                    frame = self.camera.next_frame(seq, 0.05)
+                except CameraError:
+                    return
+                if frame is None or frame.seq <= seq:
+                    if self.camera.stopped:
+                        return
+                    continue
+                seq = frame.seq
+                image = np.ascontiguousarray(frame.image)
+                t0 = time.perf_counter()
+                conn.send((image.shape, str(image.dtype), self.expected()))
+                conn.send_bytes(image.reshape(-1).data)
+                answer = conn.recv()
+                if answer[0] == "error":
+                    self._error = (answer[1], _ChildError(answer[2]))
+                    return
+                _, obs, why, det, cpu = answer
+                self._latest = Tracked(frame, obs, why, cpu, det, time.perf_counter() - t0)
+                self.frames += 1
+                self.seconds.append(cpu)
+                self.wall_seconds.append(time.perf_counter() - t0)
+        except (EOFError, OSError) as err:  # the child died
+            if not self._stop.is_set():
+                self._error = ("localization process", err)
+
+    def _close_child(self) -> None:
+        import contextlib
+
+        if self._conn is not None:
+            with contextlib.suppress(OSError, EOFError, BrokenPipeError):
+                self._conn.send(None)
+        if self._proc is not None:
+            self._proc.join(timeout=5.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=5.0)
+            self._proc = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def stop(self) -> None:
+        super().stop()
+        self._close_child()
+
+
+def _locate_worker(conn: Any, payload: bytes) -> None:
+    """The child of :class:`ProcessTracker`: locate each frame it is sent, answer with
+    ``("ok", observation, why, detection, cpu s)`` or ``("error", stage, text)``."""
+    import pickle
+
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)  # one core, as the thread tracker's OpenCV calls get
+    except ImportError:
+        pass
+    observer, locator = pickle.loads(payload)
+    conn.send("ready")
+    try:
+        while True:
+            header = conn.recv()
+            if header is None:
+                return
+            shape, dtype, expected = header
+            image = np.frombuffer(conn.recv_bytes(), dtype=np.dtype(dtype)).reshape(shape)
+            c0 = time.thread_time()
+            stage = "observer"
+            try:
+                obs, why = (None, "") if observer is None else observer(image, expected)
+                stage = "locator"
+                det = None if locator is None else locator(image)
+            except Exception as err:
+                conn.send(("error", stage, f"{type(err).__name__}: {err}"))
+                return
+            conn.send(("ok", obs, why, det, time.thread_time() - c0))
+    except (EOFError, OSError):
+        return  # the parent went away
