@@ -700,7 +700,8 @@ def train(cfg: TrainConfig, run_dir: Path, *, steps: int | None = None,
             changed = sorted(k for k, v in cfg.to_dict().items() if saved.to_dict().get(k) != v)
             raise TrainError(f"--resume: configuration differs from {run_dir}/config.json in "
                              f"{changed}; resume with the original arguments")
-        if not (run_dir / "checkpoint.pt").is_file():
+        if not any((run_dir / n).is_file() for n in ("checkpoint.pt", "checkpoint.pt.tmp")):
+            # (.tmp: the first save, killed between its renames; the load finishes it)
             raise TrainError(f"--resume: {run_dir} has no checkpoint.pt")
     run_dir.mkdir(parents=True, exist_ok=True)
     model = load_run_robot(run_dir, cfg)
