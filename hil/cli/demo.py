@@ -152,6 +152,8 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
     """The demo end to end; returns the summary and the exit status. ``arm``: the robot the
     mock is built from (default ``args.robot``), when the runner is given a corrected robot
     file of the same arm."""
+    import pybullet  # noqa: F401  (the mock's physics: a missing sim extra before anything is written)
+
     from hil.app.session import REFUSED, STOPPED, SessionError
     from hil.runner import stop_on_signals
 
