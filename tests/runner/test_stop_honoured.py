@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -281,5 +282,10 @@ def test_fkdrl_train_learning_takes_sigterm_as_ctrl_c(tmp_path: Path) -> None:
                 proc.kill()
                 proc.wait()
         results[sig.name] = (proc.returncode, err)
-    assert results["SIGINT"] == (130, "fkdrl: interrupted\n")
-    assert results["SIGTERM"] == (143, "fkdrl: interrupted (SIGTERM)\n")
+    # One line each: the stop, the checkpoint kept, and how to finish the run.
+    for name, code in (("SIGINT", 130), ("SIGTERM", 143)):
+        got, err = results[name]
+        assert got == code, (name, err)
+        assert re.fullmatch(rf"fkdrl: interrupted \({name}\): checkpoint saved at \d+ episodes, "
+                            r"\d+ steps; the same command with --resume --whole-run finishes "
+                            r"the run\n", err), err
