@@ -110,6 +110,7 @@ class ToolTracker:
         return self._thread is not None
 
     def _run(self) -> None:
+        _yield_to_the_loop()
         seq = -1
         while not self._stop.is_set():
             try:
@@ -168,6 +169,25 @@ class ToolTracker:
             self._thread = None
 
 
+NICE = 10
+"""How much lower the localization's scheduling priority is than the control loop's (the
+thread's or process's nice value is raised by this much): where the CPUs are short, the
+loop gets them first and the camera loses frames, not the arm its ticks."""
+
+
+def _yield_to_the_loop() -> None:
+    """Raise the calling thread's nice value by :data:`NICE` (Linux schedules threads
+    one by one, so this is the tracker's thread only, or the child process's only thread).
+    Where that is not possible (another OS) it stays as it is."""
+    import os
+
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + NICE)
+    except (AttributeError, OSError):
+        pass
+
+
 class _ChildError(Exception):
     """What the localization process raised, as ``"Type: message"`` (the exception itself
     stays there)."""
@@ -218,6 +238,7 @@ class ProcessTracker(ToolTracker):
         return super().start()  # type: ignore[return-value]
 
     def _run(self) -> None:
+        _yield_to_the_loop()
         seq = -1
         conn = self._conn
         try:
@@ -280,6 +301,7 @@ def _locate_worker(conn: Any, payload: bytes) -> None:
         cv2.setNumThreads(1)  # one core, as the thread tracker's OpenCV calls get
     except ImportError:
         pass
+    _yield_to_the_loop()
     observer, locator = pickle.loads(payload)
     conn.send("ready")
     try:

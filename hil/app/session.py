@@ -169,12 +169,9 @@ def _observer(calib: Any, judge: str) -> Any:
 
 
 def _locator(calib: Any, model: RobotModel) -> Callable[[Any], Any]:
-    from calibration.localize import locate_block
+    from calibration.localize import BlockLocator
 
-    def locate(image: Any) -> Any:
-        return locate_block(image, calib, model)
-
-    return locate
+    return BlockLocator(calib, model)  # picklable: runner.observe_in process sends it away
 
 
 def _run_config(path: Path | None) -> Any:

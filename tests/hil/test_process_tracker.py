@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from hil.camera import CallableSource, ThreadedCamera
-from hil.tracker import ProcessTracker
+from hil.tracker import NICE, ProcessTracker
 
 WAIT_S = 120.0
 """Generous: the child imports numpy and OpenCV first, seconds on a loaded machine."""
@@ -28,11 +28,13 @@ class _Found:
     number: int
     pid: int
     checksum: int
+    nice: int
 
 
 class _Locate:
     def __call__(self, image: np.ndarray) -> _Found:
-        return _Found(int(image[0, 0, 0]), os.getpid(), int(image.astype(np.int64).sum()))
+        return _Found(int(image[0, 0, 0]), os.getpid(), int(image.astype(np.int64).sum()),
+                      os.getpriority(os.PRIO_PROCESS, 0))
 
 
 class _Observe:
@@ -81,6 +83,8 @@ def test_frames_are_located_in_another_process() -> None:
     for tracked in (first, later):
         found = tracked.detection
         assert found.pid != os.getpid()
+        # The loop first: the child's nice value is above this process's.
+        assert found.nice == min(os.getpriority(os.PRIO_PROCESS, 0) + NICE, 19)
         assert found.number == tracked.frame.seq % 256  # the frame it was handed, whole
         assert found.checksum == int(tracked.frame.image.astype(np.int64).sum())
         assert tracked.observation is None and tracked.reason == "not seen near the FK pose"
