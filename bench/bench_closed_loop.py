@@ -13,6 +13,15 @@ when it holds them already, so an interrupted run continues where it stopped.
 The table at the end gives, per robot, profile, correction and judge, the true success over
 every episode of its cells, the median steps of every episode and of the successful ones,
 and the median true position error at the end.
+
+``--fk-model`` runs the comparison with the learnt corrections instead, in the randomised-arm
+FK model (:mod:`policies.envs.closed_loop_env`, :mod:`policies.closed_loop_train`), since the
+runner does not load a learnt head: it trains the ``learnt`` and ``actor-residual`` heads (or
+loads them from ``--heads``), then steps ``none``, ``dls`` and both on the arms drawn at the
+realism seeds (factor 1 for ``worn``, 2 for ``worn-x2``; training drew its arms from another
+stream), ``--placements`` targets each, judged by the camera, success the true pose's:
+
+    python bench/bench_closed_loop.py --fk-model --robots arm4 --out bench/results/closed_loop_fk.jsonl
 """
 
 from __future__ import annotations
@@ -74,18 +83,80 @@ def table(cells: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def fk_model_cells(robot: str, profile: str, seeds: list[int], modes: list[str],
+                   placements: int, block_seed: int, heads: Path, iterations: int,
+                   done: set[tuple[str, str, int, str]]) -> list[dict[str, Any]]:
+    """The ``--fk-model`` comparison of one robot and profile (module docstring)."""
+    from policies.closed_loop_train import (
+        TrainConfig,
+        load_head,
+        rollout,
+        save_head,
+        shipped_actor,
+        train_head,
+    )
+    from policies.envs.closed_loop_env import draw_arms
+    from policies.robot import load_robot
+    from policies.task import ReachTask
+
+    model = load_robot(robot)
+    task = ReachTask(model)
+    actor = shipped_actor(model)
+    factor = {"worn": 1.0, "worn-x2": 2.0}[profile]
+    out = []
+    for mode in modes:
+        head = None
+        if mode in ("learnt", "actor-residual"):
+            path = heads / f"{robot}-{mode}.pt"
+            if path.is_file():
+                head, _ = load_head(path, model)
+            else:
+                heads.mkdir(parents=True, exist_ok=True)
+                t0 = time.monotonic()
+                head, _ = train_head(model, actor, mode, TrainConfig(iterations=iterations,
+                                                                     batch=128))
+                save_head(path, head, model, mode, TrainConfig(iterations=iterations, batch=128))
+                print(f"trained {path} in {time.monotonic() - t0:.0f} s", flush=True)
+        for seed in seeds:
+            if (robot, profile, seed, mode) in done:
+                continue
+            arms = draw_arms(model, np.random.default_rng(seed), 1, factor)
+            rng = np.random.default_rng(block_seed)
+            goal = task.sample_targets(rng, placements)
+            q0 = task.sample_start(rng, placements)
+            r = rollout(model, task, actor, arms.take(np.zeros(placements, dtype=int)), goal,
+                        q0, mode, np.random.default_rng([seed, block_seed]),
+                        task.config.max_steps, head)
+            out.append({"robot": robot, "profile": profile, "seed": seed, "correction": mode,
+                        "judge": "camera", "world": "fk-model", "episodes": placements,
+                        "exit": 0, "seconds": 0.0, "steps": r.steps.tolist(),
+                        "true_success": r.true_success.tolist(),
+                        "true_pos_mm": np.round(r.true_pos * 1e3, 2).tolist()})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--robots", nargs="+", default=["arm4", "so101", "arm7"])
     p.add_argument("--profiles", nargs="+", default=["worn", "worn-x2"])
     p.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
-    p.add_argument("--corrections", nargs="+", default=["none", "dls"])
+    p.add_argument("--corrections", nargs="+", default=None,
+                   help="default: none dls (with --fk-model: none dls learnt actor-residual)")
     p.add_argument("--judges", nargs="+", default=["camera"])
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--block-seed", type=int, default=23)
     p.add_argument("--out", type=Path, default=Path("bench/results/closed_loop.jsonl"))
     p.add_argument("--table-only", action="store_true", help="print the table of --out")
+    p.add_argument("--fk-model", action="store_true",
+                   help="compare none, dls and the learnt heads in the randomised-arm FK model")
+    p.add_argument("--placements", type=int, default=50, help="--fk-model: targets per arm")
+    p.add_argument("--heads", type=Path, default=Path("runs/closed_loop"),
+                   help="--fk-model: where the trained heads are kept (trained if absent)")
+    p.add_argument("--iterations", type=int, default=200, help="--fk-model: training batches")
     args = p.parse_args(argv)
+    if args.fk_model:
+        return fk_main(args)
+    args.corrections = args.corrections or ["none", "dls"]
     cells: list[dict[str, Any]] = []
     if args.out.is_file():
         cells = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]
@@ -118,6 +189,32 @@ def main(argv: list[str] | None = None) -> int:
     for c in short:
         print(f"  ended early: {c['robot']} {c['profile']} seed {c['seed']} {c['correction']} "
               f"{c['judge']}: {c['episodes']} of {args.episodes} episodes, exit {c['exit']}")
+    return 0
+
+
+def fk_main(args: argparse.Namespace) -> int:
+    from policies.closed_loop_train import MODES
+
+    modes = list(args.corrections or MODES)
+    cells: list[dict[str, Any]] = []
+    if args.out.is_file():
+        cells = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]
+    done = {(c["robot"], c["profile"], c["seed"], c["correction"]) for c in cells
+            if c["episodes"] == args.placements}
+    if not args.table_only:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        for robot in args.robots:
+            for profile in args.profiles:
+                new = fk_model_cells(robot, profile, args.seeds, modes, args.placements,
+                                     args.block_seed, args.heads, args.iterations, done)
+                with args.out.open("a", encoding="utf-8") as fh:
+                    for cell in new:
+                        fh.write(json.dumps(cell) + "\n")
+                cells += new
+    chosen = [c for c in cells if c["robot"] in args.robots and c["profile"] in args.profiles
+              and c["correction"] in modes and c["seed"] in args.seeds
+              and c["episodes"] == args.placements]
+    print(table(chosen))
     return 0
 
 

@@ -116,3 +116,34 @@ def correct(model: RobotModel, correction: Correction, command: npt.ArrayLike,
     step = np.linalg.solve(J.T @ J + correction.damping * np.eye(q.shape[-1]), J.T @ r)
     step = np.clip(correction.gain * step, -correction.max_step, correction.max_step)
     return np.clip(c + step, model.lower, model.upper)
+
+
+def measured_poses(model: RobotModel, q_meas: npt.ArrayLike, observed: npt.ArrayLike,
+                   gate: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """:func:`measured_pose` over a batch: ``q_meas`` ``(B, n)``, ``observed`` ``(B, 6)`` (a
+    row of NaN positions where the camera did not see the tool); the poses ``(B, 6)`` and
+    where each is the camera's ``(B,)``."""
+    p_fk = pose_from_transform(fk(model, np.asarray(q_meas, dtype=np.float64)))
+    p = np.asarray(observed, dtype=np.float64).copy()
+    seen = np.isfinite(p[:, :3]).all(-1)
+    near = np.zeros_like(seen)
+    near[seen] = np.linalg.norm(p[seen, :3] - p_fk[seen, :3], axis=-1) <= gate
+    rot_missing = ~np.isfinite(p[:, 3:]).all(-1)
+    p[rot_missing, 3:] = p_fk[rot_missing, 3:]
+    out = np.where(near[:, None], p, p_fk)
+    return out, near
+
+
+def dls_steps(model: RobotModel, correction: Correction, q_meas: npt.ArrayLike,
+              goal: npt.ArrayLike, pose: npt.ArrayLike,
+              rot_weight: float = DEFAULT_ROT_WEIGHT) -> FloatArray:
+    """The damped-least-squares steps ``(B, n)`` rad of :func:`correct` over a batch (before
+    the joint limits): ``correct(...) == clip(command + dls_steps(...), lower, upper)``."""
+    q = np.asarray(q_meas, dtype=np.float64)
+    r = pose_residual(goal, pose, rot_weight)
+    J = pose_jacobian(model, q, rot_weight)
+    Jt = np.swapaxes(J, -1, -2)
+    A = Jt @ J + correction.damping * np.eye(q.shape[-1])
+    step = np.linalg.solve(A, (Jt @ r[..., None]))[..., 0]
+    return np.asarray(np.clip(correction.gain * step, -correction.max_step, correction.max_step),
+                      dtype=np.float64)
