@@ -673,4 +673,15 @@ def virtual_camera_feed(vcam: VirtualCamera, mock: Any, *, max_age: float,
     source = CallableSource(vcam.render, vcam.close)
     if getattr(mock, "realtime", True):
         return ThreadedCamera(source, max_age=max_age, triggered=True, name=name)
-    return LockstepCamera(source, mock.clock, mock.sleep, max_age=max_age, triggered=True, name=name)
+    return LockstepCamera(source, mock.clock, mock.sleep, latency=MOCK_FRAME_DELAY_S,
+                          max_age=max_age, triggered=True, name=name)
+
+
+MOCK_FRAME_DELAY_S = 0.5
+"""Simulated seconds from asking the lock-stepped mock's camera for a frame to having it:
+about what the mock's CPU renderer takes in real time (0.7-1.3 s a frame measured at load
+average 4.5, less on an idle machine), so that a lock-step run holds the arm, ticking, about
+as long before it sees the tool as a real-time run on the same mock does. One frame period
+(33 ms) and 0.1 s left the worn arm less time to creep at each observation, and a round of
+``tests/runner/test_finetune.py`` then recorded too few settled steps for its arrival model;
+1 s left its parent recording too few steps."""
