@@ -159,17 +159,17 @@ def test_improve_runs_its_rounds_and_resumes(parent: dict[str, Any],
     out = parent["dir"] / "improve"
     argv = ["improve", "--clock", "sim", "--robot", "arm4", "--policy", str(parent["policy"]),
             "--runs", str(parent["dir"] / "runs"), "--mock", "--realism", "worn-x2",
-            "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "6",
+            "--realism-seed", "1", "--rounds", "1", "--episodes-per-round", "10",
             "--max-steps", "3", "--updates", "30", "--out", str(out)]
     assert main(argv) == 0
     table = capsys.readouterr().out
     state = json.loads((out / "improve.json").read_text())
     assert [r["round"] for r in state["rounds"]] == [0, 1]
     session = state["rounds"][0]["session"]
-    assert session["episodes"] == 6
+    assert session["episodes"] == 10  # enough settled steps for an arrival model (8)
     assert state["rounds"][0]["learned"]["transitions"] == round(session["episodes"]
                                                                  * session["mean_steps"])
-    assert state["rounds"][1]["session"]["episodes"] == 6
+    assert state["rounds"][1]["session"]["episodes"] == 10
     assert (out / "round-1" / "policy.onnx").is_file()
     assert "round-1/policy.onnx" in table
     # Everything is done: the same command runs nothing and prints the same rounds.

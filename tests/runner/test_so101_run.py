@@ -17,7 +17,7 @@ from lerobot_v3 import check_v3_layout
 from mock_serve import CLI_REPORTING_IMPORTS, MockServer
 
 from hil.cli import main
-from policies.episodes import STATUS_COMPLETE, load_run
+from policies.episodes import STATUS_COMPLETE, frame_grid, load_run
 from policies.onnx_policy import shipped_policy_path
 from policies.robot import load_robot
 from policies.targets import target_pose_for_block
@@ -62,8 +62,11 @@ def test_scan_then_run_the_shipped_policy(server: MockServer, tmp_path: Path) ->
     rec = load_run(out)
     assert [e.status for e in rec.episodes] == [STATUS_COMPLETE]
     assert rec.meta["robot"]["sha256"] == SO101.sha256
-    # the recording as a LeRobotDataset v3.0: one frame per servo tick at the loop rate
+    # the recording as a LeRobotDataset v3.0 at 100 fps: the frame grid over the episode's
+    # measured duration (one frame per tick where the loop kept its rate; a loaded machine's
+    # slower loop spans more frames than it ran ticks)
     ds = tmp_path / "dataset"
     assert main(["episodes", "export-lerobot", str(out), "--out", str(ds)]) == 0
-    info = check_v3_layout(ds, [rec.episodes[0].rows], list(SO101.joint_names), 100)
+    frames = len(frame_grid(rec.episodes[0].table().column("t").to_numpy(), 100).tick)
+    info = check_v3_layout(ds, [frames], list(SO101.joint_names), 100)
     assert info["robot_type"] == "so101"
