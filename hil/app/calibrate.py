@@ -24,7 +24,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +32,7 @@ from calibration.boards import BoardSpec
 from calibration.marker import ToolMarker
 from calibration.wizard import WizardEnv, WizardError, WizardOptions, run_wizard
 from hil.app.calibrate_person import LiveJoints, PagePerson, TappedBus, WizardStopped
-from hil.app.calibrate_views import ViewAlbum, draw_marks, with_label
+from hil.app.calibrate_views import Dropped, ViewAlbum, draw_marks, drop_view, with_label
 from hil.app.events import EventLog, LatestSlot
 from policies.robot import RobotModel
 
@@ -181,9 +181,10 @@ class WizardTap:
                 close()  # the bus it opened is closed now, not when collected
 
     def _take(self, name: str, image: Any, board: BoardSpec | None,
-              marker: ToolMarker | None = None) -> None:
+              marker: ToolMarker | None = None, corners: Any = None) -> None:
         if self.album is not None and self.step:
-            self.album.take(self.step, name, image, board=board, marker=marker)
+            self.album.take(self.step, name, image, board=board, marker=marker,
+                            corners=corners)
 
     def _show(self, image: Any, board: BoardSpec | None, marker: ToolMarker | None = None
               ) -> Any:
@@ -198,8 +199,8 @@ class WizardTap:
         frame = self.latest.get()
         if frame is None or frame.board is None:
             return
-        self._take(self._intrinsics_frame, frame.image, frame.board)
-        view = detect_board(frame.image, frame.board)
+        view = detect_board(frame.image, frame.board, self._intrinsics_frame)
+        self._take(self._intrinsics_frame, frame.image, frame.board, corners=view)
         if view is not None:
             self.kept_points.append(view.image_points)
             self.image_size = view.image_size
@@ -390,7 +391,7 @@ class CalibrationSession:
                 "intrinsics": self.intrinsics(),
                 "views_wanted": self.options.intrinsics_views,
                 "views_dir": str(self.album.folder),
-                "views_saved": [p.name for p in self.album.paths()],
+                "views_saved": [p.name for p in self.album.pictures()],
                 "question": self.question(),
                 "joints": self.live.status(),
                 "elapsed_s": None if self._started_at is None else
@@ -462,6 +463,50 @@ class WizardController:
             return False
         session.stop()
         return True
+
+    def _finished(self, doing: str) -> CalibrationSession:
+        """The last session, ended (to ``doing`` something to its file); :class:`WizardError`
+        while it runs or before the first."""
+        session = self.session
+        if session is None:
+            raise WizardError(f"no calibration was made on this page yet to {doing}: "
+                              "calibrate first")
+        if not session.ended:
+            raise WizardError(f"the wizard is running: stop it (or let it finish) to {doing}")
+        return session
+
+    def drop(self, view: str) -> Dropped:
+        """Drop the intrinsics view ``view`` from the last calibration
+        (:func:`~hil.app.calibrate_views.drop_view`); :class:`WizardError` while the wizard
+        runs, :class:`~hil.app.calibrate_views.NoSuchView` naming a view not used,
+        :class:`~hil.app.calibrate_views.DropRefused` when it cannot be dropped."""
+        with self._lock:
+            session = self._finished(f"drop view {view!r}")
+            dropped = drop_view(session.out, self.model, view)
+        self.events.publish("view_dropped", dropped.to_dict())
+        return dropped
+
+    def redo(self, step: str) -> CalibrationSession:
+        """Run the step ``step`` of the last calibration again, into its file, the other
+        steps left as they are (``fkdrl calibrate wizard --redo STEP`` with the others
+        skipped); :class:`WizardError` while the wizard runs or before a calibration,
+        ``ValueError`` naming an unknown step."""
+        from calibration.store import STEPS
+
+        if step not in STEPS:
+            raise ValueError(f"unknown step {step!r}; the steps are {', '.join(STEPS)}")
+        with self._lock:
+            last = self._finished(f"redo step {step!r}")
+            if not last.out.exists():
+                raise WizardError(f"{last.out} was not written (the wizard stopped before its "
+                                  "first step): calibrate again")
+            options = replace(last.options, fresh=False, redo=frozenset({step}),
+                              skip=frozenset(STEPS) - {step})
+            session = CalibrationSession(self.model, last.out, self.make_env, options,
+                                         events=self.events, person=self.person)
+            session.start()
+            self.session = session
+            return session
 
     def answer(self, seq: int, text: str) -> None:
         """Answer the wizard's question ``seq`` (the page's Continue or Done);

@@ -8,6 +8,11 @@ calibration file, then writes the views the result kept (``STEP-VIEW.jpg`` in
 of those it dropped (outliers, views without a detection):
 a person looking at the folder sees the views the calibration rests on, and the error of
 each, so a bad one is found by eye. Redoing a step replaces its pictures.
+
+The intrinsics step's views also keep their board corners (:data:`CORNERS`, beside the
+pictures), so a view found bad can be dropped (:func:`drop_view`): the intrinsics are
+computed again from the others with the step's own calibration, the file rewritten, the
+view's picture removed and the others relabelled with their new errors.
 """
 
 from __future__ import annotations
@@ -15,8 +20,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +37,10 @@ BAND_PX = 28
 """Height of the label band under a drawn view."""
 VIEW_SUFFIX = ".jpg"
 INDEX = "views.json"
+CORNERS = "intrinsics-corners.npz"
+"""The board corners of each view the intrinsics step kept (:func:`save_corners`)."""
+DROPPED = "dropped from the page"
+"""The reason :func:`drop_view` gives in the report's ``views_rejected``."""
 JPEG_QUALITY = 92
 STEPS_WITH_VIEWS = ("intrinsics", "extrinsics", "marker", "check")
 GREEN, RED, MAGENTA = (0, 200, 0), (0, 0, 255), (255, 0, 255)
@@ -129,6 +138,45 @@ class _Taken:
     image: Any
     board: BoardSpec | None
     marker: ToolMarker | None
+    corners: Any = None  # the BoardView detected in it, where the taker had it already
+
+
+class NoSuchView(LookupError):
+    """A view to drop that the calibration does not use; the message names it and those it
+    does."""
+
+
+class DropRefused(ValueError):
+    """A view that cannot be dropped now (too few would be left, no corners kept, no
+    intrinsics); the message says why and what to do."""
+
+
+def save_corners(path: Path, views: Sequence[Any]) -> None:
+    """The corners of ``views`` (:class:`~calibration.intrinsics.BoardView` s) in the npz
+    ``path``, written atomically: for each view ``NAME/image_points`` (N, 2) px,
+    ``NAME/object_points`` (N, 3) m, ``NAME/ids`` and ``NAME/image_size`` (w, h) px."""
+    arrays: dict[str, Any] = {}
+    for v in views:
+        arrays[f"{v.name}/image_points"] = np.asarray(v.image_points, np.float64)
+        arrays[f"{v.name}/object_points"] = np.asarray(v.object_points, np.float64)
+        arrays[f"{v.name}/ids"] = np.asarray(v.ids, np.int32)
+        arrays[f"{v.name}/image_size"] = np.asarray(v.image_size, np.int64)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("wb") as f:
+        np.savez(f, **arrays)
+    tmp.replace(path)
+
+
+def load_corners(path: Path) -> dict[str, Any]:
+    """The views :func:`save_corners` wrote to ``path``, by name."""
+    from calibration.intrinsics import BoardView
+
+    with np.load(path) as z:
+        names = sorted({k.rsplit("/", 1)[0] for k in z.files})
+        return {n: BoardView(n, z[f"{n}/image_points"], z[f"{n}/object_points"],
+                             z[f"{n}/ids"], (int(z[f"{n}/image_size"][0]),
+                                             int(z[f"{n}/image_size"][1])))
+                for n in names}
 
 
 def view_errors(step: str, saved: Mapping[str, Any]) -> dict[str, float]:
@@ -184,14 +232,18 @@ class ViewAlbum:
         if self.folder.is_dir():
             for p in self.folder.glob(f"{step}-*{VIEW_SUFFIX}"):
                 p.unlink(missing_ok=True)
+            if step == "intrinsics":
+                (self.folder / CORNERS).unlink(missing_ok=True)
         self.saved.pop(step, None)
 
     def take(self, step: str, name: str, image: Any, *, board: BoardSpec | None = None,
-             marker: ToolMarker | None = None) -> None:
+             marker: ToolMarker | None = None, corners: Any = None) -> None:
         """``step`` took the frame ``image`` as its view ``name`` (the name its result gives
-        it); a name taken again replaces the frame."""
+        it); a name taken again replaces the frame. ``corners``: the
+        :class:`~calibration.intrinsics.BoardView` of ``board`` in it, when already
+        detected (kept for the intrinsics step's views, :data:`CORNERS`)."""
         views = [t for t in self._taken.setdefault(step, []) if t.name != name]
-        views.append(_Taken(name, image, board, marker))
+        views.append(_Taken(name, image, board, marker, corners))
         self._taken[step] = views
 
     def forget(self, step: str) -> None:
@@ -219,9 +271,14 @@ class ViewAlbum:
         index = {k: v for k, v in self._index().items()
                  if not (isinstance(v, dict) and v.get("step") == step)}
         written = []
+        corners = []
         for t in taken:
             if t.name not in errors:
                 continue  # dropped by the step's result
+            if step == "intrinsics" and t.board is not None:
+                found = t.corners if t.corners is not None else _detect(t.image, t.board)
+                if found is not None:
+                    corners.append(replace(found, name=t.name))
             px = errors[t.name]
             label = f"{step} {t.name}: reprojection {px:.3f} px RMS" if math.isfinite(px) \
                 else f"{step} {t.name}"
@@ -235,23 +292,17 @@ class ViewAlbum:
             written.append(path)
             index[path.name] = {"step": step, "view": t.name,
                                 "rms_px": px if math.isfinite(px) else None}
+        if step == "intrinsics":
+            save_corners(self.folder / CORNERS, corners)
         self.saved[step] = written
         self._write_index(index)
         return written
 
     def _index(self) -> dict[str, Any]:
-        """``views.json``: each picture's step, view and error (px), as its label says."""
-        try:
-            got = json.loads((self.folder / INDEX).read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return {}
-        return got if isinstance(got, dict) else {}
+        return read_index(self.folder)
 
     def _write_index(self, index: dict[str, Any]) -> None:
-        kept = {k: v for k, v in index.items() if (self.folder / k).is_file()}
-        tmp = self.folder / f".{INDEX}.tmp"
-        tmp.write_text(json.dumps(kept, indent=1, sort_keys=True), encoding="utf-8")
-        tmp.replace(self.folder / INDEX)
+        write_index(self.folder, index)
 
     def _calibration(self) -> Any:
         """The calibration file as saved (the block is located with its camera and
@@ -274,3 +325,142 @@ class ViewAlbum:
     def paths(self) -> list[Path]:
         """Every picture written by this album, step by step."""
         return [p for step in STEPS_WITH_VIEWS for p in self.saved.get(step, [])]
+
+
+def _detect(image: Any, board: BoardSpec) -> Any:
+    from calibration.intrinsics import detect_board
+
+    return detect_board(image, board)
+
+
+def read_index(folder: Path) -> dict[str, Any]:
+    """``views.json`` in ``folder``: each picture's step, view and error (px), as its label
+    says (``{}`` when there is none)."""
+    try:
+        got = json.loads((folder / INDEX).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return got if isinstance(got, dict) else {}
+
+
+def write_index(folder: Path, index: dict[str, Any]) -> None:
+    """``index`` as ``views.json`` in ``folder`` (atomically), less the pictures not there."""
+    kept = {k: v for k, v in index.items() if (folder / k).is_file()}
+    tmp = folder / f".{INDEX}.tmp"
+    tmp.write_text(json.dumps(kept, indent=1, sort_keys=True), encoding="utf-8")
+    tmp.replace(folder / INDEX)
+
+
+def _relabel(path: Path, label: str) -> None:
+    """The picture ``path`` (a drawn view, its label band below) with ``label`` in its band,
+    written atomically."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None or img.shape[0] <= BAND_PX:
+        log.warning("cannot relabel %s: not a drawn view", path)
+        return
+    tmp = path.with_name(f".{path.stem}.tmp{VIEW_SUFFIX}")
+    if not cv2.imwrite(str(tmp), with_label(img[:-BAND_PX], label),
+                       [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+        raise OSError(f"cannot write {tmp}")
+    tmp.replace(path)
+
+
+@dataclass(frozen=True)
+class Dropped:
+    """What :func:`drop_view` did: the view dropped, its error (px) before, the RMS (px)
+    before and after, and the views the intrinsics now rest on (name -> px)."""
+
+    view: str
+    view_rms_px: float
+    rms_px_before: float
+    rms_px: float
+    views_used: dict[str, float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"view": self.view, "view_rms_px": self.view_rms_px,
+                "rms_px_before": self.rms_px_before, "rms_px": self.rms_px,
+                "views_used": self.views_used}
+
+
+def drop_view(calibration_path: Path, model: RobotModel, view: str) -> Dropped:
+    """Drop the intrinsics view ``view`` (its name, ``frame00003``, or its picture's,
+    ``intrinsics-frame00003.jpg``) from the calibration file ``calibration_path``: the
+    intrinsics computed again from the views left (their corners, :data:`CORNERS`) with
+    :func:`~calibration.intrinsics.calibrate_intrinsics` as the wizard's step calls it but
+    without dropping further outliers (the person chooses now), the view listed in the
+    report's ``views_rejected`` as :data:`DROPPED`, and a marker step done through the old
+    intrinsics pending again (as the wizard does when the intrinsics are redone).
+
+    The file is written first (atomically); only then are the views' pictures changed:
+    the dropped one removed from ``views.json`` and the folder, the others relabelled with
+    their new errors. :class:`NoSuchView` for a view the intrinsics do not use,
+    :class:`DropRefused` when the drop cannot be made."""
+    from calibration.intrinsics import CalibrationFailed, calibrate_intrinsics
+    from calibration.store import CalibrationFileError, load_calibration, save_calibration
+
+    path = Path(calibration_path)
+    name = view.removeprefix("intrinsics-").removesuffix(VIEW_SUFFIX)
+    try:
+        cal = load_calibration(path, model)
+    except (CalibrationFileError, OSError) as err:
+        raise DropRefused(f"cannot read the calibration {path}: {err}") from err
+    report = dict(cal.camera_report)
+    used = report.get("views_used")
+    if cal.steps.get("intrinsics") != "done" or cal.camera is None or \
+            not isinstance(used, dict):
+        raise DropRefused(f"{path} has no intrinsics from the wizard's views: run the "
+                          "intrinsics step first")
+    if name not in used:
+        raise NoSuchView(f"no intrinsics view {view!r} in {path}; its views are "
+                         + (", ".join(sorted(used)) or "none"))
+    folder = views_folder(path)
+    try:
+        corners = load_corners(folder / CORNERS)
+    except (OSError, ValueError, KeyError) as err:
+        raise DropRefused(f"the views' board corners are not in {folder / CORNERS} ({err}): "
+                          "redo the intrinsics step to keep them") from err
+    left = [k for k in used if k != name]
+    missing = [k for k in left if k not in corners]
+    if missing:
+        raise DropRefused(f"{folder / CORNERS} lacks the corners of {', '.join(missing)}: "
+                          "redo the intrinsics step")
+    board = BoardSpec.from_dict(report["board"]) if isinstance(report.get("board"), dict) \
+        else None
+    if board is None:
+        raise DropRefused(f"{path}'s intrinsics report names no board: redo the intrinsics "
+                          "step")
+    try:
+        res = calibrate_intrinsics([corners[k] for k in left], board, reject_outliers=False)
+    except CalibrationFailed as err:
+        raise DropRefused(f"cannot drop {name}: {err}") from err
+    new_report = res.to_dict()
+    rejected = report.get("views_rejected")
+    new_report["views_rejected"] = [*(rejected if isinstance(rejected, list) else []),
+                                    {"view": name, "rms_px": round(float(used[name]), 4),
+                                     "reason": DROPPED}]
+    for key in report:  # what else the step reported (none now), kept
+        new_report.setdefault(key, report[key])
+    before = float(report.get("rms_px", math.nan))
+    new = cal.with_step("intrinsics", "done", camera=res.camera, camera_report=new_report)
+    if new.steps.get("marker") == "done":  # its mount was measured through these intrinsics
+        new = new.with_step("marker", "pending")
+    save_calibration(path, new)
+    # The file is written: now the pictures.
+    index = read_index(folder)
+    for pic, entry in list(index.items()):
+        if not (isinstance(entry, dict) and entry.get("step") == "intrinsics"):
+            continue
+        v = str(entry.get("view"))
+        if v == name:
+            del index[pic]
+        elif v in res.view_errors:
+            px = res.view_errors[v]
+            entry["rms_px"] = px
+            _relabel(folder / pic, f"intrinsics {v}: reprojection {px:.3f} px RMS")
+    write_index(folder, index)
+    (folder / f"intrinsics-{name}{VIEW_SUFFIX}").unlink(missing_ok=True)
+    log.info("dropped intrinsics view %s from %s: RMS %.3f -> %.3f px", name, path, before,
+             res.rms)
+    return Dropped(name, float(used[name]), before, res.rms, dict(res.view_errors))

@@ -24,6 +24,7 @@ from pydantic import BaseModel, Field
 from calibration.wizard import WizardError
 from hil.app import recordings
 from hil.app.calibrate import WizardController, draw_wizard_view
+from hil.app.calibrate_views import DropRefused, NoSuchView
 from hil.app.controller import RunController
 from hil.app.session import SessionError
 from hil.app.views import encode_jpeg
@@ -48,6 +49,16 @@ class StartRun(BaseModel):
 class StartWizard(BaseModel):
     steps: list[str] | None = None
     views: int = Field(15, ge=4, le=100)
+
+
+class DropView(BaseModel):
+    #: The intrinsics view to drop: its name (``frame00003``) or its picture's.
+    view: str = Field(..., min_length=1, max_length=200)
+
+
+class RedoStep(BaseModel):
+    #: The wizard's step to run again (``servos``, ``intrinsics``, ...).
+    step: str = Field(..., min_length=1, max_length=40)
 
 
 class WizardAnswer(BaseModel):
@@ -230,11 +241,40 @@ def create_app(controller: RunController, *, token: str | None = None,
             raise HTTPException(409, str(err)) from err
         return _clean(w.status())
 
+    @app.post("/api/calibrate/drop")
+    def wizard_drop(body: DropView) -> Any:
+        """Drop an intrinsics view: the intrinsics computed again without it, the file
+        rewritten; 404 naming a view the calibration does not use, 409 while the wizard
+        runs or when the view cannot be dropped."""
+        w = _wizard()
+        try:
+            dropped = w.drop(body.view)
+        except NoSuchView as err:
+            raise HTTPException(404, str(err)) from err
+        except (WizardError, DropRefused) as err:
+            raise HTTPException(409, str(err)) from err
+        return {"dropped": _clean(dropped.to_dict()), **_clean(w.status())}
+
+    @app.post("/api/calibrate/redo")
+    def wizard_redo(body: RedoStep) -> Any:
+        """Run one step of the last calibration again, into its file; 422 naming an unknown
+        step, 409 while the wizard (or a run) is going or before a calibration."""
+        w = _wizard()
+        if controller.session is not None and not controller.session.ended:
+            raise HTTPException(409, "a run is going: stop it first")
+        try:
+            w.redo(body.step)
+        except WizardError as err:
+            raise HTTPException(409, str(err)) from err
+        except ValueError as err:
+            raise HTTPException(422, str(err)) from err
+        return _clean(w.status())
+
     @app.get("/api/calibrate/views/{name}")
     def wizard_view(name: str) -> FileResponse:
         """A view the wizard saved with its detections drawn (a name its status lists)."""
         session = _wizard().session
-        saved = {} if session is None else {p.name: p for p in session.album.paths()}
+        saved = {} if session is None else {p.name: p for p in session.album.pictures()}
         if name not in saved:
             raise HTTPException(404, f"no saved view {name!r}")
         return FileResponse(saved[name], media_type="image/jpeg")
