@@ -52,3 +52,40 @@ def test_the_servo_step_s_questions_and_joints_on_the_page(
     finally:
         page.close()
         server.close()
+
+
+def test_a_view_dropped_by_clicking(browser: Any, ui_server: Any) -> None:
+    """The mock's intrinsics step done from the page, then a view's Drop clicked: its row and
+    picture gone, the RMS recomputed and shown, the file rewritten without it."""
+    import json
+
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.set_default_timeout(120_000)
+    try:
+        page.goto(ui_server.url + "/calibrate")
+        page.wait_for_function("document.getElementById('state').textContent === 'idle'")
+        for step in ("servos", "extrinsics", "marker", "check"):
+            page.uncheck(f"input.step[value='{step}']")
+        page.fill("#views", "6")
+        page.click("#start")
+        page.wait_for_function("document.getElementById('state').textContent === 'done'")
+        page.wait_for_selector("#views-table button.drop")
+        page.wait_for_selector("#steps-table button.redo[data-step='intrinsics']")
+        rms = page.inner_text("#rms")
+        view = page.get_attribute("#views-table button.drop", "data-view")
+        assert page.is_visible(f"#views-saved a[data-saved='intrinsics-{view}.jpg']")
+        page.click(f"#views-table button.drop[data-view='{view}']")
+        page.wait_for_selector(f"#views-table button.drop[data-view='{view}']",
+                               state="detached")
+        page.wait_for_function(f"document.getElementById('rms').textContent !== {rms!r}")
+        after = page.inner_text("#rms")
+        assert f"dropped {view}" in page.inner_text("#dropped")
+        assert "dropped from the page" in page.inner_text(f"#views-table tr[data-view='{view}']")
+        page.wait_for_selector(f"#views-saved a[data-saved='intrinsics-{view}.jpg']",
+                               state="detached")
+    finally:
+        page.close()
+    (path,) = ui_server.runs.glob("calibration-arm4-*.json")
+    report = json.loads(path.read_text(encoding="utf-8"))["camera"]["report"]
+    assert view not in report["views_used"]
+    assert after.startswith(f"RMS {report['rms_px']:.3f} px"), after

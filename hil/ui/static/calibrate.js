@@ -1,6 +1,7 @@
 // The Calibrate page: the wizard's steps, the frames it is given with the board drawn, the
 // coverage of the image by the views it kept, its messages; on an arm, its questions to the
-// person (Continue, Done) and the joint readings as they come; the views it saved.
+// person (Continue, Done) and the joint readings as they come; the views it saved, each
+// intrinsics view with its error and a Drop button, each step with a Redo button.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -8,7 +9,14 @@ let frameSeq = null;
 let frameBusy = false;
 const ENDED = new Set(["done", "stopped", "failed", "unavailable"]);
 
-function showSteps(steps) {
+// Each step with its state; once the wizard has ended with a calibration file, a Redo
+// button on each finished step (Run on one not done) that runs that step again into it.
+let stepsShown = "";
+
+function showSteps(steps, canChange) {
+  const key = JSON.stringify([steps, canChange]);
+  if (key === stepsShown) return;  // redrawn only when it changes: a click is not lost
+  stepsShown = key;
   const body = $("steps-table").querySelector("tbody");
   body.textContent = "";
   for (const [name, state] of Object.entries(steps || {})) {
@@ -16,8 +24,33 @@ function showSteps(steps) {
     tr.appendChild(el("td", {class: "l"}, name));
     const cls = state === "done" ? "success" : state === "running" ? "" : "muted";
     tr.appendChild(el("td", {class: "l " + cls}, state));
+    const cell = el("td", {class: "l"});
+    if (canChange) {
+      const button = el("button", {class: "redo", "data-step": name},
+                        state === "done" ? "Redo" : "Run");
+      button.addEventListener("click", () => change("/api/calibrate/redo", {step: name}));
+      cell.appendChild(button);
+    }
+    tr.appendChild(cell);
     body.appendChild(tr);
   }
+}
+
+// Drop a view or redo a step; the server refuses while the wizard runs.
+async function change(path, body) {
+  $("error").textContent = "";
+  for (const b of document.querySelectorAll("button.redo, button.drop")) b.disabled = true;
+  try {
+    const got = await post(path, body);
+    if (got.dropped) {
+      $("dropped").textContent = "dropped " + got.dropped.view + ": RMS " +
+        fmt(got.dropped.rms_px_before, 1, 3) + " -> " + fmt(got.dropped.rms_px, 1, 3) + " px";
+    }
+  } catch (e) {
+    $("error").textContent = e.message;
+  }
+  viewsShown = "";
+  poll();
 }
 
 function showCoverage(cov) {
@@ -39,7 +72,12 @@ function showCoverage(cov) {
     "% of the cells" + (cov.warnings.length ? "; " + cov.warnings.join("; ") : "");
 }
 
-function showViews(intr) {
+let viewsShown = "";
+
+function showViews(intr, canChange) {
+  const key = JSON.stringify([intr, canChange]);
+  if (key === viewsShown) return;  // redrawn only when it changes: a click is not lost
+  viewsShown = key;
   const body = $("views-table").querySelector("tbody");
   body.textContent = "";
   if (!intr) { $("rms").textContent = "-"; return; }
@@ -55,13 +93,22 @@ function showViews(intr) {
     bar.appendChild(el("span", {style: "display:inline-block;background:#1b7f3b;height:0.7em;" +
                                        "width:" + Math.round(120 * err / top) + "px"}));
     tr.appendChild(bar);
+    const cell = el("td", {class: "l"});
+    if (canChange) {
+      const button = el("button", {class: "drop", "data-view": name,
+                                   title: "calibrate again without this view"}, "Drop");
+      button.addEventListener("click", () => change("/api/calibrate/drop", {view: name}));
+      cell.appendChild(button);
+    }
+    tr.appendChild(cell);
     body.appendChild(tr);
   }
   for (const r of intr.views_rejected || []) {
     const tr = el("tr", {"data-view": r.view});
     tr.appendChild(el("td", {class: "l failure"}, r.view));
     tr.appendChild(el("td", {}, fmt(r.rms_px, 1, 3)));
-    tr.appendChild(el("td", {class: "l muted"}, "rejected: " + r.reason));
+    tr.appendChild(el("td", {class: "l muted"},
+                      (r.reason === "dropped from the page" ? "" : "rejected: ") + r.reason));
     body.appendChild(tr);
   }
 }
@@ -97,6 +144,7 @@ function showJoints(j) {
 }
 
 let savedShown = "";
+let savedVersion = 0;
 
 function showSaved(dir, names) {
   $("views-dir").textContent = dir ? "folder " + dir : "-";
@@ -105,10 +153,11 @@ function showSaved(dir, names) {
   savedShown = key;
   const box = $("views-saved");
   box.textContent = "";
+  savedVersion += 1;  // a dropped view relabels the others: not the cached pictures
   for (const name of names || []) {
-    const link = el("a", {href: "/api/calibrate/views/" + encodeURIComponent(name),
-                          target: "_blank", "data-saved": name});
-    const img = el("img", {src: "/api/calibrate/views/" + encodeURIComponent(name), alt: name,
+    const src = "/api/calibrate/views/" + encodeURIComponent(name) + "?v=" + savedVersion;
+    const link = el("a", {href: src, target: "_blank", "data-saved": name});
+    const img = el("img", {src: src, alt: name,
                            title: name, style: "width: 160px; margin: 0 0.4em 0.4em 0"});
     link.appendChild(img);
     box.appendChild(link);
@@ -155,9 +204,10 @@ async function poll() {
     $("stop").disabled = !going;
     $("error").textContent = s.error || "";
     $("robot").textContent = s.robot || "";
-    showSteps(s.steps);
+    const canChange = ENDED.has(s.state) && s.state !== "unavailable" && !!s.calibration;
+    showSteps(s.steps, canChange);
     showCoverage(s.coverage);
-    showViews(s.intrinsics);
+    showViews(s.intrinsics, canChange);
     $("messages").textContent = (s.messages || []).join("\n");
     $("messages").scrollTop = $("messages").scrollHeight;
     if (s.calibration) $("file").textContent = "calibration file " + s.calibration;
