@@ -123,3 +123,61 @@ def create_app_for(model: Any, wizard: Any, root: Path) -> Any:
     from hil.ui.server import create_app
 
     return create_app(RunController(MockRig(model), root), wizard=wizard)
+
+
+def _projected_views(count: int) -> tuple[Any, list[Any]]:
+    """``count`` views of the default board projected by a known camera (corners with a
+    little noise, px), as the intrinsics step keeps them."""
+    import cv2
+    import numpy as np
+
+    from calibration.boards import default_intrinsics_board
+    from calibration.intrinsics import BoardView
+
+    board = default_intrinsics_board()
+    obj = board.corner_points()
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    views = []
+    for k in range(count):
+        rvec = rng.uniform(-0.5, 0.5, 3)
+        tvec = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.45])
+        tvec -= cv2.Rodrigues(rvec)[0] @ obj.mean(axis=0)
+        img, _ = cv2.projectPoints(obj, rvec, tvec, K, np.zeros(5))
+        img = img.reshape(-1, 2) + rng.normal(0, 0.1 + 0.3 * (k == 0), (len(obj), 2))
+        views.append(BoardView(f"frame{k + 1:05d}", img, obj, np.arange(len(obj), dtype=np.int32),
+                               (640, 480)))
+    return board, views
+
+
+def test_a_drop_that_would_leave_too_few_views_is_refused_and_the_file_kept(
+        tmp_path: Path) -> None:
+    from calibration.intrinsics import calibrate_intrinsics
+    from calibration.store import Calibration, load_calibration, save_calibration
+    from hil.app.calibrate_views import (
+        DropRefused,
+        NoSuchView,
+        drop_view,
+        save_corners,
+        views_folder,
+    )
+
+    model = load_robot("arm4")
+    board, views = _projected_views(5)
+    res = calibrate_intrinsics(views, board, reject_outliers=False)
+    path = tmp_path / "calibration-arm4.json"
+    save_calibration(path, Calibration.empty(model).with_step(
+        "intrinsics", "done", camera=res.camera, camera_report=res.to_dict()))
+    views_folder(path).mkdir()
+    save_corners(views_folder(path) / CORNERS, views)
+    with pytest.raises(NoSuchView, match=r"'frame00009'.*frame00001, frame00002"):
+        drop_view(path, model, "frame00009")
+    dropped = drop_view(path, model, "intrinsics-frame00001.jpg")  # the noisiest
+    assert dropped.view == "frame00001" and dropped.rms_px < dropped.rms_px_before
+    cal = load_calibration(path, model)
+    assert sorted(cal.camera_report["views_used"]) == [f"frame{k:05d}" for k in (2, 3, 4, 5)]
+    assert abs(cal.camera.K[0, 0] - 600.0) < 5.0
+    text = path.read_text(encoding="utf-8")
+    with pytest.raises(DropRefused, match="cannot drop frame00002: 3 usable view"):
+        drop_view(path, model, "frame00002")
+    assert path.read_text(encoding="utf-8") == text
