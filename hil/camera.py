@@ -58,6 +58,18 @@ class Frame:
         return now - self.timestamp
 
 
+def fresh_frame(frame: Frame | None, now: float, limit: float, name: str) -> Frame:
+    """``frame`` if there is one no older than ``limit`` s at ``now``, else
+    :class:`StaleFrameError` saying which (the cameras' ``latest``)."""
+    if frame is None:
+        raise StaleFrameError(f"{name}: no frame yet")
+    age = frame.age(now)
+    if age > limit:
+        raise StaleFrameError(f"{name}: newest frame is {age * 1e3:.0f} ms old "
+                              f"(limit {limit * 1e3:.0f} ms)")
+    return frame
+
+
 class FrameSource(Protocol):
     """Anything that yields images; ``read`` blocks until the next image (``None``: none)."""
 
@@ -230,14 +242,8 @@ class ThreadedCamera:
         with self._cond:
             self._check_error()
             frame = self._frame
-        limit = self.max_age if max_age is None else max_age
-        if frame is None:
-            raise StaleFrameError(f"{self.name}: no frame yet")
-        age = frame.age(self.clock())
-        if age > limit:
-            raise StaleFrameError(f"{self.name}: newest frame is {age * 1e3:.0f} ms old "
-                                  f"(limit {limit * 1e3:.0f} ms)")
-        return frame
+        return fresh_frame(frame, self.clock(), self.max_age if max_age is None else max_age,
+                           self.name)
 
     def request(self) -> None:
         """Ask a triggered camera for one capture (no effect on a free-running one)."""
@@ -415,14 +421,8 @@ class LockstepCamera:
         """The newest readable frame; :class:`StaleFrameError` if none or older than
         ``max_age`` (simulated) s."""
         frame = self.peek()
-        limit = self.max_age if max_age is None else max_age
-        if frame is None:
-            raise StaleFrameError(f"{self.name}: no frame yet")
-        age = frame.age(self.clock())
-        if age > limit:
-            raise StaleFrameError(f"{self.name}: newest frame is {age * 1e3:.0f} ms old "
-                                  f"(limit {limit * 1e3:.0f} ms)")
-        return frame
+        return fresh_frame(frame, self.clock(), self.max_age if max_age is None else max_age,
+                           self.name)
 
     def _wait(self, ready: Callable[[Frame], bool], timeout: float) -> Frame | None:
         """Let simulated time pass, up to ``timeout`` s of it, until a readable frame is
