@@ -560,19 +560,19 @@ class HardwareRig(Rig):
 
 def _open_camera(spec: str, bus: Any, max_age: float) -> Any:
     """The camera ``spec`` in its thread; ``mock`` renders the world of an in-process
-    ``simservo://`` mock robot with the mock world's default camera."""
-    from hil.camera import CallableSource, CameraError, ThreadedCamera, open_source
+    ``simservo://`` mock robot with the mock world's default camera, on the mock's clock (a
+    lock-stepped mock's frames taken in simulated time, as the demo's)."""
+    from hil.camera import CameraError, ThreadedCamera, open_source
 
     if spec == "mock":
         robot = getattr(getattr(bus.transport, "port", None), "robot", None)
         if robot is None or not hasattr(robot, "world"):
             raise SessionError("--camera mock needs the mock robot in this process: a "
                                "simservo:// port (or use fkdrl demo)")
-        from hil.sim.camera import default_virtual_camera
+        from hil.sim.camera import default_virtual_camera, virtual_camera_feed
 
         vcam = default_virtual_camera(robot.world, lock=robot.world_lock, mirror=True)
-        return ThreadedCamera(CallableSource(vcam.render, vcam.close), max_age=max(max_age, 2.0),
-                              triggered=True, name="virtual camera").start()
+        return virtual_camera_feed(vcam, robot, max_age=max(max_age, 2.0)).start()
     try:
         return ThreadedCamera(open_source(spec), fps=15.0, max_age=max_age).start()
     except CameraError as err:
