@@ -104,3 +104,19 @@ def browser() -> Iterator[Any]:
             yield b
         finally:
             b.close()
+
+
+WIZARD_STEPS = ("servos", "intrinsics", "extrinsics", "marker", "check")
+
+
+def start_wizard(page: Any, url: str, run: str, views: int | None = None) -> None:
+    """Open the Calibrate page at ``url``, leave only step ``run`` ticked (``views``: the
+    views to take) and click Start."""
+    page.goto(url + "/calibrate")
+    page.wait_for_function("document.getElementById('state').textContent === 'idle'")
+    for step in WIZARD_STEPS:
+        if step != run:
+            page.uncheck(f"input.step[value='{step}']")
+    if views is not None:
+        page.fill("#views", str(views))
+    page.click("#start")

@@ -12,6 +12,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from ui.conftest import start_wizard
+
 from policies.episodes import load_run
 
 SHOTS = os.environ.get("FKDRL_UI_SCREENSHOTS")
@@ -89,12 +91,7 @@ def test_calibrate_page_runs_the_wizard_by_clicking(browser: Any, ui_server: Any
     page = browser.new_page(viewport={"width": 1280, "height": 900})
     page.set_default_timeout(60_000)
     try:
-        page.goto(ui_server.url + "/calibrate")
-        page.wait_for_function("document.getElementById('state').textContent === 'idle'")
-        for step in ("servos", "extrinsics", "marker", "check"):
-            page.uncheck(f"input.step[value='{step}']")
-        page.fill("#views", "6")
-        page.click("#start")
+        start_wizard(page, ui_server.url, "intrinsics", views=6)
         page.wait_for_function("document.getElementById('camera').dataset.seq !== ''")
         page.wait_for_function("document.getElementById('state').textContent === 'done'",
                                timeout=120_000)

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from ui.conftest import start_wizard
 
 from .test_calibrate_hardware import _ui_server
 
@@ -29,11 +30,7 @@ def test_the_servo_step_s_questions_and_joints_on_the_page(
     page = browser.new_page(viewport={"width": 1280, "height": 900})
     page.set_default_timeout(30_000)
     try:
-        page.goto(server.url + "/calibrate")
-        page.wait_for_function("document.getElementById('state').textContent === 'idle'")
-        for step in ("intrinsics", "extrinsics", "marker", "check"):
-            page.uncheck(f"input.step[value='{step}']")
-        page.click("#start")
+        start_wizard(page, server.url, "servos")
         page.wait_for_selector("#question-card:not([hidden])")
         assert "reference pose" in page.inner_text("#question")
         assert page.is_hidden("#done")  # this question takes Enter only
@@ -62,12 +59,7 @@ def test_a_view_dropped_by_clicking(browser: Any, ui_server: Any) -> None:
     page = browser.new_page(viewport={"width": 1280, "height": 900})
     page.set_default_timeout(120_000)
     try:
-        page.goto(ui_server.url + "/calibrate")
-        page.wait_for_function("document.getElementById('state').textContent === 'idle'")
-        for step in ("servos", "extrinsics", "marker", "check"):
-            page.uncheck(f"input.step[value='{step}']")
-        page.fill("#views", "6")
-        page.click("#start")
+        start_wizard(page, ui_server.url, "intrinsics", views=6)
         page.wait_for_function("document.getElementById('state').textContent === 'done'")
         page.wait_for_selector("#views-table button.drop")
         page.wait_for_selector("#steps-table button.redo[data-step='intrinsics']")
