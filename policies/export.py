@@ -23,6 +23,7 @@ import torch
 
 from policies.kinematics import FloatArray
 from policies.onnx_policy import INPUT_NAME, OUTPUT_NAME, OnnxPolicy, PolicyMetadata
+from policies.residual import RESIDUAL_FILE, Residual, ResidualError
 from policies.robot import RobotModel
 from policies.task import ReachTask
 
@@ -177,10 +178,15 @@ def parity(graph: torch.nn.Module, obs: FloatArray, ref: FloatArray, got: FloatA
     argmin): where two heads score within :data:`HEAD_TIE_TOL` of each other, onnxruntime may
     choose the other one, and its action is that head's, to the tolerance. Anything else is a
     parity failure."""
+    from policies.residual_torch import ResidualActor
+
     err = np.max(np.abs(got - ref), axis=-1)
     off = np.flatnonzero(~(err < PARITY_TOL))
     ties = 0
-    actor = getattr(graph, "actor", None)
+    outer = getattr(graph, "actor", None)
+    # A residual head adds its correction to the head the actor chose: the heads' actions
+    # are compared with the head added.
+    actor = outer.actor if isinstance(outer, ResidualActor) else outer
     if off.size and getattr(actor, "heads", 1) > 1:
         from policies.algos.networks import Actor
 
@@ -189,6 +195,8 @@ def parity(graph: torch.nn.Module, obs: FloatArray, ref: FloatArray, got: FloatA
         with torch.no_grad():
             heads = actor.all_heads(actor.features(o))  # (k, heads, n) in [-1, 1]
             costs = actor.head_costs(o, heads).numpy().astype(np.float64)
+            if isinstance(outer, ResidualActor):
+                heads = (heads + outer.offset(o).unsqueeze(-2)).clamp(-1.0, 1.0)
             q = (actor.q_mid + actor.q_half * heads.clamp(-1.0, 1.0)).numpy()  # (k, heads, n) rad
         match = np.max(np.abs(q - got[off][:, None, :]), axis=-1) < PARITY_TOL  # (k, heads)
         close = costs - costs.min(axis=-1, keepdims=True) < HEAD_TIE_TOL
@@ -212,7 +220,8 @@ EXPORT_STAGES = ("load", "graph", "parity")
 
 def export_run(run_dir: Path, out: Path, parity_samples: int = 10_000,
                stage: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Export the best actor of ``run_dir`` (``actor.pt``) to ``out``; ``stage(name)`` is
+    """Export the best actor of ``run_dir`` (``actor.pt``), with its residual head where the
+    run has one (``residual.json``, :mod:`policies.residual`), to ``out``; ``stage(name)`` is
     told each of :data:`EXPORT_STAGES` as it starts."""
     check_out(out)  # before anything is loaded: a refused --out costs nothing
     if stage is not None:
@@ -224,6 +233,14 @@ def export_run(run_dir: Path, out: Path, parity_samples: int = 10_000,
     cfg = read_config(Path(run_dir))
     task = ReachTask(load_run_robot(Path(run_dir), cfg), cfg.task)
     actor = load_actor(Path(run_dir), cfg, task)
+    if (Path(run_dir) / RESIDUAL_FILE).is_file():  # a fine-tune's residual head, in the graph
+        from policies.residual_torch import ResidualActor
+
+        try:
+            head = Residual.load(Path(run_dir) / RESIDUAL_FILE, task.n)
+        except ResidualError as err:
+            raise ExportError(str(err)) from err
+        actor = ResidualActor(actor, head, task).eval()
     return export_policy(actor, task, out, algorithm=cfg.algo, run_id=run_id(Path(run_dir)),
                          env=cfg.env, step=cfg.step, versions=versions(),
                          parity_samples=parity_samples, lineage=read_lineage(run_dir),
