@@ -52,8 +52,8 @@ def main() -> None:
     ideal = _ideal(args.ideal)
     curves: list[tuple[str, list[int], list[float], list[float | None]]] = []
     per_round: list[str] = []
-    print("improve folder          strategy  algo      robot  arm  episodes  true success  before -> "
-          "after (ideal)   closed   true pos mean mm before -> after (ideal)   closed")
+    print("improve folder          strategy  algo      judge   robot  arm  episodes  true success  "
+          "before -> after (ideal)   closed   true pos mean mm before -> after (ideal)   closed")
     for d in args.improve:
         state: dict[str, Any] = json.loads((d / "improve.json").read_text())
         st = state["settings"]
@@ -78,7 +78,8 @@ def main() -> None:
         ce = _closed(b["true_pos_mean_mm"], a["true_pos_mean_mm"],
                      ideal_r.get("true_pos_mean_mm", 0.0))
         algo = st.get("algo") or "the run's"
-        print(f"{d.name:<22}  {st['strategy']:<8}  {algo:<9} {robot:<5}  {st['realism_seed']:3d}  "
+        print(f"{d.name:<22}  {st['strategy']:<8}  {algo:<9} {st.get('judge', 'fk'):<6}  "
+              f"{robot:<5}  {st['realism_seed']:3d}  "
               f"{used:8d}  {b['true_success_rate'] * 100:5.1f}% -> "
               f"{a['true_success_rate'] * 100:5.1f}% ({ideal_r.get('true_success', 1.0) * 100:5.1f}%)"
               f"  {'-' if cs is None else f'{cs * 100:5.0f}%'}   "

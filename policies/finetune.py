@@ -67,6 +67,14 @@ from policies.episodes import (
 from policies.jsonfile import read_json
 from policies.locks import LOCK_NAME, enclosing_output, hold, is_lock_file
 from policies.locks import FolderBusyError as FolderBusyError  # where it was first
+from policies.residual import (
+    RESIDUAL_FILE,
+    ResidualError,
+    ResidualPrior,
+    ResidualSamples,
+    fit_residual,
+    residual_samples,
+)
 from policies.robot import RobotModel
 from policies.task import ReachTask
 
@@ -79,7 +87,8 @@ PARTIAL_SUFFIX = ".partial"
 """A run is written into ``OUT.partial`` and renamed to ``OUT`` when whole."""
 LOCK_FILE = LOCK_NAME
 """The lock file :func:`hold` holds in a folder (:data:`policies.locks.LOCK_NAME`)."""
-RUN_FILES = frozenset({"config.json", "lineage.json", "arrival.json", "metrics.csv",
+RUN_FILES = frozenset({"config.json", "lineage.json", "arrival.json", "residual.json",
+                       "metrics.csv",
                        "checkpoint.pt", "checkpoint.pt.tmp", "buffer.npz", "state.json",
                        "actor.pt", "summary.json", "tb"})
 """What a run directory holds (:mod:`policies.algos.trainer`): a work folder holding nothing
@@ -324,12 +333,16 @@ class FinetuneSettings:
     """``judge``: how the recorded steps are rewarded; ``real_ratio``: share of each batch
     from the real transitions (0..1); ``arrival``: fit and plan with an arrival model;
     ``keep_model_buffer``: start the model transitions from the parent's replay buffer (only
-    when the planning model is the parent's own)."""
+    when the planning model is the parent's own); ``residual``: after the updates, fit a
+    residual head on the actor to what the recorded episodes missed, as ``judge`` measured
+    it (:mod:`policies.residual`; exported in the same graph), with ``residual_prior``."""
 
     judge: str = "fk"
     real_ratio: float = 0.25
     arrival: bool = False
     keep_model_buffer: bool = True
+    residual: bool = False
+    residual_prior: ResidualPrior = dataclasses.field(default_factory=ResidualPrior)
 
     def __post_init__(self) -> None:
         if self.judge not in JUDGES:
@@ -425,6 +438,12 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
         raise FinetuneError("probe recordings serve the arrival model only: fit one "
                             "(arrival=True, --arrival) or leave them out")
     probe = real_transitions(task, probes, "fk", probes=True) if probes else None
+    samples: ResidualSamples | None = None
+    if s.residual:
+        try:
+            samples = residual_samples(task, recordings, s.judge, prior=s.residual_prior)
+        except ResidualError as err:
+            raise FinetuneError(f"residual head: {err}") from err
     used = recordings_used_for(s, cfg)
     if not used:
         raise FinetuneError(
@@ -460,10 +479,12 @@ def finetune(parent: str | Path, recordings: Sequence[str | Path], out: str | Pa
             "residual_deg": [math.degrees(v) for v in arrival_model.residual_rad],
             "samples": arrival_model.samples},
         "algorithm": cfg.algo,
+        "residual": None,
     }
     with writing_run(out_dir, "fkdrl finetune") as work:
         summary = _train(cfg, model, found, s, real, arrival_model, lineage, work, out_dir,
-                         updates=updates, minutes=minutes, progress=progress)
+                         updates=updates, minutes=minutes, progress=progress,
+                         samples=samples)
     return summary
 
 
@@ -474,6 +495,8 @@ def recordings_used_for(settings: FinetuneSettings, cfg: TrainConfig) -> list[st
         used.append("batches")
     if settings.arrival:
         used.append("arrival model")
+    if settings.residual:
+        used.append("residual head")
     if cfg.planning:
         used.append("planning starts")
     return used
@@ -482,9 +505,11 @@ def recordings_used_for(settings: FinetuneSettings, cfg: TrainConfig) -> list[st
 def _train(cfg: TrainConfig, model: RobotModel, parent: ParentRun, s: FinetuneSettings,
            real: RealData, arrival_model: ArrivalModel | None, lineage: dict[str, Any],
            work: Path, out: Path, *, updates: int | None, minutes: float | None,
-           progress: bool | Progress) -> dict[str, Any]:
+           progress: bool | Progress, samples: ResidualSamples | None = None
+           ) -> dict[str, Any]:
     """Train the fine-tune in ``work`` (the run ``out`` once renamed): config and lineage
-    name ``out``; a run gone non-finite is refused."""
+    name ``out``; a run gone non-finite is refused. ``samples``: fit the residual head to
+    them on the trained actor (``actor.pt``), into ``residual.json``."""
     from policies.algos.buffer import ReplayBuffer
     from policies.algos.trainer import Trainer, TrainError, versions
 
@@ -532,10 +557,25 @@ def _train(cfg: TrainConfig, model: RobotModel, parent: ParentRun, s: FinetuneSe
                             f"attempt stays in {work} for a look, replaced by the next "
                             "fine-tune); try fewer updates, another real ratio or more "
                             "recorded episodes")
+    if samples is not None:
+        lineage["residual"] = _fit_head(cfg, task, work, samples, s.residual_prior)
+        (work / LINEAGE_FILE).write_text(json.dumps(lineage, indent=2), encoding="utf-8")
     summary["run"] = str(out)
     (work / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     summary["lineage"] = lineage
     return summary
+
+
+def _fit_head(cfg: TrainConfig, task: ReachTask, work: Path, samples: ResidualSamples,
+              prior: ResidualPrior) -> dict[str, Any]:
+    """Fit the residual head on the run's kept actor (``actor.pt``) and write it; what the
+    lineage notes of it."""
+    from policies.algos.run_dir import actor_policy, load_actor
+
+    actor = actor_policy(load_actor(work, cfg, task), task)
+    head = fit_residual(task, actor, samples, prior)
+    head.save(work / RESIDUAL_FILE)
+    return {"file": RESIDUAL_FILE, **head.fit}
 
 
 def read_lineage(run_dir: str | Path) -> dict[str, Any] | None:

@@ -526,8 +526,12 @@ class Improve:
             robot = plan.robot
             if identify:
                 robot, what = self._identify(recordings + probes, rd)
+            # finetune and both: the recorded transitions in the batches, and a residual
+            # head on the actor fitted to what the recorded episodes missed as the judge
+            # measured it (policies.residual); identify: the planning model only.
+            tune = plan.strategy != "identify"
             settings = FinetuneSettings(judge=plan.judge, arrival=identify,
-                                        real_ratio=0.0 if plan.strategy == "identify" else 0.25)
+                                        real_ratio=0.25 if tune else 0.0, residual=tune)
             if run.exists():  # fine-tuned, but not noted in improve.json: fine-tuned again
                 shutil.rmtree(run)
             t0 = time.monotonic()
@@ -547,6 +551,12 @@ class Improve:
             self.note(f"  fine-tuned {summary['updates']} updates on "
                       f"{summary['lineage']['transitions']} recorded steps in "
                       f"{time.monotonic() - t0:.0f} s -> {run}")
+            head = summary["lineage"].get("residual")
+            if head:
+                self.note(f"  residual head fitted to {head['episodes']} episodes (judged miss "
+                          f"median {head['miss_mm_median']:.2f} mm): rms per joint "
+                          + " ".join(f"{a:.2f}" for a in head["target_rms_deg"]) + " -> "
+                          + " ".join(f"{b:.2f}" for b in head["left_rms_deg"]) + " deg")
             tuned = {**what, "run": str(run.relative_to(out)),
                      "robot": robot.source.removeprefix("builtin:"),
                      "transitions": summary["lineage"]["transitions"],

@@ -93,9 +93,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--out", type=out_dir, required=True, help="folder of the rounds")
     p.add_argument("--strategy", choices=STRATEGIES, default="both",
                    help="what each round learns: identify (fit the arm, then fine-tune in that "
-                        "model), finetune (with the recorded transitions) or both")
+                        "model), finetune (the recorded transitions in the batches and a "
+                        "residual head on the actor fitted to what the recorded episodes "
+                        "missed; no identification) or both")
     p.add_argument("--judge", choices=("fk", "camera"), default="fk",
-                   help="how recorded steps are rewarded when fine-tuning")
+                   help="how recorded steps are judged when fine-tuning: their reward, and "
+                        "the miss the residual head corrects (camera: the observed tool, "
+                        "zero offsets and link lengths included; fk: the readings' forward "
+                        "kinematics)")
     p.add_argument("--updates", type=integer(1, 10**7), default=2000,
                    help="fine-tuning updates per round")
     p.add_argument("--algo", choices=ALGOS, default=None,
