@@ -304,7 +304,10 @@ class RunnerConfig:
     ``correction``: ``"none"`` sends the policy's command every step; ``"dls"`` closes the loop
     (:mod:`policies.closed_loop`): from the second step on, the last command moved by a
     damped-least-squares step from the measured tool pose (the camera's where it saw the
-    tool, else the forward kinematics of the readings) to the goal.
+    tool, else the forward kinematics of the readings) to the goal; judged by the camera, a
+    corrected episode then ends on a success where the observed pose lies within ``eps``
+    less ``correction_margin`` (m of pose distance, the camera's own error), at its last
+    step within ``eps`` (:meth:`policies.closed_loop.Correction.judged_success`).
 
     ``observe_in``: where the tool marker and the block are located, ``"thread"`` (a
     :class:`hil.tracker.ToolTracker` beside the loop, on every frame the camera delivers:
@@ -339,6 +342,7 @@ class RunnerConfig:
     judge: Literal["fk", "camera"] = "fk"
     observe_timeout: float = 1.0
     correction: Literal["none", "dls"] = "none"
+    correction_margin: float = 0.002
     observe_in: Literal["thread", "process", "tick"] = "thread"
 
     # Every number within a stated range: a limit past its end is no limit (a million bus
@@ -365,6 +369,7 @@ class RunnerConfig:
         "judge": Choice(JUDGES),
         "observe_timeout": Number(gt=0, le=60),
         "correction": Choice(CORRECTIONS),
+        "correction_margin": Number(ge=0, le=0.01),
         "observe_in": Choice(OBSERVE_IN),
     }
 
@@ -460,7 +465,10 @@ class PolicyRunner:
         # A policy whose commands are not attempts at the goal (a probe session's poses)
         # says so, and is never corrected.
         self.correction = Correction(self.config.correction if getattr(
-            policy, "correctable", True) else "none")
+            policy, "correctable", True) else "none", margin=self.config.correction_margin)
+        if self.correction.active and self.config.correction_margin >= self.task.config.eps:
+            raise RunnerError(f"correction_margin={self.config.correction_margin!r} leaves "
+                              f"nothing of the policy's eps={self.task.config.eps!r}")
         #: Corrected steps of the episode in progress, by the pose they followed.
         self.corrections: dict[str, int] = {"camera": 0, "fk": 0}
         self.clock = clock
@@ -1248,6 +1256,10 @@ class PolicyRunner:
                 reward = float(task.reward(d, d_prev))
                 d_prev = d
                 success = bool(task.success(d)) and may_succeed
+                if success and self.config.judge == "camera":
+                    # Inside eps but not by the camera's own error: corrected again.
+                    success = self.correction.judged_success(d, task.config.eps,
+                                                             step == self.max_steps)
                 if writer is not None:
                     self._mark_step_end(writer, d, reward, success)
                 if success:

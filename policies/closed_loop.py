@@ -22,6 +22,18 @@ misdetection is not followed), else the forward kinematics of the readings. Only
 sees what the joint readings cannot show (a servo's zero offset, a link's length); the
 readings show the rest, since the STS3215's encoder sits on the output shaft.
 
+When the camera judges, an episode that is corrected ends on a success only where the
+observed pose lies within the task's ``eps`` *less a margin* for the camera's own error
+(:meth:`Correction.judged_success`): the marker's pose is off the true tool by 0.4-0.6 mm
+median and 1-2 mm at the 90th percentile in position, and 0.1-0.3 degrees in orientation
+(0.2-0.5 mm of the pose distance at 0.1 m/rad; docs/reality-gap.md), so a step judged just
+inside ``eps`` is often just outside it. A step judged inside ``eps`` but not inside
+``eps - margin`` is corrected again rather than accepted: the correction aims at the goal, not
+at the edge of ``eps``, and a correction that a joint's free play swallowed for a step is
+carried by the integrator into the next. The episode's last step, with nothing left to
+correct, is judged by ``eps`` alone. Without a correction a further step repeats the
+command, so the judge stays the task's.
+
 This is classical closed-loop inverse kinematics (damped least squares), the baseline a
 learnt closed-loop policy has to beat. It is pure numpy: the on-robot path runs it.
 """
@@ -57,17 +69,22 @@ class Correction:
     ``gain`` is the share of the measured miss corrected per step; ``max_step`` bounds any
     joint's correction per step; ``camera_gate`` is how far an observed tool position may lie
     from the forward kinematics of the readings and still be followed (a worn arm's
-    departures stay within a centimetre; a misdetection is further)."""
+    departures stay within a centimetre; a misdetection is further); ``margin`` (m of pose
+    distance) is how far inside ``eps`` the camera must see the tool before a corrected
+    episode ends (:meth:`judged_success`; the default is the marker's 90th-percentile pose
+    error, about 1.5 mm of position and 0.5 mm of orientation; 0 judges by ``eps``)."""
 
     mode: Literal["none", "dls"] = "dls"
     gain: float = 1.0
     damping: float = 1e-5
     max_step: float = 0.1
     camera_gate: float = 0.02
+    margin: float = 0.002
 
     RANGES: ClassVar[dict[str, tuple[float, float]]] = {
         "gain": (0.0, 1.5), "damping": (0.0, 1.0), "max_step": (0.0, 1.0),
-        "camera_gate": (0.0, 0.2)}
+        "camera_gate": (0.0, 0.2), "margin": (0.0, 0.01)}
+    ZERO_ALLOWED: ClassVar[tuple[str, ...]] = ("damping", "margin")
 
     def __post_init__(self) -> None:
         if self.mode not in CORRECTIONS:
@@ -75,12 +92,26 @@ class Correction:
         for name, (lo, hi) in self.RANGES.items():
             v = getattr(self, name)
             if not (isinstance(v, int | float) and lo < v <= hi) and not (
-                    name == "damping" and v == 0.0):
-                raise CorrectionError(f"correction {name}={v!r}: expected {lo} < value <= {hi}")
+                    name in self.ZERO_ALLOWED and v == 0.0):
+                low = "0 <=" if name in self.ZERO_ALLOWED else f"{lo} <"
+                raise CorrectionError(f"correction {name}={v!r}: expected {low} value <= {hi}")
 
     @property
     def active(self) -> bool:
         return self.mode != "none"
+
+    def judged_success(self, d: float, eps: float, last_step: bool) -> bool:
+        """Whether a step the camera judged at pose distance ``d`` (m-equivalent) from the
+        goal ends the episode as a success: ``d < eps - margin`` while the correction can
+        still act, ``d < eps`` at the episode's last step or without a correction (module
+        docstring). Raises :class:`CorrectionError` for a margin that leaves nothing of
+        ``eps``."""
+        if not self.active or last_step:
+            return d < eps
+        if self.margin >= eps:
+            raise CorrectionError(f"correction margin={self.margin!r}: must be below the "
+                                  f"task's eps={eps!r}")
+        return d < eps - self.margin
 
 
 def measured_pose(model: RobotModel, q_meas: npt.ArrayLike, observed: npt.ArrayLike | None,

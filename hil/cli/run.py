@@ -68,7 +68,10 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float, *,
                    help="close the loop: dls moves each later step's command by a damped-"
                         "least-squares step from where the tool was measured (the camera's "
                         "tool marker where seen, else the forward kinematics of the readings) "
-                        "to the goal; none (default) sends the policy's command every step "
+                        "to the goal; judged by the camera, a corrected episode ends where the "
+                        "tool is seen inside eps less the camera's own error "
+                        "(runner.correction_margin, default 2 mm), at its last step inside "
+                        "eps; none (default) sends the policy's command every step "
                         "(docs/finetune.md)")
     p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
     p.add_argument("--no-video", action="store_true",

@@ -96,3 +96,20 @@ def test_a_step_is_bounded_and_stays_within_the_limits() -> None:
 def test_settings_out_of_range_are_refused_by_name(kw: dict[str, object], message: str) -> None:
     with pytest.raises(CorrectionError, match=message):
         Correction(**kw)  # type: ignore[arg-type]
+
+
+def test_a_corrected_step_judged_inside_eps_by_less_than_the_margin_is_corrected_again() -> None:
+    eps = 0.01
+    c = Correction()  # margin 2 mm: the camera's own pose error at the 90th percentile
+    assert c.margin == 0.002
+    assert c.judged_success(0.0079, eps, last_step=False)
+    assert not c.judged_success(0.0085, eps, last_step=False)  # inside eps, not by the margin
+    assert c.judged_success(0.0085, eps, last_step=True)  # nothing left to correct with
+    assert not c.judged_success(0.0101, eps, last_step=True)
+    # Without a correction a further step would repeat the command: the task's eps.
+    assert Correction("none").judged_success(0.0085, eps, last_step=False)
+    assert Correction(margin=0.0).judged_success(0.0099, eps, last_step=False)
+    with pytest.raises(CorrectionError, match=r"margin=0\.002: must be below the task.s eps=0\.002"):
+        c.judged_success(0.001, 0.002, last_step=False)
+    with pytest.raises(CorrectionError, match=r"margin=-0.001: expected 0 <= value <= 0.01"):
+        Correction(margin=-0.001)
