@@ -361,11 +361,27 @@ def calibrate_hand_eye(samples: Iterable[HandEyeSample], board: BoardSpec, model
         close = getattr(source, "close", None)
         if close is not None:
             close()  # a live or mock source releases its bus now
-    if len(views) < 3:
+    return solve_hand_eye(views, qs, board, model, cam, skipped)
+
+
+MIN_POSES = 3
+"""Poses hand-eye needs at the least (8 or more, turning different joints, are advised)."""
+
+
+def solve_hand_eye(views: Sequence[BoardView], qs: Sequence[FloatArray], board: BoardSpec,
+                   model: RobotModel, cam: CameraIntrinsics,
+                   skipped: Sequence[tuple[str, str]] = ()) -> HandEyeResult:
+    """The camera pose from the board's ``views`` (corners detected, px) and the joint
+    readings ``qs`` (rad, ``(n,)`` each) they were taken at: what :func:`calibrate_hand_eye`
+    does once it has collected them, and what a pose dropped afterwards is solved again with
+    (``skipped``: the samples left out and why, reported). :class:`ExtrinsicsError` with
+    fewer than :data:`MIN_POSES` views or when the tool turned about one axis only."""
+    if len(views) < MIN_POSES:
         raise ExtrinsicsError(
             f"{len(views)} views show the board ({len(skipped)} skipped"
-            + "".join(f"; {n}: {why}" for n, why in skipped[:5]) + "): hand-eye needs at "
-            "least 3, and 8 or more turning different joints are recommended")
+            + "".join(f"; {n}: {why}" for n, why in skipped[:5]) + f"): hand-eye needs at "
+            f"least {MIN_POSES}, and 8 or more turning different joints are recommended")
+    qs = [np.asarray(q, dtype=np.float64) for q in qs]
     T_base_ees = [fk(model, q) for q in qs]
     warnings = limit_warnings(model, zip((v.name for v in views), qs, strict=True))
     spread = rotation_spread_deg(T_base_ees)

@@ -529,9 +529,14 @@ def _mean_rotation(Rs: Sequence[FloatArray]) -> FloatArray:
     return R
 
 
+MIN_MOUNT_VIEWS = 4
+"""Views of the marker its mount needs at the least (:func:`solve_marker_mount`)."""
+
+
 def solve_marker_mount(views: Sequence[tuple[str, FloatArray, FloatArray]], marker: ToolMarker,
                        cam: CameraIntrinsics, T_base_cam: npt.ArrayLike, *,
-                       min_views: int = 4, outlier_px: float = 1.5) -> MountResult:
+                       min_views: int = MIN_MOUNT_VIEWS, outlier_px: float = 1.5
+                       ) -> MountResult:
     """``T_tool_marker`` from ``views`` ``(name, T_base_tool (4, 4), corners (4, 2) px)``:
     the tool poses from the forward kinematics of the joint readings, the corners as
     detected, the camera at ``T_base_cam``.
@@ -626,6 +631,6 @@ def solve_marker_mount(views: Sequence[tuple[str, FloatArray, FloatArray]], mark
                        tuple(skipped))
 
 
-__all__ = ["DEFAULT_DICTIONARY", "DEFAULT_ID", "DEFAULT_SIZE", "MarkerDetector", "MarkerError",
-           "MarkerLimits", "MountResult", "ToolMarker", "ToolObservation", "ToolObserver",
-           "marker_poses", "predicted_corners", "solve_marker_mount"]
+__all__ = ["DEFAULT_DICTIONARY", "DEFAULT_ID", "DEFAULT_SIZE", "MIN_MOUNT_VIEWS", "MarkerDetector",
+           "MarkerError", "MarkerLimits", "MountResult", "ToolMarker", "ToolObservation",
+           "ToolObserver", "marker_poses", "predicted_corners", "solve_marker_mount"]

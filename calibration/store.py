@@ -66,7 +66,9 @@ from policies.robot import (
 CALIBRATION_FORMAT = "fkdrl-calibration"
 CALIBRATION_VERSION = 1
 STEPS = ("servos", "intrinsics", "extrinsics", "marker", "check")
-STEP_STATUSES = ("done", "skipped", "pending")
+STEP_STATUSES = ("done", "skipped", "pending", "stale")
+"""``stale``: done, but through a step done again since (:data:`calibration.wizard.DEPENDS_ON`);
+its result is kept until the step is run again."""
 
 
 class CalibrationFileError(ValueError):
@@ -102,7 +104,7 @@ class Calibration:
     frame or ``None``; ``servo_map``: one :class:`ServoSpec` per joint (joint order) or
     ``None``; ``marker``: the tool marker with its mount on the tool, or ``None``;
     ``*_report``: what each step measured (JSON-able); ``steps``: step name ->
-    ``"done" | "skipped" | "pending"``.
+    ``"done" | "skipped" | "pending" | "stale"``.
     """
 
     robot: str

@@ -2,8 +2,12 @@
 final check, in one calibration file.
 
 Steps run in the order of :data:`calibration.store.STEPS`. The file is written after every
-step, with each step's status (``done``, ``skipped``, ``pending``), so an interrupted wizard
-resumes where it stopped; ``skip`` leaves a step out, ``redo`` runs a finished one again.
+step, with each step's status (``done``, ``skipped``, ``pending``, ``stale``), so an
+interrupted wizard resumes where it stopped; ``skip`` leaves a step out, ``redo`` runs a
+finished one again. A step done again makes ``stale`` each done step measured through it
+(:data:`DEPENDS_ON`, :func:`mark_stale`): the marker's mount after the intrinsics or the
+extrinsics, say. A stale step keeps its result and runs again like a pending one; skipped or
+declined, it stays stale (and a done one done), never "skipped" while its result is there.
 The extrinsics come from a board lying on the table (``extrinsics="table"``) or from a board
 carried by the arm (``extrinsics="hand-eye"``, :mod:`calibration.handeye`); after hand-eye
 extrinsics the check lays the table board down and compares, an independent test. The marker
@@ -97,6 +101,52 @@ def centred_table_board_pose(board: BoardSpec, model: RobotModel) -> FloatArray:
 
 EXTRINSICS_METHODS = ("table", "hand-eye")
 
+DEPENDS_ON: dict[str, tuple[str, ...]] = {
+    "servos": (),
+    "intrinsics": (),
+    "extrinsics": ("servos", "intrinsics"),  # the servos only for hand-eye (rests_on)
+    "marker": ("servos", "intrinsics", "extrinsics"),
+    "check": ("intrinsics", "extrinsics"),
+}
+"""The steps whose results each step's result is measured through: the camera pose is solved
+with the intrinsics (and, from a board on the arm, the joints read through the servo map);
+the marker's mount through the camera and the joints; the check reprojects the table board
+through the intrinsics and the extrinsics."""
+STALE = "stale"
+KEPT = ("done", STALE)
+"""The states a skipped or declined step keeps: its result is in the file."""
+
+
+def rests_on(cal: Calibration, step: str) -> tuple[str, ...]:
+    """The steps ``step``'s result in ``cal`` was measured through (:data:`DEPENDS_ON`; the
+    extrinsics from a board lying on the table read no joints, so not the servos)."""
+    deps = DEPENDS_ON[step]
+    if step == "extrinsics" and cal.extrinsics_report.get("method") != "hand_eye":
+        deps = tuple(d for d in deps if d != "servos")
+    return deps
+
+
+def mark_stale(cal: Calibration, changed: str) -> tuple[Calibration, list[str]]:
+    """``cal`` with each done step that rests on ``changed`` (just done again, or changed by
+    a dropped view), directly or through another step, marked :data:`STALE`; and those
+    steps, in order."""
+    hit = {changed}
+    stale = []
+    for step in STEPS:  # a step rests only on steps before it
+        if step not in hit and any(d in hit for d in rests_on(cal, step)):
+            hit.add(step)
+            if cal.steps.get(step) == "done":
+                cal = cal.with_step(step, STALE)
+                stale.append(step)
+    return cal, stale
+
+
+def say_stale(env: WizardEnv, changed: str, stale: Sequence[str]) -> None:
+    """Tell the person which steps ``changed`` made stale, and how to bring them back."""
+    for step in stale:
+        env.say(f"  {step}: stale now, it was measured through the {changed} done again "
+                f"(its result is kept; redo it: --redo {step})")
+
 
 @dataclass
 class WizardOptions:
@@ -151,26 +201,37 @@ def run_wizard(model: RobotModel, out: str | Path, env: WizardEnv,
         status = cal.steps.get(step, "pending")
         title = f"[{i}/{len(STEPS)}] {step}"
         if step in opts.skip:
-            if status != "done":
-                cal = cal.with_step(step, "skipped")
-            env.say(f"{title}: skipped")
+            cal = _skipped(cal, step, status, env, title)
             save_calibration(path, cal)
             continue
         if status == "done" and step not in opts.redo:
             env.say(f"{title}: already done (redo it with --redo {step})")
             continue
         if not env.confirm(f"{title}: run this step now?"):
-            cal = cal.with_step(step, "skipped")
-            env.say(f"{title}: skipped")
+            cal = _skipped(cal, step, status, env, title)
             save_calibration(path, cal)
             continue
         env.say(f"{title}")
         cal = runners[step](cal)
-        if step in ("intrinsics", "extrinsics") and cal.steps.get("marker") == "done":
-            # The marker's mount was measured through the camera just replaced: again.
-            cal = cal.with_step("marker", "pending")
+        cal, stale = mark_stale(cal, step)
         save_calibration(path, cal)
         env.say(f"{title}: done, saved to {path}")
+        say_stale(env, step, stale)
+    return cal
+
+
+def _skipped(cal: Calibration, step: str, status: str, env: WizardEnv, title: str
+             ) -> Calibration:
+    """``step`` left out (``--skip``, or the person said no): ``skipped`` where it has no
+    result; a done or stale one keeps its state, and the person is told which."""
+    if status not in KEPT:
+        env.say(f"{title}: skipped")
+        return cal.with_step(step, "skipped")
+    if status == STALE:
+        env.say(f"{title}: skipped, left stale (measured through "
+                f"{', '.join(rests_on(cal, step))}, changed since: redo it with --redo {step})")
+    else:
+        env.say(f"{title}: skipped, left done")
     return cal
 
 

@@ -191,6 +191,7 @@ def extrinsics_from_images(model: RobotModel, board: BoardSpec, intrinsics: Path
     from calibration.extrinsics import ExtrinsicsError, extrinsics_from_table_boards
     from calibration.intrinsics import detect_board
     from calibration.store import Calibration, TableBoard, save_calibration
+    from calibration.wizard import mark_stale
 
     if len(images) != len(board_poses):
         raise CalibrateError("give one --board-pose per --image")
@@ -212,6 +213,7 @@ def extrinsics_from_images(model: RobotModel, board: BoardSpec, intrinsics: Path
     cal = cal.with_step("extrinsics", "done", T_base_cam=res.T_base_cam,
                         extrinsics_report=res.to_dict(),
                         table_board=TableBoard(board, poses[0]))
+    cal, _ = mark_stale(cal, "extrinsics")  # the marker and the check rest on the old pose
     save_calibration(out, cal)
     return res
 
@@ -242,6 +244,7 @@ def hand_eye(model: RobotModel, board: BoardSpec, out: Path, *, intrinsics: Path
     from calibration.handeye import HandEyeInputError, calibrate_hand_eye, samples_from_folder
     from calibration.intrinsics import list_images
     from calibration.store import Calibration
+    from calibration.wizard import mark_stale
     from hil.errors import ServoBusError
 
     if images is not None and joints is None:
@@ -301,11 +304,8 @@ def hand_eye(model: RobotModel, board: BoardSpec, out: Path, *, intrinsics: Path
         cal = cal.with_step("intrinsics", "done", camera=cam, camera_report=cam_report)
     cal = cal.with_step("extrinsics", "done", T_base_cam=res.T_base_cam,
                         extrinsics_report=res.report())
-    if cal.steps.get("check") == "done":
-        cal = cal.with_step("check", "pending")  # it checked the extrinsics replaced here
-    if cal.steps.get("marker") == "done":  # its mount was measured through the camera pose
-        cal = cal.with_step("marker", "pending")  # replaced here: the wizard measures it again
-    save_cal(out, cal)
+    cal, _ = mark_stale(cal, "extrinsics")  # the marker and the check were measured through
+    save_cal(out, cal)  # the camera pose replaced here: stale, the wizard runs them again
     outcome = HandEyeOutcome(res)
     if truth is not None:
         outcome.truth_mm = float(np.linalg.norm(res.T_base_cam[:3, 3] - truth[:3, 3]) * 1000.0)

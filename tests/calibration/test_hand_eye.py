@@ -95,7 +95,7 @@ def test_cli_mock_recovers_the_camera_pose_and_keeps_the_file(
     assert cal.table_board is not None and before.table_board is not None
     np.testing.assert_array_equal(cal.table_board.T_base_board, before.table_board.T_base_board)
     assert cal.steps == {"servos": "done", "intrinsics": "done", "extrinsics": "done",
-                         "marker": "pending", "check": "pending"}
+                         "marker": "stale", "check": "stale"}
     assert cal.marker == before.marker  # kept, to be measured again through the new pose
 
 
