@@ -32,7 +32,14 @@ from calibration.boards import BoardSpec
 from calibration.marker import ToolMarker
 from calibration.wizard import WizardEnv, WizardError, WizardOptions, run_wizard
 from hil.app.calibrate_person import LiveJoints, PagePerson, TappedBus, WizardStopped
-from hil.app.calibrate_views import Dropped, ViewAlbum, draw_marks, drop_view, with_label
+from hil.app.calibrate_views import (
+    Dropped,
+    ViewAlbum,
+    draw_marks,
+    drop,
+    poses_status,
+    with_label,
+)
 from hil.app.events import EventLog, LatestSlot
 from policies.robot import RobotModel
 
@@ -172,7 +179,7 @@ class WizardTap:
         try:
             for s in it:
                 self._check_stop()
-                self._take(s.name, s.image, board, marker)
+                self._take(s.name, s.image, board, marker, q=s.q)
                 self._show(s.image, board, marker)
                 yield s
         finally:
@@ -181,10 +188,10 @@ class WizardTap:
                 close()  # the bus it opened is closed now, not when collected
 
     def _take(self, name: str, image: Any, board: BoardSpec | None,
-              marker: ToolMarker | None = None, corners: Any = None) -> None:
+              marker: ToolMarker | None = None, corners: Any = None, q: Any = None) -> None:
         if self.album is not None and self.step:
             self.album.take(self.step, name, image, board=board, marker=marker,
-                            corners=corners)
+                            corners=corners, q=q)
 
     def _show(self, image: Any, board: BoardSpec | None, marker: ToolMarker | None = None
               ) -> Any:
@@ -360,6 +367,25 @@ class CalibrationSession:
             return None
         return {k: report.get(k) for k in ("rms_px", "views_used", "views_rejected")}
 
+    def poses(self) -> dict[str, Any]:
+        """The poses of the hand-eye extrinsics and of the marker step, each with its error
+        (px), once done (:func:`~hil.app.calibrate_views.poses_status`; ``None`` for a step
+        without such poses)."""
+        saved = self._saved()
+        return {step: poses_status(step, saved) for step in ("extrinsics", "marker")}
+
+    def rests_on(self) -> dict[str, list[str]]:
+        """The steps each step's result in the file was measured through (a stale step rests
+        on one done again since, :func:`calibration.wizard.rests_on`)."""
+        from calibration.store import STEPS, CalibrationFileError, load_calibration
+        from calibration.wizard import rests_on
+
+        try:
+            cal = load_calibration(self.out, self.model)
+        except (CalibrationFileError, OSError):
+            return {}
+        return {step: list(rests_on(cal, step)) for step in STEPS}
+
     def steps(self) -> dict[str, str]:
         """Each step's state as the calibration file says (``pending`` before the file)."""
         from calibration.store import STEPS
@@ -389,6 +415,9 @@ class CalibrationSession:
                 "frame_seq": None if frame is None else frame.seq,
                 "coverage": None if env is None else env.coverage(),
                 "intrinsics": self.intrinsics(),
+                "poses": self.poses(),
+                "rests_on": self.rests_on(),
+                "extrinsics_method": self.options.extrinsics,
                 "views_wanted": self.options.intrinsics_views,
                 "views_dir": str(self.album.folder),
                 "views_saved": [p.name for p in self.album.pictures()],
@@ -429,10 +458,14 @@ class WizardController:
         self.events = EventLog()
         self._lock = threading.Lock()
 
-    def start(self, steps: Sequence[str] | None = None, views: int = 15) -> CalibrationSession:
-        """The wizard's ``steps`` (all when ``None``), ``views`` intrinsics views;
-        :class:`WizardError` while one is running, ``ValueError`` for a bad step or count."""
+    def start(self, steps: Sequence[str] | None = None, views: int = 15,
+              extrinsics: str = "table") -> CalibrationSession:
+        """The wizard's ``steps`` (all when ``None``), ``views`` intrinsics views, the
+        ``extrinsics`` from the board lying on the table (``table``) or carried by the arm
+        (``hand-eye``); :class:`WizardError` while one is running, ``ValueError`` for a bad
+        step, count or method."""
         from calibration.store import STEPS
+        from calibration.wizard import EXTRINSICS_METHODS
 
         with self._lock:
             if self.session is not None and not self.session.ended:
@@ -444,7 +477,10 @@ class WizardController:
                                  if unknown else "choose at least one step")
             if not 4 <= views <= 100:
                 raise ValueError(f"views must be in [4, 100], got {views}")
-            options = WizardOptions(intrinsics_views=views, fresh=True,
+            if extrinsics not in EXTRINSICS_METHODS:
+                raise ValueError(f"unknown extrinsics method {extrinsics!r}; use "
+                                 + " or ".join(EXTRINSICS_METHODS))
+            options = WizardOptions(intrinsics_views=views, fresh=True, extrinsics=extrinsics,
                                     skip=frozenset(STEPS) - set(chosen))
             stem = f"calibration-{self.model.name}-{time.strftime('%Y%m%d-%H%M%S')}"
             out, n = self.root / f"{stem}.json", 1
@@ -475,14 +511,21 @@ class WizardController:
             raise WizardError(f"the wizard is running: stop it (or let it finish) to {doing}")
         return session
 
-    def drop(self, view: str) -> Dropped:
-        """Drop the intrinsics view ``view`` from the last calibration
-        (:func:`~hil.app.calibrate_views.drop_view`); :class:`WizardError` while the wizard
-        runs, :class:`~hil.app.calibrate_views.NoSuchView` naming a view not used,
+    def drop(self, view: str, step: str = "intrinsics") -> Dropped:
+        """Drop the view (pose) ``view`` of ``step``'s result (``intrinsics``, ``extrinsics``
+        hand-eye, ``marker``) from the last calibration
+        (:func:`~hil.app.calibrate_views.drop`); :class:`WizardError` while the wizard runs,
+        ``ValueError`` naming a step without views to drop,
+        :class:`~hil.app.calibrate_views.NoSuchView` naming a view not used,
         :class:`~hil.app.calibrate_views.DropRefused` when it cannot be dropped."""
+        from hil.app.calibrate_views import DROPPABLE
+
+        if step not in DROPPABLE:
+            raise ValueError(f"no views to drop in step {step!r}; the steps with views to "
+                             f"drop are {', '.join(DROPPABLE)}")
         with self._lock:
-            session = self._finished(f"drop view {view!r}")
-            dropped = drop_view(session.out, self.model, view)
+            session = self._finished(f"drop {step} view {view!r}")
+            dropped = drop(session.out, self.model, step, view)
         self.events.publish("view_dropped", dropped.to_dict())
         return dropped
 

@@ -12,7 +12,11 @@ each, so a bad one is found by eye. Redoing a step replaces its pictures.
 The intrinsics step's views also keep their board corners (:data:`CORNERS`, beside the
 pictures), so a view found bad can be dropped (:func:`drop_view`): the intrinsics are
 computed again from the others with the step's own calibration, the file rewritten, the
-view's picture removed and the others relabelled with their new errors.
+view's picture removed and the others relabelled with their new errors. The poses of the
+hand-eye extrinsics and of the marker step keep what their solvers were given the same way
+(:data:`POSES`: the board's corners or the marker's, and the joint readings), so a pose can
+be dropped too (:func:`drop_pose`). A drop makes stale the steps measured through the one it
+changed (:func:`calibration.wizard.mark_stale`).
 """
 
 from __future__ import annotations
@@ -39,6 +43,11 @@ VIEW_SUFFIX = ".jpg"
 INDEX = "views.json"
 CORNERS = "intrinsics-corners.npz"
 """The board corners of each view the intrinsics step kept (:func:`save_corners`)."""
+POSES = {"extrinsics": "extrinsics-poses.npz", "marker": "marker-poses.npz"}
+"""What each pose the hand-eye extrinsics and the marker step kept was solved from
+(:func:`save_poses`): the joint readings and the board's (or the marker's) corners."""
+DROPPABLE = ("intrinsics", "extrinsics", "marker")
+"""The steps whose views (poses) can be dropped from their result."""
 DROPPED = "dropped from the page"
 """The reason :func:`drop_view` gives in the report's ``views_rejected``."""
 JPEG_QUALITY = 92
@@ -139,6 +148,7 @@ class _Taken:
     board: BoardSpec | None
     marker: ToolMarker | None
     corners: Any = None  # the BoardView detected in it, where the taker had it already
+    q: Any = None  # the joint readings (rad) of a pose, where the step read the arm
 
 
 class NoSuchView(LookupError):
@@ -151,32 +161,81 @@ class DropRefused(ValueError):
     intrinsics); the message says why and what to do."""
 
 
-def save_corners(path: Path, views: Sequence[Any]) -> None:
-    """The corners of ``views`` (:class:`~calibration.intrinsics.BoardView` s) in the npz
-    ``path``, written atomically: for each view ``NAME/image_points`` (N, 2) px,
-    ``NAME/object_points`` (N, 3) m, ``NAME/ids`` and ``NAME/image_size`` (w, h) px."""
-    arrays: dict[str, Any] = {}
-    for v in views:
-        arrays[f"{v.name}/image_points"] = np.asarray(v.image_points, np.float64)
-        arrays[f"{v.name}/object_points"] = np.asarray(v.object_points, np.float64)
-        arrays[f"{v.name}/ids"] = np.asarray(v.ids, np.int32)
-        arrays[f"{v.name}/image_size"] = np.asarray(v.image_size, np.int64)
+def _board_arrays(v: Any) -> dict[str, Any]:
+    return {f"{v.name}/image_points": np.asarray(v.image_points, np.float64),
+            f"{v.name}/object_points": np.asarray(v.object_points, np.float64),
+            f"{v.name}/ids": np.asarray(v.ids, np.int32),
+            f"{v.name}/image_size": np.asarray(v.image_size, np.int64)}
+
+
+def _board_view(z: Any, n: str) -> Any:
+    from calibration.intrinsics import BoardView
+
+    return BoardView(n, z[f"{n}/image_points"], z[f"{n}/object_points"], z[f"{n}/ids"],
+                     (int(z[f"{n}/image_size"][0]), int(z[f"{n}/image_size"][1])))
+
+
+def _save_npz(path: Path, arrays: Mapping[str, Any]) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     with tmp.open("wb") as f:
         np.savez(f, **arrays)
     tmp.replace(path)
 
 
+def _names(z: Any) -> list[str]:
+    return sorted({k.rsplit("/", 1)[0] for k in z.files})
+
+
+def save_corners(path: Path, views: Sequence[Any]) -> None:
+    """The corners of ``views`` (:class:`~calibration.intrinsics.BoardView` s) in the npz
+    ``path``, written atomically: for each view ``NAME/image_points`` (N, 2) px,
+    ``NAME/object_points`` (N, 3) m, ``NAME/ids`` and ``NAME/image_size`` (w, h) px."""
+    arrays: dict[str, Any] = {}
+    for v in views:
+        arrays.update(_board_arrays(v))
+    _save_npz(path, arrays)
+
+
 def load_corners(path: Path) -> dict[str, Any]:
     """The views :func:`save_corners` wrote to ``path``, by name."""
-    from calibration.intrinsics import BoardView
-
     with np.load(path) as z:
-        names = sorted({k.rsplit("/", 1)[0] for k in z.files})
-        return {n: BoardView(n, z[f"{n}/image_points"], z[f"{n}/object_points"],
-                             z[f"{n}/ids"], (int(z[f"{n}/image_size"][0]),
-                                             int(z[f"{n}/image_size"][1])))
-                for n in names}
+        return {n: _board_view(z, n) for n in _names(z)}
+
+
+@dataclass(frozen=True)
+class Pose:
+    """One pose a step solved from: its name, the joint readings ``q`` (rad, robot-file
+    order) and what the camera saw, the board's corners (a
+    :class:`~calibration.intrinsics.BoardView`, hand-eye) or the marker's ``(4, 2)`` px."""
+
+    name: str
+    q: Any
+    board: Any = None
+    marker_corners: Any = None
+
+
+def save_poses(path: Path, poses: Sequence[Pose]) -> None:
+    """``poses`` in the npz ``path``, written atomically: for each ``NAME/q`` (n,) rad and
+    either the board's corners as :func:`save_corners` writes them or ``NAME/marker_corners``
+    (4, 2) px."""
+    arrays: dict[str, Any] = {}
+    for p in poses:
+        arrays[f"{p.name}/q"] = np.asarray(p.q, np.float64)
+        if p.board is not None:
+            arrays.update(_board_arrays(replace(p.board, name=p.name)))
+        if p.marker_corners is not None:
+            arrays[f"{p.name}/marker_corners"] = np.asarray(p.marker_corners, np.float64)
+    _save_npz(path, arrays)
+
+
+def load_poses(path: Path) -> dict[str, Pose]:
+    """The poses :func:`save_poses` wrote to ``path``, by name."""
+    with np.load(path) as z:
+        return {n: Pose(n, z[f"{n}/q"],
+                        _board_view(z, n) if f"{n}/image_points" in z.files else None,
+                        z[f"{n}/marker_corners"] if f"{n}/marker_corners" in z.files
+                        else None)
+                for n in _names(z)}
 
 
 def view_errors(step: str, saved: Mapping[str, Any]) -> dict[str, float]:
@@ -234,16 +293,19 @@ class ViewAlbum:
                 p.unlink(missing_ok=True)
             if step == "intrinsics":
                 (self.folder / CORNERS).unlink(missing_ok=True)
+            if step in POSES:
+                (self.folder / POSES[step]).unlink(missing_ok=True)
         self.saved.pop(step, None)
 
     def take(self, step: str, name: str, image: Any, *, board: BoardSpec | None = None,
-             marker: ToolMarker | None = None, corners: Any = None) -> None:
+             marker: ToolMarker | None = None, corners: Any = None, q: Any = None) -> None:
         """``step`` took the frame ``image`` as its view ``name`` (the name its result gives
         it); a name taken again replaces the frame. ``corners``: the
         :class:`~calibration.intrinsics.BoardView` of ``board`` in it, when already
-        detected (kept for the intrinsics step's views, :data:`CORNERS`)."""
+        detected (kept for the intrinsics step's views, :data:`CORNERS`); ``q``: the joint
+        readings (rad) of a pose of the arm (kept with its corners, :data:`POSES`)."""
         views = [t for t in self._taken.setdefault(step, []) if t.name != name]
-        views.append(_Taken(name, image, board, marker, corners))
+        views.append(_Taken(name, image, board, marker, corners, q))
         self._taken[step] = views
 
     def forget(self, step: str) -> None:
@@ -272,6 +334,7 @@ class ViewAlbum:
                  if not (isinstance(v, dict) and v.get("step") == step)}
         written = []
         corners = []
+        poses = []
         for t in taken:
             if t.name not in errors:
                 continue  # dropped by the step's result
@@ -279,6 +342,10 @@ class ViewAlbum:
                 found = t.corners if t.corners is not None else _detect(t.image, t.board)
                 if found is not None:
                     corners.append(replace(found, name=t.name))
+            if step in POSES and t.q is not None:
+                pose = _pose(t)
+                if pose is not None:
+                    poses.append(pose)
             px = errors[t.name]
             label = f"{step} {t.name}: reprojection {px:.3f} px RMS" if math.isfinite(px) \
                 else f"{step} {t.name}"
@@ -294,6 +361,8 @@ class ViewAlbum:
                                 "rms_px": px if math.isfinite(px) else None}
         if step == "intrinsics":
             save_corners(self.folder / CORNERS, corners)
+        if step in POSES and poses:
+            save_poses(self.folder / POSES[step], poses)
         self.saved[step] = written
         self._write_index(index)
         return written
@@ -333,6 +402,23 @@ def _detect(image: Any, board: BoardSpec) -> Any:
     return detect_board(image, board)
 
 
+def _pose(t: _Taken) -> Pose | None:
+    """The pose ``t`` as its step solved it: the board detected as
+    :func:`calibration.handeye.calibrate_hand_eye` detects it, or the marker as the wizard's
+    marker step does (the same detectors on the same image)."""
+    if t.board is not None:
+        from calibration.intrinsics import detect_board
+
+        view = detect_board(t.image, t.board, t.name)
+        return None if view is None else Pose(t.name, t.q, board=view)
+    if t.marker is not None:
+        from calibration.marker import MarkerDetector
+
+        corners, _ = MarkerDetector(t.marker).detect(t.image)
+        return None if corners is None else Pose(t.name, t.q, marker_corners=corners)
+    return None
+
+
 def read_index(folder: Path) -> dict[str, Any]:
     """``views.json`` in ``folder``: each picture's step, view and error (px), as its label
     says (``{}`` when there is none)."""
@@ -369,19 +455,60 @@ def _relabel(path: Path, label: str) -> None:
 
 @dataclass(frozen=True)
 class Dropped:
-    """What :func:`drop_view` did: the view dropped, its error (px) before, the RMS (px)
-    before and after, and the views the intrinsics now rest on (name -> px)."""
+    """What a drop did: the ``step`` and its view (pose) dropped, that view's error (px)
+    before, the step's RMS (px) before and after, the views it now rests on (name -> px),
+    and the steps the drop made stale (measured through the result it changed)."""
 
     view: str
     view_rms_px: float
     rms_px_before: float
     rms_px: float
     views_used: dict[str, float]
+    step: str = "intrinsics"
+    stale: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
-        return {"view": self.view, "view_rms_px": self.view_rms_px,
+        return {"step": self.step, "view": self.view, "view_rms_px": self.view_rms_px,
                 "rms_px_before": self.rms_px_before, "rms_px": self.rms_px,
-                "views_used": self.views_used}
+                "views_used": self.views_used, "stale": list(self.stale)}
+
+
+def _load(path: Path, model: RobotModel) -> Any:
+    from calibration.store import CalibrationFileError, load_calibration
+
+    try:
+        return load_calibration(path, model)
+    except (CalibrationFileError, OSError) as err:
+        raise DropRefused(f"cannot read the calibration {path}: {err}") from err
+
+
+def _written(path: Path, cal: Any, step: str, name: str, errors: Mapping[str, float]
+             ) -> tuple[str, ...]:
+    """``cal`` (``step``'s result without its view ``name``) saved to ``path`` with the steps
+    measured through it marked stale; then, the file written, ``step``'s pictures: the
+    dropped one removed from ``views.json`` and the folder, the others relabelled with
+    their new ``errors`` (px). The steps made stale."""
+    from calibration.store import save_calibration
+    from calibration.wizard import mark_stale
+
+    cal, stale = mark_stale(cal, step)
+    save_calibration(path, cal)
+    folder = views_folder(path)
+    index = read_index(folder)
+    for pic, entry in list(index.items()):
+        if not (isinstance(entry, dict) and entry.get("step") == step):
+            continue
+        v = str(entry.get("view"))
+        if v == name:
+            del index[pic]
+        elif v in errors:
+            px = float(errors[v])
+            entry["rms_px"] = px
+            _relabel(folder / pic, f"{step} {v}: reprojection {px:.3f} px RMS")
+    if folder.is_dir():
+        write_index(folder, index)
+    (folder / f"{step}-{name}{VIEW_SUFFIX}").unlink(missing_ok=True)
+    return tuple(stale)
 
 
 def drop_view(calibration_path: Path, model: RobotModel, view: str) -> Dropped:
@@ -390,22 +517,20 @@ def drop_view(calibration_path: Path, model: RobotModel, view: str) -> Dropped:
     intrinsics computed again from the views left (their corners, :data:`CORNERS`) with
     :func:`~calibration.intrinsics.calibrate_intrinsics` as the wizard's step calls it but
     without dropping further outliers (the person chooses now), the view listed in the
-    report's ``views_rejected`` as :data:`DROPPED`, and a marker step done through the old
-    intrinsics pending again (as the wizard does when the intrinsics are redone).
+    report's ``views_rejected`` as :data:`DROPPED`, and the steps measured through the old
+    intrinsics (the extrinsics, the marker, the check, where done) stale, as when the wizard
+    redoes the intrinsics.
 
     The file is written first (atomically); only then are the views' pictures changed:
     the dropped one removed from ``views.json`` and the folder, the others relabelled with
     their new errors. :class:`NoSuchView` for a view the intrinsics do not use,
-    :class:`DropRefused` when the drop cannot be made."""
+    :class:`DropRefused` when the drop cannot be made (fewer than 4 views would be left:
+    the message names the minimum)."""
     from calibration.intrinsics import CalibrationFailed, calibrate_intrinsics
-    from calibration.store import CalibrationFileError, load_calibration, save_calibration
 
     path = Path(calibration_path)
     name = view.removeprefix("intrinsics-").removesuffix(VIEW_SUFFIX)
-    try:
-        cal = load_calibration(path, model)
-    except (CalibrationFileError, OSError) as err:
-        raise DropRefused(f"cannot read the calibration {path}: {err}") from err
+    cal = _load(path, model)
     report = dict(cal.camera_report)
     used = report.get("views_used")
     if cal.steps.get("intrinsics") != "done" or cal.camera is None or \
@@ -444,23 +569,128 @@ def drop_view(calibration_path: Path, model: RobotModel, view: str) -> Dropped:
         new_report.setdefault(key, report[key])
     before = float(report.get("rms_px", math.nan))
     new = cal.with_step("intrinsics", "done", camera=res.camera, camera_report=new_report)
-    if new.steps.get("marker") == "done":  # its mount was measured through these intrinsics
-        new = new.with_step("marker", "pending")
-    save_calibration(path, new)
-    # The file is written: now the pictures.
-    index = read_index(folder)
-    for pic, entry in list(index.items()):
-        if not (isinstance(entry, dict) and entry.get("step") == "intrinsics"):
-            continue
-        v = str(entry.get("view"))
-        if v == name:
-            del index[pic]
-        elif v in res.view_errors:
-            px = res.view_errors[v]
-            entry["rms_px"] = px
-            _relabel(folder / pic, f"intrinsics {v}: reprojection {px:.3f} px RMS")
-    write_index(folder, index)
-    (folder / f"intrinsics-{name}{VIEW_SUFFIX}").unlink(missing_ok=True)
+    stale = _written(path, new, "intrinsics", name, res.view_errors)
     log.info("dropped intrinsics view %s from %s: RMS %.3f -> %.3f px", name, path, before,
              res.rms)
-    return Dropped(name, float(used[name]), before, res.rms, dict(res.view_errors))
+    return Dropped(name, float(used[name]), before, res.rms, dict(res.view_errors),
+                   "intrinsics", stale)
+
+
+def pose_errors(report: Mapping[str, Any]) -> dict[str, float]:
+    """The poses a hand-eye or marker ``report`` rests on, each with its reprojection error
+    (px RMS), in the report's order."""
+    items = report.get("poses")
+    return {str(p["view"]): float(p["rms_px"]) for p in items or []
+            if isinstance(p, dict) and "view" in p and isinstance(p.get("rms_px"), int | float)}
+
+
+def drop_pose(calibration_path: Path, model: RobotModel, step: str, view: str) -> Dropped:
+    """Drop the pose ``view`` (``pose03``, or its picture's name ``extrinsics-pose03.jpg``)
+    from ``step``'s result in the calibration file ``calibration_path``: ``extrinsics`` (the
+    hand-eye extrinsics, solved again with :func:`calibration.handeye.solve_hand_eye` from
+    the other poses' board corners and joint readings, :data:`POSES`) or ``marker`` (the
+    mount, with :func:`calibration.marker.solve_marker_mount` and no further outlier left
+    out), through the calibration's current intrinsics (and extrinsics, for the marker).
+    The pose is listed among the report's ``skipped`` as :data:`DROPPED`; the step keeps its
+    state (done, or stale), and the steps measured through it are stale (after the
+    extrinsics: the marker and the check, whose figures are kept with it). Written as
+    :func:`drop_view` writes. :class:`NoSuchView` for a pose the result does not use,
+    :class:`DropRefused` when the drop cannot be made (the message names the minimum the
+    solver needs where too few would be left)."""
+    from calibration.extrinsics import ExtrinsicsError
+    from calibration.handeye import MIN_POSES, solve_hand_eye
+    from calibration.marker import MIN_MOUNT_VIEWS, MarkerError, solve_marker_mount
+    from calibration.wizard import KEPT
+    from policies.kinematics import fk
+
+    if step not in POSES:
+        raise ValueError(f"no poses to drop in step {step!r}; the steps with views to drop "
+                         f"are {', '.join(DROPPABLE)}")
+    path = Path(calibration_path)
+    name = view.removeprefix(f"{step}-").removesuffix(VIEW_SUFFIX)
+    cal = _load(path, model)
+    state = cal.steps.get(step, "pending")
+    report = dict(cal.extrinsics_report if step == "extrinsics" else cal.marker_report)
+    if state not in KEPT or (step == "marker" and cal.marker is None) or \
+            (step == "extrinsics" and cal.T_base_cam is None):
+        raise DropRefused(f"{path} has no {step} result (the step is {state}): run the {step} "
+                          "step first")
+    if step == "extrinsics" and report.get("method") != "hand_eye":
+        raise DropRefused(f"{path}'s extrinsics come from the board lying on the table, one "
+                          "view: there is no pose to drop (redo the extrinsics step, or "
+                          "calibrate them hand-eye)")
+    used = pose_errors(report)
+    if name not in used:
+        raise NoSuchView(f"no {step} pose {view!r} in {path}; its poses are "
+                         + (", ".join(used) or "none"))
+    minimum = MIN_POSES if step == "extrinsics" else MIN_MOUNT_VIEWS
+    left = [k for k in used if k != name]
+    if len(left) < minimum:
+        what = "hand-eye extrinsics need" if step == "extrinsics" else "the marker's mount needs"
+        raise DropRefused(f"cannot drop {name}: {len(left)} poses would be left and the {what} "
+                          f"at least {minimum}")
+    kept_file = views_folder(path) / POSES[step]
+    try:
+        poses = load_poses(kept_file)
+    except (OSError, ValueError, KeyError) as err:
+        raise DropRefused(f"the poses' corners and joint readings are not in {kept_file} "
+                          f"({err}): redo the {step} step to keep them") from err
+    missing = [k for k in left if k not in poses]
+    if missing:
+        raise DropRefused(f"{kept_file} lacks the poses {', '.join(missing)}: redo the {step} "
+                          "step")
+    skipped = [list(x) for x in report.get("skipped") or [] if isinstance(x, list | tuple)]
+    try:
+        if step == "extrinsics":
+            board = BoardSpec.from_dict(report["board"])
+            he = solve_hand_eye([poses[k].board for k in left], [poses[k].q for k in left],
+                                board, model, cal.camera, [tuple(x) for x in skipped])
+            new_report, errors, rms = he.report(), dict(zip(he.views, he.view_px,
+                                                            strict=True)), he.extrinsics.rms_px
+        else:
+            mount = solve_marker_mount([(k, fk(model, poses[k].q), poses[k].marker_corners)
+                                        for k in left], cal.marker, cal.camera,
+                                       cal.T_base_cam, outlier_px=math.inf)
+            new_report, errors, rms = mount.report(), dict(zip(mount.views, mount.view_px,
+                                                               strict=True)), mount.rms_px
+    except (ExtrinsicsError, MarkerError, KeyError, ValueError) as err:
+        raise DropRefused(f"cannot drop {name}: {err}") from err
+    new_report["skipped"] = [*skipped, [name, DROPPED]]
+    for key in report:  # what else was reported (the check's figures, with the extrinsics)
+        new_report.setdefault(key, report[key])
+    before = float(report.get("rms_px", math.nan))
+    if step == "extrinsics":
+        new = cal.with_step(step, state, T_base_cam=he.T_base_cam, extrinsics_report=new_report)
+    else:
+        new = cal.with_step(step, state, marker=mount.marker, marker_report=new_report)
+    stale = _written(path, new, step, name, errors)
+    log.info("dropped %s pose %s from %s: RMS %.3f -> %.3f px", step, name, path, before, rms)
+    return Dropped(name, used[name], before, float(rms), errors, step, stale)
+
+
+def drop(calibration_path: Path, model: RobotModel, step: str, view: str) -> Dropped:
+    """Drop ``view`` from ``step``'s result (:func:`drop_view` for the intrinsics,
+    :func:`drop_pose` for the poses of the extrinsics and the marker); ``ValueError`` naming a
+    step with nothing to drop."""
+    if step == "intrinsics":
+        return drop_view(calibration_path, model, view)
+    return drop_pose(calibration_path, model, step, view)
+
+
+def poses_status(step: str, saved: Mapping[str, Any]) -> dict[str, Any] | None:
+    """For the page: the poses ``step`` (``extrinsics`` from a board on the arm, or
+    ``marker``) rests on with their errors (px), the RMS, those it left out and why, and the
+    fewest it needs; ``None`` without such a result in the calibration file's object
+    ``saved``."""
+    from calibration.handeye import MIN_POSES
+    from calibration.marker import MIN_MOUNT_VIEWS
+
+    section = saved.get(step)
+    report = section.get("report") if isinstance(section, dict) else None
+    if not isinstance(report, dict) or (step == "extrinsics" and
+                                        report.get("method") != "hand_eye"):
+        return None
+    skipped = [{"view": str(x[0]), "reason": str(x[1])} for x in report.get("skipped") or []
+               if isinstance(x, list) and len(x) == 2]
+    return {"rms_px": report.get("rms_px"), "poses": pose_errors(report), "skipped": skipped,
+            "minimum": MIN_POSES if step == "extrinsics" else MIN_MOUNT_VIEWS}

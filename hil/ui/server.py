@@ -49,11 +49,15 @@ class StartRun(BaseModel):
 class StartWizard(BaseModel):
     steps: list[str] | None = None
     views: int = Field(15, ge=4, le=100)
+    #: ``table`` (the board lying on the table) or ``hand-eye`` (carried by the arm).
+    extrinsics: str = Field("table", max_length=20)
 
 
 class DropView(BaseModel):
-    #: The intrinsics view to drop: its name (``frame00003``) or its picture's.
+    #: The view to drop: its name (``frame00003``, ``pose03``) or its picture's.
     view: str = Field(..., min_length=1, max_length=200)
+    #: The step whose result drops it: ``intrinsics``, ``extrinsics`` (hand-eye), ``marker``.
+    step: str = Field("intrinsics", min_length=1, max_length=40)
 
 
 class RedoStep(BaseModel):
@@ -220,7 +224,7 @@ def create_app(controller: RunController, *, token: str | None = None,
         if controller.session is not None and not controller.session.ended:
             raise HTTPException(409, "a run is going: stop it first")
         try:
-            w.start(body.steps, body.views)
+            w.start(body.steps, body.views, body.extrinsics)
         except WizardError as err:
             raise HTTPException(409, str(err)) from err
         except ValueError as err:
@@ -243,16 +247,19 @@ def create_app(controller: RunController, *, token: str | None = None,
 
     @app.post("/api/calibrate/drop")
     def wizard_drop(body: DropView) -> Any:
-        """Drop an intrinsics view: the intrinsics computed again without it, the file
-        rewritten; 404 naming a view the calibration does not use, 409 while the wizard
-        runs or when the view cannot be dropped."""
+        """Drop a view of a step's result (an intrinsics view, a hand-eye or marker pose):
+        the result computed again without it, the file rewritten; 404 naming a view the
+        calibration does not use, 409 while the wizard runs or when the view cannot be
+        dropped (too few left: the minimum named), 422 naming a step without views."""
         w = _wizard()
         try:
-            dropped = w.drop(body.view)
+            dropped = w.drop(body.view, body.step)
         except NoSuchView as err:
             raise HTTPException(404, str(err)) from err
         except (WizardError, DropRefused) as err:
             raise HTTPException(409, str(err)) from err
+        except ValueError as err:
+            raise HTTPException(422, str(err)) from err
         return {"dropped": _clean(dropped.to_dict()), **_clean(w.status())}
 
     @app.post("/api/calibrate/redo")

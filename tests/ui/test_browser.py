@@ -100,6 +100,8 @@ def test_calibrate_page_runs_the_wizard_by_clicking(browser: Any, ui_server: Any
         assert page.inner_text("#coverage-text").startswith("6 views")
         page.wait_for_selector("#views-table tr[data-view]")
         assert page.inner_text("#rms").startswith("RMS ")
+        page.wait_for_selector("#views-table button.drop")  # shown once the wizard ended
+        page.wait_for_selector("#steps-table button.redo[data-step='intrinsics']")
         _shot(page, "calibrate.png")
     finally:
         page.close()

@@ -1,7 +1,8 @@
 // The Calibrate page: the wizard's steps, the frames it is given with the board drawn, the
 // coverage of the image by the views it kept, its messages; on an arm, its questions to the
-// person (Continue, Done) and the joint readings as they come; the views it saved, each
-// intrinsics view with its error and a Drop button, each step with a Redo button.
+// person (Continue, Done) and the joint readings as they come; the views it saved; each
+// intrinsics view, hand-eye pose and marker pose with its error and a Drop button, each
+// step with a Redo button, a step measured through one done again since shown stale.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -13,8 +14,8 @@ const ENDED = new Set(["done", "stopped", "failed", "unavailable"]);
 // button on each finished step (Run on one not done) that runs that step again into it.
 let stepsShown = "";
 
-function showSteps(steps, canChange) {
-  const key = JSON.stringify([steps, canChange]);
+function showSteps(steps, restsOn, canChange) {
+  const key = JSON.stringify([steps, restsOn, canChange]);
   if (key === stepsShown) return;  // redrawn only when it changes: a click is not lost
   stepsShown = key;
   const body = $("steps-table").querySelector("tbody");
@@ -22,12 +23,16 @@ function showSteps(steps, canChange) {
   for (const [name, state] of Object.entries(steps || {})) {
     const tr = el("tr", {"data-step": name});
     tr.appendChild(el("td", {class: "l"}, name));
-    const cls = state === "done" ? "success" : state === "running" ? "" : "muted";
-    tr.appendChild(el("td", {class: "l " + cls}, state));
+    const cls = {done: "success", running: "", stale: "stale"}[state];
+    tr.appendChild(el("td", {class: "l " + (cls === undefined ? "muted" : cls)}, state));
+    // A stale step's result is kept, but what it was measured through was done again.
+    const through = (restsOn || {})[name] || [];
+    tr.appendChild(el("td", {class: "l muted why"}, state === "stale" && through.length ?
+      "measured through " + through.join(", ") + ", changed since: redo it" : ""));
     const cell = el("td", {class: "l"});
     if (canChange) {
       const button = el("button", {class: "redo", "data-step": name},
-                        state === "done" ? "Redo" : "Run");
+                        state === "done" || state === "stale" ? "Redo" : "Run");
       button.addEventListener("click", () => change("/api/calibrate/redo", {step: name}));
       cell.appendChild(button);
     }
@@ -43,8 +48,10 @@ async function change(path, body) {
   try {
     const got = await post(path, body);
     if (got.dropped) {
-      $("dropped").textContent = "dropped " + got.dropped.view + ": RMS " +
-        fmt(got.dropped.rms_px_before, 1, 3) + " -> " + fmt(got.dropped.rms_px, 1, 3) + " px";
+      const d = got.dropped;
+      $("dropped").textContent = "dropped " + d.view + " (" + d.step + "): RMS " +
+        fmt(d.rms_px_before, 1, 3) + " -> " + fmt(d.rms_px, 1, 3) + " px" +
+        (d.stale.length ? "; stale now: " + d.stale.join(", ") : "");
     }
   } catch (e) {
     $("error").textContent = e.message;
@@ -74,16 +81,11 @@ function showCoverage(cov) {
 
 let viewsShown = "";
 
-function showViews(intr, canChange) {
-  const key = JSON.stringify([intr, canChange]);
-  if (key === viewsShown) return;  // redrawn only when it changes: a click is not lost
-  viewsShown = key;
-  const body = $("views-table").querySelector("tbody");
+// One step's views (intrinsics) or poses (hand-eye, marker) in the table `tableId`: each
+// with its error, a bar, and a Drop button once the wizard has ended; then those left out.
+function errorRows(tableId, step, used, leftOut, canChange) {
+  const body = $(tableId).querySelector("tbody");
   body.textContent = "";
-  if (!intr) { $("rms").textContent = "-"; return; }
-  $("rms").textContent = "RMS " + fmt(intr.rms_px, 1, 3) + " px over " +
-    Object.keys(intr.views_used || {}).length + " views";
-  const used = Object.entries(intr.views_used || {});
   const top = Math.max(1e-9, ...used.map(([, e]) => e));
   for (const [name, err] of used) {
     const tr = el("tr", {"data-view": name});
@@ -95,21 +97,40 @@ function showViews(intr, canChange) {
     tr.appendChild(bar);
     const cell = el("td", {class: "l"});
     if (canChange) {
-      const button = el("button", {class: "drop", "data-view": name,
-                                   title: "calibrate again without this view"}, "Drop");
-      button.addEventListener("click", () => change("/api/calibrate/drop", {view: name}));
+      const button = el("button", {class: "drop", "data-view": name, "data-step": step,
+                                   title: "calibrate again without this one"}, "Drop");
+      button.addEventListener("click",
+                              () => change("/api/calibrate/drop", {view: name, step: step}));
       cell.appendChild(button);
     }
     tr.appendChild(cell);
     body.appendChild(tr);
   }
-  for (const r of intr.views_rejected || []) {
+  for (const r of leftOut) {
     const tr = el("tr", {"data-view": r.view});
     tr.appendChild(el("td", {class: "l failure"}, r.view));
     tr.appendChild(el("td", {}, fmt(r.rms_px, 1, 3)));
     tr.appendChild(el("td", {class: "l muted"},
-                      (r.reason === "dropped from the page" ? "" : "rejected: ") + r.reason));
+                      (r.reason === "dropped from the page" ? "" : "left out: ") + r.reason));
     body.appendChild(tr);
+  }
+}
+
+function showViews(intr, poses, canChange) {
+  const key = JSON.stringify([intr, poses, canChange]);
+  if (key === viewsShown) return;  // redrawn only when it changes: a click is not lost
+  viewsShown = key;
+  $("rms").textContent = !intr ? "-" : "RMS " + fmt(intr.rms_px, 1, 3) + " px over " +
+    Object.keys(intr.views_used || {}).length + " views";
+  errorRows("views-table", "intrinsics", Object.entries((intr || {}).views_used || {}),
+            (intr || {}).views_rejected || [], canChange);
+  for (const step of ["extrinsics", "marker"]) {
+    const p = (poses || {})[step];
+    $(step + "-poses").hidden = !p;
+    if (!p) continue;
+    $(step + "-rms").textContent = "RMS " + fmt(p.rms_px, 1, 3) + " px over " +
+      Object.keys(p.poses).length + " poses (at least " + p.minimum + " stay)";
+    errorRows(step + "-table", step, Object.entries(p.poses), p.skipped, canChange);
   }
 }
 
@@ -205,9 +226,9 @@ async function poll() {
     $("error").textContent = s.error || "";
     $("robot").textContent = s.robot || "";
     const canChange = ENDED.has(s.state) && s.state !== "unavailable" && !!s.calibration;
-    showSteps(s.steps, canChange);
+    showSteps(s.steps, s.rests_on, canChange);
     showCoverage(s.coverage);
-    showViews(s.intrinsics, canChange);
+    showViews(s.intrinsics, s.poses, canChange);
     $("messages").textContent = (s.messages || []).join("\n");
     $("messages").scrollTop = $("messages").scrollHeight;
     if (s.calibration) $("file").textContent = "calibration file " + s.calibration;
@@ -226,7 +247,8 @@ $("start").addEventListener("click", async () => {
   $("error").textContent = "";
   const steps = Array.from(document.querySelectorAll("input.step:checked")).map((i) => i.value);
   try {
-    await post("/api/calibrate", {steps: steps, views: parseInt($("views").value, 10)});
+    await post("/api/calibrate", {steps: steps, views: parseInt($("views").value, 10),
+                                  extrinsics: $("extrinsics").value});
   } catch (e) {
     $("error").textContent = e.message;
   }
