@@ -3,7 +3,8 @@
 Run from the repository root (needs the ui and sim extras; playwright and Debian's chromium
 for the page, else a poller that asks what the page asks, at the page's rates)::
 
-    python bench/bench_ui.py [--rounds 3] [--episodes 3]
+    python bench/bench_ui.py [--rounds 3] [--episodes 3] [--run-in process|thread]
+                             [--loop-priority N] [--poller]
 
 Starts ``fkdrl ui --mock --robot arm4`` on a free port, then per round two runs of the same
 episodes: one with nothing watching but a long-poll on the run's state, one with the Run page
@@ -78,9 +79,17 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--poller", action="store_true",
                     help="watch with the poller instead of a browser (the server's share alone)")
+    ap.add_argument("--run-in", choices=("process", "thread"), default="process",
+                    help="fkdrl ui's --run-in: the loop in a child process (default) or on "
+                         "a thread of the server")
+    ap.add_argument("--loop-priority", type=int, default=None, metavar="N",
+                    help="fkdrl ui's --loop-priority (real-time priority of the loop)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-ui-"))
-    server = UiServer(tmp / "runs")
+    ui_args = ["--run-in", args.run_in]
+    if args.loop_priority is not None:
+        ui_args += ["--loop-priority", str(args.loop_priority)]
+    server = UiServer(tmp / "runs", *ui_args)
     browser = pw = None
     try:
         try:
@@ -124,7 +133,7 @@ def main() -> None:
                       f"{loop['jitter_p50_s'] * 1e3:.3f} ms p99 {loop['jitter_p99_s'] * 1e3:.3f} ms, "
                       f"overruns {loop['overruns']} of {loop['ticks']} ticks, load average "
                       f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
-        print(f"watcher: {watcher}")
+        print(f"watcher: {watcher}; fkdrl ui {' '.join(ui_args)}")
         print(f"median p99 jitter without the page {median(p99['without']) * 1e3:.3f} ms, "
               f"with it {median(p99['with']) * 1e3:.3f} ms "
               f"({args.rounds} rounds of {args.episodes} episodes)")

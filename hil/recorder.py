@@ -52,6 +52,7 @@ import pyarrow.ipc as ipc
 import pyarrow.parquet as pq
 
 from hil.camera import Frame
+from hil.timing import normal_priority
 from policies.episodes import (
     EPISODE_KEY,
     RUN_FILE,
@@ -235,6 +236,7 @@ class EpisodeVideo:
 
     def _encode(self) -> None:
         assert self.size is not None
+        normal_priority()  # started by the loop, which may run at real-time priority
         writer = None
         try:
             writer = open_video_writer(self.path, *self.size, VIDEO_FPS_NOMINAL)

@@ -183,3 +183,36 @@ class FakeClock:
 
     def advance(self, seconds: float) -> None:
         self.now += seconds
+
+
+# -- the scheduler's priority -------------------------------------------------------------------
+
+
+def real_time_priority(priority: int) -> str:
+    """Ask the kernel to schedule the calling thread first-in first-out at real-time
+    ``priority`` (1-99, ``SCHED_FIFO``): no ordinary process on the machine then delays its
+    wake-ups. Threads it starts afterwards inherit the policy (:func:`normal_priority` gives
+    one back). Needs root or ``CAP_SYS_NICE``; what happened, in words (a refusal is not an
+    error: the thread goes on as it was)."""
+    import os
+
+    if not 1 <= priority <= 99:
+        raise ValueError(f"a real-time priority is 1-99, got {priority!r}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as err:
+        return f"the loop runs at normal priority (real-time priority {priority} refused: {err})"
+    return f"the loop runs at real-time priority {priority} (SCHED_FIFO)"
+
+
+def normal_priority() -> None:
+    """Give the calling thread the ordinary policy back where it inherited a real-time one
+    (a worker started by the loop: it must not compete with the loop or starve the
+    machine); elsewhere nothing."""
+    import os
+
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass

@@ -8,18 +8,30 @@ from pathlib import Path
 from typing import Any
 
 from hil.app.events import EventLog
+from hil.app.run_process import RunProcess
 from hil.app.session import ENDED, Rig, RunPlan, RunSession, SessionError
 
 
 class RunController:
     """Starts :class:`~hil.app.session.RunSession` s on ``rig``, one at a time, each recorded
-    in a new folder under ``runs_root`` (``ui-YYYYmmdd-HHMMSS``, suffixed when taken)."""
+    in a new folder under ``runs_root`` (``ui-YYYYmmdd-HHMMSS``, suffixed when taken).
 
-    def __init__(self, rig: Rig, runs_root: Path, *, seed: int = 0) -> None:
+    ``run_in``: ``"thread"`` runs each session on a thread of this process; ``"process"`` in
+    a child process of its own (:class:`~hil.app.run_process.RunProcess`), so that nothing
+    this process does (a web server's requests) takes the loop's interpreter, the rig then
+    sent to the child (it must pickle). ``loop_priority``: with ``"process"``, the real-time
+    priority the child's loop asks for (``None``: none)."""
+
+    def __init__(self, rig: Rig, runs_root: Path, *, seed: int = 0,
+                 run_in: str = "thread", loop_priority: int | None = None) -> None:
+        if run_in not in ("thread", "process"):
+            raise ValueError(f"run_in must be 'thread' or 'process', got {run_in!r}")
         self.rig = rig
         self.runs_root = Path(runs_root)
         self.seed = seed
-        self.session: RunSession | None = None
+        self.run_in = run_in
+        self.loop_priority = loop_priority
+        self.session: RunSession | RunProcess | None = None
         #: One log for all the runs, so a follower's event numbers go on across them.
         self.events = EventLog()
         self._lock = threading.Lock()
@@ -34,7 +46,7 @@ class RunController:
         return path
 
     def start(self, episodes: int, *, calibration: Path | None = None,
-              **plan: Any) -> RunSession:
+              **plan: Any) -> RunSession | RunProcess:
         """A new run of ``episodes`` episodes, with ``calibration`` instead of the rig's own
         when given; :class:`SessionError` while one is going or the calibration is refused."""
         with self._lock:
@@ -50,7 +62,12 @@ class RunController:
                 raise SessionError(str(err)) from err
             self._runs += 1
             self.runs_root.mkdir(parents=True, exist_ok=True)
-            session = RunSession(rig, run_plan, self._new_folder(), events=self.events)
+            session: RunSession | RunProcess
+            if self.run_in == "process":
+                session = RunProcess(rig, run_plan, self._new_folder(), events=self.events,
+                                     loop_priority=self.loop_priority)
+            else:
+                session = RunSession(rig, run_plan, self._new_folder(), events=self.events)
             session.start()
             self.session = session
             return session

@@ -907,25 +907,35 @@ class RunSession:
                          if k.startswith("t_") and isinstance(v, float) and math.isfinite(v)},
             "loop": self.loop_timing()}
 
-    def run_view(self) -> tuple[int, Any] | None:
-        """The camera's newest frame drawn for a person (:func:`hil.app.views.draw_run_view`)
-        and its number; ``None`` before the first frame. The marks are the newest tick's
-        when that tick saw this frame; a frame captured after it (between episodes, the arm
-        on its way to look for the next block) is shown as it is. Runs on the caller's
-        thread."""
-        from hil.app.views import draw_run_view
-
+    def frame_marks(self) -> tuple[int, Any, dict[str, Any] | None, Any] | None:
+        """The camera's newest frame's number and image, with the tick row and the block's
+        detection to mark on it; ``None`` before the first frame. The marks are the newest
+        tick's when that tick saw this frame; a frame captured after it (between episodes,
+        the arm on its way to look for the next block) has none."""
         frame = self.latest_frame()
         if frame is None:
             return None
         view = self.latest_tick()
-        runner, parts = self.runner, self.parts
+        runner = self.runner
         row = detection = None
         if view is not None and frame.seq <= view.row.get("frame_seq", -1):
             row = {**view.row, "episode": view.episode}
             detection = None if runner is None else runner.last_detection
-        return frame.seq, draw_run_view(frame.image, None if parts is None else
-                                        parts.calibration, row, detection)
+        return frame.seq, frame.image, row, detection
+
+    def run_view(self) -> tuple[int, Any] | None:
+        """The camera's newest frame drawn for a person (:func:`hil.app.views.draw_run_view`,
+        the marks of :meth:`frame_marks`) and its number; ``None`` before the first frame.
+        Runs on the caller's thread."""
+        from hil.app.views import draw_run_view
+
+        marks = self.frame_marks()
+        if marks is None:
+            return None
+        seq, image, row, detection = marks
+        parts = self.parts
+        return seq, draw_run_view(image, None if parts is None else parts.calibration, row,
+                                  detection)
 
     def status(self) -> dict[str, Any]:
         episodes = self.episodes()

@@ -84,6 +84,18 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     ui.add_argument("--runs", type=Path, default=Path("runs"), metavar="DIR",
                     help="folder each run is recorded in (ui-TIME) and the Recordings page "
                          "lists")
+    loop = ui.add_argument_group("the control loop")
+    loop.add_argument("--run-in", choices=("process", "thread"), default="process",
+                      help="where a run's loop goes: process, a child process of "
+                           "its own, so that the page's requests never take the loop's "
+                           "interpreter; thread, a thread of the server (no start-up wait; "
+                           "the page then costs the loop up to a switch interval a tick)")
+    loop.add_argument("--loop-priority", type=integer(1, 99), default=None, metavar="N",
+                      help="with --run-in process, ask the kernel for real-time priority N "
+                           "(SCHED_FIFO) for the loop's thread, so that other programs on the "
+                           "machine (the browser showing the page) cannot delay its ticks; "
+                           "needs root or CAP_SYS_NICE, else the run says it was refused and "
+                           "goes on at normal priority (default: none, normal priority)")
     web = ui.add_argument_group("the web server")
     web.add_argument("--host", default=DEFAULT_HOST,
                      help="address to listen on; any but the loopback needs a token")
@@ -171,6 +183,9 @@ def cmd_ui(args: argparse.Namespace) -> int:
     from hil.app.controller import RunController
     from hil.ui.server import create_app
 
+    if args.loop_priority is not None and args.run_in != "process":
+        raise CliError("--loop-priority is for --run-in process (a thread of the server "
+                       "shares its interpreter: a priority would not keep the page away)")
     token = args.token
     if token is None and not _loopback(args.host):
         token = secrets.token_urlsafe(16)
@@ -193,18 +208,20 @@ def cmd_ui(args: argparse.Namespace) -> int:
             rig.check()  # a bad policy, calibration or --config refused now, not on the page
     except SessionError as err:
         raise CliError(str(err)) from err
-    controller = RunController(rig, args.runs, seed=args.seed)
+    controller = RunController(rig, args.runs, seed=args.seed, run_in=args.run_in,
+                               loop_priority=args.loop_priority)
     app = create_app(controller, token=token, wizard=_wizard(rig, args))
     shown = f"[{args.host}]" if ":" in args.host else args.host
     url = f"http://{shown}:{args.port}/run" + (f"?token={token}" if token else "")
     print(f"fkdrl ui: {rig.name} {rig.model.name} at {url}", flush=True)
     print("fkdrl ui: Ctrl-C ends the server (a run going stops safely first)",
           file=sys.stderr, flush=True)
-    # The loop and the server share this process and its GIL. A thread that wants the GIL
-    # gets it once the holder has run for the switch interval (5 ms by default): half a
-    # control period of 100 Hz. At 0.5 ms, the server's Python (JSON, routing) delays a tick
-    # by at most that (bench/bench_ui.py measures the jitter with the page open and without).
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    if args.run_in == "thread":
+        # The loop and the server then share this process and its GIL. A thread that wants
+        # the GIL gets it once the holder has run for the switch interval (5 ms by default):
+        # half a control period of 100 Hz. At 0.5 ms, the server's Python (JSON, routing)
+        # delays a tick by at most that (bench/bench_ui.py measures both ways).
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
     server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port,
                                            log_level="warning", access_log=False))
     server.run()

@@ -50,3 +50,14 @@ def test_a_bad_file_is_refused_before_it_serves(tmp_path: object,
     assert main(["ui", "--mock", "--config", str(bad), "--port", "1"]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("fkdrl: error: config: ") and "not valid YAML" in line
+
+
+def test_a_loop_priority_needs_the_loop_in_its_own_process(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("fastapi", reason="the ui extra is not installed")
+    assert main(["ui", "--mock", "--run-in", "thread", "--loop-priority", "50"]) == 2
+    assert ("--loop-priority is for --run-in process (a thread of the server shares its "
+            "interpreter") in capsys.readouterr().err
+    assert main(["ui", "--mock", "--loop-priority", "100"]) == 2
+    assert "--loop-priority: expected an integer in [1, 99], got 100" in \
+        capsys.readouterr().err
