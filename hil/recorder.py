@@ -18,7 +18,9 @@ power cut):
   flush, or ``flush_every`` rows are pending. The newest row stays in memory until then, so
   the end-of-step reward can amend it. A stream needs no footer: after a kill every batch
   written before it is read back, and a kill loses at most the rows of the step in progress
-  that came in the last ``flush_interval`` seconds.
+  that came in the last ``flush_interval`` seconds. The runner's recordings write and fsync
+  on a thread of their own (``background``), so the loop never waits on the disk; a kill
+  then loses also a batch whose write was under way (milliseconds of rows).
 * **Episode end** (success, step limit, or a safe stop): the rows are written to
   ``episode_NNNN.parquet.tmp``, fsynced and renamed to ``episode_NNNN.parquet`` (atomic on
   POSIX), the stream is removed, and ``run.json`` gets the episode's summary.
@@ -294,14 +296,63 @@ def read_video_frame(path: str | Path, index: int) -> np.ndarray:
     raise VideoError(f"{path}: has no frame {index}")
 
 
+class _BackgroundSync:
+    """Writes an episode's flushed rows and pushes them to disk on a thread of its own, in
+    the order they were flushed, so the loop never waits on the disk (an ``fsync`` takes
+    milliseconds, tens under load). A write's error is raised again, as it was, by the next
+    :meth:`put` or by :meth:`wait`."""
+
+    def __init__(self, write: Callable[[list[Tick]], None], name: str) -> None:
+        self._write = write
+        self._queue: queue.Queue[list[Tick] | None] = queue.Queue()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        normal_priority()  # started by the loop, which may run at real-time priority
+        while True:
+            rows = self._queue.get()
+            try:
+                if rows is None:
+                    return
+                if self.error is None:
+                    self._write(rows)
+            except BaseException as err:  # kept for the writer's thread to raise
+                self.error = err
+            finally:
+                self._queue.task_done()
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def put(self, rows: list[Tick]) -> None:
+        self._raise()
+        self._queue.put(rows)
+
+    def wait(self) -> None:
+        """Until every row put is on disk."""
+        self._queue.join()
+        self._raise()
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join()
+
+
 class EpisodeWriter:
     """Rows of one episode: streamed to the ``.arrows.partial`` file, then Parquet on close.
 
-    ``clock``: monotonic seconds, for ``flush_interval`` (the runner passes its own)."""
+    ``clock``: monotonic seconds, for ``flush_interval`` (the runner passes its own).
+    ``background``: each flush hands its rows to a thread that writes them and pushes them to
+    disk (the runner's recordings), instead of doing it before :meth:`flush` returns; a kill
+    then loses also the rows whose write was under way, and :meth:`sync` waits for them."""
 
     def __init__(self, run: RunRecorder, index: int, info: Mapping[str, Any], *,
                  flush_every: int = FLUSH_EVERY_ROWS, flush_interval: float = FLUSH_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic, video: bool = True) -> None:
+                 clock: Callable[[], float] = time.monotonic, video: bool = True,
+                 background: bool = False) -> None:
         if flush_every < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every!r}")
         if not flush_interval > 0:
@@ -334,10 +385,16 @@ class EpisodeWriter:
             tmp.unlink(missing_ok=True)
             raise
         self._last_flush = clock()
+        self._background = _BackgroundSync(self._write, f"rows {self.path.name}") \
+            if background else None
 
     def _sync(self) -> None:
         self._file.flush()
         os.fsync(self._file.fileno())
+
+    def _write(self, rows: list[Tick]) -> None:
+        self._stream.write_batch(record_batch(rows, self.schema))
+        self._sync()
 
     def append(self, row: Tick | Mapping[str, Any], frame: Frame | None = None) -> None:
         """Add one tick's row: a :class:`~policies.episodes.Tick` or a mapping of its fields
@@ -375,12 +432,21 @@ class EpisodeWriter:
         self.flush()
 
     def flush(self) -> None:
-        """Write the pending rows as one record batch and push them to disk."""
+        """Write the pending rows as one record batch and push them to disk (in the
+        background, when the writer was made so: :meth:`sync` waits for it)."""
         if self._pending:
-            self._stream.write_batch(record_batch(self._pending, self.schema))
-            self._sync()
+            if self._background is not None:
+                self._background.put(self._pending)
+            else:
+                self._write(self._pending)
             self._pending = []
         self._last_flush = self.clock()
+
+    def sync(self) -> None:
+        """Flush, and wait until every row flushed is on disk."""
+        self.flush()
+        if self._background is not None:
+            self._background.wait()
 
     @property
     def rows(self) -> int:
@@ -404,6 +470,9 @@ class EpisodeWriter:
             return self.path
         with contextlib.suppress(Exception):  # best effort: the Parquet file is what counts
             self.flush()
+        if self._background is not None:
+            self._background.close()
+        with contextlib.suppress(Exception):
             self._stream.close()
         self._file.close()
         video = self.video.close() if self.video is not None else None
@@ -445,9 +514,11 @@ class RunRecorder:
 
     def __init__(self, directory: str | Path, n_joints: int, metadata: Mapping[str, Any], *,
                  flush_every: int = FLUSH_EVERY_ROWS, flush_interval: float = FLUSH_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic, video: bool = True) -> None:
+                 clock: Callable[[], float] = time.monotonic, video: bool = True,
+                 background: bool = False) -> None:
         """``video``: store the camera frames the ticks note (the default; the runner hands
-        them over only when it has a camera)."""
+        them over only when it has a camera). ``background``: the episodes' rows go to disk
+        on a thread of their own (:class:`EpisodeWriter`)."""
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         if (self.directory / RUN_FILE).exists() and not _left_empty(self.directory):
@@ -458,6 +529,7 @@ class RunRecorder:
         self.flush_interval = flush_interval
         self.clock = clock
         self.video = video
+        self.background = background
         self.meta: dict[str, Any] = {
             "format": RUN_FORMAT, "created_unix": time.time(), "versions": versions(),
             **dict(metadata), "episodes": [], "finished": False,
@@ -474,7 +546,7 @@ class RunRecorder:
         recorder's)."""
         return EpisodeWriter(self, index, info or {}, flush_every=self.flush_every,
                              flush_interval=self.flush_interval, clock=clock or self.clock,
-                             video=self.video)
+                             video=self.video, background=self.background)
 
     def _episode_closed(self, meta: Mapping[str, Any], path: Path) -> None:
         self.meta["episodes"].append({"file": path.name, **{k: meta[k] for k in

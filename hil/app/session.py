@@ -670,7 +670,8 @@ class ObservedRecorder(RunRecorder):
 
     def __init__(self, directory: Path, n_joints: int, metadata: dict[str, Any], *,
                  tap: TickTap, video: bool = True) -> None:
-        super().__init__(directory, n_joints, metadata, video=video)
+        # The rows go to disk on a thread of their own: the loop never waits on an fsync.
+        super().__init__(directory, n_joints, metadata, video=video, background=True)
         self.tap = tap
 
     def episode(self, index: int, info: Any = None, *,
@@ -678,7 +679,8 @@ class ObservedRecorder(RunRecorder):
         writer = ObservedEpisodeWriter(self, index, dict(info or {}), tap=self.tap,
                                        flush_every=self.flush_every,
                                        flush_interval=self.flush_interval,
-                                       clock=clock or self.clock, video=self.video)
+                                       clock=clock or self.clock, video=self.video,
+                                       background=self.background)
         self.tap.episode_started(index, dict(info or {}))
         return writer
 

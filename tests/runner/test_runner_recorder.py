@@ -236,3 +236,45 @@ def test_contact_sheet_shape() -> None:
     imgs = [np.full((240, 320, 3), i * 20, np.uint8) for i in range(7)]
     sheet = contact_sheet(imgs, [f"ep {i}" for i in range(7)], columns=4, width=160)
     assert sheet.shape == (2 * 120, 4 * 160, 3)
+
+
+def test_a_background_writer_puts_the_same_rows_on_disk(tmp_path: Path) -> None:
+    """The runner's recordings write and fsync on a thread of their own: the same stream,
+    the same Parquet file, the rows on disk once :meth:`sync` returns."""
+    tables = {}
+    for background in (False, True):
+        rec = RunRecorder(tmp_path / f"run-{background}", 4, {}, flush_every=7, clock=_still,
+                          background=background)
+        ep = rec.episode(0, {"target": [0.1, 0, 0.03, 0, 1, 1.57]})
+        for k in range(25):
+            ep.append(_row(k))
+            if k == 9:
+                ep.end_step(d=0.01, reward=1.0, success=False)
+                ep.sync()
+                assert _disk_rows(ep.partial_path) == list(range(10))
+        ep.sync()
+        assert _disk_rows(ep.partial_path) == list(range(25))
+        tables[background] = read_episode(ep.close(STATUS_COMPLETE, {"success": False}))[0]
+    # NaN is never equal to itself: compare the rows as JSON writes them (NaN as NaN).
+    assert json.dumps(tables[True].to_pylist()) == json.dumps(tables[False].to_pylist())
+
+
+def test_a_background_write_error_is_raised_by_the_next_flush(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path / "run", 4, {}, flush_every=2, clock=_still, background=True)
+    ep = rec.episode(0)
+    full = OSError(28, "No space left on device")
+
+    def no_space(batch: object) -> None:
+        raise full
+
+    ep._stream.write_batch = no_space  # type: ignore[method-assign]
+    for k in range(3):  # the third append flushes two rows: their write fails on the thread
+        ep.append(_row(k))
+    with pytest.raises(OSError, match="No space left on device") as raised:
+        ep.sync()
+    assert raised.value is full
+    with pytest.raises(OSError, match="No space left on device"):
+        for k in range(3, 6):
+            ep.append(_row(k))
+    path = ep.close(STATUS_STOPPED, {}, cause="disk full")  # the Parquet file still written
+    assert read_episode(path)[0].num_rows >= 3
