@@ -519,7 +519,10 @@ def _marker_line(cal: Any) -> str:
     rms, views = cal.marker_report.get("rms_px"), cal.marker_report.get("views")
     if isinstance(rms, float) and isinstance(views, int):
         text += f"; RMS {rms:.3f} px over {views} views"
-    if cal.steps.get("marker") != "done":
+    if cal.steps.get("marker") == "stale":  # calibration.wizard.mark_stale
+        text += (" (marker step stale: measured through a step done again since; "
+                 "fkdrl calibrate wizard --redo marker)")
+    elif cal.steps.get("marker") != "done":
         text += f" (marker step {cal.steps.get('marker', 'pending')}: its mount is not measured)"
     return text
 

@@ -104,6 +104,9 @@ def test_hand_eye_and_marker_poses_dropped_and_a_redo_leaves_the_states_true(
         assert body["rests_on"]["marker"] == ["servos", "intrinsics", "extrinsics"]
         capsys.readouterr()
         assert main(["calibrate", "show", str(cal_path), "--robot", "arm4"]) == 0
+        shown_text = capsys.readouterr().out
+        assert "marker stale, check stale" in shown_text
+        assert "(marker step stale: measured through a step done again since" in shown_text
         got = _drop(client, "extrinsics", worst)  # dropped already
         assert got.status_code == 404 and worst in got.json()["detail"]
 
