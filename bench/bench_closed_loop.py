@@ -7,8 +7,17 @@ placements. Success is the simulator's: the true tool pose within the task's ``e
 end of the episode. Cells are appended to ``--out`` (JSON lines) as they finish and skipped
 when it holds them already, so an interrupted run continues where it stopped.
 
+The mock runs lock-stepped (``--clock sim``, the default here): its frames come 0.5 s of
+simulated time after they are asked for, so a cell's figures do not depend on how loaded the
+machine is. In wall time (``--clock wall``) on two shared cores at load average 12-16, the
+CPU renderer outlasted the 5 s observation timeout at some steps, which then could not be
+judged. ``--correction-margin`` sets ``runner.correction_margin`` (0: the episode ends at the
+first step the camera judges inside ``eps``, as before the margin).
+
     python bench/bench_closed_loop.py --out bench/results/closed_loop.jsonl
     python bench/bench_closed_loop.py --robots arm4 --profiles worn --corrections none dls
+    python bench/bench_closed_loop.py --robots arm4 --profiles worn-x2 --corrections dls \
+        --correction-margin 0 --out bench/results/closed_loop_margin0.jsonl
 
 The table at the end gives, per robot, profile, correction and judge, the true success over
 every episode of its cells, the median steps of every episode and of the successful ones,
@@ -43,22 +52,48 @@ SEEDS = (2301, 2302, 2303, 2304, 2305)
 
 
 def run_cell(robot: str, profile: str, seed: int, correction: str, judge: str,
-             episodes: int, block_seed: int) -> dict[str, Any]:
+             episodes: int, block_seed: int, calibrations: Path,
+             keep: Path | None = None, clock: str = "sim",
+             margin: float | None = None) -> dict[str, Any]:
+    """One ``fkdrl demo`` session (module docstring). A robot shipped without a calibration
+    (the SO-101) is calibrated by the demo's wizard on the ideal mock (seed 0, nominal servos:
+    the same for every realism profile and seed); its first cell keeps the file in
+    ``calibrations`` and the later cells of this run are given it, as a second session on the
+    same camera would be, instead of repeating five minutes of wizard each. ``keep``: where
+    the session's recording is kept (``<robot>-<profile>-<seed>-<correction>-<judge>``);
+    ``None``: a temporary directory. ``margin``: ``runner.correction_margin`` (m; ``None``:
+    the runner's default), given through a run config file."""
     from hil.cli import build_parser
     from hil.cli.demo import run_demo
+    from policies.assets import shipped_calibration_for
 
+    made = calibrations / f"{robot}.json"
     with tempfile.TemporaryDirectory() as tmp:
+        out = (Path(tmp) / "demo" if keep is None
+               else keep / f"{robot}-{profile}-{seed}-{correction}-{judge}")
         argv = ["demo", "--robot", robot, "--episodes", str(episodes), "--seed", str(block_seed),
                 "--realism", profile, "--realism-seed", str(seed), "--correction", correction,
-                "--judge", judge, "--out", str(Path(tmp) / "demo")]
+                "--judge", judge, "--clock", clock, "--out", str(out)]
+        if margin is not None:
+            config = Path(tmp) / "run.yaml"
+            config.write_text(f"runner:\n  correction_margin: {margin!r}\n", encoding="utf-8")
+            argv += ["--config", str(config)]
+        if shipped_calibration_for(robot) is None and made.is_file():
+            argv += ["--calibration", str(made)]
         ns = build_parser().parse_args(argv)
         t0 = time.monotonic()
         with contextlib.redirect_stderr(io.StringIO()):
             summary, code = run_demo(ns)
         seconds = time.monotonic() - t0
+        wizard = out / "calibration.json"
+        if summary.get("calibration_source") == "wizard" and wizard.is_file():
+            calibrations.mkdir(parents=True, exist_ok=True)
+            made.write_bytes(wizard.read_bytes())
     per = summary.get("per_episode", [])
     return {"robot": robot, "profile": profile, "seed": seed, "correction": correction,
             "judge": judge, "episodes": len(per), "exit": code, "seconds": round(seconds, 1),
+            "calibration": summary.get("calibration_source"), "clock": clock,
+            "margin": margin,
             "steps": [int(e["steps"]) for e in per],
             "true_success": [bool(e["true_success"]) for e in per],
             "true_pos_mm": [None if e["pos_error_true_m"] is None
@@ -147,6 +182,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--block-seed", type=int, default=23)
     p.add_argument("--out", type=Path, default=Path("bench/results/closed_loop.jsonl"))
     p.add_argument("--table-only", action="store_true", help="print the table of --out")
+    p.add_argument("--clock", choices=("sim", "wall"), default="sim",
+                   help="the mock's clock (fkdrl demo --clock): sim (default), lock-step, the "
+                        "same figures however loaded the machine is; wall, real time, where a "
+                        "loaded machine's renders outlast the observation timeout")
+    p.add_argument("--correction-margin", type=float, default=None, metavar="M",
+                   help="runner.correction_margin for the dls cells, m (default: the "
+                        "runner's; 0: a corrected episode ends at the first step judged "
+                        "inside eps)")
+    p.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                   help="keep each session's recording under DIR (default: not kept)")
     p.add_argument("--fk-model", action="store_true",
                    help="compare none, dls and the learnt heads in the randomised-arm FK model")
     p.add_argument("--placements", type=int, default=50, help="--fk-model: targets per arm")
@@ -160,26 +205,32 @@ def main(argv: list[str] | None = None) -> int:
     cells: list[dict[str, Any]] = []
     if args.out.is_file():
         cells = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]
+    # Cells from before the bench had --clock ran on the wall clock, with no margin.
+    cells = [c for c in cells if c.get("clock", "wall") == args.clock
+             and c.get("margin") == args.correction_margin]
     done = {(c["robot"], c["profile"], c["seed"], c["correction"], c["judge"]) for c in cells
             if c["episodes"] == args.episodes}
     if not args.table_only:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        for robot in args.robots:
-            for profile in args.profiles:
-                for corr in args.corrections:
-                    for judge in args.judges:
-                        for seed in args.seeds:
-                            key = (robot, profile, seed, corr, judge)
-                            if key in done:
-                                continue
-                            cell = run_cell(robot, profile, seed, corr, judge, args.episodes,
-                                            args.block_seed)
-                            cells.append(cell)
-                            with args.out.open("a", encoding="utf-8") as fh:
-                                fh.write(json.dumps(cell) + "\n")
-                            print(f"{robot} {profile} seed {seed} {corr} {judge}: true success "
-                                  f"{sum(cell['true_success'])}/{cell['episodes']}, steps "
-                                  f"{cell['steps']} ({cell['seconds']:.0f} s)", flush=True)
+        with tempfile.TemporaryDirectory(prefix="bench_closed_loop_") as calibrations:
+            for robot in args.robots:
+                for profile in args.profiles:
+                    for corr in args.corrections:
+                        for judge in args.judges:
+                            for seed in args.seeds:
+                                if (robot, profile, seed, corr, judge) in done:
+                                    continue
+                                cell = run_cell(robot, profile, seed, corr, judge,
+                                                args.episodes, args.block_seed,
+                                                Path(calibrations), args.keep, args.clock,
+                                                args.correction_margin)
+                                cells.append(cell)
+                                with args.out.open("a", encoding="utf-8") as fh:
+                                    fh.write(json.dumps(cell) + "\n")
+                                print(f"{robot} {profile} seed {seed} {corr} {judge}: true "
+                                      f"success {sum(cell['true_success'])}/{cell['episodes']}"
+                                      f", steps {cell['steps']} ({cell['seconds']:.0f} s)",
+                                      flush=True)
     chosen = [c for c in cells if c["robot"] in args.robots and c["profile"] in args.profiles
               and c["correction"] in args.corrections and c["judge"] in args.judges
               and c["seed"] in args.seeds]
