@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -188,21 +189,28 @@ class FakeClock:
 # -- the scheduler's priority -------------------------------------------------------------------
 
 
-def real_time_priority(priority: int) -> str:
-    """Ask the kernel to schedule the calling thread first-in first-out at real-time
-    ``priority`` (1-99, ``SCHED_FIFO``): no ordinary process on the machine then delays its
-    wake-ups. Threads it starts afterwards inherit the policy (:func:`normal_priority` gives
-    one back). Needs root or ``CAP_SYS_NICE``; what happened, in words (a refusal is not an
-    error: the thread goes on as it was)."""
+def real_time_priority(priority: int, threads: Sequence[threading.Thread] = ()) -> str:
+    """Ask the kernel to schedule the calling thread, and ``threads`` (started, of this
+    process), first-in first-out at real-time ``priority`` (1-99, ``SCHED_FIFO``): no
+    ordinary process on the machine then delays their wake-ups. Threads started afterwards
+    by the calling one inherit the policy (:func:`normal_priority` gives one back). Needs
+    root or ``CAP_SYS_NICE``; what happened, in words (a refusal is not an error: the
+    threads go on as they were)."""
     import os
 
     if not 1 <= priority <= 99:
         raise ValueError(f"a real-time priority is 1-99, got {priority!r}")
+    param = os.sched_param(priority)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, param)
+        for t in threads:
+            if t.native_id is not None and t.is_alive():
+                os.sched_setscheduler(t.native_id, os.SCHED_FIFO, param)
     except (AttributeError, OSError) as err:
+        normal_priority()
         return f"the loop runs at normal priority (real-time priority {priority} refused: {err})"
-    return f"the loop runs at real-time priority {priority} (SCHED_FIFO)"
+    beside = f", with {', '.join(t.name for t in threads)}" if threads else ""
+    return f"the loop runs at real-time priority {priority} (SCHED_FIFO){beside}"
 
 
 def normal_priority() -> None:

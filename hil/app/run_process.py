@@ -65,7 +65,8 @@ class RunProcess:
     (:class:`~hil.app.session.MockRig` and :class:`~hil.app.session.HardwareRig` do).
     ``loop_priority``: the child's loop thread asks the kernel for this real-time
     (``SCHED_FIFO``) priority when it may (root, or ``CAP_SYS_NICE``); ``None`` asks
-    nothing. Whether it was granted is in the run's notes."""
+    nothing. Whether it was granted is in the status's ``notes`` and in the recording's
+    ``run.json`` (``loop_priority``)."""
 
     def __init__(self, rig: Rig, plan: RunPlan, out: Path, *, events: EventLog,
                  tick_event_hz: float = TICK_EVENT_HZ,
@@ -81,6 +82,7 @@ class RunProcess:
         self._status: dict[str, Any] = {}
         self._snapshot: dict[str, Any] | None = None
         self._episodes: list[dict[str, Any]] = []
+        self._notes: list[str] = []
         self._calibration: Any = None
         self._proc: Any = None
         self._conn: Any = None
@@ -156,7 +158,7 @@ class RunProcess:
                 "episodes_planned": self.plan.episodes, "recording": str(self.out),
                 "error": self.error or self._status.get("error"),
                 "stop_requested": self._stop_reason or self._status.get("stop_requested"),
-                "last_event": self.events.last_seq, "in_process": False}
+                "last_event": self.events.last_seq, "notes": list(self._notes)}
 
     def run_view(self) -> tuple[int, Any] | None:
         """The child's newest frame, drawn here as :meth:`RunSession.run_view` draws it;
@@ -215,6 +217,8 @@ class RunProcess:
                     else:
                         if name == "episode_finished":
                             self._episodes.append(data)
+                        elif name == "note":
+                            self._notes.append(str(data.get("text")))
                         self.events.publish(name, data)
             elif kind == "status":
                 self._status, self._snapshot = message[1], message[2]
@@ -288,9 +292,12 @@ def _child_main(conn: Any, payload: bytes) -> None:
         if priority is None:
             yield
             return
-        said = real_time_priority(priority)
+        parts = session.parts
+        said = real_time_priority(priority, [] if parts is None else parts.hardware_threads)
         session.note(said)
         session.events.publish("note", {"text": said})
+        if parts is not None:  # before the recording's header is written: run.json says it
+            parts.meta["loop_priority"] = said
         try:
             yield
         finally:

@@ -93,7 +93,9 @@ class RigParts:
     to close. ``target``: a fixed target pose ``(6,)`` (m, rad, base frame), else the camera
     locates the block. ``calibration``: for drawing on the camera's frames (may be ``None``).
     ``summary_extra``: the rig's own figures for the run summary, from the episode results
-    (the mock's simulator truth)."""
+    (the mock's simulator truth). ``hardware_threads``: threads that stand in for hardware
+    (the mock's physics): a loop at real-time priority gives them its own, so that it never
+    waits on a lock one of them holds while the machine keeps it from running."""
 
     model: RobotModel
     policy: Any
@@ -112,6 +114,7 @@ class RigParts:
     meta: dict[str, Any] = field(default_factory=dict)
     summary_extra: Callable[[list[EpisodeResult]], dict[str, Any]] | None = None
     close: Callable[[], None] = lambda: None
+    hardware_threads: list[threading.Thread] = field(default_factory=list)
 
 
 class Rig:
@@ -462,6 +465,7 @@ class MockRig(Rig):
             camera=camera, locator=_locator(calib, model), observer=_observer(calib, cfg.judge),
             task=task, calibration=calib, before_episode=place, after_episode=truth,
             skip_refused=True, close=mock.close, summary_extra=figures,
+            hardware_threads=[] if mock.physics_thread is None else [mock.physics_thread],
             meta={"rig": "mock", "protocol": self.protocol, "seed": seed,
                   "faults": faults.as_dict(), "calibration_source": cal_source,
                   "realism": {"profile": self.realism, "seed": self.realism_seed},

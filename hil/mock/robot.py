@@ -275,6 +275,12 @@ class MockRobot:
                                              daemon=True)
             self._physics.start()
 
+    @property
+    def physics_thread(self) -> threading.Thread | None:
+        """The thread that keeps a real-time mock's physics in step with the clock (``None``
+        lock-stepped)."""
+        return self._physics
+
     def _held_ticks(self, k: int, angle: float) -> int:
         """Ticks of held servo ``k`` at ``angle`` (rad), within its limits."""
         h = self.model.held[k]

@@ -40,7 +40,8 @@ def _wait(cond: object, what: str, timeout: float = 120.0) -> None:
 def test_a_run_in_its_own_process_tells_what_a_run_on_a_thread_tells(tmp_path: Path) -> None:
     from policies.episodes import load_run
 
-    controller = RunController(_mock_rig(), tmp_path, run_in="process")  # type: ignore[arg-type]
+    controller = RunController(_mock_rig(), tmp_path, run_in="process",  # type: ignore[arg-type]
+                               loop_priority=10)
     session = controller.start(2)
     assert isinstance(session, RunProcess)
     views = []
@@ -66,6 +67,9 @@ def test_a_run_in_its_own_process_tells_what_a_run_on_a_thread_tells(tmp_path: P
     rec = load_run(Path(status["recording"]))
     assert rec.meta["finished"] is True and len(rec.episodes) == 2
     assert all(e.sound for e in rec.episodes)
+    # The priority asked for, granted or refused, said in the status and in run.json.
+    assert status["notes"] == [rec.meta["loop_priority"]]
+    assert rec.meta["loop_priority"].startswith("the loop runs at ")
 
 
 def test_stop_is_the_childs_safe_stop_and_the_recording_stays_whole(tmp_path: Path) -> None:
@@ -150,22 +154,29 @@ def test_real_time_priority_is_asked_for_named_and_given_back() -> None:
     with pytest.raises(ValueError, match="a real-time priority is 1-99, got 0"):
         real_time_priority(0)
     got: list[object] = []
+    release = threading.Event()
+    physics = threading.Thread(target=release.wait, name="mock1-physics")
+    physics.start()
 
     def worker() -> None:  # a thread of its own: the test's thread keeps its policy
-        said = real_time_priority(10)
+        said = real_time_priority(10, [physics])
         got.append(said)
         got.append(os.sched_getscheduler(0))
+        got.append(os.sched_getscheduler(physics.native_id))  # type: ignore[arg-type]
         normal_priority()
         got.append(os.sched_getscheduler(0))
 
     t = threading.Thread(target=worker)
     t.start()
     t.join(10)
-    said, during, after = got
+    release.set()
+    physics.join(10)
+    said, during, beside, after = got
     if "refused" in str(said):  # not root and no CAP_SYS_NICE: said so, nothing changed
         assert str(said).startswith("the loop runs at normal priority (real-time priority 10 "
-                                    "refused: ") and during == os.SCHED_OTHER
+                                    "refused: ") and during == beside == os.SCHED_OTHER
     else:
-        assert said == "the loop runs at real-time priority 10 (SCHED_FIFO)"
-        assert during == os.SCHED_FIFO
+        assert said == ("the loop runs at real-time priority 10 (SCHED_FIFO), with "
+                        "mock1-physics")
+        assert during == beside == os.SCHED_FIFO
     assert after == os.SCHED_OTHER
