@@ -183,3 +183,14 @@ def test_table_board_extrinsics_have_no_pose_to_drop(tmp_path: Path) -> None:
         drop_pose(path, model, "extrinsics", "table")
     with pytest.raises(DropRefused, match="no marker result"):
         drop_pose(path, model, "marker", "marker00")
+
+
+def test_an_unknown_extrinsics_method_is_refused_by_name(tmp_path: Path) -> None:
+    model = load_robot("arm4")
+    app = create_app(RunController(MockRig(model), tmp_path),
+                     wizard=mock_wizard(model, "feetech", tmp_path))
+    with TestClient(app) as client:
+        got = client.post("/api/calibrate", json={"extrinsics": "tripod"})
+        assert got.status_code == 422
+        assert "'tripod'" in got.json()["detail"] and "hand-eye" in got.json()["detail"]
+        assert client.get("/api/calibrate/status").json()["state"] == "idle"
