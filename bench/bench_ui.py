@@ -84,9 +84,13 @@ def main() -> None:
                          "a thread of the server")
     ap.add_argument("--loop-priority", type=int, default=None, metavar="N",
                     help="fkdrl ui's --loop-priority (real-time priority of the loop)")
+    ap.add_argument("--config", type=Path, default=None, metavar="YAML",
+                    help="fkdrl ui's --config (runner settings, e.g. runner.observe_in)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-ui-"))
     ui_args = ["--run-in", args.run_in]
+    if args.config is not None:
+        ui_args += ["--config", str(args.config)]
     if args.loop_priority is not None:
         ui_args += ["--loop-priority", str(args.loop_priority)]
     server = UiServer(tmp / "runs", *ui_args)

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.app.events import EventLog
-from hil.app.run_process import RunProcess
+from hil.app.run_process import RunProcess, real_time_rig
 from hil.app.session import ENDED, Rig, RunPlan, RunSession, SessionError
 
 
@@ -20,7 +20,8 @@ class RunController:
     a child process of its own (:class:`~hil.app.run_process.RunProcess`), so that nothing
     this process does (a web server's requests) takes the loop's interpreter, the rig then
     sent to the child (it must pickle). ``loop_priority``: with ``"process"``, the real-time
-    priority the child's loop asks for (``None``: none)."""
+    priority the child's loop asks for (``None``: none); the rig then locates in a process
+    of its own too, unless its config file says where (:func:`real_time_rig`)."""
 
     def __init__(self, rig: Rig, runs_root: Path, *, seed: int = 0,
                  run_in: str = "thread", loop_priority: int | None = None) -> None:
@@ -63,6 +64,8 @@ class RunController:
             self._runs += 1
             self.runs_root.mkdir(parents=True, exist_ok=True)
             session: RunSession | RunProcess
+            if self.run_in == "process" and self.loop_priority is not None:
+                rig = real_time_rig(rig)
             if self.run_in == "process":
                 session = RunProcess(rig, run_plan, self._new_folder(), events=self.events,
                                      loop_priority=self.loop_priority)

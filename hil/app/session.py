@@ -186,12 +186,16 @@ def _run_config(path: Path | None) -> Any:
         raise SessionError(f"config: {err}") from err
 
 
-def _runner_config(file: Any, overrides: Mapping[str, Any]) -> RunnerConfig:
-    """The config file's runner section with ``overrides`` (field -> value) on top."""
+def _runner_config(file: Any, overrides: Mapping[str, Any],
+                   defaults: Mapping[str, Any] | None = None) -> RunnerConfig:
+    """The config file's runner section with ``overrides`` (field -> value) on top;
+    ``defaults``: values for the fields the file does not set."""
     from hil.fields import ConfigFieldError
 
+    given = file.given.get("runner", frozenset())
+    unset = {k: v for k, v in (defaults or {}).items() if k not in given}
     try:
-        cfg: RunnerConfig = replace(file.runner, **dict(overrides))
+        cfg: RunnerConfig = replace(file.runner, **{**unset, **dict(overrides)})
     except ConfigFieldError as err:
         raise SessionError(f"runner.{err.field}: expected {err.expected}, got "
                            f"{err.value!r}") from err
@@ -289,7 +293,8 @@ class MockRig(Rig):
     (:class:`hil.mock.FaultConfig`); ``realism``, ``realism_seed``: how far the simulated arm
     departs from its robot file. ``calibrate_into``: where the wizard writes a calibration
     of this mock when none is given or shipped (``None``: refused). ``runner_overrides``:
-    runner settings (field -> value) over the config file's. ``probe_deg``: probe the arm
+    runner settings (field -> value) over the config file's; ``runner_defaults``: under it
+    (for the fields it does not set). ``probe_deg``: probe the arm
     instead of reaching (:func:`_probe`). ``note``: where the rig's remarks go."""
 
     model: RobotModel
@@ -304,6 +309,7 @@ class MockRig(Rig):
     realism_seed: int = 0
     calibrate_into: Path | None = None
     runner_overrides: Mapping[str, Any] = field(default_factory=dict)
+    runner_defaults: Mapping[str, Any] = field(default_factory=dict)
     probe_deg: float | None = None
     note: Callable[[str], None] = field(default=_say, compare=False)
     name = "mock"
@@ -383,7 +389,8 @@ class MockRig(Rig):
         calib = _load_calibration(cal_path, model, camera=True)
         servo_map = _demo_servo_map(calib, model, self.note)
         file = _run_config(self.config_path)
-        cfg = mock_runner_config(_runner_config(file, self.runner_overrides),
+        cfg = mock_runner_config(_runner_config(file, self.runner_overrides,
+                                                self.runner_defaults),
                                  file.given.get("runner", frozenset()), model)
         faults = self.faults if self.faults is not None else FaultConfig()
         task = ReachTask(model, policy.task_config)
@@ -480,7 +487,8 @@ class HardwareRig(Rig):
     ``protocol`` and ``baud``; the block located by ``camera`` (a device index, a file,
     ``mock``: the world of an in-process ``simservo://`` mock, or ``None``) through the
     calibration, or a fixed ``target`` pose ``(6,)`` (m, rad). ``runner_overrides``: runner
-    settings (field -> value) over the config file's; ``probe_deg``: probe the arm instead of
+    settings (field -> value) over the config file's; ``runner_defaults``: under it (for the
+    fields it does not set); ``probe_deg``: probe the arm instead of
     reaching (:func:`_probe`, seeded by the plan's seed)."""
 
     model: RobotModel
@@ -493,6 +501,7 @@ class HardwareRig(Rig):
     baud: int | None = None
     config_path: Path | None = None
     runner_overrides: Mapping[str, Any] = field(default_factory=dict)
+    runner_defaults: Mapping[str, Any] = field(default_factory=dict)
     probe_deg: float | None = None
     name = "hardware"
 
@@ -516,7 +525,7 @@ class HardwareRig(Rig):
         return replace(self, calibration_path=path)
 
     def _runner_config(self, file: Any) -> RunnerConfig:
-        cfg = _runner_config(file, self.runner_overrides)
+        cfg = _runner_config(file, self.runner_overrides, self.runner_defaults)
         if self.camera == "mock" and "observe_timeout" not in file.given.get("runner", ()):
             cfg = replace(cfg, observe_timeout=5.0)  # the mock's CPU renderer: seconds a frame
         return cfg

@@ -180,3 +180,24 @@ def test_real_time_priority_is_asked_for_named_and_given_back() -> None:
                         "mock1-physics")
         assert during == beside == os.SCHED_FIFO
     assert after == os.SCHED_OTHER
+
+
+def test_a_real_time_loop_locates_in_a_process_unless_the_config_file_says(
+        tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from hil.app.run_process import real_time_rig
+
+    rig = _mock_rig()
+    given = tmp_path / "thread.yaml"
+    given.write_text("runner:\n  observe_in: thread\n")
+    for r, expected in ((real_time_rig(rig), "process"),
+                        (real_time_rig(replace(rig, config_path=given)), "thread"),  # type: ignore[type-var]
+                        (rig, "thread")):
+        parts = r.open(0)  # type: ignore[attr-defined]
+        try:
+            assert parts.config.observe_in == expected
+        finally:
+            parts.camera.stop()
+            parts.bus.close()
+            parts.close()
