@@ -308,7 +308,10 @@ def _child_main(conn: Any, payload: bytes) -> None:
             yield
             return
         parts = session.parts
-        said = real_time_priority(priority, [] if parts is None else parts.hardware_threads)
+        # The relay too: it takes the interpreter's lock a few times a second, and must not
+        # be kept from running while it holds it.
+        said = real_time_priority(priority, [relay, *([] if parts is None else
+                                                      parts.hardware_threads)])
         session.note(said)
         session.events.publish("note", {"text": said})
         if parts is not None:  # before the recording's header is written: run.json says it

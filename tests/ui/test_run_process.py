@@ -69,7 +69,10 @@ def test_a_run_in_its_own_process_tells_what_a_run_on_a_thread_tells(tmp_path: P
     assert all(e.sound for e in rec.episodes)
     # The priority asked for, granted or refused, said in the status and in run.json.
     assert status["notes"] == [rec.meta["loop_priority"]]
-    assert rec.meta["loop_priority"].startswith("the loop runs at ")
+    assert rec.meta["loop_priority"] in (
+        "the loop runs at real-time priority 10 (SCHED_FIFO), with fkdrl-run-relay",
+        "the loop runs at normal priority (real-time priority 10 refused: [Errno 1] "
+        "Operation not permitted)")
 
 
 def test_stop_is_the_childs_safe_stop_and_the_recording_stays_whole(tmp_path: Path) -> None:
