@@ -43,6 +43,7 @@ from hil.app.session import (
     Rig,
     RunPlan,
     SessionError,
+    SessionState,
 )
 from hil.timing import normal_priority, real_time_priority
 
@@ -74,7 +75,7 @@ def real_time_rig(rig: Rig) -> Rig:
     return replace(rig, runner_defaults={"observe_in": "process", **defaults})  # type: ignore[type-var]
 
 
-class RunProcess:
+class RunProcess(SessionState):
     """One run of ``plan`` on ``rig`` in a child process, recorded into ``out``; its events
     go into ``events``. ``rig`` and ``plan`` are sent to the child, so they must pickle
     (:class:`~hil.app.session.MockRig` and :class:`~hil.app.session.HardwareRig` do).
@@ -154,14 +155,6 @@ class RunProcess:
 
     # -- what observers read --------------------------------------------------------------
 
-    @property
-    def state(self) -> str:
-        return self._state
-
-    @property
-    def ended(self) -> bool:
-        return self._state in ENDED
-
     def episodes(self) -> list[dict[str, Any]]:
         return list(self._episodes)
 
@@ -194,10 +187,6 @@ class RunProcess:
         return seq, draw_run_view(image, self._calibration, row, detection)
 
     # -- the parent's side of the pipe --------------------------------------------------------
-
-    def _set_state(self, state: str, **data: Any) -> None:
-        self._state = state
-        self.events.publish("state", {"state": state, **data})
 
     def _ended(self, state: str, error: str | None) -> None:
         self.error = error

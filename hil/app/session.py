@@ -761,7 +761,26 @@ def close_bus(bus: Any, runner: PolicyRunner) -> bool:
     return True
 
 
-class RunSession:
+class SessionState:
+    """A run's state as its observers read it, each change published as a ``state`` event."""
+
+    events: EventLog
+    _state: str
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    @property
+    def ended(self) -> bool:
+        return self._state in ENDED
+
+    def _set_state(self, state: str, **data: Any) -> None:
+        self._state = state
+        self.events.publish("state", {"state": state, **data})
+
+
+class RunSession(SessionState):
     """One run of ``plan`` on ``rig``, recorded into ``out``; see the module docstring.
 
     :meth:`start` it, follow :meth:`status`, :attr:`events` and :meth:`latest_tick`,
@@ -858,14 +877,6 @@ class RunSession:
         return self.status()
 
     # -- what observers read --------------------------------------------------------------
-
-    @property
-    def state(self) -> str:
-        return self._state
-
-    @property
-    def ended(self) -> bool:
-        return self._state in ENDED
 
     def latest_tick(self) -> TickView | None:
         return self.tap.latest.get()
@@ -977,10 +988,6 @@ class RunSession:
         }
 
     # -- the run, on its thread ------------------------------------------------------------
-
-    def _set_state(self, state: str, **data: Any) -> None:
-        self._state = state
-        self.events.publish("state", {"state": state, **data})
 
     def _main(self) -> None:
         try:

@@ -37,6 +37,16 @@ def _wait(cond: object, what: str, timeout: float = 120.0) -> None:
         time.sleep(0.05)
 
 
+def _ticking(tmp_path: Path) -> tuple[RunProcess, EventLog]:
+    """A 20-episode run in its own process, once its loop ticks."""
+    events = EventLog()
+    session = RunProcess(_mock_rig(), RunPlan(episodes=20), tmp_path / "rec",  # type: ignore[arg-type]
+                         events=events)
+    session.start()
+    _wait(lambda: any(e.kind == "tick" for e in events.since(0)[0]), "a tick")
+    return session, events
+
+
 def test_a_run_in_its_own_process_tells_what_a_run_on_a_thread_tells(tmp_path: Path) -> None:
     from policies.episodes import load_run
 
@@ -78,12 +88,8 @@ def test_a_run_in_its_own_process_tells_what_a_run_on_a_thread_tells(tmp_path: P
 def test_stop_is_the_childs_safe_stop_and_the_recording_stays_whole(tmp_path: Path) -> None:
     from policies.episodes import load_run
 
-    events = EventLog()
-    session = RunProcess(_mock_rig(), RunPlan(episodes=20), tmp_path / "rec",  # type: ignore[arg-type]
-                         events=events)
-    session.start()
+    session, _ = _ticking(tmp_path)
     try:
-        _wait(lambda: any(e.kind == "tick" for e in events.since(0)[0]), "a tick")
         session.stop("stopped by the test")
         assert session.status()["stop_requested"] == "stopped by the test"
         assert session.join(120)
@@ -101,12 +107,8 @@ def test_stop_is_the_childs_safe_stop_and_the_recording_stays_whole(tmp_path: Pa
 
 
 def test_sigint_to_the_child_is_its_stop_request(tmp_path: Path) -> None:
-    events = EventLog()
-    session = RunProcess(_mock_rig(), RunPlan(episodes=20), tmp_path / "rec",  # type: ignore[arg-type]
-                         events=events)
-    session.start()
+    session, _ = _ticking(tmp_path)
     try:
-        _wait(lambda: any(e.kind == "tick" for e in events.since(0)[0]), "a tick")
         os.kill(session._proc.pid, signal.SIGINT)  # Ctrl-C reaches the child too
         assert session.join(120)
     finally:
@@ -118,11 +120,7 @@ def test_sigint_to_the_child_is_its_stop_request(tmp_path: Path) -> None:
 
 
 def test_a_child_that_dies_leaves_a_failed_run_with_its_exit_code(tmp_path: Path) -> None:
-    events = EventLog()
-    session = RunProcess(_mock_rig(), RunPlan(episodes=20), tmp_path / "rec",  # type: ignore[arg-type]
-                         events=events)
-    session.start()
-    _wait(lambda: any(e.kind == "tick" for e in events.since(0)[0]), "a tick")
+    session, events = _ticking(tmp_path)
     os.kill(session._proc.pid, signal.SIGKILL)
     assert session.join(60)
     assert session.state == FAILED
