@@ -180,3 +180,33 @@ def test_ten_episodes_run_from_the_page_alone(browser: Any, tmp_path: Path) -> N
     finally:
         page.close()
         assert server.close() == 130
+
+
+def test_the_run_page_says_the_loops_priority(browser: Any, tmp_path: Path) -> None:
+    """``fkdrl ui --loop-priority N``: the page says what the kernel granted (or why not),
+    as the recording's run.json does."""
+    import pytest
+
+    pytest.importorskip("fastapi", reason="the ui extra is not installed")
+    pytest.importorskip("pybullet", reason="the mock needs the sim extra")
+    from ui.conftest import UiServer
+
+    config = tmp_path / "run.yaml"
+    config.write_text("runner:\n  observe_timeout: 30\n  max_frame_age: 30\n", encoding="utf-8")
+    server = UiServer(tmp_path / "runs", "--clock", "sim", "--config", str(config),
+                      "--loop-priority", "10")
+    page = browser.new_page()
+    page.set_default_timeout(600_000)  # only a hang waits this long
+    try:
+        page.goto(server.url + "/run")
+        page.fill("#episodes", "1")
+        page.click("#start")
+        page.wait_for_function(
+            "document.getElementById('loop-notes').textContent.startsWith('the loop runs at')")
+        notes = page.inner_text("#loop-notes")
+        page.wait_for_function("document.getElementById('state').textContent === 'finished'")
+        (folder,) = [p for p in server.runs.iterdir() if p.is_dir()]
+        assert json.loads((folder / "run.json").read_text())["loop_priority"] == notes
+    finally:
+        page.close()
+        server.close()

@@ -197,6 +197,7 @@ async function pollStatus() {
         (s.stop_requested ? "; stop: " + s.stop_requested : "");
     }
     showLoop(s.loop);
+    $("loop-notes").textContent = (s.notes || []).join("; ");
     if (s.summary && ENDED.has(s.state)) showSummary(s.summary, s);
     const stale = Date.now() - frameFetchedAt > 1000 && !ENDED.has(s.state);
     if (s.frame_seq !== null && s.frame_seq !== undefined && (s.frame_seq !== frameSeq || stale)) {
