@@ -8,8 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from hil.app.events import EventLog
-from hil.app.run_process import RunProcess, real_time_rig
-from hil.app.session import ENDED, Rig, RunPlan, RunSession, SessionError
+from hil.app.run_process import RunProcess
+from hil.app.session import ENDED, Rig, RunPlan, RunSession, SessionError, real_time_rig
 
 
 class RunController:

@@ -28,7 +28,6 @@ import contextlib
 import multiprocessing
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +44,6 @@ from hil.app.session import (
     SessionError,
     SessionState,
 )
-from hil.timing import normal_priority, real_time_priority
 
 RELAY_PERIOD_S = 0.05
 """How often the child's relay looks for new events and requests (s)."""
@@ -58,21 +56,6 @@ FRAME_WAIT_S = 2.0
 
 START_WAIT_S = 120.0
 """How long :meth:`RunProcess.start` waits for the child to import and say it is there."""
-
-
-def real_time_rig(rig: Rig) -> Rig:
-    """``rig`` for a loop at real-time priority: the camera's tracker in a process of its own
-    (``runner.observe_in: process``) where the config file does not say where. A tracker
-    thread would share the loop's interpreter lock at normal priority: where the machine
-    keeps that thread from running while it holds the lock, the loop waits for it, whatever
-    its own priority (on this project's 2-core machine at load 14 the page's median p99
-    went from 3.8 ms to 0.5 ms with the tracker moved out)."""
-    from dataclasses import replace
-
-    defaults = getattr(rig, "runner_defaults", None)
-    if defaults is None:
-        return rig
-    return replace(rig, runner_defaults={"observe_in": "process", **defaults})  # type: ignore[type-var]
 
 
 class RunProcess(SessionState):
@@ -269,7 +252,7 @@ def _child_main(conn: Any, payload: bytes) -> None:
     import pickle
     import signal
 
-    from hil.app.session import RunSession
+    from hil.app.session import RunSession, loop_at_priority
 
     rig, plan, out, tick_event_hz, priority = pickle.loads(payload)
     send_lock = threading.Lock()
@@ -289,27 +272,6 @@ def _child_main(conn: Any, payload: bytes) -> None:
     send(("ready",))
     relay.start()
 
-    @contextlib.contextmanager
-    def loop_priority(stop: Any) -> Iterator[None]:
-        """Entered on the loop's thread once the rig's threads run (they keep theirs)."""
-        del stop
-        if priority is None:
-            yield
-            return
-        parts = session.parts
-        # The relay too: it takes the interpreter's lock a few times a second, and must not
-        # be kept from running while it holds it.
-        said = real_time_priority(priority, [relay, *([] if parts is None else
-                                                      parts.hardware_threads)])
-        session.note(said)
-        session.events.publish("note", {"text": said})
-        if parts is not None:  # before the recording's header is written: run.json says it
-            parts.meta["loop_priority"] = said
-        try:
-            yield
-        finally:
-            normal_priority()
-
     def on_signal(signum: int, frame: Any) -> None:
         del frame
         session.stop_request.request(f"{signal.Signals(signum).name} received")
@@ -318,7 +280,10 @@ def _child_main(conn: Any, payload: bytes) -> None:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, on_signal)
     try:
-        session.run_here(loop_priority)
+        # The relay too: it takes the interpreter's lock a few times a second, and must not
+        # be kept from running while it holds it.
+        session.run_here(None if priority is None else
+                         loop_at_priority(session, priority, also=[relay]))
     except SessionError:
         pass  # refused: the state and its error are the session's
     except BaseException:  # a bug, after the runner's safe stop: the state says it

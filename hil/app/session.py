@@ -35,10 +35,10 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -56,6 +56,7 @@ from hil.runner import (
     summarize,
 )
 from hil.safety import SafetyConfig, SafetyError
+from hil.timing import normal_priority, real_time_priority
 from policies.robot import RobotModel
 
 log = logging.getLogger("hil.app")
@@ -594,6 +595,64 @@ def _open_camera(spec: str, bus: Any, max_age: float) -> Any:
 
 def _file_ref(path: Path | None) -> dict[str, str] | None:
     return None if path is None else {"path": str(path), "sha256": sha256_file(path)}
+
+
+# -- a loop at real-time priority ------------------------------------------------------------
+
+R = TypeVar("R", bound=Rig)
+
+
+def real_time_rig(rig: R) -> R:
+    """``rig`` for a loop at real-time priority: the camera's tracker in a process of its own
+    (``runner.observe_in: process``) where the config file does not say where. A tracker
+    thread would share the loop's interpreter lock at normal priority: where the machine
+    keeps that thread from running while it holds the lock, the loop waits for it, whatever
+    its own priority (docs/ui.md has the figures)."""
+    defaults = getattr(rig, "runner_defaults", None)
+    if defaults is None:
+        return rig
+    return replace(rig, runner_defaults={"observe_in": "process", **defaults})  # type: ignore[type-var]
+
+
+def loop_at_priority(session: RunSession, priority: int,
+                     also: Sequence[threading.Thread] = ()) -> Guard:
+    """A guard for :meth:`RunSession.run_here`, on the loop's thread: asks for real-time
+    ``priority`` (:func:`hil.timing.real_time_priority`) for it, for the rig's
+    ``hardware_threads`` and for ``also`` once the rig's threads run (so they keep their
+    own), says what the kernel granted in a note, a ``note`` event and the recording's
+    ``run.json`` (``loop_priority``), and gives normal priority back when the run ends."""
+
+    @contextlib.contextmanager
+    def guard(stop: StopRequest) -> Iterator[None]:
+        del stop
+        parts = session.parts
+        said = real_time_priority(priority, [*also, *([] if parts is None else
+                                                     parts.hardware_threads)])
+        session.note(said)
+        session.events.publish("note", {"text": said})
+        if parts is not None:  # before the recording's header is written
+            parts.meta["loop_priority"] = said
+        try:
+            yield
+        finally:
+            normal_priority()
+
+    return guard
+
+
+def with_guards(*guards: Guard | None) -> Guard:
+    """One guard that enters ``guards`` in order (``None`` s left out) and leaves them in
+    reverse."""
+
+    @contextlib.contextmanager
+    def guard(stop: StopRequest) -> Iterator[None]:
+        with contextlib.ExitStack() as stack:
+            for g in guards:
+                if g is not None:
+                    stack.enter_context(g(stop))
+            yield
+
+    return guard
 
 
 # -- the tap on the recording -----------------------------------------------------------------

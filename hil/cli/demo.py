@@ -33,6 +33,7 @@ from hil.cli.run import (
     _json_ready,
     _runner_overrides,
     _setup_logging,
+    loop_guard,
     print_summary,
 )
 
@@ -122,7 +123,7 @@ def demo_session(args: argparse.Namespace, arm: Any = None) -> tuple[RunSession,
     writes into (the recording in ``recording/``, the contact sheet and ``summary.json``
     beside it). ``arm``: the robot the mock is built from (default ``args.robot``), when the
     runner is given a corrected robot file of the same arm."""
-    from hil.app.session import MockRig, RunPlan, RunSession
+    from hil.app.session import MockRig, RunPlan, RunSession, real_time_rig
     from hil.mock import FaultConfig
     from policies.robot import load_robot
 
@@ -140,6 +141,8 @@ def demo_session(args: argparse.Namespace, arm: Any = None) -> tuple[RunSession,
                   realism=args.realism, realism_seed=args.realism_seed,
                   calibrate_into=out / "calibration.json", runner_overrides=overrides,
                   probe_deg=getattr(args, "probe", None), note=_note)
+    if getattr(args, "loop_priority", None) is not None:
+        rig = real_time_rig(rig)
     plan = RunPlan(episodes=args.episodes, seed=args.seed, return_home=not args.no_home,
                    video=not args.no_video)
     session = RunSession(rig, plan, out / "recording", verb="demo",
@@ -155,7 +158,6 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
     import pybullet  # noqa: F401  (the mock's physics: a missing sim extra before anything is written)
 
     from hil.app.session import REFUSED, STOPPED, SessionError
-    from hil.runner import stop_on_signals
 
     session, out = demo_session(args, arm)
     try:
@@ -169,7 +171,7 @@ def run_demo(args: argparse.Namespace, arm: Any = None) -> tuple[dict[str, Any],
     # in between is the runner's stop request, never a KeyboardInterrupt that leaves a
     # run.json without its summary.
     try:
-        state = session.run_here(guard=stop_on_signals)
+        state = session.run_here(guard=loop_guard(session, args))
     except SessionError as err:
         raise CliError(str(err)) from err
     if state == REFUSED:

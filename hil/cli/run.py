@@ -73,6 +73,14 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float, *,
                         "(runner.correction_margin, default 2 mm), at its last step inside "
                         "eps; none (default) sends the policy's command every step "
                         "(docs/finetune.md)")
+    p.add_argument("--loop-priority", type=integer(1, 99), default=None, metavar="N",
+                   help="ask the kernel for real-time priority N (SCHED_FIFO) for the loop's "
+                        "thread, so that other programs on the machine cannot delay its "
+                        "ticks; the camera's tracker then runs in a process of its own "
+                        "unless the --config file says where (runner.observe_in). Needs root "
+                        "or CAP_SYS_NICE, else the run says it was refused and goes on at "
+                        "normal priority; run.json records which (default: none, normal "
+                        "priority; docs/ui.md)")
     p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
     p.add_argument("--no-video", action="store_true",
                    help="do not store the camera's frames in the recording (stored by default "
@@ -261,7 +269,7 @@ def run_session(args: argparse.Namespace) -> tuple[RunSession, Path]:
     recording folder."""
     import numpy as np
 
-    from hil.app.session import HardwareRig, RunPlan, RunSession
+    from hil.app.session import HardwareRig, RunPlan, RunSession, real_time_rig
     from policies.targets import target_pose_for_block
 
     model = args.robot
@@ -278,9 +286,22 @@ def run_session(args: argparse.Namespace) -> tuple[RunSession, Path]:
                       baud=args.baud, config_path=args.config,
                       runner_overrides=_runner_overrides(args),
                       probe_deg=getattr(args, "probe", None))
+    if getattr(args, "loop_priority", None) is not None:
+        rig = real_time_rig(rig)
     plan = RunPlan(episodes=args.episodes, seed=args.seed, return_home=not args.no_home,
                    video=not args.no_video, torque_off_at_end=args.torque_off_at_end)
     return RunSession(rig, plan, out, verb="run", note=_note), out
+
+
+def loop_guard(session: RunSession, args: argparse.Namespace) -> Any:
+    """The guard a command's run goes under: SIGINT and SIGTERM as the runner's stop
+    request, and the loop at ``--loop-priority`` when given."""
+    from hil.app.session import loop_at_priority, with_guards
+    from hil.runner import stop_on_signals
+
+    priority = getattr(args, "loop_priority", None)
+    return with_guards(stop_on_signals, None if priority is None else
+                       loop_at_priority(session, priority))
 
 
 def _note(text: str) -> None:
@@ -290,7 +311,6 @@ def _note(text: str) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     _setup_logging(args.verbose)
     from hil.app.session import REFUSED, STOPPED, SessionError
-    from hil.runner import stop_on_signals
 
     session, out = run_session(args)
     # Whatever happens once the runner exists (a safe stop, a refusal, even a bug), the arm
@@ -299,7 +319,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     # summary is written: a SIGINT or SIGTERM in between is the runner's stop request, never
     # a KeyboardInterrupt that leaves a run.json without its summary.
     try:
-        state = session.run_here(guard=stop_on_signals)
+        state = session.run_here(guard=loop_guard(session, args))
     except SessionError as err:
         raise CliError(str(err)) from err
     if state == REFUSED:

@@ -187,7 +187,7 @@ def test_a_real_time_loop_locates_in_a_process_unless_the_config_file_says(
         tmp_path: Path) -> None:
     from dataclasses import replace
 
-    from hil.app.run_process import real_time_rig
+    from hil.app.session import real_time_rig
 
     rig = _mock_rig()
     given = tmp_path / "thread.yaml"
