@@ -95,7 +95,7 @@ from hil.recorder import RunRecorder
 from hil.safety import Flag, SafetyConfig, SafetyError, SafetyFilter, check_measured_pose
 from hil.timing import Clock, PhaseTimer, RateScheduler, Sleep
 from hil.tracker import ProcessTracker, ToolTracker, Tracked
-from policies.closed_loop import CORRECTIONS, Correction, correct, measured_pose
+from policies.closed_loop import CORRECTIONS, CameraOffset, Correction, correct, measured_pose
 from policies.episodes import STATUS_COMPLETE, STATUS_STOPPED
 from policies.ik import solve_ik
 from policies.kinematics import FloatArray
@@ -470,7 +470,10 @@ class PolicyRunner:
             raise RunnerError(f"correction_margin={self.config.correction_margin!r} leaves "
                               f"nothing of the policy's eps={self.task.config.eps!r}")
         #: Corrected steps of the episode in progress, by the pose they followed.
-        self.corrections: dict[str, int] = {"camera": 0, "fk": 0}
+        self.corrections: dict[str, int] = {"camera": 0, "carried": 0, "fk": 0}
+        #: The camera's tool pose less the readings' FK at the last observation the
+        #: correction would follow, carried to the steps the camera does not see.
+        self.camera_offset: CameraOffset | None = None
         self.clock = clock
         self.sleep = sleep
         self.stop = stop or StopRequest()
@@ -1210,8 +1213,9 @@ class PolicyRunner:
             if self.observing:
                 q_obs, view = self._observe(self.q_command.copy(), goal, writer, 0, index)
                 q_last = q_obs if q_obs is not None else q_last
+                self._carry_camera_offset(q_last, view)
             d_prev, _ = self._judged(q_last, view, goal)
-            self.corrections = {"camera": 0, "fk": 0}
+            self.corrections = {"camera": 0, "carried": 0, "fk": 0}
             for step in range(1, self.max_steps + 1):
                 obs = task.observation(q_last, goal)
                 with self.phases.phase("inference"):
@@ -1219,7 +1223,7 @@ class PolicyRunner:
                     if step > 1 and self.correction.active:
                         pose, source = measured_pose(
                             task.model, q_last, None if view is None else view.pose,
-                            self.correction.camera_gate)
+                            self.correction.camera_gate, self.camera_offset)
                         action = correct(task.model, self.correction, self.q_command, q_last,
                                          goal, pose, task.config.rot_weight)
                         self.corrections[source] += 1
@@ -1250,6 +1254,7 @@ class PolicyRunner:
                 if self.observing:
                     q_obs, view = self._observe(action, goal, writer, step, index)
                     q_last = q_obs if q_obs is not None else q_last
+                    self._carry_camera_offset(q_last, view)
                 d, may_succeed = self._judged(q_last, view, goal)
                 if not may_succeed:
                     self._unobserved += 1
@@ -1287,6 +1292,15 @@ class PolicyRunner:
         if writer is not None:
             writer.close(STATUS_COMPLETE, result.as_dict())
         return result
+
+    def _carry_camera_offset(self, q: FloatArray, view: Observation | None) -> None:
+        """Keep the camera-minus-readings offset of an observation the correction follows
+        (:class:`policies.closed_loop.CameraOffset`)."""
+        if not self.correction.active or view is None:
+            return
+        pose, source = measured_pose(self.task.model, q, view.pose, self.correction.camera_gate)
+        if source == "camera":
+            self.camera_offset = CameraOffset.between(self.task.model, q, pose)
 
     def _settle_read(self, goal: FloatArray, writer: Any, step: int, episode: int) -> FloatArray:
         """Hold the current command until a reading succeeds: the episode's first state."""

@@ -18,9 +18,17 @@ commanded 0.8 deg further (an integrator, one step per MDP step).
 
 The measured tool pose is the camera's (the tool marker) where it saw the tool this step and
 its observation lies within ``camera_gate`` of the forward kinematics of the readings (a
-misdetection is not followed), else the forward kinematics of the readings. Only the camera
-sees what the joint readings cannot show (a servo's zero offset, a link's length); the
-readings show the rest, since the STS3215's encoder sits on the output shaft.
+misdetection is not followed). Only the camera sees what the joint readings cannot show (a
+servo's zero offset, a link's length); the readings show the rest, since the STS3215's
+encoder sits on the output shaft. Where the camera did not see the tool (a pose at which the
+marker is hidden or its outline not found), the forward kinematics of the readings is moved
+by the *carried* offset: the camera's pose less the forward kinematics at the last
+observation it was followed (:class:`CameraOffset`; position in the base frame, rotation
+``R_obs R_fk^T``), so that the zero offsets and link errors it saw stay corrected. The gap
+changes slowly with the pose: on the worn-x2 SO-101 and arm4 mocks it was the truth's to
+2.4-2.8 mm of pose distance (median; 8.7 mm at most) carried from the step before, the
+readings' forward kinematics alone 10-16 mm. Before the camera has seen the tool at all, the
+forward kinematics of the readings is followed.
 
 When the camera judges, an episode that is corrected ends on a success only where the
 observed pose lies within the task's ``eps`` *less a margin* for the camera's own error
@@ -47,14 +55,21 @@ import numpy as np
 import numpy.typing as npt
 
 from policies.ik import pose_jacobian, pose_residual
-from policies.kinematics import DEFAULT_ROT_WEIGHT, FloatArray, fk, pose_from_transform
+from policies.kinematics import (
+    DEFAULT_ROT_WEIGHT,
+    FloatArray,
+    euler_from_matrix,
+    fk,
+    matrix_from_euler,
+    pose_from_transform,
+)
 from policies.robot import RobotModel
 
 CORRECTIONS = ("none", "dls")
 """``none``: the policy's command every step; ``dls``: the policy's first command, then the
 damped-least-squares correction of the module docstring."""
 
-Source = Literal["camera", "fk"]
+Source = Literal["camera", "carried", "fk"]
 
 
 class CorrectionError(ValueError):
@@ -114,21 +129,51 @@ class Correction:
         return d < eps - self.margin
 
 
+@dataclass(frozen=True)
+class CameraOffset:
+    """The camera's tool pose less the forward kinematics of the readings at one observation:
+    ``position`` ``(3,)`` m in the base frame and ``rotation`` ``(3, 3)`` (``R_obs R_fk^T``,
+    base frame), carried to the steps the camera does not see (module docstring)."""
+
+    position: FloatArray
+    rotation: FloatArray
+
+    @classmethod
+    def between(cls, model: RobotModel, q_meas: npt.ArrayLike,
+                observed: npt.ArrayLike) -> CameraOffset:
+        """The offset of an observed pose ``(6,)`` (the one :func:`measured_pose` followed)
+        from the forward kinematics of ``q_meas``."""
+        T = fk(model, np.asarray(q_meas, dtype=np.float64))
+        p = np.asarray(observed, dtype=np.float64)
+        return cls(p[:3] - T[:3, 3], matrix_from_euler(p[3:]) @ T[:3, :3].T)
+
+    def apply(self, model: RobotModel, q_meas: npt.ArrayLike) -> FloatArray:
+        """The forward kinematics of ``q_meas`` moved by this offset, a pose ``(6,)``."""
+        T = fk(model, np.asarray(q_meas, dtype=np.float64))
+        return np.concatenate([T[:3, 3] + self.position,
+                               euler_from_matrix(self.rotation @ T[:3, :3])])
+
+
 def measured_pose(model: RobotModel, q_meas: npt.ArrayLike, observed: npt.ArrayLike | None,
-                  gate: float) -> tuple[FloatArray, Source]:
+                  gate: float, carried: CameraOffset | None = None
+                  ) -> tuple[FloatArray, Source]:
     """The tool pose a correction follows: the camera's ``observed`` pose (``(6,)``; its
     rotation, where unknown (NaN), from the readings) where it lies within ``gate`` m of the
-    forward kinematics of ``q_meas``, else that forward kinematics; and which it was."""
+    forward kinematics of ``q_meas``; else that forward kinematics moved by the ``carried``
+    offset of the last observation followed; else that forward kinematics alone; and which
+    it was."""
     p_fk = pose_from_transform(fk(model, np.asarray(q_meas, dtype=np.float64)))
+    fallback: tuple[FloatArray, Source] = (
+        (p_fk, "fk") if carried is None else (carried.apply(model, q_meas), "carried"))
     if observed is None:
-        return p_fk, "fk"
+        return fallback
     p = np.asarray(observed, dtype=np.float64).copy()
     if p.shape != (6,) or not np.isfinite(p[:3]).all():
-        return p_fk, "fk"
+        return fallback
     if not np.isfinite(p[3:]).all():
         p[3:] = p_fk[3:]
     if float(np.linalg.norm(p[:3] - p_fk[:3])) > gate:
-        return p_fk, "fk"
+        return fallback
     return p, "camera"
 
 

@@ -67,9 +67,10 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float, *,
     p.add_argument("--correction", choices=("none", "dls"),
                    help="close the loop: dls moves each later step's command by a damped-"
                         "least-squares step from where the tool was measured (the camera's "
-                        "tool marker where seen, else the forward kinematics of the readings) "
-                        "to the goal; judged by the camera, a corrected episode ends where the "
-                        "tool is seen inside eps less the camera's own error "
+                        "tool marker where seen, else the forward kinematics of the readings "
+                        "moved by the offset the camera saw last) to the goal; judged by the "
+                        "camera, a corrected episode ends where the tool is seen inside eps "
+                        "less the camera's own error "
                         "(runner.correction_margin, default 2 mm), at its last step inside "
                         "eps; none (default) sends the policy's command every step "
                         "(docs/finetune.md)")

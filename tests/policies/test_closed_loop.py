@@ -113,3 +113,31 @@ def test_a_corrected_step_judged_inside_eps_by_less_than_the_margin_is_corrected
         c.judged_success(0.001, 0.002, last_step=False)
     with pytest.raises(CorrectionError, match=r"margin=-0.001: expected 0 <= value <= 0.01"):
         Correction(margin=-0.001)
+
+
+def test_where_the_camera_does_not_see_the_tool_its_last_offset_is_carried() -> None:
+    """The camera saw the tool once, near the goal; at the later steps it does not: the
+    readings' forward kinematics moved by the carried offset still removes most of a zero
+    offset that the readings alone cannot show."""
+    from policies.closed_loop import CameraOffset
+
+    goal, q_star = _goal_and_ik(6)
+    zero = np.radians([1.0, -0.8, 0.9, -1.0])  # the encoder reads q_true + zero
+    q_true = q_star.copy()
+    seen = CameraOffset.between(ARM4, q_true + zero, _tool(q_true))
+    assert np.allclose(seen.apply(ARM4, q_true + zero), _tool(q_true), atol=1e-9)
+    assert measured_pose(ARM4, q_true + zero, None, 0.02, seen)[1] == "carried"
+    near = _tool(q_true)
+    near[:3] += [0.005, 0.0, 0.0]
+    assert measured_pose(ARM4, q_true + zero, near, 0.02, seen)[1] == "camera"
+    misses = {}
+    for name, carried in (("fk", None), ("carried", seen)):
+        c = q_star + np.radians([3.0, -2.0, 2.0, 1.5])  # a first command that misses
+        for _ in range(5):
+            q_read = c  # the servo drives its reading to the command
+            pose, used = measured_pose(ARM4, q_read, None, 0.02, carried)
+            assert used == name
+            c = correct(ARM4, Correction(), c, q_read, goal, pose)
+        misses[name] = float(TASK.distance(_tool(c - zero), goal))
+    assert misses["fk"] > 5e-3  # the readings say it has arrived; it has not
+    assert misses["carried"] < misses["fk"] / 5

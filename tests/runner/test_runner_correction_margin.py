@@ -5,10 +5,13 @@ corrected once more; at the episode's last step, or with the margin 0, ``eps`` j
 
 The observer is the TEST FIXTURE of ``test_runner_marker`` (the simulator's true tool pose),
 so the judged distance is the truth and the target can be placed 9 mm from where the
-constant policy's command puts the worn arm's tool."""
+constant policy's command puts the worn arm's tool. Where the camera stops seeing the tool,
+the correction follows the readings moved by the offset it saw last
+(:class:`policies.closed_loop.CameraOffset`)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +34,8 @@ from tests.runner.test_runner_marker import (
 __all__ = ["policy_path"]  # the module-scoped fixture, shared
 
 
-def _episode(out: Path, policy_path: Path, target: np.ndarray, **config: object
+def _episode(out: Path, policy_path: Path, target: np.ndarray,
+             seen: Callable[[int], bool] = lambda k: True, **config: object
              ) -> tuple[EpisodeResult, np.ndarray]:
     """One camera-judged episode on test_runner_marker's worn arm4 (lock-stepped, seeded)
     toward ``target``, recorded to ``out``; the result and the true tool pose at the end."""
@@ -43,7 +47,7 @@ def _episode(out: Path, policy_path: Path, target: np.ndarray, **config: object
         rec = RunRecorder(out, ARM4.n_joints, {"judge": "camera"})
         cfg = RunnerConfig(judge="camera", health_every=0, **config)  # type: ignore[arg-type]
         runner = PolicyRunner(bus, ARM4, OnnxPolicy.load(policy_path, ARM4), config=cfg,
-                              recorder=rec, camera=camera, observer=_truth_observer(mock),
+                              recorder=rec, camera=camera, observer=_truth_observer(mock, seen),
                               clock=mock.clock, sleep=mock.sleep)
         try:
             runner.connect()
@@ -105,3 +109,22 @@ def test_a_margin_that_leaves_nothing_of_eps_is_refused(policy_path: Path) -> No
                              task=ReachTask(ARM4, TaskConfig(eps=0.002)))
         finally:
             bus.close()
+
+
+def test_where_the_marker_is_not_seen_the_last_camera_offset_is_carried(
+        tmp_path: Path, policy_path: Path) -> None:
+    """The worn arm with servos zeroed off: the readings say the constant command reaches its
+    target, the tool is more than a centimetre away. The camera sees the tool at the start
+    and after the first step only (``seen``: its first two looks, located in the tick); the
+    later corrections follow the readings moved by that offset, and bring the true tool
+    to the target though no later step could be judged."""
+    from policies.kinematics import fk, pose_from_transform
+    from tests.runner.test_runner_marker import Q_STAR
+
+    target = pose_from_transform(fk(ARM4, Q_STAR))
+    res, true_end = _episode(tmp_path / "carried", policy_path, target, seen=lambda k: k <= 2,
+                             max_steps=4, correction="dls", observe_in="tick")
+    assert not res.success and res.steps == 4  # unseen steps cannot be judged a success
+    assert res.extra["corrected_steps"] == {"camera": 1, "carried": 2, "fk": 0}
+    assert res.distance > 0.01  # the readings' own FK: the offset is not in them
+    assert float(np.linalg.norm(true_end[:3] - target[:3])) < 0.005

@@ -318,4 +318,4 @@ def test_the_closed_loop_correction_reaches_a_target_the_policy_misses(
     assert "corrected_steps" not in results["none"].extra
     won = results["dls"]
     assert won.success and won.steps <= 3 and won.pos_error < 0.004
-    assert won.extra["corrected_steps"] == {"camera": 0, "fk": won.steps - 1}
+    assert won.extra["corrected_steps"] == {"camera": 0, "carried": 0, "fk": won.steps - 1}
