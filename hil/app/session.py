@@ -157,6 +157,22 @@ def _load_calibration(path: Path, model: RobotModel, camera: bool) -> Any:
     return calib
 
 
+def stale_calibration(calib: Any) -> str | None:
+    """What a run should say of a calibration with stale steps (done, but through a step done
+    again since: :func:`calibration.wizard.mark_stale`), or ``None``: the run goes on with
+    the results as they are, and a person learns which to redo."""
+    from calibration.wizard import STALE, rests_on
+
+    stale = [step for step, state in calib.steps.items() if state == STALE]
+    if not stale:
+        return None
+    said = "; ".join(f"{step} through {', '.join(rests_on(calib, step)) or '-'}"
+                     for step in stale)
+    return (f"calibration: {', '.join(stale)} stale, measured through a step done again since "
+            f"({said}); the run uses them as they are; redo them: fkdrl calibrate wizard "
+            f"--redo {','.join(stale)}")
+
+
 def _observer(calib: Any, judge: str) -> Any:
     """The calibration's tool-marker observer (``None`` without a marker; ``judge camera``
     without one is refused)."""
@@ -388,6 +404,9 @@ class MockRig(Rig):
         if cal_source == "wizard":
             self._calibrate(cal_path)
         calib = _load_calibration(cal_path, model, camera=True)
+        stale = stale_calibration(calib)
+        if stale is not None:
+            self.note(stale)
         servo_map = _demo_servo_map(calib, model, self.note)
         file = _run_config(self.config_path)
         cfg = mock_runner_config(_runner_config(file, self.runner_overrides,
@@ -477,7 +496,7 @@ class MockRig(Rig):
             meta={"rig": "mock", "protocol": self.protocol, "seed": seed,
                   "faults": faults.as_dict(), "calibration_source": cal_source,
                   "realism": {"profile": self.realism, "seed": self.realism_seed},
-                  "calibration": _file_ref(cal_path),
+                  "calibration": _file_ref(cal_path), "calibration_stale": stale,
                   "config_file": _file_ref(file.path), "bus": bus.config.as_dict(),
                   **probe_meta})
 
@@ -489,7 +508,8 @@ class HardwareRig(Rig):
     ``mock``: the world of an in-process ``simservo://`` mock, or ``None``) through the
     calibration, or a fixed ``target`` pose ``(6,)`` (m, rad). ``runner_overrides``: runner
     settings (field -> value) over the config file's; ``runner_defaults``: under it (for the
-    fields it does not set); ``probe_deg``: probe the arm instead of
+    fields it does not set); ``note``: where the rig's remarks go (a stale calibration);
+    ``probe_deg``: probe the arm instead of
     reaching (:func:`_probe`, seeded by the plan's seed)."""
 
     model: RobotModel
@@ -504,6 +524,7 @@ class HardwareRig(Rig):
     runner_overrides: Mapping[str, Any] = field(default_factory=dict)
     runner_defaults: Mapping[str, Any] = field(default_factory=dict)
     probe_deg: float | None = None
+    note: Callable[[str], None] = field(default=_say, compare=False)
     name = "hardware"
 
     def _files(self) -> tuple[Any, Any, Any]:
@@ -537,6 +558,9 @@ class HardwareRig(Rig):
 
         model = self.model
         policy, calib, file = self._files()
+        stale = None if calib is None else stale_calibration(calib)
+        if stale is not None:
+            self.note(stale)
         cfg = self._runner_config(file)
         try:
             bus = open_bus(self.port, self.protocol, model,
@@ -568,6 +592,7 @@ class HardwareRig(Rig):
             target=None if self.target is None else np.array(self.target, dtype=float),
             meta={"rig": "hardware", "port": self.port, "protocol": self.protocol,
                   "calibration": _file_ref(self.calibration_path),
+                  "calibration_stale": stale,
                   "config_file": _file_ref(file.path), "bus": bus.config.as_dict(),
                   **probe_meta})
 

@@ -286,7 +286,7 @@ def run_session(args: argparse.Namespace) -> tuple[RunSession, Path]:
                       calibration_path=args.calibration, camera=args.camera, target=target,
                       baud=args.baud, config_path=args.config,
                       runner_overrides=_runner_overrides(args),
-                      probe_deg=getattr(args, "probe", None))
+                      probe_deg=getattr(args, "probe", None), note=_note)
     if getattr(args, "loop_priority", None) is not None:
         rig = real_time_rig(rig)
     plan = RunPlan(episodes=args.episodes, seed=args.seed, return_home=not args.no_home,
