@@ -15,8 +15,9 @@ inertia (kg m2); a run whose load the sheet does not list is refused.
 
 Repetitions are numbered 1-4 in the order of the timestamps in the file names, per (trajectory,
 load, P). The fit (Levenberg-Marquardt on the position residuals, finite differences; the
-goal delay on a grid of physics steps by the residuals, the loop's feedback delay on a grid by
-how the 90 deg steps overshoot) uses repetitions 1 and 2 of every load, P and trajectory;
+goal delay at P 32 on a grid of physics steps and its share that falls as 1 / P on a grid, by
+the residuals; the loop's feedback delay on a grid by how the 90 deg steps overshoot; with
+``--figure-weight``, each run's steady errors and overshoots beside its samples) uses repetitions 1 and 2 of every load, P and trajectory;
 every figure printed is from repetitions 3 and 4, replayed through the fitted model: each
 run's goal trace and torque switches fed to :class:`policies.servo_model.ServoModel` at the
 simulator's rate (240 Hz), the model's angle compared with the real one at the real sample
@@ -66,7 +67,8 @@ _NS = {"m": "http://schemas.openxmlformats.org/spreadsheetml/2006/main"}
 
 FITTED = ("duty_per_p_tick", "stall_torque", "no_load_speed", "armature", "friction_on",
           "friction_load", "friction_limp", "viscous", "friction_moving", "brake", "duty_lag_s",
-          "friction_braking", "torque_max", "torque_knee", "startup_duty", "duty_knee")
+          "friction_braking", "torque_max", "torque_knee", "startup_duty", "duty_knee",
+          "setpoint_speed", "torque_braking")
 """The parameters the least-squares fit moves (all positive: fitted as logarithms)."""
 
 START = ServoParams(
@@ -74,12 +76,16 @@ START = ServoParams(
     no_load_speed=5.65, armature=0.02, friction_on=0.19, friction_load=0.12,
     friction_limp=0.078, viscous=0.036, friction_moving=2.0, brake=0.28, duty_lag_s=6e-5,
     friction_braking=0.74, torque_max=3.2, torque_knee=2.2, startup_duty=0.0058,
-    duty_knee=2.6, sense_delay_s=3 * DT, delay_s=0.033, deadband_ticks=1.0, p_gain=32,
-    supply_v=12.0)
-"""Where the fit starts: round numbers near an earlier fit of the same repetitions 1-2 (from
-the published figures alone, armature 0.028 kg m2 and 2.94 N m, Levenberg-Marquardt settles
-in a poorer local minimum). The current limit ends near the published stall torque (3.0
-against 2.94 N m), the armature below the published 0.025-0.028 kg m2 (0.020)."""
+    duty_knee=2.6, sense_delay_s=3 * DT, delay_s=0.02, deadband_ticks=1.0, delay_p_s=0.0,
+    setpoint_speed=7.0, torque_braking=1.5, p_gain=32, supply_v=12.0)
+"""Where the fit starts: round numbers near an earlier fit of the same repetitions 1-2, before
+the set point's speed and the 1 / P share of the goal delay were in the model (from the
+published figures alone, armature 0.028 kg m2 and 2.94 N m, Levenberg-Marquardt settles in a
+poorer local minimum).
+The armature ends below the published 0.025-0.028 kg m2 (0.021)."""
+DELAY_P_GRID = tuple(0.025 * k for k in range(13))
+"""Shares of the goal delay that fall as 1 / P (s x P) :func:`fit_delay` tries: 0-75 ms at
+P 4, 0-9.4 ms at P 32."""
 SENSE_STEPS = range(0, 5)
 """Feedback delays (whole physics steps) :func:`fit_sense_delay` tries."""
 
@@ -227,9 +233,30 @@ def simulate(params: ServoParams, runs: Runs) -> np.ndarray:
     return out[rows, i0] * (1 - f) + out[rows, i0 + 1] * f  # type: ignore[no-any-return]
 
 
+FIGURE_WEIGHT = 0.0
+"""Weight of the held figures of each training run beside its samples in :func:`residuals`
+(0: the samples alone)."""
+
+
 def residuals(params: ServoParams, runs: Runs) -> np.ndarray:
-    """Real minus model (deg) at every valid sample, one flat vector."""
-    return np.degrees(runs.q - simulate(params, runs))[runs.valid]
+    """Real minus model (deg) at every valid sample, one flat vector; with a
+    :data:`FIGURE_WEIGHT`, the steady errors of each ``up_and_down`` run and the overshoots
+    of each ``brutal`` run (real minus model, deg) follow, times that weight."""
+    model_q = simulate(params, runs)
+    r = np.degrees(runs.q - model_q)[runs.valid]
+    if FIGURE_WEIGHT == 0.0:
+        return r  # type: ignore[no-any-return]
+    extra = []
+    for i in range(len(runs.t)):
+        traj = runs.trajectory[i]
+        if traj not in ("up_and_down", "brutal"):
+            continue
+        figure = steady_errors if traj == "up_and_down" else (
+            lambda t, g, q: step_figures(t, g, q)[1:])
+        real = figure(runs.t[i], runs.goal[i], _clean(runs.q[i], runs.valid[i]))
+        model = figure(runs.t[i], runs.goal[i], model_q[i])
+        extra += [a - b for a, b in zip(real, model, strict=True)]
+    return np.concatenate([r, FIGURE_WEIGHT * np.array(extra)])
 
 
 def with_values(params: ServoParams, x: np.ndarray) -> ServoParams:
@@ -269,15 +296,25 @@ def levenberg_marquardt(params: ServoParams, runs: Runs, iterations: int) -> Ser
 
 
 def fit_delay(params: ServoParams, runs: Runs, grid_steps: range) -> ServoParams:
-    """The goal delay on a grid of whole physics steps (the model applies writes on steps)."""
-    best, best_cost = params, math.inf
-    for k in grid_steps:
-        trial = replace(params, delay_s=k * DT)
-        r = residuals(trial, runs)
-        cost = float(r @ r)
-        if cost < best_cost:
-            best, best_cost = trial, cost
-    return best
+    """The goal delay: at P 32 on a grid of whole physics steps (the model applies writes on
+    steps), and its share that falls as 1 / P, ``delay_p_s``, on :data:`DELAY_P_GRID` with
+    the delay at P 32 kept (the residuals trade the two against each other: a longer delay at
+    low P and a shorter one at high P fit); one at a time, twice."""
+
+    def at(d32: float, dp: float) -> ServoParams:
+        return replace(params, delay_s=max(0.0, d32 - dp / 32.0), delay_p_s=dp)
+
+    d32, dp = params.delay_s + params.delay_p_s / 32.0, params.delay_p_s
+    r = residuals(params, runs)
+    best, best_cost = (d32, dp), float(r @ r)
+    for _ in range(2):
+        for trial in [*((k * DT, best[1]) for k in grid_steps),
+                      *((best[0], v) for v in DELAY_P_GRID if v / 32.0 <= best[0])]:
+            r = residuals(at(*trial), runs)
+            cost = float(r @ r)
+            if cost < best_cost:
+                best, best_cost = trial, cost
+    return at(*best)
 
 
 def overshoot_cost(params: ServoParams, runs: Runs) -> float:
@@ -304,7 +341,7 @@ def fit_sense_delay(params: ServoParams, runs: Runs, grid_steps: range) -> Servo
         cost = overshoot_cost(trial, runs)
         n = max(1, 2 * int(np.sum(runs.trajectory == "brutal")))
         print(f"  feedback delay {k * DT * 1e3:.1f} ms: goal delay {trial.delay_s * 1e3:.1f} "
-              f"ms, overshoot residual {math.sqrt(cost / n):.2f} deg RMS", flush=True)
+              f"ms + {trial.delay_p_s * 1e3:.0f} ms / P, overshoot residual {math.sqrt(cost / n):.2f} deg RMS", flush=True)
         if cost < best_cost:
             best, best_cost = trial, cost
     return best
@@ -315,10 +352,11 @@ def fit(runs: Runs, iterations: int) -> ServoParams:
     grid = range(0, 19)
     t0 = time.monotonic()
     params = fit_delay(params, runs, grid)
-    print(f"delay (start): {params.delay_s * 1e3:.1f} ms", flush=True)
+    print(f"delay (start): {params.delay_s * 1e3:.1f} ms + {params.delay_p_s * 1e3:.0f} ms / P",
+          flush=True)
     params = levenberg_marquardt(params, runs, iterations)
     params = fit_sense_delay(params, runs, grid)
-    print(f"delay: {params.delay_s * 1e3:.1f} ms, feedback delay "
+    print(f"delay: {params.delay_s * 1e3:.1f} ms + {params.delay_p_s * 1e3:.0f} ms / P, feedback delay "
           f"{params.sense_delay_s * 1e3:.1f} ms", flush=True)
     params = levenberg_marquardt(params, runs, iterations)
     print(f"fit: {time.monotonic() - t0:.0f} s", flush=True)
@@ -449,6 +487,7 @@ def table(fig: dict[str, Any], loads: list[Load], ps: list[int]) -> tuple[str, b
 
 
 def main() -> None:
+    global FIGURE_WEIGHT
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, required=True, help="folder of the raw *.json runs")
     ap.add_argument("--sheet", type=Path, default=None,
@@ -457,9 +496,15 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("policies/servos/sts3215.json"))
     ap.add_argument("--table", type=Path, default=Path("bench/results/fit_servo.md"))
     ap.add_argument("--iterations", type=int, default=8, help="Levenberg-Marquardt iterations")
+    ap.add_argument("--figure-weight", type=float, default=FIGURE_WEIGHT,
+                    help="weight of each training run's steady errors and overshoots beside "
+                         "its samples in the least squares (default %(default)g: samples only)")
     ap.add_argument("--no-fit", action="store_true",
                     help="only report: the parameters already in --out, replayed")
     args = ap.parse_args()
+    if not (math.isfinite(args.figure_weight) and args.figure_weight >= 0):
+        raise SystemExit(f"--figure-weight must be a number >= 0, got {args.figure_weight}")
+    FIGURE_WEIGHT = args.figure_weight
     sheet = args.sheet
     if sheet is None:
         found = [p / "Sysid_Testbench_Setup.xlsx" for p in [args.data, *args.data.parents]
@@ -480,7 +525,8 @@ def main() -> None:
             "bench/fit_servo.py on kscalelabs/sysid 6b78737 "
             "data/feetech/STS_3215_12V_20250317 (one STS3215, 12 V, pendulum bench), "
             "repetitions 1-2"))
-    for name in ("duty_per_p_tick", *FITTED[1:], "sense_delay_s", "delay_s", "deadband_ticks"):
+    for name in ("duty_per_p_tick", *FITTED[1:], "sense_delay_s", "delay_s", "delay_p_s",
+                 "deadband_ticks"):
         print(f"  {name}: {getattr(params, name):.4g}")
     print(f"  stiffness at P 32: {params.stiffness(32):.1f} N m/rad "
           f"({math.radians(1) * params.stiffness(32):.3f} N m/deg)")

@@ -28,7 +28,8 @@ fitted by ``bench/fit_servo.py``, figures in ``docs/reality-gap.md``):
   torque_knee)``. It binds where the current is large, held against a load (the bench's sag
   grows faster than the load: 1.32 deg at 0.54 N m, 4.66 deg at 1.75 N m, P 32), not at
   speed, where the back-EMF keeps the current down (the speed at a large error still grows
-  with P: 3.3 rad/s at P 4, 5.5-6.7 at P 32).
+  with P: 3.3 rad/s at P 4, 5.5-6.7 at P 32). While the motor brakes the joint (its torque
+  against the motion) the limit is ``torque_braking`` times ``torque_max``.
 * **reflected inertia** (``armature``, kg m2, at the output) added to the link's own.
 * **friction** (Coulomb, at the output): ``friction_on + friction_load * |tau_gear|`` while
   torque is on (gear friction grows with the torque it transmits: the error approaching
@@ -37,12 +38,24 @@ fitted by ``bench/fit_servo.py``, figures in ``docs/reality-gap.md``):
   so at rest the load and while the motor speeds the rotor up much less than its torque),
   ``friction_limp`` when torque is off (the motor then coasts), and ``viscous`` always. A
   sliding joint feels ``friction_moving`` times the Coulomb friction that holds a joint at
-  rest (fitted near 2: the gears lose more turning than they hold still), and
+  rest (fitted 1.7: the gears lose more turning than they hold still), and
   ``friction_braking`` times that again while the motor brakes it (gears driven back by the
   load lose less).
-* **goal write to motion**: a goal (or a torque switch) takes effect ``delay_s`` after it was
-  written (the bus, the firmware's loop period and the time the motor needs to build current,
-  lumped).
+* **set point**: the firmware moves its set point towards the goal at most
+  ``setpoint_speed`` (rad/s), even with the goal-speed register at 0 (the bench wrote raw
+  goals): after a 90 deg step the loop's error grows over the first tens of milliseconds
+  instead of at once, so its duty rises at a rate that grows with P. On the bench the steps
+  from rest start later and build speed more slowly the lower P is (0.5 deg of motion after
+  55-65 ms and 5 deg after 85-95 ms at P 32; 80-130 and 145-200 ms at P 4), while a joint
+  already moving follows a goal change within about 20 ms: replayed through the model without
+  this limit, the goal delay that best fits the 90 deg steps of one P was 33-42 ms at P 32, 58
+  at P 16 and 75 or more at P 8, against 17, 25 and 42 ms on the fast sine
+  (``sin_time_square``); with the set point limited to 6.5 rad/s the steps' best delays were
+  17, 17 and 25 ms.
+* **goal write to motion**: a goal (or a torque switch) takes effect ``delay_s + delay_p_s /
+  P`` after it was written (the bus, the firmware's loop period and the time the motor needs
+  to build current, lumped; the share that falls as ``1 / P`` is what the residuals of the
+  runs at P 4-32 ask for beside the set point's limit).
 
 Overshoot at high P is no separate term: the stiff loop acting on a late reading, the inertia
 and a damping that only the back-EMF provides ring on a step (on the bench 1-3 deg on a 90 deg
@@ -100,7 +113,10 @@ class ServoParams:
     N m the gears carry); ``viscous`` (N m s/rad); ``torque_max`` (N m, the current limit)
     and ``torque_knee`` (how sharply it binds); ``startup_duty`` (duty) and ``duty_knee``
     (how sharply the duty rounds off towards full); ``sense_delay_s``
-    (s, the loop's feedback) and ``delay_s`` (s, goal write to effect); ``deadband_ticks``
+    (s, the loop's feedback); ``delay_s`` (s, goal write to effect) and ``delay_p_s`` (s x P:
+    its share that falls as ``1 / P``); ``torque_braking`` (the current limit while braking,
+    a multiple of ``torque_max``); ``setpoint_speed`` (rad/s, 0: none) the fastest the
+    firmware moves its set point towards the goal; ``deadband_ticks``
     (ticks); ``p_gain`` the factory P register. ``source`` says where the values come from.
     """
 
@@ -125,6 +141,9 @@ class ServoParams:
     sense_delay_s: float
     delay_s: float
     deadband_ticks: float
+    delay_p_s: float = 0.0
+    setpoint_speed: float = 0.0
+    torque_braking: float = 1.0
     p_gain: int = 32
     supply_v: float = 12.0
     source: str = ""
@@ -138,7 +157,7 @@ class ServoParams:
                 raise ServoModelError(f"servo {self.name}.{f.name} must be a finite number "
                                       f">= 0, got {v!r}")
         for name in ("ticks_per_rev", "stall_torque", "no_load_speed", "duty_per_p_tick",
-                     "torque_max", "torque_knee", "duty_knee"):
+                     "torque_max", "torque_knee", "duty_knee", "torque_braking"):
             if getattr(self, name) <= 0:
                 raise ServoModelError(f"servo {self.name}.{name} must be > 0")
         for name in ("torque_knee", "duty_knee"):
@@ -210,7 +229,8 @@ class ServoModel:
                                             (n,)).copy()
         self.goal: FloatArray = self.q.copy()
         self.setpoint: FloatArray = self.q.copy()
-        """Where the loop drives now: the goal, or on its way there at :attr:`speed_limit`."""
+        """Where the loop drives now: the goal, or on its way there at :attr:`speed_limit`
+        or ``params.setpoint_speed``, whichever is lower."""
         self.speed_limit: FloatArray = np.full(n, np.inf)
         """The goal-speed register (rad/s, ``inf``: none): the firmware moves its set point
         towards the goal at this speed (acceleration not modelled)."""
@@ -219,7 +239,7 @@ class ServoModel:
         self._e_prev: FloatArray | None = None
         self._e_sum: FloatArray = np.zeros(n)
         self._u: FloatArray = np.zeros(n)
-        # Writes in flight: (time they take effect, goals, torque states).
+        # Writes in flight: (time written, goals, torque states).
         self._pending: deque[tuple[float, FloatArray, npt.NDArray[np.bool_]]] = deque()
         self._last_goal = self.goal.copy()
         self._last_enabled = self.enabled.copy()
@@ -244,13 +264,41 @@ class ServoModel:
     def command(self, goal: npt.ArrayLike | None = None,
                 enabled: npt.ArrayLike | None = None) -> None:
         """Write goals ``(n,)`` (rad) and/or torque states ``(n,)`` now; they take effect
-        ``params.delay_s`` later. ``None`` keeps the last written value."""
+        :meth:`delays` later. ``None`` keeps the last written value."""
         if goal is not None:
             self._last_goal = np.array(goal, dtype=np.float64).ravel()
         if enabled is not None:
             self._last_enabled = np.array(enabled, dtype=bool).ravel()
-        self._pending.append((self.t + self.params.delay_s - 1e-9, self._last_goal.copy(),
+        self._pending.append((self.t, self._last_goal.copy(),
                               self._last_enabled.copy()))
+
+    def delays(self) -> FloatArray:
+        """``(n,)`` seconds from a write to its effect at each servo's P register."""
+        return self.params.delay_s + self.params.delay_p_s / np.maximum(self.p_gain, 1.0)
+
+    def _take_writes(self) -> None:
+        """The writes whose delay has passed take effect (each servo at its own delay)."""
+        pending = self._pending
+        if self.params.delay_p_s == 0.0:
+            due = self.t - self.params.delay_s + 1e-9
+            while pending and pending[0][0] <= due:
+                _, self.goal, self.enabled = pending.popleft()
+            return
+        due_at = self.t - self.delays() + 1e-9  # (n,): writes at or before this are in effect
+        first = float(due_at.min())
+        # A write that every servo has passed on to the next one is done with.
+        while len(pending) > 1 and pending[1][0] <= first:
+            pending.popleft()
+        last = float(due_at.max())
+        goal, enabled = self.goal, self.enabled
+        for written, g, on in pending:
+            if written > last:
+                break
+            now = written <= due_at
+            goal, enabled = np.where(now, g, goal), np.where(now, on, enabled)
+        self.goal, self.enabled = goal, enabled
+        if len(pending) == 1 and pending[0][0] <= first:
+            pending.popleft()
 
     def set_state(self, q: npt.ArrayLike, w: npt.ArrayLike) -> None:
         """Angles and speeds as the simulator realised them (a collision may have stopped a
@@ -264,16 +312,18 @@ class ServoModel:
         ``(n,)`` (kg m2, the armature is added). Returns the new speeds ``(n,)`` rad/s (the
         angles are :attr:`q`, the motor torques :attr:`tau_motor`)."""
         p = self.params
-        while self._pending and self._pending[0][0] <= self.t:
-            _, self.goal, self.enabled = self._pending.popleft()
+        if self._pending:
+            self._take_writes()
         enabled = self.enabled
         all_on = bool(enabled.all())
         # A limp servo's set point follows the joint; a speed limit moves it at that speed.
         # (The common case, every servo on and no limit, skips the arithmetic: same result.)
-        if all_on and not np.isfinite(self.speed_limit).any():
+        if all_on and p.setpoint_speed == 0.0 and not np.isfinite(self.speed_limit).any():
             self.setpoint = self.goal
         else:
-            step = self.speed_limit * dt
+            speed = self.speed_limit if p.setpoint_speed == 0.0 else np.minimum(
+                self.speed_limit, p.setpoint_speed)
+            step = speed * dt
             self.setpoint = np.where(enabled, np.minimum(np.maximum(
                 self.goal, self.setpoint - step), self.setpoint + step), self.q)
         tick = p.tick
@@ -314,7 +364,11 @@ class ServoModel:
         # speed the back-EMF keeps the current below it; held against a load it binds).
         # Both the drive and its back-EMF damping scale by the same share, so the implicit
         # damping below stays stable.
-        share = (1.0 + np.minimum(np.abs((tau_u - damping * w) / p.torque_max),
+        tau_free = tau_u - damping * w
+        limit: float | FloatArray = p.torque_max
+        if p.torque_braking != 1.0:
+            limit = np.where(tau_free * w < 0.0, p.torque_max * p.torque_braking, p.torque_max)
+        share = (1.0 + np.minimum(np.abs(tau_free / limit),
                                   _ROUND_OFF_CAP) ** p.torque_knee) ** (-1.0 / p.torque_knee)
         tau_u = tau_u * share
         damping = damping * share

@@ -84,6 +84,30 @@ def test_a_goal_takes_effect_after_the_delay() -> None:
     assert PARAMS.delay_s <= first <= PARAMS.delay_s + 0.02
 
 
+def test_the_goal_delay_grows_as_the_p_register_falls() -> None:
+    """Each servo takes a write after ``delay_s + delay_p_s / P``, at its own P."""
+    slow = dataclasses.replace(PARAMS, delay_s=0.02, delay_p_s=0.64)  # 40 ms at P 32, 60 at P 16
+    m = ServoModel(slow, [0.0, 0.0], p_gain=[32, 16])
+    np.testing.assert_allclose(m.delays(), [0.04, 0.06])
+    q = run(m, 0.3, 0.5, goal=math.radians(30.0))
+    first = [(np.flatnonzero(np.abs(q[:, j]) > math.radians(0.05))[0] + 1) * DT for j in (0, 1)]
+    assert 0.04 <= first[0] <= 0.04 + 0.02
+    assert 0.06 <= first[1] <= 0.06 + 0.02
+    assert first[1] > first[0]
+    # Two writes in flight: each servo takes both, in order, each at its own delay.
+    m = ServoModel(slow, [0.0, 0.0], p_gain=[32, 16])
+    m.command(np.radians([30.0, 30.0]))
+    goals = {}
+    for k in range(1, round(0.2 / DT) + 1):
+        if k == round(0.05 / DT):
+            m.command(np.radians([-30.0, -30.0]))
+        m.step(DT, -0.5 * np.sin(m.q), INERTIA)
+        goals[k] = np.degrees(m.goal)
+    np.testing.assert_allclose(goals[round(0.08 / DT)], [30.0, 30.0])
+    np.testing.assert_allclose(goals[round(0.10 / DT)], [-30.0, 30.0])
+    np.testing.assert_allclose(goals[round(0.12 / DT)], [-30.0, -30.0])
+
+
 def test_the_peak_speed_follows_the_torque_speed_curve() -> None:
     light = dataclasses.replace(PARAMS, friction_on=0.0, friction_load=0.0, viscous=0.0)
     m = ServoModel(light, [0.0])
