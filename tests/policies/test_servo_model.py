@@ -108,6 +108,24 @@ def test_the_goal_delay_grows_as_the_p_register_falls() -> None:
     np.testing.assert_allclose(goals[round(0.12 / DT)], [-30.0, -30.0])
 
 
+def test_a_step_from_rest_starts_later_at_low_p_behind_a_limited_set_point() -> None:
+    """``setpoint_speed``: the set point runs towards the goal at that speed, so the loop's
+    error, and its duty, build up over the first milliseconds, faster at higher P."""
+
+    def to_5_deg_s(params: ServoParams, p: int) -> float:
+        m = ServoModel(params, [0.0], p_gain=p)
+        q = run(m, 0.5, 0.5, goal=math.radians(90.0))
+        return float((np.flatnonzero(q[:, 0] > math.radians(5.0))[0] + 1) * DT)
+
+    limited = dataclasses.replace(PARAMS, setpoint_speed=5.0)
+    m = ServoModel(limited, [0.0])
+    run(m, 0.1, 0.5, goal=math.radians(90.0))  # 62.5 ms after the delay
+    assert float(m.setpoint[0]) == pytest.approx(5.0 * (0.1 - PARAMS.delay_s), abs=5.0 * DT)
+    unlimited_gap = to_5_deg_s(PARAMS, 4) - to_5_deg_s(PARAMS, 32)
+    limited_gap = to_5_deg_s(limited, 4) - to_5_deg_s(limited, 32)
+    assert limited_gap > unlimited_gap + 0.01
+
+
 def test_the_peak_speed_follows_the_torque_speed_curve() -> None:
     light = dataclasses.replace(PARAMS, friction_on=0.0, friction_load=0.0, viscous=0.0)
     m = ServoModel(light, [0.0])
@@ -172,6 +190,24 @@ def test_the_current_limit_makes_a_heavy_load_sag_more_than_in_proportion() -> N
     assert sag(PARAMS, 1.2) == pytest.approx(4.0 * sag(PARAMS, 0.3), rel=0.2)
 
 
+def test_a_higher_current_limit_while_braking_stops_a_swing_sooner() -> None:
+    """``torque_braking``: the limit while the motor's torque opposes the motion."""
+
+    def reversal_s(torque_braking: float) -> float:
+        params = dataclasses.replace(PARAMS, torque_max=1.0, torque_braking=torque_braking)
+        m = ServoModel(params, [0.0])
+        run(m, 0.4, 0.0, goal=math.radians(170.0))
+        assert float(m.w[0]) > 2.0
+        m.command([math.radians(-170.0)])
+        for k in range(1, 241):
+            m.step(DT, 0.0, INERTIA)
+            if m.w[0] < 0.0:
+                return k * DT
+        raise AssertionError("the joint never reversed")
+
+    assert reversal_s(2.0) < 0.8 * reversal_s(1.0)
+
+
 def test_hold_figures_read_the_sag_and_the_growing_band_off_the_model() -> None:
     h32, h16 = hold_figures(PARAMS, 32), hold_figures(PARAMS, 16)
     assert h16.sag == pytest.approx(2.0 * h32.sag, rel=0.1)
@@ -215,6 +251,10 @@ def test_bad_parameters_are_refused_by_name() -> None:
         dataclasses.replace(PARAMS, armature=-1.0)
     with pytest.raises(ServoModelError, match="duty_knee"):
         dataclasses.replace(PARAMS, duty_knee=KNEE_MAX + 1.0)
+    with pytest.raises(ServoModelError, match="torque_braking"):
+        dataclasses.replace(PARAMS, torque_braking=0.0)
+    with pytest.raises(ServoModelError, match="setpoint_speed"):
+        dataclasses.replace(PARAMS, setpoint_speed=-1.0)
     with pytest.raises(ServoModelError, match="unknown field"):
         ServoParams.from_dict({**PARAMS.as_dict(), "kp": 1})
     with pytest.raises(ServoModelError, match="no servo parameters"):
