@@ -144,28 +144,47 @@ class _Fitter:
 
     def __init__(self, cam: CameraIntrinsics, T_base_cam: FloatArray, z: float, size: float,
                  region: npt.NDArray[np.uint8], bbox: tuple[int, int, int, int],
-                 value: npt.NDArray[np.uint8]) -> None:
+                 value: npt.NDArray[np.uint8], origin: tuple[int, int] = (0, 0)) -> None:
+        """``region`` (the region's pixels non-zero) and ``value`` (the V channel) are the
+        image's, or a window of it whose top left pixel is ``origin``; ``bbox`` is in image
+        pixels. The fit looks at the region's box padded by half its size (:meth:`patch`)."""
         self.cam, self.T, self.z, self.size = cam, T_base_cam, z, size
-        x, y, w, h = bbox
-        pad = max(w, h) // 2 + 4
-        self.x0, self.y0 = max(x - pad, 0), max(y - pad, 0)
-        x1 = min(x + w + pad, region.shape[1])
-        y1 = min(y + h + pad, region.shape[0])
-        self.obs = region[self.y0 : y1, self.x0 : x1] > 0
+        ox, oy = origin
+        self.x0, self.y0, x1, y1 = self.patch(bbox, (ox, oy, ox + region.shape[1],
+                                                      oy + region.shape[0]))
+        self.obs = region[self.y0 - oy : y1 - oy, self.x0 - ox : x1 - ox] > 0
         self.obs_area = int(self.obs.sum())
         # The top face, lit from above, is brighter than the sides: where the brightness inside
         # the region splits clearly in two (Otsu), the bright part is the top face, whose
         # outline pins the yaw far better than the silhouette alone.
         self.obs_top: npt.NDArray[np.bool_] | None = None
-        v = value[self.y0 : y1, self.x0 : x1][self.obs]
+        val = value[self.y0 - oy : y1 - oy, self.x0 - ox : x1 - ox]
+        v = val[self.obs]
         if v.size >= 20:
             t, _ = cv2.threshold(v.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
             hi, lo = v[v > t], v[v <= t]
             if hi.size >= 8 and lo.size >= 8 and float(hi.mean()) - float(lo.mean()) > 25.0:
-                self.obs_top = self.obs & (value[self.y0 : y1, self.x0 : x1] > t)
+                self.obs_top = self.obs & (val > t)
         self._obs_mask = (self.obs.astype(np.uint8), self.obs_area)
         self._top_mask = None if self.obs_top is None else (
             self.obs_top.astype(np.uint8), int(self.obs_top.sum()))
+
+    @staticmethod
+    def patch(bbox: tuple[int, int, int, int], within: tuple[int, int, int, int]
+              ) -> tuple[int, int, int, int]:
+        """The pixels ``(x0, y0, x1, y1)`` the fit of a region with box ``bbox`` looks at:
+        the box padded by half its larger side (and 4 px), clipped to ``within``."""
+        x, y, w, h = bbox
+        pad = max(w, h) // 2 + 4
+        return (max(x - pad, within[0]), max(y - pad, within[1]),
+                min(x + w + pad, within[2]), min(y + h + pad, within[3]))
+
+    def key(self) -> tuple[Any, ...]:
+        """What the fit depends on besides the camera and the block: the patch's place and
+        the region's and the top face's pixels in it. Two regions with the same key give the
+        same detection."""
+        top = None if self.obs_top is None else np.packbits(self.obs_top).tobytes()
+        return (self.x0, self.y0, self.obs.shape, np.packbits(self.obs).tobytes(), top)
 
     def hull(self, xy: FloatArray, yaw: float) -> FloatArray:
         uv = project_points(self.cam, self.T, _cube_corners(xy, self.z, yaw, self.size))
@@ -306,6 +325,166 @@ def _not_found(count: int, z: float, reason: str,
                           candidates)
 
 
+def _check_image(image_bgr: npt.NDArray[np.uint8], cam: CameraIntrinsics) -> None:
+    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
+        raise ValueError(f"expected an HxWx3 BGR image, got shape {image_bgr.shape}")
+    if (image_bgr.shape[1], image_bgr.shape[0]) != cam.image_size:
+        raise ValueError(f"image is {image_bgr.shape[1]}x{image_bgr.shape[0]} but the camera "
+                         f"was calibrated at {cam.width}x{cam.height}")
+
+
+def _ranges(hsv: HsvRange | tuple[HsvRange, ...]) -> tuple[HsvRange, ...]:
+    return hsv if isinstance(hsv, tuple) else (hsv,)
+
+
+def _raw_mask(image_bgr: npt.NDArray[np.uint8], ranges: tuple[HsvRange, ...]
+              ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+    """The pixels of the block's colour (255) before any cleaning, and the HSV image."""
+    hsv_img = np.asarray(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV), dtype=np.uint8)
+    raw: npt.NDArray[np.uint8] = np.zeros(hsv_img.shape[:2], np.uint8)
+    for r in ranges:
+        raw = np.asarray(cv2.bitwise_or(raw, r.mask(hsv_img)), dtype=np.uint8)
+    return raw, hsv_img
+
+
+_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+MASK_REACH = 4
+"""Pixels away from which a pixel of the cleaned mask depends on the image (an opening then a
+closing with a 3x3 kernel: four passes of one pixel each): a window's mask is the whole
+image's wherever it is this far inside the window."""
+
+
+def _colour_mask(image_bgr: npt.NDArray[np.uint8], ranges: tuple[HsvRange, ...]
+                 ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+    """The block's colour, opened and closed to remove speckle and fill small holes, and the
+    image's V (brightness) channel."""
+    raw, hsv_img = _raw_mask(image_bgr, ranges)
+    opened = cv2.morphologyEx(raw, cv2.MORPH_OPEN, _KERNEL)
+    mask = np.asarray(cv2.morphologyEx(opened, cv2.MORPH_CLOSE, _KERNEL), dtype=np.uint8)
+    return mask, hsv_img[..., 2]
+
+
+def _block_sized(cam: CameraIntrinsics, T: FloatArray, z: float, size: float,
+                 area_range: tuple[float, float], stats: npt.NDArray[np.int32],
+                 cents: FloatArray) -> tuple[list[tuple[int, FloatArray]], int]:
+    """The regions (label, block centre ``(2,)`` m from the centroid) whose area is that of a
+    block at their place, and the largest region's area (px)."""
+    blocks = []
+    largest = 0
+    for i in range(1, len(stats)):
+        area = int(stats[i, cv2.CC_STAT_AREA])
+        largest = max(largest, area)
+        xy = pixel_to_plane(cam, T, cents[i], z)[:2]
+        if not np.isfinite(xy).all():
+            continue
+        expected = cv2.contourArea(_hull_of(cam, T, xy, z, size))
+        if expected <= 0:
+            continue
+        if area_range[0] * expected <= area <= area_range[1] * expected:
+            blocks.append((i, xy))
+    return blocks, largest
+
+
+def _fit_pose(fit: _Fitter, xy: FloatArray, obs_c: FloatArray, cam: CameraIntrinsics,
+              T: FloatArray, z: float, yaw0: float | None = None
+              ) -> tuple[FloatArray, float, float]:
+    """Position ``(2,)`` (m), yaw (rad, unfolded) and outline IoU of the block whose region
+    ``fit`` holds, its centroid at ``obs_c`` (px), starting at ``xy``. ``yaw0``: a start for
+    the yaw (the last frame's, when tracking) instead of the search over a quarter turn; the
+    position iteration then ends as soon as it moves less than 0.01 mm, and the fine yaw
+    search is left to the top face's edges where they are seen."""
+    if yaw0 is None:
+        yaw, score = fit.best_yaw(xy, None)
+    else:
+        yaw = yaw0
+    # While the position moves, the yaw needs only follow it to a fraction of a degree (a
+    # 0.5 degree grid, refined between its points); the last search is the fine one. (A 0.1
+    # degree grid at every pass cost 160 outline fits a frame, three times the rest of the
+    # localization, for the same answer to 0.1 mm.)
+    for _ in range(3):
+        yaw, score = fit.best_yaw(xy, yaw, span_deg=2.0, step_deg=0.5)
+        pred_c = fit.centroid(xy, yaw)
+        shift = pixel_to_plane(cam, T, obs_c, z)[:2] - pixel_to_plane(cam, T, pred_c, z)[:2]
+        xy = xy + shift
+        if yaw0 is not None and float(np.hypot(*shift)) < 1e-5:
+            break
+    # The fine search gives the yaw where the top face's edges are not seen, and otherwise
+    # only where the edges are looked for (points within 2.5 px of the predicted face): from
+    # the last pose, the 0.5 degree search already puts them there (0.25 degree moves a 30 px
+    # face's edge by a tenth of a pixel).
+    fine = yaw0 is None or fit.obs_top is None
+    if fine:
+        yaw, score = fit.best_yaw(xy, yaw, span_deg=0.6, step_deg=0.1)
+    edge_yaw = fit.yaw_from_top_edges(xy, yaw)
+    if edge_yaw is None and not fine:
+        yaw, score = fit.best_yaw(xy, yaw, span_deg=0.6, step_deg=0.1)
+    elif edge_yaw is not None:
+        yaw = edge_yaw
+        score = fit.iou(xy, yaw)
+    return xy, yaw, score
+
+
+def _judged(fit_xy: FloatArray, yaw: float, score: float, obs_c: FloatArray, z: float,
+            bbox: tuple[int, int, int, int], image_size: tuple[int, int], min_confidence: float,
+            cands: tuple[tuple[float, float], ...]) -> BlockDetection:
+    x, y, w, h = bbox
+    width, height = image_size
+    reason = ""
+    found = True
+    if x <= 0 or y <= 0 or x + w >= width or y + h >= height:
+        found, reason = False, "block cut by the image border"
+    elif score < min_confidence:
+        found, reason = False, (f"block outline fits poorly (IoU {score:.2f} < {min_confidence}): "
+                                "partly hidden, or not a block")
+    return BlockDetection(found, 1, np.asarray(fit_xy, dtype=np.float64), z,
+                          float(fold_quarter_turn(yaw)), float(np.clip(score, 0.0, 1.0)),
+                          obs_c, reason, cands)
+
+
+def _region_mask(shape: tuple[int, ...], labels: tuple[int, int, npt.NDArray[np.int32]],
+                 i: int) -> npt.NDArray[np.uint8]:
+    """Region ``i`` as a mask of ``shape``, written only inside the labelled box (np.zeros
+    maps zeroed pages: no pass over the whole frame while the GIL is held)."""
+    lx, ly, lab = labels
+    region: npt.NDArray[np.uint8] = np.zeros(shape[:2], np.uint8)
+    region[ly:ly + lab.shape[0], lx:lx + lab.shape[1]] = lab == i
+    return region
+
+
+def _bbox(stats: npt.NDArray[np.int32], i: int) -> tuple[int, int, int, int]:
+    x, y, w, h = (int(v) for v in stats[i, :4])
+    return x, y, w, h
+
+
+def _locate_full(image_bgr: npt.NDArray[np.uint8], cam: CameraIntrinsics, T: FloatArray,
+                 model: RobotModel, ranges: tuple[HsvRange, ...], min_confidence: float,
+                 area_range: tuple[float, float]) -> tuple[BlockDetection, _Fitter | None,
+                                                           tuple[int, int, int, int]]:
+    """:func:`locate_block` on the whole image; also the fit (``None`` when no single block
+    was seen) and the block's box (px), for a tracker."""
+    size = model.block_size
+    z = model.table_height + size / 2.0
+    mask, value = _colour_mask(image_bgr, ranges)
+    _, labels, stats, cents = _regions(mask)
+    blocks, largest = _block_sized(cam, T, z, size, area_range, stats, cents)
+    cands = tuple((float(cents[i][0]), float(cents[i][1])) for i, _ in blocks)
+    if not blocks:
+        why = "no red region" if largest == 0 else \
+            f"no region of a block's size (largest coloured region {largest} px)"
+        return _not_found(0, z, f"no block: {why}"), None, (0, 0, 0, 0)
+    if len(blocks) > 1:
+        return _not_found(len(blocks), z, f"several blocks: {len(blocks)} block-sized regions "
+                          f"at pixels {', '.join(f'({u:.0f}, {v:.0f})' for u, v in cands)}",
+                          cands), None, (0, 0, 0, 0)
+    i, xy = blocks[0]
+    bbox = _bbox(stats, i)
+    fit = _Fitter(cam, T, z, size, _region_mask(mask.shape, labels, i), bbox, value)
+    obs_c = np.asarray(cents[i], dtype=np.float64)
+    xy, yaw, score = _fit_pose(fit, xy, obs_c, cam, T, z)
+    h, w = mask.shape[:2]
+    return _judged(xy, yaw, score, obs_c, z, bbox, (w, h), min_confidence, cands), fit, bbox
+
+
 def locate_block(image_bgr: npt.NDArray[np.uint8], calibration_or_camera: Any,
                  model: RobotModel, T_base_cam: npt.ArrayLike | None = None, *,
                  hsv: HsvRange | tuple[HsvRange, ...] = RED, min_confidence: float = 0.5,
@@ -317,84 +496,11 @@ def locate_block(image_bgr: npt.NDArray[np.uint8], calibration_or_camera: Any,
     several colour ranges (their union). ``area_range``: accepted region area as a fraction
     of the area a block would cover at that place. A block found with a fit below
     ``min_confidence`` is reported as not found (``reason`` says why), with the estimate kept.
+    Each image on its own; :class:`BlockLocator` follows the block from frame to frame.
     """
     cam, T = _camera_and_pose(calibration_or_camera, T_base_cam)
-    size = model.block_size
-    z = model.table_height + size / 2.0
-    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
-        raise ValueError(f"expected an HxWx3 BGR image, got shape {image_bgr.shape}")
-    if (image_bgr.shape[1], image_bgr.shape[0]) != cam.image_size:
-        raise ValueError(f"image is {image_bgr.shape[1]}x{image_bgr.shape[0]} but the camera "
-                         f"was calibrated at {cam.width}x{cam.height}")
-    hsv_img = np.asarray(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV), dtype=np.uint8)
-    ranges = hsv if isinstance(hsv, tuple) else (hsv,)
-    raw: npt.NDArray[np.uint8] = np.zeros(hsv_img.shape[:2], np.uint8)
-    for r in ranges:
-        raw = np.asarray(cv2.bitwise_or(raw, r.mask(hsv_img)), dtype=np.uint8)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
-    opened = cv2.morphologyEx(raw, cv2.MORPH_OPEN, kernel)
-    mask = np.asarray(cv2.morphologyEx(opened, cv2.MORPH_CLOSE, kernel), dtype=np.uint8)
-    n, (lx, ly, labels), stats, cents = _regions(mask)
-
-    blocks = []
-    largest = 0
-    for i in range(1, n):
-        area = int(stats[i, cv2.CC_STAT_AREA])
-        largest = max(largest, area)
-        xy = pixel_to_plane(cam, T, cents[i], z)[:2]
-        if not np.isfinite(xy).all():
-            continue
-        expected = cv2.contourArea(_hull_of(cam, T, xy, z, size))
-        if expected <= 0:
-            continue
-        if area_range[0] * expected <= area <= area_range[1] * expected:
-            blocks.append((i, xy, area, expected))
-    cands = tuple((float(cents[i][0]), float(cents[i][1])) for i, *_ in blocks)
-    if not blocks:
-        why = "no red region" if largest == 0 else \
-            f"no region of a block's size (largest coloured region {largest} px)"
-        return _not_found(0, z, f"no block: {why}")
-    if len(blocks) > 1:
-        return _not_found(len(blocks), z, f"several blocks: {len(blocks)} block-sized regions "
-                          f"at pixels {', '.join(f'({u:.0f}, {v:.0f})' for u, v in cands)}",
-                          cands)
-
-    i, xy, _, _ = blocks[0]
-    # The region as a full-size mask, written only inside the labelled box (np.zeros maps
-    # zeroed pages: no pass over the whole frame while the GIL is held).
-    region: npt.NDArray[np.uint8] = np.zeros(mask.shape, np.uint8)
-    region[ly:ly + labels.shape[0], lx:lx + labels.shape[1]] = labels == i
-    fit = _Fitter(cam, T, z, size, region, tuple(int(v) for v in stats[i, :4]),  # type: ignore[arg-type]
-                  hsv_img[..., 2])
-    obs_c = np.asarray(cents[i], dtype=np.float64)
-    yaw, score = fit.best_yaw(xy, None)
-    # While the position moves, the yaw needs only follow it to a fraction of a degree (a
-    # 0.5 degree grid, refined between its points); the last search is the fine one. (A 0.1
-    # degree grid at every pass cost 160 outline fits a frame, three times the rest of the
-    # localization, for the same answer to 0.1 mm.)
-    for _ in range(3):
-        yaw, score = fit.best_yaw(xy, yaw, span_deg=2.0, step_deg=0.5)
-        pred_c = fit.centroid(xy, yaw)
-        shift = pixel_to_plane(cam, T, obs_c, z)[:2] - pixel_to_plane(cam, T, pred_c, z)[:2]
-        xy = xy + shift
-    yaw, score = fit.best_yaw(xy, yaw, span_deg=0.6, step_deg=0.1)
-    edge_yaw = fit.yaw_from_top_edges(xy, yaw)
-    if edge_yaw is not None:
-        yaw = edge_yaw
-        score = fit.iou(xy, yaw)
-    x, y, w, h = (int(v) for v in stats[i, :4])
-    reason = ""
-    height, width = mask.shape[:2]
-    at_border = x <= 0 or y <= 0 or x + w >= width or y + h >= height
-    found = True
-    if at_border:
-        found, reason = False, "block cut by the image border"
-    elif score < min_confidence:
-        found, reason = False, (f"block outline fits poorly (IoU {score:.2f} < {min_confidence}): "
-                                "partly hidden, or not a block")
-    return BlockDetection(found, 1, np.asarray(xy, dtype=np.float64), z,
-                          float(fold_quarter_turn(yaw)), float(np.clip(score, 0.0, 1.0)),
-                          obs_c, reason, cands)
+    _check_image(image_bgr, cam)
+    return _locate_full(image_bgr, cam, T, model, _ranges(hsv), min_confidence, area_range)[0]
 
 
 def _regions(mask: npt.NDArray[np.uint8]) -> tuple[
@@ -419,18 +525,176 @@ def _regions(mask: npt.NDArray[np.uint8]) -> tuple[
     return int(n), (x, y, labels), boxes, centres
 
 
+REFIT_IOU = 0.008
+"""How much lower than its best since the yaw was last searched over the quarter turn the
+outline's IoU may come out of the fit that starts from the last pose before the quarter turn
+is searched again (sensor noise moves it by a few thousandths from frame to frame; the
+neighbouring optimum the search from the last pose can stop at fits about 0.013 worse)."""
+
+
+@dataclass(frozen=True)
+class _Track:
+    """What a :class:`BlockLocator` keeps of the last frame in which it found the block."""
+
+    detection: BlockDetection
+    bbox: tuple[int, int, int, int]
+    area: int
+    key: tuple[Any, ...]
+    searched_iou: float
+    """The outline's best IoU since the yaw was last searched over the quarter turn."""
+
+
 @dataclass(frozen=True)
 class BlockLocator:
     """:func:`locate_block` with its calibration (or camera and ``T_base_cam``) and robot
     bound: ``locate(image) -> BlockDetection``, the runner's locator; picklable, so it can run
-    in another process (:class:`hil.tracker.ProcessTracker`)."""
+    in another process (:class:`hil.tracker.ProcessTracker`).
+
+    It follows the block from frame to frame, as a tracker does (``track=True``, the
+    default): after a frame in which the block was found, the next is looked at only in a
+    window around it (the block's box widened by its size on every side), and the fit starts
+    from the last pose. The answer is the whole image's whenever the window decides it: the
+    window's mask equals the image's there (the region and the pixels the fit looks at lie
+    :data:`MASK_REACH` pixels inside it), its one block-sized region touches no edge of the
+    window inside the image, and the rest of the image (every 4th pixel of every 4th row) holds
+    less of the colour than half the smallest block could cover. Otherwise (the block moved
+    out, a second coloured thing appeared, the fit from the last pose scores below the
+    confidence or clearly below the last frame's) the whole image is looked at again. A region
+    whose pixels and top face are those of the last frame gives the last frame's detection
+    without a fit. Only a found block is followed: a frame without one starts afresh.
+    ``stats`` counts the frames by how they were located (``full``, ``window``, ``same``).
+    """
 
     calibration: Any
     model: RobotModel
     T_base_cam: Any = None
+    track: bool = True
+    hsv: HsvRange | tuple[HsvRange, ...] = RED
+    min_confidence: float = 0.5
+    area_range: tuple[float, float] = (0.35, 2.5)
+    stats: dict[str, int] = field(default_factory=lambda: {"full": 0, "window": 0, "same": 0},
+                                  compare=False, repr=False)
+    _track: _Track | None = field(default=None, init=False, compare=False, repr=False)
+    _min_area: float = field(default=float("nan"), init=False, compare=False, repr=False)
 
     def __call__(self, image_bgr: npt.NDArray[np.uint8]) -> BlockDetection:
-        return locate_block(image_bgr, self.calibration, self.model, self.T_base_cam)
+        cam, T = _camera_and_pose(self.calibration, self.T_base_cam)
+        _check_image(image_bgr, cam)
+        ranges = _ranges(self.hsv)
+        prior = self._track if self.track else None
+        if prior is not None:
+            det = self._in_window(image_bgr, cam, T, ranges, prior)
+            if det is not None:
+                return det
+        det, fit, bbox = _locate_full(image_bgr, cam, T, self.model, ranges,
+                                      self.min_confidence, self.area_range)
+        self.stats["full"] += 1
+        self._follow(det, fit, bbox, det.confidence)
+        return det
+
+    def reset(self) -> None:
+        """Forget the block: the next frame is looked at whole."""
+        object.__setattr__(self, "_track", None)
+
+    def _follow(self, det: BlockDetection, fit: _Fitter | None,
+                bbox: tuple[int, int, int, int], searched_iou: float) -> None:
+        track = None
+        if self.track and det.found and fit is not None:
+            track = _Track(det, bbox, fit.obs_area, fit.key(), searched_iou)
+        object.__setattr__(self, "_track", track)
+
+    def _smallest_block_px(self, cam: CameraIntrinsics, T: FloatArray, z: float) -> float:
+        """The least area (px) the block covers anywhere in the image (over a 9x7 grid of
+        places)."""
+        if not np.isnan(self._min_area):
+            return self._min_area
+        uv = np.stack(np.meshgrid(np.linspace(0, cam.width - 1, 9),
+                                  np.linspace(0, cam.height - 1, 7)), -1).reshape(-1, 2)
+        areas = [cv2.contourArea(_hull_of(cam, T, p[:2], z, self.model.block_size))
+                 for p in pixels_to_plane(cam, T, uv, z) if np.isfinite(p).all()]
+        least = min((a for a in areas if a > 0), default=0.0)
+        object.__setattr__(self, "_min_area", float(least))
+        return float(least)
+
+    def _in_window(self, image: npt.NDArray[np.uint8], cam: CameraIntrinsics, T: FloatArray,
+                   ranges: tuple[HsvRange, ...], prior: _Track) -> BlockDetection | None:
+        """The detection from a window around the last one, or ``None``: look at the whole
+        image (the class docstring says when)."""
+        size = self.model.block_size
+        z = self.model.table_height + size / 2.0
+        height, width = image.shape[:2]
+        x, y, w, h = prior.bbox
+        m = max(w, h) + MASK_REACH + 4
+        win = (max(x - m, 0), max(y - m, 0), min(x + w + m, width), min(y + h + m, height))
+        wx0, wy0, wx1, wy1 = win
+        mask, value = _colour_mask(image[wy0:wy1, wx0:wx1], ranges)
+        n, labels, stats, cents = _regions(mask)
+        inner = (wx0 > 0, wy0 > 0, wx1 < width, wy1 < height)
+        for i in range(1, n):  # a region at an edge inside the image may go on outside
+            rx, ry, rw, rh = _bbox(stats, i)
+            if (inner[0] and rx <= 0) or (inner[1] and ry <= 0) or \
+                    (inner[2] and rx + rw >= wx1 - wx0) or (inner[3] and ry + rh >= wy1 - wy0):
+                return None
+        stats[1:, cv2.CC_STAT_LEFT] += wx0
+        stats[1:, cv2.CC_STAT_TOP] += wy0
+        cents = cents + np.array([wx0, wy0], np.float64)
+        blocks, _ = _block_sized(cam, T, z, size, self.area_range, stats, cents)
+        if len(blocks) != 1:
+            return None
+        i, xy = blocks[0]
+        bbox = _bbox(stats, i)
+        r = MASK_REACH
+        px0, py0, px1, py1 = _Fitter.patch(bbox, (0, 0, width, height))
+        if (inner[0] and px0 - r < wx0) or (inner[1] and py0 - r < wy0) or \
+                (inner[2] and px1 + r > wx1) or (inner[3] and py1 + r > wy1):
+            return None
+        if self._colour_outside(image, win, ranges) >= \
+                0.5 * self.area_range[0] * self._smallest_block_px(cam, T, z):
+            return None
+        fit = _Fitter(cam, T, z, size, _region_mask(mask.shape, labels, i), bbox, value,
+                      origin=(wx0, wy0))
+        key = fit.key()
+        if key == prior.key:
+            self.stats["same"] += 1
+            return prior.detection
+        obs_c = np.asarray(cents[i], dtype=np.float64)
+        last = prior.detection
+        moved = float(np.hypot(*(obs_c - last.pixel)))
+        yaw0 = last.yaw if moved < 3.0 and abs(fit.obs_area - prior.area) < 0.1 * prior.area \
+            else None
+        start = xy  # as the whole image's search starts: under the centroid
+        if yaw0 is not None:  # the last pose, moved as the centroid moved
+            start = last.xy + (pixel_to_plane(cam, T, obs_c, z)[:2] -
+                               pixel_to_plane(cam, T, last.pixel, z)[:2])
+        searched = prior.searched_iou
+        fxy, yaw, score = _fit_pose(fit, start, obs_c, cam, T, z, yaw0)
+        if yaw0 is None or score < searched - REFIT_IOU:
+            # The outline fits clearly worse than when the yaw was last searched over the
+            # quarter turn: the search from the last pose may have stopped at a neighbouring
+            # optimum (or the block moved or turned): search the quarter turn.
+            if yaw0 is not None:
+                fxy, yaw, score = _fit_pose(fit, xy, obs_c, cam, T, z)
+            searched = score
+        # The best fit seen since the last search over the quarter turn is the mark to keep.
+        searched = max(searched, score)
+        if score < self.min_confidence:
+            return None
+        cands = ((float(obs_c[0]), float(obs_c[1])),)
+        det = _judged(fxy, yaw, score, obs_c, z, bbox, (width, height), self.min_confidence,
+                      cands)
+        self.stats["window"] += 1
+        self._follow(det, fit, bbox, searched)
+        return det if det.found else None
+
+    def _colour_outside(self, image: npt.NDArray[np.uint8], win: tuple[int, int, int, int],
+                        ranges: tuple[HsvRange, ...]) -> float:
+        """Pixels (estimated) of the block's colour outside the window ``win``, from every 4th
+        pixel of every 4th row, before any cleaning (speckle counts: on the safe side)."""
+        step = 4
+        raw, _ = _raw_mask(np.ascontiguousarray(image[::step, ::step]), ranges)
+        x0, y0, x1, y1 = (-(-v // step) for v in win)  # the samples inside the window
+        raw[y0:y1, x0:x1] = 0
+        return float(cv2.countNonZero(raw) * step * step)
 
 
 def _hull_of(cam: CameraIntrinsics, T: FloatArray, xy: FloatArray, z: float,
