@@ -97,6 +97,11 @@ class ToolTracker:
         """CPU seconds each of the last frames took to locate (the tracker thread's)."""
         self.wall_seconds: deque[float] = deque(maxlen=1000)
         """Wall seconds the same took (longer than the CPU's on a loaded machine)."""
+        self.pickup_delays: deque[float] = deque(maxlen=1000)
+        """Seconds (camera clock) from each frame's capture to the tracker taking it."""
+        self.skipped = 0
+        """Frames the camera delivered that the tracker never looked at: a newer one had come
+        by the time it was done with the one before."""
 
     def start(self) -> ToolTracker:
         if self._thread is None:
@@ -121,6 +126,7 @@ class ToolTracker:
                 if self.camera.stopped:
                     return  # no frame will come: the thread ends with its camera
                 continue
+            self._took(frame, seq)
             seq = frame.seq
             t0, c0 = time.perf_counter(), time.thread_time()
             stage = "observer"
@@ -137,6 +143,13 @@ class ToolTracker:
             self.frames += 1
             self.seconds.append(cpu)
             self.wall_seconds.append(wall)
+
+    def _took(self, frame: Frame, last_seq: int) -> None:
+        """Count what taking ``frame`` after the one numbered ``last_seq`` says: frames
+        skipped, and how long the frame waited."""
+        if last_seq >= 0:
+            self.skipped += frame.seq - last_seq - 1
+        self.pickup_delays.append(self.camera.clock() - frame.timestamp)
 
     def _check(self) -> None:
         failed = self._error
@@ -161,6 +174,16 @@ class ToolTracker:
         """Median milliseconds per frame over the last frames: CPU, or ``wall`` time."""
         values = list(self.wall_seconds if wall else self.seconds)
         return statistics.median(values) * 1e3 if values else float("nan")
+
+    def percentile_ms(self, q: float, of: str = "cpu") -> float:
+        """The ``q``-th percentile (0..100) in milliseconds over the last frames of ``of``:
+        ``"cpu"`` or ``"wall"`` time locating, or ``"pickup"``, the wait from a frame's
+        capture to the tracker taking it."""
+        series = {"cpu": self.seconds, "wall": self.wall_seconds, "pickup": self.pickup_delays}
+        if of not in series:
+            raise ValueError(f"of must be one of {sorted(series)}, got {of!r}")
+        values = list(series[of])
+        return float(np.percentile(values, q)) * 1e3 if values else float("nan")
 
     def stop(self) -> None:
         self._stop.set()
@@ -251,6 +274,7 @@ class ProcessTracker(ToolTracker):
                     if self.camera.stopped:
                         return
                     continue
+                self._took(frame, seq)
                 seq = frame.seq
                 image = np.ascontiguousarray(frame.image)
                 t0 = time.perf_counter()

@@ -98,3 +98,41 @@ def test_the_tracker_ends_with_its_camera() -> None:
     camera.stop()
     thread.join(timeout=5.0)
     assert not thread.is_alive()
+
+
+def test_frames_it_never_looked_at_are_counted() -> None:
+    """A frame that came while the tracker was still locating the one before is skipped (the
+    newest is taken), and counted; so is how long each frame taken waited."""
+    images = iter(np.full((4, 4, 3), k, np.uint8) for k in range(10**6))
+    clock = _Clock()
+    camera = ThreadedCamera(CallableSource(lambda: next(images)), triggered=True, clock=clock)
+    busy = threading.Event()
+    release = threading.Event()
+
+    def observer(image: np.ndarray, expected: object) -> tuple[object, str]:
+        busy.set()
+        release.wait(5.0)
+        return int(image[0, 0, 0]), ""
+
+    tracker = ToolTracker(camera, observer, lambda: None)
+    with camera:
+        tracker.start()
+        try:
+            camera.request()
+            _wait(busy.is_set)  # locating frame 1 (the first, value 0)
+            for _ in range(3):  # frames 2, 3, 4 come meanwhile
+                n = camera.frames
+                camera.request()
+                _wait(lambda n=n: camera.frames > n)
+            clock.t = 0.25
+            release.set()
+            _wait(lambda: tracker.frames == 2)
+        finally:
+            tracker.stop()
+    newest = tracker.newest()
+    assert newest is not None and newest.observation == 3  # frame 4: frames 2 and 3 skipped
+    assert tracker.skipped == 2
+    assert tracker.percentile_ms(100, "pickup") == pytest.approx(250.0)
+    assert tracker.percentile_ms(50, "cpu") >= 0.0
+    with pytest.raises(ValueError, match="of must be one of"):
+        tracker.percentile_ms(50, "gpu")
