@@ -12,19 +12,27 @@ Reported per rate, as medians over the repeats: achieved rate (Hz), tick-start j
 the deadlines (p50 and p99, ms), overruns, and the median duration of each loop phase (ms).
 Then ONNX inference alone: p50 and p99 over single-observation calls.
 
-With ``--camera``, each rate is run twice: without a camera, and with the camera as a sensor
-at camera rate: a free-running 30 fps camera (``--fps``) in its own thread, whose frames are
-640x480 renders of the mock world (the arm at reach poses over random blocks, the tool marker
-on it, lens distortion; rendered once before the runs, so that the CPU renderer is not what is
-measured), and the runner's :class:`hil.tracker.ToolTracker` locating the block
-(:func:`calibration.localize.locate_block`) and the tool marker
+With ``--camera``, each rate is also run with the camera as a sensor at camera rate: a
+free-running 30 fps camera (``--fps``) in its own thread, whose frames are 640x480 renders of
+the mock world (the arm at reach poses over random blocks, the tool marker on it, lens
+distortion; rendered once before the runs, so that the CPU renderer is not what is measured),
+and the runner's :class:`hil.tracker.ToolTracker` locating the block
+(:class:`calibration.localize.BlockLocator`) and the tool marker
 (:class:`calibration.marker.ToolObserver`, searching near the pose the frame was rendered at)
 in every frame beside the loop, with the shipped calibration, the runner reading the newest
 result at the end of every step as ``fkdrl run --camera`` does; once for each
 ``--observe-in`` (``thread``: a thread of this process; ``process``: a child process, whose
-Python never holds the loop's interpreter lock). Reported besides: frames located per second
-and the median cost of locating both in one frame (CPU of the locating thread, and wall time
-from the frame to the result), and the machine's load average when the rate's runs began.
+Python never holds the loop's interpreter lock) and each ``--locate`` (``tracked``: the
+locator follows the block from frame to frame; ``whole``: every frame looked at whole, as
+:func:`calibration.localize.locate_block` does). The camera shows each scene for ``--hold``
+frames (a block sitting still while the arm works), each frame with its own sensor noise
+(Gaussian, ``--noise`` grey levels; a real camera's two frames are never the same), so that
+what a tracker saves is what it would save on a real camera. Reported besides: frames
+located per second, frames the tracker skipped (a newer one had come by the time it was
+done), the cost of locating both in one frame, median and p90 (CPU of the locating thread,
+and wall time from the frame to the result), how long a frame waited for the tracker (p90),
+how the block was located (whole image, window, same region as the last frame: thread only),
+and the machine's load average when each row's runs began.
 
 The policy is the shipped one (``policies/shipped/<robot>.onnx``). Nothing is asserted; the
 numbers depend on the machine and its load (the mock's physics thread shares the CPU).
@@ -101,23 +109,41 @@ class _FramePoseObserver:
         return self.marker(image, self.poses[_fingerprint(image)])
 
 
+def noisy_copies(image: np.ndarray, copies: int, sigma: float,
+                 rng: np.random.Generator) -> list[np.ndarray]:
+    """``copies`` versions of ``image`` with Gaussian sensor noise of ``sigma`` grey levels."""
+    if sigma <= 0:
+        return [image]
+    return [np.clip(image + rng.normal(0.0, sigma, image.shape), 0, 255).astype(np.uint8)
+            for _ in range(copies)]
+
+
 class _Sensor:
-    """The camera as a sensor: a free-running camera over ``frames`` and what locates the
-    block and the marker in them (the marker searched near the pose the frame shows)."""
+    """The camera as a sensor: a free-running camera over ``frames``, each shown for ``hold``
+    frames in noisy copies, and what locates the block and the marker in them (the marker
+    searched near the pose the frame shows)."""
 
     def __init__(self, model: Any, frames: list[tuple[np.ndarray, np.ndarray]], fps: float,
-                 cal: Any) -> None:
-        from calibration.localize import BlockLocator
+                 cal: Any, hold: int = 30, noise: float = 2.0) -> None:
         from calibration.marker import ToolObserver
         from policies.kinematics import fk
 
-        self.frames = frames
+        rng = np.random.default_rng(5)
+        self.scenes = [noisy_copies(image, 4, noise, rng) for image, _ in frames]
+        self.hold = max(1, hold)
         self._k = 0
-        poses = {_fingerprint(image): fk(model, q) for image, q in frames}
+        poses = {_fingerprint(im): fk(model, q) for (_, q), scene in
+                 zip(frames, self.scenes, strict=True) for im in scene}
         marker = ToolObserver(cal.require_marker(), cal.camera, cal.T_base_cam)
         self.fps = fps
-        self.locator = BlockLocator(cal, model)
+        self.cal, self.model = cal, model
         self.observer = _FramePoseObserver(marker, poses)
+
+    def locator(self, track: bool) -> Any:
+        """A new locator (a tracker's state is its own run's)."""
+        from calibration.localize import BlockLocator
+
+        return BlockLocator(self.cal, self.model, track=track)
 
     def camera(self) -> Any:
         """A new camera (a stopped one does not start again)."""
@@ -127,18 +153,21 @@ class _Sensor:
                               name="bench camera")
 
     def _read(self) -> np.ndarray:
-        image = self.frames[self._k % len(self.frames)][0]
+        scene = self.scenes[(self._k // self.hold) % len(self.scenes)]
+        image = scene[self._k % len(scene)]
         self._k += 1
         return image
 
 
 def run_rate(policy: OnnxPolicy, rate: float, episodes: int, seed: int,
-             sensor: _Sensor | None = None, observe_in: str = "thread") -> dict[str, float]:
+             sensor: _Sensor | None = None, observe_in: str = "thread",
+             track: bool = True) -> dict[str, float]:
     model = policy.model
     mock = MockRobot(model, "feetech", realtime=True, timing=True, baud=BAUD, seed=seed)
     bus = open_bus(mock.url, "feetech", model, config=BusConfig(baudrate=BAUD))
     rng = np.random.default_rng(seed)
     camera = sensor.camera().start() if sensor is not None else None
+    locator = sensor.locator(track) if sensor is not None else None
     runner = None
     try:
         with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
@@ -147,7 +176,7 @@ def run_rate(policy: OnnxPolicy, rate: float, episodes: int, seed: int,
                 bus, model, policy,
                 config=RunnerConfig(rate_hz=rate, observe_in=observe_in),  # type: ignore[arg-type]
                 recorder=rec,
-                camera=camera, locator=None if sensor is None else sensor.locator,
+                camera=camera, locator=locator,
                 observer=None if sensor is None else sensor.observer)
             runner.connect()
             runner.enable()
@@ -166,7 +195,14 @@ def run_rate(policy: OnnxPolicy, rate: float, episodes: int, seed: int,
             tracker = runner.tracker
             located = {} if tracker is None else {
                 "located_fps": (tracker.frames - frames0) / elapsed,
-                "locate_cpu_ms": tracker.median_ms(), "locate_wall_ms": tracker.median_ms(True)}
+                "skipped": float(tracker.skipped),
+                "located": float(tracker.frames),
+                "locate_cpu_ms": tracker.median_ms(), "locate_wall_ms": tracker.median_ms(True),
+                "locate_cpu_p90_ms": tracker.percentile_ms(90),
+                "locate_wall_p90_ms": tracker.percentile_ms(90, "wall"),
+                "pickup_p90_ms": tracker.percentile_ms(90, "pickup")}
+            if tracker is not None and observe_in == "thread" and locator is not None:
+                located.update({f"block_{k}": float(v) for k, v in locator.stats.items()})
     finally:
         if runner is not None:
             runner.close()
@@ -211,7 +247,14 @@ def main() -> None:
                     help="with --camera, where the frames are located (runner.observe_in), "
                          "comma-separated: thread, process")
     ap.add_argument("--frames", type=int, default=12,
-                    help="distinct rendered frames the camera cycles through with --camera")
+                    help="distinct rendered scenes the camera cycles through with --camera")
+    ap.add_argument("--hold", type=int, default=30,
+                    help="frames the camera shows each scene for (noisy copies)")
+    ap.add_argument("--noise", type=float, default=2.0,
+                    help="sensor noise of the camera's frames, grey levels (0: none)")
+    ap.add_argument("--locate", default="tracked",
+                    help="with --camera, how the block is located, comma-separated: tracked "
+                         "(followed from frame to frame), whole (every frame whole)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     cv2.setNumThreads(1)  # one core for the localization, as on a small robot computer
@@ -227,38 +270,46 @@ def main() -> None:
         if cal_path is None:
             raise SystemExit(f"--camera: no shipped calibration for {model.name}")
         sensor = _Sensor(model, render_frames(model, args.frames, seed=3), args.fps,
-                         load_calibration(cal_path, model))
+                         load_calibration(cal_path, model), args.hold, args.noise)
     print(f"policy runner loop: {model.name}, {path.name}, mock robot in real time, feetech "
           f"at {BAUD} baud with modelled byte timing; medians of {args.repeats} runs of "
           f"{args.episodes} episodes")
-    header = (f"{'requested':>9s} {'camera':>14s} {'achieved':>9s} {'jitter p50':>10s} "
+    header = (f"{'requested':>9s} {'camera':>15s} {'achieved':>9s} {'jitter p50':>10s} "
               f"{'p99':>7s} {'overruns':>8s} {'ticks':>6s} "
               + " ".join(f"{p:>9s}" for p in PHASES) + f" {'load':>5s}")
     print(header)
-    print(f"{'Hz':>9s} {'':>14s} {'Hz':>9s} {'ms':>10s} {'ms':>7s} {'':>8s} {'':>6s} "
+    print(f"{'Hz':>9s} {'':>15s} {'Hz':>9s} {'ms':>10s} {'ms':>7s} {'':>8s} {'':>6s} "
           + " ".join(f"{'ms':>9s}" for _ in PHASES))
     located = []
     for rate in (float(r) for r in args.rates.split(",")):
-        modes = [("none", None)] + ([(where, sensor) for where in args.observe_in.split(",")]
-                                    if sensor is not None else [])
-        for where, cam in modes:
+        modes: list[tuple[str, _Sensor | None, str]] = [("none", None, "")]
+        if sensor is not None:
+            modes += [(where, sensor, how) for how in args.locate.split(",")
+                      for where in args.observe_in.split(",")]
+        for where, cam, how in modes:
             load = os.getloadavg()[0]
-            runs = [run_rate(policy, rate, args.episodes, seed, cam, where if cam else "thread")
+            runs = [run_rate(policy, rate, args.episodes, seed, cam, where if cam else "thread",
+                             how != "whole")
                     for seed in range(args.repeats)]
             med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-            label = f"{args.fps:g} fps {where}" if cam is not None else "none"
-            print(f"{rate:9.0f} {label:>14s} "
+            label = f"{where} {how}" if cam is not None else "none"
+            print(f"{rate:9.0f} {label:>15s} "
                   f"{med['achieved_hz']:9.1f} {med['jitter_p50_ms']:10.3f} "
                   f"{med['jitter_p99_ms']:7.3f} {med['overruns']:8.0f} {med['ticks']:6.0f} "
                   + " ".join(f"{med[f'{p}_ms']:9.3f}" for p in PHASES) + f" {load:5.1f}")
             if cam is not None:
-                located.append((rate, where, med))
-    for rate, where, med in located:
-        print(f"camera at {rate:.0f} Hz, located in a {where}: {med['located_fps']:.1f} "
-              f"frames/s of "
-              f"{args.fps:g}; block and marker per 640x480 frame, median "
-              f"{med['locate_cpu_ms']:.2f} ms CPU, {med['locate_wall_ms']:.2f} ms wall "
-              "(one OpenCV thread)")
+                located.append((rate, where, how, med, load))
+    for rate, where, how, med, load in located:
+        how_block = "" if "block_full" not in med else (
+            f"; block: {med['block_full']:.0f} whole, {med['block_window']:.0f} window, "
+            f"{med['block_same']:.0f} same")
+        print(f"camera {args.fps:g} fps, loop at {rate:.0f} Hz, located in a {where}, block "
+              f"{how}: {med['located_fps']:.1f} frames/s, {med['skipped']:.0f} skipped of "
+              f"{med['located'] + med['skipped']:.0f}; block and marker per 640x480 frame "
+              f"(one OpenCV thread), CPU median {med['locate_cpu_ms']:.2f} ms, p90 "
+              f"{med['locate_cpu_p90_ms']:.2f} ms; wall median {med['locate_wall_ms']:.2f} ms, "
+              f"p90 {med['locate_wall_p90_ms']:.2f} ms; frame waited p90 "
+              f"{med['pickup_p90_ms']:.2f} ms{how_block} (load {load:.1f})")
     p50, p99 = inference_times(policy)
     print(f"ONNX inference (onnxruntime CPU, 1 thread, one observation): p50 {p50 * 1e3:.3f} ms, "
           f"p99 {p99 * 1e3:.3f} ms")
