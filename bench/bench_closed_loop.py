@@ -190,6 +190,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="runner.correction_margin for the dls cells, m (default: the "
                         "runner's; 0: a corrected episode ends at the first step judged "
                         "inside eps)")
+    p.add_argument("--calibrations", type=Path, default=None, metavar="DIR",
+                   help="where the wizard's calibrations of robots shipped without one are "
+                        "kept and taken from (<robot>.json; default: made once per run); the "
+                        "wizard on the ideal mock makes the same file each time, to its "
+                        "timestamp")
     p.add_argument("--keep", type=Path, default=None, metavar="DIR",
                    help="keep each session's recording under DIR (default: not kept)")
     p.add_argument("--fk-model", action="store_true",
@@ -212,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             if c["episodes"] == args.episodes}
     if not args.table_only:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(prefix="bench_closed_loop_") as calibrations:
+        with tempfile.TemporaryDirectory(prefix="bench_closed_loop_") as tmp:
+            calibrations = args.calibrations or Path(tmp)
             for robot in args.robots:
                 for profile in args.profiles:
                     for corr in args.corrections:
@@ -222,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                                     continue
                                 cell = run_cell(robot, profile, seed, corr, judge,
                                                 args.episodes, args.block_seed,
-                                                Path(calibrations), args.keep, args.clock,
+                                                calibrations, args.keep, args.clock,
                                                 args.correction_margin)
                                 cells.append(cell)
                                 with args.out.open("a", encoding="utf-8") as fh:
