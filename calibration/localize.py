@@ -23,6 +23,10 @@ Method
    so yaw is folded into ``[-pi/4, pi/4)``.
 5. Confidence: the IoU of the fitted outline (1 = the region is exactly a block at that pose;
    lower when part of it is hidden by the arm, cut by the image border, or not a block).
+6. From frame to frame (:class:`BlockLocator`, the runner's locator): after a frame in which
+   the block was found, the next is looked at in a window around it and the fit starts from
+   the last pose, with the whole image's answer; the whole image again wherever the window
+   cannot decide (see the class).
 
 From block pose to the target pose a policy is asked to reach: that rule is per robot and lives
 in :func:`policies.targets.target_pose_for_block` (arm7: tool straight down over the block,

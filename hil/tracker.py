@@ -20,6 +20,12 @@ OpenCV releases the GIL while it converts, thresholds, detects and fits, so the 
 its ticks meanwhile; the numpy around it holds the GIL for stretches of tens of microseconds
 (``bench/bench_loop.py --camera`` measures what that costs the loop's jitter).
 
+Whatever frame comes while the tracker is still locating the one before is skipped for the
+newest (:attr:`ToolTracker.skipped` counts them): on a loaded machine, where the tracker gets
+the CPU the loop leaves it, the frames it takes are what locating costs decides, so both are
+located as a tracker locates, from the last frame: the marker in a window around its expected
+pose, the block (:class:`calibration.localize.BlockLocator`) in a window around the last one.
+
 A camera on a simulated clock (:class:`hil.camera.LockstepCamera`) is read in the control
 thread instead (the runner locates there): a thread beside a lock-stepped loop would see the
 world at whatever simulated moment the machine's speed let it.
