@@ -16,12 +16,12 @@ inertia (kg m2); a run whose load the sheet does not list is refused.
 Repetitions are numbered 1-4 in the order of the timestamps in the file names, per (trajectory,
 load, P). The fit (Levenberg-Marquardt on the position residuals, finite differences; the
 goal delay at P 32 on a grid of physics steps and its share that falls as 1 / P on a grid, by
-the residuals; the loop's feedback delay on a grid by how the 90 deg steps overshoot; with
-``--figure-weight``, each run's steady errors and overshoots beside its samples) uses repetitions 1 and 2 of every load, P and trajectory;
-every figure printed is from repetitions 3 and 4, replayed through the fitted model: each
-run's goal trace and torque switches fed to :class:`policies.servo_model.ServoModel` at the
-simulator's rate (240 Hz), the model's angle compared with the real one at the real sample
-times (read failures, -179.9 deg, left out).
+the residuals; the loop's feedback delay on a grid by how the 90 deg steps overshoot; each
+run's steady errors and overshoots beside its samples, weighted by ``--figure-weight``) uses
+repetitions 1 and 2 of every load, P and trajectory; every figure printed is from repetitions
+3 and 4, replayed through the fitted model: each run's goal trace and torque switches fed to
+:class:`policies.servo_model.ServoModel` at the simulator's rate (240 Hz), the model's angle
+compared with the real one at the real sample times (read failures, -179.9 deg, left out).
 
 Figures (deg, ms), per P and load, the real and the model's, each a mean over the held-out
 runs: RMS of real minus model per trajectory; steady error approaching against gravity
@@ -234,8 +234,11 @@ def simulate(params: ServoParams, runs: Runs) -> np.ndarray:
 
 
 FIGURE_WEIGHT = 0.0
-"""Weight of the held figures of each training run beside its samples in :func:`residuals`
-(0: the samples alone)."""
+"""Weight of each training run's steady errors and overshoots beside its 600 samples in
+:func:`residuals` (0: the samples alone, the shipped fit). The samples alone leave the
+held-out steady errors, onsets and overshoots off at 14 of the 80 cells the acceptance
+checks, a weight of 30 at 9, the RMS within 0.1 deg; ``docs/reality-gap.md`` says why the
+latter is not shipped."""
 
 
 def residuals(params: ServoParams, runs: Runs) -> np.ndarray:
@@ -498,7 +501,8 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=8, help="Levenberg-Marquardt iterations")
     ap.add_argument("--figure-weight", type=float, default=FIGURE_WEIGHT,
                     help="weight of each training run's steady errors and overshoots beside "
-                         "its samples in the least squares (default %(default)g: samples only)")
+                         "its samples in the least squares (default %(default)g; 0: the "
+                         "samples alone)")
     ap.add_argument("--no-fit", action="store_true",
                     help="only report: the parameters already in --out, replayed")
     args = ap.parse_args()
