@@ -15,7 +15,10 @@ in a new run directory, with:
   all step through it;
 * every update's batch drawn ``real_ratio`` from the real transitions and the rest from the
   model's; FK planning (the paper's Algorithm 1) starts from the *real* unfinished
-  transitions and stores what it plans with the model's.
+  transitions and stores what it plans with the model's;
+* optionally (``residual=True``) a residual head on the actor, fitted after the updates to
+  what the recorded episodes missed as the judge measured it (:mod:`policies.residual`),
+  written as ``residual.json`` and exported with the actor in the same graph.
 
 The new run records its parent, the recordings (directory and sha256 of every episode file
 read) and the settings in ``lineage.json``; ``fkdrl export`` copies it into the ONNX metadata
