@@ -391,7 +391,7 @@ class MockRig(Rig):
         from hil.bus import default_baud, open_bus
         from hil.mock import FaultConfig, MockRobot
         from hil.sim.camera import default_virtual_camera, virtual_camera_feed
-        from policies.targets import sample_blocks
+        from policies.targets import sample_blocks, target_pose_for_block
         from policies.task import ReachTask
 
         model = self.model
@@ -448,8 +448,14 @@ class MockRig(Rig):
             det = result.detection or {}
             loc_err = (float(np.hypot(det["xy"][0] - block[0], det["xy"][1] - block[1]))
                        if det.get("xy") and block is not None else math.nan)
+            # The located target is what the runner reached for; the true block's says
+            # whether that was the block: a mislocated block is a miss the truth above
+            # (against the located target) cannot show.
+            to_block = (float(np.linalg.norm(true_pose[:3] - target_pose_for_block(
+                model, np.array(block[:2]), block[2])[:3])) if block is not None else math.nan)
             result.extra.update(
                 true_pos_error=float(pos), true_rot_error=float(rot),
+                true_pos_error_to_block=to_block,
                 true_success=bool(task.success(task.distance(true_pose,
                                                              np.array(result.target)))),
                 true_tool_pose=true_pose.tolist(), block_true=list(block or ()),
@@ -471,11 +477,14 @@ class MockRig(Rig):
                                       / len(results)) if results else None,
                 "localization_error_m": _stats([r.extra.get("localization_error_m")
                                                 for r in results]),
+                "final_pos_error_to_block_m": _stats([r.extra.get("true_pos_error_to_block")
+                                                      for r in results]),
                 "per_episode": [{"index": r.index, "status": r.status, "steps": r.steps,
                                  "pos_error_fk_m": r.pos_error, "rot_error_fk_rad": r.rot_error,
                                  "pos_error_true_m": r.extra.get("true_pos_error"),
                                  "true_success": r.extra.get("true_success"),
-                                 "localization_error_m": r.extra.get("localization_error_m")}
+                                 "localization_error_m": r.extra.get("localization_error_m"),
+                                 "pos_error_to_block_m": r.extra.get("true_pos_error_to_block")}
                                 for r in results],
             }
             # How far the camera's tool pose (the marker's) lay from the simulator's true one

@@ -63,6 +63,12 @@ def test_demo_with_shipped_policy(tmp_path: Path, true_calibration: Path) -> Non
     for key in ("mean_steps", "final_pos_error_fk_m", "final_pos_error_true_m", "loop", "faults"):
         assert key in summary
     assert summary["final_pos_error_true_m"]["median"] < 0.01
+    # The error to the true block's target: the located target's error and the
+    # localization's together (the target sits above the block's xy), never more.
+    for e in summary["per_episode"]:
+        to_block, loc = e["pos_error_to_block_m"], e["localization_error_m"]
+        assert abs(to_block - e["pos_error_true_m"]) <= loc + 1e-6, e
+    assert summary["final_pos_error_to_block_m"]["median"] < 0.01
     assert summary["loop"]["achieved_hz"] > 50
     sheet = cv2.imread(summary["picture"])
     assert sheet is not None and sheet.shape[0] > 100
