@@ -23,7 +23,9 @@ depend on the machine):
    policy runner (:class:`hil.runner.PolicyRunner`, 100 Hz), ``--mock-episodes`` blocks
    per arm and realism seed; the target is the robot's target rule applied to the true
    block (no camera), the truth is the simulator's tool pose after the episode. Also: how
-   many returns home arrived within the runner's timeout, and their mean simulated time.
+   many returns home arrived within the runner's timeout, and their mean simulated time. A
+   runner's safe stop ends that arm's row, printed with its cause (the episodes before it
+   are counted).
 
 Nothing is asserted.
 """
@@ -41,7 +43,7 @@ import numpy as np
 
 from hil.bus import open_bus
 from hil.mock import MockRobot
-from hil.runner import PolicyRunner, RunnerConfig, TargetRefused
+from hil.runner import PolicyRunner, RunnerConfig, SafeStop, TargetRefused
 from policies.evaluate import evaluate_onnx
 from policies.onnx_policy import OnnxPolicy, shipped_policy_path
 from policies.realism import Realism
@@ -127,6 +129,7 @@ def mock_rows(model: RobotModel, episodes: int, seeds: list[int]) -> list[dict[s
         res: dict[str, list[float]] = {k: [] for k in (
             "success", "true", "true_pos", "steps", "sim_s", "home_ok", "home_s")}
         refused = 0
+        safe_stop = None
         with MockRobot(model, protocol, realtime=False, realism=profile,
                        realism_seed=seed or 0) as mock:
             bus = open_bus(mock.url, protocol, model)
@@ -144,6 +147,11 @@ def mock_rows(model: RobotModel, episodes: int, seeds: list[int]) -> list[dict[s
                     except TargetRefused:
                         refused += 1
                         continue
+                    except SafeStop as err:
+                        # The runner stopped the arm (it holds it, torque on): this arm's
+                        # row ends here, with the cause, and the other arms still run.
+                        safe_stop = str(err)
+                        break
                     with mock.world_lock:
                         true_pose = mock.world.tool_pose()
                     d = float(task.distance(true_pose, goal))
@@ -166,6 +174,7 @@ def mock_rows(model: RobotModel, episodes: int, seeds: list[int]) -> list[dict[s
 
         rows.append({"robot": model.name, "protocol": protocol, "profile": profile,
                      "realism_seed": seed, "episodes": n, "refused": refused,
+                     "safe_stop": safe_stop,
                      "believed": mean("success"), "true": mean("true"),
                      "true_pos_p50_mm": float(np.median(res["true_pos"]) * 1e3) if n else math.nan,
                      "steps": mean("steps"), "sim_s": mean("sim_s"),
@@ -183,7 +192,9 @@ def print_mock(rows: list[dict[str, Any]]) -> None:
               f"{r['episodes']:>8}  {_pct(r['believed'])}  {_pct(r['true'])}  "
               f"{r['true_pos_p50_mm']:10.2f}       {r['steps']:5.2f}  {r['sim_s']:8.2f}"
               f"       {r['home_ok']:>2}/{r['episodes']:<3}  {r['home_s']:5.2f}  "
-              f"{r['wall_s']:6.1f}" + (f"  ({r['refused']} refused)" if r["refused"] else ""))
+              f"{r['wall_s']:6.1f}" + (f"  ({r['refused']} refused)" if r["refused"] else "")
+              + (f"\n    safe stop in episode {r['episodes']}, the arm's row ends there: "
+                 f"{r['safe_stop']}" if r["safe_stop"] else ""))
 
 
 def main() -> None:
