@@ -41,6 +41,19 @@ JUDGE_CAMERA_NEEDS = "needs --camera and a calibration with the marker"
 """What ``--judge camera`` needs in ``fkdrl run`` (the demo has its own camera)."""
 
 
+def add_loop_priority(p: Any, where: str = "") -> None:
+    """``--loop-priority N`` on ``p`` (a parser or a group); ``where``: the condition it
+    holds under, said first in its help."""
+    p.add_argument("--loop-priority", type=integer(1, 99), default=None, metavar="N",
+                   help=f"{where}ask the kernel for real-time priority N (SCHED_FIFO) for "
+                        "the loop's thread, so that other programs on the machine cannot "
+                        "delay its ticks; the camera's tracker then runs in a process of its "
+                        "own unless the --config file says where (runner.observe_in). Needs "
+                        "root or CAP_SYS_NICE, else the run says it was refused and goes on "
+                        "at normal priority; run.json records which (default: none, normal "
+                        "priority; docs/ui.md)")
+
+
 def _add_loop_options(p: argparse.ArgumentParser, rate: float, *,
                       judge_camera_needs: str = JUDGE_CAMERA_NEEDS) -> None:
     # The flags that set a RunnerConfig field default to None: given, they override the
@@ -74,14 +87,7 @@ def _add_loop_options(p: argparse.ArgumentParser, rate: float, *,
                         "(runner.correction_margin, default 2 mm), at its last step inside "
                         "eps; none (default) sends the policy's command every step "
                         "(docs/finetune.md)")
-    p.add_argument("--loop-priority", type=integer(1, 99), default=None, metavar="N",
-                   help="ask the kernel for real-time priority N (SCHED_FIFO) for the loop's "
-                        "thread, so that other programs on the machine cannot delay its "
-                        "ticks; the camera's tracker then runs in a process of its own "
-                        "unless the --config file says where (runner.observe_in). Needs root "
-                        "or CAP_SYS_NICE, else the run says it was refused and goes on at "
-                        "normal priority; run.json records which (default: none, normal "
-                        "priority; docs/ui.md)")
+    add_loop_priority(p)
     p.add_argument("--no-home", action="store_true", help="do not return home after episodes")
     p.add_argument("--no-video", action="store_true",
                    help="do not store the camera's frames in the recording (stored by default "

@@ -24,6 +24,7 @@ from hil.cli import (
     policy_file,
     robot_arg,
 )
+from hil.cli.run import add_loop_priority
 
 if TYPE_CHECKING:
     from hil.app.calibrate import WizardController
@@ -90,12 +91,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                            "its own, so that the page's requests never take the loop's "
                            "interpreter; thread, a thread of the server (no start-up wait; "
                            "the page then costs the loop up to a switch interval a tick)")
-    loop.add_argument("--loop-priority", type=integer(1, 99), default=None, metavar="N",
-                      help="with --run-in process, ask the kernel for real-time priority N "
-                           "(SCHED_FIFO) for the loop's thread, so that other programs on the "
-                           "machine (the browser showing the page) cannot delay its ticks; "
-                           "needs root or CAP_SYS_NICE, else the run says it was refused and "
-                           "goes on at normal priority (default: none, normal priority)")
+    add_loop_priority(loop, "with --run-in process: ")
     web = ui.add_argument_group("the web server")
     web.add_argument("--host", default=DEFAULT_HOST,
                      help="address to listen on; any but the loopback needs a token")
