@@ -306,6 +306,9 @@ class _BackgroundSync:
         self._write = write
         self._queue: queue.Queue[list[Tick] | None] = queue.Queue()
         self.error: BaseException | None = None
+        self._lock = threading.Lock()
+        self.in_flight = 0
+        """Rows put and not yet on disk."""
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -321,6 +324,9 @@ class _BackgroundSync:
             except BaseException as err:  # kept for the writer's thread to raise
                 self.error = err
             finally:
+                if rows is not None:
+                    with self._lock:
+                        self.in_flight -= len(rows)
                 self._queue.task_done()
 
     def _raise(self) -> None:
@@ -329,6 +335,8 @@ class _BackgroundSync:
 
     def put(self, rows: list[Tick]) -> None:
         self._raise()
+        with self._lock:
+            self.in_flight += len(rows)
         self._queue.put(rows)
 
     def wait(self) -> None:
@@ -454,8 +462,13 @@ class EpisodeWriter:
 
     @property
     def pending(self) -> int:
-        """Rows recorded but not yet on disk."""
+        """Rows recorded and still in memory (not yet flushed)."""
         return len(self._pending)
+
+    @property
+    def in_flight(self) -> int:
+        """Rows flushed to the background writer and not yet on disk (0 without one)."""
+        return 0 if self._background is None else self._background.in_flight
 
     def close(self, status: str, summary: Mapping[str, Any] | None = None,
               cause: str | None = None) -> Path:

@@ -1,9 +1,9 @@
 """What a SIGKILL of ``fkdrl run`` loses, exactly: the runner runs on the lock-step mock
 (``simservo://...?realtime=0``, simulated time, so every run ticks the same) and kills itself
-with SIGKILL just before it records its N-th row, after printing how many rows it had recorded
-and how many of them were still in memory. What is on disk afterwards must be every row but
-those, and those must be fewer than 0.25 s of the runner's clock and all of the step in
-progress.
+with SIGKILL just before it records its N-th row, after printing how many rows it had recorded,
+how many of them were still in memory and how many its writer thread had yet to put on disk.
+What is on disk afterwards must be every row but those, and those in memory must be fewer
+than 0.25 s of the runner's clock and all of the step in progress.
 
 (The kills from outside, at points observed on disk, against ``fkdrl mock serve`` are in
 ``test_runner_process.py``.)
@@ -45,7 +45,7 @@ def append_or_die(self, row, frame=None):
     count += 1
     if count == N:
         print(json.dumps({"episode": self.index, "rows": self.rows, "pending": self.pending,
-                          "step": row["step"]}), flush=True)
+                          "in_flight": self.in_flight, "step": row["step"]}), flush=True)
         os.kill(os.getpid(), signal.SIGKILL)
     append(self, row, frame)
 recorder.EpisodeWriter.append = append_or_die
@@ -78,14 +78,20 @@ def test_sigkill_loses_only_the_rows_in_memory(tmp_path: Path, nth: int,
     assert killed.index == at_kill["episode"] and killed.status == STATUS_INTERRUPTED
     assert all(e.status == STATUS_COMPLETE for e in done)
     np.testing.assert_allclose(killed.meta["target"], GOAL, atol=1e-6)
-    # Every row but those still in memory is on disk ...
-    assert killed.rows == at_kill["rows"] - at_kill["pending"]
-    # ... and those were under 0.25 s of the runner's clock, all of the step in progress.
+    # Every row is on disk but those still in memory and those the background writer had
+    # not yet pushed to disk (it may have finished some between the print and the kill) ...
+    flushed = at_kill["rows"] - at_kill["pending"]
+    assert flushed - at_kill["in_flight"] <= killed.rows <= flushed
+    # ... those in memory were under 0.25 s of the runner's clock, all of the step in
+    # progress; the steps on disk are whole and in order, every one that ended before the
+    # rows in flight.
     assert at_kill["pending"] <= round(FLUSH_INTERVAL_S * RATE_HZ) + 1
     cols = killed.table().to_pydict()
     step = at_kill["step"]
     ended = [s for s, end in zip(cols["step"], cols["step_end"], strict=True) if end]
-    assert ended == list(range(1, step))
+    assert ended == list(range(1, len(ended) + 1)) and len(ended) <= max(step - 1, 0)
+    if at_kill["in_flight"] == 0:
+        assert killed.rows == flushed and ended == list(range(1, step))
     assert main(["episodes", "show", str(out), str(killed.index)]) == 0
     assert f"interrupted (partial), {killed.rows} ticks" in capsys.readouterr().out
     print(f"killed before row {nth}: episode {killed.index} step {step}, "
