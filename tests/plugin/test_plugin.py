@@ -90,8 +90,10 @@ def test_explicit_clock_still_wins(fkdrl_bus: Any, fkdrl_model: Any, fkdrl_polic
 @pytest.mark.fkdrl_robot("arm4", missing=(2,), drop=0.0, backlash=2, friction=0.05,
                          torque_limit=0.9, stall=(4,), stall_after_s=100, timing=False)
 def test_pty_serves_the_marker_mock(fkdrl_pty: str, fkdrl_model: Any) -> None:
+    # With the bus's retries: the server keeps wall time, and a machine busy elsewhere can
+    # make one reply miss its deadline (a present servo missed once in a loaded clean clone).
     with open_bus(fkdrl_pty, "feetech", fkdrl_model) as bus:
-        assert [sid for sid in (1, 2, 3, 4) if bus.ping(sid)] == [1, 3, 4]
+        assert [sid for sid in (1, 2, 3, 4) if bus.ping(sid, retries=True)] == [1, 3, 4]
 
 
 def test_every_option_maps_to_a_mock_serve_flag() -> None:
