@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -60,3 +62,14 @@ def wizard_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
                "--views", "10", "--fresh"])
     assert rc == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def world(arm4: RobotModel) -> Iterator[Any]:
+    """The mock world with the arm turned away from the table (a block on it in full view)."""
+    pytest.importorskip("pybullet")
+    from policies.world import SimWorld
+
+    with SimWorld(arm4) as w:
+        w.reset_joints([2.5, 0.5, 0.0, 0.0])
+        yield w

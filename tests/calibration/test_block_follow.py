@@ -20,13 +20,6 @@ from policies.world import SimWorld  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def world(arm4: RobotModel):
-    with SimWorld(arm4) as w:
-        w.reset_joints([2.5, 0.5, 0.0, 0.0])  # the arm turned away from the table
-        yield w
-
-
-@pytest.fixture(scope="module")
 def cal(arm4: RobotModel, wizard_file: Path):
     return load_calibration(wizard_file, arm4)
 

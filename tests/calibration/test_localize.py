@@ -19,13 +19,6 @@ from hil.sim.camera import default_virtual_camera  # noqa: E402
 from policies.world import SimWorld  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def world(arm4: RobotModel):
-    with SimWorld(arm4) as w:
-        w.reset_joints([2.5, 0.5, 0.0, 0.0])  # the arm turned away from the table
-        yield w
-
-
 def test_fifty_placements_with_calibrated_extrinsics(world: SimWorld, arm4: RobotModel,
                                                      wizard_file: Path) -> None:
     cal = load_calibration(wizard_file, arm4)

@@ -120,3 +120,13 @@ def start_wizard(page: Any, url: str, run: str, views: int | None = None) -> Non
     if views is not None:
         page.fill("#views", str(views))
     page.click("#start")
+
+
+def wait_wizard(client: Any, hang_s: float = 600.0) -> dict[str, Any]:
+    """The Calibrate API's status once the wizard no longer runs (``client``: FastAPI's
+    TestClient); ``hang_s`` is a deadline against a hang, not a timing assert."""
+    deadline = time.monotonic() + hang_s
+    while (status := client.get("/api/calibrate/status").json())["state"] == "running":
+        assert time.monotonic() < deadline, status
+        time.sleep(0.1)
+    return status

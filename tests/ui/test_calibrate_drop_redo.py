@@ -7,7 +7,6 @@ the step into the same file."""
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +17,7 @@ pytest.importorskip("httpx", reason="FastAPI's TestClient needs httpx (the dev e
 pytest.importorskip("pybullet", reason="the mock needs the sim extra")
 
 from fastapi.testclient import TestClient
+from ui.conftest import wait_wizard
 
 from hil.app.calibrate import mock_wizard
 from hil.app.calibrate_views import CORNERS, DROPPED, INDEX, load_corners
@@ -25,14 +25,6 @@ from hil.app.controller import RunController
 from hil.app.session import MockRig
 from hil.cli import main
 from policies.robot import load_robot
-
-
-def _wait(client: TestClient) -> dict[str, Any]:
-    deadline = time.monotonic() + 180  # a deadline against a hang, not a timing assert
-    while (status := client.get("/api/calibrate/status").json())["state"] == "running":
-        assert time.monotonic() < deadline, status
-        time.sleep(0.1)
-    return status
 
 
 def test_drop_a_view_then_redo_the_step(tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -47,7 +39,7 @@ def test_drop_a_view_then_redo_the_step(tmp_path: Path, capsys: pytest.CaptureFi
         assert got.status_code == 409 and "calibrate first" in got.json()["detail"]
         assert client.post("/api/calibrate", json={"steps": ["intrinsics"], "views": 6}
                            ).status_code == 200
-        status = _wait(client)
+        status = wait_wizard(client)
         assert status["state"] == "done", status
         cal_path, folder = Path(status["calibration"]), Path(status["views_dir"])
         before = status["intrinsics"]
@@ -100,7 +92,7 @@ def test_drop_a_view_then_redo_the_step(tmp_path: Path, capsys: pytest.CaptureFi
             assert refused.status_code == 409 and "running" in refused.json()["detail"]
             refused = client.post("/api/calibrate/redo", json={"step": "intrinsics"})
             assert refused.status_code == 409 and "running" in refused.json()["detail"]
-        status = _wait(client)
+        status = wait_wizard(client)
         assert status["state"] == "done", status
         assert status["calibration"] == str(cal_path)
         assert status["steps"]["intrinsics"] == "done"

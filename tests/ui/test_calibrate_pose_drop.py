@@ -10,7 +10,6 @@ the check shown stale, never skipped."""
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +21,7 @@ pytest.importorskip("httpx", reason="FastAPI's TestClient needs httpx (the dev e
 pytest.importorskip("pybullet", reason="the mock needs the sim extra")
 
 from fastapi.testclient import TestClient
+from ui.conftest import wait_wizard
 
 from calibration.store import load_calibration
 from hil.app.calibrate import mock_wizard
@@ -31,14 +31,6 @@ from hil.app.session import MockRig
 from hil.cli import main
 from hil.ui.server import create_app
 from policies.robot import load_robot
-
-
-def _wait(client: TestClient) -> dict[str, Any]:
-    deadline = time.monotonic() + 600  # a deadline against a hang, not a timing assert
-    while (status := client.get("/api/calibrate/status").json())["state"] == "running":
-        assert time.monotonic() < deadline, status
-        time.sleep(0.1)
-    return status
 
 
 def _drop(client: TestClient, step: str, view: str) -> Any:
@@ -55,7 +47,7 @@ def test_hand_eye_and_marker_poses_dropped_and_a_redo_leaves_the_states_true(
             "steps": ["intrinsics", "extrinsics", "marker", "check"], "views": 6,
             "extrinsics": "hand-eye"})
         assert got.status_code == 200, got.json()
-        status = _wait(client)
+        status = wait_wizard(client)
         assert status["state"] == "done", status
         assert status["steps"] == {"servos": "skipped", "intrinsics": "done",
                                    "extrinsics": "done", "marker": "done", "check": "done"}
@@ -145,7 +137,7 @@ def test_hand_eye_and_marker_poses_dropped_and_a_redo_leaves_the_states_true(
                            ("intrinsics", "frame00001")):
             refused = _drop(client, step, view)
             assert refused.status_code == 409 and "running" in refused.json()["detail"]
-        status = _wait(client)
+        status = wait_wizard(client)
         assert status["state"] == "done", status
         assert status["steps"] == {"servos": "skipped", "intrinsics": "done",
                                    "extrinsics": "stale", "marker": "stale", "check": "stale"}
@@ -161,7 +153,7 @@ def test_hand_eye_and_marker_poses_dropped_and_a_redo_leaves_the_states_true(
         # The extrinsics redone: done again, the marker and the check still stale.
         got = client.post("/api/calibrate/redo", json={"step": "extrinsics"})
         assert got.status_code == 200
-        status = _wait(client)
+        status = wait_wizard(client)
         assert status["state"] == "done", status
         assert status["steps"] == {"servos": "skipped", "intrinsics": "done",
                                    "extrinsics": "done", "marker": "stale", "check": "stale"}
