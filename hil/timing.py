@@ -201,13 +201,14 @@ def real_time_priority(priority: int, threads: Sequence[threading.Thread] = ()) 
     if not 1 <= priority <= 99:
         raise ValueError(f"a real-time priority is 1-99, got {priority!r}")
     param = os.sched_param(priority)
+    ids = [0, *(t.native_id for t in threads if t.native_id is not None and t.is_alive())]
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, param)
-        for t in threads:
-            if t.native_id is not None and t.is_alive():
-                os.sched_setscheduler(t.native_id, os.SCHED_FIFO, param)
+        for tid in ids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
     except (AttributeError, OSError) as err:
-        normal_priority()
+        for tid in ids:  # all or none: give back what was granted before the refusal
+            with contextlib.suppress(AttributeError, OSError):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
         return f"the loop runs at normal priority (real-time priority {priority} refused: {err})"
     beside = f", with {', '.join(t.name for t in threads)}" if threads else ""
     return f"the loop runs at real-time priority {priority} (SCHED_FIFO){beside}"
