@@ -73,7 +73,14 @@ def test_sigkill_loses_only_the_rows_in_memory(tmp_path: Path, nth: int,
     at_kill = json.loads(proc.stdout.splitlines()[-1])
 
     run = load_run(out)
-    assert run.all_damage() == []
+    # A kill can cut the batch the writer thread was writing: the reader skips it and says
+    # so; nothing else may be damaged, and with nothing in flight nothing at all.
+    damage = run.all_damage()
+    if at_kill["in_flight"] == 0:
+        assert damage == []
+    else:
+        assert all(d.path.name.endswith(".arrows.partial") and all(
+            "cut off mid-write" in problem for problem in d.problems) for d in damage), damage
     *done, killed = run.episodes
     assert killed.index == at_kill["episode"] and killed.status == STATUS_INTERRUPTED
     assert all(e.status == STATUS_COMPLETE for e in done)
